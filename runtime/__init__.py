@@ -1,0 +1,13 @@
+"""uppnet_runtime: the torch-free half of UPPNet.
+
+Everything here runs with NumPy, SciPy, onnxruntime and open3d only: point cloud IO, voxel
+subsampling, radius neighbours, the KPConv pyramid, point-to-node grouping, Sinkhorn, structured
+matching, RANSAC, SE(3) helpers and the registration metrics. Training builds its network inputs
+with this same code, so training and inference see identical neighbour indices.
+"""
+
+from uppnet_runtime.errors import UppnetError
+
+__version__ = "0.1.0"
+
+__all__ = ["UppnetError", "__version__"]

@@ -1,0 +1,1 @@
+"""Data: a simulated LiDAR world in KITTI layout, a KITTI reader and the KITTI-UPP pair builder."""
