@@ -17,7 +17,7 @@ fi
 PY=${PYTHON:-python}
 case "${1:-all}" in
     runtime) "$PY" -m pip install -q -e ".[dev]" ;;
-    all) "$PY" -m pip install -q -e ".[train,dev]" ;;
+    all) "$PY" -m pip install -q -e ".[train,bench,dev]" ;;
     *) echo "setup: unknown target '$1' (use: all, runtime)" >&2; exit 2 ;;
 esac
 "$PY" -c "import uppnet_runtime, open3d, onnxruntime; print('setup: ok, uppnet_runtime', uppnet_runtime.__version__)"

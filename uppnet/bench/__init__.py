@@ -1,0 +1,1 @@
+"""uppnet-bench: the paper's evaluation, classical baselines, latency and scaling."""

@@ -1,0 +1,167 @@
+"""Triangle-mesh primitives as plain NumPy arrays, collected into one mesh with per-triangle materials.
+
+Every builder returns ``(vertices (V,3) float64, triangles (F,3) int64)`` in world coordinates;
+``MeshBuilder`` concatenates them and remembers the material of each triangle, so the LiDAR
+simulator can look up a hit's material from the primitive id open3d returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+# The 12 triangles of a unit box whose 8 corners are indexed by bits (x, y, z); outward winding.
+_BOX_TRIANGLES = np.array(
+    [[0, 2, 3], [0, 3, 1],  # z = 0 (bottom)
+     [4, 5, 7], [4, 7, 6],  # z = 1 (top)
+     [0, 1, 5], [0, 5, 4],  # y = 0
+     [2, 6, 7], [2, 7, 3],  # y = 1
+     [0, 4, 6], [0, 6, 2],  # x = 0
+     [1, 3, 7], [1, 7, 5]],  # x = 1
+    dtype=np.int64)
+_BOX_CORNERS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.float64)
+
+
+def box(center_xy: np.ndarray, size: tuple[float, float], z_range: tuple[float, float],
+        yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """An upright box: footprint ``size`` (length along yaw, width) centred at ``center_xy`` (2,).
+
+    Returns vertices (8,3) float64 and triangles (12,3) int64.
+    """
+    corners = _BOX_CORNERS.copy()
+    corners[:, 0] = (corners[:, 0] - 0.5) * size[0]
+    corners[:, 1] = (corners[:, 1] - 0.5) * size[1]
+    corners[:, 2] = z_range[0] + corners[:, 2] * (z_range[1] - z_range[0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = corners[:, :2] @ np.array([[c, s], [-s, c]])
+    corners[:, 0] = xy[:, 0] + center_xy[0]
+    corners[:, 1] = xy[:, 1] + center_xy[1]
+    return corners, _BOX_TRIANGLES.copy()
+
+
+def cylinder(center_xy: np.ndarray, radius: float, z_range: tuple[float, float],
+             segments: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """An upright closed prism with ``segments`` sides approximating a cylinder.
+
+    Returns vertices (2*segments+2, 3) float64 and triangles (4*segments, 3) int64.
+    """
+    angles = np.arange(segments) * (2.0 * np.pi / segments)
+    ring = np.stack([center_xy[0] + radius * np.cos(angles), center_xy[1] + radius * np.sin(angles)], 1)
+    bottom = np.column_stack([ring, np.full(segments, z_range[0])])
+    top = np.column_stack([ring, np.full(segments, z_range[1])])
+    caps = np.array([[center_xy[0], center_xy[1], z_range[0]], [center_xy[0], center_xy[1], z_range[1]]])
+    vertices = np.vstack([bottom, top, caps])
+    i = np.arange(segments)
+    j = (i + 1) % segments
+    sides = np.vstack([np.stack([i, j, j + segments], 1), np.stack([i, j + segments, i + segments], 1)])
+    bottom_cap = np.stack([np.full(segments, 2 * segments), j, i], 1)
+    top_cap = np.stack([np.full(segments, 2 * segments + 1), i + segments, j + segments], 1)
+    return vertices, np.vstack([sides, bottom_cap, top_cap]).astype(np.int64)
+
+
+def _unit_icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit sphere from a subdivided icosahedron: vertices (V,3) float64, triangles (F,3) int64."""
+    phi = (1.0 + 5.0 ** 0.5) / 2.0
+    v = [[-1, phi, 0], [1, phi, 0], [-1, -phi, 0], [1, -phi, 0], [0, -1, phi], [0, 1, phi],
+         [0, -1, -phi], [0, 1, -phi], [phi, 0, -1], [phi, 0, 1], [-phi, 0, -1], [-phi, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+         [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    vertices = [np.array(p, dtype=np.float64) / np.linalg.norm(p) for p in v]
+    faces = f
+    for _ in range(subdivisions):
+        midpoint_index: dict[tuple[int, int], int] = {}
+
+        def midpoint(a: int, b: int) -> int:
+            key = (min(a, b), max(a, b))
+            if key not in midpoint_index:
+                m = vertices[a] + vertices[b]
+                vertices.append(m / np.linalg.norm(m))
+                midpoint_index[key] = len(vertices) - 1
+            return midpoint_index[key]
+
+        new_faces = []
+        for a, b, c in faces:
+            ab, bc, ca = midpoint(a, b), midpoint(b, c), midpoint(c, a)
+            new_faces += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        faces = new_faces
+    return np.array(vertices), np.array(faces, dtype=np.int64)
+
+
+_ICOSPHERE = _unit_icosphere(1)
+
+
+def ellipsoid(center: np.ndarray, radii: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """A low-poly ellipsoid (80 triangles) centred at ``center`` (3,) with semi-axes ``radii``."""
+    vertices, triangles = _ICOSPHERE
+    return vertices * np.asarray(radii) + np.asarray(center), triangles.copy()
+
+
+def swept_profile(polyline_xy: np.ndarray, profile: np.ndarray,
+                  height_at: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Sweep a closed cross-section along a 2D polyline, following the terrain.
+
+    polyline_xy: (K,2) points along the path (K >= 2).
+    profile: (P,2) cross-section corners as (lateral offset to the left, height above terrain),
+        in order around the section.
+    height_at: terrain height function, (n,) x, (n,) y -> (n,) z.
+    Returns vertices (K*P, 3) float64 and triangles (2*(K-1)*P, 3) int64 (open ends).
+    """
+    tangent = np.gradient(polyline_xy, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    left = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+    xy = polyline_xy[:, None, :] + profile[None, :, 0, None] * left[:, None, :]  # (K,P,2)
+    ground = height_at(polyline_xy[:, 0], polyline_xy[:, 1])  # height at the path centre
+    z = ground[:, None] + profile[None, :, 1]
+    vertices = np.concatenate([xy, z[..., None]], axis=2).reshape(-1, 3)
+    k_count, p_count = len(polyline_xy), len(profile)
+    k = np.arange(k_count - 1)[:, None]
+    p = np.arange(p_count)[None, :]
+    a = k * p_count + p
+    b = k * p_count + (p + 1) % p_count
+    c = a + p_count
+    d = b + p_count
+    triangles = np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)], axis=1)
+    return vertices, triangles.reshape(-1, 3).astype(np.int64)
+
+
+def height_grid(x_range: tuple[float, float], y_range: tuple[float, float], step: float,
+                height_at: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A regular terrain grid: vertices (nx*ny, 3) float64, triangles (2*(nx-1)*(ny-1), 3) int64."""
+    xs = np.arange(x_range[0], x_range[1] + 0.5 * step, step)
+    ys = np.arange(y_range[0], y_range[1] + 0.5 * step, step)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    vertices = np.column_stack([gx.ravel(), gy.ravel(), height_at(gx.ravel(), gy.ravel())])
+    nx, ny = len(xs), len(ys)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    v00 = (i * ny + j).ravel()
+    v10 = v00 + ny
+    v01 = v00 + 1
+    v11 = v10 + 1
+    triangles = np.vstack([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+    return vertices, triangles.astype(np.int64)
+
+
+@dataclass
+class MeshBuilder:
+    """Accumulates primitives into one triangle soup with a material id per triangle."""
+
+    _vertices: list = field(default_factory=list)
+    _triangles: list = field(default_factory=list)
+    _materials: list = field(default_factory=list)
+    _count: int = 0
+
+    def add(self, mesh: tuple[np.ndarray, np.ndarray], material: int) -> None:
+        vertices, triangles = mesh
+        self._vertices.append(vertices)
+        self._triangles.append(triangles + self._count)
+        self._materials.append(np.full(len(triangles), material, dtype=np.int32))
+        self._count += len(vertices)
+
+    def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Returns vertices (V,3) float32, triangles (F,3) uint32 and materials (F,) int32."""
+        return (np.vstack(self._vertices).astype(np.float32),
+                np.vstack(self._triangles).astype(np.uint32),
+                np.concatenate(self._materials))
