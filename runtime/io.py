@@ -157,26 +157,160 @@ def _load_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
     if path.stat().st_size == 0:
         raise UppnetError("empty file (0 bytes)", path)
-    # open3d reports a failed read with a printed warning and an empty cloud: quiet the printout
-    # and turn the empty result into an error below.
+    suffix = path.suffix.lower()
+    # open3d fills a truncated PLY/PCD with uninitialised values and only prints a warning (or
+    # nothing, for ASCII PCD), so the header is checked against the file's length first.
+    if suffix == ".ply":
+        expected_points = _check_ply_complete(path)
+    elif suffix == ".pcd":
+        expected_points = _check_pcd_complete(path)
+    else:
+        expected_points = None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.t.io.read_point_cloud(str(path))
     attributes = cloud.point
     if "positions" not in attributes:
         raise UppnetError(
-            f"could not read {path.suffix.lower()} point cloud (corrupt or unsupported contents)", path
+            f"could not read {suffix} point cloud (corrupt or unsupported contents)", path
         )
     points = attributes["positions"].numpy()
     if points.ndim != 2 or points.shape[1] != 3:
         raise UppnetError(f"unexpected coordinate shape {tuple(points.shape)}", path)
-    if points.shape[0] == 0:
+    if points.shape[0] == 0 or expected_points == 0:
         raise UppnetError("empty point cloud (0 points)", path)
+    if expected_points is not None and points.shape[0] != expected_points:
+        raise UppnetError(
+            f"header declares {expected_points} points but {points.shape[0]} were read", path
+        )
     intensity = None
     if INTENSITY_ATTRIBUTE in attributes:
         values = attributes[INTENSITY_ATTRIBUTE].numpy().reshape(points.shape[0], -1)
         if values.shape[1] == 1:
             intensity = values[:, 0]
     return points, intensity
+
+
+PLY_PROPERTY_BYTES = {
+    "char": 1, "int8": 1, "uchar": 1, "uint8": 1,
+    "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4,
+    "double": 8, "float64": 8,
+}
+MAX_HEADER_LINES = 10_000  # a PLY/PCD header longer than this is treated as not a header
+
+
+def _read_header(path: Path, is_last_line) -> tuple[list[str], int]:
+    """Header lines of a PLY/PCD file (up to and including the one ``is_last_line`` accepts) and
+    the byte offset where the data starts."""
+    lines: list[str] = []
+    offset = 0
+    with open(path, "rb") as handle:
+        for raw in handle:
+            offset += len(raw)
+            line = raw.decode("ascii", errors="replace").strip()
+            lines.append(line)
+            if is_last_line(line):
+                return lines, offset
+            if len(lines) >= MAX_HEADER_LINES:
+                break
+    raise UppnetError(f"not a valid {path.suffix.lower()} file (header has no end)", path)
+
+
+def _count_data_lines(path: Path, offset: int) -> int:
+    with open(path, "rb") as handle:
+        handle.seek(offset)
+        return sum(1 for line in handle if line.strip())
+
+
+def _check_ply_complete(path: Path) -> int:
+    """Check that a PLY file holds all the vertices its header declares; return their count."""
+    with open(path, "rb") as handle:
+        magic = handle.readline().strip()
+    if magic != b"ply":
+        raise UppnetError("not a PLY file (first line is not 'ply')", path)
+    lines, data_offset = _read_header(path, lambda line: line == "end_header")
+    data_format = None
+    elements: list[list] = []  # [name, count, fixed record bytes or None when a list property]
+    for line in lines:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            data_format = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append([words[1], int(words[2]), 0])
+        elif words[0] == "property" and elements:
+            if len(words) >= 2 and words[1] == "list":
+                elements[-1][2] = None
+            elif elements[-1][2] is not None:
+                size = PLY_PROPERTY_BYTES.get(words[1]) if len(words) >= 3 else None
+                if size is None:
+                    raise UppnetError(f"PLY header has a bad property line {line!r}", path)
+                elements[-1][2] += size
+    if data_format not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise UppnetError(f"PLY header has an unknown format {data_format!r}", path)
+    names = [element[0] for element in elements]
+    if "vertex" not in names:
+        raise UppnetError("PLY file has no vertex element", path)
+    upto_vertex = elements[: names.index("vertex") + 1]
+    vertex_count = upto_vertex[-1][1]
+    if data_format == "ascii":
+        needed_lines = sum(element[1] for element in upto_vertex)
+        found_lines = _count_data_lines(path, data_offset)
+        if found_lines < needed_lines:
+            raise UppnetError(
+                f"truncated PLY: header declares {vertex_count} vertices, the file holds only "
+                f"{found_lines} data lines",
+                path,
+            )
+    elif all(element[2] is not None for element in upto_vertex):
+        needed_bytes = data_offset + sum(element[1] * element[2] for element in upto_vertex)
+        size = path.stat().st_size
+        if size < needed_bytes:
+            raise UppnetError(
+                f"truncated PLY: header declares {vertex_count} vertices ({needed_bytes} bytes), "
+                f"the file has {size} bytes",
+                path,
+            )
+    return vertex_count
+
+
+def _check_pcd_complete(path: Path) -> int:
+    """Check that a PCD file holds all the points its header declares; return their count."""
+    lines, data_offset = _read_header(path, lambda line: line.upper().startswith("DATA"))
+    fields: dict[str, list[str]] = {}
+    for line in lines:
+        words = line.split()
+        if words and not words[0].startswith("#"):
+            fields[words[0].upper()] = words[1:]
+    try:
+        sizes = [int(value) for value in fields.get("SIZE", [])]
+        counts = [int(value) for value in fields.get("COUNT", ["1"] * len(sizes))]
+        if "POINTS" in fields:
+            point_count = int(fields["POINTS"][0])
+        else:
+            point_count = int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+        data_format = fields["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError):
+        raise UppnetError("not a valid PCD file (bad header)", path) from None
+    if data_format == "ascii":
+        found_lines = _count_data_lines(path, data_offset)
+        if found_lines < point_count:
+            raise UppnetError(
+                f"truncated PCD: header declares {point_count} points, the file holds only "
+                f"{found_lines} data lines",
+                path,
+            )
+    elif data_format == "binary" and sizes and len(counts) == len(sizes):
+        needed_bytes = data_offset + point_count * sum(s * c for s, c in zip(sizes, counts))
+        size = path.stat().st_size
+        if size < needed_bytes:
+            raise UppnetError(
+                f"truncated PCD: header declares {point_count} points ({needed_bytes} bytes), "
+                f"the file has {size} bytes",
+                path,
+            )
+    return point_count
 
 
 def _drop_non_finite_rows(

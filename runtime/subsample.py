@@ -13,8 +13,8 @@ import numpy as np
 
 from uppnet_runtime.errors import UppnetError
 
-# Largest packed key range that fits a signed 64-bit integer.
-_MAX_PACKED_KEYS = np.iinfo(np.int64).max
+# Packed keys and integer voxel coordinates stay below 2^62, clear of int64 overflow.
+_INT64_SAFE_LIMIT = float(2**62)
 
 
 def check_points(points: object, what: str = "points") -> np.ndarray:
@@ -48,13 +48,16 @@ def check_positive(value: object, what: str) -> float:
 
 def _voxel_groups(points: np.ndarray, voxel: float) -> tuple[np.ndarray, int]:
     """Group index of each point, (N,) int64 in [0, M), numbered in lexicographic voxel order."""
-    coords = np.floor(points.astype(np.float64, copy=False) / voxel).astype(np.int64)
+    scaled = np.floor(points.astype(np.float64, copy=False) / voxel)
+    if np.abs(scaled).max() >= _INT64_SAFE_LIMIT:
+        raise UppnetError(f"voxel_subsample: coordinates too large for voxel {voxel}")
+    coords = scaled.astype(np.int64)
     low = coords.min(axis=0)
     coords -= low
     extent = coords.max(axis=0) + 1
     # Pack (x, y, z) into one int64 key whose numeric order is the lexicographic order of the
     # coordinates; fall back to row-wise unique for clouds too large to pack.
-    if float(extent[0]) * float(extent[1]) * float(extent[2]) < _MAX_PACKED_KEYS:
+    if float(extent[0]) * float(extent[1]) * float(extent[2]) < _INT64_SAFE_LIMIT:
         keys = (coords[:, 0] * extent[1] + coords[:, 1]) * extent[2] + coords[:, 2]
         unique_keys, inverse = np.unique(keys, return_inverse=True)
         return inverse.reshape(-1).astype(np.int64, copy=False), int(unique_keys.size)
