@@ -1,0 +1,147 @@
+"""Correspondence candidates and structured matching (paper Sec. 3.4 and appendix).
+
+Candidates come from a score or probability matrix by top-k per row (the paper's KNN search),
+optionally thresholded. Structured matching then rejects candidates that violate spatial
+compatibility: two correspondences (p_i, q_i) and (p_j, q_j) are compatible when
+|d(p_i, p_j) - d(q_i, q_j)| < tau. Two scores are available:
+
+* ``"coherence"`` (the paper's choice): coherence = C @ C, entry (i, j) = how many correspondences
+  are compatible with both i and j; each correspondence is scored by its mean coherence (mean of
+  its row of C @ C).
+* ``"count"`` (the paper's ablation): the number of other correspondences compatible with it.
+
+A correspondence is kept when its score is at least the mean score over all correspondences.
+
+Memory: the (K, K) compatibility matrix is stored as bool (K = 5,000: 25 MB) and built in row
+chunks, so the float temporaries stay at ``chunk x K`` (a few tens of MB). The mean coherence is
+computed without forming C @ C: mean_j (C @ C)_ij = (1/K) sum_l C_il * deg_l with deg = the column
+sums of C, which is the same number, exact in integer arithmetic, and O(K^2) instead of O(K^3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+from uppnet_runtime.errors import UppnetError
+
+STRUCTURED_MODES = ("coherence", "count")
+
+
+def topk_candidates(
+    scores: np.ndarray, k: int, threshold: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The k highest entries of every row of a score matrix.
+
+    scores: (M, N) float (scores, log probabilities or probabilities). Entries equal to -inf
+        (masked entries of a log assignment) are never returned; NaN is rejected.
+    k: candidates per row, >= 1 (a row with fewer than k finite entries gives all of them).
+    threshold: when given, only entries with value > threshold are kept.
+    Returns (rows (K,) int64, cols (K,) int64, values (K,) of the input dtype), ordered by row, then
+    column. Ties at the k-th value go to the lower column index, so the selection is deterministic.
+    """
+    scores = np.asarray(scores)
+    if scores.ndim != 2:
+        raise UppnetError(f"topk_candidates: scores must be (M, N), got shape {scores.shape}")
+    if int(k) != k or k < 1:
+        raise UppnetError(f"topk_candidates: k must be a positive integer, got {k}")
+    if np.isnan(scores).any():
+        raise UppnetError("topk_candidates: scores hold NaN")
+    num_rows, num_cols = scores.shape
+    if num_rows == 0 or num_cols == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, scores.dtype)
+    k = min(int(k), num_cols)
+
+    # k-th largest value of each row, then: everything above it, plus the first ties at it.
+    kth_value = np.partition(scores, num_cols - k, axis=1)[:, num_cols - k]        # (M,)
+    above = scores > kth_value[:, None]
+    missing = k - above.sum(axis=1)                                                # (M,) >= 1
+    at_kth = scores == kth_value[:, None]
+    selected = above | (at_kth & (np.cumsum(at_kth, axis=1) <= missing[:, None]))
+    selected &= scores > -np.inf
+    if threshold is not None:
+        selected &= scores > threshold
+    rows, cols = np.nonzero(selected)
+    return rows.astype(np.int64), cols.astype(np.int64), scores[rows, cols]
+
+
+def _validated_pairs(src: np.ndarray, dst: np.ndarray, tau: float, caller: str) -> tuple[np.ndarray, np.ndarray]:
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or dst.shape != src.shape:
+        raise UppnetError(f"{caller}: src and dst must both be (K, 3), got {src.shape} and {dst.shape}")
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise UppnetError(f"{caller}: correspondence coordinates hold NaN or inf")
+    if not tau > 0:
+        raise UppnetError(f"{caller}: tau must be positive, got {tau}")
+    return src, dst
+
+
+def spatial_compatibility(
+    src: np.ndarray, dst: np.ndarray, tau: float, chunk_rows: int = 1024
+) -> np.ndarray:
+    """Pairwise spatial compatibility of K correspondences (src[i] <-> dst[i]).
+
+    src, dst: (K, 3) float. tau: length tolerance (> 0, same unit as the points).
+    chunk_rows: rows of the matrix computed at once (bounds the float64 temporaries to about
+        2 x chunk_rows x K x 8 bytes).
+    Returns (K, K) bool, C[i, j] = |d(src_i, src_j) - d(dst_i, dst_j)| < tau; symmetric, diagonal True.
+    """
+    src, dst = _validated_pairs(src, dst, tau, "spatial_compatibility")
+    count = len(src)
+    compatible = np.empty((count, count), dtype=bool)
+    for start in range(0, count, max(int(chunk_rows), 1)):
+        stop = min(start + max(int(chunk_rows), 1), count)
+        # cdist sums the squared coordinate differences (no |a|^2 - 2ab + |b|^2 cancellation), so
+        # d(a, b) == d(b, a) bit for bit and C is exactly symmetric.
+        length_change = cdist(src[start:stop], src)
+        length_change -= cdist(dst[start:stop], dst)
+        np.abs(length_change, out=length_change)
+        np.less(length_change, tau, out=compatible[start:stop])
+    np.fill_diagonal(compatible, True)
+    return compatible
+
+
+def mean_coherence(compatibility: np.ndarray, chunk_rows: int = 1024) -> np.ndarray:
+    """Mean compatibility coherence of each correspondence, times K.
+
+    compatibility: (K, K) bool, symmetric.
+    Returns (K,) float64, entry i = sum_j (C @ C)_ij = sum_l C_il * deg_l (deg = column sums of C),
+    i.e. K times the mean of row i of the coherence matrix C @ C. The values are integers, exact in
+    float64 (at most K^3 < 2^53 for any K that fits in memory).
+    """
+    count = len(compatibility)
+    degree = compatibility.sum(axis=0).astype(np.float64)  # (K,)
+    totals = np.empty(count, dtype=np.float64)
+    for start in range(0, count, max(int(chunk_rows), 1)):
+        stop = min(start + max(int(chunk_rows), 1), count)
+        totals[start:stop] = compatibility[start:stop].astype(np.float64) @ degree
+    return totals
+
+
+def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = "coherence") -> np.ndarray:
+    """Keep mask of the structured matching rule.
+
+    src, dst: (K, 3) float, correspondence i = (src[i], dst[i]). tau: compatibility tolerance (> 0).
+    mode: "coherence" (score = mean of the correspondence's row of C @ C) or "count" (score =
+        number of other correspondences compatible with it).
+    Returns (K,) bool: True where the score is >= the mean score over all K correspondences. The
+    comparison is done on exact integer totals, so equal scores are never split by rounding.
+    K = 0 gives an empty mask; K = 1 and K = 2 keep everything (all scores equal the mean).
+    Memory: one (K, K) bool matrix plus chunked float64 temporaries (K = 5,000: about 100 MB peak).
+    """
+    if mode not in STRUCTURED_MODES:
+        raise UppnetError(f"structured_filter: mode must be one of {STRUCTURED_MODES}, got {mode!r}")
+    src, dst = _validated_pairs(src, dst, tau, "structured_filter")
+    count = len(src)
+    if count == 0:
+        return np.zeros(0, dtype=bool)
+    compatibility = spatial_compatibility(src, dst, tau)
+    if mode == "coherence":
+        totals = mean_coherence(compatibility)  # K x mean coherence, exact integers
+    else:
+        totals = compatibility.sum(axis=1).astype(np.float64) - 1.0  # compatible others
+    # score_i >= mean(score)  <=>  K * total_i >= sum(total), compared as exact int64
+    # (K * total_i <= K^4 fits int64 for K < 55,000).
+    totals = np.rint(totals).astype(np.int64)
+    return count * totals >= totals.sum()

@@ -1,0 +1,259 @@
+"""Seeded, vectorised RANSAC for a rigid transform from putative correspondences.
+
+Each batch draws ``batch_size`` minimal sets of 3 distinct correspondences, solves all of them at
+once with a batched SVD (Kabsch with the reflection guard), scores every hypothesis against every
+correspondence in one matrix product, and keeps the best. The loop stops at ``max_iterations``
+hypotheses or as soon as the standard bound log(1 - confidence) / log(1 - w^3) (w = best inlier
+ratio so far) is reached. The winner is refined by least squares on its inliers, re-scored, and
+refined again while its inlier count grows.
+
+Scoring uses the expansion |R p + t - q|^2 = |p|^2 + |q|^2 + g(R, t) . f(p, q) with a 16-vector per
+hypothesis (g) and per correspondence (f), so a whole batch is one (B, 16) @ (16, K) product. The
+data are centred first (float64), which keeps that expansion free of cancellation; the final
+inlier sets are computed from the residuals directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uppnet_runtime.errors import UppnetError
+
+MINIMAL_SET_SIZE = 3
+
+
+@dataclass(frozen=True)
+class RansacCriteria:
+    """Stopping and scoring parameters of ``ransac_rigid``.
+
+    threshold: inlier distance |T src - dst| in the points' unit (0.6 m, the paper's IR radius).
+    max_iterations: most hypotheses drawn (degenerate ones included).
+    confidence: probability of having drawn one all-inlier minimal set before stopping early.
+    batch_size: hypotheses drawn, solved and scored together.
+    seed: seed of ``np.random.default_rng``; the same seed and data give the same result.
+    collinearity_tolerance: a minimal set is skipped when, in src or dst, its triangle's height
+        over its longest side is below tolerance x that side's length (collinear or repeated points).
+    refinement_rounds: most least-squares refit -> re-score rounds on the winner's inliers.
+    score_chunk: most hypothesis x correspondence residuals computed at once (memory bound:
+        about 8 bytes each).
+    """
+
+    threshold: float = 0.6
+    max_iterations: int = 20000
+    confidence: float = 0.9999
+    batch_size: int = 256
+    seed: int = 0
+    collinearity_tolerance: float = 1e-3
+    refinement_rounds: int = 3
+    score_chunk: int = 2_000_000
+
+    def __post_init__(self) -> None:
+        if not self.threshold > 0:
+            raise UppnetError(f"RansacCriteria: threshold must be positive, got {self.threshold}")
+        if self.max_iterations < 1 or self.batch_size < 1 or self.score_chunk < 1:
+            raise UppnetError("RansacCriteria: max_iterations, batch_size and score_chunk must be >= 1")
+        if not 0 < self.confidence < 1:
+            raise UppnetError(f"RansacCriteria: confidence must be in (0, 1), got {self.confidence}")
+        if self.refinement_rounds < 0 or self.collinearity_tolerance < 0:
+            raise UppnetError("RansacCriteria: refinement_rounds and collinearity_tolerance must be >= 0")
+
+
+@dataclass(frozen=True)
+class RansacResult:
+    """Outcome of ``ransac_rigid``.
+
+    transformation: (4, 4) float64, maps src to dst.
+    inlier_count: correspondences within ``threshold`` under ``transformation``.
+    inlier_ratio: inlier_count / K (0.0 when K = 0).
+    iterations: hypotheses drawn before stopping.
+    inliers: (K,) bool.
+    """
+
+    transformation: np.ndarray
+    inlier_count: int
+    inlier_ratio: float
+    iterations: int
+    inliers: np.ndarray
+
+
+def _validated_pairs(src: np.ndarray, dst: np.ndarray, caller: str) -> tuple[np.ndarray, np.ndarray]:
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or dst.shape != src.shape:
+        raise UppnetError(f"{caller}: src and dst must both be (K, 3), got {src.shape} and {dst.shape}")
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise UppnetError(f"{caller}: correspondence coordinates hold NaN or inf")
+    return src, dst
+
+
+def _batched_rotations(src_centred: np.ndarray, dst_centred: np.ndarray,
+                       weights: np.ndarray) -> np.ndarray:
+    """(B, n, 3) centred src, (B, n, 3) centred dst, (B, n) weights -> (B, 3, 3) proper rotations
+    R minimising sum w |R p - q|^2."""
+    covariance = np.einsum("bn,bni,bnj->bij", weights, src_centred, dst_centred)  # (B, 3, 3)
+    left, _, right_t = np.linalg.svd(covariance)
+    # R = V diag(1, 1, d) U^T with d = det(V U^T): the reflection guard.
+    sign = np.sign(np.linalg.det(np.matmul(right_t.transpose(0, 2, 1), left.transpose(0, 2, 1))))
+    sign[sign == 0] = 1.0
+    right = right_t.transpose(0, 2, 1).copy()
+    right[:, :, 2] *= sign[:, None]
+    return np.matmul(right, left.transpose(0, 2, 1))
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rigid transform (Umeyama without scale, never a reflection).
+
+    src, dst: (K, 3) float, K >= 1. weights: (K,) non-negative float with a positive sum, or None.
+    Returns (4, 4) float64 T minimising sum_i w_i |R src_i + t - dst_i|^2, det(R) = +1.
+    """
+    src, dst = _validated_pairs(src, dst, "kabsch")
+    if len(src) == 0:
+        raise UppnetError("kabsch: needs at least one correspondence")
+    if weights is None:
+        weights = np.ones(len(src))
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.shape != (len(src),) or not np.all(np.isfinite(weights)) or np.any(weights < 0) \
+            or not weights.sum() > 0:
+        raise UppnetError("kabsch: weights must be (K,) finite, non-negative, with a positive sum")
+    weights = weights / weights.sum()
+    src_mean = weights @ src
+    dst_mean = weights @ dst
+    rotation = _batched_rotations((src - src_mean)[None], (dst - dst_mean)[None], weights[None])[0]
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = dst_mean - rotation @ src_mean
+    return transform
+
+
+def _distinct_triples(rng: np.random.Generator, count: int, size: int) -> np.ndarray:
+    """(size, 3) int64 indices into range(count), three distinct per row, uniform over such triples."""
+    first = rng.integers(0, count, size)
+    second = rng.integers(0, count - 1, size)
+    second += second >= first
+    low, high = np.minimum(first, second), np.maximum(first, second)
+    third = rng.integers(0, count - 2, size)
+    third += third >= low
+    third += third >= high
+    return np.stack([first, second, third], axis=1)
+
+
+def _non_degenerate(triangles: np.ndarray, tolerance: float) -> np.ndarray:
+    """(B, 3, 3) triangles (vertex, xyz) -> (B,) bool: True when not (nearly) collinear."""
+    edge_a = triangles[:, 1] - triangles[:, 0]
+    edge_b = triangles[:, 2] - triangles[:, 0]
+    edge_c = triangles[:, 2] - triangles[:, 1]
+    twice_area = np.linalg.norm(np.cross(edge_a, edge_b), axis=1)
+    longest_sq = np.max(np.stack([np.sum(e * e, axis=1) for e in (edge_a, edge_b, edge_c)]), axis=0)
+    # height over the longest side = twice_area / longest; require height > tolerance * longest
+    return (longest_sq > 0) & (twice_area > tolerance * longest_sq)
+
+
+class _ResidualScorer:
+    """Counts, for many hypotheses at once, the correspondences within the threshold."""
+
+    def __init__(self, src: np.ndarray, dst: np.ndarray, threshold: float, chunk: int):
+        count = len(src)
+        outer = (dst[:, :, None] * src[:, None, :]).reshape(count, 9)           # q p^T, (K, 9)
+        self.features = np.concatenate([outer, dst, src, np.ones((count, 1))], axis=1).T  # (16, K)
+        self.base = np.sum(src * src, axis=1) + np.sum(dst * dst, axis=1)        # (K,)
+        self.threshold_sq = threshold * threshold
+        self.rows_per_chunk = max(1, chunk // max(count, 1))
+
+    def inlier_counts(self, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+        """(B, 3, 3), (B, 3) -> (B,) int64 inlier counts."""
+        weights = np.concatenate([
+            -2.0 * rotations.reshape(-1, 9),                                    # -2 q^T R p
+            -2.0 * translations,                                                # -2 q . t
+            2.0 * np.einsum("bji,bj->bi", rotations, translations),             # +2 (R^T t) . p
+            np.sum(translations * translations, axis=1, keepdims=True),         # |t|^2
+        ], axis=1)                                                              # (B, 16)
+        counts = np.empty(len(rotations), dtype=np.int64)
+        for start in range(0, len(rotations), self.rows_per_chunk):
+            stop = start + self.rows_per_chunk
+            squared = weights[start:stop] @ self.features
+            squared += self.base
+            counts[start:stop] = np.count_nonzero(squared < self.threshold_sq, axis=1)
+        return counts
+
+
+def _inlier_mask(rotation: np.ndarray, translation: np.ndarray, src: np.ndarray, dst: np.ndarray,
+                 threshold: float) -> np.ndarray:
+    residual = src @ rotation.T + translation - dst
+    return np.sum(residual * residual, axis=1) < threshold * threshold
+
+
+def _required_iterations(inlier_ratio: float, confidence: float) -> float:
+    """Hypotheses needed to draw one all-inlier minimal set with probability ``confidence``."""
+    all_inlier = inlier_ratio ** MINIMAL_SET_SIZE
+    if all_inlier >= 1.0:
+        return 0.0
+    if all_inlier <= 0.0:
+        return np.inf
+    return np.log(1.0 - confidence) / np.log1p(-all_inlier)
+
+
+def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = RansacCriteria()) -> RansacResult:
+    """Robust rigid transform from putative correspondences src[i] <-> dst[i].
+
+    src, dst: (K, 3) float. criteria: see ``RansacCriteria``.
+    Returns a ``RansacResult`` whose transformation maps src to dst. K < 3, or no non-degenerate
+    minimal set, gives the identity with 0 inliers (not an exception).
+    """
+    src, dst = _validated_pairs(src, dst, "ransac_rigid")
+    count = len(src)
+    empty = RansacResult(np.eye(4), 0, 0.0, 0, np.zeros(count, dtype=bool))
+    if count < MINIMAL_SET_SIZE:
+        return empty
+
+    src_mean, dst_mean = src.mean(axis=0), dst.mean(axis=0)
+    src_c, dst_c = src - src_mean, dst - dst_mean
+    scorer = _ResidualScorer(src_c, dst_c, criteria.threshold, criteria.score_chunk)
+    rng = np.random.default_rng(criteria.seed)
+
+    best_count, best_rotation, best_translation = 0, None, None
+    drawn = 0
+    while drawn < criteria.max_iterations:
+        size = min(criteria.batch_size, criteria.max_iterations - drawn)
+        triples = _distinct_triples(rng, count, size)
+        drawn += size
+        src_sets, dst_sets = src_c[triples], dst_c[triples]                  # (B, 3, 3)
+        usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
+            _non_degenerate(dst_sets, criteria.collinearity_tolerance)
+        if np.any(usable):
+            src_sets, dst_sets = src_sets[usable], dst_sets[usable]
+            src_centroids, dst_centroids = src_sets.mean(axis=1), dst_sets.mean(axis=1)
+            rotations = _batched_rotations(src_sets - src_centroids[:, None], dst_sets - dst_centroids[:, None],
+                                           np.ones(src_sets.shape[:2]))
+            translations = dst_centroids - np.einsum("bij,bj->bi", rotations, src_centroids)
+            counts = scorer.inlier_counts(rotations, translations)
+            winner = int(np.argmax(counts))
+            if counts[winner] > best_count:
+                best_count = int(counts[winner])
+                best_rotation, best_translation = rotations[winner], translations[winner]
+        if drawn >= _required_iterations(best_count / count, criteria.confidence):
+            break
+
+    if best_rotation is None:
+        return RansacResult(np.eye(4), 0, 0.0, drawn, np.zeros(count, dtype=bool))
+
+    inliers = _inlier_mask(best_rotation, best_translation, src_c, dst_c, criteria.threshold)
+    rotation, translation = best_rotation, best_translation
+    for _ in range(criteria.refinement_rounds):
+        if np.count_nonzero(inliers) < MINIMAL_SET_SIZE:
+            break
+        refit = kabsch(src_c[inliers], dst_c[inliers])
+        refit_inliers = _inlier_mask(refit[:3, :3], refit[:3, 3], src_c, dst_c, criteria.threshold)
+        if np.count_nonzero(refit_inliers) < np.count_nonzero(inliers):
+            break
+        converged = np.array_equal(refit_inliers, inliers)
+        rotation, translation, inliers = refit[:3, :3], refit[:3, 3], refit_inliers
+        if converged:
+            break
+
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = dst_mean + translation - rotation @ src_mean
+    inlier_count = int(np.count_nonzero(inliers))
+    return RansacResult(transform, inlier_count, inlier_count / count, drawn, inliers)
