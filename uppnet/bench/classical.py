@@ -1,0 +1,247 @@
+"""Classical global registration baselines with open3d: FPFH + RANSAC, FPFH + FGR, each with an
+optional point-to-plane ICP refinement (the paper's appendix rows "RANSAC", "RANSAC+ICP", "FGR",
+"FGR+ICP").
+
+Both clouds are voxel-downsampled, get normals and 33-d FPFH descriptors. RANSAC runs on the
+putative correspondences "nearest map descriptor of every query descriptor" (what open3d's
+feature-matching RANSAC builds internally without the mutual filter), so those correspondences are
+known and give the inlier ratio. FGR runs on the descriptors (with its own mutual and tuple tests);
+its inlier ratio is measured on the same putative correspondences, computed after the timed
+stages. Everything that depends on the map alone is done by ``prepare_map`` and can be cached.
+
+Every parameter lives in a frozen dataclass with documented defaults and is written to the output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from uppnet.bench.methods import MethodResult, StageTimer, params_of
+
+reg = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class FeatureParams:
+    """Downsampling, normals and FPFH (lengths in metres).
+
+    voxel: voxel size of the downsampling (1.0 m = UPPNet's input voxel on KITTI-UPP).
+    normal_radius / normal_max_nn: hybrid search of the normal estimation.
+    orient_normals_up: flip normals towards +z (consistent ground normals for z-up LiDAR data;
+        walls stay ambiguous either way).
+    fpfh_radius / fpfh_max_nn: hybrid search of the FPFH histograms (5 x voxel).
+    matching_workers: threads of the descriptor nearest-neighbour search.
+    """
+
+    voxel: float = 1.0
+    normal_radius: float = 2.5
+    normal_max_nn: int = 30
+    orient_normals_up: bool = True
+    fpfh_radius: float = 5.0
+    fpfh_max_nn: int = 100
+    matching_workers: int = 1
+
+
+@dataclass(frozen=True)
+class RansacParams:
+    """open3d RANSAC on putative correspondences.
+
+    max_correspondence_distance: inlier threshold of a correspondence under a hypothesis (m).
+    ransac_n: correspondences per hypothesis.
+    edge_length_ratio: pruning of hypotheses whose edge lengths disagree (open3d checker).
+    max_iteration / confidence: open3d's RANSACConvergenceCriteria (the paper used 4M iterations;
+        the default here keeps a full test split within minutes on 2 cores).
+    """
+
+    max_correspondence_distance: float = 1.5
+    ransac_n: int = 3
+    edge_length_ratio: float = 0.9
+    max_iteration: int = 400_000
+    confidence: float = 0.999
+
+
+@dataclass(frozen=True)
+class FgrParams:
+    """open3d FastGlobalRegistrationOption (Zhou et al. 2016)."""
+
+    maximum_correspondence_distance: float = 1.5
+    iteration_number: int = 64
+    tuple_scale: float = 0.95
+    maximum_tuple_count: int = 1000
+    division_factor: float = 1.4
+    decrease_mu: bool = True
+    use_absolute_scale: bool = True
+
+
+@dataclass(frozen=True)
+class IcpParams:
+    """Coarse-to-fine point-to-plane ICP on the downsampled clouds.
+
+    distances: max correspondence distance of each stage (m), coarse to fine.
+    max_iteration: iterations per stage.
+    """
+
+    distances: tuple[float, ...] = (3.0, 1.5, 0.75)
+    max_iteration: int = 30
+
+
+@dataclass
+class PreparedCloud:
+    """A downsampled cloud with normals and FPFH: points (N, 3) float64, features (N, 33) float32."""
+
+    cloud: Any
+    points: np.ndarray
+    features: np.ndarray
+    fpfh: Any
+    feature_tree: cKDTree | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def compute_features(points: np.ndarray, params: FeatureParams, timer: StageTimer,
+                     prefix: str, build_tree: bool) -> PreparedCloud:
+    """Downsample (N, 3) ``points``, estimate normals and FPFH; stage names start with ``prefix``."""
+    with timer(f"{prefix}downsample"):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+        cloud = cloud.voxel_down_sample(params.voxel)
+    with timer(f"{prefix}normals"):
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+            radius=params.normal_radius, max_nn=params.normal_max_nn))
+        if params.orient_normals_up:
+            cloud.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0]))
+    with timer(f"{prefix}fpfh"):
+        fpfh = reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(
+            radius=params.fpfh_radius, max_nn=params.fpfh_max_nn))
+        features = np.ascontiguousarray(np.asarray(fpfh.data).T, dtype=np.float32)
+    prepared = PreparedCloud(cloud, np.asarray(cloud.points), features, fpfh)
+    if build_tree:
+        with timer(f"{prefix}feature_tree"):
+            prepared.feature_tree = cKDTree(features)
+    return prepared
+
+
+def putative_correspondences(query: PreparedCloud, map_cloud: PreparedCloud,
+                             workers: int) -> np.ndarray:
+    """(K, 2) int32 pairs (query index, map index): the nearest map FPFH of every query FPFH."""
+    tree = map_cloud.feature_tree if map_cloud.feature_tree is not None else cKDTree(map_cloud.features)
+    _, nearest = tree.query(query.features, k=1, workers=workers)
+    return np.column_stack([np.arange(query.features.shape[0]), nearest]).astype(np.int32)
+
+
+def refine_icp(query_cloud: Any, map_cloud: Any, initial: np.ndarray, params: IcpParams):
+    """Point-to-plane ICP of ``query_cloud`` onto ``map_cloud`` (normals needed) from the (4, 4)
+    ``initial``; returns the last open3d RegistrationResult."""
+    transformation = np.asarray(initial, dtype=np.float64)
+    result = None
+    for distance in params.distances:
+        result = reg.registration_icp(
+            query_cloud, map_cloud, distance, transformation,
+            reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=params.max_iteration))
+        transformation = np.asarray(result.transformation)
+    return result
+
+
+class FeatureRegistration:
+    """FPFH + RANSAC or FPFH + FGR, optionally + ICP. Supports a map cache.
+
+    Args:
+        name: row name.
+        solver: "ransac" or "fgr".
+        icp: run the ICP refinement after the global stage.
+    """
+
+    supports_map_cache = True
+
+    def __init__(self, name: str, solver: str, icp: bool,
+                 features: FeatureParams = FeatureParams(), ransac: RansacParams = RansacParams(),
+                 fgr: FgrParams = FgrParams(), icp_params: IcpParams = IcpParams()) -> None:
+        if solver not in ("ransac", "fgr"):
+            raise ValueError(f"solver must be 'ransac' or 'fgr', got {solver!r}")
+        self.name, self.solver, self.icp = name, solver, icp
+        self.features, self.ransac, self.fgr, self.icp_params = features, ransac, fgr, icp_params
+
+    @property
+    def params(self) -> dict:
+        parts: list[object] = [self.features, self.ransac if self.solver == "ransac" else self.fgr]
+        if self.icp:
+            parts.append(self.icp_params)
+        return {"solver": self.solver, "icp": self.icp, **params_of(*parts)}
+
+    def parameter_sets(self) -> dict[str, str]:
+        """Attribute name of each parameter dataclass, keyed by its class name (for overrides)."""
+        return {"FeatureParams": "features", "RansacParams": "ransac", "FgrParams": "fgr",
+                "IcpParams": "icp_params"}
+
+    def prepare_map(self, map_points: np.ndarray, timer: StageTimer | None = None) -> PreparedCloud:
+        timer = timer if timer is not None else StageTimer()
+        prepared = compute_features(map_points, self.features, timer, "map_",
+                                    build_tree=self.solver == "ransac")
+        prepared.timings = dict(timer.timings)
+        return prepared
+
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+        timer = StageTimer()
+        prepared = self.prepare_map(map_points, timer)
+        result = self.register_prepared(prepared, query_points, seed)
+        result.timings = {**timer.timings, **result.timings}
+        return result
+
+    def register_prepared(self, prepared_map: PreparedCloud, query_points: np.ndarray,
+                          seed: int) -> MethodResult:
+        timer = StageTimer()
+        o3d.utility.random.seed(int(seed))
+        query = compute_features(query_points, self.features, timer, "query_", build_tree=False)
+        extra: dict[str, Any] = {"query_points_down": int(query.points.shape[0]),
+                                 "map_points_down": int(prepared_map.points.shape[0])}
+        if self.solver == "ransac":
+            with timer("feature_matching"):
+                pairs = putative_correspondences(query, prepared_map, self.features.matching_workers)
+            with timer("ransac"):
+                criteria = self.ransac
+                result = reg.registration_ransac_based_on_correspondence(
+                    query.cloud, prepared_map.cloud, o3d.utility.Vector2iVector(pairs),
+                    criteria.max_correspondence_distance,
+                    reg.TransformationEstimationPointToPoint(False), criteria.ransac_n,
+                    [reg.CorrespondenceCheckerBasedOnEdgeLength(criteria.edge_length_ratio),
+                     reg.CorrespondenceCheckerBasedOnDistance(criteria.max_correspondence_distance)],
+                    reg.RANSACConvergenceCriteria(criteria.max_iteration, criteria.confidence))
+        else:
+            with timer("fgr"):
+                option = reg.FastGlobalRegistrationOption(
+                    division_factor=self.fgr.division_factor,
+                    use_absolute_scale=self.fgr.use_absolute_scale,
+                    decrease_mu=self.fgr.decrease_mu,
+                    maximum_correspondence_distance=self.fgr.maximum_correspondence_distance,
+                    iteration_number=self.fgr.iteration_number,
+                    tuple_scale=self.fgr.tuple_scale,
+                    maximum_tuple_count=self.fgr.maximum_tuple_count)
+                result = reg.registration_fgr_based_on_feature_matching(
+                    query.cloud, prepared_map.cloud, query.fpfh, prepared_map.fpfh, option)
+            # Outside the timed stages: the putative matches FGR starts from, for the inlier ratio.
+            pairs = putative_correspondences(query, prepared_map, self.features.matching_workers)
+        transformation = np.asarray(result.transformation, dtype=np.float64).copy()
+        extra["global_fitness"] = float(result.fitness)
+        if self.icp:
+            with timer("icp"):
+                refined = refine_icp(query.cloud, prepared_map.cloud, transformation, self.icp_params)
+            transformation = np.asarray(refined.transformation, dtype=np.float64).copy()
+            extra["icp_fitness"] = float(refined.fitness)
+        correspondences = (query.points[pairs[:, 0]], prepared_map.points[pairs[:, 1]])
+        return MethodResult(transformation, correspondences, timer.timings, extra)
+
+
+def build(kind: str) -> FeatureRegistration:
+    """The method registered as ``kind``: fpfh_ransac, fpfh_ransac_icp, fgr, fgr_icp."""
+    table = {"fpfh_ransac": ("ransac", False), "fpfh_ransac_icp": ("ransac", True),
+             "fgr": ("fgr", False), "fgr_icp": ("fgr", True)}
+    solver, icp = table[kind]
+    return FeatureRegistration(kind, solver, icp)
+
+
+__all__ = ["FeatureParams", "RansacParams", "FgrParams", "IcpParams", "FeatureRegistration",
+           "PreparedCloud", "compute_features", "putative_correspondences", "refine_icp", "build"]

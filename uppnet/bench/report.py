@@ -1,0 +1,244 @@
+"""Reporting: the printed table, ``summary.json``, ``results.md`` and the PNG plots.
+
+The JSON holds the machine (platform, CPU model, cores), the git commit, the settings (methods with
+their parameters, indexes, seed, limits, threads) and every aggregated number; the Markdown table
+is what the README includes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def machine_info() -> dict:
+    """Platform, Python, CPU model and core counts of this machine."""
+    cpu_model = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu_model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "machine": platform.machine(), "cpu_model": cpu_model,
+            "logical_cores": os.cpu_count(), "usable_cores": affinity}
+
+
+def git_commit(repo: Path | None = None) -> str | None:
+    """The checkout's HEAD commit (with "+dirty" when the tree has changes), or None."""
+    repo = repo if repo is not None else Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty else "")
+
+
+def _fmt(value: object, digits: int = 3, scale: float = 1.0) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{float(value) * scale:.{digits}f}"
+
+
+def index_label(row: dict) -> str:
+    """Short name of a row's pair set: range/hop when known, else the index file's folder."""
+    name = Path(str(row["index"])).parent.name or str(row["index"])
+    if row.get("range", -1) not in (-1, None) and row.get("hop", -1) not in (-1, None):
+        return f"{name} r{row['range']} h{row['hop']}"
+    return name
+
+
+COLUMNS = ("method", "pairs", "rho_s", "rho_p", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
+           "cold med (s)", "cold p90 (s)", "cached med (s)", "peak RSS (MiB)")
+
+
+def table_cells(row: dict) -> list[str]:
+    return [row["method"], str(row["num_pairs"]), _fmt(row["rho_s"], 1), _fmt(row["rho_p"], 1),
+            _fmt(row["rr"], 1, 100.0), _fmt(row["te_m"]), _fmt(row["re_deg"]),
+            _fmt(row["ir"], 1, 100.0), _fmt(row["latency_cold_median_s"], 2),
+            _fmt(row["latency_cold_p90_s"], 2), _fmt(row["latency_cached_median_s"], 2),
+            _fmt(row["peak_rss_max_mb"], 0)]
+
+
+def _grouped(table: Sequence[dict]) -> dict[str, list[dict]]:
+    groups: dict[str, list[dict]] = {}
+    for row in table:
+        groups.setdefault(index_label(row), []).append(row)
+    return groups
+
+
+def format_table(table: Sequence[dict]) -> str:
+    """Plain-text table, one block per pair set."""
+    lines = []
+    for label, rows in _grouped(table).items():
+        cells = [list(COLUMNS)] + [table_cells(r) for r in rows]
+        widths = [max(len(c[i]) for c in cells) for i in range(len(COLUMNS))]
+        lines.append(f"== {label}")
+        for number, line in enumerate(cells):
+            lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                                   for i, (c, w) in enumerate(zip(line, widths))))
+            if number == 0:
+                lines.append("  ".join("-" * w for w in widths))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def format_markdown(table: Sequence[dict], machine: dict, commit: str | None,
+                    settings: dict, ratios: Sequence[dict] = ()) -> str:
+    """The Markdown results page (tables per pair set, latency ratios, provenance)."""
+    out = ["# uppnet-bench results", "",
+           f"Machine: {machine.get('cpu_model')} ({machine.get('usable_cores')} usable cores), "
+           f"{machine.get('platform')}; commit `{commit}`; seed {settings.get('seed')}; "
+           f"threads {settings.get('threads')}.", "",
+           "RR: registered (RE < 5 deg and TE < 2 m) / all pairs. TE and RE: means over the "
+           "registered pairs. IR: fraction of a method's correspondences within 0.6 m under the "
+           "ground truth (- where a method yields none). Latency: wall clock per pair, cold = "
+           "map and query work, cached = query work with the map's work reused.", ""]
+    if settings.get("limit"):
+        out += [f"Subset: at most {settings['limit']} pairs per index, evenly spaced over the "
+                f"index (`--limit {settings['limit']}`).", ""]
+    for label, rows in _grouped(table).items():
+        out += [f"## {label}", "", "| " + " | ".join(COLUMNS) + " |",
+                "|" + "|".join(["---"] + ["---:"] * (len(COLUMNS) - 1)) + "|"]
+        out += ["| " + " | ".join(table_cells(r)) + " |" for r in rows]
+        out.append("")
+    if ratios:
+        out += ["## ONNX runtime / torch eager", "",
+                "| index | pairs | ONNX median (s) | torch median (s) | ratio |", "|---|---:|---:|---:|---:|"]
+        out += [f"| {Path(r['index']).parent.name} | {r['num_pairs']} | {r['median_numerator_s']:.3f} | "
+                f"{r['median_denominator_s']:.3f} | {r['ratio']:.2f} |" for r in ratios]
+        out.append("")
+    return "\n".join(out)
+
+
+def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
+                  ratios: Sequence[dict] = (), skipped: dict | None = None,
+                  extra: dict | None = None) -> dict:
+    """Write ``summary.json`` and ``results.md`` into ``out_dir``; return the JSON document."""
+    from uppnet.bench.evaluate import _jsonable
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    machine = machine_info()
+    commit = git_commit()
+    document = {"machine": machine, "git_commit": commit, "settings": settings,
+                "skipped_methods": skipped or {}, "results": list(table),
+                "onnx_torch_ratio": list(ratios), **(extra or {})}
+    (out_dir / "summary.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
+    (out_dir / "results.md").write_text(format_markdown(table, machine, commit, settings, ratios))
+    return document
+
+
+# ---------------------------------------------------------------------------------------------
+# plots
+# ---------------------------------------------------------------------------------------------
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_recall_vs_imbalance(table: Sequence[dict], rows: Sequence[dict], path: Path,
+                             fixed_range: int | None = None, fixed_hop: int | None = None,
+                             bins: int = 5) -> Path:
+    """The paper's figure: RR vs rho_p (fixed range, varying hop) and RR vs rho_s (fixed hop,
+    varying range), one line per method. When a side has fewer than two pair sets, that side
+    bins the individual pairs by their rho (quantile bins) instead.
+
+    Defaults: the smallest range and the largest hop present (the paper's 100 and 25).
+    """
+    plt = _pyplot()
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    ranges = sorted({r["range"] for r in table if r.get("range", -1) not in (-1, None)})
+    hops = sorted({r["hop"] for r in table if r.get("hop", -1) not in (-1, None)})
+    fixed_range = fixed_range if fixed_range is not None else (ranges[0] if ranges else None)
+    fixed_hop = fixed_hop if fixed_hop is not None else (hops[-1] if hops else None)
+    methods = list(dict.fromkeys(r["method"] for r in table))
+    for axis, key, fixed_key, fixed_value, label in (
+            (axes[0], "rho_p", "range", fixed_range, r"point imbalance $\rho_p$"),
+            (axes[1], "rho_s", "hop", fixed_hop, r"spatial imbalance $\rho_s$")):
+        for method in methods:
+            sets = [r for r in table if r["method"] == method and r.get(fixed_key) == fixed_value]
+            if len(sets) >= 2:
+                sets.sort(key=lambda r: r[key] or 0.0)
+                axis.plot([r[key] for r in sets], [100.0 * r["rr"] for r in sets], "o-", label=method)
+                title = f"{fixed_key} {fixed_value}: one point per pair set"
+            else:
+                x, y = _binned_recall([r for r in rows if r["method"] == method], key, bins)
+                axis.plot(x, y, "o-", label=method)
+                title = f"pairs binned by {key} ({bins} quantile bins)"
+            axis.set_title(title, fontsize=9)
+        axis.set_xlabel(label)
+        axis.set_ylabel("registration recall (%)")
+        axis.set_ylim(-2, 102)
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def _binned_recall(rows: Sequence[dict], key: str, bins: int) -> tuple[list[float], list[float]]:
+    """(mean rho, RR %) per quantile bin of the pairs' ``key``."""
+    values = np.array([r.get(key) if r.get(key) is not None else np.nan for r in rows], dtype=float)
+    flags = np.array([bool(r.get("registered")) for r in rows])
+    keep = np.isfinite(values)
+    values, flags = values[keep], flags[keep]
+    if values.size == 0:
+        return [], []
+    edges = np.unique(np.quantile(values, np.linspace(0, 1, bins + 1)))
+    if edges.size < 2:
+        return [float(values.mean())], [100.0 * float(flags.mean())]
+    which = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
+    x, y = [], []
+    for b in range(edges.size - 1):
+        members = which == b
+        if members.any():
+            x.append(float(values[members].mean()))
+            y.append(100.0 * float(flags[members].mean()))
+    return x, y
+
+
+def plot_scaling(scaling: dict, path: Path) -> Path:
+    """Time and peak memory against map area (log-log), one line per method, with the fitted
+    log-log slope in the legend."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for method, entry in scaling["methods"].items():
+        points = entry["points"]
+        area = [p["map_area_m2"] for p in points]
+        for axis, key, fit_key in ((axes[0], "time_median_s", "time_fit"),
+                                   (axes[1], "peak_rss_mb", "memory_fit")):
+            fit = entry.get(fit_key) or {}
+            slope = fit.get("loglog_slope")
+            label = method + (f" (slope {slope:.2f})" if slope is not None else "")
+            axis.plot(area, [p[key] for p in points], "o-", label=label)
+    axes[0].set_ylabel("time per registration (s, median)")
+    axes[1].set_ylabel("peak resident memory (MiB)")
+    for axis in axes:
+        axis.set_xscale("log")
+        axis.set_yscale("log")
+        axis.set_xlabel("map area (occupied m$^2$ at 1 m cells)")
+        axis.grid(alpha=0.3, which="both")
+        axis.legend(fontsize=8)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
