@@ -24,21 +24,26 @@ _BOX_TRIANGLES = np.array(
 _BOX_CORNERS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.float64)
 
 
-def box(center_xy: np.ndarray, size: tuple[float, float], z_range: tuple[float, float],
-        yaw: float) -> tuple[np.ndarray, np.ndarray]:
-    """An upright box: footprint ``size`` (length along yaw, width) centred at ``center_xy`` (2,).
+def boxes(centers_xy: np.ndarray, sizes: np.ndarray, z_ranges: np.ndarray,
+          yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """n upright boxes at once.
 
-    Returns vertices (8,3) float64 and triangles (12,3) int64.
+    centers_xy: (n,2) footprint centres; sizes: (n,2) footprint (length along yaw, width);
+    z_ranges: (n,2) bottom and top heights; yaws: (n,) rotation about z (rad).
+    Returns vertices (8n,3) float64 and triangles (12n,3) int64.
     """
-    corners = _BOX_CORNERS.copy()
-    corners[:, 0] = (corners[:, 0] - 0.5) * size[0]
-    corners[:, 1] = (corners[:, 1] - 0.5) * size[1]
-    corners[:, 2] = z_range[0] + corners[:, 2] * (z_range[1] - z_range[0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    xy = corners[:, :2] @ np.array([[c, s], [-s, c]])
-    corners[:, 0] = xy[:, 0] + center_xy[0]
-    corners[:, 1] = xy[:, 1] + center_xy[1]
-    return corners, _BOX_TRIANGLES.copy()
+    centers_xy, sizes, z_ranges = (np.asarray(a, dtype=np.float64).reshape(-1, 2)
+                                   for a in (centers_xy, sizes, z_ranges))
+    yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
+    n = len(centers_xy)
+    local = (_BOX_CORNERS[None, :, :2] - 0.5) * sizes[:, None, :]  # (n,8,2)
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    x = local[..., 0] * c - local[..., 1] * s + centers_xy[:, None, 0]
+    y = local[..., 0] * s + local[..., 1] * c + centers_xy[:, None, 1]
+    z = z_ranges[:, None, 0] + _BOX_CORNERS[None, :, 2] * (z_ranges[:, None, 1] - z_ranges[:, None, 0])
+    vertices = np.stack([x, y, z], -1).reshape(-1, 3)
+    triangles = (_BOX_TRIANGLES[None] + 8 * np.arange(n)[:, None, None]).reshape(-1, 3)
+    return vertices, triangles
 
 
 def cylinder(center_xy: np.ndarray, radius: float, z_range: tuple[float, float],
@@ -106,15 +111,15 @@ def swept_profile(polyline_xy: np.ndarray, profile: np.ndarray,
     polyline_xy: (K,2) points along the path (K >= 2).
     profile: (P,2) cross-section corners as (lateral offset to the left, height above terrain),
         in order around the section.
-    height_at: terrain height function, (n,) x, (n,) y -> (n,) z.
+    height_at: terrain height function, (n,) x, (n,) y -> (n,) z; every vertex follows it.
     Returns vertices (K*P, 3) float64 and triangles (2*(K-1)*P, 3) int64 (open ends).
     """
     tangent = np.gradient(polyline_xy, axis=0)
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
     left = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
     xy = polyline_xy[:, None, :] + profile[None, :, 0, None] * left[:, None, :]  # (K,P,2)
-    ground = height_at(polyline_xy[:, 0], polyline_xy[:, 1])  # height at the path centre
-    z = ground[:, None] + profile[None, :, 1]
+    ground = height_at(xy[..., 0].ravel(), xy[..., 1].ravel()).reshape(xy.shape[:2])
+    z = ground + profile[None, :, 1]
     vertices = np.concatenate([xy, z[..., None]], axis=2).reshape(-1, 3)
     k_count, p_count = len(polyline_xy), len(profile)
     k = np.arange(k_count - 1)[:, None]

@@ -1,0 +1,93 @@
+"""``uppnet-data``: simulate KITTI-layout LiDAR sequences, build KITTI-UPP pairs, check an index.
+
+    uppnet-data synth --root DIR --sequences 00 01 --frames 1000 --sensor hdl64 --seed 0
+    uppnet-data kitti-upp --root DIR --range 300 --hop 10 --split train --out OUT
+    uppnet-data check OUT/test/pairs.jsonl
+
+Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
+exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from uppnet_runtime.errors import UppnetError
+
+
+def _parser() -> argparse.ArgumentParser:
+    from uppnet.data.kitti_upp import SPLITS, UppCriteria
+    from uppnet.data.lidar import SENSORS
+
+    parser = argparse.ArgumentParser(prog="uppnet-data", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    synth = sub.add_parser("synth", help="simulate LiDAR sequences in KITTI layout")
+    synth.add_argument("--root", type=Path, required=True)
+    synth.add_argument("--sequences", nargs="+", default=["00"])
+    synth.add_argument("--frames", type=int, default=1000)
+    synth.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--threads", type=int, default=1, help="ray-casting threads (0 = all cores)")
+    synth.add_argument("--blocks", type=int, nargs=2, default=None, metavar=("NX", "NY"),
+                       help="world size in street blocks (default 9 9, about 1.2 x 1.2 km)")
+
+    defaults = UppCriteria()
+    upp = sub.add_parser("kitti-upp", help="build KITTI-UPP map/query pairs from a KITTI-layout root")
+    upp.add_argument("--root", type=Path, required=True)
+    upp.add_argument("--range", dest="range_", type=int, default=300)
+    upp.add_argument("--hop", type=int, default=10)
+    upp.add_argument("--split", choices=[*SPLITS, "all"], default="all")
+    upp.add_argument("--out", type=Path, required=True)
+    upp.add_argument("--map-voxel", type=float, default=defaults.map_voxel)
+    upp.add_argument("--map-format", choices=["npy", "ply"], default=defaults.map_format)
+    upp.add_argument("--min-query-distance", type=float, default=defaults.min_query_distance)
+    upp.add_argument("--workers", type=int, default=1, help="sequences built in parallel processes")
+    upp.add_argument("--sequences", nargs="+", default=None,
+                     help="override the split's sequences (default: the KITTI split)")
+
+    check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
+    check.add_argument("index", type=Path)
+    check.add_argument("--max-median", type=float, default=0.2)
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.command == "synth":
+        from uppnet.data.synth import synthesize_sequence
+        from uppnet.data.world import WorldConfig
+
+        world = None if args.blocks is None else WorldConfig(blocks=tuple(args.blocks))
+        for name in args.sequences:
+            synthesize_sequence(args.root, name, args.frames, args.sensor, args.seed, world, threads=args.threads)
+        return 0
+    if args.command == "kitti-upp":
+        from uppnet.data.kitti_upp import SPLITS, UppCriteria, build_split
+
+        criteria = UppCriteria(range_=args.range_, hop=args.hop, map_voxel=args.map_voxel,
+                               map_format=args.map_format, min_query_distance=args.min_query_distance)
+        splits = list(SPLITS) if args.split == "all" else [args.split]
+        for split in splits:
+            index = build_split(args.root, args.out, split, criteria, sequences=args.sequences,
+                                workers=args.workers)
+            print(f"{split}: {index}")
+        return 0
+    from uppnet.data.check import check_index
+
+    report = check_index(args.index, max_median=args.max_median)
+    print(report.summary())
+    return 0 if report.all_passed else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _run(args)
+    except UppnetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,265 @@
+"""A seeded, procedural outdoor world as one triangle mesh (vertices, triangles, per-triangle material).
+
+Contents: gentle terrain whose surface is the road; a road network with junctions and turns;
+curbs with sidewalks; buildings of varied footprint and height along the roads, including rows of
+identical look-alike buildings (same footprint, height and balcony pattern); walls and fences in
+the gaps; parked cars; poles; trees (trunk + crown). The same ``WorldConfig`` always gives the same
+mesh. Coordinates: metres, z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from uppnet.data.materials import Material
+from uppnet.data.meshes import MeshBuilder, boxes, cylinder, ellipsoid, height_grid, swept_profile
+from uppnet.data.roads import RoadNetwork, make_road_network
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Parameters of the world (lengths in metres). The defaults give about 1.2 x 1.2 km."""
+
+    seed: int = 0
+    blocks: tuple[int, int] = (9, 9)
+    block_spacing: float = 130.0
+    junction_jitter: float = 12.0
+    drop_fraction: float = 0.25
+    road_half_width: float = 6.0          # two 3.5 m lanes + a 2.5 m parking strip each side
+    curb_width: float = 0.3
+    curb_height: float = 0.15
+    sidewalk_width: float = 3.0
+    junction_clearance: float = 18.0      # no buildings/curbs/cars this close to a junction
+    terrain_amplitude: float = 1.5
+    terrain_wavelength: float = 420.0
+    terrain_step: float = 2.5
+    terrain_margin: float = 60.0
+    building_length: tuple[float, float] = (8.0, 32.0)
+    building_depth: tuple[float, float] = (8.0, 24.0)
+    building_height: tuple[float, float] = (4.0, 28.0)
+    building_setback: tuple[float, float] = (0.5, 5.0)
+    building_gap: tuple[float, float] = (1.0, 9.0)
+    lookalike_templates: int = 4          # shared designs for rows of identical buildings
+    lookalike_row_probability: float = 0.35
+    lookalike_row_length: tuple[int, int] = (3, 7)
+    storey_height: float = 3.0
+    balcony_bay: float = 4.0
+    wall_probability: float = 0.45
+    car_slot_length: float = 6.0
+    car_probability: float = 0.35
+    pole_spacing: float = 32.0
+    tree_spacing: tuple[float, float] = (9.0, 18.0)
+    tree_side_probability: float = 0.6
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """Smooth height field z = h(x, y): a sum of three seeded sinusoids of the given amplitude."""
+
+    amplitude: float
+    wavelength: float
+    phases: tuple[float, float, float]
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """x, y: (n,) float -> (n,) float64 heights."""
+        k = 2.0 * np.pi / self.wavelength
+        p0, p1, p2 = self.phases
+        return self.amplitude * (0.6 * np.sin(k * x + p0) * np.cos(0.8 * k * y + p1)
+                                 + 0.4 * np.sin(0.7 * k * (x + y) + p2))
+
+    def gradient(self, x: np.ndarray, y: np.ndarray, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """Central-difference slope (dz/dx, dz/dy), each (n,) float64."""
+        return ((self(x + step, y) - self(x - step, y)) / (2 * step),
+                (self(x, y + step) - self(x, y - step)) / (2 * step))
+
+
+@dataclass(frozen=True)
+class BuildingDesign:
+    """Footprint length x depth, height and whether the street facade carries balconies."""
+
+    length: float
+    depth: float
+    height: float
+    balconies: bool
+
+
+@dataclass
+class World:
+    """The mesh of a world plus what the trajectory planner needs (roads, terrain)."""
+
+    config: WorldConfig
+    roads: RoadNetwork
+    terrain: Terrain
+    vertices: np.ndarray   # (V,3) float32
+    triangles: np.ndarray  # (F,3) uint32
+    materials: np.ndarray  # (F,) int32, Material values
+    counts: dict = field(default_factory=dict)
+
+    @cached_property
+    def scene(self):
+        """An open3d RaycastingScene holding the whole mesh as one geometry (primitive id = triangle)."""
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(self.vertices)
+        mesh.triangle.indices = o3d.core.Tensor(self.triangles)
+        scene.add_triangles(mesh)
+        return scene
+
+
+def _edge_frame(roads: RoadNetwork, edge: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Start (2,), unit direction (2,), unit left normal (2,) and length of a road edge."""
+    a, b = roads.nodes[edge[0]], roads.nodes[edge[1]]
+    length = float(np.linalg.norm(b - a))
+    direction = (b - a) / length
+    return a, direction, np.array([-direction[1], direction[0]]), length
+
+
+def _add_building(builder: MeshBuilder, terrain: Terrain, design: BuildingDesign, center: np.ndarray,
+                  yaw: float, street_normal: np.ndarray, cfg: WorldConfig) -> None:
+    """One building: a box from below the terrain to ``height``, balconies on the street side."""
+    ground = terrain(np.array([center[0]]), np.array([center[1]]))[0]
+    sink = cfg.terrain_amplitude * 0.5 + 1.0
+    builder.add(boxes(center, (design.length, design.depth), (ground - sink, ground + design.height),
+                      [yaw]), Material.FACADE)
+    if not design.balconies:
+        return
+    bays = int(design.length // cfg.balcony_bay)
+    storeys = int(design.height // cfg.storey_height)
+    if bays < 1 or storeys < 2:
+        return
+    along = np.array([np.cos(yaw), np.sin(yaw)])
+    offsets = (np.arange(bays) - (bays - 1) / 2.0) * cfg.balcony_bay
+    levels = ground + cfg.storey_height * np.arange(1, storeys)
+    o, z = np.meshgrid(offsets, levels, indexing="ij")
+    front = center + street_normal * (design.depth / 2.0 + 0.4)
+    centers = front[None, :] + o.reshape(-1, 1) * along[None, :]
+    n = len(centers)
+    builder.add(boxes(centers, np.tile([0.55 * cfg.balcony_bay, 0.8], (n, 1)),
+                      np.stack([z.ravel(), z.ravel() + 1.0], 1), np.full(n, yaw)), Material.CONCRETE)
+
+
+def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrain, designs: list,
+                 start: np.ndarray, direction: np.ndarray, normal: np.ndarray, length: float,
+                 cfg: WorldConfig, counts: dict) -> None:
+    """Curb + sidewalk, buildings, walls, cars, poles and trees along one side of one road edge.
+
+    normal: (2,) unit vector pointing from the road axis to this side.
+    """
+    s0, s1 = cfg.junction_clearance, length - cfg.junction_clearance
+    if s1 - s0 < 10.0:
+        return
+    yaw = float(np.arctan2(direction[1], direction[0]))
+    # swept_profile offsets to the left of the path; flip the path so "left" is this side
+    left = np.array([-direction[1], direction[0]])
+    sign = 1.0 if float(left @ normal) > 0 else -1.0
+    path = start + np.linspace(s0, s1, max(2, int((s1 - s0) / 2.0) + 1))[:, None] * direction
+    inner = cfg.road_half_width
+    outer = inner + cfg.curb_width + cfg.sidewalk_width
+    profile = np.array([[inner, -0.4], [inner, cfg.curb_height], [outer, cfg.curb_height], [outer, -0.4]])
+    profile[:, 0] *= sign
+    builder.add(swept_profile(path, profile, terrain), Material.CONCRETE)
+
+    def at(s: float, lateral: float) -> np.ndarray:
+        return start + s * direction + lateral * normal
+
+    # buildings, alternating single designs and rows of one shared design
+    s = s0 + rng.uniform(*cfg.building_gap)
+    while s < s1:
+        if rng.random() < cfg.lookalike_row_probability:
+            design = designs[rng.integers(len(designs))]
+            repeats = int(rng.integers(cfg.lookalike_row_length[0], cfg.lookalike_row_length[1] + 1))
+            gap = rng.uniform(*cfg.building_gap)
+            setback = rng.uniform(*cfg.building_setback)
+        else:
+            design = BuildingDesign(rng.uniform(*cfg.building_length), rng.uniform(*cfg.building_depth),
+                                    rng.uniform(*cfg.building_height), bool(rng.random() < 0.4))
+            repeats, gap, setback = 1, rng.uniform(*cfg.building_gap), rng.uniform(*cfg.building_setback)
+        for _ in range(repeats):
+            if s + design.length > s1:
+                break
+            lateral = outer + setback + design.depth / 2.0
+            _add_building(builder, terrain, design, at(s + design.length / 2.0, lateral), yaw, -normal, cfg)
+            counts["buildings"] = counts.get("buildings", 0) + 1
+            if rng.random() < cfg.wall_probability and gap > 2.0:
+                wall_path = np.stack([at(s + design.length + 0.3, outer + 0.3),
+                                      at(s + design.length + gap - 0.3, outer + 0.3)])
+                thickness, height = (0.25, rng.uniform(1.0, 2.5))
+                wall_profile = np.array([[0, -0.3], [0, height], [thickness, height], [thickness, -0.3]])
+                builder.add(swept_profile(wall_path, wall_profile, terrain),
+                            Material.FENCE if height < 1.6 else Material.CONCRETE)
+                counts["walls"] = counts.get("walls", 0) + 1
+            s += design.length + gap
+        s += rng.uniform(*cfg.building_gap)
+
+    # parked cars in the parking strip
+    slots = np.arange(s0, s1 - cfg.car_slot_length, cfg.car_slot_length) + cfg.car_slot_length / 2.0
+    parked = slots[rng.random(len(slots)) < cfg.car_probability]
+    if len(parked):
+        centers = np.stack([at(p, inner - 1.25) for p in parked])
+        ground = terrain(centers[:, 0], centers[:, 1])
+        n = len(parked)
+        yaws = yaw + rng.normal(0.0, 0.03, n)
+        length = rng.uniform(3.9, 4.9, n)
+        body_top = ground + rng.uniform(0.9, 1.1, n)
+        builder.add(boxes(centers, np.stack([length, np.full(n, 1.8)], 1),
+                          np.stack([ground + 0.3, body_top], 1), yaws), Material.CAR_PAINT)
+        builder.add(boxes(centers, np.stack([0.55 * length, np.full(n, 1.6)], 1),
+                          np.stack([body_top, body_top + rng.uniform(0.4, 0.6, n)], 1), yaws), Material.GLASS)
+        counts["cars"] = counts.get("cars", 0) + n
+
+    # poles near the curb, trees further in
+    for p in np.arange(s0 + rng.uniform(0, cfg.pole_spacing), s1, cfg.pole_spacing):
+        xy = at(p, inner + cfg.curb_width + 0.4)
+        ground = terrain(xy[:1], xy[1:])[0]
+        builder.add(cylinder(xy, 0.12, (ground - 0.3, ground + rng.uniform(6.0, 9.0)), 6), Material.METAL)
+        counts["poles"] = counts.get("poles", 0) + 1
+    if rng.random() < cfg.tree_side_probability:
+        p = s0 + rng.uniform(*cfg.tree_spacing) / 2.0
+        while p < s1:
+            xy = at(p, inner + cfg.curb_width + 1.8)
+            ground = terrain(xy[:1], xy[1:])[0]
+            trunk = rng.uniform(2.2, 4.0)
+            radius = rng.uniform(1.8, 3.5)
+            builder.add(cylinder(xy, rng.uniform(0.15, 0.3), (ground - 0.3, ground + trunk + 0.5), 6), Material.BARK)
+            builder.add(ellipsoid(np.array([xy[0], xy[1], ground + trunk + 0.8 * radius]),
+                                  (radius, radius, 0.9 * radius)), Material.FOLIAGE)
+            counts["trees"] = counts.get("trees", 0) + 1
+            p += rng.uniform(*cfg.tree_spacing)
+
+
+def _ground(builder: MeshBuilder, roads: RoadNetwork, terrain: Terrain, cfg: WorldConfig) -> None:
+    """Terrain grid over the network's extent; triangles on a road axis strip are asphalt."""
+    low = roads.nodes.min(axis=0) - cfg.terrain_margin
+    high = roads.nodes.max(axis=0) + cfg.terrain_margin
+    vertices, triangles = height_grid((low[0], high[0]), (low[1], high[1]), cfg.terrain_step, terrain)
+    centroids = vertices[triangles].mean(axis=1)[:, :2]
+    on_road = roads.segment_distance(centroids) < cfg.road_half_width
+    builder.add((vertices, triangles[on_road]), Material.ASPHALT)
+    builder.add((vertices, triangles[~on_road]), Material.TERRAIN)
+
+
+def build_world(config: WorldConfig = WorldConfig()) -> World:
+    """Build the whole world for ``config`` (deterministic in ``config.seed``)."""
+    rng = np.random.default_rng(config.seed)
+    roads = make_road_network(rng, config.blocks, config.block_spacing, config.junction_jitter,
+                              config.drop_fraction)
+    terrain = Terrain(config.terrain_amplitude, config.terrain_wavelength,
+                      tuple(float(p) for p in rng.uniform(0, 2 * np.pi, 3)))
+    designs = [BuildingDesign(rng.uniform(*config.building_length), rng.uniform(*config.building_depth),
+                              rng.uniform(*config.building_height), True)
+               for _ in range(config.lookalike_templates)]
+    builder = MeshBuilder()
+    _ground(builder, roads, terrain, config)
+    counts: dict = {"roads": len(roads.edges), "junctions": len(roads.nodes)}
+    for edge in roads.edges:
+        start, direction, left, length = _edge_frame(roads, edge)
+        for side in (left, -left):
+            _street_side(builder, rng, terrain, designs, start, direction, side, length, config, counts)
+    vertices, triangles, materials = builder.build()
+    counts["triangles"] = len(triangles)
+    return World(config, roads, terrain, vertices, triangles, materials, counts)
