@@ -61,6 +61,40 @@ class ModelConfig:
     overlap_threshold: float = 1.0
     point_positive_radius: float = 0.6
 
+    # --- network details (fields added with the model, issue 4) ---
+    # Residual KPConv blocks after the first (strided) KPConv of each encoder level.
+    encoder_blocks: tuple[int, ...] = (0, 1, 1)
+    # GroupNorm groups of every normalised layer; each encoder/decoder width must divide by it.
+    norm_groups: int = 8
+    # Negative slope of the LeakyReLU after each normalised layer.
+    leaky_slope: float = 0.1
+    # Seed of the repulsion optimisation that places the KPConv kernel points (stored as buffers).
+    kernel_seed: int = 0
+    # Hidden width of the attention feed-forward layers, as a multiple of super_dim.
+    attention_ffn_factor: int = 2
+    # Lower clamp of the lifted features before GeM pooling (x^p needs x > 0).
+    gem_eps: float = 1e-6
+    # Submap half-size v = this quantile of the query points' x-y distances from the centre of
+    # their x-y bounding box (uppnet_runtime.submaps; 1.0 = the farthest point). A LiDAR scan's far
+    # tail is a few sparse rings, so 0.9 keeps submaps (and the attention's token count) smaller.
+    submap_extent_quantile: float = 0.9
+    # Initial value of the learned factor beta in the submap score -beta * d^GD (descriptors are
+    # L2-normalised, so d^GD lies in [0, sqrt(2)]).
+    submap_distance_scale: float = 10.0
+
+    # --- training (which parts of a pair one step supervises) ---
+    # Submaps that go through the attention per training step: the ground-truth best submap plus
+    # (train_submaps - 1) others drawn at random; L_s is computed over these.
+    train_submaps: int = 3
+    # Ground-truth super point pairs (min overlap ratio > 0) sampled per step for L_p.
+    train_point_patches: int = 128
+    # Final Sinkhorn iterations autograd tracks in training (the earlier ones run without
+    # recording: same forward values, truncated backpropagation, far less time and memory).
+    train_sinkhorn_grad_iters: int = 10
+    # Loss weights of L = L_s + lambda_g L_g + lambda_p L_p (paper: both 1).
+    lambda_g: float = 1.0
+    lambda_p: float = 1.0
+
     def __post_init__(self) -> None:
         if self.num_levels < 2:
             raise UppnetError(f"config: num_levels must be >= 2, got {self.num_levels}")

@@ -1,0 +1,91 @@
+"""`uppnet-export CKPT [--out DIR] [--force]`: a training checkpoint -> a model folder.
+
+The model folder (default ``models/<checkpoint file stem>`` under the current directory) holds
+``manifest.json`` and one ONNX graph per learned block. Every block and the whole pipeline are
+checked against torch before anything is written (uppnet_export.model_export); a failed check,
+an existing folder without ``--force`` or a bad checkpoint print one ``error:`` line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.manifest import sha256_file
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+
+def default_out_dir(checkpoint: Path) -> Path:
+    """``models/<checkpoint stem>`` relative to the current directory."""
+    return Path("models") / checkpoint.stem
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="uppnet-export",
+        description="Export a trained UPPNet checkpoint to a model folder of ONNX graphs and a "
+                    "manifest, after checking onnxruntime against torch.")
+    parser.add_argument("checkpoint", type=Path, help="training checkpoint (.pt)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="model folder to write (default: models/<checkpoint stem>)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing model folder")
+    parser.add_argument("--max-abs", type=float, default=None,
+                        help="largest accepted per-block absolute difference (default 1e-4)")
+    parser.add_argument("--max-rel", type=float, default=None,
+                        help="largest accepted per-block relative difference (default 1e-4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the check inputs")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except UppnetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _run(args: argparse.Namespace) -> int:
+    # torch and the model are imported here so that `--help` and argument errors stay fast.
+    import dataclasses
+
+    import torch
+
+    from uppnet.checkpoint import load_model_from_checkpoint
+    from uppnet_export.model_export import ParityCriteria, export_model
+
+    checkpoint_path: Path = args.checkpoint
+    out_dir = args.out if args.out is not None else default_out_dir(checkpoint_path)
+    if out_dir.exists() and not args.force:
+        raise UppnetError("model folder already exists (pass --force to replace it)", out_dir)
+    if out_dir.exists() and checkpoint_path.resolve().is_relative_to(out_dir.resolve()):
+        raise UppnetError("the checkpoint lies inside the model folder that would be replaced",
+                          checkpoint_path)
+    model, _config, _payload = load_model_from_checkpoint(checkpoint_path)
+    criteria = ParityCriteria()
+    if args.max_abs is not None:
+        criteria = dataclasses.replace(criteria, block_max_abs=args.max_abs)
+    if args.max_rel is not None:
+        criteria = dataclasses.replace(criteria, block_max_rel=args.max_rel)
+    checkpoint = {"file": checkpoint_path.name, "sha256": sha256_file(checkpoint_path)}
+    torch.manual_seed(args.seed)
+    manifest = export_model(model, out_dir, checkpoint, criteria=criteria, force=args.force,
+                            seed=args.seed)
+    worst_abs = max(p["max_abs"] for p in manifest.parity["blocks"].values())
+    worst_rel = max(p["max_rel"] for p in manifest.parity["blocks"].values())
+    print(f"wrote {out_dir} ({len(manifest.graphs)} graphs, opset {manifest.opset})")
+    print(f"block parity: max abs {worst_abs:.2e}, max rel {worst_rel:.2e}")
+    for case in manifest.parity["pipeline"]:
+        print(f"pipeline parity on {case['pair']}: translation {case['translation_m']:.2e} m, "
+              f"rotation {case['rotation_deg']:.2e} deg, same submaps {case['same_submaps']}")
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

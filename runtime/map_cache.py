@@ -1,0 +1,158 @@
+"""The map cache: a map's pyramid and backbone outputs, computed once and reused for many queries.
+
+The map's backbone features do not depend on the query (DESIGN step 3), so ``Registrar.index_map``
+computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive (no pickles):
+
+    format            "uppnet-map-cache"      version   CACHE_VERSION
+    model_fingerprint Manifest.fingerprint() of the model that computed the features
+    points_sha256     sha256 of the map's input points (float32, C order) after scaling
+    source_sha256     sha256 of the map file's bytes ("" when built from an array)
+    scale             the factor the map file's coordinates were multiplied by
+    points_<l>, neighbors_<l>, pools_<l>, upsamples_<l>   the Pyramid
+    feature_<name>    the backbone outputs (see the pipeline)
+    normals           (N_0, 3) float32 normals of level 0 for the final ICP (may be (0, 3))
+
+``load_map_cache`` refuses a file that is not such an archive with a one-line UppnetError; the
+caller compares the fingerprint and hashes with what it is about to register.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.pyramid import Pyramid
+
+CACHE_FORMAT = "uppnet-map-cache"
+CACHE_VERSION = 1
+_FEATURE_PREFIX = "feature_"
+
+
+def points_sha256(points: np.ndarray) -> str:
+    """sha256 of an (N, 3) cloud as float32 C-order bytes (plus its shape)."""
+    array = np.ascontiguousarray(points, dtype=np.float32)
+    digest = hashlib.sha256(str(array.shape).encode())
+    digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class MapCache:
+    """A map's network inputs and backbone outputs.
+
+    Attributes:
+        pyramid: the map's Pyramid.
+        features: backbone output name -> array (e.g. point features (N_0, point_dim) float32,
+            super point features (N_{L-1}, super_dim) float32).
+        normals: (N_0, 3) float32 level-0 normals for the final ICP, or (0, 3) when not computed.
+        model_fingerprint: Manifest.fingerprint() of the model that computed ``features``.
+        points_sha256: ``points_sha256`` of the (scaled) input map points.
+        source_sha256: sha256 of the map file's bytes, "" when built from an array.
+        scale: factor the map file's coordinates were multiplied by (1.0 = none).
+    """
+
+    pyramid: Pyramid
+    features: dict
+    normals: np.ndarray
+    model_fingerprint: str
+    points_sha256: str
+    source_sha256: str = ""
+    scale: float = 1.0
+
+    def with_source(self, source_sha256: str, scale: float) -> "MapCache":
+        """A copy that records the map file's hash and the scale applied to it."""
+        return MapCache(pyramid=self.pyramid, features=self.features, normals=self.normals,
+                        model_fingerprint=self.model_fingerprint,
+                        points_sha256=self.points_sha256, source_sha256=source_sha256,
+                        scale=float(scale))
+
+    def save(self, path: str | Path) -> Path:
+        """Write the archive to ``path`` (written beside it first, then renamed)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {"format": np.array(CACHE_FORMAT), "version": np.array(CACHE_VERSION),
+                  "model_fingerprint": np.array(self.model_fingerprint),
+                  "points_sha256": np.array(self.points_sha256),
+                  "source_sha256": np.array(self.source_sha256),
+                  "scale": np.array(self.scale, dtype=np.float64),
+                  "normals": np.asarray(self.normals, dtype=np.float32),
+                  "num_levels": np.array(self.pyramid.num_levels)}
+        for level in range(self.pyramid.num_levels):
+            arrays[f"points_{level}"] = self.pyramid.points[level]
+            arrays[f"neighbors_{level}"] = self.pyramid.neighbors[level]
+        for level in range(self.pyramid.num_levels - 1):
+            arrays[f"pools_{level}"] = self.pyramid.pools[level]
+            arrays[f"upsamples_{level}"] = self.pyramid.upsamples[level]
+        for name, value in self.features.items():
+            arrays[_FEATURE_PREFIX + name] = np.asarray(value)
+        temporary = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        try:
+            with open(temporary, "wb") as handle:
+                np.savez(handle, **arrays)
+            os.replace(temporary, path)
+        finally:
+            temporary.unlink(missing_ok=True)
+        return path
+
+
+def is_map_cache(path: str | Path) -> bool:
+    """True when ``path`` is a readable map cache archive of this version's format."""
+    try:
+        load_map_cache(path)
+    except UppnetError:
+        return False
+    return True
+
+
+def load_map_cache(path: str | Path) -> MapCache:
+    """Read a MapCache archive.
+
+    Raises:
+        UppnetError: missing file, not an npz archive, not a map cache, another cache version,
+            missing or inconsistent arrays.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UppnetError("map cache not found", path)
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError):
+        raise UppnetError("not a map cache (unreadable as an .npz archive)", path) from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise UppnetError("not a map cache (a plain .npy array, not an archive)", path)
+    with archive:
+        try:
+            values = {name: archive[name] for name in archive.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError):
+            raise UppnetError("map cache archive is corrupt", path) from None
+    if str(values.get("format", "")) != CACHE_FORMAT:
+        raise UppnetError(f"not a map cache (no format {CACHE_FORMAT!r})", path)
+    if int(values.get("version", -1)) != CACHE_VERSION:
+        raise UppnetError(f"map cache version {values.get('version')} is not supported "
+                          f"(expects {CACHE_VERSION})", path)
+    try:
+        levels = int(values["num_levels"])
+        pyramid = Pyramid(points=tuple(values[f"points_{l}"] for l in range(levels)),
+                          neighbors=tuple(values[f"neighbors_{l}"] for l in range(levels)),
+                          pools=tuple(values[f"pools_{l}"] for l in range(levels - 1)),
+                          upsamples=tuple(values[f"upsamples_{l}"] for l in range(levels - 1)))
+        features = {name[len(_FEATURE_PREFIX):]: value for name, value in values.items()
+                    if name.startswith(_FEATURE_PREFIX)}
+        cache = MapCache(pyramid=pyramid, features=features, normals=values["normals"],
+                         model_fingerprint=str(values["model_fingerprint"]),
+                         points_sha256=str(values["points_sha256"]),
+                         source_sha256=str(values["source_sha256"]),
+                         scale=float(values["scale"]))
+    except KeyError as exc:
+        raise UppnetError(f"map cache lacks array {exc.args[0]!r}", path) from None
+    try:
+        pyramid.validate()
+    except UppnetError as exc:
+        raise UppnetError(f"map cache is inconsistent ({exc})", path) from None
+    return cache

@@ -1,0 +1,137 @@
+"""Submap tiling of the map's super points (paper Sec. 3.3, "Building submaps").
+
+The submap size follows the query, never a fixed value. With c the centre of the query's x-y
+bounding box, the half-size is
+
+    v = quantile_q( || (x, y) - c ||_2  over the query points ),   q = ``extent_quantile`` (1 = max)
+
+i.e. the radius of the ground-plane disc about c that holds (a fraction q of) the query. The disc
+does not change when the query turns about z, so a square of half-size v holds the query whatever
+its yaw in the map.
+
+Centres lie on a regular x-y grid of stride ``2 v (1 - overlap)`` (= v for the default 50%
+overlap), centred on the map's x-y bounding box, with as few centres per axis as cover the box
+(one centre when the box is narrower than 2v). Along an axis, adjacent submaps then share the
+fraction ``overlap`` of their extent, which is the paper's |S_i ∩ S_j| / |S_i| ≈ 0.5.
+
+A submap holds the map super points within L-infinity distance v of its centre in x-y (any z).
+Empty submaps are dropped. Members are stored as a padded (S, Kmax) int64 array (ascending super
+point indices, padded with M = the number of map super points) with a bool mask.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.subsample import check_points
+
+
+@dataclass(frozen=True, eq=False)
+class Submaps:
+    """Overlapping submaps of a map.
+
+    Attributes:
+        centers: (S, 2) float64 x-y centres.
+        half_size: v, the L-infinity half-size of every submap (map units).
+        members: (S, Kmax) int64 map super point indices, ascending, padded with M.
+        mask: (S, Kmax) bool, True for real members.
+    """
+
+    centers: np.ndarray
+    half_size: float
+    members: np.ndarray
+    mask: np.ndarray
+
+    @property
+    def num_submaps(self) -> int:
+        return int(self.members.shape[0])
+
+    @property
+    def max_members(self) -> int:
+        return int(self.members.shape[1])
+
+    @property
+    def counts(self) -> np.ndarray:
+        """(S,) int64 number of members of every submap."""
+        return self.mask.sum(axis=1).astype(np.int64)
+
+    def member_matrix(self, num_super_points: int) -> np.ndarray:
+        """(S, M) bool, entry (s, m) = map super point m belongs to submap s."""
+        matrix = np.zeros((self.num_submaps, num_super_points + 1), dtype=bool)
+        rows = np.repeat(np.arange(self.num_submaps), self.max_members)
+        matrix[rows, self.members.reshape(-1)] = True
+        return matrix[:, :num_super_points]
+
+
+def query_half_size(query_points: np.ndarray, extent_quantile: float = 1.0) -> float:
+    """The submap half-size v of a query (module docstring).
+
+    query_points: (Q, 3) float, Q >= 1. extent_quantile: in (0, 1]; 1 = the farthest point.
+    Returns v > 0 (a query whose points all share one x-y position gives the smallest positive
+    float, so the tiling still works).
+    """
+    query_points = check_points(query_points, "query_half_size: query_points")
+    if query_points.shape[0] == 0:
+        raise UppnetError("query_half_size: the query has no points")
+    if not 0.0 < extent_quantile <= 1.0:
+        raise UppnetError(f"query_half_size: extent_quantile must be in (0, 1], got {extent_quantile}")
+    xy = query_points[:, :2].astype(np.float64)
+    centre = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    radii = np.linalg.norm(xy - centre, axis=1)
+    half_size = float(np.quantile(radii, extent_quantile))
+    return max(half_size, float(np.finfo(np.float64).tiny))
+
+
+def _axis_centres(low: float, high: float, half_size: float, stride: float) -> np.ndarray:
+    """Centres along one axis: the fewest on a ``stride`` grid whose squares cover [low, high]."""
+    extent = high - low
+    if extent <= 2.0 * half_size:
+        return np.array([0.5 * (low + high)])
+    count = int(math.ceil((extent - 2.0 * half_size) / stride - 1e-9)) + 1
+    first = 0.5 * (low + high) - 0.5 * (count - 1) * stride
+    return first + stride * np.arange(count)
+
+
+def tile_submaps(map_super_points: np.ndarray, query_points: np.ndarray, overlap: float = 0.5,
+                 extent_quantile: float = 1.0) -> Submaps:
+    """Tile the map into overlapping submaps sized by the query.
+
+    Args:
+        map_super_points: (M, 3) float, M >= 1, the map's super points.
+        query_points: (Q, 3) float, Q >= 1, the query (its level-0 points in the pipelines);
+            only its x-y extent is used.
+        overlap: fraction in [0, 1) shared by adjacent submaps along an axis (paper: 0.5).
+        extent_quantile: see ``query_half_size``.
+
+    Returns:
+        Submaps with at least one submap; submaps without members are dropped.
+    """
+    map_super_points = check_points(map_super_points, "tile_submaps: map_super_points")
+    if map_super_points.shape[0] == 0:
+        raise UppnetError("tile_submaps: the map has no super points")
+    if not 0.0 <= overlap < 1.0:
+        raise UppnetError(f"tile_submaps: overlap must be in [0, 1), got {overlap}")
+    half_size = query_half_size(query_points, extent_quantile)
+    stride = 2.0 * half_size * (1.0 - overlap)
+    xy = map_super_points[:, :2].astype(np.float64)
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    xs = _axis_centres(low[0], high[0], half_size, stride)
+    ys = _axis_centres(low[1], high[1], half_size, stride)
+    centers = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+
+    num_super = map_super_points.shape[0]
+    inside = np.max(np.abs(xy[None, :, :] - centers[:, None, :]), axis=2) <= half_size  # (S, M)
+    counts = inside.sum(axis=1)
+    keep = counts > 0
+    centers, inside, counts = centers[keep], inside[keep], counts[keep]
+    max_members = int(counts.max())
+    members = np.full((centers.shape[0], max_members), num_super, dtype=np.int64)
+    rows, cols = np.nonzero(inside)                       # row-major: ascending columns per row
+    starts = np.cumsum(counts) - counts
+    members[rows, np.arange(rows.size) - starts[rows]] = cols
+    return Submaps(centers=centers, half_size=half_size, members=members,
+                   mask=members < num_super)

@@ -1,0 +1,269 @@
+"""The UPPNet model: shapes and masks, gradients, the torch Sinkhorn twin, submap tiling, the
+registration post-processing, and an overfit-then-register run on one simulated pair."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from uppnet.data import synthetic_pair
+from uppnet.kpconv import KPConv
+from uppnet.model import UPPNet
+from uppnet.pipeline import register_reference
+from uppnet.sample import make_sample
+from uppnet.sinkhorn import log_sinkhorn as torch_log_sinkhorn
+from uppnet_runtime import metrics
+from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.registration import (Matches, cap_matches, choose_candidate, estimate_candidate,
+                                         point_matches, registration_decision, super_point_matches)
+from uppnet_runtime.se3 import invert_transform, make_transform, rotation_about_z, transform_points
+from uppnet_runtime.sinkhorn import log_sinkhorn as numpy_log_sinkhorn
+from uppnet_runtime.submaps import query_half_size, tile_submaps
+
+# A narrow network so the tests stay fast; the structure is the default one.
+SMALL = ModelConfig().replace(encoder_dims=(16, 32, 64), super_dim=64, descriptor_dim=64,
+                              point_dim=32, sinkhorn_iters=50, train_point_patches=32)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """A small simulated pair with the query turned by 50 degrees about z and shifted."""
+    map_points, query_points, T = synthetic_pair(seed=0, range_=20, hop=10)
+    turn = make_transform(rotation_about_z(np.deg2rad(50.0)), np.array([3.0, -2.0, 0.0]))
+    query_points = transform_points(turn, query_points).astype(np.float32)
+    return map_points, query_points, T @ invert_transform(turn)
+
+
+def _crop(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    return points[np.linalg.norm(points[:, :2] - centre[:2], axis=1) < radius]
+
+
+# --- torch Sinkhorn twin --------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype,scale", [(np.float64, 20.0), (np.float32, 3.0)])
+def test_torch_sinkhorn_matches_runtime(dtype, scale):
+    rng = np.random.default_rng(3)
+    scores = (rng.normal(size=(4, 9, 6)) * scale).astype(dtype)
+    row_mask = rng.random((4, 9)) > 0.3
+    col_mask = rng.random((4, 6)) > 0.3
+    row_mask[3] = False  # a batch element without valid rows
+    expected = numpy_log_sinkhorn(scores, 0.7, 100, row_mask, col_mask)
+    got = torch_log_sinkhorn(torch.from_numpy(scores), 0.7, 100, torch.from_numpy(row_mask),
+                             torch.from_numpy(col_mask)).numpy()
+    finite = np.isfinite(expected)
+    np.testing.assert_array_equal(np.isfinite(got), finite)
+    assert np.abs(got[finite] - expected[finite]).max() < 1e-5
+    # truncated backpropagation leaves the values unchanged
+    truncated = torch_log_sinkhorn(torch.from_numpy(scores), torch.tensor(0.7, dtype=torch.float64),
+                                   100, torch.from_numpy(row_mask), torch.from_numpy(col_mask),
+                                   grad_iterations=5).numpy()
+    assert np.abs(truncated[finite] - got[finite]).max() < 1e-6
+    # without masks, a column of exp(result) sums to one (exact after the last column step)
+    plain = torch_log_sinkhorn(torch.from_numpy(scores), 0.7, 100).numpy()
+    np.testing.assert_allclose(np.exp(plain[:, :, :-1]).sum(axis=1), 1.0, atol=1e-4)
+
+
+# --- KPConv ------------------------------------------------------------------------------
+
+def test_kpconv_shadow_neighbours_contribute_nothing():
+    torch.manual_seed(0)
+    conv = KPConv(4, 8, radius=2.5, sigma=1.0, num_kernel_points=15)
+    support = torch.randn(20, 3)
+    features = torch.randn(20, 4)
+    queries = support[:5]
+    neighbors = torch.tensor([[0, 1, 2, 20, 20], [3, 4, 20, 20, 20], [5, 6, 7, 8, 9],
+                              [10, 20, 20, 20, 20], [11, 12, 13, 14, 15]])
+    out = conv(features, queries, support, neighbors)
+    assert out.shape == (5, 8)
+    trimmed = conv(features, queries[:2], support, neighbors[:2, :3])
+    # the padded slots change neither the sum nor the neighbour count of the first two rows
+    torch.testing.assert_close(out[:2], trimmed, rtol=1e-5, atol=1e-6)
+    radii = torch.linalg.vector_norm(conv.kernel_points, dim=1)
+    assert radii[0] == 0 and abs(float(radii.max()) - 1.5) < 1e-5
+
+
+# --- shapes and masks on two pair sizes -----------------------------------------------------
+
+@pytest.mark.parametrize("crop_radius", [30.0, None])
+def test_sample_and_model_shapes(pair, crop_radius):
+    map_points, query_points, T = pair
+    if crop_radius is not None:
+        query_points = _crop(query_points, np.zeros(3), crop_radius)
+    sample = make_sample(map_points, query_points, T, SMALL, rng=np.random.default_rng(0))
+    num_map = [p.shape[0] for p in sample.map_points]
+    num_query = [p.shape[0] for p in sample.query_points]
+    M, Q = num_map[-1], num_query[-1]
+    S, K = sample.submap_members.shape
+    P = SMALL.patch_size
+    assert 1 <= S <= SMALL.train_submaps
+    np.testing.assert_array_equal(sample.submap_mask, sample.submap_members < M)
+    assert sample.submap_mask[:, 0].all() and sample.submap_mask.sum(axis=1).max() == K
+    assert sample.map_patches.shape == (M, P) and sample.query_patches.shape == (Q, P)
+    assert sample.submap_labels.shape == (S + 1, 2)
+    # row 0 is the best submap of the step
+    assert sample.submap_labels[0, 0] == sample.submap_labels[:S, 0].max() > 0
+    assert sample.super_labels.shape == (K + 1, Q + 1)
+    padded_rows = ~sample.submap_mask[0]
+    assert np.all(sample.super_labels[:K][padded_rows] == 0)
+    B = sample.patch_pairs.shape[0]
+    assert 0 < B <= SMALL.train_point_patches
+    assert sample.point_labels.shape == (B, P + 1, P + 1)
+    # every real row of a point label matrix has a positive or the slack entry
+    row_valid = sample.map_patch_mask[sample.patch_pairs[:, 0]]
+    row_sums = sample.point_labels[:, :P, :].sum(axis=2)
+    assert np.all(row_sums[row_valid] >= 1) and np.all(row_sums[~row_valid] == 0)
+    # the pairs are real overlaps: their patches hold at least one positive point pair
+    assert sample.point_labels[:, :P, :P].sum() > 0
+
+    torch.manual_seed(0)
+    model = UPPNet(SMALL)
+    ts = sample.to_torch()
+    with torch.no_grad():
+        point_features, super_features = model.extract(ts.map_points, ts.map_neighbors,
+                                                       ts.map_pools, ts.map_upsamples)
+        assert point_features.shape == (num_map[0], SMALL.point_dim)
+        assert super_features.shape == (M, SMALL.super_dim)
+        _, query_super = model.extract(ts.query_points, ts.query_neighbors, ts.query_pools,
+                                       ts.query_upsamples)
+        submap_features = model.submap_features(super_features, ts.submap_members)
+        query_tokens, submap_tokens = model.attention(query_super, submap_features, ts.submap_mask)
+        assert query_tokens.shape == (S, Q, SMALL.super_dim)
+        assert submap_tokens.shape == (S, K, SMALL.super_dim)
+        # padded submap slots do not reach the real tokens
+        scrambled = torch.where(ts.submap_mask[:, :, None], submap_features,
+                                torch.randn_like(submap_features) * 10)
+        query_again, submap_again = model.attention(query_super, scrambled, ts.submap_mask)
+        torch.testing.assert_close(query_again, query_tokens, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(submap_again[ts.submap_mask], submap_tokens[ts.submap_mask],
+                                   rtol=1e-4, atol=1e-4)
+        # the unpadded per-submap attention of training gives the same real tokens
+        query_each, submap_each = model.attention_per_submap(query_super, submap_features,
+                                                             ts.submap_mask)
+        torch.testing.assert_close(query_each, query_tokens, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(submap_each[ts.submap_mask], submap_tokens[ts.submap_mask],
+                                   rtol=1e-4, atol=1e-4)
+        distances = model.proposal(query_tokens, submap_tokens, ts.submap_mask)
+        assert distances.shape == (S,)
+        assert torch.all(distances >= 0) and torch.all(distances <= 2 ** 0.5 + 1e-5)
+        losses = model.training_losses(ts)
+    for value in losses.as_floats().values():
+        assert np.isfinite(value) and value > 0
+
+
+def test_gradients_reach_every_parameter(pair):
+    map_points, query_points, T = pair
+    sample = make_sample(map_points, query_points, T, SMALL, rng=np.random.default_rng(1)).to_torch()
+    torch.manual_seed(0)
+    model = UPPNet(SMALL)
+    losses = model.training_losses(sample)
+    losses.total.backward()
+    torch.testing.assert_close(losses.total, losses.submap + losses.super_point + losses.point)
+    missing = [name for name, parameter in model.named_parameters()
+               if parameter.grad is None or not torch.isfinite(parameter.grad).all()
+               or float(parameter.grad.abs().max()) == 0.0]
+    assert missing == []
+
+
+# --- submap tiling -----------------------------------------------------------------------
+
+def test_tile_submaps_grid_and_members():
+    xs, ys = np.meshgrid(np.arange(0.0, 101.0), np.arange(0.0, 11.0), indexing="ij")
+    map_super = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)   # 101 x 11 grid
+    query = np.array([[20.0, 0, 1], [-20, 0, 1], [0, 20, 1], [0, -20, 1], [5, 5, 0]])
+    assert query_half_size(query) == pytest.approx(20.0)
+    submaps = tile_submaps(map_super, query, overlap=0.5)
+    assert submaps.half_size == pytest.approx(20.0)
+    # x: (100 - 40) / 20 + 1 = 4 centres at 20, 40, 60, 80; y: one centre at 5
+    np.testing.assert_allclose(submaps.centers, [[20, 5], [40, 5], [60, 5], [80, 5]])
+    np.testing.assert_array_equal(submaps.counts, [41 * 11] * 4)
+    first = submaps.members[0][submaps.mask[0]]
+    np.testing.assert_array_equal(np.unique(map_super[first, 0]), np.arange(0.0, 41.0))
+    shared = np.intersect1d(first, submaps.members[1][submaps.mask[1]]).size
+    assert shared / first.size == pytest.approx(21 / 41)   # about half
+    # the padding of a smaller map: empty submaps are dropped, padding = M
+    sparse = map_super[map_super[:, 0] < 30]
+    tiles = tile_submaps(sparse, query, overlap=0.5)
+    assert tiles.num_submaps == 1 and tiles.counts[0] == sparse.shape[0]
+    assert np.all(tiles.members[~tiles.mask] == sparse.shape[0])
+
+
+# --- registration post-processing ----------------------------------------------------------
+
+def test_super_point_matches_topk_threshold_and_structure():
+    rng = np.random.default_rng(0)
+    config = ModelConfig().replace(super_topk=2, super_threshold=0.05)
+    query_super = rng.uniform(-40, 40, size=(30, 3))
+    turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
+    map_super = np.concatenate([transform_points(turn, query_super), rng.uniform(-40, 40, (10, 3))])
+    members = np.arange(map_super.shape[0])
+    probabilities = np.full((40, 30), 1e-4)
+    probabilities[np.arange(30), np.arange(30)] = 0.6          # true partners
+    wrong = rng.permutation(30)[:8]
+    probabilities[30 + np.arange(8), wrong] = 0.3             # outliers on 8 query points
+    log_assignment = np.full((41, 31), -np.inf)
+    log_assignment[:40, :30] = np.log(probabilities)
+    plain = super_point_matches(log_assignment, members, map_super, query_super, config,
+                                use_structured=False)
+    assert plain.count == 38
+    structured = super_point_matches(log_assignment, members, map_super, query_super, config)
+    pairs = set(zip(structured.map_index.tolist(), structured.query_index.tolist()))
+    assert {(i, i) for i in range(30)} <= pairs and len(pairs) < 38
+
+
+def test_point_matches_merge_cap_and_ransac():
+    rng = np.random.default_rng(1)
+    config = ModelConfig().replace(point_topk=1, point_threshold=0.1, max_correspondences=50)
+    query = rng.uniform(-20, 20, size=(60, 3))
+    turn = make_transform(rotation_about_z(1.0), np.array([10.0, -4.0, 1.0]))
+    map_points = transform_points(turn, query)
+    # two patch pairs that both see points 0..9 (duplicates), padded slots at the end
+    map_patches = np.array([np.r_[np.arange(10), [60, 60]], np.r_[np.arange(5, 15), [60, 60]]])
+    query_patches = map_patches.copy()
+    log_assignments = np.full((2, 13, 13), -np.inf)
+    for pair in range(2):
+        block = np.full((10, 10), np.log(0.01))
+        np.fill_diagonal(block, np.log(0.9))
+        log_assignments[pair, :10, :10] = block
+    matches = point_matches(log_assignments, map_patches, query_patches, map_points, query, config)
+    np.testing.assert_array_equal(matches.map_index, np.arange(15))
+    np.testing.assert_array_equal(matches.query_index, np.arange(15))
+    capped = cap_matches(Matches(np.arange(5), np.arange(5), np.array([.1, .5, .2, .9, .3])), 2)
+    np.testing.assert_array_equal(capped.map_index, [1, 3])
+    candidate = estimate_candidate(0, matches, map_points, query, config)
+    assert candidate.ransac.inlier_count == 15
+    assert metrics.rotation_error_deg(candidate.ransac.transformation[:3, :3], turn[:3, :3]) < 1e-6
+    assert choose_candidate([]) == -1
+    assert registration_decision(15, 1.0, config)[0]
+    registered, reason = registration_decision(5, 1.0, config)
+    assert not registered and "min_inliers" in reason
+
+
+# --- overfit one pair, then register it with the reference pipeline -------------------------
+
+@pytest.mark.slow
+def test_overfit_then_register(pair):
+    map_points, query_points, T = pair
+    sample = make_sample(map_points, query_points, T, SMALL, rng=np.random.default_rng(0)).to_torch()
+    torch.manual_seed(0)
+    model = UPPNet(SMALL)
+    optimizer = torch.optim.Adam(model.parameters(), lr=2e-3)
+    first = None
+    for _ in range(100):
+        losses = model.training_losses(sample)
+        optimizer.zero_grad()
+        losses.total.backward()
+        optimizer.step()
+        first = float(losses.total.detach()) if first is None else first
+    last = float(model.training_losses(sample).total.detach())
+    assert last < 0.5 * first
+    # inference sees only the two clouds
+    result = register_reference(model, map_points, query_points, SMALL, seed=0)
+    assert result.registered, result.reason
+    rotation_error = metrics.rotation_error_deg(result.transformation[:3, :3], T[:3, :3])
+    translation_error = metrics.translation_error(result.transformation[:3, 3], T[:3, 3])
+    assert rotation_error < 5.0 and translation_error < 2.0
+    src, dst = result.correspondences
+    assert src.shape == dst.shape == (result.num_correspondences, 3)
+    assert metrics.inlier_ratio(src, dst, T) > 0.05
+    assert set(result.to_json_dict()) >= {"transformation", "registered", "timings", "inlier_ratio"}

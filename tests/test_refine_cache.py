@@ -1,0 +1,118 @@
+"""The final point-to-plane ICP and the map cache file format (torch-free)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.map_cache import (CACHE_FORMAT, MapCache, is_map_cache, load_map_cache,
+                                      points_sha256)
+from uppnet_runtime.metrics import rotation_error_deg, translation_error
+from uppnet_runtime.pyramid import build_pyramid
+from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
+from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
+
+
+def corner_scene(rng: np.random.Generator) -> np.ndarray:
+    """A floor and three walls (x = 0, y = 0, x = 30) sampled every ~0.2 m: (N, 3) float32."""
+    floor = np.column_stack([rng.uniform(0, 30, 20000), rng.uniform(0, 30, 20000),
+                             np.zeros(20000)])
+    wall_x = np.column_stack([np.zeros(6000), rng.uniform(0, 30, 6000), rng.uniform(0, 6, 6000)])
+    wall_y = np.column_stack([rng.uniform(0, 30, 6000), np.zeros(6000), rng.uniform(0, 6, 6000)])
+    wall_far = np.column_stack([np.full(6000, 30.0), rng.uniform(0, 30, 6000),
+                                rng.uniform(0, 6, 6000)])
+    return np.concatenate([floor, wall_x, wall_y, wall_far]).astype(np.float32)
+
+
+def test_icp_polishes_a_nearby_pose():
+    rng = np.random.default_rng(0)
+    config = ModelConfig()
+    scene = corner_scene(rng)
+    truth = make_transform(rotation_about_z(np.deg2rad(25.0)), np.array([3.0, -2.0, 0.5]))
+    query = transform_points(np.linalg.inv(truth), scene[rng.choice(len(scene), 8000)])
+    coarse = make_transform(rotation_about_z(np.deg2rad(26.5)), np.array([3.3, -1.8, 0.45]))
+    report = refine_point_to_plane(query, scene, map_normals(scene, config), coarse, config,
+                                   IcpCriteria(max_iterations=50))
+    assert report.accepted
+    assert report.fitness_after >= report.fitness_before
+    assert report.rmse_after < 0.05
+    assert rotation_error_deg(report.transformation[:3, :3], truth[:3, :3]) < 0.05
+    assert translation_error(report.transformation[:3, 3], truth[:3, 3]) < 0.02
+    assert set(report.to_dict()) == {"transformation", "fitness_before", "fitness_after",
+                                     "rmse_before", "rmse_after", "accepted", "seconds"}
+
+
+def test_map_normals_are_unit_and_vertical_on_the_floor():
+    rng = np.random.default_rng(1)
+    scene = corner_scene(rng)
+    normals = map_normals(scene, ModelConfig())
+    assert normals.shape == scene.shape and normals.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+    interior_floor = (scene[:, 2] == 0) & (np.abs(scene[:, :2] - 15).max(axis=1) < 10)
+    assert np.all(np.abs(normals[interior_floor, 2]) > 0.99)
+
+
+@pytest.fixture
+def cache() -> MapCache:
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-30, 30, (3000, 3)).astype(np.float32)
+    pyramid = build_pyramid(points, ModelConfig())
+    features = {"point_features": rng.normal(size=(pyramid.points[0].shape[0], 32))
+                .astype(np.float32),
+                "patches": np.arange(12, dtype=np.int64).reshape(3, 4)}
+    return MapCache(pyramid=pyramid, features=features,
+                    normals=np.zeros((pyramid.points[0].shape[0], 3), np.float32),
+                    model_fingerprint="a" * 64, points_sha256=points_sha256(points),
+                    source_sha256="b" * 64, scale=0.5)
+
+
+def test_map_cache_round_trip(cache: MapCache, tmp_path):
+    path = cache.save(tmp_path / "sub" / "map.cache")
+    assert path.name == "map.cache" and is_map_cache(path)  # no ".npz" appended
+    loaded = load_map_cache(path)
+    assert (loaded.model_fingerprint, loaded.points_sha256, loaded.source_sha256, loaded.scale) \
+        == (cache.model_fingerprint, cache.points_sha256, cache.source_sha256, 0.5)
+    assert loaded.pyramid.num_levels == cache.pyramid.num_levels
+    for level in range(cache.pyramid.num_levels):
+        np.testing.assert_array_equal(loaded.pyramid.points[level], cache.pyramid.points[level])
+        np.testing.assert_array_equal(loaded.pyramid.neighbors[level],
+                                      cache.pyramid.neighbors[level])
+    np.testing.assert_array_equal(loaded.features["point_features"],
+                                  cache.features["point_features"])
+    assert loaded.features["patches"].dtype == np.int64
+    assert list(tmp_path.joinpath("sub").iterdir()) == [path]  # no partial file left
+
+
+def test_points_hash_sees_one_changed_coordinate():
+    points = np.zeros((10, 3), np.float32)
+    changed = points.copy()
+    changed[4, 1] = 1e-3
+    assert points_sha256(points) != points_sha256(changed)
+    assert points_sha256(points) == points_sha256(points.astype(np.float64))
+
+
+def test_bad_cache_files_are_one_line_errors(cache: MapCache, tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("hello")
+    plain = tmp_path / "array.npy"
+    np.save(plain, np.zeros(3))
+    foreign = tmp_path / "foreign.npz"
+    np.savez(foreign, format=np.array("something else"))
+    newer = tmp_path / "newer.npz"
+    cache.save(newer)
+    with np.load(newer) as archive:
+        values = dict(archive)
+    values["version"] = np.array(99)
+    with open(newer, "wb") as handle:
+        np.savez(handle, **values)
+    cases = {text: "unreadable as an .npz archive", plain: "a plain .npy array",
+             foreign: f"no format {CACHE_FORMAT!r}", newer: "version 99 is not supported",
+             tmp_path / "missing.npz": "map cache not found"}
+    for path, expected in cases.items():
+        with pytest.raises(UppnetError) as info:
+            load_map_cache(path)
+        assert expected in str(info.value) and str(path) in str(info.value)
+        assert "\n" not in str(info.value)
+        assert not is_map_cache(path)

@@ -1,0 +1,302 @@
+"""Training: the TOML config, query augmentation, the dataset, checkpoint/resume, DDP, the CLI.
+
+The training runs use tiny simulated pairs (``uppnet.data.synthetic_pair`` with a short range),
+a small network and 1 thread, written to a pairs.jsonl in tmp_path in the documented format.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from uppnet.augment import augment_query, range_crop_mask
+from uppnet.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from uppnet.data import synthetic_pair
+from uppnet.dataset import PairDataset
+from uppnet.train import main, read_metrics, run_training
+from uppnet.train_config import AugmentConfig, TrainConfig, load_train_config
+from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.metrics import point_imbalance, spatial_imbalance
+from uppnet_runtime.se3 import transform_points
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO / "configs" / "train_default.toml"
+
+# A network small enough that a training step on a tiny pair takes well under a second.
+TINY_MODEL = dict(voxel=2.0, encoder_dims=[16, 32, 64], point_dim=16, super_dim=64,
+                  descriptor_dim=64, num_heads=2, sinkhorn_iters=10, train_point_patches=16,
+                  neighbor_limits=[16, 16, 16], pool_limits=[16, 16], patch_size=16, norm_groups=4)
+TINY_RANGE = 20
+TINY_HOP = 10
+
+
+# tiny data ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_index(tmp_path_factory) -> Path:
+    """A pairs.jsonl with 3 tiny simulated pairs (map/query .npy files beside it)."""
+    folder = tmp_path_factory.mktemp("tiny_pairs")
+    lines = []
+    for seed in range(3):
+        map_points, query_points, T = synthetic_pair(seed=seed, range_=TINY_RANGE, hop=TINY_HOP)
+        np.save(folder / f"map_{seed}.npy", np.asarray(map_points, dtype=np.float32))
+        np.save(folder / f"query_{seed}.npy", np.asarray(query_points, dtype=np.float32))
+        lines.append(json.dumps({
+            "map": f"map_{seed}.npy", "query": f"query_{seed}.npy",
+            "T": np.asarray(T, dtype=np.float64).tolist(),
+            "rho_s": spatial_imbalance(map_points, query_points),
+            "rho_p": point_imbalance(map_points, query_points),
+            "overlap": 1.0, "sequence": "syn", "query_frame": TINY_HOP // 2 + seed,
+            "map_frames": list(range(0, TINY_RANGE, TINY_HOP)),
+            "range": TINY_RANGE, "hop": TINY_HOP,
+        }))
+    index = folder / "pairs.jsonl"
+    index.write_text("\n".join(lines) + "\n")
+    return index
+
+
+def tiny_config(index: Path, out_dir: Path, **changes) -> TrainConfig:
+    values = dict(train_index=str(index), val_index="", out_dir=str(out_dir), steps=3, seed=3,
+                  checkpoint_every=2, validate_every=0, validate_at_end=False, num_threads=1,
+                  model=TINY_MODEL,
+                  augment=dict(crop_probability=0.0, jitter_sigma=0.01, jitter_clip=0.03),
+                  log=dict(progress_bar=False, print_every=0, keep_checkpoints=0))
+    values.update(changes)
+    return TrainConfig.from_dict(values)
+
+
+# config ------------------------------------------------------------------------------------
+def test_default_config_round_trips_through_toml(tmp_path):
+    config = load_train_config(DEFAULT_CONFIG)
+    assert config.lr == 1e-4
+    assert config.model == ModelConfig()
+    assert config.augment.random_yaw is True
+    written = tmp_path / "again.toml"
+    written.write_text(config.to_toml())
+    assert load_train_config(written) == config
+
+    changed = config.replace(model=config.model.replace(voxel=0.5, neighbor_limits=(20, 21, 22)),
+                             steps=7, augment=AugmentConfig(max_tilt_deg=2.5, crop_radius_min=12.0))
+    written.write_text(changed.to_toml())
+    again = load_train_config(written)
+    assert again == changed
+    assert again.model.neighbor_limits == (20, 21, 22) and again.model.voxel == 0.5
+    assert again.augment.crop_radius_min == 12.0
+
+
+def test_model_table_overrides_and_relative_paths(tmp_path):
+    path = tmp_path / "sub" / "train.toml"
+    path.parent.mkdir()
+    path.write_text('train_index = "data/pairs.jsonl"\nsteps = 5\n[model]\nvoxel = 2\n'
+                    "encoder_dims = [8, 16, 32]\n")
+    config = load_train_config(path)
+    assert config.model.voxel == 2.0 and isinstance(config.model.voxel, float)
+    assert config.model.encoder_dims == (8, 16, 32)
+    assert config.model.num_levels == ModelConfig().num_levels
+    assert config.train_index == str((tmp_path / "sub" / "data" / "pairs.jsonl").resolve())
+    assert config.steps == 5
+
+
+@pytest.mark.parametrize("text, key", [
+    ("stepz = 3\n", "stepz"),
+    ("[augment]\nmax_tilt = 3.0\n", "max_tilt"),
+    ("[model]\nvoxels = 1.0\n", "voxels"),
+    ("[log]\nevery = 3\n", "every"),
+    ("[trainer]\nsteps = 3\n", "trainer"),
+])
+def test_unknown_key_names_file_and_key(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(UppnetError) as raised:
+        load_train_config(path)
+    assert str(path) in str(raised.value)
+    assert key in str(raised.value)
+
+
+@pytest.mark.parametrize("text, key", [
+    ('steps = "ten"\n', "steps"),
+    ("lr = true\n", "lr"),
+    ("[augment]\nrandom_yaw = 1\n", "augment.random_yaw"),
+    ("[model]\nneighbor_limits = 32\n", "model.neighbor_limits"),
+])
+def test_wrong_type_names_file_and_key(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(UppnetError) as raised:
+        load_train_config(path)
+    assert str(path) in str(raised.value) and key in str(raised.value)
+
+
+def test_bad_values_and_missing_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[augment]\ncrop_radius_min = 50.0\ncrop_radius_max = 10.0\n")
+    with pytest.raises(UppnetError, match="crop_radius_min"):
+        load_train_config(path)
+    path.write_text("steps = [\n")
+    with pytest.raises(UppnetError, match="not valid TOML"):
+        load_train_config(path)
+    with pytest.raises(UppnetError, match="not found"):
+        load_train_config(tmp_path / "missing.toml")
+
+
+# augmentation ------------------------------------------------------------------------------
+def test_augmented_query_still_lies_on_the_map():
+    map_points, query_points, T = synthetic_pair(seed=1, range_=TINY_RANGE, hop=TINY_HOP)
+    tree = cKDTree(map_points)
+    baseline = np.median(tree.query(transform_points(T, query_points))[0])
+    assert baseline < 0.2  # the simulated query lies on its map under the true T
+
+    config = AugmentConfig(random_yaw=True, max_tilt_deg=5.0, jitter_sigma=0.01, jitter_clip=0.03,
+                           crop_probability=1.0, crop_radius_min=30.0, crop_radius_max=30.0,
+                           crop_min_points=100)
+    augmented = augment_query(query_points, T, config, np.random.default_rng(7))
+    assert augmented.crop_radius == 30.0
+    assert augmented.points.dtype == np.float32
+    assert augmented.points.shape[0] == int(range_crop_mask(query_points, 30.0).sum())
+    assert augmented.points.shape[0] < query_points.shape[0]
+    np.testing.assert_allclose(augmented.T @ augmented.A, T, atol=1e-9)
+    rotation = augmented.A[:3, :3]
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)
+    yaw = math.degrees(math.atan2(rotation[1, 0], rotation[0, 0]))
+    assert abs(yaw) > 10.0  # this seed turns the query well away from its frame
+
+    moved = tree.query(transform_points(augmented.T, augmented.points))[0]
+    assert np.median(moved) < 0.2 and np.mean(moved < 0.3) > 0.8
+    # the old T no longer fits the moved query (the flat ground still does, hence the median)
+    wrong = tree.query(transform_points(T, augmented.points))[0]
+    assert np.median(wrong) > 0.4 and np.mean(wrong < 0.3) < 0.4
+
+
+def test_augmentation_is_deterministic_and_keeps_small_crops_whole():
+    _, query_points, T = synthetic_pair(seed=2, range_=TINY_RANGE, hop=TINY_HOP)
+    config = AugmentConfig(crop_probability=1.0, crop_radius_min=1.0, crop_radius_max=1.0,
+                           crop_min_points=query_points.shape[0])
+    first = augment_query(query_points, T, config, np.random.default_rng([5, 0, 1]))
+    second = augment_query(query_points, T, config, np.random.default_rng([5, 0, 1]))
+    np.testing.assert_array_equal(first.points, second.points)
+    np.testing.assert_array_equal(first.T, second.T)
+    assert first.crop_radius is None and first.points.shape == query_points.shape
+    no_change = AugmentConfig(random_yaw=False, max_tilt_deg=0.0, jitter_sigma=0.0, crop_probability=0.0)
+    same = augment_query(query_points, T, no_change, np.random.default_rng(0))
+    np.testing.assert_allclose(same.points, query_points, atol=1e-6)
+    np.testing.assert_allclose(same.T, T, atol=1e-12)
+
+
+# dataset -----------------------------------------------------------------------------------
+def test_dataset_shards_cover_each_epoch_once(tiny_index):
+    model_config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in TINY_MODEL.items()})
+    shards = [PairDataset(tiny_index, model_config, AugmentConfig(), seed=4, rank=r, world_size=2)
+              for r in range(2)]
+    assert [len(s) for s in shards] == [1, 1]  # 3 pairs over 2 ranks: the odd one is dropped
+    for epoch in range(4):
+        picked = [s.pair_index(epoch, 0) for s in shards]
+        assert len(set(picked)) == 2 and all(0 <= p < 3 for p in picked)
+    single = PairDataset(tiny_index, model_config, None, seed=4, shuffle=True)
+    orders = {tuple(single.pair_index(e, i) for i in range(3)) for e in range(6)}
+    assert all(sorted(order) == [0, 1, 2] for order in orders) and len(orders) > 1
+
+
+# training, checkpoints, resume -------------------------------------------------------------
+def test_resume_gives_the_same_next_loss(tiny_index, tmp_path):
+    straight = run_training(tiny_config(tiny_index, tmp_path / "straight", steps=3))
+    assert [row["step"] for row in straight.rows] == [1, 2, 3]
+    assert all(math.isfinite(row["total"]) and row["total"] > 0 for row in straight.rows)
+    # the total is the weighted sum of the terms (lambda_g = lambda_p = 1 by default)
+    for row in straight.rows:
+        assert row["total"] == pytest.approx(row["submap"] + row["super_point"] + row["point"], rel=1e-5)
+
+    resumed_dir = tmp_path / "resumed"
+    first = run_training(tiny_config(tiny_index, resumed_dir, steps=2))
+    assert [step for step, _ in list_checkpoints(resumed_dir)] == [2]
+    with pytest.raises(UppnetError, match="--resume"):
+        run_training(tiny_config(tiny_index, resumed_dir, steps=3))
+    second = run_training(tiny_config(tiny_index, resumed_dir, steps=3), resume=True)
+    assert [row["step"] for row in second.rows] == [3]
+
+    for row_a, row_b in zip(straight.rows[:2], first.rows):
+        assert row_a["total"] == row_b["total"]
+    for name in ("total", "submap", "super_point", "point", "grad_norm"):
+        assert second.rows[0][name] == pytest.approx(straight.rows[2][name], abs=1e-6, rel=0)
+
+    logged = read_metrics(resumed_dir / "metrics.csv")
+    assert [row["step"] for row in logged] == [1, 2, 3]
+    assert logged[2]["total"] == second.rows[0]["total"]
+
+    a = load_checkpoint(latest_checkpoint(tmp_path / "straight"))
+    b = load_checkpoint(latest_checkpoint(resumed_dir))
+    assert a["step"] == b["step"] == 3
+    for name, tensor in a["model"].items():
+        torch.testing.assert_close(b["model"][name], tensor, atol=1e-6, rtol=0)
+
+
+def test_resume_without_checkpoint_is_an_error(tiny_index, tmp_path, capsys):
+    config_path = tmp_path / "train.toml"
+    config_path.write_text(tiny_config(tiny_index, tmp_path / "empty").to_toml())
+    assert main(["--config", str(config_path), "--resume"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+    assert main(["--config", str(tmp_path / "missing.toml")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "none.pt"), "--index", str(tiny_index)]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_two_process_ddp_run_writes_a_finite_checkpoint(tiny_index, tmp_path):
+    out_dir = tmp_path / "ddp"
+    config_path = tmp_path / "ddp.toml"
+    config_path.write_text(tiny_config(tiny_index, out_dir, steps=2, checkpoint_every=0,
+                                       val_index=str(tiny_index), val_pairs=2,
+                                       validate_at_end=True).to_toml())
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    completed = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
+         "-m", "uppnet.train", "--config", str(config_path)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    checkpoints = list_checkpoints(out_dir)
+    assert [step for step, _ in checkpoints] == [2]
+    payload = load_checkpoint(checkpoints[0][1])
+    assert payload["world_size"] == 2 and len(payload["rng"]) == 2
+    assert all(torch.isfinite(t).all() for t in payload["model"].values() if t.is_floating_point())
+    torch.manual_seed(3)  # the training seed: the initial weights, to see that training moved them
+    from uppnet.model import UPPNet
+
+    initial = UPPNet(ModelConfig.from_dict(payload["model_config"])).state_dict()
+    moved = max(float((payload["model"][k].float() - v.float()).abs().max())
+                for k, v in initial.items() if v.is_floating_point())
+    assert moved > 1e-6
+    logged = read_metrics(out_dir / "metrics.csv")
+    assert [row["step"] for row in logged] == [1, 2]
+    assert all(math.isfinite(row["total"]) for row in logged)
+    # the validation after the last step: one val pair per rank, gathered on every rank
+    assert logged[0]["val_pairs"] is None and logged[1]["val_pairs"] == 2
+    assert 0.0 <= logged[1]["val_rr"] <= 1.0 and 0.0 <= logged[1]["val_ir"] <= 1.0
+
+
+def test_evaluate_command_reports_the_pairs(tiny_index, tmp_path, capsys):
+    outcome = run_training(tiny_config(tiny_index, tmp_path / "run", steps=1))
+    report = tmp_path / "eval.json"
+    assert main(["evaluate", "--checkpoint", str(outcome.last_checkpoint), "--index", str(tiny_index),
+                 "--limit", "1", "--json", str(report), "--threads", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "RR" in printed and "rho_s" in printed
+    document = json.loads(report.read_text())
+    assert document["step"] == 1
+    summary, pairs = document["summary"], document["pairs"]
+    assert summary["num_pairs"] == 1 and len(pairs) == 1
+    first = json.loads(tiny_index.read_text().splitlines()[0])
+    assert summary["rho_s"] == pytest.approx(first["rho_s"])
+    assert summary["rho_p"] == pytest.approx(first["rho_p"])
+    pair = pairs[0]
+    registered = pair["pipeline_registered"] and pair["rotation_error_deg"] < 5 and pair["translation_error"] < 2
+    assert pair["registered"] == registered
+    assert summary["registration_recall"] == (1.0 if registered else 0.0)
+    assert 0.0 <= pair["inlier_ratio"] <= 1.0

@@ -1,0 +1,111 @@
+"""Attention-based context aggregation between the query and each submap (paper Sec. 3.3).
+
+A sequence of self-, cross- and self-attention layers over the super point features of the query
+(Q' tokens) and of every submap (up to Kmax tokens, padded, with a mask), batched over the S
+submaps, so the cost is S x (Q' + Kmax)^2: linear in the number of submaps. Self-attention layers
+share their weights between the query and the submaps; the cross layer updates both sides from the
+previous layer's features (query <- submap and submap <- query). The first self-attention of the
+query does not depend on the submap, so it runs once and is broadcast to the S submaps.
+
+Each layer is a transformer layer: x <- LayerNorm(x + W_o MHA(x, source)), then
+x <- LayerNorm(x + FFN(x)) with FFN = Linear(C, f C) -> ReLU -> Linear(f C, C). Multi-head attention
+is written out with matmuls: scores = Q K^T / sqrt(C / H) per head, padded keys get a large
+negative bias added before the softmax (their weight underflows to exactly 0). Plain-tensor
+forwards, fixed ranks (ONNX export).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from uppnet_runtime.errors import UppnetError
+
+#: Score given to padded keys before the softmax (exp underflows to exactly 0 in float32).
+MASKED_SCORE = -1e9
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head attention of tokens x over source tokens.
+
+    forward(x (B, N_x, C), source (B, N_s, C), source_mask (B, N_s) bool or None) -> (B, N_x, C)
+    """
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        if dim % num_heads:
+            raise UppnetError(f"attention: {dim} channels do not split into {num_heads} heads")
+        self.num_heads = int(num_heads)
+        self.head_dim = dim // num_heads
+        self.query = nn.Linear(dim, dim)
+        self.key = nn.Linear(dim, dim)
+        self.value = nn.Linear(dim, dim)
+
+    def _split(self, tokens: torch.Tensor) -> torch.Tensor:
+        batch = tokens.shape[0]
+        return tokens.reshape(batch, -1, self.num_heads, self.head_dim).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor,
+                source_mask: torch.Tensor | None = None) -> torch.Tensor:
+        queries = self._split(self.query(x))            # (B, H, N_x, d)
+        keys = self._split(self.key(source))            # (B, H, N_s, d)
+        values = self._split(self.value(source))        # (B, H, N_s, d)
+        scores = torch.matmul(queries, keys.transpose(2, 3)) / math.sqrt(self.head_dim)
+        if source_mask is not None:
+            # additive bias: 0 for real keys, MASKED_SCORE for padded ones
+            bias = (1.0 - source_mask.to(scores.dtype)) * MASKED_SCORE          # (B, N_s)
+            scores = scores + bias[:, None, None, :]
+        weights = torch.softmax(scores, dim=-1)
+        messages = torch.matmul(weights, values)        # (B, H, N_x, d)
+        return messages.transpose(1, 2).reshape(x.shape[0], -1, self.num_heads * self.head_dim)
+
+
+class TransformerLayer(nn.Module):
+    """Attention + feed-forward with residuals and LayerNorm (module docstring).
+
+    forward(x (B, N_x, C), source (B, N_s, C), source_mask (B, N_s) bool or None) -> (B, N_x, C)
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_factor: int):
+        super().__init__()
+        self.attention = MultiHeadAttention(dim, num_heads)
+        self.output = nn.Linear(dim, dim)
+        self.norm_attention = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_factor * dim), nn.ReLU(),
+                                 nn.Linear(ffn_factor * dim, dim))
+        self.norm_ffn = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor,
+                source_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.norm_attention(x + self.output(self.attention(x, source, source_mask)))
+        return self.norm_ffn(x + self.ffn(x))
+
+
+class ContextAttention(nn.Module):
+    """Self / cross / self attention between the query and every submap.
+
+    forward(query_features (Q', C), submap_features (S, Kmax, C), submap_mask (S, Kmax) bool)
+        -> (query_tokens (S, Q', C), submap_tokens (S, Kmax, C))
+
+    ``query_tokens[s]`` are the query's super point features conditioned on submap s. Padded
+    submap tokens come out finite but meaningless; consumers mask them.
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_factor: int):
+        super().__init__()
+        self.self_first = TransformerLayer(dim, num_heads, ffn_factor)
+        self.cross = TransformerLayer(dim, num_heads, ffn_factor)
+        self.self_last = TransformerLayer(dim, num_heads, ffn_factor)
+
+    def forward(self, query_features: torch.Tensor, submap_features: torch.Tensor,
+                submap_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        query = query_features.unsqueeze(0)                                      # (1, Q', C)
+        query = self.self_first(query, query)
+        query = query.expand(submap_features.shape[0], -1, -1)                   # (S, Q', C)
+        submap = self.self_first(submap_features, submap_features, submap_mask)
+        query, submap = (self.cross(query, submap, submap_mask), self.cross(submap, query))
+        query = self.self_last(query, query)
+        submap = self.self_last(submap, submap, submap_mask)
+        return query, submap

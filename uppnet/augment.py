@@ -1,0 +1,85 @@
+"""Training-time augmentation of the query, with the ground truth updated to match.
+
+The query is cut to a random range around its sensor origin (optional), rotated about that origin
+(a uniform yaw and a small roll / pitch) and jittered. If the rigid part of the change is
+query' = A query, the new ground truth is T' = T A^-1, so T' query' = T query: the moved query still
+lies where the original one did on the map. Jitter and cropping move or drop points without
+changing the frame, so they leave T' as it is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from uppnet.train_config import AugmentConfig
+
+
+@dataclass(frozen=True)
+class AugmentedQuery:
+    """One augmented query.
+
+    points:       (M', 3) float32, the new query (M' <= M when it was cropped).
+    T:            (4, 4) float64, ground truth query' -> map (T_original A^-1).
+    A:            (4, 4) float64, the rigid change applied to the (cropped) query points.
+    crop_radius:  the crop radius in metres, or None when the query was not cropped.
+    """
+
+    points: np.ndarray
+    T: np.ndarray
+    A: np.ndarray
+    crop_radius: float | None
+
+
+def augmentation_rotation(rng: np.random.Generator, config: AugmentConfig) -> np.ndarray:
+    """A random rotation (3, 3) float64: R = Rz(yaw) Ry(pitch) Rx(roll).
+
+    yaw is uniform in [0, 2 pi) when ``config.random_yaw`` (else 0); roll and pitch are each uniform
+    in [-max_tilt_deg, max_tilt_deg] degrees. The draws happen in a fixed order (yaw, pitch, roll)
+    so the same generator state always gives the same rotation.
+    """
+    yaw = rng.uniform(0.0, 2.0 * np.pi)
+    pitch, roll = np.deg2rad(rng.uniform(-config.max_tilt_deg, config.max_tilt_deg, size=2))
+    if not config.random_yaw:
+        yaw = 0.0
+    return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+
+
+def range_crop_mask(points: np.ndarray, radius: float) -> np.ndarray:
+    """(M,) bool: the points of ``points`` (M, 3) within ``radius`` of the origin in the x-y plane."""
+    return np.einsum("ij,ij->i", points[:, :2], points[:, :2]) <= radius * radius
+
+
+def augment_query(query_points: np.ndarray, T: np.ndarray, config: AugmentConfig,
+                  rng: np.random.Generator) -> AugmentedQuery:
+    """Crop, rotate and jitter a query in its own (sensor) frame; update the ground truth.
+
+    query_points: (M, 3) float, the query in its sensor frame (origin = sensor).
+    T:            (4, 4) float, ground truth query -> map.
+    Returns an ``AugmentedQuery``; ``T' @ [q'; 1]`` lands where ``T @ [q; 1]`` did, up to the jitter.
+    The random draws happen in a fixed order and count, so the result depends only on the
+    generator's state.
+    """
+    points = np.asarray(query_points, dtype=np.float64)
+    T = np.asarray(T, dtype=np.float64)
+
+    crop_draw = rng.uniform()
+    radius_draw = rng.uniform(config.crop_radius_min, config.crop_radius_max)
+    crop_radius = None
+    if crop_draw < config.crop_probability:
+        keep = range_crop_mask(points, radius_draw)
+        if int(keep.sum()) >= config.crop_min_points:
+            points = points[keep]
+            crop_radius = float(radius_draw)
+
+    A = np.eye(4)
+    A[:3, :3] = augmentation_rotation(rng, config)
+    moved = points @ A[:3, :3].T
+
+    noise = rng.normal(0.0, 1.0, size=moved.shape) * config.jitter_sigma
+    moved = moved + np.clip(noise, -config.jitter_clip, config.jitter_clip)
+
+    T_new = T @ np.linalg.inv(A)
+    return AugmentedQuery(points=moved.astype(np.float32), T=T_new, A=A, crop_radius=crop_radius)
