@@ -22,7 +22,7 @@ from uppnet.augment import augment_query, range_crop_mask
 from uppnet.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from uppnet.data import synthetic_pair
 from uppnet.dataset import PairDataset
-from uppnet.train import main, read_metrics, run_training
+from uppnet.train import main, read_metrics, run_training, spread_selection
 from uppnet.train_config import AugmentConfig, TrainConfig, load_train_config
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
@@ -238,6 +238,26 @@ def test_resume_gives_the_same_next_loss(tiny_index, tmp_path):
         torch.testing.assert_close(b["model"][name], tensor, atol=1e-6, rtol=0)
 
 
+def test_time_limit_stops_with_a_checkpoint_and_resume_continues(tiny_index, tmp_path):
+    straight = run_training(tiny_config(tiny_index, tmp_path / "straight", steps=3))
+    out_dir = tmp_path / "limited"
+    limited = run_training(tiny_config(tiny_index, out_dir, steps=3, checkpoint_every=0,
+                                       time_limit_s=1e-9))
+    assert limited.stopped_by_time_limit and limited.final_step == 1
+    assert [step for step, _ in list_checkpoints(out_dir)] == [1]
+    rest = run_training(tiny_config(tiny_index, out_dir, steps=3, checkpoint_every=0), resume=True)
+    assert not rest.stopped_by_time_limit and [row["step"] for row in rest.rows] == [2, 3]
+    for resumed, uninterrupted in zip(rest.rows, straight.rows[1:]):
+        assert resumed["total"] == pytest.approx(uninterrupted["total"], abs=1e-6, rel=0)
+    assert [step for step, _ in list_checkpoints(out_dir)] == [1, 3]
+
+
+def test_spread_selection_picks_evenly_spaced_pairs():
+    assert spread_selection(list(range(10)), 4) == [0, 2, 5, 7]
+    assert spread_selection(list(range(3)), 8) == [0, 1, 2]
+    assert spread_selection(list(range(104)), 8) == [0, 13, 26, 39, 52, 65, 78, 91]
+
+
 def test_resume_without_checkpoint_is_an_error(tiny_index, tmp_path, capsys):
     config_path = tmp_path / "train.toml"
     config_path.write_text(tiny_config(tiny_index, tmp_path / "empty").to_toml())
@@ -300,3 +320,22 @@ def test_evaluate_command_reports_the_pairs(tiny_index, tmp_path, capsys):
     assert pair["registered"] == registered
     assert summary["registration_recall"] == (1.0 if registered else 0.0)
     assert 0.0 <= pair["inlier_ratio"] <= 1.0
+
+
+def test_release_keeps_the_weights_and_drops_the_optimiser(tiny_index, tmp_path, capsys):
+    outcome = run_training(tiny_config(tiny_index, tmp_path / "run", steps=1))
+    source = outcome.last_checkpoint
+    released = tmp_path / "release.pt"
+    assert main(["release", str(source), str(released)]) == 0
+    full, slim = load_checkpoint(source), load_checkpoint(released)
+    assert "optimizer" in full and "optimizer" not in slim and "rng" not in slim
+    assert slim["step"] == full["step"] and slim["model_config"] == full["model_config"]
+    assert set(slim["model"]) == set(full["model"])
+    for name, tensor in full["model"].items():
+        assert torch.equal(slim["model"][name], tensor)
+    assert released.stat().st_size < source.stat().st_size
+    before = released.read_bytes()
+    capsys.readouterr()
+    assert main(["release", str(source), str(released)]) == 2
+    assert "exists already" in capsys.readouterr().err
+    assert released.read_bytes() == before

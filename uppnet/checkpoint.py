@@ -114,6 +114,27 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
+RELEASE_DROPPED_KEYS = ("optimizer", "rng")
+
+
+def release_checkpoint(source: str | Path, destination: str | Path, overwrite: bool = False) -> Path:
+    """Write the weights-only copy of a training checkpoint that ships under ``models/``.
+
+    The optimiser state and the RNG states (what only resuming needs, about two thirds of the
+    file) are dropped; everything else (step, model, configs, elapsed time) is kept, so the
+    result loads with ``load_model_from_checkpoint`` and exports with ``uppnet-export``.
+    """
+    destination = Path(destination)
+    if destination.exists() and not overwrite:
+        raise UppnetError("exists already (refusing to overwrite)", destination)
+    if Path(source).resolve() == destination.resolve():
+        raise UppnetError("the release must not replace its source checkpoint", destination)
+    payload = load_checkpoint(source)
+    kept = {key: value for key, value in payload.items()
+            if key not in RELEASE_DROPPED_KEYS + ("format", "format_version", "torch_version")}
+    return save_checkpoint(destination, kept)
+
+
 def load_checkpoint(path: str | Path) -> dict:
     """Read and check a checkpoint; bad or missing files raise ``UppnetError`` naming the file."""
     path = Path(path)

@@ -8,12 +8,14 @@ pair per step and process. Under ``torchrun --nproc_per_node=K`` (RANK / WORLD_S
 is wrapped in DistributedDataParallel (gloo, CPU), each process trains on its shard of the pairs
 and the gradients are averaged, so one step sees K pairs; only rank 0 writes files.
 
-Every ``checkpoint_every`` steps and after the last one a checkpoint (model, optimiser, step,
-configs, every rank's RNG states) is written atomically to ``out_dir``; ``--resume`` continues from
-the newest one, and because the sample of a step depends only on (seed, step), the resumed run
-computes the same losses an uninterrupted run would. Every ``validate_every`` steps the first
-``val_pairs`` pairs of the val split are registered with the reference pipeline (model.eval(),
-no grad) and RR / RE / TE / IR are logged. ``out_dir/metrics.csv`` has one row per step.
+Every ``checkpoint_every`` steps and/or ``checkpoint_interval_s`` seconds, and after the last step
+(``steps``, or the first step past ``time_limit_s``), a checkpoint (model, optimiser, step, configs,
+every rank's RNG states) is written atomically to ``out_dir``; ``--resume`` continues from the
+newest one, and because the sample of a step depends only on (seed, step), the resumed run computes
+the same losses an uninterrupted run would. Every ``validate_every`` steps and/or
+``validate_interval_s`` seconds, ``val_pairs`` pairs spread over the val split are registered with
+the reference pipeline (model.eval(), no grad) and RR / RE / TE / IR are logged.
+``out_dir/metrics.csv`` has one row per step.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from uppnet.checkpoint import (
     load_checkpoint,
     load_model_from_checkpoint,
     prune_checkpoints,
+    release_checkpoint,
     restore_rng_state,
     save_checkpoint,
 )
@@ -105,6 +108,14 @@ class DistributedContext:
         values = values.clone()
         dist.all_reduce(values, op=dist.ReduceOp.SUM)
         return values / self.world_size
+
+    def agree(self, flags: tuple[bool, ...]) -> tuple[bool, ...]:
+        """Rank 0's ``flags`` on every rank (decisions that depend on each rank's own clock)."""
+        if not self.distributed:
+            return tuple(flags)
+        values = torch.tensor([int(flag) for flag in flags], dtype=torch.int64)
+        dist.broadcast(values, src=0)
+        return tuple(bool(v) for v in values.tolist())
 
     def close(self) -> None:
         if self.initialised_here and dist.is_initialized():
@@ -168,11 +179,13 @@ def read_metrics(path: str | Path) -> list[dict]:
 @dataclass
 class TrainingOutcome:
     """What one call of ``run_training`` did: the rows it logged (every rank keeps them), the
-    step it reached and the newest checkpoint (None when it wrote none)."""
+    step it reached, the newest checkpoint (None when it wrote none) and whether the time limit
+    ended it before ``steps``."""
 
     rows: list[dict] = field(default_factory=list)
     final_step: int = 0
     last_checkpoint: Path | None = None
+    stopped_by_time_limit: bool = False
 
 
 def run_training(config: TrainConfig, resume: bool = False) -> TrainingOutcome:
@@ -224,8 +237,9 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
     dataset = PairDataset(config.train_index, config.model, config.augment, seed=config.seed,
                           rank=context.rank, world_size=context.world_size)
     val_records = []
-    if config.val_index and config.val_pairs > 0 and (config.validate_every > 0 or config.validate_at_end):
-        val_records = load_pairs(config.val_index)[:config.val_pairs]
+    if config.val_index and config.val_pairs > 0 and (
+            config.validate_every > 0 or config.validate_interval_s > 0 or config.validate_at_end):
+        val_records = spread_selection(load_pairs(config.val_index), config.val_pairs)
 
     loss_module = LossModule(model)
     trainer = (DistributedDataParallel(loss_module, find_unused_parameters=config.find_unused_parameters)
@@ -247,13 +261,16 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
                mininterval=config.log.progress_interval_s,
                disable=not (context.is_main and config.log.progress_bar))
     session_start = time.perf_counter()
+    schedule = Schedule(config, session_start)
     try:
         for step in range(start_step, config.steps):
             row = _train_step(step, config, dataset, trainer, model, optimizer, context)
             completed = step + 1
             row["time_s"] = elapsed_before + time.perf_counter() - session_start
-            if val_records and _due(completed, config.validate_every, config.steps, config.validate_at_end):
+            validate_now, checkpoint_now, stop_now = context.agree(schedule.decide(completed))
+            if val_records and validate_now:
                 summary = validate(model, val_records, config, context)
+                schedule.validated()
                 row.update(val_pairs=summary.num_pairs, val_rr=summary.registration_recall,
                            val_re=summary.rotation_error_deg, val_te=summary.translation_error,
                            val_ir=summary.inlier_ratio)
@@ -267,8 +284,9 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
             bar.set_postfix({name: f"{row[name]:.4f}" for name in LOSS_TERMS}, refresh=False)
             if context.is_main and config.log.print_every and completed % config.log.print_every == 0:
                 tqdm.write(_progress_line(row, config.steps))
-            if _due(completed, config.checkpoint_every, config.steps, at_end=True):
+            if checkpoint_now:
                 rng_states = context.all_gather(capture_rng_state())
+                schedule.checkpointed()
                 if context.is_main:
                     path = save_checkpoint(checkpoint_path(out_dir, completed), {
                         "step": completed,
@@ -282,11 +300,67 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
                     })
                     prune_checkpoints(out_dir, config.log.keep_checkpoints)
                     outcome.last_checkpoint = path
+            if stop_now:
+                outcome.stopped_by_time_limit = completed < config.steps
+                if outcome.stopped_by_time_limit and context.is_main:
+                    tqdm.write(f"uppnet-train: time limit of {config.time_limit_s:.0f} s reached at "
+                               f"step {completed} of {config.steps}; --resume continues")
+                break
     finally:
         bar.close()
         if metrics_log is not None:
             metrics_log.close()
     return outcome
+
+
+class Schedule:
+    """When to validate, checkpoint and stop, by step counts and by wall time.
+
+    ``decide(completed)`` -> (validate, checkpoint, stop) after ``completed`` steps: validate every
+    ``validate_every`` steps or ``validate_interval_s`` seconds after the previous validation (or
+    the start of this invocation), checkpoint likewise, and stop at ``steps`` or after the first
+    step that ends past ``time_limit_s``; the last step always checkpoints and (with
+    ``validate_at_end``) validates. Under DDP, rank 0's decision is used by every rank.
+    """
+
+    def __init__(self, config: TrainConfig, session_start: float):
+        self.config = config
+        self.session_start = session_start
+        self.last_validation = session_start
+        self.last_checkpoint = session_start
+
+    def decide(self, completed: int) -> tuple[bool, bool, bool]:
+        config, now = self.config, time.perf_counter()
+        stop = completed >= config.steps or (
+            config.time_limit_s > 0 and now - self.session_start >= config.time_limit_s)
+        validate = (_every(completed, config.validate_every)
+                    or _elapsed(now, self.last_validation, config.validate_interval_s)
+                    or (stop and config.validate_at_end))
+        checkpoint = (stop or _every(completed, config.checkpoint_every)
+                      or _elapsed(now, self.last_checkpoint, config.checkpoint_interval_s))
+        return validate, checkpoint, stop
+
+    def validated(self) -> None:
+        self.last_validation = time.perf_counter()
+
+    def checkpointed(self) -> None:
+        self.last_checkpoint = time.perf_counter()
+
+
+def _every(completed: int, every: int) -> bool:
+    return every > 0 and completed % every == 0
+
+
+def _elapsed(now: float, since: float, interval_s: float) -> bool:
+    return interval_s > 0 and now - since >= interval_s
+
+
+def spread_selection(records: list, count: int) -> list:
+    """``count`` entries of ``records`` spread evenly over it (all of them when count >= len),
+    in index order: entry floor(i * len / count) for i = 0 .. count-1."""
+    if count >= len(records):
+        return list(records)
+    return [records[(i * len(records)) // count] for i in range(count)]
 
 
 def _train_step(step: int, config: TrainConfig, dataset: PairDataset, trainer, model: UPPNet,
@@ -317,10 +391,6 @@ def _train_step(step: int, config: TrainConfig, dataset: PairDataset, trainer, m
            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     row.update({name: float(value) for name, value in zip(LOSS_TERMS, losses.tolist())})
     return row
-
-
-def _due(completed: int, every: int, total: int, at_end: bool) -> bool:
-    return (every > 0 and completed % every == 0) or (at_end and completed == total)
 
 
 def _progress_line(row: dict, total_steps: int) -> str:
@@ -419,6 +489,21 @@ def evaluate_command(argv: list[str]) -> int:
     return 0
 
 
+def release_command(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="uppnet-train release",
+        description="Write the weights-only copy of a checkpoint (no optimiser / RNG state), "
+                    "the file that ships under models/.")
+    parser.add_argument("checkpoint", help="checkpoint-*.pt written by uppnet-train")
+    parser.add_argument("out", help="file to write (.pt); never overwritten without --force")
+    parser.add_argument("--force", action="store_true", help="replace an existing output file")
+    args = parser.parse_args(argv)
+    written = release_checkpoint(args.checkpoint, args.out, overwrite=args.force)
+    size_mb = written.stat().st_size / 2**20
+    print(f"uppnet-train release: wrote {written} ({size_mb:.1f} MB)")
+    return 0
+
+
 def _finite_or_null(value):
     """``value`` with every NaN / inf float replaced by None (strict JSON)."""
     if isinstance(value, float):
@@ -435,6 +520,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if argv and argv[0] == "evaluate":
             return evaluate_command(argv[1:])
+        if argv and argv[0] == "release":
+            return release_command(argv[1:])
         if argv and argv[0] == "train":
             argv = argv[1:]
         return train_command(argv)
