@@ -12,6 +12,7 @@ from uppnet.bench.evaluate import (BenchPair, ResultStore, aggregate, evenly_spa
                                    runtime_ratios, summarize_rows)
 from uppnet.bench.methods import MethodResult
 from uppnet.bench.scaling import fit_growth, occupied_area, tiled_map
+from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
 from uppnet_runtime.se3 import invert_transform, make_transform, rotation_about_z, transform_points
 
@@ -254,3 +255,21 @@ def test_cli_missing_index_is_a_one_line_error(tmp_path, capsys):
     assert code == 2
     error = capsys.readouterr().err.strip().splitlines()
     assert error[-1].startswith("error: ") and "none.jsonl" in error[-1]
+
+
+def test_readme_splice_replaces_only_the_marked_block(tmp_path):
+    from uppnet.bench.report import README_END, README_START, splice_into_readme
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n{README_START}\nold table\n{README_END}\nafter\n")
+    splice_into_readme(readme, "| a | b |\n|---|---|\n| 1 | 2 |\n")
+    text = readme.read_text()
+    assert "old table" not in text and "| 1 | 2 |" in text
+    assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{README_END}\nafter\n")
+    splice_into_readme(readme, "| a | b |\n|---|---|\n| 3 | 4 |\n")
+    assert readme.read_text().count(README_START) == 1 and "| 1 | 2 |" not in readme.read_text()
+    bare = tmp_path / "BARE.md"
+    bare.write_text("no markers\n")
+    with pytest.raises(UppnetError, match="markers"):
+        splice_into_readme(bare, "x")
+    assert bare.read_text() == "no markers\n"

@@ -76,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
 
     report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl")
     report.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    report.add_argument("--readme", type=Path, default=None,
+                        help="also splice results.md into this README between its result markers")
 
     commands.add_parser("methods", help="list the methods and whether they can run here")
     return parser
@@ -281,6 +283,9 @@ def _report(args) -> int:
     report.write_summary(args.out, table, previous or {"command": "report"}, ratios)
     report.plot_recall_vs_imbalance(table, rows, args.out / "recall_vs_imbalance.png")
     print(report.format_table(table))
+    if args.readme is not None:
+        report.splice_into_readme(args.readme, (args.out / "results.md").read_text())
+        print(f"updated {args.readme}")
     return 0
 
 
