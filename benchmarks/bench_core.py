@@ -38,18 +38,15 @@ if ARGS is not None:
         os.environ[_name] = str(ARGS.threads)
 
 import json  # noqa: E402
-import platform  # noqa: E402
-import socket  # noqa: E402
 import statistics  # noqa: E402
-import subprocess  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy  # noqa: E402
 
 from uppnet_runtime.correspondences import structured_filter  # noqa: E402
+from uppnet_runtime.provenance import git_commit, machine_info  # noqa: E402
 from uppnet_runtime.neighbors import radius_neighbors  # noqa: E402
 from uppnet_runtime.ransac import RansacCriteria, ransac_rigid  # noqa: E402
 from uppnet_runtime.sinkhorn import log_sinkhorn  # noqa: E402
@@ -118,48 +115,6 @@ def time_stage(function, repeats: int) -> tuple[list[float], object]:
     return seconds, output
 
 
-def machine_info() -> dict:
-    model = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "host": socket.gethostname(),
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "cpu_model": model,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-    }
-
-
-def git_output(*arguments: str) -> str | None:
-    """stdout of a read-only git command in the repository, None when git fails."""
-    try:
-        result = subprocess.run(["git", *arguments], cwd=REPO, capture_output=True, text=True,
-                                timeout=10, check=True)
-        return result.stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def git_commit() -> str:
-    output = git_output("rev-parse", "HEAD")
-    return output.strip() if output and output.strip() else "unknown"
-
-
-def git_dirty() -> bool | None:
-    """True when the working tree differs from the commit (the numbers then are not the commit's)."""
-    output = git_output("status", "--porcelain", "--untracked-files=no")
-    return None if output is None else bool(output.strip())
-
-
 def run(args: argparse.Namespace) -> dict:
     settings = BenchSettings()
     rng = np.random.default_rng(args.seed)
@@ -212,7 +167,6 @@ def run(args: argparse.Namespace) -> dict:
         "benchmark": "bench_core",
         "created_unix": time.time(),
         "git_commit": git_commit(),
-        "git_dirty": git_dirty(),
         "machine": machine_info(),
         "threads": args.threads,
         "repeats": args.repeats,
@@ -224,7 +178,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def print_table(report: dict) -> None:
     print(f"bench_core  threads={report['threads']}  repeats={report['repeats']}  "
-          f"commit={report['git_commit'][:12]}  cpu={report['machine']['cpu_model']}")
+          f"commit={(report['git_commit'] or 'unknown')[:12]}  cpu={report['machine']['cpu_model']}")
     print(f"{'stage':<20}{'median (s)':>12}{'min (s)':>12}  checks")
     for name, stage in report["stages"].items():
         checks = {k: v for k, v in stage["checks"].items() if k != "criteria"}

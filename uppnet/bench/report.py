@@ -9,44 +9,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
-import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from uppnet_runtime.errors import UppnetError
-
-
-def machine_info() -> dict:
-    """Platform, Python, CPU model and core counts of this machine."""
-    cpu_model = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"platform": platform.platform(), "python": platform.python_version(),
-            "machine": platform.machine(), "cpu_model": cpu_model,
-            "logical_cores": os.cpu_count(), "usable_cores": affinity}
-
-
-def git_commit(repo: Path | None = None) -> str | None:
-    """The checkout's HEAD commit (with "+dirty" when the tree has changes), or None."""
-    repo = repo if repo is not None else Path(__file__).resolve().parents[2]
-    try:
-        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
-                                text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return commit + ("+dirty" if dirty else "")
+from uppnet_runtime.provenance import git_commit, machine_info
 
 
 def _fmt(value: object, digits: int = 3, scale: float = 1.0) -> str:
