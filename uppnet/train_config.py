@@ -95,10 +95,17 @@ class TrainConfig:
     lr:               Adam learning rate (the paper: 1e-4); the rate at step s is
                       lr * lr_decay ** (s // lr_decay_steps).
     seed:             seeds the initial weights, the pair order and every augmentation.
-    checkpoint_every: steps between checkpoints (0: only at the end).
-    validate_every:   steps between validations (0: never during training; see validate_at_end).
-    val_pairs:        how many pairs of the val split one validation registers (the first ones).
+    checkpoint_every: steps between checkpoints (0: none by step count).
+    checkpoint_interval_s: also checkpoint when this many seconds passed since the previous one
+                      (0: none by time). The last step of a run always checkpoints.
+    validate_every:   steps between validations (0: none by step count).
+    validate_interval_s: also validate when this many seconds passed since the previous one.
+    val_pairs:        how many pairs of the val split one validation registers, spread evenly
+                      over the index (always the same ones).
     validate_at_end:  also validate after the last step.
+    time_limit_s:     stop one invocation after the first step that ends this many seconds after
+                      it started (checkpoint and end validation as after the last step; --resume
+                      continues); 0: no limit.
     grad_clip_norm:   clip the global gradient norm to this value (0: no clipping).
     num_threads:      torch.set_num_threads for each process.
     find_unused_parameters: passed to DistributedDataParallel when WORLD_SIZE > 1.
@@ -114,9 +121,12 @@ class TrainConfig:
     lr_decay_steps: int = 1000
     seed: int = 0
     checkpoint_every: int = 100
+    checkpoint_interval_s: float = 0.0
     validate_every: int = 0
+    validate_interval_s: float = 0.0
     val_pairs: int = 4
     validate_at_end: bool = True
+    time_limit_s: float = 0.0
     grad_clip_norm: float = 0.0
     num_threads: int = 2
     find_unused_parameters: bool = True
@@ -135,6 +145,9 @@ class TrainConfig:
                 raise UppnetError(f"train: {name} must be >= 0, got {getattr(self, name)}")
         if self.num_threads < 1:
             raise UppnetError(f"train: num_threads must be >= 1, got {self.num_threads}")
+        for name in ("checkpoint_interval_s", "validate_interval_s", "time_limit_s"):
+            if not getattr(self, name) >= 0:
+                raise UppnetError(f"train: {name} must be >= 0, got {getattr(self, name)}")
         if self.grad_clip_norm < 0:
             raise UppnetError(f"train: grad_clip_norm must be >= 0, got {self.grad_clip_norm}")
 
