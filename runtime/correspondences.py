@@ -89,15 +89,19 @@ def spatial_compatibility(
     """
     src, dst = _validated_pairs(src, dst, tau, "spatial_compatibility")
     count = len(src)
+    step = max(int(chunk_rows), 1)
     compatible = np.empty((count, count), dtype=bool)
-    for start in range(0, count, max(int(chunk_rows), 1)):
-        stop = min(start + max(int(chunk_rows), 1), count)
-        # cdist sums the squared coordinate differences (no |a|^2 - 2ab + |b|^2 cancellation), so
-        # d(a, b) == d(b, a) bit for bit and C is exactly symmetric.
-        length_change = cdist(src[start:stop], src)
-        length_change -= cdist(dst[start:stop], dst)
+    for start in range(0, count, step):
+        stop = min(start + step, count)
+        # Only the blocks on and right of the diagonal are computed; the block below is their
+        # transpose. cdist sums the squared coordinate differences (no |a|^2 - 2ab + |b|^2
+        # cancellation), so d(a, b) == d(b, a) bit for bit and the mirrored entries are the
+        # ones a full computation would give.
+        length_change = cdist(src[start:stop], src[start:])
+        length_change -= cdist(dst[start:stop], dst[start:])
         np.abs(length_change, out=length_change)
-        np.less(length_change, tau, out=compatible[start:stop])
+        np.less(length_change, tau, out=compatible[start:stop, start:])
+        compatible[stop:, start:stop] = compatible[start:stop, stop:].T
     np.fill_diagonal(compatible, True)
     return compatible
 

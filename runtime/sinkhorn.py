@@ -15,6 +15,19 @@ summing to m (both at convergence; after the last iteration the column sums are 
 sums are as converged as ``iterations`` allow).
 
 Entries of masked rows and columns, including their slack entries, are -inf in the result.
+
+Two evaluations of the same iterates:
+
+* exp domain (used when the valid couplings of every batch element span less than
+  ``exp_domain_max_range``): with g the largest valid coupling of a batch element, the kernel
+  K = exp(couplings - g) is computed once in float64 (every valid entry >= exp(-range), so no
+  valid entry underflows), and each log-sum-exp of an iteration becomes a batched matrix-vector
+  product: lse_j(c_ij + v_j) = g + max(v) + log(sum_j K_ij exp(v_j - max(v))). The largest
+  factor exp(v_j - max v) is 1 and every valid row/column holds it, so the sums never underflow;
+  the potentials u, v stay in log form, so these are the log-domain updates computed differently
+  (no exp per entry and iteration).
+* log domain: the plain stable loop (``_logsumexp_of_sum``), in the input dtype, for wider
+  score ranges.
 """
 
 from __future__ import annotations
@@ -51,6 +64,38 @@ def _logsumexp_of_sum(couplings: np.ndarray, potentials: np.ndarray, axis: int,
         return np.log(total) + np.squeeze(peak, axis=axis)
 
 
+def _finite_max(values: np.ndarray, axis: int | tuple[int, ...]) -> np.ndarray:
+    """max over ``axis`` (keepdims) of values that may hold -inf; 0 where every entry is -inf."""
+    peak = np.max(values, axis=axis, keepdims=True)
+    return np.where(np.isfinite(peak), peak, 0.0)
+
+
+def _exp_domain_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.ndarray,
+                           iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """The potentials (u (B, M+1), v (B, N+1), float64) after ``iterations`` row/column updates,
+    evaluated in the exp domain (module docstring). couplings (B, M+1, N+1) with -inf at
+    invalid entries; log_mu, log_nu the log marginals (-inf = no mass)."""
+    couplings = couplings.astype(np.float64, copy=False)
+    log_mu = log_mu.astype(np.float64, copy=False)
+    log_nu = log_nu.astype(np.float64, copy=False)
+    row_has_mass, col_has_mass = np.isfinite(log_mu), np.isfinite(log_nu)
+    peak = _finite_max(couplings, axis=(1, 2))                            # (B, 1, 1)
+    kernel = np.exp(couplings - peak)                                     # (B, M+1, N+1), 0 = invalid
+    peak = peak[:, :, 0]                                                  # (B, 1)
+    u = np.where(row_has_mass, 0.0, -np.inf)
+    v = np.where(col_has_mass, 0.0, -np.inf)
+    # masked rows/columns give log(0) and -inf - -inf before np.where drops them
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(int(iterations)):
+            shift = _finite_max(v, axis=1)                                # (B, 1)
+            sums = np.matmul(kernel, np.exp(v - shift)[:, :, None])[:, :, 0]         # (B, M+1)
+            u = np.where(row_has_mass, log_mu - (np.log(sums) + shift + peak), -np.inf)
+            shift = _finite_max(u, axis=1)
+            sums = np.matmul(np.exp(u - shift)[:, None, :], kernel)[:, 0, :]         # (B, N+1)
+            v = np.where(col_has_mass, log_nu - (np.log(sums) + shift + peak), -np.inf)
+    return u, v
+
+
 def _validated_mask(mask: np.ndarray | None, shape: tuple[int, int], name: str) -> np.ndarray:
     if mask is None:
         return np.ones(shape, dtype=bool)
@@ -68,6 +113,7 @@ def log_sinkhorn(
     iterations: int,
     row_mask: np.ndarray | None = None,
     col_mask: np.ndarray | None = None,
+    exp_domain_max_range: float = 600.0,
 ) -> np.ndarray:
     """Log assignment matrices of a batch of score matrices, with a slack row and column.
 
@@ -76,6 +122,9 @@ def log_sinkhorn(
     iterations: number of (row, column) normalisation pairs, >= 0.
     row_mask: (B, M) bool, True = real row; None = all rows valid.
     col_mask: (B, N) bool, True = real column; None = all columns valid.
+    exp_domain_max_range: the exp-domain evaluation is used when, in every batch element, the
+        valid couplings (scores and slack) span less than this (float64 exp(-x) is a normal
+        number for x < 708); 0 = always the log-domain loop. Both give the same iterates.
     Returns (B, M+1, N+1) of the input dtype: log assignment, normalisation removed (see the module
     docstring); -inf for every entry of a masked row or column.
     """
@@ -118,6 +167,12 @@ def log_sinkhorn(
     row_has_mass = np.isfinite(log_mu)
     col_has_mass = np.isfinite(log_nu)
 
+    if couplings.size and _coupling_range(couplings, entry_valid) < exp_domain_max_range:
+        u, v = _exp_domain_potentials(couplings, log_mu, log_nu, iterations)
+        log_assignment = (couplings.astype(np.float64) + u[:, :, None] + v[:, None, :]
+                          - log_norm[:, None, None])
+        return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
+
     u = np.where(row_has_mass, 0.0, -np.inf).astype(dtype)  # (B, M+1) row potentials
     v = np.where(col_has_mass, 0.0, -np.inf).astype(dtype)  # (B, N+1) column potentials
     buffer = np.empty_like(couplings)
@@ -129,3 +184,13 @@ def log_sinkhorn(
 
     log_assignment = couplings + u[:, :, None] + v[:, None, :] - log_norm.astype(dtype)[:, None, None]
     return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
+
+
+def _coupling_range(couplings: np.ndarray, entry_valid: np.ndarray) -> float:
+    """Largest (max - min) of the valid couplings over the batch elements (0 without any)."""
+    valid_any = entry_valid.any(axis=(1, 2))
+    if not valid_any.any():
+        return 0.0
+    high = np.max(np.where(entry_valid, couplings, -np.inf), axis=(1, 2))
+    low = np.min(np.where(entry_valid, couplings, np.inf), axis=(1, 2))
+    return float(np.max((high - low)[valid_any]))

@@ -67,6 +67,14 @@ class Submaps:
         return matrix[:, :num_super_points]
 
 
+def whole_map_submap(num_super_points: int) -> Submaps:
+    """The ablation without submap proposal: one submap holding every map super point
+    (centre (0, 0), infinite half-size, members 0..M-1, no padding)."""
+    members = np.arange(num_super_points, dtype=np.int64)[None, :]
+    return Submaps(centers=np.zeros((1, 2)), half_size=float("inf"), members=members,
+                   mask=np.ones_like(members, dtype=bool))
+
+
 def query_half_size(query_points: np.ndarray, extent_quantile: float = 1.0) -> float:
     """The submap half-size v of a query (module docstring).
 

@@ -123,3 +123,37 @@ def test_bad_input_raises_uppnet_error():
         log_sinkhorn(np.full((1, 2, 2), np.nan), SLACK, 5)
     with pytest.raises(UppnetError):
         log_sinkhorn(np.zeros((1, 2, 2)), SLACK, 5, row_mask=np.ones((1, 3), dtype=bool))
+
+
+@pytest.mark.parametrize("dtype,scale", [(np.float64, 1.5), (np.float64, 40.0), (np.float32, 3.0)])
+def test_exp_domain_and_log_domain_give_the_same_result(dtype, scale):
+    """The exp-domain evaluation (narrow score ranges) against the float64 log-domain loop
+    (forced by exp_domain_max_range=0), with row and column masks, a batch element without
+    valid rows, one without valid columns, and without masks: within 1e-6 (float32 output:
+    1e-6 relative, its own rounding)."""
+    rng = np.random.default_rng(5)
+    scores = (rng.normal(size=(6, 17, 11)) * scale).astype(dtype)
+    row_mask = rng.random((6, 17)) > 0.3
+    col_mask = rng.random((6, 11)) > 0.3
+    row_mask[4] = False                      # no valid rows: the slack column has no mass
+    col_mask[5] = False                      # no valid columns: every row goes to the slack
+    for masks in ((row_mask, col_mask), (None, None)):
+        fast = log_sinkhorn(scores, SLACK, ITERATIONS, *masks)
+        slow = log_sinkhorn(scores.astype(np.float64), SLACK, ITERATIONS, *masks,
+                            exp_domain_max_range=0.0)
+        assert fast.dtype == dtype
+        finite = np.isfinite(slow)
+        np.testing.assert_array_equal(np.isfinite(fast), finite)
+        assert not np.isnan(fast).any()
+        difference = np.abs(fast[finite].astype(np.float64) - slow[finite])
+        allowed = 1e-6 * (1.0 if dtype == np.float64 else np.maximum(1.0, np.abs(slow[finite])))
+        assert np.all(difference < allowed)
+
+
+def test_wide_score_ranges_use_the_log_domain_and_stay_finite():
+    """Scores spanning 2,000 (beyond float64 exp) still give a proper assignment."""
+    rng = np.random.default_rng(9)
+    scores = rng.normal(size=(2, 8, 6)) * 500.0
+    result = log_sinkhorn(scores, SLACK, ITERATIONS)
+    assert np.all(np.isfinite(result))
+    np.testing.assert_allclose(np.exp(result)[:, :, :6].sum(axis=1), 1.0, atol=1e-5)

@@ -1,0 +1,55 @@
+"""The shared orchestration of uppnet_runtime.registration with NumPy stand-ins for the learned
+blocks: per-submap attention calls, padding, and the whole-map ablation tiling."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uppnet_runtime.registration import attention_per_submap, gather_padded
+from uppnet_runtime.submaps import tile_submaps, whole_map_submap
+
+
+class RecordingSteps:
+    """Attention stand-in: query tokens = query features + the submap's mean feature, submap
+    tokens = features x 2; records the shapes and masks it was called with."""
+
+    super_slack = 1.0
+    point_slack = 1.0
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[tuple[int, ...], bool]] = []
+
+    def attention(self, query_features, submap_features, submap_mask):
+        self.calls.append((submap_features.shape, bool(submap_mask.all())))
+        mean = submap_features.sum(axis=1, keepdims=True) / submap_mask.sum(axis=1)[:, None, None]
+        return query_features[None] + mean, 2.0 * submap_features
+
+
+def test_attention_per_submap_sees_only_real_members_and_pads_with_zeros():
+    rng = np.random.default_rng(0)
+    xs, ys = np.meshgrid(np.arange(0.0, 60.0, 2.0), np.arange(0.0, 14.0, 2.0), indexing="ij")
+    map_super = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    map_super = map_super[rng.random(len(map_super)) > 0.3]            # uneven submap sizes
+    query = np.array([[10.0, 0, 0], [-10, 0, 0], [0, 10, 0], [0, -10, 0]])
+    submaps = tile_submaps(map_super, query, overlap=0.5)
+    assert submaps.num_submaps > 1 and len(set(submaps.counts.tolist())) > 1
+    features = rng.normal(size=(len(map_super), 4)).astype(np.float32)
+    query_features = rng.normal(size=(3, 4)).astype(np.float32)
+
+    steps = RecordingSteps()
+    query_tokens, submap_tokens = attention_per_submap(steps, query_features, features, submaps)
+    assert [shape for shape, _ in steps.calls] == [(1, int(c), 4) for c in submaps.counts]
+    assert all(unpadded for _, unpadded in steps.calls)
+    assert query_tokens.shape == (submaps.num_submaps, 3, 4)
+    assert submap_tokens.shape == (submaps.num_submaps, submaps.max_members, 4)
+    gathered = gather_padded(features, submaps.members)
+    np.testing.assert_array_equal(submap_tokens, 2.0 * gathered)       # zeros at the padding
+    for submap, count in enumerate(submaps.counts):
+        expected = query_features + gathered[submap, :count].mean(axis=0)
+        np.testing.assert_allclose(query_tokens[submap], expected, rtol=1e-6)
+
+
+def test_whole_map_submap_holds_every_super_point():
+    submaps = whole_map_submap(5)
+    np.testing.assert_array_equal(submaps.members, [[0, 1, 2, 3, 4]])
+    assert submaps.mask.all() and submaps.num_submaps == 1 and submaps.half_size == float("inf")
