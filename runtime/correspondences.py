@@ -65,16 +65,21 @@ def topk_candidates(
     return rows.astype(np.int64), cols.astype(np.int64), scores[rows, cols]
 
 
-def _validated_pairs(src: np.ndarray, dst: np.ndarray, tau: float, caller: str) -> tuple[np.ndarray, np.ndarray]:
+def validated_pairs(src: np.ndarray, dst: np.ndarray, caller: str) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondence endpoints as float64 (K, 3) arrays; UppnetError naming ``caller`` otherwise."""
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     if src.ndim != 2 or src.shape[1] != 3 or dst.shape != src.shape:
         raise UppnetError(f"{caller}: src and dst must both be (K, 3), got {src.shape} and {dst.shape}")
     if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
         raise UppnetError(f"{caller}: correspondence coordinates hold NaN or inf")
+    return src, dst
+
+
+def _validated_pairs(src: np.ndarray, dst: np.ndarray, tau: float, caller: str) -> tuple[np.ndarray, np.ndarray]:
     if not tau > 0:
         raise UppnetError(f"{caller}: tau must be positive, got {tau}")
-    return src, dst
+    return validated_pairs(src, dst, caller)
 
 
 def spatial_compatibility(

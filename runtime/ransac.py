@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uppnet_runtime.correspondences import validated_pairs
 from uppnet_runtime.errors import UppnetError
 
 MINIMAL_SET_SIZE = 3
@@ -78,16 +79,6 @@ class RansacResult:
     inliers: np.ndarray
 
 
-def _validated_pairs(src: np.ndarray, dst: np.ndarray, caller: str) -> tuple[np.ndarray, np.ndarray]:
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    if src.ndim != 2 or src.shape[1] != 3 or dst.shape != src.shape:
-        raise UppnetError(f"{caller}: src and dst must both be (K, 3), got {src.shape} and {dst.shape}")
-    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
-        raise UppnetError(f"{caller}: correspondence coordinates hold NaN or inf")
-    return src, dst
-
-
 def _batched_rotations(src_centred: np.ndarray, dst_centred: np.ndarray,
                        weights: np.ndarray) -> np.ndarray:
     """(B, n, 3) centred src, (B, n, 3) centred dst, (B, n) weights -> (B, 3, 3) proper rotations
@@ -108,7 +99,7 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
     src, dst: (K, 3) float, K >= 1. weights: (K,) non-negative float with a positive sum, or None.
     Returns (4, 4) float64 T minimising sum_i w_i |R src_i + t - dst_i|^2, det(R) = +1.
     """
-    src, dst = _validated_pairs(src, dst, "kabsch")
+    src, dst = validated_pairs(src, dst, "kabsch")
     if len(src) == 0:
         raise UppnetError("kabsch: needs at least one correspondence")
     if weights is None:
@@ -201,7 +192,7 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
     Returns a ``RansacResult`` whose transformation maps src to dst. K < 3, or no non-degenerate
     minimal set, gives the identity with 0 inliers (not an exception).
     """
-    src, dst = _validated_pairs(src, dst, "ransac_rigid")
+    src, dst = validated_pairs(src, dst, "ransac_rigid")
     count = len(src)
     empty = RansacResult(np.eye(4), 0, 0.0, 0, np.zeros(count, dtype=bool))
     if count < MINIMAL_SET_SIZE:
