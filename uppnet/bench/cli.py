@@ -27,7 +27,8 @@ DEFAULT_OUT = Path("results/bench")
 DEFAULT_INDEX_CANDIDATES = (REPO / "data" / "kitti-upp" / "test" / "pairs.jsonl",
                             REPO.parent / "data" / "kitti-upp" / "test" / "pairs.jsonl")
 DEFAULT_REAL_EXCERPT = REPO.parent / "shared" / "data" / "kitti-odometry-00-excerpt"
-DEFAULT_MODEL_DIR = REPO / "models"
+DEFAULT_MODEL_DIR = REPO / "models" / "uppnet-default"   # the shipped, exported model
+DEFAULT_CHECKPOINT = REPO / "models" / "uppnet-default.pt"  # the checkpoint it was exported from
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -47,7 +48,8 @@ def _parser() -> argparse.ArgumentParser:
                          help="keep only pairs of this range")
         sub.add_argument("--hop", type=int, default=None, help="keep only pairs of this hop")
         sub.add_argument("--checkpoint", type=Path, default=None,
-                         help="training checkpoint for the torch reference rows")
+                         help="training checkpoint for the torch reference rows (default: "
+                              "models/uppnet-default.pt when it exists)")
         sub.add_argument("--model-dir", type=Path, default=None,
                          help=f"exported model folder for the ONNX row (default {DEFAULT_MODEL_DIR} "
                               "when it holds a manifest.json)")
@@ -151,7 +153,10 @@ def _build_methods(args, default: str) -> tuple[list, dict[str, str]]:
     model_dir = args.model_dir
     if model_dir is None and (DEFAULT_MODEL_DIR / "manifest.json").is_file():
         model_dir = DEFAULT_MODEL_DIR
-    sources = MethodSources(checkpoint=args.checkpoint, model_dir=model_dir)
+    checkpoint = args.checkpoint
+    if checkpoint is None and DEFAULT_CHECKPOINT.is_file():
+        checkpoint = DEFAULT_CHECKPOINT
+    sources = MethodSources(checkpoint=checkpoint, model_dir=model_dir)
     methods, skipped = [], {}
     known = set(METHODS)
     for text in args.param:
@@ -293,9 +298,10 @@ def _methods(args) -> int:
     from uppnet.bench.methods import METHODS, MethodSources, MethodUnavailable, build_method
 
     model_dir = DEFAULT_MODEL_DIR if (DEFAULT_MODEL_DIR / "manifest.json").is_file() else None
+    checkpoint = DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
     for name, (_, description) in METHODS.items():
         try:
-            build_method(name, MethodSources(model_dir=model_dir))
+            build_method(name, MethodSources(checkpoint=checkpoint, model_dir=model_dir))
             status = "available"
         except MethodUnavailable as exc:
             status = f"unavailable: {exc}"

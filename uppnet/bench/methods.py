@@ -211,12 +211,15 @@ def _load_torch_model(checkpoint: Path, name: str):
 class OnnxRuntimeMethod:
     """UPPNet's torch-free runtime: ``uppnet_runtime.pipeline.Registrar(model_dir)``.
 
-    When the Registrar offers ``prepare_map(map_points)`` and ``register_prepared(prepared,
-    query_points)``, the map stage is cached (the map's backbone output does not depend on the
-    query) and the benchmark reports both cold and cached latency.
+    The map side (pyramid, backbone, normals) is prepared once with ``Registrar.index_map`` and
+    reused (the map's backbone output does not depend on the query), so the benchmark reports
+    cold and cached latency. ``use_submaps`` / ``use_structured`` give the ablation rows.
     """
 
-    def __init__(self, model_dir: str | Path | None, name: str = "uppnet_onnx") -> None:
+    supports_map_cache = True
+
+    def __init__(self, model_dir: str | Path | None, use_submaps: bool = True,
+                 use_structured: bool = True, name: str = "uppnet_onnx") -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -231,21 +234,25 @@ class OnnxRuntimeMethod:
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
-        self.params = {"model_dir": str(model_dir)}
-        self.supports_map_cache = (callable(getattr(self.registrar, "prepare_map", None))
-                                   and callable(getattr(self.registrar, "register_prepared", None)))
+        self.use_submaps, self.use_structured = use_submaps, use_structured
+        self.params = {"model_dir": str(model_dir), "use_submaps": use_submaps,
+                       "use_structured": use_structured, "refine": True}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
         start = time.perf_counter()
-        result = self.registrar.register(map_points, query_points)
+        result = self.registrar.register(map_points, query_points, seed=seed,
+                                         use_submaps=self.use_submaps,
+                                         use_structured=self.use_structured)
         return _from_registration_result(result, {"total_call": time.perf_counter() - start})
 
     def prepare_map(self, map_points: np.ndarray) -> Any:
-        return self.registrar.prepare_map(map_points)
+        return self.registrar.index_map(map_points)
 
     def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int) -> MethodResult:
         start = time.perf_counter()
-        result = self.registrar.register_prepared(prepared_map, query_points)
+        result = self.registrar.register(None, query_points, seed=seed, map_cache=prepared_map,
+                                         use_submaps=self.use_submaps,
+                                         use_structured=self.use_structured)
         return _from_registration_result(result, {"total_call": time.perf_counter() - start})
 
 
@@ -279,8 +286,10 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
     return build
 
 
-def _onnx(sources: MethodSources) -> Method:
-    return OnnxRuntimeMethod(sources.model_dir)
+def _onnx(use_submaps: bool, use_structured: bool, name: str) -> Callable[[MethodSources], Method]:
+    def build(sources: MethodSources) -> Method:
+        return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name)
+    return build
 
 
 # name -> (builder, one-line description). The order is the order of the rows in the tables.
@@ -290,7 +299,12 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
     "fgr": (_classical("fgr"), "FPFH + FGR (open3d)"),
     "fgr_icp": (_classical("fgr_icp"), "FPFH + FGR + point-to-plane ICP"),
     "bev": (_bev, "BEV occupancy correlative search (FFT over yaw) + ICP"),
-    "uppnet_onnx": (_onnx, "UPPNet, ONNX runtime (uppnet_runtime.pipeline.Registrar)"),
+    "uppnet_onnx": (_onnx(True, True, "uppnet_onnx"),
+                    "UPPNet, ONNX runtime (uppnet_runtime.pipeline.Registrar)"),
+    "uppnet_onnx_no_submap": (_onnx(False, True, "uppnet_onnx_no_submap"),
+                              "UPPNet ONNX runtime, without submap proposal"),
+    "uppnet_onnx_no_structured": (_onnx(True, False, "uppnet_onnx_no_structured"),
+                                  "UPPNet ONNX runtime, without structured matching"),
     "uppnet_torch": (_torch(True, True, "uppnet_torch"), "UPPNet, torch reference pipeline"),
     "uppnet_torch_no_submap": (_torch(False, True, "uppnet_torch_no_submap"),
                                "UPPNet torch, without submap proposal"),
