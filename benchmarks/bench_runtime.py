@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import socket
 import statistics
@@ -34,6 +33,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from uppnet_runtime.provenance import git_commit, machine_info
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MAP = REPO / "examples" / "map.ply"
@@ -167,32 +168,10 @@ def load_torch_model(checkpoint: Path | None, model_seed: int):
 
 
 # --- the parent ------------------------------------------------------------------------------
-def machine_info() -> dict:
-    model = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import numpy
+def onnxruntime_version() -> str:
     import onnxruntime
 
-    return {"host": socket.gethostname(), "platform": platform.platform(),
-            "machine": platform.machine(), "cpu_count": os.cpu_count(), "cpu_model": model,
-            "python": platform.python_version(), "numpy": numpy.__version__,
-            "onnxruntime": onnxruntime.__version__}
-
-
-def git_output(*arguments: str) -> str | None:
-    """stdout of a read-only git command in the repository, None when git fails."""
-    try:
-        result = subprocess.run(["git", *arguments], cwd=REPO, capture_output=True, text=True,
-                                timeout=10, check=True)
-        return result.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
+    return onnxruntime.__version__
 
 
 def run_worker(kind: str, args: argparse.Namespace, model_dir: Path,
@@ -238,9 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         reference = run_worker("torch", args, model_dir, args.checkpoint)
     medians = {**onnx["medians"], **reference["medians"]}
     report = {
-        "benchmark": "bench_runtime", "machine": machine_info(),
-        "commit": git_output("rev-parse", "HEAD") or "unknown",
-        "dirty": bool(git_output("status", "--porcelain", "--untracked-files=no")),
+        "benchmark": "bench_runtime", "machine": {**machine_info(), "onnxruntime": onnxruntime_version()},
+        "git_commit": git_commit(),
         "settings": {"threads": args.threads, "repeats": args.repeats, "map": str(args.map),
                      "scan": str(args.scan), "seed": args.seed,
                      "model": "untrained (seed %d)" % args.model_seed if args.checkpoint is None
