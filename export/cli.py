@@ -12,11 +12,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.errors import UppnetError, run_command
 from uppnet_runtime.manifest import sha256_file
 
 EXIT_OK = 0
-EXIT_BAD_INPUT = 2
 
 
 def default_out_dir(checkpoint: Path) -> Path:
@@ -43,12 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return _run(args)
-    except UppnetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return run_command(_run, build_parser().parse_args(argv))
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -32,11 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, run_command
 
 EXIT_REGISTERED = 0
 EXIT_NOT_REGISTERED = 1
-EXIT_BAD_INPUT = 2
 
 MODEL_DIR_VARIABLE = "UPPNET_MODEL_DIR"
 DEFAULT_MODEL_NAME = "uppnet-default"
@@ -104,12 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return _run(args)
-    except UppnetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return run_command(_run, build_parser().parse_args(argv))
 
 
 def _check_outputs(args: argparse.Namespace) -> None:

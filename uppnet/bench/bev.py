@@ -31,7 +31,7 @@ import open3d as o3d
 from scipy import fft as scipy_fft
 from scipy import ndimage
 
-from uppnet.bench.methods import MethodResult, StageTimer, params_of
+from uppnet.bench.methods import MethodResult, PreparedMapRegistration, StageTimer, params_of
 
 reg = o3d.pipelines.registration
 
@@ -219,7 +219,7 @@ class _Candidate:
     shift: tuple[int, int]
 
 
-class BevCorrelativeSearch:
+class BevCorrelativeSearch(PreparedMapRegistration):
     """The BEV correlative search (see the module docstring). Supports a map cache."""
 
     supports_map_cache = True
@@ -270,13 +270,6 @@ class BevCorrelativeSearch:
         return prepared.spectra[padded]
 
     # full registration --------------------------------------------------------------------
-    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
-        timer = StageTimer()
-        prepared = self.prepare_map(map_points, timer)
-        result = self.register_prepared(prepared, query_points, seed)
-        result.timings = {**timer.timings, **result.timings}
-        return result
-
     def register_prepared(self, prepared: PreparedBevMap, query_points: np.ndarray,
                           seed: int) -> MethodResult:
         p = self.bev

@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from uppnet.bench.methods import MethodResult, StageTimer, params_of
+from uppnet.bench.methods import MethodResult, PreparedMapRegistration, StageTimer, params_of
 
 reg = o3d.pipelines.registration
 
@@ -146,7 +146,7 @@ def refine_icp(query_cloud: Any, map_cloud: Any, initial: np.ndarray, params: Ic
     return result
 
 
-class FeatureRegistration:
+class FeatureRegistration(PreparedMapRegistration):
     """FPFH + RANSAC or FPFH + FGR, optionally + ICP. Supports a map cache.
 
     Args:
@@ -183,13 +183,6 @@ class FeatureRegistration:
                                     build_tree=self.solver == "ransac")
         prepared.timings = dict(timer.timings)
         return prepared
-
-    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
-        timer = StageTimer()
-        prepared = self.prepare_map(map_points, timer)
-        result = self.register_prepared(prepared, query_points, seed)
-        result.timings = {**timer.timings, **result.timings}
-        return result
 
     def register_prepared(self, prepared_map: PreparedCloud, query_points: np.ndarray,
                           seed: int) -> MethodResult:

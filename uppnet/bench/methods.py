@@ -67,6 +67,18 @@ class MapCachingMethod(Method, Protocol):
         """Register (M, 3) ``query_points`` against a map returned by :meth:`prepare_map`."""
 
 
+class PreparedMapRegistration:
+    """Mixin: ``register`` = ``prepare_map(map, timer)`` then ``register_prepared``, with the
+    timings of both halves, for methods whose map work can be done once and reused."""
+
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+        timer = StageTimer()
+        prepared = self.prepare_map(map_points, timer)
+        result = self.register_prepared(prepared, query_points, seed)
+        result.timings = {**timer.timings, **result.timings}
+        return result
+
+
 class MethodUnavailable(Exception):
     """A method cannot run here (missing module, checkpoint or model folder); the message says why."""
 
