@@ -31,9 +31,8 @@ import open3d as o3d
 from scipy import fft as scipy_fft
 from scipy import ndimage
 
+from uppnet.bench.classical import IcpParams, refine_icp
 from uppnet.bench.methods import MethodResult, PreparedMapRegistration, StageTimer, params_of
-
-reg = o3d.pipelines.registration
 
 
 @dataclass(frozen=True)
@@ -371,14 +370,10 @@ class BevCorrelativeSearch(PreparedMapRegistration):
                 continue
             target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(prepared.icp_points[crop]))
             target.normals = o3d.utility.Vector3dVector(prepared.icp_normals[crop])
-            transformation = initial
-            result = None
-            for distance in p.icp_distances:
-                result = reg.registration_icp(
-                    query_cloud, target, distance, transformation,
-                    reg.TransformationEstimationPointToPlane(),
-                    reg.ICPConvergenceCriteria(max_iteration=p.icp_max_iteration))
-                transformation = np.asarray(result.transformation)
+            result = refine_icp(query_cloud, target, initial,
+                                IcpParams(distances=tuple(p.icp_distances),
+                                          max_iteration=p.icp_max_iteration))
+            transformation = np.asarray(result.transformation)
             fitness, rmse = float(result.fitness), float(result.inlier_rmse)
             if fitness > best[1] or (fitness == best[1] and rmse < best[2]):
                 best = (np.array(transformation, dtype=np.float64), fitness, rmse)
