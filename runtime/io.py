@@ -255,24 +255,28 @@ def _check_ply_complete(path: Path) -> int:
     upto_vertex = elements[: names.index("vertex") + 1]
     vertex_count = upto_vertex[-1][1]
     if data_format == "ascii":
-        needed_lines = sum(element[1] for element in upto_vertex)
+        _check_data_present(path, "PLY", f"{vertex_count} vertices", data_offset,
+                            needed_lines=sum(element[1] for element in upto_vertex))
+    elif all(element[2] is not None for element in upto_vertex):
+        _check_data_present(path, "PLY", f"{vertex_count} vertices", data_offset,
+                            needed_bytes=sum(element[1] * element[2] for element in upto_vertex))
+    return vertex_count
+
+
+def _check_data_present(path: Path, kind: str, declared: str, data_offset: int,
+                        needed_lines: int | None = None, needed_bytes: int | None = None) -> None:
+    """Raise "truncated <kind>" when the body after the header (at ``data_offset``) holds fewer
+    data lines (ASCII) or bytes (binary) than the header declares."""
+    if needed_lines is not None:
         found_lines = _count_data_lines(path, data_offset)
         if found_lines < needed_lines:
-            raise UppnetError(
-                f"truncated PLY: header declares {vertex_count} vertices, the file holds only "
-                f"{found_lines} data lines",
-                path,
-            )
-    elif all(element[2] is not None for element in upto_vertex):
-        needed_bytes = data_offset + sum(element[1] * element[2] for element in upto_vertex)
+            raise UppnetError(f"truncated {kind}: header declares {declared}, the file holds only "
+                              f"{found_lines} data lines", path)
+    if needed_bytes is not None:
         size = path.stat().st_size
-        if size < needed_bytes:
-            raise UppnetError(
-                f"truncated PLY: header declares {vertex_count} vertices ({needed_bytes} bytes), "
-                f"the file has {size} bytes",
-                path,
-            )
-    return vertex_count
+        if size < data_offset + needed_bytes:
+            raise UppnetError(f"truncated {kind}: header declares {declared} "
+                              f"({data_offset + needed_bytes} bytes), the file has {size} bytes", path)
 
 
 def _check_pcd_complete(path: Path) -> int:
@@ -294,22 +298,10 @@ def _check_pcd_complete(path: Path) -> int:
     except (KeyError, IndexError, ValueError):
         raise UppnetError("not a valid PCD file (bad header)", path) from None
     if data_format == "ascii":
-        found_lines = _count_data_lines(path, data_offset)
-        if found_lines < point_count:
-            raise UppnetError(
-                f"truncated PCD: header declares {point_count} points, the file holds only "
-                f"{found_lines} data lines",
-                path,
-            )
+        _check_data_present(path, "PCD", f"{point_count} points", data_offset, needed_lines=point_count)
     elif data_format == "binary" and sizes and len(counts) == len(sizes):
-        needed_bytes = data_offset + point_count * sum(s * c for s, c in zip(sizes, counts))
-        size = path.stat().st_size
-        if size < needed_bytes:
-            raise UppnetError(
-                f"truncated PCD: header declares {point_count} points ({needed_bytes} bytes), "
-                f"the file has {size} bytes",
-                path,
-            )
+        _check_data_present(path, "PCD", f"{point_count} points", data_offset,
+                            needed_bytes=point_count * sum(s * c for s, c in zip(sizes, counts)))
     return point_count
 
 
