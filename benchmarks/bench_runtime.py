@@ -126,11 +126,11 @@ def time_icp(registrar, cache, scan, transformation, repeats: int) -> list[float
     from uppnet_runtime.refine import refine_point_to_plane
     from uppnet_runtime.subsample import voxel_subsample
 
-    query_level0 = voxel_subsample(scan, registrar.config.voxel)
+    query_level0 = voxel_subsample(scan, registrar.config.geometry.voxel)
     seconds = []
     for _ in range(repeats):
         started = time.perf_counter()
-        refine_point_to_plane(query_level0, cache.pyramid.points[0], cache.normals,
+        refine_point_to_plane(query_level0, cache.cloud.points, cache.normals,
                               transformation, registrar.config, registrar.icp)
         seconds.append(time.perf_counter() - started)
     return seconds

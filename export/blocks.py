@@ -1,6 +1,6 @@
 """The learned blocks of UPPNet that are exported, one ONNX graph each, with real example inputs.
 
-Blocks (L = config.num_levels; n_l: points of level l, q: query super points, s: submaps,
+Blocks (L = config.geometry.num_levels; n_l: points of level l, q: query super points, s: submaps,
 k: largest submap, b: batch of matched pairs, P = patch_size):
 
     encoder_0        features (n0, input_dim), points (n0, 3), neighbors (n0, K_0)
@@ -38,9 +38,9 @@ from uppnet.kpconv import gather_rows, pad_shadow_row
 from uppnet.matching import neighbor_features, patch_features
 from uppnet_export.onnx_export import BlockExample
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.grouping import group_points
 from uppnet_runtime.onnx_blocks import block_names, decoder_name, encoder_name
-from uppnet_runtime.pyramid import Pyramid, build_pyramid
+from uppnet_runtime.prepared_cloud import prepare_cloud
+from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.submaps import tile_submaps
 
 #: Names of the learned scalars in the manifest's ``constants``.
@@ -140,8 +140,8 @@ def _backbone_trace(model: nn.Module, tensors: dict) -> tuple[list, dict, torch.
 def _scene(model: nn.Module, map_points: np.ndarray, query_points: np.ndarray, num_pairs: int,
            drop_submaps: int) -> _Scene:
     config = model.config
-    query_pyramid = build_pyramid(query_points, config)
-    map_pyramid = build_pyramid(map_points, config)
+    query_cloud, map_cloud = prepare_cloud(query_points, config), prepare_cloud(map_points, config)
+    query_pyramid, map_pyramid = query_cloud.pyramid, map_cloud.pyramid
     with torch.no_grad():
         query_tensors = _tensors(query_pyramid)
         encoder_inputs, decoder_inputs, query_point_features, query_super = \
@@ -149,8 +149,8 @@ def _scene(model: nn.Module, map_points: np.ndarray, query_points: np.ndarray, n
         map_point_features, map_super = model.extract(**_tensors(map_pyramid))
 
         submaps = tile_submaps(map_pyramid.super_points, query_pyramid.points[0],
-                               overlap=config.submap_overlap,
-                               extent_quantile=config.submap_extent_quantile)
+                               overlap=config.matching.submap_overlap,
+                               extent_quantile=config.matching.submap_extent_quantile)
         keep = max(submaps.num_submaps - drop_submaps, 2)
         if submaps.num_submaps < 2:
             raise UppnetError("export examples: the map yields fewer than 2 submaps")
@@ -162,28 +162,22 @@ def _scene(model: nn.Module, map_points: np.ndarray, query_points: np.ndarray, n
         attention_inputs = (query_super, submap_features, mask)
         query_tokens, submap_tokens = model.attention(*attention_inputs)
 
-        map_grouping = group_points(map_pyramid.points[0], map_pyramid.super_points,
-                                    config.patch_size)
-        query_grouping = group_points(query_pyramid.points[0], query_pyramid.super_points,
-                                      config.patch_size)
-        map_neighbor = neighbor_features(map_point_features,
-                                         torch.from_numpy(map_grouping.patches),
-                                         torch.from_numpy(map_grouping.mask))
+        map_neighbor = neighbor_features(map_point_features, torch.from_numpy(map_cloud.patches),
+                                         torch.from_numpy(map_cloud.patch_mask))
         query_neighbor = neighbor_features(query_point_features,
-                                           torch.from_numpy(query_grouping.patches),
-                                           torch.from_numpy(query_grouping.mask))
+                                           torch.from_numpy(query_cloud.patches),
+                                           torch.from_numpy(query_cloud.patch_mask))
         member_neighbor = gather_rows(pad_shadow_row(map_neighbor), members)   # (s, k, c)
         batch = submap_tokens.shape[0]
         matching_inputs = (submap_tokens, query_tokens, member_neighbor,
                            query_neighbor.unsqueeze(0).expand(batch, -1, -1).contiguous())
 
         rng = np.random.default_rng(num_pairs)
-        map_rows = rng.choice(map_grouping.patches.shape[0], size=num_pairs, replace=False)
-        query_rows = rng.choice(query_grouping.patches.shape[0], size=num_pairs, replace=False)
+        map_rows = rng.choice(map_cloud.patches.shape[0], size=num_pairs, replace=False)
+        query_rows = rng.choice(query_cloud.patches.shape[0], size=num_pairs, replace=False)
         point_inputs = (
-            patch_features(map_point_features, torch.from_numpy(map_grouping.patches[map_rows])),
-            patch_features(query_point_features,
-                           torch.from_numpy(query_grouping.patches[query_rows])))
+            patch_features(map_point_features, torch.from_numpy(map_cloud.patches[map_rows])),
+            patch_features(query_point_features, torch.from_numpy(query_cloud.patches[query_rows])))
     return _Scene(pyramid=query_pyramid, encoder_inputs=encoder_inputs,
                   decoder_inputs=decoder_inputs,
                   attention_inputs=tuple(t.contiguous() for t in attention_inputs),
@@ -231,8 +225,8 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
     check = _scene_with_distinct_sizes(
         model, map_points, crop_ground_radius(query_points, settings.check_radius),
         settings.check_pairs)
-    levels = config.num_levels
-    dims = tuple(int(d) for d in config.encoder_dims)
+    levels = config.geometry.num_levels
+    dims = tuple(int(d) for d in config.network.encoder_dims)
     backbone = model.backbone
     examples = []
 
@@ -244,18 +238,18 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
                                      check_inputs=tuple(check_inputs)))
 
     for level in range(levels):
-        n, k = f"n{level}", config.neighbor_limits[level]
+        n, k = f"n{level}", config.geometry.neighbor_limits[level]
         if level == 0:
             add(encoder_name(0), FirstEncoder(backbone.encoders[0]),
                 ("features", "points", "neighbors"), ("features_out",),
-                ((n, config.input_dim), (n, 3), (n, k)),
+                ((n, config.network.input_dim), (n, 3), (n, k)),
                 export.encoder_inputs[0], check.encoder_inputs[0])
         else:
             previous = f"n{level - 1}"
             add(encoder_name(level), backbone.encoders[level],
                 ("features", "points", "support_points", "pools", "neighbors"), ("features_out",),
                 ((previous, dims[level - 1]), (n, 3), (previous, 3),
-                 (n, config.pool_limits[level - 1]), (n, k)),
+                 (n, config.geometry.pool_limits[level - 1]), (n, k)),
                 export.encoder_inputs[level], check.encoder_inputs[level])
     last = f"n{levels - 1}"
     super_export = _encoder_output(backbone, export)
@@ -269,7 +263,7 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
             ((f"n{level + 1}", coarse_width), (f"n{level}", dims[level]), (f"n{level}",)),
             export.decoder_inputs[level], check.decoder_inputs[level])
 
-    width, point_dim, patch = config.super_dim, config.point_dim, config.patch_size
+    width, point_dim, patch = config.network.super_dim, config.network.point_dim, config.geometry.patch_size
     add("attention", model.attention, ("query_features", "submap_features", "submap_mask"),
         ("query_tokens", "submap_tokens"),
         (("q", width), ("s", "k", width), ("s", "k")),

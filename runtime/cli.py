@@ -10,7 +10,7 @@ MAP and SCAN: .ply .pcd .xyz .bin .npy (uppnet_runtime.io.read_point_cloud).
     the shipped ``models/uppnet-default`` of the repository this package is installed from
     (``<repo>/models/uppnet-default``, found relative to this file).
 --voxel V: the voxel size, in the clouds' own units, that matches the model's training voxel
-    (manifest config ``voxel``). Both clouds are scaled by ``config.voxel / V`` before the
+    (manifest config ``voxel``). Both clouds are scaled by ``config.geometry.voxel / V`` before the
     network sees them and the translation is scaled back, so clouds in other units or of another
     resolution can use the same model. Default: the model's voxel (no scaling).
 --map-cache FILE: the map's pyramid and backbone features (uppnet_runtime.pipeline.MapCache).
@@ -133,7 +133,7 @@ def _run(args: argparse.Namespace) -> int:
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads)
     config = registrar.config
-    scale = 1.0 if args.voxel is None else config.voxel / args.voxel
+    scale = 1.0 if args.voxel is None else config.geometry.voxel / args.voxel
 
     scan = read_point_cloud(args.scan)
     cache = None

@@ -5,8 +5,8 @@ everything the runtime needs and nothing it must guess:
 
 ```
 {
-  "format_version": 1,
-  "config": {...ModelConfig.to_dict()...},
+  "format_version": 2,
+  "config": {...ModelConfig.to_dict(): "geometry", "network", "matching", "pose" objects...},
   "graphs": {"<block>": {"file": "<block>.onnx", "sha256": "<hex>",
                          "inputs":  [{"name": "points", "dtype": "float32", "shape": ["n", 3]}],
                          "outputs": [{"name": "features", "dtype": "float32", "shape": ["n", 64]}]}},
@@ -19,7 +19,9 @@ everything the runtime needs and nothing it must guess:
 ```
 
 A shape entry is an int for a fixed size or a string naming a dynamic size. ``load_model_dir``
-refuses a folder it does not understand with one-line UppnetErrors. This module never imports torch.
+refuses a folder it does not understand with one-line UppnetErrors. Format 1 (the same manifest
+with ``config`` as one flat record) is read and converted (``ModelConfig.from_flat_dict``); any
+other version is refused. This module never imports torch.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ from pathlib import Path
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Older formats this runtime converts on load (format 1: the flat config record).
+CONVERTED_FORMAT_VERSIONS = (1,)
 MANIFEST_NAME = "manifest.json"
 
 #: Bytes read per step when hashing a file (the file is never held in memory at once).
@@ -199,7 +203,7 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
         raise UppnetError("manifest must hold a JSON object", manifest_path)
 
     version = values.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != FORMAT_VERSION and version not in CONVERTED_FORMAT_VERSIONS:
         raise UppnetError(f"model manifest format {version} is not supported by this runtime "
                           f"(expects {FORMAT_VERSION})", manifest_path)
     missing = [key for key in _REQUIRED_KEYS if key not in values]
@@ -212,7 +216,8 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     if not isinstance(values["config"], dict):
         raise UppnetError("manifest 'config' must be an object", manifest_path)
     try:
-        config = ModelConfig.from_dict(values["config"], source=manifest_path)
+        config = ModelConfig.from_flat_dict(values["config"], source=manifest_path) \
+            if version == 1 else ModelConfig.from_dict(values["config"], source=manifest_path)
     except TypeError as exc:
         raise UppnetError(f"manifest 'config' is malformed ({exc})", manifest_path) from None
 
@@ -238,7 +243,7 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
             raise UppnetError(f"sha256 of graph '{name}' does not match the manifest "
                               "(file changed or corrupt)", graph_file)
 
-    return Manifest(format_version=version, config=config, graphs=graphs, constants=constants,
+    return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
                     opset=opset, torch_version=values["torch_version"], parity=values["parity"],
                     created=values["created"], checkpoint=values["checkpoint"],
                     model_dir=resolved)

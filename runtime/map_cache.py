@@ -1,4 +1,5 @@
-"""The map cache: a map's pyramid and backbone outputs, computed once and reused for many queries.
+"""The map cache: a map's PreparedCloud (pyramid, groups, backbone outputs), computed once and
+reused for many queries.
 
 The map's backbone features do not depend on the query (DESIGN step 3), so ``Registrar.index_map``
 computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive (no pickles):
@@ -9,7 +10,8 @@ computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive 
     source_sha256     sha256 of the map file's bytes ("" when built from an array)
     scale             the factor the map file's coordinates were multiplied by
     points_<l>, neighbors_<l>, pools_<l>, upsamples_<l>   the Pyramid
-    feature_<name>    the backbone outputs (see the pipeline)
+    patches, patch_mask, assignment                       the point-to-super-point groups
+    feature_<name>    the CloudFeatures (point_features, super_features, neighbor_features)
     normals           (N_0, 3) float32 normals of level 0 for the final ICP (may be (0, 3))
 
 ``load_map_cache`` refuses a file that is not such an archive with a one-line UppnetError; the
@@ -19,18 +21,20 @@ caller compares the fingerprint and hashes with what it is about to register.
 from __future__ import annotations
 
 import hashlib
-import os
 import zipfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.grouping import Grouping
+from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
 
 CACHE_FORMAT = "uppnet-map-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 _FEATURE_PREFIX = "feature_"
 
 
@@ -47,9 +51,7 @@ class MapCache:
     """A map's network inputs and backbone outputs.
 
     Attributes:
-        pyramid: the map's Pyramid.
-        features: backbone output name -> array (e.g. point features (N_0, point_dim) float32,
-            super point features (N_{L-1}, super_dim) float32).
+        cloud: the map's PreparedCloud, with its features.
         normals: (N_0, 3) float32 level-0 normals for the final ICP, or (0, 3) when not computed.
         model_fingerprint: Manifest.fingerprint() of the model that computed ``features``.
         points_sha256: ``points_sha256`` of the (scaled) input map points.
@@ -57,8 +59,7 @@ class MapCache:
         scale: factor the map file's coordinates were multiplied by (1.0 = none).
     """
 
-    pyramid: Pyramid
-    features: dict
+    cloud: PreparedCloud
     normals: np.ndarray
     model_fingerprint: str
     points_sha256: str
@@ -67,7 +68,7 @@ class MapCache:
 
     def with_source(self, source_sha256: str, scale: float) -> "MapCache":
         """A copy that records the map file's hash and the scale applied to it."""
-        return MapCache(pyramid=self.pyramid, features=self.features, normals=self.normals,
+        return MapCache(cloud=self.cloud, normals=self.normals,
                         model_fingerprint=self.model_fingerprint,
                         points_sha256=self.points_sha256, source_sha256=source_sha256,
                         scale=float(scale))
@@ -75,29 +76,27 @@ class MapCache:
     def save(self, path: str | Path) -> Path:
         """Write the archive to ``path`` (written beside it first, then renamed)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        pyramid = self.cloud.pyramid
         arrays = {"format": np.array(CACHE_FORMAT), "version": np.array(CACHE_VERSION),
                   "model_fingerprint": np.array(self.model_fingerprint),
                   "points_sha256": np.array(self.points_sha256),
                   "source_sha256": np.array(self.source_sha256),
                   "scale": np.array(self.scale, dtype=np.float64),
                   "normals": np.asarray(self.normals, dtype=np.float32),
-                  "num_levels": np.array(self.pyramid.num_levels)}
-        for level in range(self.pyramid.num_levels):
-            arrays[f"points_{level}"] = self.pyramid.points[level]
-            arrays[f"neighbors_{level}"] = self.pyramid.neighbors[level]
-        for level in range(self.pyramid.num_levels - 1):
-            arrays[f"pools_{level}"] = self.pyramid.pools[level]
-            arrays[f"upsamples_{level}"] = self.pyramid.upsamples[level]
-        for name, value in self.features.items():
+                  "num_levels": np.array(pyramid.num_levels),
+                  "patches": self.cloud.patches, "patch_mask": self.cloud.patch_mask,
+                  "assignment": self.cloud.grouping.assignment}
+        for level in range(pyramid.num_levels):
+            arrays[f"points_{level}"] = pyramid.points[level]
+            arrays[f"neighbors_{level}"] = pyramid.neighbors[level]
+        for level in range(pyramid.num_levels - 1):
+            arrays[f"pools_{level}"] = pyramid.pools[level]
+            arrays[f"upsamples_{level}"] = pyramid.upsamples[level]
+        for name, value in asdict(self.cloud.computed).items():
             arrays[_FEATURE_PREFIX + name] = np.asarray(value)
-        temporary = path.with_name(f".{path.name}.partial-{os.getpid()}")
-        try:
+        with atomic_path(path) as temporary:
             with open(temporary, "wb") as handle:
                 np.savez(handle, **arrays)
-            os.replace(temporary, path)
-        finally:
-            temporary.unlink(missing_ok=True)
         return path
 
 
@@ -142,9 +141,12 @@ def load_map_cache(path: str | Path) -> MapCache:
                           neighbors=tuple(values[f"neighbors_{l}"] for l in range(levels)),
                           pools=tuple(values[f"pools_{l}"] for l in range(levels - 1)),
                           upsamples=tuple(values[f"upsamples_{l}"] for l in range(levels - 1)))
-        features = {name[len(_FEATURE_PREFIX):]: value for name, value in values.items()
-                    if name.startswith(_FEATURE_PREFIX)}
-        cache = MapCache(pyramid=pyramid, features=features, normals=values["normals"],
+        features = CloudFeatures(**{f.name: values[_FEATURE_PREFIX + f.name]
+                                    for f in fields(CloudFeatures)})
+        grouping = Grouping(assignment=values["assignment"], patches=values["patches"],
+                            mask=values["patch_mask"])
+        cloud = PreparedCloud(pyramid=pyramid, grouping=grouping, features=features)
+        cache = MapCache(cloud=cloud, normals=values["normals"],
                          model_fingerprint=str(values["model_fingerprint"]),
                          points_sha256=str(values["points_sha256"]),
                          source_sha256=str(values["source_sha256"]),

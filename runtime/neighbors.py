@@ -94,9 +94,9 @@ def calibrate_neighbor_limits(clouds: list, config: ModelConfig, percentile: flo
     """Neighbour and pooling limits that cover ``percentile`` % of the points of sample clouds.
 
     For every cloud the pyramid levels are built as in ``build_pyramid`` (level voxels
-    ``config.level_voxels``), then every level-l point counts the level-l points within
-    ``config.level_radii[l]`` (itself included), and every level-(l+1) point counts the level-l
-    points within ``config.level_radii[l]`` (the pooling neighbourhood). The limit of a level is
+    ``config.geometry.level_voxels``), then every level-l point counts the level-l points within
+    ``config.geometry.level_radii[l]`` (itself included), and every level-(l+1) point counts the level-l
+    points within ``config.geometry.level_radii[l]`` (the pooling neighbourhood). The limit of a level is
     ``ceil(np.percentile(counts of all clouds, percentile))``, at least 1.
 
     Args:
@@ -117,12 +117,12 @@ def calibrate_neighbor_limits(clouds: list, config: ModelConfig, percentile: flo
     percentile = float(percentile)
     if not np.isfinite(percentile) or not 0.0 < percentile <= 100.0:
         raise UppnetError(f"calibrate_neighbor_limits: percentile must be in (0, 100], got {percentile}")
-    radii = config.level_radii
-    neighbor_counts: list[list[np.ndarray]] = [[] for _ in range(config.num_levels)]
-    pool_counts: list[list[np.ndarray]] = [[] for _ in range(config.num_levels - 1)]
+    radii = config.geometry.level_radii
+    neighbor_counts: list[list[np.ndarray]] = [[] for _ in range(config.geometry.num_levels)]
+    pool_counts: list[list[np.ndarray]] = [[] for _ in range(config.geometry.num_levels - 1)]
     for index, cloud in enumerate(clouds):
         cloud = check_points(cloud, f"calibrate_neighbor_limits: cloud {index}")
-        levels = subsample_levels(cloud, config.level_voxels)
+        levels = subsample_levels(cloud, config.geometry.level_voxels)
         trees = [cKDTree(level) for level in levels]
         for level, tree in enumerate(trees):
             neighbor_counts[level].append(_count_within(tree, levels[level], radii[level], workers))

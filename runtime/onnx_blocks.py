@@ -173,7 +173,9 @@ def block_names(num_levels: int) -> tuple[str, ...]:
 
 
 class OnnxBlocks(OnnxSessions):
-    """The learned blocks of an exported UPPNet, one method per block (plain NumPy in and out).
+    """The learned blocks of an exported UPPNet, one method per block (plain NumPy in and out):
+    ``uppnet_runtime.learned_blocks.LearnedBlocks`` backed by onnxruntime, with the slack scores
+    of the manifest.
 
     Args:
         manifest: the model folder's Manifest.
@@ -185,7 +187,9 @@ class OnnxBlocks(OnnxSessions):
 
     def __init__(self, manifest: Manifest, threads: int | None = None):
         super().__init__(manifest, threads)
-        expected = block_names(manifest.config.num_levels)
+        self.super_slack = float(manifest.constant("super_slack"))
+        self.point_slack = float(manifest.constant("point_slack"))
+        expected = block_names(manifest.config.geometry.num_levels)
         missing = [name for name in expected if name not in manifest.graphs]
         if missing:
             raise UppnetError(f"model lacks the graphs {missing} of a {len(expected)}-block UPPNet",
@@ -227,7 +231,7 @@ class OnnxBlocks(OnnxSessions):
         (n_{L-1}, super_dim)), float32."""
         config = self.manifest.config
         points, neighbors = pyramid.points, pyramid.neighbors
-        current = np.ones((points[0].shape[0], config.input_dim), dtype=np.float32)
+        current = np.ones((points[0].shape[0], config.network.input_dim), dtype=np.float32)
         skips = []
         for level in range(pyramid.num_levels):
             if level == 0:

@@ -10,8 +10,8 @@ register_sides``, with ``OnnxSteps``: the learned blocks evaluated by onnxruntim
     super point matches -> point scores (ONNX) -> Sinkhorn -> point matches -> RANSAC
     -> the winner and the "registered" decision -> optional point-to-plane ICP (open3d)
 
-The map's side (pyramid, grouping, backbone outputs, neighbour features, ICP normals) does not
-depend on the query: ``index_map`` computes it once as a ``MapCache`` that many queries reuse
+The map's PreparedCloud (pyramid, groups, backbone outputs) and its ICP normals do not depend on
+the query: ``index_map`` computes them once as a ``MapCache`` that many queries reuse
 (``register(..., map_cache=cache)``), and that can be saved to a file.
 """
 
@@ -24,19 +24,16 @@ import numpy as np
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.grouping import group_points
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
-from uppnet_runtime.pyramid import Pyramid, build_pyramid
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
-from uppnet_runtime.registration import (CloudSide, Stopwatch, cloud_side, gather_padded,
-                                         neighbor_features, register_sides)
+from uppnet_runtime.prepared_cloud import prepare_cloud
+from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.submaps import whole_map_submap
+from uppnet_runtime.timing import Stopwatch
 
-__all__ = ["OnnxSteps", "RegistrationOutcome", "Registrar", "gather_padded", "neighbor_features",
-           "scale_transform", "whole_map_submap"]
+__all__ = ["RegistrationOutcome", "Registrar", "scale_transform"]
 
 
 def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
@@ -44,36 +41,6 @@ def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
     scaled = np.array(transform, dtype=np.float64)
     scaled[:3, 3] *= factor
     return scaled
-
-
-class OnnxSteps:
-    """``uppnet_runtime.registration.LearnedSteps`` backed by the exported graphs (OnnxBlocks)
-    and the slack scores of the manifest."""
-
-    def __init__(self, blocks: OnnxBlocks, manifest: Manifest):
-        self.blocks = blocks
-        self.super_slack = float(manifest.constant("super_slack"))
-        self.point_slack = float(manifest.constant("point_slack"))
-
-    def backbone(self, pyramid: Pyramid) -> tuple[np.ndarray, np.ndarray]:
-        return self.blocks.backbone(pyramid)
-
-    def attention(self, query_features: np.ndarray, submap_features: np.ndarray,
-                  submap_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.blocks.attention(query_features, submap_features, submap_mask)
-
-    def proposal_distances(self, query_tokens: np.ndarray, submap_tokens: np.ndarray,
-                           submap_mask: np.ndarray) -> np.ndarray:
-        return self.blocks.proposal(query_tokens, submap_tokens, submap_mask)
-
-    def super_point_scores(self, map_tokens: np.ndarray, query_tokens: np.ndarray,
-                           map_neighbor: np.ndarray, query_neighbor: np.ndarray) -> np.ndarray:
-        return self.blocks.super_matching(map_tokens[None], query_tokens[None],
-                                          map_neighbor[None], query_neighbor[None])
-
-    def point_scores(self, map_patch_features: np.ndarray,
-                     query_patch_features: np.ndarray) -> np.ndarray:
-        return self.blocks.point_matching(map_patch_features, query_patch_features)
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +75,6 @@ class Registrar:
         self.manifest: Manifest = load_model_dir(model_dir)
         self.threads = default_threads() if threads is None else threads
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
-        self.steps = OnnxSteps(self.blocks, self.manifest)
         self.icp = icp
         self._fingerprint = self.manifest.fingerprint()
 
@@ -122,27 +88,15 @@ class Registrar:
 
     # the map side ----------------------------------------------------------------------------
     def index_map(self, map_points: np.ndarray, with_normals: bool = True) -> MapCache:
-        """Pyramid, grouping, backbone outputs and (optionally) ICP normals of a map.
+        """The map's PreparedCloud (with features) and (optionally) ICP normals as a MapCache.
 
-        map_points: (N, 3) float map cloud (model units). Returns the MapCache whose features
-        are "point_features" (N_0, point_dim), "super_features" (M, super_dim),
-        "neighbor_features" (M, point_dim) float32, "patches" (M, P) int64, "patch_mask" (M, P).
+        map_points: (N, 3) float map cloud (model units).
         """
-        config = self.config
-        pyramid = build_pyramid(map_points, config, workers=self.threads)
-        grouping = group_points(pyramid.points[0], pyramid.super_points, config.patch_size,
-                                workers=self.threads)
-        side = cloud_side(self.steps, pyramid, grouping.patches, grouping.mask)
-        normals = map_normals(pyramid.points[0], config, self.icp) if with_normals \
+        cloud = prepare_cloud(map_points, self.config, self.blocks.backbone, workers=self.threads)
+        normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
             else np.zeros((0, 3), dtype=np.float32)
-        return MapCache(
-            pyramid=pyramid,
-            features={"point_features": side.point_features,
-                      "super_features": side.super_features,
-                      "neighbor_features": side.neighbor_features,
-                      "patches": side.patches, "patch_mask": side.patch_mask},
-            normals=normals, model_fingerprint=self._fingerprint,
-            points_sha256=points_sha256(map_points))
+        return MapCache(cloud=cloud, normals=normals, model_fingerprint=self._fingerprint,
+                        points_sha256=points_sha256(map_points))
 
     def cached_map_index(self, map_file: str | Path, cache_file: str | Path,
                          scale: float = 1.0) -> MapCache:
@@ -212,36 +166,25 @@ class Registrar:
         """``register`` that also returns the coarse transform and the ICP's numbers."""
         config = self.config
         stopwatch = Stopwatch()
-        map_cache = self._map_side(map_points, map_cache, need_normals=refine)
-        features = map_cache.features
-        map_side = CloudSide(pyramid=map_cache.pyramid, patches=features["patches"],
-                             patch_mask=features["patch_mask"],
-                             point_features=features["point_features"],
-                             super_features=features["super_features"],
-                             neighbor_features=features["neighbor_features"])
-        stopwatch.lap("map_index")
-        query_pyramid = build_pyramid(query_points, config, workers=self.threads)
-        query_grouping = group_points(query_pyramid.points[0], query_pyramid.super_points,
-                                      config.patch_size, workers=self.threads)
-        stopwatch.lap("pyramid")
-
-        query_side = cloud_side(self.steps, query_pyramid, query_grouping.patches,
-                                query_grouping.mask)
-        stopwatch.lap("backbone")
-
-        pair = register_sides(self.steps, map_side, query_side, config, seed=seed, topk=topk,
+        with stopwatch.stage("map_index"):
+            map_cache = self._map_side(map_points, map_cache, need_normals=refine)
+        with stopwatch.stage("pyramid"):
+            query_cloud = prepare_cloud(query_points, config, workers=self.threads)
+        with stopwatch.stage("backbone"):
+            query_cloud = query_cloud.with_features(self.blocks.backbone)
+        map_cloud = map_cache.cloud
+        pair = register_sides(self.blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                               use_submaps=use_submaps, use_structured=use_structured,
                               stopwatch=stopwatch, caller="register")
         coarse = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
         transformation, report = coarse, None
         if refine and pair.registered:
-            map_level0 = map_side.points
-            normals = map_cache.normals if map_cache.normals.shape[0] == map_level0.shape[0] \
-                else map_normals(map_level0, config, self.icp)
-            report = refine_point_to_plane(query_side.points, map_level0, normals, coarse, config,
-                                           self.icp)
+            with stopwatch.stage("refine"):
+                normals = map_cache.normals if map_cache.normals.shape[0] == map_cloud.points.shape[0] \
+                    else map_normals(map_cloud.points, config, self.icp)
+                report = refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
+                                               config, self.icp)
             transformation = report.transformation
-            stopwatch.lap("refine")
         result = pair.result(stopwatch.finish(), transformation=transformation)
         return RegistrationOutcome(result=result, coarse_transformation=coarse,
                                    refinement=report)

@@ -1,7 +1,7 @@
 """The KPConv point pyramid: points, neighbours, pooling and upsampling indices per level.
 
-Level 0 is the input subsampled at ``config.voxel``; level l is level l-1 subsampled at
-``config.level_voxels[l]``. Every index array is int64 and uses the number of points of the level
+Level 0 is the input subsampled at ``config.geometry.voxel``; level l is level l-1 subsampled at
+``config.geometry.level_voxels[l]``. Every index array is int64 and uses the number of points of the level
 it points into as its shadow (padding) index.
 """
 
@@ -107,16 +107,16 @@ def build_pyramid(points: np.ndarray, config: ModelConfig, workers: int = 1) -> 
     points = check_points(points, "build_pyramid: points")
     if points.shape[0] == 0:
         raise UppnetError("build_pyramid: the point cloud is empty")
-    levels = subsample_levels(points, config.level_voxels)
+    levels = subsample_levels(points, config.geometry.level_voxels)
     trees = [cKDTree(level) for level in levels]
-    radii = config.level_radii
+    radii = config.geometry.level_radii
     neighbors = tuple(
         query_tree_neighbors(trees[level], levels[level], radii[level],
-                             config.neighbor_limits[level], workers)
+                             config.geometry.neighbor_limits[level], workers)
         for level in range(len(levels)))
     pools = tuple(
         query_tree_neighbors(trees[level], levels[level + 1], radii[level],
-                             config.pool_limits[level], workers)
+                             config.geometry.pool_limits[level], workers)
         for level in range(len(levels) - 1))
     upsamples = tuple(
         np.asarray(trees[level + 1].query(levels[level], k=1, workers=workers)[1],

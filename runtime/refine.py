@@ -18,7 +18,7 @@ from uppnet_runtime.config import ModelConfig
 
 @dataclass(frozen=True)
 class IcpCriteria:
-    """Settings of the final ICP, in units of the model's voxel (config.voxel).
+    """Settings of the final ICP, in units of the model's voxel (config.geometry.voxel).
 
     distance_voxels: largest source-target distance of a correspondence (x voxel).
     normal_radius_voxels: radius of the map normal estimation (x voxel).
@@ -67,7 +67,7 @@ def map_normals(points: np.ndarray, config: ModelConfig, criteria: IcpCriteria =
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-        radius=criteria.normal_radius_voxels * config.voxel,
+        radius=criteria.normal_radius_voxels * config.geometry.voxel,
         max_nn=criteria.normal_max_neighbors))
     return np.asarray(cloud.normals, dtype=np.float32)
 
@@ -84,7 +84,7 @@ def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals
     source_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, np.float64)))
     target_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, np.float64)))
     target_cloud.normals = o3d.utility.Vector3dVector(np.asarray(target_normals, np.float64))
-    distance = criteria.distance_voxels * config.voxel
+    distance = criteria.distance_voxels * config.geometry.voxel
     initial = np.asarray(initial, dtype=np.float64)
     before = registration.evaluate_registration(source_cloud, target_cloud, distance, initial)
     after = registration.registration_icp(

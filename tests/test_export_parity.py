@@ -93,7 +93,7 @@ def examples(exported: Exported) -> list:
 
 def test_cli_writes_a_complete_manifest(exported: Exported):
     manifest = load_model_dir(exported.model_dir)
-    assert list(manifest.graphs) == list(block_names(manifest.config.num_levels))
+    assert list(manifest.graphs) == list(block_names(manifest.config.geometry.num_levels))
     assert manifest.config == exported.model.config
     assert manifest.checkpoint == {"file": "untrained.pt",
                                    "sha256": sha256_file(exported.checkpoint)}
@@ -202,7 +202,7 @@ def kitti_pair(root: Path, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.nd
 
 def test_onnx_pipeline_matches_reference_on_the_kitti_excerpt(exported: Exported, kitti_excerpt):
     map_points, query, _ = kitti_pair(kitti_excerpt)
-    voxel = exported.model.config.voxel
+    voxel = exported.model.config.geometry.voxel
     assert voxel_subsample(map_points, voxel).shape[0] > voxel_subsample(query, voxel).shape[0] \
         > 1_000
     registrar = Registrar(exported.model_dir, threads=1)
@@ -216,7 +216,7 @@ def test_onnx_pipeline_matches_reference_on_the_kitti_excerpt(exported: Exported
 def test_onnx_backbone_matches_torch_on_the_whole_map(exported: Exported):
     registrar = Registrar(exported.model_dir, threads=1)
     cache = registrar.index_map(exported.map_points, with_normals=False)
-    pyramid = cache.pyramid
+    pyramid = cache.cloud.pyramid
     with torch.no_grad():
         point_features, super_features = exported.model.extract(
             *[[torch.from_numpy(a) for a in arrays] for arrays in
@@ -224,7 +224,7 @@ def test_onnx_backbone_matches_torch_on_the_whole_map(exported: Exported):
     for name, reference in (("point_features", point_features),
                             ("super_features", super_features)):
         reference = reference.numpy()
-        difference = float(np.max(np.abs(cache.features[name] - reference)))
+        difference = float(np.max(np.abs(getattr(cache.cloud.computed, name) - reference)))
         assert difference <= BLOCK_MAX_ABS * max(1.0, float(np.max(np.abs(reference)))), name
 
 
@@ -240,7 +240,7 @@ def test_map_cache_reproduces_the_uncached_result(exported: Exported, tmp_path: 
     np.testing.assert_array_equal(cached.transformation, direct.transformation)
     assert cached.submap_index == direct.submap_index
     assert cached.inlier_count == direct.inlier_count
-    assert cache.normals.shape == (cache.pyramid.points[0].shape[0], 3)
+    assert cache.normals.shape == (cache.cloud.pyramid.points[0].shape[0], 3)
 
     with pytest.raises(UppnetError, match="built from other map points"):
         registrar.register(map_points[:-1], query, map_cache=cache, **options)
@@ -293,13 +293,13 @@ def test_cached_map_index_creates_reuses_and_refuses(exported: Exported, tmp_pat
     written = cache_file.stat().st_mtime_ns
     again = registrar.cached_map_index(map_file, cache_file)
     assert cache_file.stat().st_mtime_ns == written  # reused, not rewritten
-    np.testing.assert_array_equal(again.features["super_features"],
-                                  first.features["super_features"])
+    np.testing.assert_array_equal(again.cloud.computed.super_features,
+                                  first.cloud.computed.super_features)
     rescaled = registrar.cached_map_index(map_file, cache_file, scale=0.5)
     assert rescaled.scale == 0.5 and load_map_cache(cache_file).scale == 0.5  # stale: rebuilt
-    np.testing.assert_allclose(rescaled.pyramid.points[0].max(axis=0),
+    np.testing.assert_allclose(rescaled.cloud.pyramid.points[0].max(axis=0),
                                voxel_subsample(exported.map_points[::4] * np.float32(0.5),
-                                               exported.model.config.voxel).max(axis=0),
+                                               exported.model.config.geometry.voxel).max(axis=0),
                                atol=1e-4)
     foreign = tmp_path / "notes.txt"
     foreign.write_text("keep me")

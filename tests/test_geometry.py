@@ -207,14 +207,14 @@ def pyramid_cloud():
 
 
 def test_build_pyramid_levels_shapes_and_indices(pyramid_cloud):
-    config = ModelConfig(neighbor_limits=(24, 16, 12), pool_limits=(10, 20))
+    config = ModelConfig().replace(neighbor_limits=(24, 16, 12), pool_limits=(10, 20))
     pyramid = build_pyramid(pyramid_cloud, config)
     pyramid.validate()
     assert pyramid.num_levels == 3
-    assert config.level_voxels == (1.0, 2.0, 4.0)
+    assert config.geometry.level_voxels == (1.0, 2.0, 4.0)
 
     expected_levels = [voxel_subsample(pyramid_cloud, 1.0)]
-    for voxel in config.level_voxels[1:]:
+    for voxel in config.geometry.level_voxels[1:]:
         expected_levels.append(voxel_subsample(expected_levels[-1], voxel))
     for level, expected in enumerate(expected_levels):
         np.testing.assert_array_equal(pyramid.points[level], expected)
@@ -225,24 +225,24 @@ def test_build_pyramid_levels_shapes_and_indices(pyramid_cloud):
     for level in range(3):
         n = pyramid.num_points[level]
         neighbors = pyramid.neighbors[level]
-        assert neighbors.shape == (n, config.neighbor_limits[level])
+        assert neighbors.shape == (n, config.geometry.neighbor_limits[level])
         assert neighbors.dtype == np.int64
         assert neighbors.min() >= 0 and neighbors.max() <= n
         assert_neighbors_match(neighbors, pyramid.points[level], pyramid.points[level],
-                               config.level_radii[level], config.neighbor_limits[level])
+                               config.geometry.level_radii[level], config.geometry.neighbor_limits[level])
         np.testing.assert_array_equal(neighbors[:, 0], np.arange(n))  # itself, at distance 0
 
 
 def test_build_pyramid_pools_and_upsamples(pyramid_cloud):
-    config = ModelConfig(neighbor_limits=(24, 16, 12), pool_limits=(10, 20))
+    config = ModelConfig().replace(neighbor_limits=(24, 16, 12), pool_limits=(10, 20))
     pyramid = build_pyramid(pyramid_cloud, config, workers=2)
     for level in range(2):
         fine, coarse = pyramid.points[level], pyramid.points[level + 1]
-        radius = config.level_radii[level]
+        radius = config.geometry.level_radii[level]
         pools = pyramid.pools[level]
-        assert pools.shape == (len(coarse), config.pool_limits[level]) and pools.dtype == np.int64
+        assert pools.shape == (len(coarse), config.geometry.pool_limits[level]) and pools.dtype == np.int64
         assert pools.min() >= 0 and pools.max() <= len(fine)
-        assert_neighbors_match(pools, coarse, fine, radius, config.pool_limits[level])
+        assert_neighbors_match(pools, coarse, fine, radius, config.geometry.pool_limits[level])
         real = pools < len(fine)
         assert real[:, 0].all()  # every coarse point pools at least one fine point
         gathered = np.concatenate([fine, np.zeros((1, 3), np.float32)])[pools]
@@ -286,7 +286,7 @@ def test_build_pyramid_on_a_real_kitti_scan(kitti_excerpt):
     config = ModelConfig()
     pyramid = build_pyramid(points, config)
     pyramid.validate()
-    occupied = np.unique(np.floor(points.astype(np.float64) / config.voxel), axis=0)
+    occupied = np.unique(np.floor(points.astype(np.float64) / config.geometry.voxel), axis=0)
     assert pyramid.num_points[0] == len(occupied)
     sizes = pyramid.num_points
     assert sizes[0] > sizes[1] > sizes[2] > 10
@@ -358,21 +358,21 @@ def test_calibrate_neighbor_limits_is_the_percentile_of_brute_force_counts(perce
     rng = np.random.default_rng(7)
     clouds = [random_cloud(rng, 1500, (-12.0, -12.0, -1.5), (12.0, 12.0, 1.5)),
               random_cloud(rng, 700, (0.0, 0.0, 0.0), (8.0, 20.0, 2.0))]
-    config = ModelConfig(voxel=0.8)
+    config = ModelConfig().replace(voxel=0.8)
     limits = calibrate_neighbor_limits(clouds, config, percentile=percentile)
 
     per_cloud = []
     for cloud in clouds:
-        levels = [voxel_subsample(cloud, config.level_voxels[0])]
-        for voxel in config.level_voxels[1:]:
+        levels = [voxel_subsample(cloud, config.geometry.level_voxels[0])]
+        for voxel in config.geometry.level_voxels[1:]:
             levels.append(voxel_subsample(levels[-1], voxel))
-        per_cloud.append(reference_counts(levels, config.level_radii))
+        per_cloud.append(reference_counts(levels, config.geometry.level_radii))
     expected_neighbors = tuple(
         max(1, math.ceil(np.percentile(np.concatenate([c[0][l] for c in per_cloud]), percentile)))
-        for l in range(config.num_levels))
+        for l in range(config.geometry.num_levels))
     expected_pools = tuple(
         max(1, math.ceil(np.percentile(np.concatenate([c[1][l] for c in per_cloud]), percentile)))
-        for l in range(config.num_levels - 1))
+        for l in range(config.geometry.num_levels - 1))
     assert limits == {"neighbor_limits": expected_neighbors, "pool_limits": expected_pools}
     assert all(isinstance(v, int) and v >= 1 for v in limits["neighbor_limits"] + limits["pool_limits"])
     if percentile == 100.0:
@@ -380,7 +380,7 @@ def test_calibrate_neighbor_limits_is_the_percentile_of_brute_force_counts(perce
         calibrated = config.replace(neighbor_limits=limits["neighbor_limits"],
                                     pool_limits=limits["pool_limits"])
         pyramid = build_pyramid(clouds[0], calibrated)
-        for level in range(config.num_levels):
+        for level in range(config.geometry.num_levels):
             n = pyramid.num_points[level]
             np.testing.assert_array_equal((pyramid.neighbors[level] < n).sum(axis=1),
                                           per_cloud[0][0][level])

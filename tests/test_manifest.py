@@ -79,7 +79,7 @@ def model_dir(tmp_path: Path) -> Path:
 # --- the good folder -------------------------------------------------------------------------
 def test_good_folder_round_trips_and_runs(model_dir: Path):
     manifest = load_model_dir(model_dir)
-    assert manifest.format_version == 1
+    assert manifest.format_version == FORMAT_VERSION == 2
     assert manifest.config == ModelConfig()
     assert manifest.constant("super_slack") == 1.25
     assert manifest.graphs[GRAPH_NAME].inputs[1] == TensorSpec("index", "int64", ("m",))
@@ -127,8 +127,8 @@ def _invalid_json(folder: Path) -> None:
     (folder / MANIFEST_NAME).write_text('{"format_version": 1, "config": ')
 
 
-def _format_two(folder: Path) -> None:
-    edit_manifest(folder, lambda v: v.update(format_version=2))
+def _format_three(folder: Path) -> None:
+    edit_manifest(folder, lambda v: v.update(format_version=3))
 
 
 def _missing_onnx(folder: Path) -> None:
@@ -143,7 +143,7 @@ def _hash_mismatch(folder: Path) -> None:
 
 
 def _unknown_config_key(folder: Path) -> None:
-    edit_manifest(folder, lambda v: v["config"].update(kernel_size_typo=3))
+    edit_manifest(folder, lambda v: v["config"]["network"].update(kernel_size_typo=3))
 
 
 def _corrupt_onnx_rehashed(folder: Path) -> None:
@@ -157,11 +157,11 @@ BAD_FOLDERS = {
     "missing_folder": (_missing_folder, "model folder not found"),
     "missing_manifest": (_missing_manifest, "manifest.json not found"),
     "invalid_json": (_invalid_json, "manifest is not valid JSON"),
-    "format_two": (_format_two,
-                   "model manifest format 2 is not supported by this runtime (expects 1)"),
+    "format_three": (_format_three,
+                     "model manifest format 3 is not supported by this runtime (expects 2)"),
     "missing_onnx": (_missing_onnx, "graph 'gather' file is missing"),
     "hash_mismatch": (_hash_mismatch, "sha256 of graph 'gather' does not match the manifest"),
-    "unknown_config_key": (_unknown_config_key, "unknown config keys ['kernel_size_typo']"),
+    "unknown_config_key": (_unknown_config_key, "unknown config keys ['network.kernel_size_typo']"),
     "corrupt_onnx": (_corrupt_onnx_rehashed, "onnxruntime cannot load graph 'gather'"),
 }
 
@@ -233,3 +233,17 @@ def test_infer_exits_2_with_one_line_for_each_bad_folder(tmp_path: Path):
         assert len(lines) == 1 and lines[0].startswith("error: "), (case, result.stderr)
         assert expected in lines[0], (case, lines[0])
         assert "Traceback" not in result.stderr
+
+
+def test_format_one_flat_config_is_converted(model_dir: Path):
+    """A format-1 manifest (one flat config record, training keys included) loads as format 2
+    with the same values; an unknown flat key is still refused."""
+    changed = ModelConfig().replace(voxel=0.5, super_topk=8, min_inliers=12)
+    flat = {key: value for section in changed.to_dict().values() for key, value in section.items()}
+    flat.update(train_submaps=3, lambda_g=1.0)
+    edit_manifest(model_dir, lambda v: v.update(format_version=1, config=flat))
+    manifest = load_model_dir(model_dir)
+    assert manifest.format_version == 2 and manifest.config == changed
+    edit_manifest(model_dir, lambda v: v["config"].update(voxel_typo=1.0))
+    with pytest.raises(UppnetError, match=r"unknown config keys \['voxel_typo'\]"):
+        load_model_dir(model_dir)

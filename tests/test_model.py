@@ -1,5 +1,6 @@
-"""The UPPNet model: shapes and masks, gradients, the torch Sinkhorn twin, submap tiling, the
-registration post-processing, and an overfit-then-register run on one simulated pair."""
+"""The UPPNet model: shapes and masks, gradients, the torch Sinkhorn twin, submap tiling, and an
+overfit-then-register run on one simulated pair (the NumPy matching stages are tested torch-free
+in tests/test_matching_stages.py)."""
 
 from __future__ import annotations
 
@@ -12,18 +13,18 @@ from uppnet.kpconv import KPConv
 from uppnet.model import UPPNet
 from uppnet.pipeline import register_reference
 from uppnet.sample import make_sample
+from uppnet.train_config import SupervisionConfig
 from uppnet.sinkhorn import log_sinkhorn as torch_log_sinkhorn
 from uppnet_runtime import metrics
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.registration import (Matches, cap_matches, choose_candidate, estimate_candidate,
-                                         point_matches, registration_decision, super_point_matches)
 from uppnet_runtime.se3 import invert_transform, make_transform, rotation_about_z, transform_points
 from uppnet_runtime.sinkhorn import log_sinkhorn as numpy_log_sinkhorn
 from uppnet_runtime.submaps import query_half_size, tile_submaps
 
 # A narrow network so the tests stay fast; the structure is the default one.
 SMALL = ModelConfig().replace(encoder_dims=(16, 32, 64), super_dim=64, descriptor_dim=64,
-                              point_dim=32, sinkhorn_iters=50, train_point_patches=32)
+                              point_dim=32, sinkhorn_iters=50)
+SUPERVISION = SupervisionConfig(train_point_patches=32)
 
 
 @pytest.fixture(scope="module")
@@ -90,13 +91,13 @@ def test_sample_and_model_shapes(pair, crop_radius):
     map_points, query_points, T = pair
     if crop_radius is not None:
         query_points = _crop(query_points, np.zeros(3), crop_radius)
-    sample = make_sample(map_points, query_points, T, SMALL, rng=np.random.default_rng(0))
+    sample = make_sample(map_points, query_points, T, SMALL, SUPERVISION, rng=np.random.default_rng(0))
     num_map = [p.shape[0] for p in sample.map_points]
     num_query = [p.shape[0] for p in sample.query_points]
     M, Q = num_map[-1], num_query[-1]
     S, K = sample.submap_members.shape
-    P = SMALL.patch_size
-    assert 1 <= S <= SMALL.train_submaps
+    P = SMALL.geometry.patch_size
+    assert 1 <= S <= SUPERVISION.train_submaps
     np.testing.assert_array_equal(sample.submap_mask, sample.submap_members < M)
     assert sample.submap_mask[:, 0].all() and sample.submap_mask.sum(axis=1).max() == K
     assert sample.map_patches.shape == (M, P) and sample.query_patches.shape == (Q, P)
@@ -107,7 +108,7 @@ def test_sample_and_model_shapes(pair, crop_radius):
     padded_rows = ~sample.submap_mask[0]
     assert np.all(sample.super_labels[:K][padded_rows] == 0)
     B = sample.patch_pairs.shape[0]
-    assert 0 < B <= SMALL.train_point_patches
+    assert 0 < B <= SUPERVISION.train_point_patches
     assert sample.point_labels.shape == (B, P + 1, P + 1)
     # every real row of a point label matrix has a positive or the slack entry
     row_valid = sample.map_patch_mask[sample.patch_pairs[:, 0]]
@@ -122,14 +123,14 @@ def test_sample_and_model_shapes(pair, crop_radius):
     with torch.no_grad():
         point_features, super_features = model.extract(ts.map_points, ts.map_neighbors,
                                                        ts.map_pools, ts.map_upsamples)
-        assert point_features.shape == (num_map[0], SMALL.point_dim)
-        assert super_features.shape == (M, SMALL.super_dim)
+        assert point_features.shape == (num_map[0], SMALL.network.point_dim)
+        assert super_features.shape == (M, SMALL.network.super_dim)
         _, query_super = model.extract(ts.query_points, ts.query_neighbors, ts.query_pools,
                                        ts.query_upsamples)
         submap_features = model.submap_features(super_features, ts.submap_members)
         query_tokens, submap_tokens = model.attention(query_super, submap_features, ts.submap_mask)
-        assert query_tokens.shape == (S, Q, SMALL.super_dim)
-        assert submap_tokens.shape == (S, K, SMALL.super_dim)
+        assert query_tokens.shape == (S, Q, SMALL.network.super_dim)
+        assert submap_tokens.shape == (S, K, SMALL.network.super_dim)
         # padded submap slots do not reach the real tokens
         scrambled = torch.where(ts.submap_mask[:, :, None], submap_features,
                                 torch.randn_like(submap_features) * 10)
@@ -146,17 +147,17 @@ def test_sample_and_model_shapes(pair, crop_radius):
         distances = model.proposal(query_tokens, submap_tokens, ts.submap_mask)
         assert distances.shape == (S,)
         assert torch.all(distances >= 0) and torch.all(distances <= 2 ** 0.5 + 1e-5)
-        losses = model.training_losses(ts)
+        losses = model.training_losses(ts, SUPERVISION)
     for value in losses.as_floats().values():
         assert np.isfinite(value) and value > 0
 
 
 def test_gradients_reach_every_parameter(pair):
     map_points, query_points, T = pair
-    sample = make_sample(map_points, query_points, T, SMALL, rng=np.random.default_rng(1)).to_torch()
+    sample = make_sample(map_points, query_points, T, SMALL, SUPERVISION, rng=np.random.default_rng(1)).to_torch()
     torch.manual_seed(0)
     model = UPPNet(SMALL)
-    losses = model.training_losses(sample)
+    losses = model.training_losses(sample, SUPERVISION)
     losses.total.backward()
     torch.testing.assert_close(losses.total, losses.submap + losses.super_point + losses.point)
     missing = [name for name, parameter in model.named_parameters()
@@ -188,74 +189,23 @@ def test_tile_submaps_grid_and_members():
     assert np.all(tiles.members[~tiles.mask] == sparse.shape[0])
 
 
-# --- registration post-processing ----------------------------------------------------------
-
-def test_super_point_matches_topk_threshold_and_structure():
-    rng = np.random.default_rng(0)
-    config = ModelConfig().replace(super_topk=2, super_threshold=0.05)
-    query_super = rng.uniform(-40, 40, size=(30, 3))
-    turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
-    map_super = np.concatenate([transform_points(turn, query_super), rng.uniform(-40, 40, (10, 3))])
-    members = np.arange(map_super.shape[0])
-    probabilities = np.full((40, 30), 1e-4)
-    probabilities[np.arange(30), np.arange(30)] = 0.6          # true partners
-    wrong = rng.permutation(30)[:8]
-    probabilities[30 + np.arange(8), wrong] = 0.3             # outliers on 8 query points
-    log_assignment = np.full((41, 31), -np.inf)
-    log_assignment[:40, :30] = np.log(probabilities)
-    plain = super_point_matches(log_assignment, members, map_super, query_super, config,
-                                use_structured=False)
-    assert plain.count == 38
-    structured = super_point_matches(log_assignment, members, map_super, query_super, config)
-    pairs = set(zip(structured.map_index.tolist(), structured.query_index.tolist()))
-    assert {(i, i) for i in range(30)} <= pairs and len(pairs) < 38
-
-
-def test_point_matches_merge_cap_and_ransac():
-    rng = np.random.default_rng(1)
-    config = ModelConfig().replace(point_topk=1, point_threshold=0.1, max_correspondences=50)
-    query = rng.uniform(-20, 20, size=(60, 3))
-    turn = make_transform(rotation_about_z(1.0), np.array([10.0, -4.0, 1.0]))
-    map_points = transform_points(turn, query)
-    # two patch pairs that both see points 0..9 (duplicates), padded slots at the end
-    map_patches = np.array([np.r_[np.arange(10), [60, 60]], np.r_[np.arange(5, 15), [60, 60]]])
-    query_patches = map_patches.copy()
-    log_assignments = np.full((2, 13, 13), -np.inf)
-    for pair in range(2):
-        block = np.full((10, 10), np.log(0.01))
-        np.fill_diagonal(block, np.log(0.9))
-        log_assignments[pair, :10, :10] = block
-    matches = point_matches(log_assignments, map_patches, query_patches, map_points, query, config)
-    np.testing.assert_array_equal(matches.map_index, np.arange(15))
-    np.testing.assert_array_equal(matches.query_index, np.arange(15))
-    capped = cap_matches(Matches(np.arange(5), np.arange(5), np.array([.1, .5, .2, .9, .3])), 2)
-    np.testing.assert_array_equal(capped.map_index, [1, 3])
-    candidate = estimate_candidate(0, matches, map_points, query, config)
-    assert candidate.ransac.inlier_count == 15
-    assert metrics.rotation_error_deg(candidate.ransac.transformation[:3, :3], turn[:3, :3]) < 1e-6
-    assert choose_candidate([]) == -1
-    assert registration_decision(15, 1.0, config)[0]
-    registered, reason = registration_decision(5, 1.0, config)
-    assert not registered and "min_inliers" in reason
-
-
 # --- overfit one pair, then register it with the reference pipeline -------------------------
 
 @pytest.mark.slow
 def test_overfit_then_register(pair):
     map_points, query_points, T = pair
-    sample = make_sample(map_points, query_points, T, SMALL, rng=np.random.default_rng(0)).to_torch()
+    sample = make_sample(map_points, query_points, T, SMALL, SUPERVISION, rng=np.random.default_rng(0)).to_torch()
     torch.manual_seed(0)
     model = UPPNet(SMALL)
     optimizer = torch.optim.Adam(model.parameters(), lr=2e-3)
     first = None
     for _ in range(100):
-        losses = model.training_losses(sample)
+        losses = model.training_losses(sample, SUPERVISION)
         optimizer.zero_grad()
         losses.total.backward()
         optimizer.step()
         first = float(losses.total.detach()) if first is None else first
-    last = float(model.training_losses(sample).total.detach())
+    last = float(model.training_losses(sample, SUPERVISION).total.detach())
     assert last < 0.5 * first
     # inference sees only the two clouds
     result = register_reference(model, map_points, query_points, SMALL, seed=0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.map_cache import (CACHE_FORMAT, MapCache, is_map_cache, load_map_cache,
                                       points_sha256)
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
+from uppnet_runtime.prepared_cloud import CloudFeatures, prepare_cloud
 from uppnet_runtime.pyramid import build_pyramid
 from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
 from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
@@ -58,12 +61,14 @@ def test_map_normals_are_unit_and_vertical_on_the_floor():
 def cache() -> MapCache:
     rng = np.random.default_rng(2)
     points = rng.uniform(-30, 30, (3000, 3)).astype(np.float32)
-    pyramid = build_pyramid(points, ModelConfig())
-    features = {"point_features": rng.normal(size=(pyramid.points[0].shape[0], 32))
-                .astype(np.float32),
-                "patches": np.arange(12, dtype=np.int64).reshape(3, 4)}
-    return MapCache(pyramid=pyramid, features=features,
-                    normals=np.zeros((pyramid.points[0].shape[0], 3), np.float32),
+    cloud = prepare_cloud(points, ModelConfig())
+    num_points, num_super = cloud.points.shape[0], cloud.super_points.shape[0]
+    features = CloudFeatures(
+        point_features=rng.normal(size=(num_points, 32)).astype(np.float32),
+        super_features=rng.normal(size=(num_super, 64)).astype(np.float32),
+        neighbor_features=rng.normal(size=(num_super, 32)).astype(np.float32))
+    return MapCache(cloud=dataclasses.replace(cloud, features=features),
+                    normals=np.zeros((num_points, 3), np.float32),
                     model_fingerprint="a" * 64, points_sha256=points_sha256(points),
                     source_sha256="b" * 64, scale=0.5)
 
@@ -74,14 +79,18 @@ def test_map_cache_round_trip(cache: MapCache, tmp_path):
     loaded = load_map_cache(path)
     assert (loaded.model_fingerprint, loaded.points_sha256, loaded.source_sha256, loaded.scale) \
         == (cache.model_fingerprint, cache.points_sha256, cache.source_sha256, 0.5)
-    assert loaded.pyramid.num_levels == cache.pyramid.num_levels
-    for level in range(cache.pyramid.num_levels):
-        np.testing.assert_array_equal(loaded.pyramid.points[level], cache.pyramid.points[level])
-        np.testing.assert_array_equal(loaded.pyramid.neighbors[level],
-                                      cache.pyramid.neighbors[level])
-    np.testing.assert_array_equal(loaded.features["point_features"],
-                                  cache.features["point_features"])
-    assert loaded.features["patches"].dtype == np.int64
+    assert loaded.cloud.pyramid.num_levels == cache.cloud.pyramid.num_levels
+    for level in range(cache.cloud.pyramid.num_levels):
+        np.testing.assert_array_equal(loaded.cloud.pyramid.points[level],
+                                      cache.cloud.pyramid.points[level])
+        np.testing.assert_array_equal(loaded.cloud.pyramid.neighbors[level],
+                                      cache.cloud.pyramid.neighbors[level])
+    for name in ("point_features", "super_features", "neighbor_features"):
+        np.testing.assert_array_equal(getattr(loaded.cloud.computed, name),
+                                      getattr(cache.cloud.computed, name))
+    np.testing.assert_array_equal(loaded.cloud.patches, cache.cloud.patches)
+    np.testing.assert_array_equal(loaded.cloud.grouping.assignment, cache.cloud.grouping.assignment)
+    assert loaded.cloud.patches.dtype == np.int64 and loaded.cloud.patch_mask.dtype == bool
     assert list(tmp_path.joinpath("sub").iterdir()) == [path]  # no partial file left
 
 

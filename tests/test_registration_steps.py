@@ -1,11 +1,12 @@
-"""The shared orchestration of uppnet_runtime.registration with NumPy stand-ins for the learned
-blocks: per-submap attention calls, padding, and the whole-map ablation tiling."""
+"""Submap proposal with NumPy stand-ins for the learned blocks: per-submap attention calls,
+padding, and the whole-map ablation tiling."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from uppnet_runtime.registration import attention_per_submap, gather_padded
+from uppnet_runtime.prepared_cloud import gather_padded
+from uppnet_runtime.submap_proposal import attention_per_submap
 from uppnet_runtime.submaps import tile_submaps, whole_map_submap
 
 

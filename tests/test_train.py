@@ -34,7 +34,7 @@ DEFAULT_CONFIG = REPO / "configs" / "train_default.toml"
 
 # A network small enough that a training step on a tiny pair takes well under a second.
 TINY_MODEL = dict(voxel=2.0, encoder_dims=[16, 32, 64], point_dim=16, super_dim=64,
-                  descriptor_dim=64, num_heads=2, sinkhorn_iters=10, train_point_patches=16,
+                  descriptor_dim=64, num_heads=2, sinkhorn_iters=10,
                   neighbor_limits=[16, 16, 16], pool_limits=[16, 16], patch_size=16, norm_groups=4)
 TINY_RANGE = 20
 TINY_HOP = 10
@@ -67,7 +67,7 @@ def tiny_index(tmp_path_factory) -> Path:
 def tiny_config(index: Path, out_dir: Path, **changes) -> TrainConfig:
     values = dict(train_index=str(index), val_index="", out_dir=str(out_dir), steps=3, seed=3,
                   checkpoint_every=2, validate_every=0, validate_at_end=False, num_threads=1,
-                  model=TINY_MODEL,
+                  model=TINY_MODEL, supervision=dict(train_point_patches=16),
                   augment=dict(crop_probability=0.0, jitter_sigma=0.01, jitter_clip=0.03),
                   log=dict(progress_bar=False, print_every=0, keep_checkpoints=0))
     values.update(changes)
@@ -89,7 +89,7 @@ def test_default_config_round_trips_through_toml(tmp_path):
     written.write_text(changed.to_toml())
     again = load_train_config(written)
     assert again == changed
-    assert again.model.neighbor_limits == (20, 21, 22) and again.model.voxel == 0.5
+    assert again.model.geometry.neighbor_limits == (20, 21, 22) and again.model.geometry.voxel == 0.5
     assert again.augment.crop_radius_min == 12.0
 
 
@@ -99,9 +99,9 @@ def test_model_table_overrides_and_relative_paths(tmp_path):
     path.write_text('train_index = "data/pairs.jsonl"\nsteps = 5\n[model]\nvoxel = 2\n'
                     "encoder_dims = [8, 16, 32]\n")
     config = load_train_config(path)
-    assert config.model.voxel == 2.0 and isinstance(config.model.voxel, float)
-    assert config.model.encoder_dims == (8, 16, 32)
-    assert config.model.num_levels == ModelConfig().num_levels
+    assert config.model.geometry.voxel == 2.0 and isinstance(config.model.geometry.voxel, float)
+    assert config.model.network.encoder_dims == (8, 16, 32)
+    assert config.model.geometry.num_levels == ModelConfig().geometry.num_levels
     assert config.train_index == str((tmp_path / "sub" / "data" / "pairs.jsonl").resolve())
     assert config.steps == 5
 
@@ -193,7 +193,7 @@ def test_augmentation_is_deterministic_and_keeps_small_crops_whole():
 
 # dataset -----------------------------------------------------------------------------------
 def test_dataset_shards_cover_each_epoch_once(tiny_index):
-    model_config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in TINY_MODEL.items()})
+    model_config = ModelConfig().replace(**TINY_MODEL)
     shards = [PairDataset(tiny_index, model_config, AugmentConfig(), seed=4, rank=r, world_size=2)
               for r in range(2)]
     assert [len(s) for s in shards] == [1, 1]  # 3 pairs over 2 ranks: the odd one is dropped

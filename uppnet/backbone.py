@@ -39,8 +39,8 @@ class EncoderStage(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, down_radius: float, down_sigma: float,
                  radius: float, sigma: float, num_blocks: int, config: ModelConfig):
         super().__init__()
-        common = dict(num_kernel_points=config.kernel_points, norm_groups=config.norm_groups,
-                      leaky_slope=config.leaky_slope, kernel_seed=config.kernel_seed)
+        common = dict(num_kernel_points=config.network.kernel_points, norm_groups=config.network.norm_groups,
+                      leaky_slope=config.network.leaky_slope, kernel_seed=config.network.kernel_seed)
         self.down = KPConvBlock(in_channels, out_channels, down_radius, down_sigma, **common)
         self.blocks = nn.ModuleList(
             KPConvBlock(out_channels, out_channels, radius, sigma, **common) for _ in range(num_blocks))
@@ -69,7 +69,7 @@ class DecoderStage(nn.Module):
         if final:
             self.layer = nn.Linear(width, out_channels)
         else:
-            self.layer = UnaryBlock(width, out_channels, config.norm_groups, config.leaky_slope)
+            self.layer = UnaryBlock(width, out_channels, config.network.norm_groups, config.network.leaky_slope)
 
     def forward(self, coarse_features: torch.Tensor, skip_features: torch.Tensor,
                 upsample: torch.Tensor) -> torch.Tensor:
@@ -93,26 +93,26 @@ class Backbone(nn.Module):
 
     def __init__(self, config: ModelConfig):
         super().__init__()
-        levels = config.num_levels
-        dims = tuple(int(d) for d in config.encoder_dims)
-        blocks = tuple(int(b) for b in config.encoder_blocks)
+        levels = config.geometry.num_levels
+        dims = tuple(int(d) for d in config.network.encoder_dims)
+        blocks = tuple(int(b) for b in config.network.encoder_blocks)
         if len(dims) != levels or len(blocks) != levels:
             raise UppnetError(f"config: encoder_dims {dims} and encoder_blocks {blocks} need "
                               f"{levels} entries (num_levels)")
-        radii, sigmas = config.level_radii, config.level_sigmas
+        radii, sigmas = config.geometry.level_radii, config.geometry.level_sigmas
         self.encoders = nn.ModuleList()
         for level in range(levels):
             source = max(level - 1, 0)
-            in_channels = config.input_dim if level == 0 else dims[level - 1]
+            in_channels = config.network.input_dim if level == 0 else dims[level - 1]
             self.encoders.append(EncoderStage(in_channels, dims[level], radii[source], sigmas[source],
                                               radii[level], sigmas[level], blocks[level], config))
         self.decoders = nn.ModuleList()  # decoders[l] produces level l, l = 0 .. L-2
         for level in range(levels - 1):
             final = level == 0
             self.decoders.append(DecoderStage(dims[level + 1], dims[level],
-                                              config.point_dim if final else dims[level],
+                                              config.network.point_dim if final else dims[level],
                                               config, final=final))
-        self.super_head = SuperPointHead(dims[-1], config.super_dim)
+        self.super_head = SuperPointHead(dims[-1], config.network.super_dim)
 
     def forward(self, features: torch.Tensor, points: list[torch.Tensor] | tuple,
                 neighbors: list[torch.Tensor] | tuple, pools: list[torch.Tensor] | tuple,

@@ -30,11 +30,15 @@ import numpy as np
 import torch
 
 from uppnet.model import UPPNet
+from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 
 CHECKPOINT_FORMAT = "uppnet-train-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+# Version 1 stored model_config as one flat record (with the training-only keys); it is read
+# and converted (uppnet_runtime.config.ModelConfig.from_flat_dict).
+READABLE_CHECKPOINT_VERSIONS = (1, 2)
 _NAME = re.compile(r"^checkpoint-(\d+)\.pt$")
 _REQUIRED_KEYS = ("format", "format_version", "step", "model", "model_config")
 
@@ -102,15 +106,10 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
                "torch_version": str(torch.__version__), **payload}
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(temporary, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
+    with atomic_path(path) as temporary, open(temporary, "wb") as handle:
+        torch.save(payload, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
     return path
 
 
@@ -146,7 +145,7 @@ def load_checkpoint(path: str | Path) -> dict:
         raise UppnetError(f"not a readable torch checkpoint ({type(exc).__name__})", path) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise UppnetError(f"not an uppnet training checkpoint (no format {CHECKPOINT_FORMAT!r})", path)
-    if payload.get("format_version") != CHECKPOINT_VERSION:
+    if payload.get("format_version") not in READABLE_CHECKPOINT_VERSIONS:
         raise UppnetError(f"checkpoint format version {payload.get('format_version')!r} is not "
                           f"supported (expected {CHECKPOINT_VERSION})", path)
     missing = [key for key in _REQUIRED_KEYS if key not in payload]
@@ -156,7 +155,9 @@ def load_checkpoint(path: str | Path) -> dict:
 
 
 def checkpoint_model_config(payload: dict, path: object = "checkpoint") -> ModelConfig:
-    """The ModelConfig a checkpoint was trained with."""
+    """The ModelConfig a checkpoint was trained with (a version-1 flat record converted)."""
+    if payload.get("format_version") == 1:
+        return ModelConfig.from_flat_dict(payload["model_config"], source=path)
     return ModelConfig.from_dict(payload["model_config"], source=path)
 
 

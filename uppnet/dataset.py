@@ -18,7 +18,7 @@ import torch
 from uppnet.augment import augment_query
 from uppnet.data.pairs import load_pairs
 from uppnet.sample import make_sample
-from uppnet.train_config import AugmentConfig
+from uppnet.train_config import AugmentConfig, SupervisionConfig
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 
@@ -39,6 +39,7 @@ class PairDataset(torch.utils.data.Dataset):
         index_path: the pairs.jsonl file.
         model_config: passed to ``make_sample`` (pyramid, grouping, submaps, ground truth).
         augment: query augmentation, or None for the unchanged pairs.
+        supervision: what each sample supervises (passed to ``make_sample``).
         seed: the base seed of the pair order and of every augmentation.
         rank, world_size: the shard of this process (DistributedDataParallel).
         shuffle: draw a new pair order every epoch (False: the index order).
@@ -46,7 +47,7 @@ class PairDataset(torch.utils.data.Dataset):
 
     def __init__(self, index_path: str | Path, model_config: ModelConfig,
                  augment: AugmentConfig | None, seed: int = 0, rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True):
+                 shuffle: bool = True, supervision: SupervisionConfig = SupervisionConfig()):
         if world_size < 1 or not 0 <= rank < world_size:
             raise UppnetError(f"dataset: bad shard rank {rank} of world size {world_size}")
         self.index_path = Path(index_path)
@@ -56,6 +57,7 @@ class PairDataset(torch.utils.data.Dataset):
                               f"{world_size} processes that share it", self.index_path)
         self.model_config = model_config
         self.augment = augment
+        self.supervision = supervision
         self.seed = int(seed)
         self.rank = int(rank)
         self.world_size = int(world_size)
@@ -99,5 +101,6 @@ class PairDataset(torch.utils.data.Dataset):
             augmented = augment_query(query_points, T, self.augment, augment_rng)
             query_points, T = augmented.points, augmented.T
         sample_rng = np.random.default_rng([self.seed, epoch, index, _SAMPLE_STREAM])
-        sample = make_sample(map_points, query_points, T, self.model_config, rng=sample_rng)
+        sample = make_sample(map_points, query_points, T, self.model_config, self.supervision,
+                             rng=sample_rng)
         return sample.to_torch()

@@ -49,9 +49,9 @@ class SuperPointMatching(nn.Module):
 
     def __init__(self, config: ModelConfig):
         super().__init__()
-        self.token_scale = 1.0 / math.sqrt(config.super_dim)
-        self.neighbor_scale = 1.0 / math.sqrt(config.point_dim)
-        self.slack = nn.Parameter(torch.tensor(float(config.slack_init)))
+        self.token_scale = 1.0 / math.sqrt(config.network.super_dim)
+        self.neighbor_scale = 1.0 / math.sqrt(config.network.point_dim)
+        self.slack = nn.Parameter(torch.tensor(float(config.network.slack_init)))
 
     def forward(self, map_tokens: torch.Tensor, query_tokens: torch.Tensor,
                 map_neighbor_features: torch.Tensor,
@@ -67,8 +67,8 @@ class PointMatching(nn.Module):
 
     def __init__(self, config: ModelConfig):
         super().__init__()
-        self.scale = 1.0 / math.sqrt(config.point_dim)
-        self.slack = nn.Parameter(torch.tensor(float(config.slack_init)))
+        self.scale = 1.0 / math.sqrt(config.network.point_dim)
+        self.slack = nn.Parameter(torch.tensor(float(config.network.slack_init)))
 
     def forward(self, map_patch_features: torch.Tensor,
                 query_patch_features: torch.Tensor) -> torch.Tensor:

@@ -25,6 +25,7 @@ from uppnet.losses import LossTerms, soft_label_nll
 from uppnet.matching import PointMatching, SuperPointMatching, neighbor_features, patch_features
 from uppnet.proposal import SubmapProposal
 from uppnet.sinkhorn import log_sinkhorn
+from uppnet.train_config import SupervisionConfig
 from uppnet_runtime.config import ModelConfig
 
 
@@ -35,7 +36,7 @@ class UPPNet(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = Backbone(config)
-        self.attention = ContextAttention(config.super_dim, config.num_heads, config.attention_ffn_factor)
+        self.attention = ContextAttention(config.network.super_dim, config.network.num_heads, config.network.attention_ffn_factor)
         self.proposal = SubmapProposal(config)
         self.super_matching = SuperPointMatching(config)
         self.point_matching = PointMatching(config)
@@ -43,7 +44,7 @@ class UPPNet(nn.Module):
     # --- pieces used by training and by the reference pipeline ------------------------------
     def input_features(self, points: torch.Tensor) -> torch.Tensor:
         """The input feature of every level-0 point: ones, (N_0, input_dim) float32."""
-        return torch.ones(points.shape[0], self.config.input_dim, dtype=points.dtype,
+        return torch.ones(points.shape[0], self.config.network.input_dim, dtype=points.dtype,
                           device=points.device)
 
     def extract(self, points, neighbors, pools, upsamples) -> tuple[torch.Tensor, torch.Tensor]:
@@ -81,11 +82,11 @@ class UPPNet(nn.Module):
         return torch.cat(query_rows, dim=0), torch.cat(submap_rows, dim=0)
 
     # --- training ---------------------------------------------------------------------------
-    def training_losses(self, sample) -> LossTerms:
-        """Losses of one ``PairSample`` (after ``to_torch()``)."""
-        config = self.config
-        iterations = config.sinkhorn_iters
-        tracked = config.train_sinkhorn_grad_iters
+    def training_losses(self, sample, supervision: SupervisionConfig = SupervisionConfig()) -> LossTerms:
+        """Losses of one ``PairSample`` (after ``to_torch()``); ``supervision`` gives the
+        tracked Sinkhorn iterations and the loss weights."""
+        iterations = self.config.matching.sinkhorn_iters
+        tracked = supervision.train_sinkhorn_grad_iters
         map_point_features, map_super_features = self.extract(
             sample.map_points, sample.map_neighbors, sample.map_pools, sample.map_upsamples)
         query_point_features, query_super_features = self.extract(
@@ -123,5 +124,5 @@ class UPPNet(nn.Module):
                                  grad_iterations=tracked)
         loss_point = soft_label_nll(point_log, sample.point_labels)
 
-        total = loss_submap + config.lambda_g * loss_super + config.lambda_p * loss_point
+        total = loss_submap + supervision.lambda_g * loss_super + supervision.lambda_p * loss_point
         return LossTerms(total=total, submap=loss_submap, super_point=loss_super, point=loss_point)

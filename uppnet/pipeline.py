@@ -3,7 +3,7 @@
 tiling -> attention -> proposal -> super point matching -> point matching -> structured matching
 -> RANSAC. The orchestration and every non-learned step are the runtime's NumPy code
 (``uppnet_runtime.registration.register_sides``), the same code the ONNX pipeline runs; this
-module only supplies ``TorchSteps``, the learned blocks evaluated in torch (eval mode, no grad), so
+module only supplies ``TorchBlocks``, the learned blocks evaluated in torch (eval mode, no grad), so
 the two pipelines differ only in who evaluates the learned blocks. Nothing here sees a
 ground-truth transform.
 """
@@ -15,24 +15,20 @@ import torch
 
 from uppnet.model import UPPNet
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.grouping import group_points
-from uppnet_runtime.pyramid import Pyramid, build_pyramid
-from uppnet_runtime.registration import Stopwatch, cloud_side, register_sides
+from uppnet_runtime.prepared_cloud import prepare_cloud
+from uppnet_runtime.pyramid import Pyramid
+from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.submaps import whole_map_submap  # noqa: F401  (kept importable from here)
+from uppnet_runtime.timing import Stopwatch
 
 
 def _tensors(arrays) -> tuple[torch.Tensor, ...]:
     return tuple(torch.from_numpy(np.ascontiguousarray(array)) for array in arrays)
 
 
-def _tensor(array: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(array))
-
-
-class TorchSteps:
-    """``uppnet_runtime.registration.LearnedSteps`` backed by a torch UPPNet (NumPy in and out,
-    float32; every call runs without grad)."""
+class TorchBlocks:
+    """``uppnet_runtime.learned_blocks.LearnedBlocks`` backed by a torch UPPNet (NumPy in and
+    out, float32; every call runs without grad)."""
 
     def __init__(self, model: UPPNet):
         self.model = model
@@ -49,27 +45,27 @@ class TorchSteps:
     @torch.no_grad()
     def attention(self, query_features: np.ndarray, submap_features: np.ndarray,
                   submap_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        query_tokens, submap_tokens = self.model.attention(
-            _tensor(query_features), _tensor(submap_features), _tensor(submap_mask))
+        query_tokens, submap_tokens = self.model.attention(*_tensors(
+            (query_features, submap_features, submap_mask)))
         return query_tokens.numpy(), submap_tokens.numpy()
 
     @torch.no_grad()
-    def proposal_distances(self, query_tokens: np.ndarray, submap_tokens: np.ndarray,
-                           submap_mask: np.ndarray) -> np.ndarray:
-        return self.model.proposal(_tensor(query_tokens), _tensor(submap_tokens),
-                                   _tensor(submap_mask)).numpy()
+    def proposal(self, query_tokens: np.ndarray, submap_tokens: np.ndarray,
+                 submap_mask: np.ndarray) -> np.ndarray:
+        return self.model.proposal(*_tensors((query_tokens, submap_tokens, submap_mask))).numpy()
 
     @torch.no_grad()
-    def super_point_scores(self, map_tokens: np.ndarray, query_tokens: np.ndarray,
-                           map_neighbor: np.ndarray, query_neighbor: np.ndarray) -> np.ndarray:
-        return self.model.super_scores(_tensor(map_tokens), _tensor(query_tokens),
-                                       _tensor(map_neighbor), _tensor(query_neighbor)).numpy()
+    def super_matching(self, map_tokens: np.ndarray, query_tokens: np.ndarray,
+                       map_neighbor_features: np.ndarray,
+                       query_neighbor_features: np.ndarray) -> np.ndarray:
+        return self.model.super_matching(*_tensors(
+            (map_tokens, query_tokens, map_neighbor_features, query_neighbor_features))).numpy()
 
     @torch.no_grad()
-    def point_scores(self, map_patch_features: np.ndarray,
-                     query_patch_features: np.ndarray) -> np.ndarray:
-        return self.model.point_matching(_tensor(map_patch_features),
-                                         _tensor(query_patch_features)).numpy()
+    def point_matching(self, map_patch_features: np.ndarray,
+                       query_patch_features: np.ndarray) -> np.ndarray:
+        return self.model.point_matching(*_tensors((map_patch_features,
+                                                    query_patch_features))).numpy()
 
 
 def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.ndarray,
@@ -80,32 +76,27 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
     Args:
         model: a UPPNet (switched to eval mode here).
         map_points: (N, 3) float map cloud. query_points: (Q, 3) float query cloud.
-        config: the model config (geometry, k's, thresholds, RANSAC, decision).
+        config: the model config.
         seed: RANSAC seed.
-        topk: submaps to try (None: config.submap_topk).
+        topk: submaps to try (None: the config's submap_topk).
         use_submaps: False = the whole map is one submap (the ablation without proposal).
         use_structured: False = no structured matching (the ablation).
 
     Returns:
         RegistrationResult (transformation maps query -> map). Timings (s): "pyramid" (both
-        clouds, with their groupings), "backbone" (both clouds), then "submaps", "attention",
-        "proposal", "super_matching", "point_matching", "ransac" and "total".
+        clouds, with their groups), "backbone" (both clouds), then ``register_sides``'s stages
+        and "total".
     """
     stopwatch = Stopwatch()
     model.eval()
-    steps = TorchSteps(model)
-    map_pyramid = build_pyramid(map_points, config)
-    query_pyramid = build_pyramid(query_points, config)
-    map_grouping = group_points(map_pyramid.points[0], map_pyramid.super_points, config.patch_size)
-    query_grouping = group_points(query_pyramid.points[0], query_pyramid.super_points,
-                                  config.patch_size)
-    stopwatch.lap("pyramid")
-
-    map_side = cloud_side(steps, map_pyramid, map_grouping.patches, map_grouping.mask)
-    query_side = cloud_side(steps, query_pyramid, query_grouping.patches, query_grouping.mask)
-    stopwatch.lap("backbone")
-
-    pair = register_sides(steps, map_side, query_side, config, seed=seed, topk=topk,
+    blocks = TorchBlocks(model)
+    with stopwatch.stage("pyramid"):
+        map_cloud = prepare_cloud(map_points, config)
+        query_cloud = prepare_cloud(query_points, config)
+    with stopwatch.stage("backbone"):
+        map_cloud = map_cloud.with_features(blocks.backbone)
+        query_cloud = query_cloud.with_features(blocks.backbone)
+    pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
                           stopwatch=stopwatch, caller="register_reference")
     return pair.result(stopwatch.finish())

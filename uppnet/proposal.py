@@ -52,13 +52,13 @@ class SubmapProposal(nn.Module):
 
     def __init__(self, config: ModelConfig):
         super().__init__()
-        self.eps = float(config.gem_eps)
-        self.lift = nn.Linear(config.super_dim, config.descriptor_dim)
-        self.p = nn.Parameter(torch.tensor(float(config.gem_p_init)))
-        self.descriptor_attention = TransformerLayer(config.descriptor_dim, config.num_heads,
-                                                     config.attention_ffn_factor)
-        self.log_score_scale = nn.Parameter(torch.tensor(math.log(config.submap_distance_scale)))
-        self.slack = nn.Parameter(torch.tensor(float(config.slack_init)))
+        self.eps = float(config.network.gem_eps)
+        self.lift = nn.Linear(config.network.super_dim, config.network.descriptor_dim)
+        self.p = nn.Parameter(torch.tensor(float(config.network.gem_p_init)))
+        self.descriptor_attention = TransformerLayer(config.network.descriptor_dim, config.network.num_heads,
+                                                     config.network.attention_ffn_factor)
+        self.log_score_scale = nn.Parameter(torch.tensor(math.log(config.network.submap_distance_scale)))
+        self.slack = nn.Parameter(torch.tensor(float(config.network.slack_init)))
 
     def descriptors(self, tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """(B, N, C) tokens -> (B, D) GeM descriptors (not normalised)."""

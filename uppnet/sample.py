@@ -3,17 +3,17 @@
 ``make_sample`` builds, with the runtime's own geometry (so training sees exactly the indices
 inference sees):
 
-* both KPConv pyramids (``uppnet_runtime.pyramid.build_pyramid``) and both point-to-super-point
-  groupings of the level-0 points (``uppnet_runtime.grouping.group_points``, patch_size);
+* both prepared clouds (``uppnet_runtime.prepared_cloud.prepare_cloud``: KPConv pyramid and the
+  point-to-super-point groups of the level-0 points), exactly as inference makes them;
 * the submap tiling of the map (``uppnet_runtime.submaps.tile_submaps``, sized by the query's
-  level-0 points), of which ``train_submaps`` go into the step: the ground-truth best submap
+  level-0 points), of which ``supervision.train_submaps`` go into the step: the ground-truth best submap
   (highest Zhat_s(s, query)) first, then others drawn at random;
 * the ground truth of the three losses (formulas in ``uppnet.losses``): the submap label matrix,
-  the super point label matrix of the best submap, and ``train_point_patches`` ground-truth super
+  the super point label matrix of the best submap, and ``supervision.train_point_patches`` super
   point pairs (Zhat_g > 0, anywhere in the map, drawn at random) with their binary point labels.
 
 Overlap ratios use the full groups (every level-0 point joins its nearest super point) and the
-distance tau_g = ``config.overlap_threshold`` between a map point and a query point moved by T_gt.
+distance tau_g = ``supervision.overlap_threshold`` between a map point and a query point moved by T_gt.
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ from scipy.spatial import cKDTree
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.grouping import Grouping, group_points
-from uppnet_runtime.pyramid import Pyramid, build_pyramid
+from uppnet.train_config import SupervisionConfig
+from uppnet_runtime.grouping import Grouping
+from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.se3 import transform_points
 from uppnet_runtime.submaps import Submaps, tile_submaps
 
@@ -232,15 +233,15 @@ def point_labels(map_points: np.ndarray, query_points_in_map: np.ndarray, map_pa
 
 
 def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarray,
-                config: ModelConfig, rng: np.random.Generator | None = None,
-                workers: int = 1) -> PairSample:
+                config: ModelConfig, supervision: SupervisionConfig = SupervisionConfig(),
+                rng: np.random.Generator | None = None, workers: int = 1) -> PairSample:
     """Build one training sample (module docstring).
 
     Args:
-        map_points: (N, 3) float map cloud (any density; subsampled at config.voxel here).
+        map_points: (N, 3) float map cloud (any density; subsampled at config.geometry.voxel here).
         query_points: (Q, 3) float query cloud, in its own frame.
         T_gt: (4, 4) float, map ~= T_gt @ query.
-        config: the model config.
+        config: the model config. supervision: what the step supervises (training config).
         rng: draws the extra submaps and the patch pairs; None = ``np.random.default_rng(0)``.
         workers: threads of the tree queries.
 
@@ -251,18 +252,18 @@ def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarr
     T_gt = np.asarray(T_gt, dtype=np.float64)
     if T_gt.shape != (4, 4):
         raise UppnetError(f"make_sample: T_gt must be (4, 4), got {T_gt.shape}")
-    map_pyramid: Pyramid = build_pyramid(map_points, config, workers=workers)
-    query_pyramid: Pyramid = build_pyramid(query_points, config, workers=workers)
-    map_level0, query_level0 = map_pyramid.points[0], query_pyramid.points[0]
-    map_super, query_super = map_pyramid.super_points, query_pyramid.super_points
-    map_grouping = group_points(map_level0, map_super, config.patch_size, workers=workers)
-    query_grouping = group_points(query_level0, query_super, config.patch_size, workers=workers)
-    submaps: Submaps = tile_submaps(map_super, query_level0, overlap=config.submap_overlap,
-                           extent_quantile=config.submap_extent_quantile)
+    map_cloud = prepare_cloud(map_points, config, workers=workers)
+    query_cloud = prepare_cloud(query_points, config, workers=workers)
+    map_pyramid, query_pyramid = map_cloud.pyramid, query_cloud.pyramid
+    map_grouping, query_grouping = map_cloud.grouping, query_cloud.grouping
+    map_level0, query_level0 = map_cloud.points, query_cloud.points
+    map_super, query_super = map_cloud.super_points, query_cloud.super_points
+    submaps: Submaps = tile_submaps(map_super, query_level0, overlap=config.matching.submap_overlap,
+                           extent_quantile=config.matching.submap_extent_quantile)
 
     query_in_map = transform_points(T_gt, query_level0.astype(np.float64))
     overlaps = overlap_pairs(map_level0, query_in_map, map_grouping, query_grouping,
-                             map_super.shape[0], query_super.shape[0], config.overlap_threshold)
+                             map_super.shape[0], query_super.shape[0], supervision.overlap_threshold)
 
     # submaps of this step: the best one, then random others
     all_submap_labels = submap_labels(overlaps, submaps.member_matrix(map_super.shape[0]),
@@ -270,7 +271,7 @@ def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarr
     num_submaps = submaps.num_submaps
     best = int(np.argmax(all_submap_labels[:num_submaps, 0]))
     others = np.array([s for s in range(num_submaps) if s != best], dtype=np.int64)
-    extra = min(max(int(config.train_submaps) - 1, 0), others.size)
+    extra = min(max(int(supervision.train_submaps) - 1, 0), others.size)
     chosen = np.concatenate([[best], rng.choice(others, size=extra, replace=False)]).astype(np.int64) \
         if extra else np.array([best], dtype=np.int64)
     counts = submaps.counts[chosen]
@@ -283,13 +284,13 @@ def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarr
     super_labels = super_point_labels(overlaps, pair_map, pair_query, pair_ratio, members[0],
                                       int(counts[0]), map_super.shape[0])
 
-    num_patches = min(int(config.train_point_patches), pair_map.size)
+    num_patches = min(int(supervision.train_point_patches), pair_map.size)
     picked = np.sort(rng.choice(pair_map.size, size=num_patches, replace=False)) if num_patches \
         else np.zeros(0, dtype=np.int64)
     patch_pairs = np.stack([pair_map[picked], pair_query[picked]], axis=1).astype(np.int64) \
         if num_patches else np.zeros((0, 2), dtype=np.int64)
     labels_p = point_labels(map_level0, query_in_map, map_grouping.patches[patch_pairs[:, 0]],
-                            query_grouping.patches[patch_pairs[:, 1]], config.point_positive_radius)
+                            query_grouping.patches[patch_pairs[:, 1]], supervision.point_positive_radius)
 
     return PairSample(
         map_points=map_pyramid.points, map_neighbors=map_pyramid.neighbors,

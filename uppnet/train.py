@@ -54,7 +54,8 @@ from uppnet.data.pairs import load_pairs
 from uppnet.dataset import PairDataset
 from uppnet.evaluate import EvaluationSummary, evaluate_records, format_summary, summarize
 from uppnet.model import UPPNet
-from uppnet.train_config import TrainConfig, load_train_config
+from uppnet.train_config import SupervisionConfig, TrainConfig, load_train_config
+from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
 
 LOSS_TERMS = ("total", "submap", "super_point", "point")
@@ -126,12 +127,13 @@ class LossModule(torch.nn.Module):
     """``forward(sample) -> (total, submap, super_point, point)``: ``model.training_losses`` as a
     module forward, so DistributedDataParallel sees the call (it hooks ``forward`` only)."""
 
-    def __init__(self, model: UPPNet):
+    def __init__(self, model: UPPNet, supervision: SupervisionConfig):
         super().__init__()
         self.model = model
+        self.supervision = supervision
 
     def forward(self, sample) -> tuple[torch.Tensor, ...]:
-        terms = self.model.training_losses(sample)
+        terms = self.model.training_losses(sample, self.supervision)
         return tuple(getattr(terms, name) for name in LOSS_TERMS)
 
 
@@ -147,12 +149,10 @@ class MetricsLog:
             with open(path, newline="") as handle:
                 kept = [row for row in csv.DictReader(handle)
                         if row.get("step", "").isdigit() and int(row["step"]) <= resume_step]
-        temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        with open(temporary, "w", newline="") as handle:
+        with atomic_path(path) as temporary, open(temporary, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=METRICS_COLUMNS, extrasaction="ignore")
             writer.writeheader()
             writer.writerows(kept)
-        os.replace(temporary, path)
         self._handle = open(path, "a", newline="")
         self._writer = csv.DictWriter(self._handle, fieldnames=METRICS_COLUMNS, extrasaction="ignore")
 
@@ -235,13 +235,14 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
                   f"has {context.world_size}: the pair shards and RNG states start afresh")
 
     dataset = PairDataset(config.train_index, config.model, config.augment, seed=config.seed,
-                          rank=context.rank, world_size=context.world_size)
+                          rank=context.rank, world_size=context.world_size,
+                          supervision=config.supervision)
     val_records = []
     if config.val_index and config.val_pairs > 0 and (
             config.validate_every > 0 or config.validate_interval_s > 0 or config.validate_at_end):
         val_records = spread_selection(load_pairs(config.val_index), config.val_pairs)
 
-    loss_module = LossModule(model)
+    loss_module = LossModule(model, config.supervision)
     trainer = (DistributedDataParallel(loss_module, find_unused_parameters=config.find_unused_parameters)
                if context.distributed else loss_module)
     model.train()

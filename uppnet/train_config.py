@@ -1,8 +1,10 @@
 """The typed training configuration: one frozen dataclass, loaded from a TOML file.
 
 A training TOML file holds the top-level training values, an ``[augment]`` table (query
-augmentation, ``AugmentConfig``), a ``[log]`` table (``LogConfig``) and a ``[model]`` table whose
-keys override the fields of ``uppnet_runtime.config.ModelConfig``. Every key must be known: an
+augmentation, ``AugmentConfig``), a ``[supervision]`` table (what one step supervises and the loss
+weights, ``SupervisionConfig``), a ``[log]`` table (``LogConfig``) and a ``[model]`` table whose
+keys override the fields of ``uppnet_runtime.config.ModelConfig`` by their plain names
+(``voxel = 0.5``) or per section (``[model.matching]``). Every key must be known: an
 unknown key, or a value of the wrong type, is an ``UppnetError`` that names the file and the key.
 Relative paths in the file are resolved against the folder that holds the file.
 
@@ -58,6 +60,36 @@ class AugmentConfig:
                               f"{self.crop_radius_min}, {self.crop_radius_max}")
         if self.crop_min_points < 1:
             raise UppnetError(f"augment: crop_min_points must be >= 1, got {self.crop_min_points}")
+
+
+@dataclass(frozen=True)
+class SupervisionConfig:
+    """What one training step supervises, the losses' ground truth and their weights (paper
+    Sec. 3.6 and appendix).
+
+    overlap_threshold: tau_g (m), a map point and a moved query point closer than this overlap.
+    point_positive_radius: a point pair closer than this (m) under T_gt is a positive of L_p.
+    train_submaps: submaps that go through the attention per step: the ground-truth best submap
+        plus (train_submaps - 1) others drawn at random; L_s is computed over these.
+    train_point_patches: ground-truth super point pairs (overlap ratio > 0) sampled for L_p.
+    train_sinkhorn_grad_iters: final Sinkhorn iterations autograd tracks (the earlier ones run
+        without recording: same forward values, truncated backpropagation).
+    lambda_g, lambda_p: weights of L = L_s + lambda_g L_g + lambda_p L_p (paper: both 1).
+    """
+
+    overlap_threshold: float = 1.0
+    point_positive_radius: float = 0.6
+    train_submaps: int = 3
+    train_point_patches: int = 128
+    train_sinkhorn_grad_iters: int = 10
+    lambda_g: float = 1.0
+    lambda_p: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.train_submaps < 1 or self.train_point_patches < 0:
+            raise UppnetError("supervision: need train_submaps >= 1 and train_point_patches >= 0")
+        if self.overlap_threshold <= 0 or self.point_positive_radius <= 0:
+            raise UppnetError("supervision: overlap_threshold and point_positive_radius must be > 0")
 
 
 @dataclass(frozen=True)
@@ -131,6 +163,7 @@ class TrainConfig:
     num_threads: int = 2
     find_unused_parameters: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
     log: LogConfig = field(default_factory=LogConfig)
 
     def __post_init__(self) -> None:
@@ -189,6 +222,8 @@ class TrainConfig:
                 kwargs[name] = _model_config(value, source)
             elif name == "augment":
                 kwargs[name] = _section(AugmentConfig, value, source, "augment")
+            elif name == "supervision":
+                kwargs[name] = _section(SupervisionConfig, value, source, "supervision")
             elif name == "log":
                 kwargs[name] = _section(LogConfig, value, source, "log")
             else:
@@ -203,9 +238,12 @@ class TrainConfig:
             raise UppnetError(str(exc), source) from None
 
     def to_toml(self) -> str:
-        """The config as TOML text (top-level values, then the [augment], [log], [model] tables)."""
+        """The config as TOML text (top-level values, then the [augment], [supervision], [log]
+        tables and the [model.<section>] tables)."""
         values = self.to_dict()
-        tables = {name: values.pop(name) for name in ("augment", "log", "model")}
+        model = values.pop("model")
+        tables = {name: values.pop(name) for name in ("augment", "supervision", "log")}
+        tables.update({f"model.{section}": table for section, table in model.items()})
         lines = [f"{key} = {_toml_value(value)}" for key, value in values.items()]
         for name, table in tables.items():
             lines.append("")
@@ -246,20 +284,31 @@ def _section(cls, values, source, table: str):
 
 
 def _model_config(values, source) -> ModelConfig:
-    """ModelConfig defaults overridden by the [model] table (types checked per field)."""
+    """ModelConfig defaults overridden by the [model] table: plain field names or per-section
+    sub-tables (types checked per field)."""
     if not isinstance(values, dict):
         raise UppnetError("[model] must be a table", source)
-    fields = {f.name: f for f in dataclasses.fields(ModelConfig)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise UppnetError(f"unknown key 'model.{unknown[0]}' (not a ModelConfig field)", source)
-    hints = typing.get_type_hints(ModelConfig)
-    checked = {}
-    for name, value in values.items():
-        typed = _typed_value(value, hints[name], source, f"model.{name}")
-        checked[name] = list(typed) if isinstance(typed, tuple) else typed
+    defaults = ModelConfig()
+    changes: dict = {}
+    for key, value in values.items():
+        section = getattr(defaults, key, None) if key in ModelConfig.__dataclass_fields__ else None
+        if section is not None:
+            if not isinstance(value, dict):
+                raise UppnetError(f"[model.{key}] must be a table", source)
+            items = [(f"model.{key}.{name}", name, item, type(section)) for name, item in value.items()]
+        else:
+            owner = next((type(getattr(defaults, name)) for name in ModelConfig.__dataclass_fields__
+                          if key in type(getattr(defaults, name)).__dataclass_fields__), None)
+            if owner is None:
+                raise UppnetError(f"unknown key 'model.{key}' (not a ModelConfig field)", source)
+            items = [(f"model.{key}", key, value, owner)]
+        for label, name, item, cls in items:
+            hints = typing.get_type_hints(cls)
+            if name not in hints:
+                raise UppnetError(f"unknown key '{label}' (not a ModelConfig field)", source)
+            changes[name] = _typed_value(item, hints[name], source, label)
     try:
-        return ModelConfig.from_dict(checked, source=source)
+        return defaults.replace(**changes)
     except UppnetError as exc:
         if exc.path is not None:
             raise

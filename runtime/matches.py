@@ -1,0 +1,64 @@
+"""Correspondences as index pairs, and the two filters every matching stage applies to them:
+the cap by score and structured matching (``uppnet_runtime.correspondences.structured_filter``,
+the paper's coherence rule)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uppnet_runtime.correspondences import structured_filter
+
+
+@dataclass(frozen=True, eq=False)
+class Matches:
+    """Correspondences as index pairs.
+
+    Attributes:
+        map_index: (K,) int64 map indices. query_index: (K,) int64 query indices.
+        scores: (K,) float64 Sinkhorn probabilities.
+    """
+
+    map_index: np.ndarray
+    query_index: np.ndarray
+    scores: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "Matches":
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64))
+
+    @property
+    def count(self) -> int:
+        return int(self.map_index.shape[0])
+
+    def subset(self, keep: np.ndarray) -> "Matches":
+        return Matches(self.map_index[keep], self.query_index[keep], self.scores[keep])
+
+
+def probabilities(log_assignment: np.ndarray) -> np.ndarray:
+    """Inner block probabilities of (..., M+1, N+1) log assignments; -inf stays -inf (excluded)."""
+    inner = np.asarray(log_assignment, dtype=np.float64)[..., :-1, :-1]
+    with np.errstate(over="ignore"):
+        return np.where(np.isfinite(inner), np.exp(inner), -np.inf)
+
+
+def cap_matches(matches: Matches, limit: int) -> Matches:
+    """The ``limit`` highest-scoring matches (ties: earlier first), in their original order."""
+    if matches.count <= limit:
+        return matches
+    order = np.argsort(-matches.scores, kind="stable")[:limit]
+    return matches.subset(np.sort(order))
+
+
+def structured_matches(matches: Matches, map_points: np.ndarray, query_points: np.ndarray,
+                       tau: float) -> Matches:
+    """Keep the matches that pass structured matching (coherence); fewer than 3 stay as they are.
+
+    map_points (N, 3), query_points (Q, 3): the points the indices refer to; tau in metres.
+    """
+    if matches.count < 3:
+        return matches
+    keep = structured_filter(query_points[matches.query_index], map_points[matches.map_index], tau,
+                             mode="coherence")
+    return matches.subset(keep)

@@ -1,0 +1,80 @@
+"""Point matching inside the patch pairs of a submap's super point matches (paper Sec. 3.5;
+DESIGN pipeline step 8).
+
+For every super point match, the two patches' point features, the learned similarity with a slack
+row and column, Sinkhorn, the top-k map partners of every query point above the threshold;
+duplicates over patches merged, the cap by score and structured matching over the whole submap
+with tau = ``point_compatibility``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uppnet_runtime.config import MatchingConfig
+from uppnet_runtime.correspondences import topk_candidates
+from uppnet_runtime.learned_blocks import LearnedBlocks
+from uppnet_runtime.matches import Matches, cap_matches, probabilities, structured_matches
+from uppnet_runtime.prepared_cloud import PreparedCloud, gather_padded
+from uppnet_runtime.sinkhorn import log_sinkhorn
+
+
+def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
+                      scores: np.ndarray) -> Matches:
+    """One entry per (map, query) pair, the highest score kept; (K,) arrays -> Matches."""
+    order = np.lexsort((-scores, query_index, map_index))
+    map_index, query_index, scores = map_index[order], query_index[order], scores[order]
+    first = np.ones(map_index.size, dtype=bool)
+    first[1:] = (map_index[1:] != map_index[:-1]) | (query_index[1:] != query_index[:-1])
+    return Matches(map_index[first].astype(np.int64), query_index[first].astype(np.int64),
+                   scores[first].astype(np.float64))
+
+
+def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_patches: np.ndarray,
+                  map_points: np.ndarray, query_points: np.ndarray, matching: MatchingConfig,
+                  use_structured: bool = True) -> Matches:
+    """Point correspondences from the patch pairs' Sinkhorn outputs.
+
+    log_assignments: (B, P+1, P'+1) log Sinkhorn outputs of the patch pairs.
+    map_patches: (B, P) int64 level-0 map point indices (padding N); query_patches: (B, P') int64
+        (padding Q). map_points (N, 3), query_points (Q, 3): level-0 points.
+    Returns Matches (map_index into map_points, query_index into query_points), duplicates
+    merged (highest probability kept), capped and structured-filtered over the whole submap.
+    """
+    num_pairs = log_assignments.shape[0]
+    if num_pairs == 0:
+        return Matches.empty()
+    scores_bpq = probabilities(log_assignments)                        # (B, P, P')
+    patch, query_patch = scores_bpq.shape[1], scores_bpq.shape[2]
+    by_query = scores_bpq.transpose(0, 2, 1).reshape(num_pairs * query_patch, patch)
+    rows, cols, scores = topk_candidates(by_query, matching.point_topk, matching.point_threshold)
+    pair = rows // query_patch
+    map_index = map_patches[pair, cols]
+    query_index = query_patches[pair, rows - pair * query_patch]
+    real = (map_index < map_points.shape[0]) & (query_index < query_points.shape[0])
+    if not real.any():
+        return Matches.empty()
+    matches = _merge_duplicates(map_index[real], query_index[real], scores[real])
+    matches = cap_matches(matches, matching.max_correspondences)
+    if use_structured:
+        matches = structured_matches(matches, map_points, query_points,
+                                     matching.point_compatibility)
+    return matches
+
+
+def match_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: PreparedCloud,
+                 super_matches: Matches, matching: MatchingConfig,
+                 use_structured: bool = True) -> Matches:
+    """The point matches (indices into the level-0 points) of one submap's super point matches."""
+    if super_matches.count == 0:
+        return Matches.empty()
+    map_patches = map_cloud.patches[super_matches.map_index]
+    query_patches = query_cloud.patches[super_matches.query_index]
+    scores = blocks.point_matching(gather_padded(map_cloud.computed.point_features, map_patches),
+                                   gather_padded(query_cloud.computed.point_features, query_patches))
+    log_assignments = log_sinkhorn(np.asarray(scores), float(blocks.point_slack),
+                                   matching.sinkhorn_iters,
+                                   row_mask=map_cloud.patch_mask[super_matches.map_index],
+                                   col_mask=query_cloud.patch_mask[super_matches.query_index])
+    return point_matches(log_assignments, map_patches, query_patches, map_cloud.points,
+                         query_cloud.points, matching, use_structured=use_structured)

@@ -1,0 +1,92 @@
+"""Submap proposal (paper Sec. 3.3; DESIGN pipeline steps 4-6): tile the map around super points
+at the query's extent, attend the query with every submap, rank the submaps by descriptor
+distance and keep the best ``topk``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uppnet_runtime.config import MatchingConfig
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.learned_blocks import LearnedBlocks
+from uppnet_runtime.prepared_cloud import PreparedCloud, gather_padded
+from uppnet_runtime.submaps import Submaps, tile_submaps, whole_map_submap
+
+
+@dataclass(frozen=True, eq=False)
+class Proposal:
+    """The tiling, the attention outputs and the ranking.
+
+    submaps: the tiling (S submaps). query_tokens: (S, Q', C) float32, the query attended with
+    each submap. submap_tokens: (S, Kmax, C) float32 (zeros at padded slots). distances: (S,)
+    descriptor distances. proposed: (k,) int64 submap indices, best first.
+    """
+
+    submaps: Submaps
+    query_tokens: np.ndarray
+    submap_tokens: np.ndarray
+    distances: np.ndarray
+    proposed: np.ndarray
+
+
+def proposal_count(num_submaps: int, matching: MatchingConfig, topk: int | None,
+                   use_submaps: bool, caller: str) -> int:
+    """How many proposed submaps to try: every one without proposal, else min(topk, S).
+
+    Raises:
+        UppnetError: topk < 1.
+    """
+    if topk is not None and int(topk) < 1:
+        raise UppnetError(f"{caller}: topk must be >= 1, got {topk}")
+    if not use_submaps:
+        return num_submaps
+    return min(int(matching.submap_topk if topk is None else topk), num_submaps)
+
+
+def attention_per_submap(blocks: LearnedBlocks, query_features: np.ndarray,
+                         map_super_features: np.ndarray,
+                         submaps: Submaps) -> tuple[np.ndarray, np.ndarray]:
+    """The attention of the query with every submap, one submap per call on its real members.
+
+    query_features (Q', C), map_super_features (M, C) float32, submaps: the tiling.
+    Returns (query tokens (S, Q', C), submap tokens (S, Kmax, C)) float32, zeros at padded
+    member slots. A submap's real tokens do not depend on padding (padded keys get zero
+    attention weight), so this gives the batched call's values without its S x Kmax^2 cost.
+    """
+    query_tokens: list[np.ndarray] = []
+    submap_tokens = None
+    for submap, count in enumerate(submaps.counts):
+        members = submaps.members[submap:submap + 1, :count]
+        query_one, submap_one = blocks.attention(query_features,
+                                                 gather_padded(map_super_features, members),
+                                                 submaps.mask[submap:submap + 1, :count])
+        query_one, submap_one = np.asarray(query_one), np.asarray(submap_one)
+        if submap_tokens is None:
+            submap_tokens = np.zeros((submaps.num_submaps, submaps.max_members,
+                                      submap_one.shape[2]), dtype=submap_one.dtype)
+        submap_tokens[submap, :count] = submap_one[0]
+        query_tokens.append(query_one[0])
+    return np.stack(query_tokens), submap_tokens
+
+
+def tile_for_query(map_cloud: PreparedCloud, query_cloud: PreparedCloud,
+                   matching: MatchingConfig, use_submaps: bool = True) -> Submaps:
+    """The map's submaps at the query's extent (or the whole map as one submap)."""
+    if not use_submaps:
+        return whole_map_submap(map_cloud.super_points.shape[0])
+    return tile_submaps(map_cloud.super_points, query_cloud.points,
+                        overlap=matching.submap_overlap,
+                        extent_quantile=matching.submap_extent_quantile)
+
+
+def rank_submaps(blocks: LearnedBlocks, submaps: Submaps, query_tokens: np.ndarray,
+                 submap_tokens: np.ndarray, count: int) -> Proposal:
+    """The ``count`` submaps of nearest descriptor (best first) from the attention outputs
+    (``attention_per_submap``)."""
+    distances = np.asarray(blocks.proposal(query_tokens, submap_tokens, submaps.mask))
+    proposed = np.argsort(distances, kind="stable")[:count].astype(np.int64)
+    return Proposal(submaps=submaps, query_tokens=query_tokens, submap_tokens=submap_tokens,
+                    distances=distances, proposed=proposed)

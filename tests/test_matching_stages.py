@@ -1,0 +1,166 @@
+"""The NumPy matching stages without torch: super point matches, point matches, the cap,
+RANSAC per candidate, the decision, and ``register_sides`` end to end with stand-in learned blocks
+on a known transform."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uppnet_runtime import metrics
+from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.matches import Matches, cap_matches
+from uppnet_runtime.point_matching import point_matches
+from uppnet_runtime.pose import choose_candidate, estimate_candidate, registration_decision
+from uppnet_runtime.prepared_cloud import prepare_cloud
+from uppnet_runtime.registration import register_sides
+from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
+from uppnet_runtime.super_point_matching import super_point_matches
+from uppnet_runtime.timing import Stopwatch
+
+
+def test_super_point_matches_topk_threshold_and_structure():
+    rng = np.random.default_rng(0)
+    config = ModelConfig().replace(super_topk=2, super_threshold=0.05)
+    query_super = rng.uniform(-40, 40, size=(30, 3))
+    turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
+    map_super = np.concatenate([transform_points(turn, query_super), rng.uniform(-40, 40, (10, 3))])
+    members = np.arange(map_super.shape[0])
+    probabilities = np.full((40, 30), 1e-4)
+    probabilities[np.arange(30), np.arange(30)] = 0.6          # true partners
+    wrong = rng.permutation(30)[:8]
+    probabilities[30 + np.arange(8), wrong] = 0.3             # outliers on 8 query points
+    log_assignment = np.full((41, 31), -np.inf)
+    log_assignment[:40, :30] = np.log(probabilities)
+    plain = super_point_matches(log_assignment, members, map_super, query_super, config.matching,
+                                use_structured=False)
+    assert plain.count == 38
+    structured = super_point_matches(log_assignment, members, map_super, query_super, config.matching)
+    pairs = set(zip(structured.map_index.tolist(), structured.query_index.tolist()))
+    assert {(i, i) for i in range(30)} <= pairs and len(pairs) < 38
+
+
+def test_point_matches_merge_cap_and_ransac():
+    rng = np.random.default_rng(1)
+    config = ModelConfig().replace(point_topk=1, point_threshold=0.1, max_correspondences=50)
+    query = rng.uniform(-20, 20, size=(60, 3))
+    turn = make_transform(rotation_about_z(1.0), np.array([10.0, -4.0, 1.0]))
+    map_points = transform_points(turn, query)
+    # two patch pairs that both see points 0..9 (duplicates), padded slots at the end
+    map_patches = np.array([np.r_[np.arange(10), [60, 60]], np.r_[np.arange(5, 15), [60, 60]]])
+    query_patches = map_patches.copy()
+    log_assignments = np.full((2, 13, 13), -np.inf)
+    for pair in range(2):
+        block = np.full((10, 10), np.log(0.01))
+        np.fill_diagonal(block, np.log(0.9))
+        log_assignments[pair, :10, :10] = block
+    matches = point_matches(log_assignments, map_patches, query_patches, map_points, query, config.matching)
+    np.testing.assert_array_equal(matches.map_index, np.arange(15))
+    np.testing.assert_array_equal(matches.query_index, np.arange(15))
+    capped = cap_matches(Matches(np.arange(5), np.arange(5), np.array([.1, .5, .2, .9, .3])), 2)
+    np.testing.assert_array_equal(capped.map_index, [1, 3])
+    candidate = estimate_candidate(0, matches, map_points, query, config.pose)
+    assert candidate.ransac.inlier_count == 15
+    assert metrics.rotation_error_deg(candidate.ransac.transformation[:3, :3], turn[:3, :3]) < 1e-6
+    assert choose_candidate([]) == -1
+    assert registration_decision(15, 1.0, config.pose)[0]
+    registered, reason = registration_decision(5, 1.0, config.pose)
+    assert not registered and "min_inliers" in reason
+
+
+
+
+# --- register_sides end to end with stand-in blocks ------------------------------------------
+
+class FrameBlocks:
+    """Stand-in learned blocks whose features are point positions in the map frame: the map is
+    prepared with ``frame`` = identity and the query with ``frame`` = the true transform, so every
+    learned score is exact and only the NumPy stages (tiling, Sinkhorn, top-k, structured
+    matching, RANSAC, the choice and the decision) decide the answer."""
+
+    super_slack = 0.0
+    point_slack = 0.0
+
+    def __init__(self, score_scale: float):
+        self.frame = np.eye(4)
+        self.score_scale = score_scale
+        self.attention_calls = 0
+
+    def backbone(self, pyramid):
+        moved = [transform_points(self.frame, level.astype(np.float64)).astype(np.float32)
+                 for level in pyramid.points]
+        return moved[0], moved[-1]
+
+    def attention(self, query_features, submap_features, submap_mask):
+        self.attention_calls += 1
+        count = submap_features.shape[0]
+        return np.repeat(query_features[None], count, axis=0), submap_features
+
+    def proposal(self, query_tokens, submap_tokens, submap_mask):
+        centres = (submap_tokens * submap_mask[..., None]).sum(1) / submap_mask.sum(1)[:, None]
+        return np.linalg.norm(centres - query_tokens.mean(axis=1), axis=1)
+
+    def _scores(self, a, b):
+        return -np.square(a[:, :, None, :] - b[:, None, :, :]).sum(-1) / self.score_scale
+
+    def super_matching(self, map_tokens, query_tokens, map_neighbor_features,
+                       query_neighbor_features):
+        return self._scores(map_tokens, query_tokens)
+
+    def point_matching(self, map_patch_features, query_patch_features):
+        return self._scores(map_patch_features, query_patch_features)
+
+
+def _street_scene(rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) points of a 160 x 160 m ground with 60 random walls of 2-6 m height."""
+    ground = np.c_[rng.uniform(0, 160, (20000, 2)), rng.normal(0, 0.05, 20000)]
+    walls = []
+    for _ in range(60):
+        start, angle = rng.uniform(0, 160, 2), rng.uniform(0, np.pi)
+        length, height = rng.uniform(5, 25), rng.uniform(2, 6)
+        s, z = rng.uniform(0, length, 800), rng.uniform(0, height, 800)
+        walls.append(np.c_[start[0] + s * np.cos(angle), start[1] + s * np.sin(angle), z])
+    return np.concatenate([ground, *walls]).astype(np.float32)
+
+
+def test_register_sides_recovers_a_known_transform_with_stand_in_blocks():
+    rng = np.random.default_rng(7)
+    map_points = _street_scene(rng)
+    centre = np.array([70.0, 90.0, 0.0])
+    near = np.linalg.norm(map_points[:, :2] - centre[:2], axis=1) < 22.0
+    T_true = make_transform(rotation_about_z(2.1), centre + np.array([0.0, 0.0, 1.7]))
+    query_points = transform_points(np.linalg.inv(T_true), map_points[near].astype(np.float64))
+    query_points = query_points[rng.random(len(query_points)) < 0.5].astype(np.float32)
+
+    config = ModelConfig().replace(submap_topk=2)
+    blocks = FrameBlocks(score_scale=config.geometry.voxel ** 2)
+    map_cloud = prepare_cloud(map_points, config, blocks.backbone)
+    blocks.frame = T_true
+    query_cloud = prepare_cloud(query_points, config, blocks.backbone)
+    stopwatch = Stopwatch()
+    pair = register_sides(blocks, map_cloud, query_cloud, config, seed=0, stopwatch=stopwatch)
+
+    assert pair.proposal.submaps.num_submaps > 4
+    assert blocks.attention_calls == pair.proposal.submaps.num_submaps
+    assert pair.proposed.shape == (2,) and len(pair.candidates) == 2
+    assert pair.registered, pair.reason
+    assert pair.chosen.ransac.inlier_count >= 100
+    estimate = pair.chosen.ransac.transformation
+    assert metrics.rotation_error_deg(estimate[:3, :3], T_true[:3, :3]) < 0.5
+    # voxel centroids of the two clouds differ by up to half a voxel: 0.4 m bounds it
+    assert metrics.translation_error(estimate[:3, 3], T_true[:3, 3]) < 0.4
+    assert set(stopwatch.timings) == {"submaps", "attention", "proposal", "super_matching",
+                                      "point_matching", "ransac"}
+
+
+def test_register_sides_refuses_topk_zero_before_any_attention():
+    rng = np.random.default_rng(8)
+    points = _street_scene(rng)[:6000]
+    config = ModelConfig()
+    blocks = FrameBlocks(score_scale=1.0)
+    cloud = prepare_cloud(points, config, blocks.backbone)
+    import pytest
+
+    from uppnet_runtime.errors import UppnetError
+    with pytest.raises(UppnetError, match="topk must be >= 1"):
+        register_sides(blocks, cloud, cloud, config, topk=0)
+    assert blocks.attention_calls == 0
