@@ -1,5 +1,9 @@
 """uppnet_runtime: the torch-free half of UPPNet.
 
+The folder is ``runtime/`` and imports as ``uppnet_runtime`` (``pyproject.toml`` maps it): a bare
+``runtime`` would clash with other packages in site-packages. Modules follow the pipeline's
+stages (docs/design.md, "Pipeline stages and their modules").
+
 Everything here runs with NumPy, SciPy, onnxruntime and open3d only: point cloud IO, voxel
 subsampling, radius neighbours, the KPConv pyramid, point-to-node grouping, Sinkhorn, structured
 matching, RANSAC, SE(3) helpers and the registration metrics. Training builds its network inputs

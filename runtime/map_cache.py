@@ -1,7 +1,7 @@
 """The map cache: a map's PreparedCloud (pyramid, groups, backbone outputs), computed once and
 reused for many queries.
 
-The map's backbone features do not depend on the query (DESIGN step 3), so ``Registrar.index_map``
+The map's backbone features do not depend on the query (docs/design.md stage 3), so ``Registrar.index_map``
 computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive (no pickles):
 
     format            "uppnet-map-cache"      version   CACHE_VERSION

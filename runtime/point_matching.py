@@ -1,5 +1,5 @@
 """Point matching inside the patch pairs of a submap's super point matches (paper Sec. 3.5;
-DESIGN pipeline step 8).
+docs/design.md stage 8).
 
 For every super point match, the two patches' point features, the learned similarity with a slack
 row and column, Sinkhorn, the top-k map partners of every query point above the threshold;

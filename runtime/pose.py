@@ -1,4 +1,4 @@
-"""Pose and decision (DESIGN pipeline step 10): RANSAC on one submap's point matches, the choice
+"""Pose and decision (docs/design.md stage 10): RANSAC on one submap's point matches, the choice
 among the proposed submaps' candidates and the "registered / not registered" decision.
 
 The candidate with the highest inlier ratio wins (ties: more inliers, then the earlier submap); a

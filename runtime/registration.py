@@ -1,5 +1,4 @@
-"""One pair registered from two prepared clouds: the paper's steps in order (DESIGN pipeline
-steps 4-10), shared by the ONNX runtime (``uppnet_runtime.pipeline``) and the torch reference
+"""One pair registered from two prepared clouds: the paper's steps in order (docs/design.md, "Pipeline stages", steps 4-10), shared by the ONNX runtime (``uppnet_runtime.pipeline``) and the torch reference
 (``uppnet.pipeline``), which differ only in the ``LearnedBlocks`` they pass:
 
     submap proposal        uppnet_runtime.submap_proposal

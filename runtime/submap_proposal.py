@@ -1,4 +1,4 @@
-"""Submap proposal (paper Sec. 3.3; DESIGN pipeline steps 4-6): tile the map around super points
+"""Submap proposal (paper Sec. 3.3; docs/design.md stage 4-6): tile the map around super points
 at the query's extent, attend the query with every submap, rank the submaps by descriptor
 distance and keep the best ``topk``.
 """

@@ -1,4 +1,4 @@
-"""Super point matching in one proposed submap (paper Sec. 3.4; DESIGN pipeline step 7).
+"""Super point matching in one proposed submap (paper Sec. 3.4; docs/design.md stage 7).
 
 The learned scores of the submap's attended tokens plus the neighbour similarity, a slack row and
 column, Sinkhorn in log space, the top-k map partners of every query super point above the

@@ -19,3 +19,16 @@ def kitti_excerpt() -> Path:
     if not (KITTI_EXCERPT / "sequences" / "00" / "velodyne").is_dir():
         pytest.skip(f"real KITTI excerpt not found at {KITTI_EXCERPT}")
     return KITTI_EXCERPT
+
+
+@pytest.fixture
+def torch_free_env(tmp_path: Path) -> dict:
+    """Environment for a subprocess in which ``import torch`` fails: PYTHONPATH puts first a
+    ``torch`` package that raises ImportError; one thread; no model folder override."""
+    blocker = tmp_path / "no_torch" / "torch"
+    blocker.mkdir(parents=True, exist_ok=True)
+    (blocker / "__init__.py").write_text("raise ImportError('torch is blocked in this test')\n")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(blocker.parent), env.get("PYTHONPATH")]))
+    env.pop("UPPNET_MODEL_DIR", None)
+    return env

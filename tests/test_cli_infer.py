@@ -24,7 +24,7 @@ MAP_FILE = EXAMPLES / "map.ply"
 SCAN_FILE = EXAMPLES / "scan.bin"
 GROUND_TRUTH_FILE = EXAMPLES / "scan_gt.json"
 
-# The registration criterion of the paper (DESIGN "Metrics").
+# The registration criterion of the paper (docs/design.md, metrics).
 MAX_ROTATION_ERROR_DEG = 5.0
 MAX_TRANSLATION_ERROR_M = 2.0
 

@@ -158,6 +158,8 @@ def _assert_same_registration(onnx_result, torch_result) -> dict:
     assert comparison["rotation_deg"] <= MAX_ROTATION_DEG, comparison
     assert onnx_result.inlier_count == torch_result.inlier_count
     assert onnx_result.num_correspondences == torch_result.num_correspondences
+    # both empty would compare equal: parity needs real correspondences on both sides
+    assert onnx_result.num_correspondences >= 3 and onnx_result.inlier_count >= 3
     return comparison
 
 
@@ -308,20 +310,14 @@ def test_cached_map_index_creates_reuses_and_refuses(exported: Exported, tmp_pat
     assert foreign.read_text() == "keep me"
 
 
-def test_infer_cli_end_to_end_without_torch(exported: Exported, tmp_path: Path):
+def test_infer_cli_end_to_end_without_torch(exported: Exported, tmp_path: Path, torch_free_env):
     """`uppnet-infer` with the exported model in a process where torch cannot be imported."""
-    import os
     import subprocess
     import sys
 
     from uppnet_runtime.io import read_point_cloud
 
-    blocker = tmp_path / "no_torch" / "torch"
-    blocker.mkdir(parents=True)
-    (blocker / "__init__.py").write_text("raise ImportError('torch is blocked in this test')\n")
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(blocker.parent),
-                                                      env.get("PYTHONPATH")]))
+    env = torch_free_env
 
     map_file, scan_file = tmp_path / "map.npy", tmp_path / "scan.npy"
     query = crop_ground_radius(exported.query_points, ExampleSettings().export_radius)
@@ -336,13 +332,18 @@ def test_infer_cli_end_to_end_without_torch(exported: Exported, tmp_path: Path):
     assert "Traceback" not in completed.stderr
     summary = json.loads(out_json.read_text())
     assert completed.returncode == (0 if summary["registered"] else 1), completed.stderr
-    expected = Registrar(exported.model_dir, threads=1).register(
+    outcome = Registrar(exported.model_dir, threads=1).register_detailed(
         exported.map_points, query, topk=1)
+    expected = outcome.result
     np.testing.assert_allclose(np.asarray(summary["transformation"]), expected.transformation,
                                atol=1e-9)
     assert summary["submap_index"] == expected.submap_index
-    assert summary["refinement"] is None if not expected.registered else \
-        summary["refinement"]["accepted"] in (True, False)
+    if outcome.refinement is None:
+        assert summary["refinement"] is None
+    else:
+        assert summary["refinement"]["accepted"] == outcome.refinement.accepted
+        assert summary["refinement"]["fitness_after"] == pytest.approx(
+            outcome.refinement.fitness_after)
     moved = transform_points(np.asarray(summary["transformation"]), query.astype(np.float64))
     np.testing.assert_allclose(read_point_cloud(aligned), moved, atol=1e-4)
     assert "transform (query -> map):" in completed.stdout

@@ -7,7 +7,6 @@ with onnx.helper, so these tests need no exported UPPNet.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -199,29 +198,17 @@ def test_manifest_entries_are_checked(model_dir: Path):
 
 
 # --- uppnet-infer on the bad folders: exit 2, one line, no traceback, torch never imported ------
-def torch_blocking_env(tmp_path: Path) -> dict:
-    """Environment whose PYTHONPATH shadows torch with a package that refuses to import."""
-    blocker = tmp_path / "no_torch"
-    (blocker / "torch").mkdir(parents=True, exist_ok=True)
-    (blocker / "torch" / "__init__.py").write_text(
-        "raise ImportError('torch is blocked: the runtime must not import it')\n")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(blocker), env.get("PYTHONPATH")]))
-    env["OMP_NUM_THREADS"] = "1"
-    return env
-
-
 def run_infer(args: list[str], env: dict) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", *args], env=env,
                           capture_output=True, text=True, timeout=120, cwd=REPO)
 
 
-def test_infer_exits_2_with_one_line_for_each_bad_folder(tmp_path: Path):
+def test_infer_exits_2_with_one_line_for_each_bad_folder(tmp_path: Path, torch_free_env):
     rng = np.random.default_rng(0)
     map_file, scan_file = tmp_path / "map.npy", tmp_path / "scan.npy"
     np.save(map_file, rng.uniform(-20, 20, (500, 3)).astype(np.float32))
     np.save(scan_file, rng.uniform(-5, 5, (100, 3)).astype(np.float32))
-    env = torch_blocking_env(tmp_path)
+    env = torch_free_env
     for case in sorted(BAD_FOLDERS):
         damage, expected = BAD_FOLDERS[case]
         folder = make_model_dir(tmp_path / f"model_{case}")

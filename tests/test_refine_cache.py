@@ -13,7 +13,6 @@ from uppnet_runtime.map_cache import (CACHE_FORMAT, MapCache, is_map_cache, load
                                       points_sha256)
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
 from uppnet_runtime.prepared_cloud import CloudFeatures, prepare_cloud
-from uppnet_runtime.pyramid import build_pyramid
 from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
 from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
 

@@ -298,7 +298,19 @@ def test_two_process_ddp_run_writes_a_finite_checkpoint(tiny_index, tmp_path):
     assert all(math.isfinite(row["total"]) for row in logged)
     # the validation after the last step: one val pair per rank, gathered on every rank
     assert logged[0]["val_pairs"] is None and logged[1]["val_pairs"] == 2
-    assert 0.0 <= logged[1]["val_rr"] <= 1.0 and 0.0 <= logged[1]["val_ir"] <= 1.0
+    # the gathered validation equals a one-process evaluation of the same weights on the same pairs
+    from uppnet.checkpoint import load_model_from_checkpoint
+    from uppnet.data.pairs import load_pairs
+    from uppnet.evaluate import evaluate_records, summarize
+    from uppnet.train import spread_selection
+
+    model, model_config, _ = load_model_from_checkpoint(checkpoints[0][1])
+    records = spread_selection(load_pairs(tiny_index), 2)
+    rows = [row for rank in range(2)
+            for row in evaluate_records(model, records[rank::2], model_config, seed=3)]
+    expected = summarize(rows)
+    assert logged[1]["val_rr"] == pytest.approx(expected.registration_recall, abs=1e-9)
+    assert logged[1]["val_ir"] == pytest.approx(expected.inlier_ratio, abs=1e-6, nan_ok=True)
 
 
 def test_evaluate_command_reports_the_pairs(tiny_index, tmp_path, capsys):

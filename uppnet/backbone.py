@@ -1,4 +1,4 @@
-"""The shared U-shaped KPConv backbone (paper Sec. 3.2, DESIGN step 3).
+"""The shared U-shaped KPConv backbone (paper Sec. 3.2, docs/design.md stage 3).
 
 Levels l = 0 .. L-1 of a ``uppnet_runtime.pyramid.Pyramid`` (voxel * 2^l). Encoder stage l:
 

@@ -32,7 +32,7 @@ from scipy import fft as scipy_fft
 from scipy import ndimage
 
 from uppnet.bench.classical import IcpParams, refine_icp
-from uppnet.bench.methods import MethodResult, PreparedMapRegistration, StageTimer, params_of
+from uppnet.bench.method_types import MethodResult, PreparedMapRegistration, Stopwatch, params_of
 
 
 @dataclass(frozen=True)
@@ -235,24 +235,24 @@ class BevCorrelativeSearch(PreparedMapRegistration):
         return {"BevParams": "bev"}
 
     # map side -----------------------------------------------------------------------------
-    def prepare_map(self, map_points: np.ndarray, timer: StageTimer | None = None) -> PreparedBevMap:
+    def prepare_map(self, map_points: np.ndarray, timer: Stopwatch | None = None) -> PreparedBevMap:
         p = self.bev
-        timer = timer if timer is not None else StageTimer()
+        timer = timer if timer is not None else Stopwatch()
         map_points = np.asarray(map_points, dtype=np.float64)
-        with timer("map_level"):
+        with timer.stage("map_level"):
             levelling = levelling_rotation(map_points, p, seed=0) if p.level_clouds else np.eye(3)
             levelled = map_points @ levelling.T
-        with timer("map_ground"):
+        with timer.stage("map_ground"):
             ground = ground_model(levelled, p.ground_cell, p.ground_percentile)
             structure = structure_points(levelled, ground, p)
-        with timer("map_grid"):
+        with timer.stage("map_grid"):
             xy = structure[:, :2] if structure.shape[0] else levelled[:, :2]
             origin = xy.min(axis=0) - p.cell
             shape = tuple(int(v) for v in np.ceil((xy.max(axis=0) - origin) / p.cell) + 2)
             grid = rasterize(xy, origin, p.cell, shape)
             if p.map_dilation > 0:
                 grid = ndimage.maximum_filter(grid, size=2 * p.map_dilation + 1)
-        with timer("map_icp_cloud"):
+        with timer.stage("map_icp_cloud"):
             cloud = _cloud_with_normals(map_points, p.icp_voxel, p.icp_normal_radius)
             icp_points = np.asarray(cloud.points)
             icp_normals = np.asarray(cloud.normals)
@@ -261,9 +261,9 @@ class BevCorrelativeSearch(PreparedMapRegistration):
                               timings=dict(timer.timings))
 
     def _map_spectrum(self, prepared: PreparedBevMap, padded: tuple[int, int],
-                      timer: StageTimer) -> np.ndarray:
+                      timer: Stopwatch) -> np.ndarray:
         if padded not in prepared.spectra:
-            with timer("map_fft"):
+            with timer.stage("map_fft"):
                 prepared.spectra[padded] = scipy_fft.rfft2(prepared.grid, s=padded,
                                                            workers=self.bev.fft_workers)
         return prepared.spectra[padded]
@@ -272,12 +272,12 @@ class BevCorrelativeSearch(PreparedMapRegistration):
     def register_prepared(self, prepared: PreparedBevMap, query_points: np.ndarray,
                           seed: int) -> MethodResult:
         p = self.bev
-        timer = StageTimer()
+        timer = Stopwatch()
         query_points = np.asarray(query_points, dtype=np.float64)
-        with timer("query_level"):
+        with timer.stage("query_level"):
             levelling = levelling_rotation(query_points, p, seed) if p.level_clouds else np.eye(3)
             levelled = query_points @ levelling.T
-        with timer("query_ground"):
+        with timer.stage("query_ground"):
             query_ground = ground_model(levelled, p.ground_cell, p.ground_percentile)
             structure = structure_points(levelled, query_ground, p)
             if structure.shape[0] < 10:
@@ -286,9 +286,9 @@ class BevCorrelativeSearch(PreparedMapRegistration):
             distances = np.linalg.norm(structure[:, :2] - centre, axis=1)
             radius = float(np.percentile(distances, p.query_radius_percentile)) + p.cell
             structure_xy = structure[distances <= radius, :2] - centre
-        with timer("correlation"):
+        with timer.stage("correlation"):
             candidates = self._search(prepared, structure_xy, radius, timer)
-        with timer("icp"):
+        with timer.stage("icp"):
             best, tried = self._verify(prepared, query_points, levelling, levelled, query_ground,
                                        centre, radius, candidates)
         extra = {"candidates": tried, "fitness": best[1], "inlier_rmse": best[2],
@@ -296,7 +296,7 @@ class BevCorrelativeSearch(PreparedMapRegistration):
         return MethodResult(best[0], None, timer.timings, extra)
 
     def _search(self, prepared: PreparedBevMap, structure_xy: np.ndarray, radius: float,
-                timer: StageTimer) -> list[_Candidate]:
+                timer: Stopwatch) -> list[_Candidate]:
         p = self.bev
         side = int(np.ceil(2.0 * radius / p.cell)) + 1
         query_shape = (side, side)

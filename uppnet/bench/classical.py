@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from uppnet.bench.methods import MethodResult, PreparedMapRegistration, StageTimer, params_of
+from uppnet.bench.method_types import MethodResult, PreparedMapRegistration, Stopwatch, params_of
 
 reg = o3d.pipelines.registration
 
@@ -102,24 +102,24 @@ class PreparedCloud:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def compute_features(points: np.ndarray, params: FeatureParams, timer: StageTimer,
+def compute_features(points: np.ndarray, params: FeatureParams, timer: Stopwatch,
                      prefix: str, build_tree: bool) -> PreparedCloud:
     """Downsample (N, 3) ``points``, estimate normals and FPFH; stage names start with ``prefix``."""
-    with timer(f"{prefix}downsample"):
+    with timer.stage(f"{prefix}downsample"):
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
         cloud = cloud.voxel_down_sample(params.voxel)
-    with timer(f"{prefix}normals"):
+    with timer.stage(f"{prefix}normals"):
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
             radius=params.normal_radius, max_nn=params.normal_max_nn))
         if params.orient_normals_up:
             cloud.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0]))
-    with timer(f"{prefix}fpfh"):
+    with timer.stage(f"{prefix}fpfh"):
         fpfh = reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(
             radius=params.fpfh_radius, max_nn=params.fpfh_max_nn))
         features = np.ascontiguousarray(np.asarray(fpfh.data).T, dtype=np.float32)
     prepared = PreparedCloud(cloud, np.asarray(cloud.points), features, fpfh)
     if build_tree:
-        with timer(f"{prefix}feature_tree"):
+        with timer.stage(f"{prefix}feature_tree"):
             prepared.feature_tree = cKDTree(features)
     return prepared
 
@@ -177,8 +177,8 @@ class FeatureRegistration(PreparedMapRegistration):
         return {"FeatureParams": "features", "RansacParams": "ransac", "FgrParams": "fgr",
                 "IcpParams": "icp_params"}
 
-    def prepare_map(self, map_points: np.ndarray, timer: StageTimer | None = None) -> PreparedCloud:
-        timer = timer if timer is not None else StageTimer()
+    def prepare_map(self, map_points: np.ndarray, timer: Stopwatch | None = None) -> PreparedCloud:
+        timer = timer if timer is not None else Stopwatch()
         prepared = compute_features(map_points, self.features, timer, "map_",
                                     build_tree=self.solver == "ransac")
         prepared.timings = dict(timer.timings)
@@ -186,15 +186,15 @@ class FeatureRegistration(PreparedMapRegistration):
 
     def register_prepared(self, prepared_map: PreparedCloud, query_points: np.ndarray,
                           seed: int) -> MethodResult:
-        timer = StageTimer()
+        timer = Stopwatch()
         o3d.utility.random.seed(int(seed))
         query = compute_features(query_points, self.features, timer, "query_", build_tree=False)
         extra: dict[str, Any] = {"query_points_down": int(query.points.shape[0]),
                                  "map_points_down": int(prepared_map.points.shape[0])}
         if self.solver == "ransac":
-            with timer("feature_matching"):
+            with timer.stage("feature_matching"):
                 pairs = putative_correspondences(query, prepared_map, self.features.matching_workers)
-            with timer("ransac"):
+            with timer.stage("ransac"):
                 criteria = self.ransac
                 result = reg.registration_ransac_based_on_correspondence(
                     query.cloud, prepared_map.cloud, o3d.utility.Vector2iVector(pairs),
@@ -204,7 +204,7 @@ class FeatureRegistration(PreparedMapRegistration):
                      reg.CorrespondenceCheckerBasedOnDistance(criteria.max_correspondence_distance)],
                     reg.RANSACConvergenceCriteria(criteria.max_iteration, criteria.confidence))
         else:
-            with timer("fgr"):
+            with timer.stage("fgr"):
                 option = reg.FastGlobalRegistrationOption(
                     division_factor=self.fgr.division_factor,
                     use_absolute_scale=self.fgr.use_absolute_scale,
@@ -220,7 +220,7 @@ class FeatureRegistration(PreparedMapRegistration):
         transformation = np.asarray(result.transformation, dtype=np.float64).copy()
         extra["global_fitness"] = float(result.fitness)
         if self.icp:
-            with timer("icp"):
+            with timer.stage("icp"):
                 refined = refine_icp(query.cloud, prepared_map.cloud, transformation, self.icp_params)
             transformation = np.asarray(refined.transformation, dtype=np.float64).copy()
             extra["icp_fitness"] = float(refined.fitness)

@@ -1,0 +1,222 @@
+"""Is this pose right? Evidence that does not rest on the learned scores alone, and the calibrated
+confidence computed from it (docs/design.md, "Verification and confidence").
+
+After RANSAC (and the final ICP) the winner is checked against the whole map:
+
+* ``inlier_count`` / ``inlier_ratio``: RANSAC's own numbers on the winner's correspondences;
+* ``fitness`` / ``rmse``: the share of the voxelised query that lands within ``fit_distance``
+  of a map point under the pose, and the RMS distance of those points (voxels);
+* ``occupancy``: the share of the query's occupied coarse voxels that fall on occupied map voxels;
+* ``margin``: how far the winner's inlier count stands above the best candidate that is *far*
+  from it (another pose more than ``far_translation`` / ``far_rotation_deg`` away), relative to
+  the winner's count (1.0 when no far alternative exists).
+
+``Calibration`` turns the evidence into a confidence in [0, 1] with a logistic regression fitted on
+validation positives and negatives (``uppnet.calibrate``) and stored in the model's manifest; the
+pair is registered when the confidence clears ``Calibration.threshold``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.metrics import rotation_error_deg
+from uppnet_runtime.se3 import transform_points
+
+
+@dataclass(frozen=True)
+class VerificationCriteria:
+    """Distances of the verification, in units of the model's voxel.
+
+    fit_distance: a query point within this distance of a map point fits (fitness, rmse).
+    occupancy_voxel: the coarse voxel of the occupancy agreement.
+    far_translation / far_rotation_deg: a candidate this far from the winner is an alternative.
+    """
+
+    fit_distance: float = 1.0
+    occupancy_voxel: float = 2.0
+    far_translation: float = 3.0
+    far_rotation_deg: float = 10.0
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What speaks for (and against) one pose; every field is a plain number (JSON)."""
+
+    inlier_count: int
+    inlier_ratio: float
+    fitness: float
+    rmse: float
+    occupancy: float
+    margin: float
+
+    def to_dict(self) -> dict:
+        return {name: (int(value) if isinstance(value, (int, np.integer)) else float(value))
+                for name, value in asdict(self).items()}
+
+
+@dataclass(frozen=True, eq=False)
+class MapVerifier:
+    """The query-independent half of the verification for one map (its level-0 points).
+
+    tree: cKDTree of the points. occupied: sorted int64 keys of the occupied coarse voxels.
+    voxel: the model's voxel (the unit of ``criteria``).
+    """
+
+    tree: cKDTree
+    occupied: np.ndarray
+    voxel: float
+    criteria: VerificationCriteria
+
+    @classmethod
+    def build(cls, map_points: np.ndarray, voxel: float,
+              criteria: VerificationCriteria = VerificationCriteria()) -> "MapVerifier":
+        points = np.asarray(map_points, dtype=np.float64)
+        keys = _voxel_keys(points, criteria.occupancy_voxel * voxel)
+        return cls(tree=cKDTree(points), occupied=np.unique(keys), voxel=float(voxel),
+                   criteria=criteria)
+
+    def fit(self, query_points: np.ndarray, transformation: np.ndarray) -> tuple[float, float, float]:
+        """(fitness, rmse in voxels, occupancy) of (Q, 3) query points moved by the (4, 4) pose."""
+        moved = transform_points(np.asarray(transformation, np.float64),
+                                 np.asarray(query_points, np.float64))
+        if moved.shape[0] == 0:
+            return 0.0, math.inf, 0.0
+        distance = self.criteria.fit_distance * self.voxel
+        gaps, _ = self.tree.query(moved, k=1, distance_upper_bound=distance)
+        close = np.isfinite(gaps)
+        fitness = float(close.mean())
+        rmse = float(np.sqrt(np.mean(np.square(gaps[close])))) / self.voxel if close.any() \
+            else math.inf
+        keys = np.unique(_voxel_keys(moved, self.criteria.occupancy_voxel * self.voxel))
+        position = np.searchsorted(self.occupied, keys).clip(max=self.occupied.size - 1)
+        occupancy = float(np.mean(self.occupied[position] == keys)) if self.occupied.size else 0.0
+        return fitness, rmse, occupancy
+
+
+def _voxel_keys(points: np.ndarray, size: float) -> np.ndarray:
+    """(N,) int64 keys of the voxels of edge ``size`` that hold (N, 3) points (21 bits a
+    coordinate, offset so that +-1e6 voxels fit)."""
+    cells = np.floor(points / size).astype(np.int64) + (1 << 20)
+    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+
+
+def margin_to_far_alternative(winner: int, transformations: list, inlier_counts: list,
+                              criteria: VerificationCriteria, voxel: float) -> float:
+    """(winner count - best far candidate's count) / winner count, in [0, 1]; 1.0 when no
+    candidate is far from the winner (or the winner has no inliers: 0.0)."""
+    best = inlier_counts[winner]
+    if best <= 0:
+        return 0.0
+    rivals = [count for index, (pose, count) in enumerate(zip(transformations, inlier_counts))
+              if index != winner and _far(pose, transformations[winner], criteria, voxel)]
+    return float(max(0, best - max(rivals))) / best if rivals else 1.0
+
+
+def _far(pose: np.ndarray, other: np.ndarray, criteria: VerificationCriteria, voxel: float) -> bool:
+    gap = float(np.linalg.norm(np.asarray(pose)[:3, 3] - np.asarray(other)[:3, 3]))
+    turn = rotation_error_deg(np.asarray(pose)[:3, :3], np.asarray(other)[:3, :3])
+    return gap > criteria.far_translation * voxel or turn > criteria.far_rotation_deg
+
+
+# --- the calibrated confidence --------------------------------------------------------------
+def evidence_features(evidence: Evidence) -> np.ndarray:
+    """The logistic model's inputs, (F,) float64 in ``FEATURE_NAMES`` order."""
+    rmse = evidence.rmse if math.isfinite(evidence.rmse) else 1.0
+    return np.array([math.log1p(max(evidence.inlier_count, 0)), evidence.inlier_ratio,
+                     evidence.fitness, rmse, evidence.occupancy, evidence.margin], dtype=np.float64)
+
+
+FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occupancy", "margin")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A logistic regression from evidence features to P(pose right), and the acceptance threshold.
+
+    weights: (F,) per FEATURE_NAMES; bias. threshold: the least confidence that registers.
+    fitted_on: what it was fitted on (indexes, counts, the false-accept rate, the command).
+    """
+
+    weights: tuple[float, ...]
+    bias: float
+    threshold: float
+    feature_names: tuple[str, ...] = FEATURE_NAMES
+    fitted_on: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if tuple(self.feature_names) != FEATURE_NAMES or len(self.weights) != len(FEATURE_NAMES):
+            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES)}, got "
+                              f"{list(self.feature_names)} with {len(self.weights)} weights")
+        if not 0.0 <= self.threshold <= 1.0:
+            raise UppnetError(f"calibration: threshold must be in [0, 1], got {self.threshold}")
+
+    def confidence(self, evidence: Evidence) -> float:
+        logit = float(np.dot(self.weights, evidence_features(evidence)) + self.bias)
+        return float(1.0 / (1.0 + math.exp(-max(min(logit, 60.0), -60.0))))
+
+    def to_dict(self) -> dict:
+        return {"weights": [float(w) for w in self.weights], "bias": float(self.bias),
+                "threshold": float(self.threshold), "feature_names": list(self.feature_names),
+                "fitted_on": self.fitted_on}
+
+    @classmethod
+    def from_dict(cls, values: dict, source: object = "calibration") -> "Calibration":
+        if not isinstance(values, dict):
+            raise UppnetError("calibration must be an object", source)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise UppnetError(f"calibration has unknown keys {unknown}", source)
+        try:
+            return cls(weights=tuple(float(w) for w in values["weights"]),
+                       bias=float(values["bias"]), threshold=float(values["threshold"]),
+                       feature_names=tuple(values.get("feature_names", FEATURE_NAMES)),
+                       fitted_on=dict(values.get("fitted_on", {})))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UppnetError(f"calibration is malformed ({exc})", source) from None
+
+
+def fit_logistic(features: np.ndarray, labels: np.ndarray, l2: float = 1e-2,
+                 iterations: int = 200) -> tuple[np.ndarray, float]:
+    """Regularised logistic regression by Newton's method on standardised features.
+
+    features (N, F) float64, labels (N,) {0, 1}. Returns (weights (F,), bias) in the original
+    feature units.
+    """
+    x = np.asarray(features, np.float64)
+    y = np.asarray(labels, np.float64)
+    if x.ndim != 2 or x.shape[0] != y.shape[0] or not (0 < y.sum() < y.size):
+        raise UppnetError("calibration needs positives and negatives with one feature row each")
+    mean, scale = x.mean(axis=0), x.std(axis=0)
+    scale[scale == 0] = 1.0
+    z = np.c_[(x - mean) / scale, np.ones(len(x))]
+    theta = np.zeros(z.shape[1])
+    penalty = np.r_[np.full(z.shape[1] - 1, l2), 0.0]
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-np.clip(z @ theta, -60, 60)))
+        gradient = z.T @ (p - y) + penalty * theta
+        hessian = (z * (p * (1 - p))[:, None]).T @ z + np.diag(penalty + 1e-9)
+        step = np.linalg.solve(hessian, gradient)
+        theta -= step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    weights = theta[:-1] / scale
+    return weights, float(theta[-1] - np.dot(weights, mean))
+
+
+def acceptance_threshold(negative_confidences: np.ndarray, max_false_accept: float = 0.01,
+                         floor: float = 0.5) -> float:
+    """The least threshold (>= ``floor``) that accepts at most ``max_false_accept`` of the
+    negatives: above the (1 - rate) quantile of their confidences."""
+    values = np.sort(np.asarray(negative_confidences, np.float64))
+    allowed = int(math.floor(max_false_accept * values.size))
+    if values.size == 0:
+        return floor
+    kth = values[values.size - allowed - 1]     # accepting only above this keeps `allowed` FAs
+    return float(min(max(floor, np.nextafter(kth, 1.0)), 1.0))

@@ -1,0 +1,120 @@
+"""The types every benchmark method shares: the result, the method protocols, the prepared map,
+the "unavailable" signal and the parameter helpers. The method modules (``classical``, ``bev``,
+``methods``) import from here, never from each other's registry, so ``methods`` can import them
+at module level without a cycle. Stage timings use the runtime's ``Stopwatch``
+(``with timer.stage("fpfh"): ...``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.timing import Stopwatch
+
+__all__ = ["MAP_STAGE_PREFIX", "Method", "MapCachingMethod", "MethodResult", "MethodUnavailable",
+           "PreparedMapRegistration", "Stopwatch", "params_of", "replace_param"]
+
+# Stage names with this prefix depend on the map only; a map cache removes them from the latency.
+MAP_STAGE_PREFIX = "map_"
+
+
+@dataclass
+class MethodResult:
+    """What a method returns for one pair.
+
+    Attributes:
+        transformation: (4, 4) float64, takes query coordinates into map coordinates.
+        correspondences: ``(query_points (K, 3), map_points (K, 3))`` float arrays, the final
+            correspondences of the method (used for the inlier ratio), or None when the method
+            yields none (e.g. the BEV search).
+        timings: stage name -> seconds. Stages whose name starts with ``map_`` depend on the map
+            only (a map cache skips them).
+        extra: small JSON-serialisable diagnostics (fitness, candidate counts, flags).
+    """
+
+    transformation: np.ndarray
+    correspondences: tuple[np.ndarray, np.ndarray] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Method(Protocol):
+    name: str
+    params: dict
+
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+        """Register (M, 3) float32 ``query_points`` against (N, 3) float32 ``map_points``."""
+
+
+@runtime_checkable
+class MapCachingMethod(Method, Protocol):
+    def prepare_map(self, map_points: np.ndarray) -> Any:
+        """Work that depends on the (N, 3) map only; the returned object is reusable."""
+
+    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int) -> MethodResult:
+        """Register (M, 3) ``query_points`` against a map returned by :meth:`prepare_map`."""
+
+
+class PreparedMapRegistration:
+    """Mixin: ``register`` = ``prepare_map(map, timer)`` then ``register_prepared``, with the
+    timings of both halves, for methods whose map work can be done once and reused."""
+
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+        timer = Stopwatch()
+        prepared = self.prepare_map(map_points, timer)
+        result = self.register_prepared(prepared, query_points, seed)
+        result.timings = {**timer.timings, **result.timings}
+        return result
+
+
+class MethodUnavailable(Exception):
+    """A method cannot run here (missing module, checkpoint or model folder); the message says why."""
+
+
+def params_of(*parts: object) -> dict:
+    """Merge frozen parameter dataclasses into one JSON-serialisable dict, keyed by class name."""
+    merged: dict[str, Any] = {}
+    for part in parts:
+        values = dataclasses.asdict(part)
+        merged[type(part).__name__] = {k: (list(v) if isinstance(v, tuple) else v)
+                                       for k, v in values.items()}
+    return merged
+
+
+def replace_param(params: object, name: str, text: str) -> object:
+    """Return the frozen dataclass ``params`` with field ``name`` set from the string ``text``.
+
+    The value is converted to the type of the field's current value (bool, int, float, str, or a
+    tuple of numbers written "a,b,c"). Raises UppnetError for an unknown field or a bad value.
+    """
+    fields = {f.name for f in dataclasses.fields(params)}
+    if name not in fields:
+        raise UppnetError(f"unknown parameter {name!r} of {type(params).__name__} "
+                          f"(known: {', '.join(sorted(fields))})")
+    current = getattr(params, name)
+    try:
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            value: object = text.lower() in ("true", "1")
+        elif isinstance(current, tuple):
+            item_type = type(current[0]) if current else float
+            value = tuple(item_type(x) for x in text.split(",") if x.strip())
+        elif current is None:
+            value = float(text)
+        else:
+            value = type(current)(text)
+    except ValueError:
+        raise UppnetError(f"bad value {text!r} for parameter {name} of {type(params).__name__}") from None
+    return dataclasses.replace(params, **{name: value})
+
+
+# --------------------------------------------------------------------------------------------
+# Our own method: the torch reference pipeline (and its ablations) and the ONNX runtime.
+# --------------------------------------------------------------------------------------------
