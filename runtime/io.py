@@ -1,35 +1,46 @@
-"""Point cloud files in and out: PLY, PCD and XYZ through open3d, KITTI ``.bin`` and NumPy ``.npy``.
+"""Point cloud files in and out: PLY, PCD, XYZ, LAS/LAZ, KITTI ``.bin`` and NumPy ``.npy``.
 
-Every reader returns ``(N, 3) float32`` coordinates, and on request ``(N,) float32`` intensities (or
-``None`` when the format carries none). Rows with a non-finite value are dropped with a
-:class:`UppnetWarning` that names the file and the count. Anything the caller can fix (a missing
-file, an unknown extension, an empty cloud, a truncated ``.bin``, a ``.npy`` of the wrong shape, a
-cloud with no finite row) raises :class:`uppnet_runtime.errors.UppnetError` with a one-line message
-that names the file.
+Every reader returns ``(N, 3)`` coordinates (float32 by default, float64 on request: survey
+coordinates such as UTM need it), and on request ``(N,) float32`` intensities (or ``None`` when the
+format carries none). Rows with a non-finite value are dropped with a :class:`UppnetWarning` that
+names the file and the count. Anything the caller can fix (a missing file, an unknown extension, an
+empty cloud, a truncated file, a ``.npy`` of the wrong shape, a cloud with no finite row) raises
+:class:`uppnet_runtime.errors.UppnetError` with a one-line message that names the file.
 
-open3d is imported inside the functions that need it, so ``import uppnet_runtime.io`` stays fast.
+The readers are small and torch/open3d-free: PLY through ``plyfile``, LAS/LAZ through ``laspy``
+(LAZ with the ``lazrs`` backend), PCD (``ascii``, ``binary``, ``binary_compressed``; the LZF codec
+from ``python-neo-lzf``) and XYZ parsed here. The third-party readers are imported inside the
+functions that need them, so ``import uppnet_runtime.io`` stays fast.
 """
 
 from __future__ import annotations
 
+import io as _io
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.atomic import atomic_write
 from uppnet_runtime.errors import UppnetError
 
-OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz")
+PLY_SUFFIX = ".ply"
+PCD_SUFFIX = ".pcd"
+XYZ_SUFFIX = ".xyz"
+LAS_SUFFIXES = (".las", ".laz")
 KITTI_SUFFIX = ".bin"
 NUMPY_SUFFIX = ".npy"
-READABLE_SUFFIXES = OPEN3D_SUFFIXES + (KITTI_SUFFIX, NUMPY_SUFFIX)
-WRITABLE_SUFFIXES = (".ply", NUMPY_SUFFIX)
+READABLE_SUFFIXES = (PLY_SUFFIX, PCD_SUFFIX, XYZ_SUFFIX) + LAS_SUFFIXES + (KITTI_SUFFIX, NUMPY_SUFFIX)
+WRITABLE_SUFFIXES = (PLY_SUFFIX, NUMPY_SUFFIX)
+COORDINATE_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 KITTI_DTYPE = np.dtype("<f4")  # KITTI Velodyne records: little-endian float32 x, y, z, reflectance
 KITTI_COLUMNS = 4
 KITTI_RECORD_BYTES = KITTI_COLUMNS * KITTI_DTYPE.itemsize  # 16
 
 INTENSITY_ATTRIBUTE = "intensity"  # name of the per-point scalar in PLY/PCD files
+COORDINATE_NAMES = ("x", "y", "z")
 
 
 class UppnetWarning(UserWarning):
@@ -39,27 +50,37 @@ class UppnetWarning(UserWarning):
 # ------------------------------------------------------------------------------------------------
 # reading
 # ------------------------------------------------------------------------------------------------
-def read_point_cloud(path: str | Path, return_intensity: bool = False):
+def read_point_cloud(path: str | Path, return_intensity: bool = False, dtype=np.float32):
     """Read a point cloud file.
 
     Args:
-        path: a ``.ply``, ``.pcd`` or ``.xyz`` file (read with open3d), a KITTI ``.bin`` (float32
-            x, y, z, reflectance records) or a ``.npy`` holding an ``(N, 3)`` or ``(N, 4)`` array of
-            any real dtype (the 4th column is the intensity).
+        path: a ``.ply`` (ASCII or binary, ``vertex`` element with ``x y z`` of any numeric type),
+            ``.pcd`` (``DATA ascii``, ``binary`` or ``binary_compressed``; the VIEWPOINT is
+            ignored), ``.xyz`` (text, the first three columns of each row), ``.las`` / ``.laz``
+            (the scaled coordinates), a KITTI ``.bin`` (float32 x, y, z, reflectance records) or
+            a ``.npy`` holding an ``(N, 3)`` or ``(N, 4)`` array of any real dtype (the 4th column
+            is the intensity).
         return_intensity: also return the intensities.
+        dtype: ``np.float32`` (the default) or ``np.float64`` for the coordinates. LAS/LAZ, double
+            PLY/PCD properties, ``.xyz`` and float64 ``.npy`` files keep their full precision with
+            float64 (a UTM coordinate of ~5e6 m has a float32 step of 0.5 m).
 
     Returns:
-        points ``(N, 3) float32``; with ``return_intensity`` a tuple ``(points, intensity)`` where
-        intensity is ``(N,) float32``, or ``None`` when the file has none (PLY/PCD files carry one
-        only when they hold an ``intensity`` property; ``.xyz`` never does).
+        points ``(N, 3)`` of ``dtype``; with ``return_intensity`` a tuple ``(points, intensity)``
+        where intensity is ``(N,) float32``, or ``None`` when the file has none (PLY/PCD files
+        carry one only when they hold an ``intensity`` property; LAS/LAZ always do: the raw
+        ``intensity`` values, 0-65535; ``.xyz`` never does).
 
     Rows with a non-finite coordinate or intensity are dropped with a :class:`UppnetWarning`.
 
     Raises:
-        UppnetError: missing file, unknown extension, unreadable or empty cloud, ``.bin`` size not a
-            multiple of 16 bytes, bad ``.npy`` shape or dtype, or no finite row at all.
+        UppnetError: missing file, unknown extension, unreadable, truncated or empty cloud, ``.bin``
+            size not a multiple of 16 bytes, bad ``.npy`` shape or dtype, or no finite row at all.
     """
     path = Path(path)
+    dtype = np.dtype(dtype)
+    if dtype not in COORDINATE_DTYPES:
+        raise UppnetError(f"read_point_cloud: dtype must be float32 or float64, got {dtype}", path)
     suffix = _readable_suffix(path)
     _require_file(path)
     if suffix == KITTI_SUFFIX:
@@ -68,9 +89,15 @@ def read_point_cloud(path: str | Path, return_intensity: bool = False):
     elif suffix == NUMPY_SUFFIX:
         points, intensity = _load_npy(path)
     else:
-        points, intensity = _load_open3d(path)
+        if path.stat().st_size == 0:
+            raise UppnetError("empty file (0 bytes)", path)
+        loader = {PLY_SUFFIX: _load_ply, PCD_SUFFIX: _load_pcd, XYZ_SUFFIX: _load_xyz}.get(
+            suffix, _load_las)
+        points, intensity = loader(path)
+        if points.shape[0] == 0:
+            raise UppnetError("empty point cloud (0 points)", path)
     points, intensity = _drop_non_finite_rows(points, intensity, path)
-    points = np.ascontiguousarray(points, dtype=np.float32)
+    points = np.ascontiguousarray(points, dtype=dtype)
     if intensity is not None:
         intensity = np.ascontiguousarray(intensity, dtype=np.float32)
     if return_intensity:
@@ -116,6 +143,12 @@ def _require_file(path: Path) -> None:
         raise UppnetError("not a regular file", path)
 
 
+def _first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type name when it has none)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def _load_kitti_records(path: Path) -> np.ndarray:
     """Raw ``(N, 4) float32`` records of a KITTI ``.bin`` (size checked, non-finite rows kept)."""
     size = path.stat().st_size
@@ -135,8 +168,7 @@ def _load_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         array = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise UppnetError(f"not a readable .npy array ({reason})", path) from None
+        raise UppnetError(f"not a readable .npy array ({_first_line(exc)})", path) from None
     if not isinstance(array, np.ndarray):
         raise UppnetError("a .npy point cloud must hold one array", path)
     if array.dtype.kind not in "fiu":
@@ -152,42 +184,41 @@ def _load_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return points, intensity
 
 
-def _load_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    import open3d as o3d
+def _columns(fields: dict[str, np.ndarray], path: Path, kind: str
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(N, 3)`` coordinates (float64 unless every coordinate field is float32) and the optional
+    ``(N,)`` intensity from named per-point arrays."""
+    missing = [name for name in COORDINATE_NAMES if name not in fields]
+    if missing:
+        raise UppnetError(f"{kind} file has no {', '.join(missing)} coordinate", path)
+    columns = [np.asarray(fields[name]) for name in COORDINATE_NAMES]
+    dtype = np.float32 if all(c.dtype == np.float32 for c in columns) else np.float64
+    points = np.column_stack([c.astype(dtype, copy=False) for c in columns])
+    intensity = fields.get(INTENSITY_ATTRIBUTE)
+    return points, None if intensity is None else np.asarray(intensity)
 
-    if path.stat().st_size == 0:
-        raise UppnetError("empty file (0 bytes)", path)
-    suffix = path.suffix.lower()
-    # open3d fills a truncated PLY/PCD with uninitialised values and only prints a warning (or
-    # nothing, for ASCII PCD), so the header is checked against the file's length first.
-    if suffix == ".ply":
-        expected_points = _check_ply_complete(path)
-    elif suffix == ".pcd":
-        expected_points = _check_pcd_complete(path)
-    else:
-        expected_points = None
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        cloud = o3d.t.io.read_point_cloud(str(path))
-    attributes = cloud.point
-    if "positions" not in attributes:
-        raise UppnetError(
-            f"could not read {suffix} point cloud (corrupt or unsupported contents)", path
-        )
-    points = attributes["positions"].numpy()
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise UppnetError(f"unexpected coordinate shape {tuple(points.shape)}", path)
-    if points.shape[0] == 0 or expected_points == 0:
+
+# ---- PLY (plyfile) ---------------------------------------------------------------------------
+def _load_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    from plyfile import PlyData, PlyParseError
+
+    # plyfile (like most readers) would not notice every short file: check the header first.
+    expected_points = _check_ply_complete(path)
+    if expected_points == 0:
         raise UppnetError("empty point cloud (0 points)", path)
-    if expected_points is not None and points.shape[0] != expected_points:
+    try:
+        with open(path, "rb") as handle:
+            data = PlyData.read(handle, mmap=False)
+        vertex = data["vertex"].data
+    except (PlyParseError, ValueError, KeyError, IndexError, EOFError, OSError) as exc:
+        raise UppnetError(f"could not read .ply point cloud ({_first_line(exc)})", path) from None
+    if vertex.shape[0] != expected_points:
         raise UppnetError(
-            f"header declares {expected_points} points but {points.shape[0]} were read", path
-        )
-    intensity = None
-    if INTENSITY_ATTRIBUTE in attributes:
-        values = attributes[INTENSITY_ATTRIBUTE].numpy().reshape(points.shape[0], -1)
-        if values.shape[1] == 1:
-            intensity = values[:, 0]
-    return points, intensity
+            f"header declares {expected_points} points but {vertex.shape[0]} were read", path)
+    names = vertex.dtype.names or ()
+    fields = {name: vertex[name] for name in names
+              if name in COORDINATE_NAMES + (INTENSITY_ATTRIBUTE,) and vertex.dtype[name].shape == ()}
+    return _columns(fields, path, "PLY")
 
 
 PLY_PROPERTY_BYTES = {
@@ -279,30 +310,187 @@ def _check_data_present(path: Path, kind: str, declared: str, data_offset: int,
                               f"({data_offset + needed_bytes} bytes), the file has {size} bytes", path)
 
 
-def _check_pcd_complete(path: Path) -> int:
-    """Check that a PCD file holds all the points its header declares; return their count."""
+# ---- PCD (parsed here) -----------------------------------------------------------------------
+PCD_TYPE_KINDS = {"F": "f", "I": "i", "U": "u"}
+PCD_FORMATS = ("ascii", "binary", "binary_compressed")
+PCD_COMPRESSED_SIZES = np.dtype("<u4")  # binary_compressed: two uint32, compressed / raw size
+
+
+@dataclass(frozen=True)
+class PcdHeader:
+    """What a PCD header declares.
+
+    fields / counts: field names and their element counts; dtypes: their little-endian numpy
+    dtypes; points: the point count (POINTS, else WIDTH x HEIGHT); data_format: one of
+    PCD_FORMATS; data_offset: byte offset of the body.
+    """
+
+    fields: tuple[str, ...]
+    dtypes: tuple[np.dtype, ...]
+    counts: tuple[int, ...]
+    points: int
+    data_format: str
+    data_offset: int
+
+    @property
+    def record_dtype(self) -> np.dtype:
+        """The packed structured dtype of one point (binary layout)."""
+        return np.dtype([(name, dtype, (count,)) if count > 1 else (name, dtype)
+                         for name, dtype, count in zip(self.fields, self.dtypes, self.counts)])
+
+
+def _pcd_header(path: Path) -> PcdHeader:
+    """Parse and check a PCD header (see PcdHeader)."""
     lines, data_offset = _read_header(path, lambda line: line.upper().startswith("DATA"))
-    fields: dict[str, list[str]] = {}
+    values: dict[str, list[str]] = {}
     for line in lines:
         words = line.split()
         if words and not words[0].startswith("#"):
-            fields[words[0].upper()] = words[1:]
+            values[words[0].upper()] = words[1:]
     try:
-        sizes = [int(value) for value in fields.get("SIZE", [])]
-        counts = [int(value) for value in fields.get("COUNT", ["1"] * len(sizes))]
-        if "POINTS" in fields:
-            point_count = int(fields["POINTS"][0])
+        fields = tuple(values["FIELDS"])
+        sizes = [int(value) for value in values["SIZE"]]
+        types = [value.upper() for value in values["TYPE"]]
+        counts = [int(value) for value in values.get("COUNT", ["1"] * len(fields))]
+        if "POINTS" in values:
+            points = int(values["POINTS"][0])
         else:
-            point_count = int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
-        data_format = fields["DATA"][0].lower()
-    except (KeyError, IndexError, ValueError):
+            points = int(values["WIDTH"][0]) * int(values["HEIGHT"][0])
+        data_format = values["DATA"][0].lower()
+        dtypes = tuple(np.dtype(f"<{PCD_TYPE_KINDS[kind]}{size}") for kind, size in zip(types, sizes))
+    except (KeyError, IndexError, ValueError, TypeError):
         raise UppnetError("not a valid PCD file (bad header)", path) from None
-    if data_format == "ascii":
-        _check_data_present(path, "PCD", f"{point_count} points", data_offset, needed_lines=point_count)
-    elif data_format == "binary" and sizes and len(counts) == len(sizes):
-        _check_data_present(path, "PCD", f"{point_count} points", data_offset,
-                            needed_bytes=point_count * sum(s * c for s, c in zip(sizes, counts)))
-    return point_count
+    if not len(fields) == len(sizes) == len(types) == len(counts) or min(counts, default=0) < 1:
+        raise UppnetError("not a valid PCD file (FIELDS, SIZE, TYPE and COUNT disagree)", path)
+    if data_format not in PCD_FORMATS:
+        raise UppnetError(f"PCD header has an unknown DATA {data_format!r} (expected one of "
+                          f"{', '.join(PCD_FORMATS)})", path)
+    return PcdHeader(fields=fields, dtypes=dtypes, counts=tuple(counts), points=points,
+                     data_format=data_format, data_offset=data_offset)
+
+
+def _load_pcd(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    header = _pcd_header(path)
+    declared = f"{header.points} points"
+    if header.points == 0:
+        raise UppnetError("empty point cloud (0 points)", path)
+    record = header.record_dtype
+    if header.data_format == "ascii":
+        _check_data_present(path, "PCD", declared, header.data_offset, needed_lines=header.points)
+        table = _parse_text_table(path, header.data_offset, "PCD")
+        if table.shape[1] != sum(header.counts):
+            raise UppnetError(f"PCD rows have {table.shape[1]} values, the header declares "
+                              f"{sum(header.counts)}", path)
+        table = table[: header.points]
+        starts = np.cumsum((0,) + header.counts)
+        columns = {name: table[:, start] for name, start, count in
+                   zip(header.fields, starts, header.counts) if count == 1}
+        return _columns(columns, path, "PCD")
+    with open(path, "rb") as handle:
+        handle.seek(header.data_offset)
+        body = handle.read()
+    if header.data_format == "binary":
+        _check_data_present(path, "PCD", declared, header.data_offset,
+                            needed_bytes=header.points * record.itemsize)
+        array = np.frombuffer(body, dtype=record, count=header.points)
+        columns = {name: array[name] for name, count in zip(header.fields, header.counts)
+                   if count == 1}
+        return _columns(columns, path, "PCD")
+    return _columns(_pcd_compressed_columns(body, header, path), path, "PCD")
+
+
+def _pcd_compressed_columns(body: bytes, header: PcdHeader, path: Path) -> dict[str, np.ndarray]:
+    """The single-element fields of a ``binary_compressed`` PCD body: LZF-compressed, stored
+    field by field (all points' x, then all y, ...)."""
+    import lzf
+
+    prefix = 2 * PCD_COMPRESSED_SIZES.itemsize
+    raw_size = header.points * header.record_dtype.itemsize
+    if len(body) < prefix:
+        raise UppnetError(f"truncated PCD: header declares {header.points} points, the "
+                          "compressed body is missing", path)
+    compressed_size, stored_size = np.frombuffer(body[:prefix], dtype=PCD_COMPRESSED_SIZES)
+    if len(body) < prefix + int(compressed_size):
+        raise UppnetError(f"truncated PCD: header declares {header.points} points "
+                          f"({int(compressed_size)} compressed bytes), the file holds "
+                          f"{len(body) - prefix}", path)
+    if int(stored_size) != raw_size:
+        raise UppnetError(f"PCD compressed body holds {int(stored_size)} bytes, the header "
+                          f"declares {header.points} points of {header.record_dtype.itemsize} "
+                          f"bytes", path)
+    raw = lzf.decompress(body[prefix: prefix + int(compressed_size)], raw_size) \
+        if raw_size else b""
+    if raw is None or len(raw) != raw_size:
+        raise UppnetError("corrupt PCD: the LZF-compressed body does not decompress to "
+                          f"{raw_size} bytes", path)
+    columns, offset = {}, 0
+    for name, dtype, count in zip(header.fields, header.dtypes, header.counts):
+        nbytes = header.points * count * dtype.itemsize
+        if count == 1:
+            columns[name] = np.frombuffer(raw, dtype=dtype, count=header.points, offset=offset)
+        offset += nbytes
+    return columns
+
+
+def _parse_text_table(path: Path, offset: int, kind: str) -> np.ndarray:
+    """The whitespace-separated numbers after byte ``offset`` as a ``(rows, columns) float64``
+    table ('nan' and 'inf' allowed; '#' starts a comment)."""
+    with open(path, "rb") as handle:
+        handle.seek(offset)
+        text = handle.read().decode("ascii", errors="replace")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(_io.StringIO(text), dtype=np.float64, ndmin=2, comments="#")
+    except ValueError as exc:
+        raise UppnetError(f"could not read {kind} text rows ({_first_line(exc)})", path) from None
+    return table
+
+
+# ---- XYZ (parsed here) -----------------------------------------------------------------------
+def _load_xyz(path: Path) -> tuple[np.ndarray, None]:
+    """Rows of at least three numbers; the first three are x, y, z (more columns are ignored)."""
+    try:
+        table = _parse_text_table(path, 0, ".xyz")
+    except UppnetError as exc:
+        detail = str(exc).removeprefix(f"{path}: ").removeprefix("could not read .xyz text rows ")
+        raise UppnetError(f"could not read .xyz point cloud {detail}", path) from None
+    if table.shape[0] and table.shape[1] < len(COORDINATE_NAMES):
+        raise UppnetError(f"could not read .xyz point cloud (rows have {table.shape[1]} values, "
+                          "need x y z)", path)
+    return table[:, :3], None
+
+
+# ---- LAS / LAZ (laspy, lazrs) ----------------------------------------------------------------
+def _load_las(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled x, y, z (float64) and the raw intensity of a LAS/LAZ file."""
+    import laspy
+
+    kind = path.suffix.lower().lstrip(".").upper()
+    stage = "could not read"  # becomes "truncated or corrupt" once the header has been read
+    try:
+        with laspy.open(str(path)) as reader:
+            header = reader.header
+            if not header.are_points_compressed:
+                _check_data_present(
+                    path, kind, f"{header.point_count} points", header.offset_to_point_data,
+                    needed_bytes=header.point_count * header.point_format.size)
+            if header.point_count == 0:
+                raise UppnetError("empty point cloud (0 points)", path)
+            stage = "truncated or corrupt"
+            points = reader.read()
+        coordinates = np.column_stack([np.asarray(points.x, dtype=np.float64),
+                                       np.asarray(points.y, dtype=np.float64),
+                                       np.asarray(points.z, dtype=np.float64)])
+        intensity = np.asarray(points.intensity)
+    except UppnetError:
+        raise
+    except Exception as exc:  # laspy/lazrs raise LaspyException, LazrsError, ValueError, ...
+        raise UppnetError(f"{stage} {kind} file ({_first_line(exc)})", path) from None
+    if coordinates.shape[0] != header.point_count:
+        raise UppnetError(f"truncated {kind}: header declares {header.point_count} points, "
+                          f"{coordinates.shape[0]} were read", path)
+    return coordinates, intensity
 
 
 def _drop_non_finite_rows(
@@ -335,15 +523,17 @@ def write_point_cloud(
     points: np.ndarray,
     intensity: np.ndarray | None = None,
     overwrite: bool = True,
+    dtype=np.float32,
 ) -> Path:
-    """Write a point cloud as binary PLY (open3d) or ``.npy``.
+    """Write a point cloud as binary little-endian PLY (plyfile) or ``.npy``, atomically.
 
     Args:
         path: destination ending in ``.ply`` or ``.npy``; missing parent folders are created.
-        points: ``(N, 3)`` real array, stored as float32.
+        points: ``(N, 3)`` real array, stored as ``dtype``.
         intensity: optional ``(N,)`` real array, stored as float32 (a PLY ``intensity`` property,
-            or the 4th column of the ``.npy`` array).
+            or the 4th column of the ``.npy`` array, then of ``dtype``).
         overwrite: when False, an existing file is left untouched and UppnetError is raised.
+        dtype: ``np.float32`` (PLY ``float``) or ``np.float64`` (PLY ``double``) coordinates.
 
     Returns:
         the written path.
@@ -356,28 +546,34 @@ def write_point_cloud(
             f"expected one of {', '.join(WRITABLE_SUFFIXES)}",
             path,
         )
-    points32, intensity32 = _checked_cloud(points, intensity, path)
+    dtype = np.dtype(dtype)
+    if dtype not in COORDINATE_DTYPES:
+        raise UppnetError(f"write_point_cloud: dtype must be float32 or float64, got {dtype}", path)
+    coordinates, intensity32 = _checked_cloud(points, intensity, path, dtype)
     _prepare_destination(path, overwrite)
     if suffix == NUMPY_SUFFIX:
-        array = points32 if intensity32 is None else np.column_stack([points32, intensity32])
-        with open(path, "wb") as handle:
-            np.save(handle, np.ascontiguousarray(array, dtype=np.float32), allow_pickle=False)
+        array = coordinates if intensity32 is None else np.column_stack([coordinates, intensity32])
+        with atomic_write(path) as handle:
+            np.save(handle, np.ascontiguousarray(array, dtype=dtype), allow_pickle=False)
         return path
 
-    import open3d as o3d
+    from plyfile import PlyData, PlyElement
 
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points32))
+    layout = [(name, dtype.newbyteorder("<")) for name in COORDINATE_NAMES]
     if intensity32 is not None:
-        cloud.point[INTENSITY_ATTRIBUTE] = o3d.core.Tensor(intensity32.reshape(-1, 1))
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        written = o3d.t.io.write_point_cloud(str(path), cloud, write_ascii=False)
-    if not written:
-        raise UppnetError("open3d could not write the PLY file", path)
+        layout.append((INTENSITY_ATTRIBUTE, np.dtype("<f4")))
+    vertex = np.empty(coordinates.shape[0], dtype=layout)
+    for column, name in enumerate(COORDINATE_NAMES):
+        vertex[name] = coordinates[:, column]
+    if intensity32 is not None:
+        vertex[INTENSITY_ATTRIBUTE] = intensity32
+    with atomic_write(path) as handle:
+        PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<").write(handle)
     return path
 
 
 def write_kitti_bin(path: str | Path, points_xyzr: np.ndarray, overwrite: bool = True) -> Path:
-    """Write a KITTI Velodyne scan.
+    """Write a KITTI Velodyne scan, atomically.
 
     Args:
         path: destination ``.bin`` file; missing parent folders are created.
@@ -398,12 +594,13 @@ def write_kitti_bin(path: str | Path, points_xyzr: np.ndarray, overwrite: bool =
     if array.shape[0] == 0:
         raise UppnetError("refusing to write an empty point cloud", path)
     _prepare_destination(path, overwrite)
-    np.ascontiguousarray(array, dtype=KITTI_DTYPE).tofile(path)
+    with atomic_write(path) as handle:
+        handle.write(np.ascontiguousarray(array, dtype=KITTI_DTYPE).tobytes())
     return path
 
 
 def _checked_cloud(
-    points: np.ndarray, intensity: np.ndarray | None, path: Path
+    points: np.ndarray, intensity: np.ndarray | None, path: Path, dtype: np.dtype = np.float32
 ) -> tuple[np.ndarray, np.ndarray | None]:
     points = np.asarray(points)
     if points.dtype.kind not in "fiu" or points.ndim != 2 or points.shape[1] != 3:
@@ -412,9 +609,9 @@ def _checked_cloud(
         )
     if points.shape[0] == 0:
         raise UppnetError("refusing to write an empty point cloud", path)
-    points32 = np.ascontiguousarray(points, dtype=np.float32)
+    coordinates = np.ascontiguousarray(points, dtype=dtype)
     if intensity is None:
-        return points32, None
+        return coordinates, None
     intensity = np.asarray(intensity)
     if intensity.dtype.kind not in "fiu" or intensity.shape != (points.shape[0],):
         raise UppnetError(
@@ -422,7 +619,7 @@ def _checked_cloud(
             f"{tuple(intensity.shape)} {intensity.dtype}",
             path,
         )
-    return points32, np.ascontiguousarray(intensity, dtype=np.float32)
+    return coordinates, np.ascontiguousarray(intensity, dtype=np.float32)
 
 
 def _prepare_destination(path: Path, overwrite: bool) -> None:

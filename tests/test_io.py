@@ -25,13 +25,40 @@ def cloud() -> tuple[np.ndarray, np.ndarray]:
     return points, intensity
 
 
-def _write_with_open3d(path, points, intensity=None, write_ascii=False):
-    import open3d as o3d
-
-    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(points))
+def _write_pcd(path, points, intensity=None, data="binary"):
+    """A PCD v0.7 file written by hand (float32 x y z [intensity]), as PCL writes it."""
+    columns = [np.asarray(points, np.float32)[:, i] for i in range(3)]
+    names = ["x", "y", "z"]
     if intensity is not None:
-        pcd.point["intensity"] = o3d.core.Tensor(intensity.reshape(-1, 1))
-    assert o3d.t.io.write_point_cloud(str(path), pcd, write_ascii=write_ascii)
+        columns.append(np.asarray(intensity, np.float32))
+        names.append("intensity")
+    n = len(columns[0])
+    header = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {' '.join(names)}\n"
+              f"SIZE {' '.join(['4'] * len(names))}\nTYPE {' '.join(['F'] * len(names))}\n"
+              f"COUNT {' '.join(['1'] * len(names))}\nWIDTH {n}\nHEIGHT 1\n"
+              f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n").encode()
+    if data == "ascii":
+        body = "".join(" ".join(repr(float(v)) for v in row) + "\n"
+                       for row in np.column_stack(columns).tolist()).encode()
+    elif data == "binary":
+        body = np.column_stack(columns).astype("<f4").tobytes()
+    else:
+        import lzf
+
+        raw = b"".join(column.astype("<f4").tobytes() for column in columns)
+        packed = lzf.compress(raw, 2 * len(raw) + 64)  # random floats do not shrink
+        body = np.array([len(packed), len(raw)], "<u4").tobytes() + packed
+    path.write_bytes(header + body)
+
+
+def _write_ascii_ply(path, points):
+    """An ASCII PLY written with plyfile (float32 x y z)."""
+    from plyfile import PlyData, PlyElement
+
+    vertex = np.empty(len(points), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    for i, name in enumerate("xyz"):
+        vertex[name] = points[:, i]
+    PlyData([PlyElement.describe(vertex, "vertex")], text=True).write(str(path))
 
 
 def _assert_error(path, *fragments, reader=read_point_cloud):
@@ -86,15 +113,15 @@ def test_kitti_bin_round_trip(tmp_path, cloud):
 
 
 @pytest.mark.parametrize("with_intensity", [False, True])
-@pytest.mark.parametrize("write_ascii", [False, True])
-def test_pcd_read(tmp_path, cloud, with_intensity, write_ascii):
+@pytest.mark.parametrize("data", ["ascii", "binary", "binary_compressed"])
+def test_pcd_read(tmp_path, cloud, with_intensity, data):
     points, intensity = cloud
     path = tmp_path / "cloud.pcd"
-    _write_with_open3d(path, points, intensity if with_intensity else None, write_ascii)
+    _write_pcd(path, points, intensity if with_intensity else None, data)
     read_points, read_intensity = read_point_cloud(path, return_intensity=True)
-    np.testing.assert_allclose(read_points, points, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(read_points, points)  # repr() of a float32 round-trips exactly
     if with_intensity:
-        np.testing.assert_allclose(read_intensity, intensity, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(read_intensity, intensity)
     else:
         assert read_intensity is None
 
@@ -102,8 +129,8 @@ def test_pcd_read(tmp_path, cloud, with_intensity, write_ascii):
 def test_ascii_ply_read(tmp_path, cloud):
     points, _ = cloud
     path = tmp_path / "cloud.ply"
-    _write_with_open3d(path, points, write_ascii=True)  # open3d prints 4 decimals in ASCII PLY
-    np.testing.assert_allclose(read_point_cloud(path), points, rtol=0, atol=1e-4)
+    _write_ascii_ply(path, points)
+    np.testing.assert_array_equal(read_point_cloud(path), points)
 
 
 def test_xyz_read(tmp_path):
@@ -180,9 +207,9 @@ def test_missing_file(tmp_path):
 
 
 def test_unknown_extension(tmp_path):
-    path = tmp_path / "cloud.las"
+    path = tmp_path / "cloud.e57"
     path.write_bytes(b"\x00" * 64)
-    _assert_error(path, "unknown point cloud extension .las")
+    _assert_error(path, "unknown point cloud extension .e57")
     bare = tmp_path / "cloud"
     bare.write_bytes(b"\x00" * 64)
     _assert_error(bare, "unknown point cloud extension")
@@ -230,7 +257,7 @@ def test_bad_npy_shape_and_contents(tmp_path):
     _assert_error(garbage, "not a readable .npy")
 
 
-def test_corrupt_open3d_files(tmp_path, cloud, capfd):
+def test_corrupt_files(tmp_path, cloud):
     points, intensity = cloud
     garbage_ply = tmp_path / "garbage.ply"
     garbage_ply.write_bytes(b"\x00\x01\x02 not a ply header\n" * 8)
@@ -241,7 +268,7 @@ def test_corrupt_open3d_files(tmp_path, cloud, capfd):
     garbage_xyz = tmp_path / "garbage.xyz"
     garbage_xyz.write_text("one two three\nfour five six\n")
     _assert_error(garbage_xyz, "could not read .xyz")
-    # truncated files: open3d would hand back uninitialised values for the missing vertices
+    # truncated files: the header is checked against the file's length
     whole = tmp_path / "whole.ply"
     write_point_cloud(whole, points, intensity)
     data = whole.read_bytes()
@@ -249,16 +276,16 @@ def test_corrupt_open3d_files(tmp_path, cloud, capfd):
     cut_binary.write_bytes(data[: len(data) - 100])
     _assert_error(cut_binary, "truncated PLY", "257 vertices")
     ascii_ply = tmp_path / "ascii.ply"
-    _write_with_open3d(ascii_ply, points, write_ascii=True)
+    _write_ascii_ply(ascii_ply, points)
     lines = ascii_ply.read_text().splitlines(keepends=True)
     cut_ascii = tmp_path / "cut_ascii.ply"
     cut_ascii.write_text("".join(lines[:-50]))
     _assert_error(cut_ascii, "truncated PLY", "257 vertices")
-    for write_ascii in (False, True):
+    for data_format in ("ascii", "binary", "binary_compressed"):
         pcd = tmp_path / "whole.pcd"
-        _write_with_open3d(pcd, points, intensity, write_ascii=write_ascii)
+        _write_pcd(pcd, points, intensity, data_format)
         data = pcd.read_bytes()
-        cut_pcd = tmp_path / f"cut_{'ascii' if write_ascii else 'binary'}.pcd"
+        cut_pcd = tmp_path / f"cut_{data_format}.pcd"
         cut_pcd.write_bytes(data[: 2 * len(data) // 3])
         _assert_error(cut_pcd, "truncated PCD", "257 points")
 
@@ -331,3 +358,100 @@ def test_read_real_kitti_frame(kitti_excerpt):
     ranges = np.linalg.norm(points[:, :2], axis=1)
     assert ranges.max() < 130.0 and np.median(ranges) > 3.0
     np.testing.assert_array_equal(read_kitti_bin(path)[:, :3], points)
+
+
+# ---- known values, float64 and LAS/LAZ ------------------------------------------------------
+SURVEY_POINTS = np.array([[512345.123, 5402311.456, 101.25],
+                          [512346.001, 5402312.999, 99.5],
+                          [512399.875, 5402300.125, 120.0]])  # UTM-like: float32 steps of 0.5 m
+
+
+def test_ply_known_values_by_hand_big_endian_double(tmp_path):
+    header = ("ply\nformat binary_big_endian 1.0\ncomment written by hand\nelement vertex 3\n"
+              "property double x\nproperty double y\nproperty double z\nproperty uchar intensity\n"
+              "element face 0\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    body = b"".join(np.array(row, ">f8").tobytes() + bytes([value])
+                    for row, value in zip(SURVEY_POINTS, (7, 8, 250)))
+    path = tmp_path / "survey.ply"
+    path.write_bytes(header + body)
+    points, intensity = read_point_cloud(path, return_intensity=True, dtype=np.float64)
+    assert points.dtype == np.float64
+    np.testing.assert_array_equal(points, SURVEY_POINTS)
+    np.testing.assert_array_equal(intensity, [7.0, 8.0, 250.0])
+    assert read_point_cloud(path).dtype == np.float32  # the default stays float32
+
+
+def test_ply_float64_write_round_trip(tmp_path):
+    path = write_point_cloud(tmp_path / "survey.ply", SURVEY_POINTS, dtype=np.float64)
+    assert b"property double x" in path.read_bytes()[:300]
+    np.testing.assert_array_equal(read_point_cloud(path, dtype=np.float64), SURVEY_POINTS)
+
+
+def test_pcd_known_values_mixed_types_ascii_and_binary(tmp_path):
+    fields = ("FIELDS x y z intensity normal\nSIZE 8 8 8 2 4\nTYPE F F F U F\nCOUNT 1 1 1 1 3\n"
+              "WIDTH 3\nHEIGHT 1\nPOINTS 3\n")
+    ascii_path = tmp_path / "ascii.pcd"
+    ascii_path.write_text("VERSION .7\n" + fields + "DATA ascii\n" + "".join(
+        f"{x!r} {y!r} {z!r} {i} 0 0 1\n" for (x, y, z), i in zip(SURVEY_POINTS.tolist(), (1, 2, 3))))
+    record = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("intensity", "<u2"),
+                       ("normal", "<f4", (3,))])
+    array = np.zeros(3, record)
+    for i, name in enumerate("xyz"):
+        array[name] = SURVEY_POINTS[:, i]
+    array["intensity"] = (1, 2, 3)
+    binary_path = tmp_path / "binary.pcd"
+    binary_path.write_bytes(("VERSION .7\n" + fields + "DATA binary\n").encode() + array.tobytes())
+    for path in (ascii_path, binary_path):
+        points, intensity = read_point_cloud(path, return_intensity=True, dtype=np.float64)
+        np.testing.assert_array_equal(points, SURVEY_POINTS)
+        np.testing.assert_array_equal(intensity, [1.0, 2.0, 3.0])
+
+
+def test_pcd_without_xyz_or_with_unknown_data(tmp_path):
+    path = tmp_path / "noxyz.pcd"
+    path.write_text("FIELDS a b c\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
+                    "POINTS 1\nDATA ascii\n1 2 3\n")
+    _assert_error(path, "no x, y, z coordinate")
+    odd = tmp_path / "odd.pcd"
+    odd.write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
+                   "POINTS 1\nDATA zipped\n")
+    _assert_error(odd, "unknown DATA 'zipped'")
+
+
+def _write_las(path, points, intensity):
+    import laspy
+
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(points.min(axis=0))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    las.intensity = intensity
+    las.write(str(path))
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_las_known_values_keep_survey_precision(tmp_path, suffix):
+    path = tmp_path / f"survey{suffix}"
+    _write_las(path, SURVEY_POINTS, np.array([100, 200, 65535], np.uint16))
+    points, intensity = read_point_cloud(path, return_intensity=True, dtype=np.float64)
+    assert points.dtype == np.float64 and intensity.dtype == np.float32
+    np.testing.assert_allclose(points, SURVEY_POINTS, rtol=0, atol=1e-9)  # mm scale, exact
+    np.testing.assert_array_equal(intensity, [100.0, 200.0, 65535.0])
+    as32 = read_point_cloud(path)
+    assert as32.dtype == np.float32
+    np.testing.assert_array_equal(as32, SURVEY_POINTS.astype(np.float32))
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_truncated_or_garbage_las(tmp_path, cloud, suffix):
+    points, _ = cloud
+    whole = tmp_path / f"whole{suffix}"
+    _write_las(whole, points.astype(np.float64) + 1000.0, np.arange(257, dtype=np.uint16))
+    data = whole.read_bytes()
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(data[: len(data) - 200])
+    _assert_error(cut, "truncated")
+    garbage = tmp_path / f"garbage{suffix}"
+    garbage.write_bytes(b"not a las file at all" * 20)
+    _assert_error(garbage, f"could not read {suffix[1:].upper()} file")

@@ -1,0 +1,50 @@
+"""Write a file all at once or not at all: the one atomic-write helper of the runtime.
+
+The bytes go to a hidden partial file beside the destination (same folder, so same file system),
+which is renamed over the destination only when the writer finished without an exception. A reader
+never sees half a file, and a failed write leaves an existing destination untouched.
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Iterator
+
+
+def partial_path(path: Path) -> Path:
+    """The hidden temporary name used while ``path`` is being written (unique per process)."""
+    return path.with_name(f".{path.name}.partial-{os.getpid()}")
+
+
+@contextmanager
+def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
+    """Open a partial file for writing; rename it to ``path`` when the block ends cleanly.
+
+    Args:
+        path: the destination; missing parent folders are created.
+        mode: ``"wb"`` (binary) or ``"w"`` (text, UTF-8).
+
+    Yields:
+        the open file object. On an exception the partial file is removed and ``path`` is left as
+        it was.
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_write: mode must be 'wb' or 'w', got {mode!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = partial_path(path)
+    try:
+        with open(temporary, mode, **({} if mode == "wb" else {"encoding": "utf-8"})) as handle:
+            yield handle
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; returns the path."""
+    with atomic_write(path, "w") as handle:
+        handle.write(text)
+    return Path(path)
