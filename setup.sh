@@ -1,23 +1,27 @@
 #!/usr/bin/env bash
-# One set-up command for uppnet: the system library open3d needs, then the package with its
-# training/export and test extras, into the Python environment that is active.
-#   bash setup.sh            # everything (runtime + training/export + tests)
-#   bash setup.sh runtime    # the torch-free runtime only
+# One set-up command for uppnet, into the Python environment that is active.
+#   bash setup.sh            # everything: runtime + simulator + training/export + benchmarks + plots + tests
+#   bash setup.sh runtime    # the lean, torch-free and open3d-free runtime (uppnet-infer) + tests
 set -euo pipefail
 cd "$(dirname "$0")"
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-    echo "setup: installing libusb-1.0-0 (open3d needs it)"
-    SUDO=""
-    [ "$(id -u)" = 0 ] || SUDO="sudo"
-    $SUDO apt-get update -qq
-    $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
-fi
-
 PY=${PYTHON:-python}
 case "${1:-all}" in
-    runtime) "$PY" -m pip install -q -e ".[dev]" ;;
-    all) "$PY" -m pip install -q -e ".[train,bench,dev]" ;;
+    runtime)
+        "$PY" -m pip install -q -e ".[dev]"
+        "$PY" -c "import uppnet_runtime, onnxruntime; print('setup: ok (runtime), uppnet_runtime', uppnet_runtime.__version__)"
+        ;;
+    all)
+        # open3d (the simulator and the classical baselines) needs Debian's libusb-1.0-0.
+        if ! ldconfig -p 2>/dev/null | grep 'libusb-1.0.so.0' >/dev/null; then  # no grep -q: SIGPIPE + pipefail
+            echo "setup: installing libusb-1.0-0 (open3d needs it)"
+            SUDO=""
+            [ "$(id -u)" = 0 ] || SUDO="sudo"
+            $SUDO apt-get update -qq
+            $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
+        fi
+        "$PY" -m pip install -q -e ".[train,sim,bench,plot,dev]"
+        "$PY" -c "import uppnet_runtime, open3d, onnxruntime; print('setup: ok, uppnet_runtime', uppnet_runtime.__version__)"
+        ;;
     *) echo "setup: unknown target '$1' (use: all, runtime)" >&2; exit 2 ;;
 esac
-"$PY" -c "import uppnet_runtime, open3d, onnxruntime; print('setup: ok, uppnet_runtime', uppnet_runtime.__version__)"

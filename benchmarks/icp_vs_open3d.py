@@ -4,7 +4,8 @@ Pairs: the example pair (examples/map.ply, examples/scan.bin, ground truth examp
 and, when the KITTI excerpt is in ../shared/data/, its real pairs (uppnet.bench.real). Both clouds
 are voxel-subsampled at the model voxel (the level-0 points the pipeline refines on). Each pair is
 started from ``--perturbations`` seeded initial poses: the ground truth moved by a rotation of up to
-``--max-rotation-deg`` about a random axis and a translation of up to ``--max-translation`` m.
+``--max-rotation-deg`` about a random axis through the sensor and a translation of up to
+``--max-translation`` m. Both keep the start when the ICP lowered the fitness (the runtime's rule).
 Both ICPs get the same points, start, distance, iteration limit and convergence thresholds
 (uppnet_runtime.refine.IcpCriteria); each estimates its own map normals (open3d: hybrid
 radius/kNN ``estimate_normals``; runtime: ``map_normals``).
@@ -57,7 +58,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def open3d_icp(source, target, initial, config, criteria, threads):
-    """The previous runtime ICP (open3d): normals, then registration_icp point-to-plane."""
+    """The previous runtime ICP (open3d): normals, registration_icp point-to-plane, and the same
+    accept rule (keep the start when the fitness dropped)."""
     import numpy as np
     import open3d as o3d
 
@@ -70,14 +72,16 @@ def open3d_icp(source, target, initial, config, criteria, threads):
     source_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source.astype(np.float64)))
     distance = criteria.distance_voxels * config.voxel
     started = time.perf_counter()
+    before = registration.evaluate_registration(source_cloud, target_cloud, distance, initial)
     result = registration.registration_icp(
         source_cloud, target_cloud, distance, initial,
         registration.TransformationEstimationPointToPlane(),
         registration.ICPConvergenceCriteria(relative_fitness=criteria.relative_fitness,
                                             relative_rmse=criteria.relative_rmse,
                                             max_iteration=criteria.max_iterations))
-    return (np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse),
-            normals_s, time.perf_counter() - started)
+    kept = np.asarray(result.transformation) if result.fitness >= before.fitness else initial
+    return (kept, float(result.fitness), float(result.inlier_rmse), normals_s,
+            time.perf_counter() - started)
 
 
 def runtime_icp(source, target, initial, config, criteria):
@@ -87,7 +91,6 @@ def runtime_icp(source, target, initial, config, criteria):
     normals = map_normals(target, config, criteria)
     normals_s = time.perf_counter() - started
     report = refine_point_to_plane(source, target, normals, initial, config, criteria)
-    # the raw ICP answer (before the accept rule) is what open3d returns: compare like with like
     return (report.transformation, report.fitness_after, report.rmse_after, normals_s,
             report.seconds, report.accepted)
 
@@ -143,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
             angle = np.deg2rad(rng.uniform(0, settings.max_rotation_deg))
             direction = rng.normal(size=3)
             shift = direction / np.linalg.norm(direction) * rng.uniform(0, settings.max_translation)
-            initial = make_transform(axis_angle_rotation(axis / np.linalg.norm(axis), angle),
-                                     np.zeros(3)) @ truth
+            # rotate about the scan's own origin (the sensor), then shift in map coordinates
+            initial = truth @ make_transform(axis_angle_rotation(axis / np.linalg.norm(axis),
+                                                                 angle), np.zeros(3))
             initial[:3, 3] += shift
             o_t, o_fit, o_rmse, o_norm_s, o_icp_s = open3d_icp(source, target, initial, config,
                                                                criteria, args.threads)

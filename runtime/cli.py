@@ -1,14 +1,19 @@
-"""`uppnet-infer MAP SCAN`: register a scan against a map with an exported UPPNet (no torch).
+"""`uppnet-infer MAP SCAN [SCAN ...]`: register scans against a map with an exported UPPNet (no torch).
 
-    uppnet-infer MAP SCAN [--model DIR] [--json OUT] [--save-aligned OUT.ply] [--voxel V]
-                 [--topk K] [--no-submap] [--no-structured] [--no-refine] [--seed S]
-                 [--threads N] [--map-cache FILE]
+    uppnet-infer MAP SCAN [SCAN ...] [--model DIR] [--json OUT] [--poses POSES.txt]
+                 [--save-aligned OUT.ply] [--plot CHECK.png] [--voxel V] [--topk K]
+                 [--no-submap] [--no-structured] [--no-refine] [--seed S] [--threads N]
+                 [--map-cache FILE]
 
-MAP and SCAN: .ply .pcd .xyz .bin .npy (uppnet_runtime.io.read_point_cloud).
+MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_cloud).
 
 --model: a model folder (manifest.json + ONNX graphs). Default: $UPPNET_MODEL_DIR when set, else
-    the shipped ``models/uppnet-default`` of the repository this package is installed from
-    (``<repo>/models/uppnet-default``, found relative to this file).
+    the shipped ``uppnet-default`` installed as package data of ``uppnet_models`` (the
+    repository's ``models/`` folder; uppnet_runtime.model_location).
+--poses FILE: KITTI-format poses, one 3x4 row-major line per scan (12 ``nan`` for a scan that is
+    not registered; uppnet_runtime.batch).
+--plot FILE.png: a top-down check picture of the answer (one scan; needs matplotlib;
+    uppnet_runtime.plot).
 --voxel V: the voxel size, in the clouds' own units, that matches the model's training voxel
     (manifest config ``voxel``). Both clouds are scaled by ``config.voxel / V`` before the
     network sees them and the translation is scaled back, so clouds in other units or of another
@@ -17,36 +22,28 @@ MAP and SCAN: .ply .pcd .xyz .bin .npy (uppnet_runtime.io.read_point_cloud).
     When FILE exists and was built from these map bytes with this model it is reused; when it is
     a stale cache it is rebuilt and rewritten; a file that is not a map cache is refused.
 
-Prints the 4x4 transform (query -> map) and a summary. Exit status: 0 registered, 1 not
-registered, 2 bad input or bad model (one ``error:`` line on stderr, no traceback). Only the
-files named by --json, --save-aligned and --map-cache are written, and never over MAP or SCAN.
+One SCAN: prints the 4x4 transform (query -> map) and a summary; --json writes one JSON object.
+Exit status: 0 registered, 1 not registered, 2 bad input or bad model (one ``error:`` line on
+stderr, no traceback). Several SCANs (a batch, uppnet_runtime.batch): one model load and one map
+preparation, a progress bar, one line per scan; --json writes JSON lines (one object per scan);
+exit 0 when all were registered, 1 when some were not, 2 when any input was bad. Only the files
+named by --json, --poses, --save-aligned, --plot and --map-cache are written, never over an input.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.atomic import write_text_atomic
+from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, run_command
-
-EXIT_REGISTERED = 0
-EXIT_NOT_REGISTERED = 1
-
-MODEL_DIR_VARIABLE = "UPPNET_MODEL_DIR"
-DEFAULT_MODEL_NAME = "uppnet-default"
-
-
-def default_model_dir() -> Path:
-    """$UPPNET_MODEL_DIR, else ``<repository>/models/uppnet-default`` beside this package."""
-    override = os.environ.get(MODEL_DIR_VARIABLE)
-    if override:
-        return Path(override)
-    return Path(__file__).resolve().parent.parent / "models" / DEFAULT_MODEL_NAME
+from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
+                                           default_model_dir)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -76,11 +73,20 @@ def build_parser() -> argparse.ArgumentParser:
                      description="Register a small scan against a large map (UPPNet, ONNX "
                                  "runtime). Exit 0 registered, 1 not registered, 2 bad input.")
     parser.add_argument("map", type=Path, help="map point cloud (.ply .pcd .xyz .bin .npy)")
-    parser.add_argument("scan", type=Path, help="query scan (.ply .pcd .xyz .bin .npy)")
+    parser.add_argument("scans", type=Path, nargs="+", metavar="SCAN",
+                        help="query scan(s) (.ply .pcd .xyz .las .laz .bin .npy); several: a "
+                             "batch against one prepared map")
     parser.add_argument("--model", type=Path, default=None,
                         help="model folder (default: $UPPNET_MODEL_DIR or the shipped "
                              "models/uppnet-default)")
-    parser.add_argument("--json", type=Path, default=None, help="write the result as JSON here")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="write the result as JSON here (JSON lines, one per scan, for "
+                             "several scans)")
+    parser.add_argument("--poses", type=Path, default=None,
+                        help="write KITTI-format poses here: one 3x4 row-major line per scan, "
+                             "12 nan when not registered")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="write a top-down check picture (.png; one scan; needs matplotlib)")
     parser.add_argument("--save-aligned", type=Path, default=None,
                         help="write the scan moved into map coordinates (.ply or .npy)")
     parser.add_argument("--voxel", type=_positive_float, default=None,
@@ -103,35 +109,59 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command(_run, build_parser().parse_args(argv))
+    args = build_parser().parse_args(argv)
+    args.scan = args.scans[0]
+    return run_command(_run, args)
+
+
+OUTPUT_FLAGS = (("json", "--json"), ("poses", "--poses"), ("save_aligned", "--save-aligned"),
+                ("plot", "--plot"), ("map_cache", "--map-cache"))
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
-    inputs = {args.map.resolve(): "MAP", args.scan.resolve(): "SCAN"}
-    outputs = [(args.json, "--json"), (args.save_aligned, "--save-aligned"),
-               (args.map_cache, "--map-cache")]
-    named = [(path.resolve(), flag) for path, flag in outputs if path is not None]
+    inputs = {path.resolve(): "SCAN" for path in args.scans}
+    inputs[args.map.resolve()] = "MAP"
+    named = [(getattr(args, name).resolve(), flag) for name, flag in OUTPUT_FLAGS
+             if getattr(args, name) is not None]
     for path, flag in named:
         if path in inputs:
             raise UppnetError(f"{flag} would overwrite the {inputs[path]} input", path)
         if path.is_dir():
             raise UppnetError(f"{flag} names a folder", path)
     if len({path for path, _ in named}) != len(named):
-        raise UppnetError("--json, --save-aligned and --map-cache must name different files")
+        raise UppnetError(", ".join(flag for _, flag in OUTPUT_FLAGS) + " must name different files")
     if args.save_aligned is not None and args.save_aligned.suffix.lower() not in (".ply", ".npy"):
         raise UppnetError("--save-aligned must end in .ply or .npy", args.save_aligned)
+    if len(args.scans) > 1:
+        for name, flag in (("save_aligned", "--save-aligned"), ("plot", "--plot")):
+            if getattr(args, name) is not None:
+                raise UppnetError(f"{flag} takes one SCAN, {len(args.scans)} were given")
+    if args.plot is not None:
+        from uppnet_runtime.plot import PLOT_SUFFIX, require_matplotlib
+
+        if args.plot.suffix.lower() != PLOT_SUFFIX:
+            raise UppnetError(f"--plot must end in {PLOT_SUFFIX}", args.plot)
+        require_matplotlib()
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """Every input file exists (before the model loads): one line naming the first missing one."""
+    for path, what in [(args.map, "map")] + [(scan, "scan") for scan in args.scans]:
+        if not path.is_file():
+            raise UppnetError(f"{what} file not found", path)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from uppnet_runtime.batch import pose_line, result_summary, run_batch
     from uppnet_runtime.io import read_point_cloud, write_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
 
     _check_outputs(args)
-    for path, what in ((args.map, "map"), (args.scan, "scan")):
-        if not path.is_file():
-            raise UppnetError(f"{what} file not found", path)
+    _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads)
+    if len(args.scans) > 1:
+        return run_batch(args, registrar)
     config = registrar.config
     scale = 1.0 if args.voxel is None else config.voxel / args.voxel
 
@@ -166,21 +196,20 @@ def _run(args: argparse.Namespace) -> int:
                                              for name, seconds in stages.items()) + ")")
 
     if args.json is not None:
-        summary = result.to_json_dict()
-        summary["transformation"] = transform.tolist()
-        summary.update({
-            "map": str(args.map), "scan": str(args.scan), "model": str(registrar.model_dir),
-            "scale": scale,
-            "coarse_transformation": scale_transform(outcome.coarse_transformation,
-                                                     1.0 / scale).tolist(),
-            "refinement": None if outcome.refinement is None else outcome.refinement.to_dict(),
-            "map_cache": None if args.map_cache is None else str(args.map_cache),
-        })
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+        summary = result_summary(outcome, transform, scale, args.map, args.scan,
+                                 registrar.model_dir, args.map_cache)
+        write_text_atomic(args.json, json.dumps(summary, indent=2) + "\n")
+    if args.poses is not None:
+        write_text_atomic(args.poses, pose_line(transform if result.registered else None))
     if args.save_aligned is not None:
         aligned = scan.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
         write_point_cloud(args.save_aligned, aligned)
+    if args.plot is not None:
+        from uppnet_runtime.plot import render_check_plot
+
+        render_check_plot(args.plot, read_point_cloud(args.map) if map_points is None
+                          else map_points, scan, transform, result, outcome.refinement,
+                          scan_name=args.scan.name)
     return EXIT_REGISTERED if result.registered else EXIT_NOT_REGISTERED
 
 

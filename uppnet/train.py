@@ -420,6 +420,8 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the output folder")
     parser.add_argument("--steps", type=int, help="total optimiser steps (overrides steps of the config)")
     parser.add_argument("--threads", type=int, help="torch threads per process (overrides num_threads)")
+    parser.add_argument("--train-index", help="train pairs.jsonl (overrides train_index of the config)")
+    parser.add_argument("--val-index", help="val pairs.jsonl (overrides val_index; '' = no validation)")
     return parser
 
 
@@ -447,6 +449,9 @@ def train_command(argv: list[str]) -> int:
         changes["steps"] = args.steps
     if args.threads is not None:
         changes["num_threads"] = args.threads
+    for option, key in ((args.train_index, "train_index"), (args.val_index, "val_index")):
+        if option is not None:  # relative to the current folder, like --out
+            changes[key] = str(Path(option).resolve()) if option else ""
     config = config.replace(**changes) if changes else config
     outcome = run_training(config, resume=args.resume)
     if outcome.rows and int(os.environ.get("RANK", "0")) == 0:

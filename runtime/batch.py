@@ -1,0 +1,139 @@
+"""Batch relocalisation: ``uppnet-infer MAP SCAN [SCAN ...] --poses poses.txt [--json out.jsonl]``.
+
+The model is loaded once and the map prepared once (``Registrar.index_map``, or
+``Registrar.cached_map_index`` with ``--map-cache``); every scan is then registered against that
+MapCache, with a tqdm progress bar on stderr (shown when stderr is a terminal).
+
+Outputs (each written to a hidden partial file while the batch runs and renamed at the end):
+
+* ``--poses FILE``: KITTI odometry format, one line per scan in the order given: the 12 values of
+  the 3 x 4 matrix [R | t] (scan -> map), row-major, space-separated. A scan that is **not
+  registered**, or that could not be read, gets a line of 12 ``nan``, so line i is always scan i
+  and no unchecked pose is ever passed on as if it were a result; the coarse estimate and the
+  reason are in the ``--json`` lines.
+* ``--json FILE``: JSON lines, one object per scan: the single-scan summary (transformation,
+  registered, reason, inliers, timings, coarse transformation, refinement, ...) plus ``index`` and
+  ``scan``; a scan that could not be read has ``registered: false``, ``transformation: null`` and
+  ``error`` (the one-line message).
+
+Exit status of a batch: 0 when every scan was registered, 1 when all scans were read but at least
+one was not registered, 2 when any input was bad (a bad map, model or argument stops the batch at
+once; an unreadable scan is reported on stderr and in the outputs, and the other scans still run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+
+from uppnet_runtime.atomic import atomic_write
+from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError
+
+EXIT_REGISTERED = 0
+EXIT_NOT_REGISTERED = 1
+POSE_ROWS = 3  # KITTI poses: the top 3 rows of the 4 x 4 transform
+NOT_REGISTERED_POSE = np.full((POSE_ROWS, 4), np.nan)
+
+
+def pose_line(transform: np.ndarray | None) -> str:
+    """One KITTI poses line: the (3, 4) top of ``transform`` (4, 4), row-major, 17 significant
+    digits (exact float64 round trip); ``None`` gives 12 ``nan``."""
+    rows = NOT_REGISTERED_POSE if transform is None else np.asarray(transform)[:POSE_ROWS]
+    return " ".join(f"{value:.17g}" for value in rows.reshape(-1)) + "\n"
+
+
+def result_summary(outcome, transform: np.ndarray, scale: float, map_path: Path,
+                   scan_path: Path, model_dir: Path, map_cache: Path | None) -> dict:
+    """The JSON summary of one registration (``uppnet-infer --json``).
+
+    Args:
+        outcome: the RegistrationOutcome. transform: (4, 4) the answer in the clouds' own units.
+        scale: the factor the clouds were multiplied by before the network (``--voxel``).
+        map_path, scan_path, model_dir, map_cache: recorded as given.
+    """
+    from uppnet_runtime.pipeline import scale_transform
+
+    result = outcome.result
+    summary = result.to_json_dict()
+    summary["transformation"] = np.asarray(transform, dtype=np.float64).tolist()
+    summary.update({
+        "map": str(map_path), "scan": str(scan_path), "model": str(model_dir), "scale": scale,
+        "coarse_transformation": scale_transform(outcome.coarse_transformation,
+                                                 1.0 / scale).tolist(),
+        "refinement": None if outcome.refinement is None else outcome.refinement.to_dict(),
+        "map_cache": None if map_cache is None else str(map_cache),
+    })
+    return summary
+
+
+def _progress(scans: list[Path]):
+    from tqdm import tqdm
+
+    return tqdm(scans, desc="uppnet-infer", unit="scan", file=sys.stderr, disable=None,
+                dynamic_ncols=True)
+
+
+def run_batch(args: argparse.Namespace, registrar) -> int:
+    """Register every scan of ``args.scans`` against ``args.map`` (see the module docstring).
+
+    ``args`` carries the parsed ``uppnet-infer`` options (map, scans, poses, json, map_cache,
+    voxel, seed, topk, no_submap, no_structured, no_refine); ``registrar`` is the loaded
+    Registrar. Returns the batch exit status.
+    """
+    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.pipeline import scale_transform
+
+    config = registrar.config
+    scale = 1.0 if args.voxel is None else config.voxel / args.voxel
+    if args.map_cache is not None:
+        cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale)
+    else:
+        cache = registrar.index_map(read_point_cloud(args.map) * np.float32(scale),
+                                    with_normals=not args.no_refine)
+    bad_scans = not_registered = 0
+    with ExitStack() as outputs:
+        poses = outputs.enter_context(atomic_write(args.poses, "w")) if args.poses else None
+        lines = outputs.enter_context(atomic_write(args.json, "w")) if args.json else None
+        progress = _progress(list(args.scans))
+        for index, scan_path in enumerate(progress):
+            try:
+                scan = read_point_cloud(scan_path)
+            except UppnetError as exc:
+                bad_scans += 1
+                progress.write(f"error: {exc}", file=sys.stderr)
+                if poses is not None:
+                    poses.write(pose_line(None))
+                if lines is not None:
+                    lines.write(json.dumps({"index": index, "scan": str(scan_path),
+                                            "registered": False, "transformation": None,
+                                            "error": str(exc)}) + "\n")
+                continue
+            outcome = registrar.register_detailed(
+                None, scan * np.float32(scale), seed=args.seed, topk=args.topk,
+                use_submaps=not args.no_submap, use_structured=not args.no_structured,
+                refine=not args.no_refine, map_cache=cache)
+            result = outcome.result
+            transform = scale_transform(result.transformation, 1.0 / scale)
+            not_registered += not result.registered
+            progress.write(f"{scan_path}: {'registered' if result.registered else 'NOT registered'}"
+                           f" ({result.reason}); inliers {result.inlier_count}, "
+                           f"t = {np.array2string(transform[:3, 3], precision=3)}")
+            if poses is not None:
+                poses.write(pose_line(transform if result.registered else None))
+            if lines is not None:
+                summary = result_summary(outcome, transform, scale, args.map, scan_path,
+                                         registrar.model_dir, args.map_cache)
+                summary["index"] = index
+                lines.write(json.dumps(summary) + "\n")
+        progress.close()
+    total = len(args.scans)
+    print(f"{total - bad_scans - not_registered} of {total} scans registered, {not_registered} "
+          f"not registered, {bad_scans} unreadable")
+    if bad_scans:
+        return EXIT_BAD_INPUT
+    return EXIT_NOT_REGISTERED if not_registered else EXIT_REGISTERED

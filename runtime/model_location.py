@@ -1,0 +1,49 @@
+"""Where ``uppnet-infer`` finds its model when ``--model`` is not given.
+
+Order: ``$UPPNET_MODEL_DIR`` when set, else the shipped model ``uppnet-default`` of the package
+``uppnet_models`` (the repository's top-level ``models/`` folder, installed as package data: its
+``manifest.json`` and ``*.onnx`` graphs), found with importlib.resources, so an installed
+``uppnet-infer`` works from any folder, editable install or wheel alike.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib import resources
+from pathlib import Path
+
+from uppnet_runtime.errors import UppnetError
+
+MODEL_DIR_VARIABLE = "UPPNET_MODEL_DIR"
+MODEL_PACKAGE = "uppnet_models"
+DEFAULT_MODEL_NAME = "uppnet-default"
+MANIFEST_NAME = "manifest.json"
+
+
+def shipped_model_dir() -> Path:
+    """The folder of the shipped model inside the installed ``uppnet_models`` package.
+
+    Raises:
+        UppnetError: the package is not installed, or holds no ``uppnet-default/manifest.json``.
+    """
+    try:
+        root = resources.files(MODEL_PACKAGE)
+    except ModuleNotFoundError:
+        raise UppnetError(f"the shipped model package {MODEL_PACKAGE!r} is not installed; give "
+                          f"--model DIR or set ${MODEL_DIR_VARIABLE}") from None
+    folder = root / DEFAULT_MODEL_NAME
+    if not folder.joinpath(MANIFEST_NAME).is_file():
+        raise UppnetError(f"the installed package {MODEL_PACKAGE!r} holds no "
+                          f"{DEFAULT_MODEL_NAME}/{MANIFEST_NAME}; give --model DIR or set "
+                          f"${MODEL_DIR_VARIABLE}", folder)
+    # Wheels and editable installs keep package data as plain files: a real folder on disk.
+    return Path(str(folder))
+
+
+def default_model_dir() -> Path:
+    """``$UPPNET_MODEL_DIR`` when set (not checked here: the manifest loader does that), else
+    :func:`shipped_model_dir`."""
+    override = os.environ.get(MODEL_DIR_VARIABLE)
+    if override:
+        return Path(override)
+    return shipped_model_dir()
