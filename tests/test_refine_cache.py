@@ -116,3 +116,34 @@ def test_bad_cache_files_are_one_line_errors(cache: MapCache, tmp_path):
         assert expected in str(info.value) and str(path) in str(info.value)
         assert "\n" not in str(info.value)
         assert not is_map_cache(path)
+
+
+def test_icp_recovers_a_known_perturbation_in_survey_coordinates():
+    """Same scene shifted to UTM-like coordinates: the centred linearisation loses nothing."""
+    rng = np.random.default_rng(3)
+    config = ModelConfig()
+    survey = np.array([512_000.0, 5_402_000.0, 100.0])
+    scene = corner_scene(rng).astype(np.float64) + survey
+    truth = make_transform(rotation_about_z(np.deg2rad(-10.0)), survey + np.array([1.0, 2.0, 0.0]))
+    query = transform_points(np.linalg.inv(truth), scene[rng.choice(len(scene), 6000)])
+    perturbation = make_transform(rotation_about_z(np.deg2rad(1.0)), np.array([0.3, -0.2, 0.1]))
+    coarse = truth @ perturbation  # about the scan origin (at the sensor, not the UTM origin)
+    report = refine_point_to_plane(query, scene, map_normals(scene, config), coarse, config,
+                                   IcpCriteria(max_iterations=50))
+    assert report.fitness_before > 0.5 and report.fitness_after > 0.99
+    assert report.accepted and report.rmse_after < 0.05
+    assert rotation_error_deg(report.transformation[:3, :3], truth[:3, :3]) < 0.05
+    assert translation_error(report.transformation[:3, 3], truth[:3, 3]) < 0.02
+
+
+def test_icp_without_correspondences_keeps_the_start_and_isolated_normals_default_up():
+    config = ModelConfig()
+    target = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [0.0, 100.0, 0.0]])
+    normals = map_normals(target, config)
+    np.testing.assert_array_equal(normals, np.tile([0.0, 0.0, 1.0], (3, 1)))
+    start = make_transform(np.eye(3), np.array([50.0, 50.0, 50.0]))
+    report = refine_point_to_plane(target, target, normals, start, config)
+    assert report.fitness_before == report.fitness_after == 0.0
+    np.testing.assert_array_equal(report.transformation, start)
+    with pytest.raises(UppnetError, match="normal_max_neighbors"):
+        IcpCriteria(normal_max_neighbors=2)

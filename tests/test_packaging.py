@@ -1,0 +1,62 @@
+"""Packaging facts that need no build: the lean runtime's dependencies, the model as package data,
+the default model location, and a training config without machine paths."""
+
+from __future__ import annotations
+
+import ast
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.model_location import MODEL_DIR_VARIABLE, default_model_dir
+
+REPO = Path(__file__).resolve().parents[1]
+PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+def test_runtime_dependencies_are_lean_and_open3d_is_an_extra():
+    required = " ".join(PYPROJECT["project"]["dependencies"])
+    assert "open3d" not in required and "torch" not in required
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    assert any("open3d" in dep for dep in extras["sim"])
+    assert any("open3d" in dep for dep in extras["bench"])
+    assert any("matplotlib" in dep for dep in extras["plot"])
+
+
+def test_runtime_never_imports_open3d_or_torch():
+    for path in sorted((REPO / "runtime").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            for name in names:
+                assert name.split(".")[0] not in ("open3d", "torch"), f"{path.name} imports {name}"
+
+
+def test_model_folder_is_package_data_without_the_checkpoint():
+    setuptools = PYPROJECT["tool"]["setuptools"]
+    assert setuptools["package-dir"]["uppnet_models"] == "models"
+    patterns = setuptools["package-data"]["uppnet_models"]
+    assert "uppnet-default/manifest.json" in patterns and "uppnet-default/*.onnx" in patterns
+    assert not [pattern for pattern in patterns if pattern.endswith((".pt", "*"))
+                and not pattern.endswith(".onnx")]
+    assert setuptools["include-package-data"] is False
+
+
+def test_default_model_dir_is_the_packaged_model_unless_overridden(monkeypatch, tmp_path):
+    monkeypatch.delenv(MODEL_DIR_VARIABLE, raising=False)
+    if not (REPO / "models" / "uppnet-default" / "manifest.json").is_file():
+        with pytest.raises(UppnetError, match="uppnet-default/manifest.json"):
+            default_model_dir()
+    else:
+        assert default_model_dir().resolve() == (REPO / "models" / "uppnet-default").resolve()
+    monkeypatch.setenv(MODEL_DIR_VARIABLE, str(tmp_path))
+    assert default_model_dir() == tmp_path
+
+
+def test_default_training_config_has_no_machine_paths():
+    values = tomllib.loads((REPO / "configs" / "train_default.toml").read_text())
+    for key in ("train_index", "val_index", "out_dir"):
+        assert not Path(values[key]).is_absolute(), key
