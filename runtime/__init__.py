@@ -1,8 +1,9 @@
 """uppnet_runtime: the torch-free half of UPPNet.
 
-Everything here runs with NumPy, SciPy, onnxruntime and open3d only: point cloud IO, voxel
-subsampling, radius neighbours, the KPConv pyramid, point-to-node grouping, Sinkhorn, structured
-matching, RANSAC, SE(3) helpers and the registration metrics. Training builds its network inputs
+Everything here runs with NumPy, SciPy, onnxruntime and small file readers only (no torch, no
+open3d): point cloud IO, voxel subsampling, radius neighbours, the KPConv pyramid, point-to-node
+grouping, Sinkhorn, structured matching, RANSAC, the final ICP, SE(3) helpers and the
+registration metrics. Training builds its network inputs
 with this same code, so training and inference see identical neighbour indices.
 """
 
