@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import struct
 import zlib
@@ -52,13 +53,16 @@ def test_single_scan_plot_and_poses_then_a_batch_with_one_bad_scan(tmp_path):
     env = _torch_free_env(tmp_path)
     # single scan: --poses (one line), --json (one object), --plot (a PNG)
     single_poses, single_json, plot = tmp_path / "one.txt", tmp_path / "one.json", tmp_path / "c.png"
+    with_plot = importlib.util.find_spec("matplotlib") is not None  # the `plot` extra
     single = _infer([str(MAP_FILE), str(SCAN_FILE), "--threads", "1", "--poses", str(single_poses),
-                     "--json", str(single_json), "--plot", str(plot)], env)
+                     "--json", str(single_json)] + (["--plot", str(plot)] if with_plot else []), env)
     assert single.returncode == 0, single.stderr
     transform = np.asarray(json.loads(single_json.read_text())["transformation"])
     np.testing.assert_array_equal(_poses(single_poses)[0], transform[:3])
-    width, height = _png_size(plot)
-    assert width >= MIN_PLOT_PIXELS and height >= MIN_PLOT_PIXELS and plot.stat().st_size > 20_000
+    if with_plot:
+        width, height = _png_size(plot)
+        assert width >= MIN_PLOT_PIXELS and height >= MIN_PLOT_PIXELS
+        assert plot.stat().st_size > 20_000
 
     # batch: the same scan, a moved copy, and a truncated file
     records = read_kitti_bin(SCAN_FILE)
