@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from uppnet_runtime.atomic import atomic_write
-from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError
+from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, naming_the_file
 
 EXIT_REGISTERED = 0
 EXIT_NOT_REGISTERED = 1
@@ -93,8 +93,9 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
     if args.map_cache is not None:
         cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale)
     else:
-        cache = registrar.index_map(read_point_cloud(args.map) * np.float32(scale),
-                                    with_normals=not args.no_refine)
+        with naming_the_file({"map": args.map}):
+            cache = registrar.index_map(read_point_cloud(args.map, dtype=np.float64) * scale,
+                                        with_normals=not args.no_refine)
     bad_scans = not_registered = 0
     with ExitStack() as outputs:
         poses = outputs.enter_context(atomic_write(args.poses, "w")) if args.poses else None
@@ -102,7 +103,13 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
         progress = _progress(list(args.scans))
         for index, scan_path in enumerate(progress):
             try:
-                scan = read_point_cloud(scan_path)
+                scan = read_point_cloud(scan_path, dtype=np.float64)
+                with naming_the_file({"query": scan_path}):
+                    outcome = registrar.register_detailed(
+                        None, scan * scale, seed=args.seed, topk=args.topk,
+                        use_submaps=not args.no_submap, use_structured=not args.no_structured,
+                        refine=not args.no_refine, map_cache=cache,
+                        min_confidence=args.min_confidence)
             except UppnetError as exc:
                 bad_scans += 1
                 progress.write(f"error: {exc}", file=sys.stderr)
@@ -113,10 +120,6 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
                                             "registered": False, "transformation": None,
                                             "error": str(exc)}) + "\n")
                 continue
-            outcome = registrar.register_detailed(
-                None, scan * np.float32(scale), seed=args.seed, topk=args.topk,
-                use_submaps=not args.no_submap, use_structured=not args.no_structured,
-                refine=not args.no_refine, map_cache=cache)
             result = outcome.result
             transform = scale_transform(result.transformation, 1.0 / scale)
             not_registered += not result.registered

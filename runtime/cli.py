@@ -41,7 +41,7 @@ import numpy as np
 
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
-from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, run_command
+from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
                                            default_model_dir)
 
@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-refine", action="store_true",
                         help="skip the final point-to-plane ICP")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    parser.add_argument("--min-confidence", type=_unit_interval, default=None,
+                        help="register when the calibrated confidence reaches this (default: "
+                             "the model's threshold; needs a calibrated model)")
     parser.add_argument("--threads", type=_positive_int, default=None,
                         help="threads (default: all cores)")
     parser.add_argument("--map-cache", type=Path, default=None,
@@ -151,6 +154,13 @@ def _check_inputs(args: argparse.Namespace) -> None:
             raise UppnetError(f"{what} file not found", path)
 
 
+def _unit_interval(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
 def _run(args: argparse.Namespace) -> int:
     from uppnet_runtime.batch import pose_line, result_summary, run_batch
     from uppnet_runtime.io import read_point_cloud, write_point_cloud
@@ -165,17 +175,19 @@ def _run(args: argparse.Namespace) -> int:
     config = registrar.config
     scale = 1.0 if args.voxel is None else config.geometry.voxel / args.voxel
 
-    scan = read_point_cloud(args.scan)
+    scan = read_point_cloud(args.scan, dtype=np.float64)
     cache = None
     map_points = None
-    if args.map_cache is not None:
-        cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale)
-    else:
-        map_points = read_point_cloud(args.map)
-    outcome = registrar.register_detailed(
-        None if map_points is None else map_points * np.float32(scale), scan * np.float32(scale),
-        seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
-        use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache)
+    with naming_the_file({"map": args.map, "query": args.scan}):
+        if args.map_cache is not None:
+            cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale)
+        else:
+            map_points = read_point_cloud(args.map, dtype=np.float64)
+        outcome = registrar.register_detailed(
+            None if map_points is None else map_points * scale, scan * scale,
+            seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
+            use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
+            min_confidence=args.min_confidence)
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)
 

@@ -133,13 +133,26 @@ class MatchingConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """RANSAC and the minimums of the registration decision."""
+    """RANSAC and the minimums of the registration decision.
+
+    min_inliers / min_inlier_ratio / min_fitness / min_occupancy: the decision of a model without
+        a calibrated confidence (uppnet_runtime.verification.decide): RANSAC's minimums, and the
+        least share of the scan that must land on the map (fitness) and on occupied map voxels.
+    min_points: a cloud with fewer level-0 points (after the voxel grid) is unusable input.
+    min_constraint: the scan's geometry fixes the translation only when the smallest eigenvalue
+        of sum(n n^T) / N over its point normals reaches this (a single plane or a straight
+        featureless corridor leaves a direction unconstrained, eigenvalue ~0).
+    """
 
     ransac_threshold: float = 0.6
     ransac_max_iterations: int = 20000
     ransac_confidence: float = 0.9999
     min_inliers: int = 10
     min_inlier_ratio: float = 0.05
+    min_points: int = 50
+    min_constraint: float = 0.02
+    min_fitness: float = 0.3
+    min_occupancy: float = 0.3
 
 
 _SECTIONS = {"geometry": GeometryConfig, "network": NetworkConfig, "matching": MatchingConfig,

@@ -1,5 +1,7 @@
 """The one exception type of the project for bad input, bad models and bad files."""
 
+from contextlib import contextmanager
+
 
 class UppnetError(Exception):
     """A problem the user can fix (a bad file, a bad model folder, a bad argument).
@@ -12,6 +14,15 @@ class UppnetError(Exception):
         self.path = None if path is None else str(path)
         text = message if self.path is None else f"{self.path}: {message}"
         super().__init__(text.replace("\n", " "))
+
+
+class UnusableCloud(UppnetError):
+    """A cloud the pipeline cannot work with (too few points after the voxel grid, all points
+    coincident). ``which`` is "map" or "query", so a caller can name the right file."""
+
+    def __init__(self, message: str, which: str, path: object = None):
+        self.which = which
+        super().__init__(message, path)
 
 
 EXIT_BAD_INPUT = 2
@@ -27,3 +38,14 @@ def run_command(handler, *args) -> int:
     except UppnetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+
+
+@contextmanager
+def naming_the_file(files: dict):
+    """Turn an UnusableCloud into an UppnetError that names the file it came from
+    (``files``: "map" / "query" -> path)."""
+    try:
+        yield
+    except UnusableCloud as exc:
+        detail = str(exc).split(": ", 1)[-1]
+        raise UppnetError(f"unusable {exc.which}: {detail}", files[exc.which]) from None

@@ -14,12 +14,15 @@ everything the runtime needs and nothing it must guess:
   "opset": 20, "torch_version": "2.13.0+cpu",
   "parity": {"<block>": {"max_abs": <float>, "max_rel": <float>}, ...},
   "created": "<ISO 8601 UTC>",
-  "checkpoint": {"file": "<name>", "sha256": "<hex>"}
+  "checkpoint": {"file": "<name>", "sha256": "<hex>"},
+  "calibration": {"file": "calibration.json", "sha256": "<hex>"}     (optional)
 }
 ```
 
 A shape entry is an int for a fixed size or a string naming a dynamic size. ``load_model_dir``
-refuses a folder it does not understand with one-line UppnetErrors. Format 1 (the same manifest
+refuses a folder it does not understand with one-line UppnetErrors. ``calibration.json``
+(``uppnet_runtime.verification.Calibration``, written by ``uppnet-train calibrate``) is checked by
+its sha256 like the graphs; without it the decision falls back to the pose section's minimums. Format 1 (the same manifest
 with ``config`` as one flat record) is read and converted (``ModelConfig.from_flat_dict``); any
 other version is refused. This module never imports torch.
 """
@@ -29,11 +32,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.verification import Calibration
 
 FORMAT_VERSION = 2
 #: Older formats this runtime converts on load (format 1: the flat config record).
@@ -46,6 +51,8 @@ HASH_CHUNK_BYTES = 1 << 20
 #: Element types a graph input or output may declare.
 TENSOR_DTYPES = ("float32", "int64", "bool")
 
+_OPTIONAL_KEYS = ("calibration",)
+CALIBRATION_NAME = "calibration.json"
 _REQUIRED_KEYS = ("format_version", "config", "graphs", "constants", "opset", "torch_version",
                   "parity", "created", "checkpoint")
 
@@ -122,6 +129,8 @@ class Manifest:
     created: str
     checkpoint: dict
     model_dir: Path | None = field(default=None, compare=False)
+    calibration: Calibration | None = None
+    calibration_file: dict | None = None
 
     def graph_path(self, name: str) -> Path:
         """Absolute path of the ONNX file of block ``name``."""
@@ -146,12 +155,24 @@ class Manifest:
         digest.update(json.dumps(self.config.to_dict(), sort_keys=True).encode())
         return digest.hexdigest()
 
+    def with_calibration(self, calibration: Calibration) -> "Manifest":
+        """Write ``calibration.json`` into the model folder and return the manifest that records
+        it (the caller saves the manifest)."""
+        if self.model_dir is None:
+            raise UppnetError("manifest has no model folder to write the calibration into")
+        path = self.model_dir / CALIBRATION_NAME
+        write_text_atomic(path, json.dumps(calibration.to_dict(), indent=2) + "\n")
+        return replace(self, calibration=calibration,
+                       calibration_file={"file": CALIBRATION_NAME, "sha256": sha256_file(path)})
+
     def to_dict(self) -> dict:
         return {"format_version": self.format_version, "config": self.config.to_dict(),
                 "graphs": {name: spec.to_dict() for name, spec in self.graphs.items()},
                 "constants": dict(self.constants), "opset": self.opset,
                 "torch_version": self.torch_version, "parity": self.parity,
-                "created": self.created, "checkpoint": dict(self.checkpoint)}
+                "created": self.created, "checkpoint": dict(self.checkpoint),
+                **({} if self.calibration_file is None else
+                   {"calibration": dict(self.calibration_file)})}
 
     def save(self, folder: str | Path) -> Path:
         """Write ``manifest.json`` into ``folder``; returns its path."""
@@ -209,7 +230,7 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     missing = [key for key in _REQUIRED_KEYS if key not in values]
     if missing:
         raise UppnetError(f"manifest lacks {missing}", manifest_path)
-    unknown = sorted(set(values) - set(_REQUIRED_KEYS))
+    unknown = sorted(set(values) - set(_REQUIRED_KEYS) - set(_OPTIONAL_KEYS))
     if unknown:
         raise UppnetError(f"manifest has unknown keys {unknown}", manifest_path)
 
@@ -243,10 +264,34 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
             raise UppnetError(f"sha256 of graph '{name}' does not match the manifest "
                               "(file changed or corrupt)", graph_file)
 
+    calibration, calibration_file = _load_calibration(values.get("calibration"), resolved,
+                                                      manifest_path, verify_hashes)
     return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
                     opset=opset, torch_version=values["torch_version"], parity=values["parity"],
                     created=values["created"], checkpoint=values["checkpoint"],
-                    model_dir=resolved)
+                    model_dir=resolved, calibration=calibration, calibration_file=calibration_file)
+
+
+def _load_calibration(entry, folder: Path, manifest_path: Path,
+                      verify_hashes: bool) -> tuple[Calibration | None, dict | None]:
+    """The calibration a manifest entry {"file", "sha256"} names, hash-checked (None: none)."""
+    if entry is None:
+        return None, None
+    if not isinstance(entry, dict) or set(entry) != {"file", "sha256"} or \
+            entry["file"] != CALIBRATION_NAME:
+        raise UppnetError(f"manifest 'calibration' must be {{'file': '{CALIBRATION_NAME}', "
+                          "'sha256': ...}", manifest_path)
+    path = folder / CALIBRATION_NAME
+    if not path.is_file():
+        raise UppnetError("calibration file is missing", path)
+    if verify_hashes and sha256_file(path) != entry["sha256"]:
+        raise UppnetError("sha256 of the calibration does not match the manifest (file changed "
+                          "or corrupt)", path)
+    try:
+        values = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise UppnetError("calibration is not valid JSON", path) from None
+    return Calibration.from_dict(values, source=path), dict(entry)
 
 
 def _parse_graphs(raw: object, source: Path) -> dict[str, GraphSpec]:

@@ -9,6 +9,7 @@ computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive 
     points_sha256     sha256 of the map's input points (float32, C order) after scaling
     source_sha256     sha256 of the map file's bytes ("" when built from an array)
     scale             the factor the map file's coordinates were multiplied by
+    origin            (3,) float64: the map's local frame origin (subtracted before float32)
     points_<l>, neighbors_<l>, pools_<l>, upsamples_<l>   the Pyramid
     patches, patch_mask, assignment                       the point-to-super-point groups
     feature_<name>    the CloudFeatures (point_features, super_features, neighbor_features)
@@ -22,7 +23,8 @@ from __future__ import annotations
 
 import hashlib
 import zipfile
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +34,10 @@ from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
+from uppnet_runtime.verification import MapVerifier
 
 CACHE_FORMAT = "uppnet-map-cache"
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 _FEATURE_PREFIX = "feature_"
 
 
@@ -57,6 +60,9 @@ class MapCache:
         points_sha256: ``points_sha256`` of the (scaled) input map points.
         source_sha256: sha256 of the map file's bytes, "" when built from an array.
         scale: factor the map file's coordinates were multiplied by (1.0 = none).
+        voxel: the model's voxel (the unit of the verification distances).
+        origin: (3,) float64 origin of the local frame: ``cloud`` holds (map - origin) as float32,
+            so survey coordinates (UTM: 1e5-1e7 m) keep their resolution.
     """
 
     cloud: PreparedCloud
@@ -65,13 +71,20 @@ class MapCache:
     points_sha256: str
     source_sha256: str = ""
     scale: float = 1.0
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    voxel: float = 1.0
+
+    @cached_property
+    def verifier(self) -> MapVerifier:
+        """The query-independent half of the verification (built on first use, not saved)."""
+        return MapVerifier.build(self.cloud.points, self.voxel)
 
     def with_source(self, source_sha256: str, scale: float) -> "MapCache":
         """A copy that records the map file's hash and the scale applied to it."""
         return MapCache(cloud=self.cloud, normals=self.normals,
                         model_fingerprint=self.model_fingerprint,
                         points_sha256=self.points_sha256, source_sha256=source_sha256,
-                        scale=float(scale))
+                        scale=float(scale), origin=self.origin, voxel=self.voxel)
 
     def save(self, path: str | Path) -> Path:
         """Write the archive to ``path`` (written beside it first, then renamed)."""
@@ -82,6 +95,8 @@ class MapCache:
                   "points_sha256": np.array(self.points_sha256),
                   "source_sha256": np.array(self.source_sha256),
                   "scale": np.array(self.scale, dtype=np.float64),
+                  "origin": np.asarray(self.origin, dtype=np.float64),
+                  "voxel": np.array(self.voxel, dtype=np.float64),
                   "normals": np.asarray(self.normals, dtype=np.float32),
                   "num_levels": np.array(pyramid.num_levels),
                   "patches": self.cloud.patches, "patch_mask": self.cloud.patch_mask,
@@ -150,7 +165,9 @@ def load_map_cache(path: str | Path) -> MapCache:
                          model_fingerprint=str(values["model_fingerprint"]),
                          points_sha256=str(values["points_sha256"]),
                          source_sha256=str(values["source_sha256"]),
-                         scale=float(values["scale"]))
+                         scale=float(values["scale"]),
+                         origin=np.asarray(values["origin"], dtype=np.float64),
+                         voxel=float(values["voxel"]))
     except KeyError as exc:
         raise UppnetError(f"map cache lacks array {exc.args[0]!r}", path) from None
     try:

@@ -17,13 +17,13 @@ the query: ``index_map`` computes them once as a ``MapCache`` that many queries 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
@@ -32,6 +32,8 @@ from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.timing import Stopwatch
+from uppnet_runtime.verification import (Evidence, decide, margin_to_far_alternative,
+                                         translation_constraint)
 
 __all__ = ["RegistrationOutcome", "Registrar", "scale_transform"]
 
@@ -92,11 +94,24 @@ class Registrar:
 
         map_points: (N, 3) float map cloud (model units).
         """
-        cloud = prepare_cloud(map_points, self.config, self.blocks.backbone, workers=self.threads)
+        map_points = np.asarray(map_points, dtype=np.float64)
+        origin = local_origin(map_points)
+        local = self._usable(map_points - origin, "map")
+        cloud = prepare_cloud(local, self.config, self.blocks.backbone, workers=self.threads)
         normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
             else np.zeros((0, 3), dtype=np.float32)
         return MapCache(cloud=cloud, normals=normals, model_fingerprint=self._fingerprint,
-                        points_sha256=points_sha256(map_points))
+                        points_sha256=points_sha256(map_points), origin=origin,
+                        voxel=self.config.geometry.voxel)
+
+    def _usable(self, points: np.ndarray, which: str) -> np.ndarray:
+        """(N, 3) float32 local points; UnusableCloud when the voxel grid leaves too few."""
+        geometry, least = self.config.geometry, self.config.pose.min_points
+        occupied = count_voxels(points, geometry.voxel) if points.shape[0] else 0
+        if occupied < least:
+            raise UnusableCloud(f"{which}: {occupied} points after the {geometry.voxel:g} voxel "
+                                f"grid (at least {least} needed)", which)
+        return points.astype(np.float32)
 
     def cached_map_index(self, map_file: str | Path, cache_file: str | Path,
                          scale: float = 1.0) -> MapCache:
@@ -120,7 +135,7 @@ class Registrar:
             if cache.model_fingerprint == self._fingerprint and \
                     cache.source_sha256 == source_sha256 and cache.scale == float(scale):
                 return cache
-        map_points = read_point_cloud(map_file) * np.float32(scale)
+        map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
         cache = self.index_map(map_points).with_source(source_sha256, scale)
         cache.save(cache_file)
         return cache
@@ -141,7 +156,8 @@ class Registrar:
     def register(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                  seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                  use_structured: bool = True, refine: bool = True,
-                 map_cache: MapCache | None = None) -> RegistrationResult:
+                 map_cache: MapCache | None = None,
+                 min_confidence: float | None = None) -> RegistrationResult:
         """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
 
         Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
@@ -157,34 +173,126 @@ class Registrar:
         """
         return self.register_detailed(map_points, query_points, seed=seed, topk=topk,
                                       use_submaps=use_submaps, use_structured=use_structured,
-                                      refine=refine, map_cache=map_cache).result
+                                      refine=refine, map_cache=map_cache,
+                                      min_confidence=min_confidence).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                           use_structured: bool = True, refine: bool = True,
-                          map_cache: MapCache | None = None) -> RegistrationOutcome:
-        """``register`` that also returns the coarse transform and the ICP's numbers."""
-        config = self.config
-        stopwatch = Stopwatch()
+                          map_cache: MapCache | None = None,
+                          min_confidence: float | None = None) -> RegistrationOutcome:
+        """``register`` that also returns the coarse transform and the ICP's numbers.
+
+        Both clouds run in float32 local frames around float64 origins (the map's cache origin,
+        the query's bounding-box centre); the answer is in the caller's frames.
+        ``min_confidence`` overrides the calibration's threshold.
+
+        Raises:
+            UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
+        """
+        config, stopwatch = self.config, Stopwatch()
         with stopwatch.stage("map_index"):
             map_cache = self._map_side(map_points, map_cache, need_normals=refine)
+        query64 = np.asarray(query_points, dtype=np.float64)
+        query_origin = local_origin(query64) if query64.shape[0] else np.zeros(3)
         with stopwatch.stage("pyramid"):
-            query_cloud = prepare_cloud(query_points, config, workers=self.threads)
+            query_cloud = prepare_cloud(self._usable(query64 - query_origin, "query"), config,
+                                        workers=self.threads)
+        frames = (map_cache.origin, query_origin)
+        constraint, weakest = translation_constraint(
+            map_normals(query_cloud.points, config, self.icp))
+        if constraint < config.pose.min_constraint:
+            reason = (f"not registered: the scan's geometry cannot fix the pose (translation along "
+                      f"{np.round(weakest, 2).tolist()} unconstrained: {constraint:.3f} < "
+                      f"min_constraint {config.pose.min_constraint})")
+            return _unregistered(reason, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query_cloud = query_cloud.with_features(self.blocks.backbone)
-        map_cloud = map_cache.cloud
-        pair = register_sides(self.blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
-                              use_submaps=use_submaps, use_structured=use_structured,
+        pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
+                              topk=topk, use_submaps=use_submaps, use_structured=use_structured,
                               stopwatch=stopwatch, caller="register")
         coarse = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
         transformation, report = coarse, None
-        if refine and pair.registered:
+        if refine and pair.chosen.ransac.inlier_count >= 3:
             with stopwatch.stage("refine"):
-                normals = map_cache.normals if map_cache.normals.shape[0] == map_cloud.points.shape[0] \
-                    else map_normals(map_cloud.points, config, self.icp)
-                report = refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
-                                               config, self.icp)
+                report = self._refine(map_cache, query_cloud, coarse)
             transformation = report.transformation
+        with stopwatch.stage("verify"):
+            registered, confidence, reason, evidence = self._verify(
+                map_cache, query_cloud, pair, transformation, min_confidence)
         result = pair.result(stopwatch.finish(), transformation=transformation)
-        return RegistrationOutcome(result=result, coarse_transformation=coarse,
+        result = replace(result, registered=registered, reason=reason, confidence=confidence,
+                         evidence=evidence)
+        return RegistrationOutcome(result=to_caller_frames(result, *frames),
+                                   coarse_transformation=between_frames(coarse, *frames),
                                    refinement=report)
+
+    def _refine(self, map_cache: MapCache, query_cloud, coarse: np.ndarray) -> IcpReport:
+        map_cloud = map_cache.cloud
+        normals = map_cache.normals if map_cache.normals.shape[0] == map_cloud.points.shape[0] \
+            else map_normals(map_cloud.points, self.config, self.icp)
+        return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
+                                     self.config, self.icp)
+
+    def _verify(self, map_cache: MapCache, query_cloud, pair, transformation: np.ndarray,
+                min_confidence: float | None) -> tuple[bool, float | None, str, dict]:
+        """The decision on the winner from its evidence (and the runner-up's evidence)."""
+        verifier, pose = map_cache.verifier, self.config.pose
+        candidates = list(pair.candidates)
+        poses = [np.asarray(c.ransac.transformation) for c in candidates]
+        counts = [int(c.ransac.inlier_count) for c in candidates]
+        winner = candidates.index(pair.chosen)
+        chosen = pair.chosen.ransac
+        evidence = Evidence(chosen.inlier_count, chosen.inlier_ratio,
+                            *verifier.fit(query_cloud.points, transformation),
+                            margin_to_far_alternative(winner, poses, counts, verifier.criteria,
+                                                      verifier.voxel))
+        others = [i for i in range(len(candidates)) if i != winner]
+        runner_up = None
+        if others:
+            second = max(others, key=lambda i: (counts[i], -i))
+            other = candidates[second].ransac
+            runner_up = Evidence(other.inlier_count, other.inlier_ratio,
+                                 *verifier.fit(query_cloud.points, poses[second]),
+                                 margin_to_far_alternative(second, poses, counts,
+                                                           verifier.criteria, verifier.voxel))
+        registered, confidence, reason = decide(evidence, self.manifest.calibration, pose,
+                                                min_confidence)
+        return registered, confidence, reason, {
+            "winner": evidence.to_dict(),
+            "runner_up": None if runner_up is None else runner_up.to_dict()}
+
+
+def local_origin(points: np.ndarray) -> np.ndarray:
+    """(3,) float64 centre of the bounding box of (N, 3) points, rounded to whole units (the
+    origin of a float32 local frame)."""
+    return np.round((points.min(axis=0) + points.max(axis=0)) / 2.0)
+
+
+def count_voxels(points: np.ndarray, voxel: float) -> int:
+    """How many voxels of edge ``voxel`` the (N, 3) points occupy."""
+    return int(np.unique(np.floor(points / voxel).astype(np.int64), axis=0).shape[0])
+
+
+def between_frames(local: np.ndarray, map_origin: np.ndarray, query_origin: np.ndarray) -> np.ndarray:
+    """A query-local -> map-local (4, 4) transform as caller query -> caller map coordinates."""
+    caller = np.array(local, dtype=np.float64)
+    caller[:3, 3] = local[:3, 3] + map_origin - local[:3, :3] @ query_origin
+    return caller
+
+
+def to_caller_frames(result: RegistrationResult, map_origin: np.ndarray,
+                     query_origin: np.ndarray) -> RegistrationResult:
+    """The result with its transform and correspondences in the caller's frames."""
+    src, dst = result.correspondences
+    return replace(result, transformation=between_frames(result.transformation, map_origin,
+                                                         query_origin),
+                   correspondences=(np.asarray(src) + query_origin, np.asarray(dst) + map_origin))
+
+
+def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:
+    identity = np.eye(4)
+    result = RegistrationResult(transformation=between_frames(identity, *frames),
+                                registered=False, reason=reason, timings=stopwatch.finish())
+    return RegistrationOutcome(result=result, coarse_transformation=result.transformation,
+                               refinement=None)

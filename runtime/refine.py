@@ -44,6 +44,8 @@ class IcpCriteria:
     normal_chunk_points: map points whose normals are computed at once (bounds the memory of the
         (chunk, normal_max_neighbors, 3) neighbourhood array).
     workers: cKDTree query threads (-1 = all cores).
+    fitness_tolerance: the refined pose is kept unless its fitness drops by more than this (a
+        point-to-plane fit may lose a few point-to-point inliers while it gets closer).
     """
 
     distance_voxels: float = 1.0
@@ -54,6 +56,7 @@ class IcpCriteria:
     relative_rmse: float = 1e-6
     normal_chunk_points: int = 65536
     workers: int = 1
+    fitness_tolerance: float = 0.01
 
     def __post_init__(self) -> None:
         if not (self.distance_voxels > 0 and self.normal_radius_voxels > 0):
@@ -234,7 +237,7 @@ def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals
         if abs(previous.fitness - current.fitness) < criteria.relative_fitness and \
                 abs(previous.rmse - current.rmse) < criteria.relative_rmse:
             break
-    accepted = bool(current.fitness >= before.fitness)
+    accepted = bool(current.fitness >= before.fitness - criteria.fitness_tolerance)
     kept = transform if accepted else initial.copy()
     return IcpReport(transformation=kept, fitness_before=before.fitness,
                      fitness_after=current.fitness, rmse_before=before.rmse,

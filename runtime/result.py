@@ -18,8 +18,9 @@ class RegistrationResult:
     Attributes:
         transformation: (4, 4) float64, takes query coordinates into map coordinates
             (map ~= T @ query). The identity when nothing could be estimated.
-        registered: True when the evidence passed the "registered" decision (enough RANSAC
-            inliers and a high enough inlier ratio, see ``uppnet_runtime.registration``).
+        registered: True when the evidence passed the decision (the calibrated confidence
+            clears the model's threshold; without a calibration, enough RANSAC inliers and a high
+            enough inlier ratio; ``uppnet_runtime.verification``, ``uppnet_runtime.pose``).
         reason: one line: why the pair is (not) registered.
         inlier_count: RANSAC inliers of the chosen candidate.
         inlier_ratio: inlier_count / num_correspondences of the chosen candidate (0.0 without one).
@@ -29,6 +30,9 @@ class RegistrationResult:
         timings: stage name -> seconds (wall clock).
         correspondences: (src (K, 3) float64 query points, dst (K, 3) float64 map points), the
             chosen candidate's final point correspondences.
+        confidence: the calibrated P(pose right) in [0, 1] (None for a model without calibration).
+        evidence: {"winner": Evidence.to_dict(), "runner_up": ... or None} (empty when the
+            pipeline stopped before matching).
     """
 
     transformation: np.ndarray
@@ -40,6 +44,8 @@ class RegistrationResult:
     num_correspondences: int = 0
     timings: dict = field(default_factory=dict)
     correspondences: tuple = field(default_factory=lambda: (_empty_points(), _empty_points()))
+    confidence: float | None = None
+    evidence: dict = field(default_factory=dict)
 
     def to_json_dict(self) -> dict:
         """A JSON-serialisable summary (the correspondences are counted, not listed)."""
@@ -51,5 +57,7 @@ class RegistrationResult:
             "inlier_ratio": float(self.inlier_ratio),
             "submap_index": int(self.submap_index),
             "num_correspondences": int(self.num_correspondences),
+            "confidence": None if self.confidence is None else float(self.confidence),
+            "evidence": self.evidence,
             "timings": {str(name): float(seconds) for name, seconds in self.timings.items()},
         }

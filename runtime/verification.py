@@ -220,3 +220,49 @@ def acceptance_threshold(negative_confidences: np.ndarray, max_false_accept: flo
         return floor
     kth = values[values.size - allowed - 1]     # accepting only above this keeps `allowed` FAs
     return float(min(max(floor, np.nextafter(kth, 1.0)), 1.0))
+
+
+def decide(evidence: Evidence, calibration: Calibration | None, pose,
+           min_confidence: float | None = None) -> tuple[bool, float | None, str]:
+    """(registered, confidence or None, one-line reason).
+
+    With a calibration: registered when confidence >= ``min_confidence`` (None: the calibration's
+    threshold); the reason names the evidence that fell below its median on the calibration's
+    positives. Without one: the minimums of ``pose`` (a PoseConfig), the first that fails named.
+    """
+    if calibration is None:
+        for name, least in (("inlier_count", pose.min_inliers),
+                            ("inlier_ratio", pose.min_inlier_ratio),
+                            ("fitness", pose.min_fitness), ("occupancy", pose.min_occupancy)):
+            value = getattr(evidence, name)
+            if value < least:
+                return False, None, f"not registered: {name} {value:.3f} < minimum {least}"
+        return True, None, (f"registered: {evidence.inlier_count} inliers, inlier ratio "
+                            f"{evidence.inlier_ratio:.3f}, fitness {evidence.fitness:.3f}, "
+                            f"occupancy {evidence.occupancy:.3f}")
+    confidence = calibration.confidence(evidence)
+    threshold = calibration.threshold if min_confidence is None else float(min_confidence)
+    summary = (f"{evidence.inlier_count} inliers, fitness {evidence.fitness:.2f}, occupancy "
+               f"{evidence.occupancy:.2f}, margin {evidence.margin:.2f}")
+    if confidence >= threshold:
+        return True, confidence, f"registered: confidence {confidence:.3f} >= {threshold:.3f} ({summary})"
+    medians = calibration.fitted_on.get("positive_medians", {})
+    weak = [name for name, value in evidence.to_dict().items()
+            if name in medians and name != "rmse" and value < medians[name]]
+    if "rmse" in medians and evidence.rmse > medians["rmse"]:
+        weak.append("rmse")
+    detail = f"; weak: {', '.join(weak)}" if weak else ""
+    return False, confidence, (f"not registered: confidence {confidence:.3f} < {threshold:.3f} "
+                               f"({summary}{detail})")
+
+
+def translation_constraint(normals: np.ndarray) -> tuple[float, np.ndarray]:
+    """How well point-to-plane residuals fix the translation: the smallest eigenvalue of
+    sum(n n^T) / N over (N, 3) unit normals, and its eigenvector (the weakest direction).
+    About 1/3 for normals spread over the sphere; ~0 for one plane or a straight corridor."""
+    normals = np.asarray(normals, np.float64)
+    if normals.shape[0] == 0:
+        return 0.0, np.array([1.0, 0.0, 0.0])
+    moments = normals.T @ normals / normals.shape[0]
+    values, vectors = np.linalg.eigh(moments)
+    return float(values[0]), vectors[:, 0]

@@ -1,0 +1,159 @@
+"""An answer a user can trust: the local frame (survey coordinates), clutter and scans of other
+places not registered, unusable and degenerate scans, and the calibration's fit and storage."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uppnet_runtime import metrics
+from uppnet_runtime.config import PoseConfig
+from uppnet_runtime.errors import UnusableCloud, UppnetError
+from uppnet_runtime.io import read_point_cloud
+from uppnet_runtime.manifest import load_model_dir
+from uppnet_runtime.pipeline import Registrar
+from uppnet_runtime.verification import (Calibration, Evidence, acceptance_threshold, decide,
+                                         evidence_features, fit_logistic, translation_constraint)
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples"
+MODEL = REPO / "models" / "uppnet-default"
+UTM_SHIFT = np.array([412345.0, 5612345.0, 210.0])
+
+
+@pytest.fixture(scope="module")
+def registrar() -> Registrar:
+    return Registrar(MODEL, threads=1)
+
+
+@pytest.fixture(scope="module")
+def example():
+    map_points = read_point_cloud(EXAMPLES / "map.ply", dtype=np.float64)
+    scan = read_point_cloud(EXAMPLES / "scan.bin", dtype=np.float64)
+    truth = np.asarray(json.loads((EXAMPLES / "scan_gt.json").read_text())["T"])
+    return map_points, scan, truth
+
+
+@pytest.fixture(scope="module")
+def example_result(registrar, example):
+    map_points, scan, _ = example
+    return registrar.register(map_points, scan)
+
+
+def test_example_registered_with_its_evidence(example_result, example):
+    truth = example[2]
+    assert example_result.registered, example_result.reason
+    assert metrics.rotation_error_deg(example_result.transformation[:3, :3], truth[:3, :3]) < 0.5
+    assert metrics.translation_error(example_result.transformation[:3, 3], truth[:3, 3]) < 0.2
+    winner = example_result.evidence["winner"]
+    assert winner["fitness"] > 0.9 and winner["occupancy"] > 0.9
+    assert example_result.evidence["runner_up"] is not None
+
+
+def test_survey_coordinates_give_the_unshifted_answer(registrar, example, example_result):
+    map_points, scan, _ = example
+    shifted = registrar.register(map_points + UTM_SHIFT, scan)
+    expected = example_result.transformation.copy()
+    expected[:3, 3] += UTM_SHIFT
+    assert shifted.registered == example_result.registered
+    assert metrics.rotation_error_deg(shifted.transformation[:3, :3], expected[:3, :3]) < 1e-3
+    assert metrics.translation_error(shifted.transformation[:3, 3], expected[:3, 3]) < 1e-3
+
+
+def test_clutter_and_another_place_are_not_registered(registrar, example):
+    rng = np.random.default_rng(0)
+    clutter = np.c_[rng.uniform(-30, 30, (30000, 2)), rng.uniform(-2, 5, 30000)]
+    result = registrar.register(example[0], clutter)
+    assert not result.registered and result.reason.startswith("not registered")
+    assert result.evidence["winner"]["fitness"] < 0.3
+
+    from uppnet.data import synthetic_pair
+
+    _, elsewhere, _ = synthetic_pair(seed=11, range_=100, hop=10, sensor="hdl64")
+    other = registrar.register(example[0], elsewhere)
+    assert not other.registered, other.reason
+
+
+def test_unusable_and_degenerate_scans(registrar, example):
+    map_points = example[0]
+    with pytest.raises(UnusableCloud, match="3 points after the 1 voxel grid"):
+        registrar.register(map_points, np.random.default_rng(1).normal(size=(3, 3)))
+    with pytest.raises(UnusableCloud, match="1 points after"):
+        registrar.register(map_points, np.ones((400, 3)))
+    rng = np.random.default_rng(2)
+    car_park = np.c_[rng.uniform(-30, 30, (20000, 2)), rng.normal(0, 0.02, 20000)]
+    result = registrar.register(map_points, car_park)
+    assert not result.registered and "cannot fix the pose" in result.reason
+    corridor = np.concatenate([np.c_[rng.uniform(-40, 40, 8000), rng.uniform(-2, 2, 8000),
+                                     np.zeros(8000)],
+                               np.c_[rng.uniform(-40, 40, 8000), np.full(8000, 2.0),
+                                     rng.uniform(0, 3, 8000)],
+                               np.c_[rng.uniform(-40, 40, 8000), np.full(8000, -2.0),
+                                     rng.uniform(0, 3, 8000)]])
+    value, weakest = translation_constraint(np.repeat([[0, 0, 1.0], [0, 1.0, 0]], 50, axis=0))
+    assert value == pytest.approx(0.0, abs=1e-12) and abs(weakest[0]) == pytest.approx(1.0)
+    result = registrar.register(map_points, corridor)
+    assert not result.registered and "cannot fix the pose" in result.reason
+
+
+@pytest.mark.parametrize("scan, message", [
+    ("three.npy", "unusable query: 3 points after the 1 voxel grid (at least 50 needed)"),
+    ("same.npy", "unusable query: 1 points after the 1 voxel grid (at least 50 needed)"),
+])
+def test_cli_unusable_scan_is_exit_2_naming_the_file(tmp_path, torch_free_env, scan, message):
+    rng = np.random.default_rng(3)
+    np.save(tmp_path / "three.npy", rng.normal(size=(3, 3)).astype(np.float32))
+    np.save(tmp_path / "same.npy", np.ones((500, 3), np.float32))
+    completed = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli",
+                                str(EXAMPLES / "map.ply"), str(tmp_path / scan), "--threads", "1"],
+                               env=torch_free_env, capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 2 and "Traceback" not in completed.stderr
+    assert completed.stderr.strip() == f"error: {tmp_path / scan}: {message}"
+
+
+def _evidence(count, ratio, fitness, occupancy, margin=1.0, rmse=0.4):
+    return Evidence(count, ratio, fitness, rmse, occupancy, margin)
+
+
+def test_logistic_calibration_separates_and_keeps_false_accepts_low():
+    rng = np.random.default_rng(4)
+    positives = [_evidence(int(rng.integers(60, 300)), rng.uniform(0.05, 0.2),
+                           rng.uniform(0.6, 1.0), rng.uniform(0.6, 1.0)) for _ in range(80)]
+    negatives = [_evidence(int(rng.integers(5, 40)), rng.uniform(0.02, 0.2),
+                           rng.uniform(0.0, 0.4), rng.uniform(0.0, 0.45), rng.uniform(0, 0.5))
+                 for _ in range(120)]
+    features = np.array([evidence_features(e) for e in positives + negatives])
+    labels = np.r_[np.ones(80), np.zeros(120)]
+    weights, bias = fit_logistic(features, labels)
+    draft = Calibration(tuple(weights), bias, 0.5)
+    negative_scores = np.array([draft.confidence(e) for e in negatives])
+    threshold = acceptance_threshold(negative_scores, max_false_accept=0.01)
+    assert np.mean(negative_scores >= threshold) <= 0.01 and threshold >= 0.5
+    calibration = Calibration(tuple(weights), bias, threshold)
+    accepted = [decide(e, calibration, PoseConfig())[0] for e in positives]
+    assert np.mean(accepted) >= 0.95
+    registered, confidence, reason = decide(negatives[0], calibration, PoseConfig())
+    assert not registered and 0.0 <= confidence < threshold and "confidence" in reason
+    assert decide(negatives[0], calibration, PoseConfig(), min_confidence=0.0)[0]
+
+
+def test_calibration_is_stored_and_hash_checked(tmp_path):
+    import shutil
+
+    folder = tmp_path / "model"
+    shutil.copytree(MODEL, folder)
+    manifest = load_model_dir(folder)
+    calibration = Calibration(weights=(1.0, 0.0, 2.0, -1.0, 2.0, 0.5), bias=-4.0, threshold=0.7,
+                              fitted_on={"positives": 3, "negatives": 4})
+    manifest.with_calibration(calibration).save(folder)
+    loaded = load_model_dir(folder)
+    assert loaded.calibration == calibration
+    path = folder / "calibration.json"
+    path.write_text(path.read_text().replace('"threshold": 0.7', '"threshold": 0.1'))
+    with pytest.raises(UppnetError, match="sha256 of the calibration does not match"):
+        load_model_dir(folder)
