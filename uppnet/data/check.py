@@ -4,6 +4,10 @@ A pair passes when the median nearest-map-point distance of the moved query is b
 ``max_median`` both over all query points and over its structure points (points more than
 ``structure_height`` above the lowest 5% of the scan, i.e. off the ground). The second median
 catches transforms that slide the scan along the road, which ground points alone would not notice.
+
+Negative pairs (``"negative": true``, no T) are verified instead: both clouds must load and hold
+points, and a negative with a ``T_reference`` (the true relative pose of a far query of the same
+sequence) must overlap its map at most ``max_negative_overlap`` under it.
 """
 
 from __future__ import annotations
@@ -18,15 +22,21 @@ from tqdm import tqdm
 from uppnet.data.pairs import PairRecord, load_pairs
 from uppnet_runtime.se3 import transform_points
 
+MAX_NEGATIVE_OVERLAP = 0.05
+
 
 @dataclass(frozen=True)
 class PairCheck:
-    """Result of one pair: medians in metres (all points, structure points) and the verdict."""
+    """Result of one pair: medians in metres (all points, structure points) and the verdict; for a
+    negative pair the medians are nan and ``overlap`` is its overlap under ``T_reference`` (nan
+    when it has none)."""
 
     query: str
     median_all: float
     median_structure: float
     passed: bool
+    negative: bool = False
+    overlap: float = float("nan")
 
 
 def alignment_medians(map_points: np.ndarray, query_points: np.ndarray, transform: np.ndarray,
@@ -47,6 +57,22 @@ def check_pair(record: PairRecord, max_median: float = 0.2, map_tree: cKDTree | 
     return PairCheck(str(record.query), all_points, structure, all_points < max_median and structure < max_median)
 
 
+def check_negative(record: PairRecord, map_tree: cKDTree, max_overlap: float = MAX_NEGATIVE_OVERLAP) -> PairCheck:
+    """Verify one negative pair: both clouds hold points; overlap under ``T_reference`` (if any)
+    at most ``max_overlap`` (query voxelised at the map voxel, map point within 1 m)."""
+    from uppnet.data.negatives import NegativeConfig, overlap_under
+
+    query = record.load_query()
+    overlap = float("nan")
+    passed = len(query) > 0 and map_tree.n > 0
+    if passed and record.extra.get("T_reference") is not None:
+        reference = np.asarray(record.extra["T_reference"], dtype=np.float64)
+        overlap = overlap_under(map_tree, query, reference, float(record.extra.get("map_voxel", 0.2)),
+                                NegativeConfig().overlap_radius)
+        passed = overlap <= max_overlap
+    return PairCheck(str(record.query), float("nan"), float("nan"), passed, negative=True, overlap=overlap)
+
+
 @dataclass(frozen=True)
 class CheckReport:
     index: Path
@@ -58,20 +84,34 @@ class CheckReport:
         return all(c.passed for c in self.checks)
 
     def summary(self) -> str:
-        medians = np.array([[c.median_all, c.median_structure] for c in self.checks])
-        failed = [c for c in self.checks if not c.passed]
-        text = (f"{self.index}: {len(self.checks) - len(failed)}/{len(self.checks)} pairs pass "
-                f"(median NN < {self.max_median} m); worst medians all {medians[:, 0].max():.3f} m, "
-                f"structure {medians[:, 1].max():.3f} m")
-        return text + "".join(f"\nFAILED {c.query}: {c.median_all:.3f} / {c.median_structure:.3f} m" for c in failed)
+        positives = [c for c in self.checks if not c.negative]
+        negatives = [c for c in self.checks if c.negative]
+        parts = []
+        if positives:
+            medians = np.array([[c.median_all, c.median_structure] for c in positives])
+            passed = sum(c.passed for c in positives)
+            parts.append(f"{passed}/{len(positives)} pairs pass (median NN < {self.max_median} m); worst medians "
+                         f"all {medians[:, 0].max():.3f} m, structure {medians[:, 1].max():.3f} m")
+        if negatives:
+            overlaps = [c.overlap for c in negatives if np.isfinite(c.overlap)]
+            worst = f", worst overlap under the reference pose {max(overlaps):.3f}" if overlaps else ""
+            parts.append(f"{sum(c.passed for c in negatives)}/{len(negatives)} negatives verified{worst}")
+        failed = "".join(f"\nFAILED {c.query}: " + (f"negative, overlap {c.overlap:.3f}" if c.negative else
+                                                    f"{c.median_all:.3f} / {c.median_structure:.3f} m")
+                         for c in self.checks if not c.passed)
+        return f"{self.index}: " + "; ".join(parts) + failed
 
 
-def check_index(index_path: str | Path, max_median: float = 0.2, progress: bool = True) -> CheckReport:
-    """Check every pair of ``index_path`` (maps are loaded once per map file)."""
+def check_index(index_path: str | Path, max_median: float = 0.2, progress: bool = True,
+                max_negative_overlap: float = MAX_NEGATIVE_OVERLAP) -> CheckReport:
+    """Check every pair of ``index_path`` (maps are loaded once per run of pairs sharing a map)."""
     records = load_pairs(index_path)
     checks, trees = [], {}
     for record in tqdm(records, desc="check", unit="pair", disable=not progress):
         if record.map not in trees:
             trees = {record.map: cKDTree(record.load_map())}
-        checks.append(check_pair(record, max_median, trees[record.map]))
+        if record.negative:
+            checks.append(check_negative(record, trees[record.map], max_negative_overlap))
+        else:
+            checks.append(check_pair(record, max_median, trees[record.map]))
     return CheckReport(Path(index_path), tuple(checks), max_median)

@@ -1,8 +1,10 @@
 """``uppnet-data``: simulate KITTI-layout LiDAR sequences, build KITTI-UPP pairs, check an index.
 
-    uppnet-data synth --root DIR --sequences 00 01 --frames 1000 --sensor hdl64 --seed 0
-    uppnet-data kitti-upp --root DIR --range 300 --hop 10 --split train --out OUT
+    uppnet-data synth --root DIR --sequences 00 01 --frames 1000 --sensor hdl64 --seed 0 [--style suburban]
+    uppnet-data kitti-upp --root DIR --range 300 --hop 10 --split train --out OUT [--map-root DIR2]
+    uppnet-data negatives --index OUT/val/pairs.jsonl --count 120 --out OUT/val-negatives
     uppnet-data check OUT/test/pairs.jsonl
+    uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
 
 Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
 exits with code 2.
@@ -19,7 +21,9 @@ from uppnet_runtime.errors import UppnetError
 
 def _parser() -> argparse.ArgumentParser:
     from uppnet.data.kitti_upp import SPLITS, UppCriteria
-    from uppnet.data.lidar import SENSORS
+    from uppnet.data.lidar import REALISM, SENSORS
+    from uppnet.data.negatives import NegativeConfig
+    from uppnet.data.styles import CLUTTER_LEVELS, STYLES
 
     parser = argparse.ArgumentParser(prog="uppnet-data", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -31,7 +35,13 @@ def _parser() -> argparse.ArgumentParser:
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--threads", type=int, default=1, help="ray-casting threads (0 = all cores)")
     synth.add_argument("--blocks", type=int, nargs=2, default=None, metavar=("NX", "NY"),
-                       help="world size in street blocks (default 9 9, about 1.2 x 1.2 km)")
+                       help="world size in street blocks (default: the style's, urban 9 9, about 1.2 x 1.2 km)")
+    synth.add_argument("--style", choices=list(STYLES), default="urban", help="kind of place (default urban)")
+    synth.add_argument("--clutter", choices=list(CLUTTER_LEVELS), default="style",
+                       help="vegetation and clutter: the style's own (default), none, or modest")
+    synth.add_argument("--realism", choices=list(REALISM), default=None,
+                       help="sensor effects: ego shadow, usable range, far dropout (default: off for urban, "
+                            "kitti for the other styles)")
 
     defaults = UppCriteria()
     upp = sub.add_parser("kitti-upp", help="build KITTI-UPP map/query pairs from a KITTI-layout root")
@@ -46,6 +56,24 @@ def _parser() -> argparse.ArgumentParser:
     upp.add_argument("--workers", type=int, default=1, help="sequences built in parallel processes")
     upp.add_argument("--sequences", nargs="+", default=None,
                      help="override the split's sequences (default: the KITTI split)")
+    upp.add_argument("--map-root", type=Path, default=None,
+                     help="take the maps from this root (the same sequences simulated with another sensor)")
+    upp.add_argument("--negatives", type=int, default=0, metavar="N",
+                     help="also write N negative pairs per split into OUT/<split>-negatives/pairs.jsonl")
+
+    negative_defaults = NegativeConfig()
+    neg = sub.add_parser("negatives", help="negative pairs (query of no place in its map) for an index")
+    neg.add_argument("--index", type=Path, required=True, help="a positive pairs.jsonl whose maps are used")
+    neg.add_argument("--out", type=Path, required=True, help="folder for the negatives' pairs.jsonl")
+    neg.add_argument("--count", type=int, default=negative_defaults.count)
+    neg.add_argument("--seed", type=int, default=negative_defaults.seed)
+    neg.add_argument("--root", type=Path, default=None,
+                     help="the KITTI root of the index (default: the one in its build.json)")
+
+    stats = sub.add_parser("stats", help="ground share and scattering of scans (compare sim with real)")
+    stats.add_argument("--root", type=Path, required=True)
+    stats.add_argument("--sequences", nargs="+", default=["00"])
+    stats.add_argument("--frames", type=int, nargs="+", default=[0])
 
     check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
     check.add_argument("index", type=Path)
@@ -55,12 +83,15 @@ def _parser() -> argparse.ArgumentParser:
 
 def _run(args: argparse.Namespace) -> int:
     if args.command == "synth":
+        from uppnet.data.styles import DEFAULT_REALISM, world_config
         from uppnet.data.synth import synthesize_sequence
-        from uppnet.data.world import WorldConfig
 
-        world = None if args.blocks is None else WorldConfig(blocks=tuple(args.blocks))
+        default_world = args.style == "urban" and args.clutter == "style" and args.blocks is None
+        world = None if default_world else world_config(args.style, args.blocks, args.clutter)
+        realism = args.realism or DEFAULT_REALISM[args.style]
         for name in args.sequences:
-            synthesize_sequence(args.root, name, args.frames, args.sensor, args.seed, world, threads=args.threads)
+            synthesize_sequence(args.root, name, args.frames, args.sensor, args.seed, world, threads=args.threads,
+                                realism=realism, clutter=args.clutter)
         return 0
     if args.command == "kitti-upp":
         from uppnet.data.kitti_upp import SPLITS, UppCriteria, build_split
@@ -70,8 +101,24 @@ def _run(args: argparse.Namespace) -> int:
         splits = list(SPLITS) if args.split == "all" else [args.split]
         for split in splits:
             index = build_split(args.root, args.out, split, criteria, sequences=args.sequences,
-                                workers=args.workers)
+                                workers=args.workers, map_root=args.map_root)
             print(f"{split}: {index}")
+            if args.negatives > 0:
+                from uppnet.data.negatives import NegativeConfig, build_negatives
+
+                negatives = build_negatives(index, args.out / f"{split}-negatives", NegativeConfig(count=args.negatives))
+                print(f"{split} negatives: {negatives}")
+        return 0
+    if args.command == "negatives":
+        from uppnet.data.negatives import NegativeConfig, build_negatives
+
+        print(build_negatives(args.index, args.out, NegativeConfig(count=args.count, seed=args.seed), root=args.root))
+        return 0
+    if args.command == "stats":
+        from uppnet.data.scan_stats import sequence_statistics
+
+        for name in args.sequences:
+            print(sequence_statistics(args.root, name, args.frames).summary())
         return 0
     from uppnet.data.check import check_index
 

@@ -19,6 +19,9 @@ For one sequence with N frames and criteria (range R, hop H):
 * Statistics (on the query voxelised at ``map_voxel``, so both clouds have the same resolution):
   rho_s and rho_p (runtime.metrics), and overlap = fraction of those query points that, moved by
   T, have a map point within ``overlap_radius``.
+* Maps from another sensor (``map_root``): the maps are aggregated from the same sequence of a
+  second root, simulated with the same seed, frames and world but another sensor; its poses must
+  equal the query root's (``check_same_drive``), so T is unchanged.
 """
 
 from __future__ import annotations
@@ -139,6 +142,30 @@ def pair_statistics(map_points: np.ndarray, map_tree: cKDTree, query_points: np.
             "n_query_voxelised": int(len(query)), "n_query": int(len(query_points))}
 
 
+def check_same_drive(query_sequence: KittiSequence, map_sequence: KittiSequence,
+                     tolerance: float = 1e-4) -> None:
+    """UppnetError (one line) unless both sequences have the same poses (within ``tolerance`` m of
+    the pose entries) and, when simulated, the same world (synth.json's world settings)."""
+    from uppnet.data.synth import WORLD_KEYS, read_provenance
+
+    where = map_sequence.root / "poses" / f"{map_sequence.name}.txt"
+    query_poses, map_poses = query_sequence.velodyne_poses, map_sequence.velodyne_poses
+    if len(query_poses) != len(map_poses):
+        raise UppnetError(f"map root has {len(map_poses)} frames of sequence {map_sequence.name}, the query "
+                          f"root {len(query_poses)}: simulate both with the same --frames and --seed", where)
+    error = float(np.abs(query_poses - map_poses).max())
+    if error > tolerance:
+        raise UppnetError(f"poses of sequence {map_sequence.name} differ from the query root's by up to "
+                          f"{error:.3g} m: not the same drive (simulate both with the same --seed, --frames, "
+                          f"--style)", where)
+    query_info, map_info = read_provenance(query_sequence.folder), read_provenance(map_sequence.folder)
+    if query_info is not None and map_info is not None:
+        differ = [k for k in WORLD_KEYS if query_info.get(k) != map_info.get(k)]
+        if differ:
+            raise UppnetError(f"sequence {map_sequence.name} was simulated in another world than the query "
+                              f"root's (differs in {', '.join(differ)})", map_sequence.folder / "synth.json")
+
+
 def _write_map(path: Path, sequence: KittiSequence, window: MapWindow, voxel: float) -> None:
     """Aggregate a window's frames in the Velodyne frame of its first frame; atomic write."""
     world_to_map = np.linalg.inv(sequence.velodyne_poses[window.start])
@@ -157,9 +184,18 @@ def _copy_atomic(source: Path, destination: Path) -> None:
 
 
 def build_sequence_pairs(sequence: KittiSequence, out: Path, criteria: UppCriteria,
-                         progress: bool = True) -> list[PairRecord]:
-    """Write the maps and queries of one sequence under ``out`` and return its pair records."""
+                         progress: bool = True, map_sequence: KittiSequence | None = None) -> list[PairRecord]:
+    """Write the maps and queries of one sequence under ``out`` and return its pair records.
+
+    map_sequence: the same sequence of another root (another sensor) to aggregate the maps from;
+    its poses must equal ``sequence``'s (default: ``sequence`` itself).
+    """
     sequence.check_scans()
+    if map_sequence is None:
+        map_sequence = sequence
+    else:
+        check_same_drive(sequence, map_sequence)
+        map_sequence.check_scans()
     positions = sequence.positions()
     queries = select_queries(positions, criteria)
     windows = plan_maps(sequence.num_frames, queries, criteria)
@@ -170,7 +206,7 @@ def build_sequence_pairs(sequence: KittiSequence, out: Path, criteria: UppCriter
         map_path = out / "maps" / f"{sequence.name}_{window.start:06d}.{criteria.map_format}"
         map_path.parent.mkdir(parents=True, exist_ok=True)
         if not map_path.is_file():
-            _write_map(map_path, sequence, window, criteria.map_voxel)
+            _write_map(map_path, map_sequence, window, criteria.map_voxel)
         map_points = read_point_cloud(map_path)
         tree = cKDTree(map_points)
         map_pose_inv = np.linalg.inv(sequence.velodyne_poses[window.start])
@@ -190,26 +226,34 @@ def build_sequence_pairs(sequence: KittiSequence, out: Path, criteria: UppCriter
     return sorted(records, key=lambda r: r.query_frame)
 
 
-def _build_settings(criteria: UppCriteria, root: Path, sequences: list[str]) -> dict:
-    return {"criteria": {k: v for k, v in asdict(criteria).items()}, "stride": criteria.stride,
-            "root": str(Path(root).resolve()), "sequences": sequences}
+def _build_settings(criteria: UppCriteria, root: Path, sequences: list[str], map_root: Path | None) -> dict:
+    settings = {"criteria": {k: v for k, v in asdict(criteria).items()}, "stride": criteria.stride,
+                "root": str(Path(root).resolve()), "sequences": sequences}
+    if map_root is not None:
+        settings["map_root"] = str(Path(map_root).resolve())
+    return settings
 
 
-def _build_part(root: Path, name: str, folder: Path, criteria: UppCriteria, progress: bool) -> Path:
+def _build_part(root: Path, name: str, folder: Path, criteria: UppCriteria, progress: bool,
+                map_root: Path | None = None) -> Path:
     """Build one sequence's pairs and write them to folder/parts/<name>.jsonl (atomic)."""
-    records = build_sequence_pairs(KittiSequence(root, name), folder, criteria, progress)
+    map_sequence = None if map_root is None else KittiSequence(Path(map_root), name)
+    records = build_sequence_pairs(KittiSequence(root, name), folder, criteria, progress, map_sequence)
     part = folder / "parts" / f"{name}.jsonl"
     atomic_write_text(part, "".join(json.dumps(r.to_json(folder)) + "\n" for r in records))
     return part
 
 
 def build_split(root: Path, out: Path, split: str, criteria: UppCriteria,
-                sequences: list[str] | None = None, progress: bool = True, workers: int = 1) -> Path:
+                sequences: list[str] | None = None, progress: bool = True, workers: int = 1,
+                map_root: Path | None = None) -> Path:
     """Build ``out/<split>/pairs.jsonl`` (+ maps/, queries/, parts/) from the KITTI root; resumable.
 
     sequences: override the split's KITTI sequences; workers: sequences built in parallel
-    processes (each single-threaded). Sequences of the split that the root lacks
-    are skipped (with a note on stderr); none present is an error. Returns the index path.
+    processes (each single-threaded); map_root: aggregate the maps from the same sequences of this
+    root (another sensor, same drive: checked) instead of ``root``. Sequences of the split that
+    the root lacks are skipped (with a note on stderr); none present is an error. Returns the
+    index path.
     """
     root, folder = Path(root), Path(out) / split
     index = folder / "pairs.jsonl"
@@ -217,7 +261,13 @@ def build_split(root: Path, out: Path, split: str, criteria: UppCriteria,
     present = [s for s in wanted if s in set(list_sequences(root))]
     if not present:
         raise UppnetError(f"none of the {split} sequences {wanted} found", root / "sequences")
-    settings = _build_settings(criteria, root, present)
+    if map_root is not None:
+        lacking = sorted(set(present) - set(list_sequences(Path(map_root))))
+        if lacking:
+            raise UppnetError(f"map root lacks sequences {lacking} of the query root", Path(map_root) / "sequences")
+        for name in present:
+            check_same_drive(KittiSequence(root, name), KittiSequence(Path(map_root), name))
+    settings = _build_settings(criteria, root, present, map_root)
     settings_path = folder / "build.json"
     if settings_path.is_file():
         if json.loads(settings_path.read_text()) != settings:
@@ -231,13 +281,13 @@ def build_split(root: Path, out: Path, split: str, criteria: UppCriteria,
     todo = [name for name in present if not (folder / "parts" / f"{name}.jsonl").is_file()]
     if workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(min(workers, len(todo))) as pool:
-            jobs = [pool.submit(_build_part, root, name, folder, criteria, False) for name in todo]
+            jobs = [pool.submit(_build_part, root, name, folder, criteria, False, map_root) for name in todo]
             for job in tqdm(as_completed(jobs), total=len(jobs), desc=f"kitti-upp {split}",
                             unit="sequence", disable=not progress):
                 job.result()
     else:
         for name in todo:
-            _build_part(root, name, folder, criteria, progress)
+            _build_part(root, name, folder, criteria, progress, map_root)
     lines = [(folder / "parts" / f"{name}.jsonl").read_text() for name in present]
     atomic_write_text(index, "".join(lines))
     load_pairs(index)

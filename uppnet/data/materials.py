@@ -16,7 +16,9 @@ class Material(IntEnum):
     BARK = 7
     FOLIAGE = 8
     FENCE = 9
+    WOOD = 10
+    PAVING = 11
 
 
 # Diffuse return strength of each material at normal incidence (index = Material value).
-ALBEDO = np.array([0.30, 0.18, 0.35, 0.40, 0.08, 0.55, 0.65, 0.25, 0.22, 0.45], dtype=np.float32)
+ALBEDO = np.array([0.30, 0.18, 0.35, 0.40, 0.08, 0.55, 0.65, 0.25, 0.22, 0.45, 0.30, 0.33], dtype=np.float32)

@@ -104,6 +104,62 @@ def ellipsoid(center: np.ndarray, radii: tuple[float, float, float]) -> tuple[np
     return vertices * np.asarray(radii) + np.asarray(center), triangles.copy()
 
 
+def scattered_triangles(rng: np.random.Generator, points: np.ndarray,
+                        size: float) -> tuple[np.ndarray, np.ndarray]:
+    """One small, randomly oriented triangle around each of ``points`` (n,3): leaves and twigs.
+
+    Each corner lies ``size`` metres from its point in a random direction, so a cloud of them
+    scatters LiDAR returns through a volume like foliage instead of a closed surface.
+    Returns vertices (3n,3) float64 and triangles (n,3) int64.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    corners = rng.normal(size=(len(points), 3, 3))
+    corners *= size / np.linalg.norm(corners, axis=2, keepdims=True)
+    vertices = (points[:, None, :] + corners).reshape(-1, 3)
+    return vertices, np.arange(3 * len(points), dtype=np.int64).reshape(-1, 3)
+
+
+def sample_in_ellipsoids(rng: np.random.Generator, centers: np.ndarray, radii: np.ndarray,
+                         counts: np.ndarray) -> np.ndarray:
+    """Uniform points inside ellipsoids: centers (n,3), semi-axes radii (n,3), counts (n,) ->
+    (sum(counts), 3) float64, the points of ellipsoid 0 first."""
+    owner = np.repeat(np.arange(len(centers)), np.asarray(counts, dtype=np.int64))
+    direction = rng.normal(size=(len(owner), 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    radius = rng.random(len(owner)) ** (1.0 / 3.0)
+    return np.asarray(centers)[owner] + direction * radius[:, None] * np.asarray(radii)[owner]
+
+
+def sample_in_boxes(rng: np.random.Generator, centers_xy: np.ndarray, sizes: np.ndarray,
+                    z_ranges: np.ndarray, yaws: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Uniform points inside upright boxes (arguments as ``boxes`` plus counts (n,)):
+    (sum(counts), 3) float64."""
+    owner = np.repeat(np.arange(len(centers_xy)), np.asarray(counts, dtype=np.int64))
+    u = rng.random((len(owner), 3)) - 0.5
+    sizes, z_ranges = np.asarray(sizes)[owner], np.asarray(z_ranges)[owner]
+    local_x, local_y = u[:, 0] * sizes[:, 0], u[:, 1] * sizes[:, 1]
+    c, s = np.cos(np.asarray(yaws)[owner]), np.sin(np.asarray(yaws)[owner])
+    xy = np.asarray(centers_xy)[owner]
+    z = z_ranges[:, 0] + (u[:, 2] + 0.5) * (z_ranges[:, 1] - z_ranges[:, 0])
+    return np.column_stack([xy[:, 0] + local_x * c - local_y * s, xy[:, 1] + local_x * s + local_y * c, z])
+
+
+def cylinders(centers_xy: np.ndarray, radii: np.ndarray, z_ranges: np.ndarray,
+              segments: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """n upright prisms at once (see ``cylinder``): centers_xy (n,2), radii (n,), z_ranges (n,2).
+
+    Returns vertices (n*(2*segments+2), 3) float64 and triangles (n*4*segments, 3) int64.
+    """
+    parts = [cylinder(c, float(r), (float(z[0]), float(z[1])), segments)
+             for c, r, z in zip(np.asarray(centers_xy).reshape(-1, 2), np.ravel(radii),
+                                np.asarray(z_ranges).reshape(-1, 2))]
+    if not parts:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    per = len(parts[0][0])
+    return (np.vstack([v for v, _ in parts]),
+            np.vstack([t + i * per for i, (_, t) in enumerate(parts)]))
+
+
 def swept_profile(polyline_xy: np.ndarray, profile: np.ndarray,
                   height_at: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Sweep a closed cross-section along a 2D polyline, following the terrain.

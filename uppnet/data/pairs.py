@@ -4,12 +4,18 @@ Required keys of each line: ``map`` and ``query`` (paths relative to the index f
 list of lists taking query coordinates into map coordinates), ``rho_s``, ``rho_p``, ``overlap``,
 ``sequence``, ``query_frame``, ``map_frames``, ``range``, ``hop``. Other keys are kept in
 ``PairRecord.extra``.
+
+Negative pairs (a query of no place in its map: ``uppnet.data.negatives``) carry
+``"negative": true`` and ``"T": null`` (there is no transform to find); their ``kind`` says how
+they were made. A positive line has no ``negative`` key (or ``false``) and a rigid ``T``, exactly
+as before. ``load_pairs(..., include_negatives=False)`` keeps only the positives.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,13 +28,22 @@ REQUIRED_KEYS = ("map", "query", "T", "rho_s", "rho_p", "overlap", "sequence", "
                  "map_frames", "range", "hop")
 
 
+def relative_path(path: Path, folder: Path) -> str:
+    """``path`` relative to ``folder`` (posix; with ``..`` when it lies outside the folder)."""
+    try:
+        return Path(path).relative_to(folder).as_posix()
+    except ValueError:
+        return Path(os.path.relpath(path, folder)).as_posix()
+
+
 @dataclass(frozen=True, eq=False)
 class PairRecord:
-    """One pair. map / query: absolute paths; T: (4,4) float64 with map ~= T @ query."""
+    """One pair. map / query: absolute paths; T: (4,4) float64 with map ~= T @ query, or None for
+    a negative pair (``negative`` True: the query shows no place of the map)."""
 
     map: Path
     query: Path
-    T: np.ndarray
+    T: np.ndarray | None
     rho_s: float
     rho_p: float
     overlap: float
@@ -38,6 +53,7 @@ class PairRecord:
     range: int
     hop: int
     extra: dict = field(default_factory=dict)
+    negative: bool = False
 
     def load_map(self) -> np.ndarray:
         """Map points (N,3) float32 in the map frame."""
@@ -49,12 +65,13 @@ class PairRecord:
 
     def to_json(self, index_folder: Path) -> dict:
         """The index line of this record, paths relative to ``index_folder``."""
-        line = {"map": Path(self.map).relative_to(index_folder).as_posix(),
-                "query": Path(self.query).relative_to(index_folder).as_posix(),
-                "T": [[float(v) for v in row] for row in self.T], "rho_s": self.rho_s,
+        line = {"map": relative_path(self.map, index_folder), "query": relative_path(self.query, index_folder),
+                "T": None if self.T is None else [[float(v) for v in row] for row in self.T], "rho_s": self.rho_s,
                 "rho_p": self.rho_p, "overlap": self.overlap, "sequence": self.sequence,
                 "query_frame": self.query_frame, "map_frames": list(self.map_frames),
                 "range": self.range, "hop": self.hop}
+        if self.negative:
+            line["negative"] = True
         return {**line, **self.extra}
 
 
@@ -95,14 +112,25 @@ def parse_pair(values: object, folder: Path, where: str, path: Path) -> PairReco
     for key in ("map", "query", "sequence"):
         if not isinstance(values[key], str) or not values[key]:
             raise UppnetError(f"{where}: '{key}' must be a non-empty string", path)
-    extra = {k: v for k, v in values.items() if k not in REQUIRED_KEYS}
+    negative = values.get("negative", False)
+    if not isinstance(negative, bool):
+        raise UppnetError(f"{where}: 'negative' must be true or false", path)
+    if negative and values["T"] is not None:
+        raise UppnetError(f"{where}: a negative pair must have 'T': null", path)
+    if not negative and values["T"] is None:
+        raise UppnetError(f"{where}: 'T' is null but the pair is not marked \"negative\": true", path)
+    extra = {k: v for k, v in values.items() if k not in REQUIRED_KEYS and k != "negative"}
+    transform = None if negative else _transform(values["T"], where, path)
     return PairRecord(map=(folder / values["map"]).resolve(), query=(folder / values["query"]).resolve(),
-                      T=_transform(values["T"], where, path), sequence=values["sequence"],
-                      map_frames=tuple(frames), extra=extra, **numbers, **integers)
+                      T=transform, sequence=values["sequence"], map_frames=tuple(frames), extra=extra,
+                      negative=negative, **numbers, **integers)
 
 
-def load_pairs(index_path: str | Path) -> list[PairRecord]:
-    """Read and validate a pairs.jsonl; UppnetError naming the file and line on a bad line."""
+def load_pairs(index_path: str | Path, include_negatives: bool = True) -> list[PairRecord]:
+    """Read and validate a pairs.jsonl; UppnetError naming the file and line on a bad line.
+
+    include_negatives: False keeps only the positive pairs (those with a ground-truth T).
+    """
     path = Path(index_path)
     if not path.is_file():
         raise UppnetError("pair index not found", path)
@@ -114,7 +142,9 @@ def load_pairs(index_path: str | Path) -> list[PairRecord]:
             values = json.loads(line)
         except json.JSONDecodeError as exc:
             raise UppnetError(f"line {number}: not valid JSON ({exc.msg})", path) from None
-        records.append(parse_pair(values, path.parent.resolve(), f"line {number}", path))
+        record = parse_pair(values, path.parent.resolve(), f"line {number}", path)
+        if include_negatives or not record.negative:
+            records.append(record)
     if not records:
         raise UppnetError("pair index holds no pairs", path)
     return records

@@ -3,8 +3,10 @@
 Contents: gentle terrain whose surface is the road; a road network with junctions and turns;
 curbs with sidewalks; buildings of varied footprint and height along the roads, including rows of
 identical look-alike buildings (same footprint, height and balcony pattern); walls and fences in
-the gaps; parked cars; poles; trees (trunk + crown). The same ``WorldConfig`` always gives the same
-mesh. Coordinates: metres, z up.
+the gaps; parked cars; poles; trees (trunk + crown). Optional vegetation and street clutter
+(``ClutterConfig``, placed by ``uppnet.data.clutter`` from its own random stream, so turning it on
+leaves every building, car and tree where it was) and the world styles of ``uppnet.data.styles``
+change the mix. The same ``WorldConfig`` always gives the same mesh. Coordinates: metres, z up.
 """
 
 from __future__ import annotations
@@ -15,8 +17,56 @@ from functools import cached_property
 import numpy as np
 
 from uppnet.data.materials import Material
-from uppnet.data.meshes import MeshBuilder, boxes, cylinder, ellipsoid, height_grid, swept_profile
+from uppnet.data.meshes import (MeshBuilder, boxes, cylinder, ellipsoid, height_grid, sample_in_ellipsoids,
+                                scattered_triangles, swept_profile)
 from uppnet.data.roads import RoadNetwork, make_road_network
+
+
+@dataclass(frozen=True)
+class ClutterConfig:
+    """Vegetation and street clutter (lengths in metres). All densities default to none.
+
+    A *spacing* is the mean distance between objects of that kind along each road side (objects
+    per side ~ Poisson(side length / spacing)); 0 turns the kind off. Foliage is a cloud of small
+    randomly oriented triangles (``leaf_size`` from corner to centre, ``leaf_density`` per m^3 of
+    crown, bush or hedge volume), so LiDAR returns scatter through it as through leaves.
+    scattered_crowns: street trees get such leaf-cloud crowns instead of closed ellipsoids.
+    yard_depth: lateral band beyond the sidewalk (from its outer edge) for yard trees, bushes and
+    containers; tree lines (rural) run ``tree_line_offset`` beyond the sidewalk edge.
+    """
+
+    scattered_crowns: bool = False
+    leaf_size: float = 0.45
+    leaf_density: float = 8.0
+    max_leaves: int = 1500
+    bush_leaf_density: float = 14.0
+    yard_depth: tuple[float, float] = (1.5, 14.0)
+    yard_tree_spacing: float = 0.0
+    tree_line_probability: float = 0.0
+    tree_line_offset: tuple[float, float] = (4.0, 12.0)
+    tree_line_spacing: tuple[float, float] = (5.0, 9.0)
+    bush_spacing: float = 0.0
+    bush_radius: tuple[float, float] = (0.4, 1.2)
+    hedge_probability: float = 0.0
+    hedge_length: tuple[float, float] = (6.0, 30.0)
+    hedge_height: tuple[float, float] = (0.8, 1.8)
+    hedge_depth: tuple[float, float] = (0.6, 1.2)
+    bike_spacing: float = 0.0
+    bin_spacing: float = 0.0
+    sign_spacing: float = 0.0
+    bench_spacing: float = 0.0
+    container_spacing: float = 0.0
+    container_stack: tuple[int, int] = (1, 3)
+    building_margin: float = 0.6          # clutter keeps this far from building footprints
+    road_margin: float = 0.3              # and this far from any other road's carriageway + sidewalk
+
+    @property
+    def any(self) -> bool:
+        """True when any vegetation or clutter is placed."""
+        return self.scattered_crowns or any(
+            v > 0 for v in (self.yard_tree_spacing, self.tree_line_probability, self.bush_spacing,
+                            self.hedge_probability, self.bike_spacing, self.bin_spacing,
+                            self.sign_spacing, self.bench_spacing, self.container_spacing))
 
 
 @dataclass(frozen=True)
@@ -53,6 +103,15 @@ class WorldConfig:
     pole_spacing: float = 32.0
     tree_spacing: tuple[float, float] = (9.0, 18.0)
     tree_side_probability: float = 0.6
+    tree_trunk_height: tuple[float, float] = (2.2, 4.0)
+    tree_crown_radius: tuple[float, float] = (1.8, 3.5)
+    balcony_probability: float = 0.4      # chance a single (non-row) building has balconies
+    building_probability: float = 1.0     # chance each building slot holds a building (rural: few)
+    sidewalks: bool = True                # curb + sidewalk along the roads
+    pole_height: tuple[float, float] = (6.0, 9.0)
+    paved_width: float = 0.0              # ground within this of a road axis is paving (plazas); 0 = none
+    style: str = "urban"                  # the preset name (uppnet.data.styles), for provenance
+    clutter: ClutterConfig = ClutterConfig()
 
 
 @dataclass(frozen=True)
@@ -119,9 +178,35 @@ def _edge_frame(roads: RoadNetwork, edge: np.ndarray) -> tuple[np.ndarray, np.nd
     return a, direction, np.array([-direction[1], direction[0]]), length
 
 
+@dataclass(frozen=True)
+class Footprint:
+    """An upright box's ground-plane footprint: centre (2,), yaw (rad), length along yaw, depth."""
+
+    center: np.ndarray
+    yaw: float
+    length: float
+    depth: float
+
+
+def tree_crown(builder: MeshBuilder, crown_rng: np.random.Generator | None, center: np.ndarray,
+               radii: tuple[float, float, float], cfg: WorldConfig) -> None:
+    """A tree crown at ``center`` (3,) with semi-axes ``radii``: a closed ellipsoid, or a leaf cloud
+    (``cfg.clutter.scattered_crowns``, leaves drawn from ``crown_rng``)."""
+    clutter = cfg.clutter
+    if not clutter.scattered_crowns or crown_rng is None:
+        builder.add(ellipsoid(center, radii), Material.FOLIAGE)
+        return
+    volume = 4.0 / 3.0 * np.pi * float(np.prod(radii))
+    count = int(min(clutter.max_leaves, max(1.0, clutter.leaf_density * volume)))
+    leaves = sample_in_ellipsoids(crown_rng, np.asarray(center)[None], np.asarray(radii)[None], np.array([count]))
+    builder.add(scattered_triangles(crown_rng, leaves, clutter.leaf_size), Material.FOLIAGE)
+
+
 def _add_building(builder: MeshBuilder, terrain: Terrain, design: BuildingDesign, center: np.ndarray,
-                  yaw: float, street_normal: np.ndarray, cfg: WorldConfig) -> None:
+                  yaw: float, street_normal: np.ndarray, cfg: WorldConfig,
+                  footprints: list[Footprint]) -> None:
     """One building: a box from below the terrain to ``height``, balconies on the street side."""
+    footprints.append(Footprint(np.asarray(center, dtype=np.float64), yaw, design.length, design.depth))
     ground = terrain(np.array([center[0]]), np.array([center[1]]))[0]
     sink = cfg.terrain_amplitude * 0.5 + 1.0
     builder.add(boxes(center, (design.length, design.depth), (ground - sink, ground + design.height),
@@ -145,10 +230,12 @@ def _add_building(builder: MeshBuilder, terrain: Terrain, design: BuildingDesign
 
 def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrain, designs: list,
                  start: np.ndarray, direction: np.ndarray, normal: np.ndarray, length: float,
-                 cfg: WorldConfig, counts: dict) -> None:
+                 cfg: WorldConfig, counts: dict, footprints: list[Footprint],
+                 crown_rng: np.random.Generator | None) -> None:
     """Curb + sidewalk, buildings, walls, cars, poles and trees along one side of one road edge.
 
-    normal: (2,) unit vector pointing from the road axis to this side.
+    normal: (2,) unit vector pointing from the road axis to this side; footprints: collects the
+    buildings placed; crown_rng: the clutter stream for leaf-cloud crowns (None: closed crowns).
     """
     s0, s1 = cfg.junction_clearance, length - cfg.junction_clearance
     if s1 - s0 < 10.0:
@@ -162,7 +249,8 @@ def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrai
     outer = inner + cfg.curb_width + cfg.sidewalk_width
     profile = np.array([[inner, -0.4], [inner, cfg.curb_height], [outer, cfg.curb_height], [outer, -0.4]])
     profile[:, 0] *= sign
-    builder.add(swept_profile(path, profile, terrain), Material.CONCRETE)
+    if cfg.sidewalks:
+        builder.add(swept_profile(path, profile, terrain), Material.CONCRETE)
 
     def at(s: float, lateral: float) -> np.ndarray:
         return start + s * direction + lateral * normal
@@ -177,13 +265,17 @@ def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrai
             setback = rng.uniform(*cfg.building_setback)
         else:
             design = BuildingDesign(rng.uniform(*cfg.building_length), rng.uniform(*cfg.building_depth),
-                                    rng.uniform(*cfg.building_height), bool(rng.random() < 0.4))
+                                    rng.uniform(*cfg.building_height), bool(rng.random() < cfg.balcony_probability))
             repeats, gap, setback = 1, rng.uniform(*cfg.building_gap), rng.uniform(*cfg.building_setback)
         for _ in range(repeats):
             if s + design.length > s1:
                 break
+            if cfg.building_probability < 1.0 and rng.random() >= cfg.building_probability:
+                s += design.length + gap
+                continue
             lateral = outer + setback + design.depth / 2.0
-            _add_building(builder, terrain, design, at(s + design.length / 2.0, lateral), yaw, -normal, cfg)
+            _add_building(builder, terrain, design, at(s + design.length / 2.0, lateral), yaw, -normal, cfg,
+                          footprints)
             counts["buildings"] = counts.get("buildings", 0) + 1
             if rng.random() < cfg.wall_probability and gap > 2.0:
                 wall_path = np.stack([at(s + design.length + 0.3, outer + 0.3),
@@ -216,18 +308,18 @@ def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrai
     for p in np.arange(s0 + rng.uniform(0, cfg.pole_spacing), s1, cfg.pole_spacing):
         xy = at(p, inner + cfg.curb_width + 0.4)
         ground = terrain(xy[:1], xy[1:])[0]
-        builder.add(cylinder(xy, 0.12, (ground - 0.3, ground + rng.uniform(6.0, 9.0)), 6), Material.METAL)
+        builder.add(cylinder(xy, 0.12, (ground - 0.3, ground + rng.uniform(*cfg.pole_height)), 6), Material.METAL)
         counts["poles"] = counts.get("poles", 0) + 1
     if rng.random() < cfg.tree_side_probability:
         p = s0 + rng.uniform(*cfg.tree_spacing) / 2.0
         while p < s1:
             xy = at(p, inner + cfg.curb_width + 1.8)
             ground = terrain(xy[:1], xy[1:])[0]
-            trunk = rng.uniform(2.2, 4.0)
-            radius = rng.uniform(1.8, 3.5)
+            trunk = rng.uniform(*cfg.tree_trunk_height)
+            radius = rng.uniform(*cfg.tree_crown_radius)
             builder.add(cylinder(xy, rng.uniform(0.15, 0.3), (ground - 0.3, ground + trunk + 0.5), 6), Material.BARK)
-            builder.add(ellipsoid(np.array([xy[0], xy[1], ground + trunk + 0.8 * radius]),
-                                  (radius, radius, 0.9 * radius)), Material.FOLIAGE)
+            tree_crown(builder, crown_rng, np.array([xy[0], xy[1], ground + trunk + 0.8 * radius]),
+                       (radius, radius, 0.9 * radius), cfg)
             counts["trees"] = counts.get("trees", 0) + 1
             p += rng.uniform(*cfg.tree_spacing)
 
@@ -238,9 +330,17 @@ def _ground(builder: MeshBuilder, roads: RoadNetwork, terrain: Terrain, cfg: Wor
     high = roads.nodes.max(axis=0) + cfg.terrain_margin
     vertices, triangles = height_grid((low[0], high[0]), (low[1], high[1]), cfg.terrain_step, terrain)
     centroids = vertices[triangles].mean(axis=1)[:, :2]
-    on_road = roads.segment_distance(centroids) < cfg.road_half_width
+    distance = roads.segment_distance(centroids)
+    on_road = distance < cfg.road_half_width
     builder.add((vertices, triangles[on_road]), Material.ASPHALT)
+    if cfg.paved_width > 0:
+        paved = ~on_road & (distance < cfg.paved_width)
+        builder.add((vertices, triangles[paved]), Material.PAVING)
+        on_road = on_road | paved
     builder.add((vertices, triangles[~on_road]), Material.TERRAIN)
+
+
+CLUTTER_STREAM = 0x0C1A77E5  # second seed word of the vegetation/clutter random stream
 
 
 def build_world(config: WorldConfig = WorldConfig()) -> World:
@@ -256,10 +356,17 @@ def build_world(config: WorldConfig = WorldConfig()) -> World:
     builder = MeshBuilder()
     _ground(builder, roads, terrain, config)
     counts: dict = {"roads": len(roads.edges), "junctions": len(roads.nodes)}
+    footprints: list[Footprint] = []
+    clutter_rng = np.random.default_rng([config.seed, CLUTTER_STREAM]) if config.clutter.any else None
     for edge in roads.edges:
         start, direction, left, length = _edge_frame(roads, edge)
         for side in (left, -left):
-            _street_side(builder, rng, terrain, designs, start, direction, side, length, config, counts)
+            _street_side(builder, rng, terrain, designs, start, direction, side, length, config, counts,
+                         footprints, clutter_rng)
+    if clutter_rng is not None:
+        from uppnet.data.clutter import place_clutter
+
+        place_clutter(builder, clutter_rng, roads, terrain, footprints, config, counts)
     vertices, triangles, materials = builder.build()
     counts["triangles"] = len(triangles)
     return World(config, roads, terrain, vertices, triangles, materials, counts)
