@@ -86,15 +86,17 @@ class RealismConfig:
     """Sensor effects of real drives (lengths in metres, sensor frame: x forward, y left, z up).
 
     ego_box_min / ego_box_max: corners of the ego vehicle's body around the sensor (default a
-    4.5 x 2.0 m car whose roof is 0.25 m below the sensor, sensor 0.4 m ahead of its centre): a ray
-    that meets the box gives no return. min_range: returns closer than this are dropped.
+    4.5 x 2.0 m car, the sensor 0.4 m ahead of its centre; the box top is 0.8 m below the sensor,
+    the car's body below the line of sight of the lowest beams, so like KITTI's HDL-64E the ground
+    is seen from about 4 m on all around): a ray that meets the box gives no return, and no
+    return lies inside it. min_range: returns closer than this are dropped.
     use_usable_range: keep returns only out to the sensor's ``usable_range``.
     far_dropout: extra chance of losing a return, growing as (range / range limit)^2 to this at
     the limit. extra_range_noise: std added (in quadrature) to the sensor's range noise.
     """
 
     ego_box_min: tuple[float, float, float] = (-2.65, -1.0, -2.0)
-    ego_box_max: tuple[float, float, float] = (1.85, 1.0, -0.25)
+    ego_box_max: tuple[float, float, float] = (1.85, 1.0, -0.8)
     min_range: float = 2.5
     use_usable_range: bool = True
     far_dropout: float = 0.15

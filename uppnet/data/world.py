@@ -36,10 +36,10 @@ class ClutterConfig:
     """
 
     scattered_crowns: bool = False
-    leaf_size: float = 0.45
-    leaf_density: float = 8.0
-    max_leaves: int = 1500
-    bush_leaf_density: float = 14.0
+    leaf_size: float = 0.25
+    leaf_density: float = 20.0
+    max_leaves: int = 3000
+    bush_leaf_density: float = 40.0
     yard_depth: tuple[float, float] = (1.5, 14.0)
     yard_tree_spacing: float = 0.0
     tree_line_probability: float = 0.0
