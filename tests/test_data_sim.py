@@ -235,7 +235,7 @@ def test_negative_lines_are_validated(tmp_path):
     record = load_pairs(index)[0]
     assert record.negative and record.T is None and record.extra["kind"] == "other_sequence"
     assert record.to_json(tmp_path) == good
-    for bad, message in (({**good, "T": np.eye(4).tolist()}, "negative pair must have 'T': null"),
+    for bad, message in (({**good, "T": np.eye(4).tolist()}, "a negative pair must have 'T': null"),
                          ({**good, "negative": False}, "'T' is null but the pair is not marked"),
                          ({**good, "negative": "yes"}, "'negative' must be true or false")):
         index.write_text(json.dumps(good) + "\n" + json.dumps(bad) + "\n")
