@@ -241,3 +241,19 @@ def test_negative_lines_are_validated(tmp_path):
         index.write_text(json.dumps(good) + "\n" + json.dumps(bad) + "\n")
         with pytest.raises(UppnetError, match=f"pairs.jsonl: line 2: {message}"):
             load_pairs(index)
+
+
+def test_merged_index_keeps_every_pair_and_its_roots(two_sensors, tmp_path):
+    from uppnet.data.negatives import _index_roots
+    from uppnet.data.pairs import merge_indexes
+
+    base, index, same = two_sensors
+    merged = merge_indexes([index, same], tmp_path / "all" / "train.jsonl")
+    records = load_pairs(merged)
+    sources = load_pairs(index) + load_pairs(same)
+    assert len(records) == len(sources)
+    for record, source in zip(records, sources):
+        assert record.map == source.map and record.query == source.query and np.array_equal(record.T, source.T)
+    assert _index_roots(merged) == [base / "q"]
+    mtime = merged.stat().st_mtime_ns
+    assert merge_indexes([index, same], merged) == merged and merged.stat().st_mtime_ns == mtime

@@ -3,6 +3,7 @@
     uppnet-data synth --root DIR --sequences 00 01 --frames 1000 --sensor hdl64 --seed 0 [--style suburban]
     uppnet-data kitti-upp --root DIR --range 300 --hop 10 --split train --out OUT [--map-root DIR2]
     uppnet-data negatives --index OUT/val/pairs.jsonl --count 120 --out OUT/val-negatives
+    uppnet-data merge --out ALL/train.jsonl OUT1/train/pairs.jsonl OUT2/train/pairs.jsonl
     uppnet-data check OUT/test/pairs.jsonl
     uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
 
@@ -67,8 +68,12 @@ def _parser() -> argparse.ArgumentParser:
     neg.add_argument("--out", type=Path, required=True, help="folder for the negatives' pairs.jsonl")
     neg.add_argument("--count", type=int, default=negative_defaults.count)
     neg.add_argument("--seed", type=int, default=negative_defaults.seed)
-    neg.add_argument("--root", type=Path, default=None,
-                     help="the KITTI root of the index (default: the one in its build.json)")
+    neg.add_argument("--root", type=Path, nargs="+", default=None,
+                     help="the KITTI root(s) of the index (default: those in its build.json / merge.json)")
+
+    merge = sub.add_parser("merge", help="one index from several (paths rewritten, sources in merge.json)")
+    merge.add_argument("--out", type=Path, required=True, help="the merged pairs.jsonl")
+    merge.add_argument("indexes", type=Path, nargs="+")
 
     stats = sub.add_parser("stats", help="ground share and scattering of scans (compare sim with real)")
     stats.add_argument("--root", type=Path, required=True)
@@ -113,6 +118,11 @@ def _run(args: argparse.Namespace) -> int:
         from uppnet.data.negatives import NegativeConfig, build_negatives
 
         print(build_negatives(args.index, args.out, NegativeConfig(count=args.count, seed=args.seed), root=args.root))
+        return 0
+    if args.command == "merge":
+        from uppnet.data.pairs import merge_indexes
+
+        print(merge_indexes(args.indexes, args.out))
         return 0
     if args.command == "stats":
         from uppnet.data.scan_stats import sequence_statistics

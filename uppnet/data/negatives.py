@@ -194,12 +194,21 @@ def _other_sequence(rng: np.random.Generator, records: list[PairRecord], maps: l
     return out
 
 
+def _sequence_in(roots: list[Path], name: str) -> KittiSequence | None:
+    """Sequence ``name`` of the first root that has its poses."""
+    for root in roots:
+        if (root / "poses" / f"{name}.txt").is_file():
+            return KittiSequence(root, name)
+    return None
+
+
 def _far_same_sequence(rng: np.random.Generator, records: list[PairRecord], maps: list[PairRecord], wanted: int,
-                       root: Path | None, config: NegativeConfig, cache: _MapCache,
+                       roots: list[Path], config: NegativeConfig, cache: _MapCache,
                        progress: bool) -> list[PairRecord]:
-    if root is None or wanted == 0:
+    if not roots or wanted == 0:
         return []
-    sequences = {name: KittiSequence(root, name) for name in sorted({r.sequence for r in records})}
+    sequences = {name: _sequence_in(roots, name) for name in sorted({r.sequence for r in records})}
+    records = [r for r in records if sequences[r.sequence] is not None]
     candidates = []
     for q, query in enumerate(records):
         poses = sequences[query.sequence].velodyne_poses
@@ -256,29 +265,40 @@ def _clutter(rng: np.random.Generator, maps: list[PairRecord], wanted: int, star
     return out
 
 
-def _index_root(index: Path) -> Path | None:
-    """The KITTI root recorded in the index folder's build.json, when it still exists."""
-    settings = index.parent / "build.json"
-    if not settings.is_file():
-        return None
-    root = json.loads(settings.read_text()).get("root")
-    return Path(root) if root and Path(root).is_dir() else None
+def _index_roots(index: Path) -> list[Path]:
+    """The KITTI roots recorded beside the index (build.json of a KITTI-UPP split, merge.json of a
+    merged index) that still exist."""
+    from uppnet.data.pairs import MERGE_FILE
+
+    build, merge = index.parent / "build.json", index.parent / MERGE_FILE
+    if merge.is_file():
+        roots = json.loads(merge.read_text()).get("roots", [])
+    elif build.is_file():
+        roots = [json.loads(build.read_text()).get("root")]
+    else:
+        roots = []
+    return [Path(r) for r in roots if r and Path(r).is_dir()]
 
 
 def build_negatives(index: str | Path, out: str | Path, config: NegativeConfig = NegativeConfig(),
-                    root: str | Path | None = None, progress: bool = True) -> Path:
+                    root: str | Path | list | None = None, progress: bool = True) -> Path:
     """Write ``out/pairs.jsonl`` with ``config.count`` negatives for the positive ``index``.
 
-    root: the KITTI root of the index (poses of the far same-sequence negatives); default the one
-    in the index folder's build.json; without one, far negatives pass their share on. Returns the
-    negatives' index path.
+    root: the KITTI root(s) of the index (poses of the far same-sequence negatives; a sequence is
+    taken from the first root that has it); default the ones recorded beside the index
+    (build.json, or merge.json of ``merge_indexes``); without any, far negatives pass their share
+    on. Returns the negatives' index path.
     """
     index, out = Path(index).resolve(), Path(out).resolve()
     records = load_pairs(index, include_negatives=False)
-    root = Path(root).resolve() if root is not None else _index_root(index)
-    if root is not None and not (root / "poses").is_dir():
-        raise UppnetError("not a KITTI root (no poses folder) for the far negatives", root)
-    settings = {"index": str(index), "root": None if root is None else str(root),
+    if root is None:
+        roots = _index_roots(index)
+    else:
+        roots = [Path(r).resolve() for r in (root if isinstance(root, (list, tuple)) else [root])]
+    for r in roots:
+        if not (r / "poses").is_dir():
+            raise UppnetError("not a KITTI root (no poses folder) for the far negatives", r)
+    settings = {"index": str(index), "roots": [str(r) for r in roots],
                 "config": json.loads(json.dumps(asdict(config)))}
     target, settings_path = out / "pairs.jsonl", out / "build.json"
     if settings_path.is_file():
@@ -293,7 +313,7 @@ def build_negatives(index: str | Path, out: str | Path, config: NegativeConfig =
     cache = _MapCache()
     quota_other, quota_far, _ = config.quotas()
     negatives = _other_sequence(rng, records, maps, quota_other, cache, progress)
-    negatives += _far_same_sequence(rng, records, maps, quota_far + quota_other - len(negatives), root, config,
+    negatives += _far_same_sequence(rng, records, maps, quota_far + quota_other - len(negatives), roots, config,
                                     cache, progress)
     short = config.count - len(negatives)
     for kind, quota, got in ((KINDS[0], quota_other, sum(r.extra["kind"] == KINDS[0] for r in negatives)),

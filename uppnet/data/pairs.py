@@ -148,3 +148,34 @@ def load_pairs(index_path: str | Path, include_negatives: bool = True) -> list[P
     if not records:
         raise UppnetError("pair index holds no pairs", path)
     return records
+
+
+MERGE_FILE = "merge.json"
+
+
+def merge_indexes(indexes: list[str | Path], out: str | Path) -> Path:
+    """Write one index ``out`` holding every line of ``indexes`` (in order), paths rewritten
+    relative to ``out``'s folder; ``merge.json`` beside it lists the sources and their KITTI roots
+    (from each source's build.json), so negatives can find the poses. Lines are validated first;
+    a finished merge of the same sources is left as it is. Returns ``out``."""
+    out = Path(out).resolve()
+    sources = [Path(i).resolve() for i in indexes]
+    if not sources:
+        raise UppnetError("merge: no indexes given")
+    roots = []
+    for source in sources:
+        settings = source.parent / "build.json"
+        root = json.loads(settings.read_text()).get("root") if settings.is_file() else None
+        if root and root not in roots:
+            roots.append(root)
+    info = {"sources": [str(s) for s in sources], "roots": roots}
+    info_path = out.parent / MERGE_FILE
+    if out.is_file() and info_path.is_file() and json.loads(info_path.read_text()) == info:
+        return out
+    lines = [json.dumps(record.to_json(out.parent)) for source in sources for record in load_pairs(source)]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for path, text in ((info_path, json.dumps(info, indent=1) + "\n"), (out, "".join(f"{line}\n" for line in lines))):
+        temp = path.with_name(f".{path.name}.partial")
+        temp.write_text(text)
+        os.replace(temp, path)
+    return out
