@@ -127,7 +127,8 @@ wait $pid_n
 stamp "negatives done after $(( $(date +%s) - start )) s"
 
 for index in train val test-industrial val-negatives test-industrial-negatives; do
-    uppnet-data check "$INDEX/$index/pairs.jsonl" 2>/dev/null | head -n 3
+    # the summary and the first failures only; a failing pair does not stop the script
+    (uppnet-data check "$INDEX/$index/pairs.jsonl" 2>/dev/null || true) | head -n 6
 done
 
 python - "$INDEX" <<'EOF'
