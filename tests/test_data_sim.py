@@ -257,3 +257,26 @@ def test_merged_index_keeps_every_pair_and_its_roots(two_sensors, tmp_path):
     assert _index_roots(merged) == [base / "q"]
     mtime = merged.stat().st_mtime_ns
     assert merge_indexes([index, same], merged) == merged and merged.stat().st_mtime_ns == mtime
+
+
+def test_check_counts_only_what_the_map_covers():
+    from uppnet.data.check import CoverageConfig, covered_by_map
+
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(-20, 20, (40000, 2)), np.zeros(40000)])
+
+    def wall(top: float, n: int) -> np.ndarray:
+        return np.column_stack([np.full(n, 9.0), rng.uniform(-15, 15, n), rng.uniform(0, top, n)])
+
+    # the map saw the wall up to 3 m (a sensor looking 2 deg up), the query up to 10 m
+    map_points = np.vstack([ground, wall(3.0, 20000), np.column_stack([rng.uniform(-20, 20, (5000, 2)),
+                                                                       np.full(5000, 0.0)])])
+    query = np.vstack([ground[::4], wall(10.0, 20000)]) + rng.normal(0, 0.01, (30000, 3))
+    covered = covered_by_map(map_points, query)
+    assert covered[:10000].mean() > 0.99 and 0.2 < covered[10000:].mean() < 0.45  # the wall up to 3.5 m of 10
+    plain = alignment_medians(map_points, query, np.eye(4))
+    counted = alignment_medians(map_points, query, np.eye(4), coverage=CoverageConfig())
+    assert plain[1] > 1.0 and counted[1] < 0.2
+    slid = np.eye(4)
+    slid[0, 3] = 1.0  # the wall 1 m off: still caught
+    assert alignment_medians(map_points, query, slid, coverage=CoverageConfig())[1] > 0.5
