@@ -528,6 +528,9 @@ def main(argv: list[str] | None = None) -> int:
             return evaluate_command(argv[1:])
         if argv and argv[0] == "release":
             return release_command(argv[1:])
+        if argv and argv[0] == "calibrate":
+            from uppnet.calibrate import calibrate_command
+            return calibrate_command(argv[1:])
         if argv and argv[0] == "train":
             argv = argv[1:]
         return train_command(argv)
