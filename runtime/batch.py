@@ -91,11 +91,13 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
     config = registrar.config
     scale = 1.0 if args.voxel is None else config.geometry.voxel / args.voxel
     if args.map_cache is not None:
-        cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale)
+        cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale,
+                                           level=not args.assume_upright)
     else:
         with naming_the_file({"map": args.map}):
             cache = registrar.index_map(read_point_cloud(args.map, dtype=np.float64) * scale,
-                                        with_normals=not args.no_refine)
+                                        with_normals=not args.no_refine,
+                                        level=not args.assume_upright)
     bad_scans = not_registered = 0
     with ExitStack() as outputs:
         poses = outputs.enter_context(atomic_write(args.poses, "w")) if args.poses else None
@@ -109,7 +111,8 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
                         None, scan * scale, seed=args.seed, topk=args.topk,
                         use_submaps=not args.no_submap, use_structured=not args.no_structured,
                         refine=not args.no_refine, map_cache=cache,
-                        min_confidence=args.min_confidence)
+                        min_confidence=args.min_confidence, level=not args.assume_upright,
+                        gravity=args.gravity)
             except UppnetError as exc:
                 bad_scans += 1
                 progress.write(f"error: {exc}", file=sys.stderr)

@@ -3,7 +3,8 @@
     uppnet-infer MAP SCAN [SCAN ...] [--model DIR] [--json OUT] [--poses POSES.txt]
                  [--save-aligned OUT.ply] [--plot CHECK.png] [--voxel V] [--topk K]
                  [--no-submap] [--no-structured] [--no-refine] [--seed S] [--threads N]
-                 [--map-cache FILE]
+                 [--map-cache FILE] [--gravity GX,GY,GZ] [--assume-upright]
+                 [--min-confidence C]
 
 MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_cloud).
 
@@ -21,6 +22,11 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --map-cache FILE: the map's pyramid and backbone features (uppnet_runtime.pipeline.MapCache).
     When FILE exists and was built from these map bytes with this model it is reused; when it is
     a stale cache it is rebuilt and rewritten; a file that is not a map cache is refused.
+--gravity GX,GY,GZ: the scan's gravity (pointing down, scan coordinates), e.g. from an IMU; by
+    default both clouds are levelled by their dominant plane (uppnet_runtime.local_frame).
+--assume-upright: no levelling (both clouds' z axes point up).
+--min-confidence C: register when the calibrated confidence reaches C (default: the threshold
+    the model's calibration chose for <= 1% false accepts on its validation negatives).
 
 One SCAN: prints the 4x4 transform (query -> map) and a summary; --json writes one JSON object.
 Exit status: 0 registered, 1 not registered, 2 bad input or bad model (one ``error:`` line on
@@ -101,6 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-refine", action="store_true",
                         help="skip the final point-to-plane ICP")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    parser.add_argument("--gravity", type=_gravity, default=None, metavar="GX,GY,GZ",
+                        help="gravity in scan coordinates (pointing down, e.g. from an IMU); "
+                             "levels the scan instead of its dominant plane")
+    parser.add_argument("--assume-upright", action="store_true",
+                        help="do not level the clouds (their z axes already point up)")
     parser.add_argument("--min-confidence", type=_unit_interval, default=None,
                         help="register when the calibrated confidence reaches this (default: "
                              "the model's threshold; needs a calibrated model)")
@@ -154,6 +165,16 @@ def _check_inputs(args: argparse.Namespace) -> None:
             raise UppnetError(f"{what} file not found", path)
 
 
+def _gravity(text: str) -> np.ndarray:
+    try:
+        values = np.array([float(part) for part in text.split(",")])
+    except ValueError:
+        values = np.zeros(0)
+    if values.shape != (3,) or not np.all(np.isfinite(values)) or not np.any(values):
+        raise argparse.ArgumentTypeError(f"must be three numbers gx,gy,gz, not all zero; got {text!r}")
+    return values
+
+
 def _unit_interval(text: str) -> float:
     value = float(text)
     if not 0.0 <= value <= 1.0:
@@ -180,14 +201,16 @@ def _run(args: argparse.Namespace) -> int:
     map_points = None
     with naming_the_file({"map": args.map, "query": args.scan}):
         if args.map_cache is not None:
-            cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale)
+            cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale,
+                                               level=not args.assume_upright)
         else:
             map_points = read_point_cloud(args.map, dtype=np.float64)
         outcome = registrar.register_detailed(
             None if map_points is None else map_points * scale, scan * scale,
             seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
             use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
-            min_confidence=args.min_confidence)
+            min_confidence=args.min_confidence, level=not args.assume_upright,
+            gravity=args.gravity)
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)
 

@@ -9,7 +9,8 @@ computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive 
     points_sha256     sha256 of the map's input points (float32, C order) after scaling
     source_sha256     sha256 of the map file's bytes ("" when built from an array)
     scale             the factor the map file's coordinates were multiplied by
-    origin            (3,) float64: the map's local frame origin (subtracted before float32)
+    origin, rotation  the map's LocalFrame (local = rotation @ (map - origin), float64)
+    levelled          whether the rotation came from levelling the map (False: identity)
     points_<l>, neighbors_<l>, pools_<l>, upsamples_<l>   the Pyramid
     patches, patch_mask, assignment                       the point-to-super-point groups
     feature_<name>    the CloudFeatures (point_features, super_features, neighbor_features)
@@ -32,12 +33,13 @@ import numpy as np
 from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping
+from uppnet_runtime.local_frame import LocalFrame
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.verification import MapVerifier
 
 CACHE_FORMAT = "uppnet-map-cache"
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 _FEATURE_PREFIX = "feature_"
 
 
@@ -61,8 +63,9 @@ class MapCache:
         source_sha256: sha256 of the map file's bytes, "" when built from an array.
         scale: factor the map file's coordinates were multiplied by (1.0 = none).
         voxel: the model's voxel (the unit of the verification distances).
-        origin: (3,) float64 origin of the local frame: ``cloud`` holds (map - origin) as float32,
-            so survey coordinates (UTM: 1e5-1e7 m) keep their resolution.
+        frame: the map's LocalFrame: ``cloud`` holds rotation @ (map - origin) as float32, so
+            survey coordinates (UTM: 1e5-1e7 m) keep their resolution and the map is level.
+        levelled: the frame's rotation levels the map's dominant plane (False: not levelled).
     """
 
     cloud: PreparedCloud
@@ -71,7 +74,8 @@ class MapCache:
     points_sha256: str
     source_sha256: str = ""
     scale: float = 1.0
-    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    frame: LocalFrame = field(default_factory=LocalFrame)
+    levelled: bool = False
     voxel: float = 1.0
 
     @cached_property
@@ -84,7 +88,8 @@ class MapCache:
         return MapCache(cloud=self.cloud, normals=self.normals,
                         model_fingerprint=self.model_fingerprint,
                         points_sha256=self.points_sha256, source_sha256=source_sha256,
-                        scale=float(scale), origin=self.origin, voxel=self.voxel)
+                        scale=float(scale), frame=self.frame, levelled=self.levelled,
+                        voxel=self.voxel)
 
     def save(self, path: str | Path) -> Path:
         """Write the archive to ``path`` (written beside it first, then renamed)."""
@@ -95,7 +100,9 @@ class MapCache:
                   "points_sha256": np.array(self.points_sha256),
                   "source_sha256": np.array(self.source_sha256),
                   "scale": np.array(self.scale, dtype=np.float64),
-                  "origin": np.asarray(self.origin, dtype=np.float64),
+                  "origin": np.asarray(self.frame.origin, dtype=np.float64),
+                  "rotation": np.asarray(self.frame.rotation, dtype=np.float64),
+                  "levelled": np.array(bool(self.levelled)),
                   "voxel": np.array(self.voxel, dtype=np.float64),
                   "normals": np.asarray(self.normals, dtype=np.float32),
                   "num_levels": np.array(pyramid.num_levels),
@@ -166,7 +173,9 @@ def load_map_cache(path: str | Path) -> MapCache:
                          points_sha256=str(values["points_sha256"]),
                          source_sha256=str(values["source_sha256"]),
                          scale=float(values["scale"]),
-                         origin=np.asarray(values["origin"], dtype=np.float64),
+                         frame=LocalFrame(np.asarray(values["origin"], dtype=np.float64),
+                                          np.asarray(values["rotation"], dtype=np.float64)),
+                         levelled=bool(values["levelled"]),
                          voxel=float(values["voxel"]))
     except KeyError as exc:
         raise UppnetError(f"map cache lacks array {exc.args[0]!r}", path) from None

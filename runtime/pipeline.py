@@ -25,12 +25,14 @@ import numpy as np
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
+from uppnet_runtime.local_frame import LocalFrame, between_frames, make_frame
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
+from uppnet_runtime.se3 import transform_points
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import (Evidence, decide, margin_to_far_alternative,
                                          translation_constraint)
@@ -89,34 +91,38 @@ class Registrar:
         return self.manifest.model_dir
 
     # the map side ----------------------------------------------------------------------------
-    def index_map(self, map_points: np.ndarray, with_normals: bool = True) -> MapCache:
+    def index_map(self, map_points: np.ndarray, with_normals: bool = True,
+                  level: bool = True) -> MapCache:
         """The map's PreparedCloud (with features) and (optionally) ICP normals as a MapCache.
 
-        map_points: (N, 3) float map cloud (model units).
+        map_points: (N, 3) float map cloud (model units). level: level the map by its dominant
+        plane (False: keep its z axis as up).
         """
         map_points = np.asarray(map_points, dtype=np.float64)
-        origin = local_origin(map_points)
-        local = self._usable(map_points - origin, "map")
+        self._usable(map_points, "map")
+        frame = make_frame(map_points, self.config.geometry.voxel, level)
+        local = frame.to_local(map_points).astype(np.float32)
         cloud = prepare_cloud(local, self.config, self.blocks.backbone, workers=self.threads)
         normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
             else np.zeros((0, 3), dtype=np.float32)
         return MapCache(cloud=cloud, normals=normals, model_fingerprint=self._fingerprint,
-                        points_sha256=points_sha256(map_points), origin=origin,
+                        points_sha256=points_sha256(map_points), frame=frame, levelled=level,
                         voxel=self.config.geometry.voxel)
 
-    def _usable(self, points: np.ndarray, which: str) -> np.ndarray:
-        """(N, 3) float32 local points; UnusableCloud when the voxel grid leaves too few."""
+    def _usable(self, points: np.ndarray, which: str) -> None:
+        """UnusableCloud when the voxel grid leaves fewer than ``pose.min_points`` of (N, 3)."""
         geometry, least = self.config.geometry, self.config.pose.min_points
-        occupied = count_voxels(points, geometry.voxel) if points.shape[0] else 0
+        occupied = count_voxels(points - points.min(axis=0), geometry.voxel) \
+            if points.shape[0] else 0
         if occupied < least:
             raise UnusableCloud(f"{which}: {occupied} points after the {geometry.voxel:g} voxel "
                                 f"grid (at least {least} needed)", which)
-        return points.astype(np.float32)
 
     def cached_map_index(self, map_file: str | Path, cache_file: str | Path,
-                         scale: float = 1.0) -> MapCache:
+                         scale: float = 1.0, level: bool = True) -> MapCache:
         """The MapCache of a map file, reused from ``cache_file`` when it was built from the same
-        file bytes, with the same scale, by this model; otherwise built and written there.
+        file bytes, with the same scale and levelling, by this model; otherwise built and
+        written there.
 
         Raises:
             UppnetError: ``cache_file`` exists but is not a map cache (it is never overwritten).
@@ -133,19 +139,20 @@ class Registrar:
                 raise UppnetError(f"exists and is not a usable map cache ({detail}); not "
                                   "overwriting it", cache_file) from None
             if cache.model_fingerprint == self._fingerprint and \
-                    cache.source_sha256 == source_sha256 and cache.scale == float(scale):
+                    cache.source_sha256 == source_sha256 and cache.scale == float(scale) and \
+                    cache.levelled == bool(level):
                 return cache
         map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
-        cache = self.index_map(map_points).with_source(source_sha256, scale)
+        cache = self.index_map(map_points, level=level).with_source(source_sha256, scale)
         cache.save(cache_file)
         return cache
 
     def _map_side(self, map_points: np.ndarray | None, map_cache: MapCache | None,
-                  need_normals: bool) -> MapCache:
+                  need_normals: bool, level: bool) -> MapCache:
         if map_cache is None:
             if map_points is None:
                 raise UppnetError("register: give map_points or a map_cache")
-            return self.index_map(map_points, with_normals=need_normals)
+            return self.index_map(map_points, with_normals=need_normals, level=level)
         if map_cache.model_fingerprint != self._fingerprint:
             raise UppnetError("register: the map cache was computed by another model")
         if map_points is not None and map_cache.points_sha256 != points_sha256(map_points):
@@ -156,8 +163,8 @@ class Registrar:
     def register(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                  seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                  use_structured: bool = True, refine: bool = True,
-                 map_cache: MapCache | None = None,
-                 min_confidence: float | None = None) -> RegistrationResult:
+                 map_cache: MapCache | None = None, min_confidence: float | None = None,
+                 level: bool = True, gravity: np.ndarray | None = None) -> RegistrationResult:
         """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
 
         Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
@@ -174,31 +181,36 @@ class Registrar:
         return self.register_detailed(map_points, query_points, seed=seed, topk=topk,
                                       use_submaps=use_submaps, use_structured=use_structured,
                                       refine=refine, map_cache=map_cache,
-                                      min_confidence=min_confidence).result
+                                      min_confidence=min_confidence, level=level,
+                                      gravity=gravity).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                           use_structured: bool = True, refine: bool = True,
                           map_cache: MapCache | None = None,
-                          min_confidence: float | None = None) -> RegistrationOutcome:
+                          min_confidence: float | None = None, level: bool = True,
+                          gravity: np.ndarray | None = None) -> RegistrationOutcome:
         """``register`` that also returns the coarse transform and the ICP's numbers.
 
-        Both clouds run in float32 local frames around float64 origins (the map's cache origin,
-        the query's bounding-box centre); the answer is in the caller's frames.
-        ``min_confidence`` overrides the calibration's threshold.
+        Both clouds run in float32 local frames (``uppnet_runtime.local_frame``) around float64
+        origins, levelled by their dominant plane (``level``; the query by ``gravity``, a (3,)
+        vector pointing down in query coordinates, when given); the answer is in the caller's
+        frames. ``min_confidence`` overrides the calibration's threshold.
 
         Raises:
             UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
         """
         config, stopwatch = self.config, Stopwatch()
         with stopwatch.stage("map_index"):
-            map_cache = self._map_side(map_points, map_cache, need_normals=refine)
+            map_cache = self._map_side(map_points, map_cache, need_normals=refine, level=level)
         query64 = np.asarray(query_points, dtype=np.float64)
-        query_origin = local_origin(query64) if query64.shape[0] else np.zeros(3)
+        self._usable(query64, "query")
+        with stopwatch.stage("level"):
+            query_frame = make_frame(query64, config.geometry.voxel, level, gravity)
         with stopwatch.stage("pyramid"):
-            query_cloud = prepare_cloud(self._usable(query64 - query_origin, "query"), config,
+            query_cloud = prepare_cloud(query_frame.to_local(query64).astype(np.float32), config,
                                         workers=self.threads)
-        frames = (map_cache.origin, query_origin)
+        frames = (map_cache.frame, query_frame)
         constraint, weakest = translation_constraint(
             map_normals(query_cloud.points, config, self.icp))
         if constraint < config.pose.min_constraint:
@@ -263,31 +275,20 @@ class Registrar:
             "runner_up": None if runner_up is None else runner_up.to_dict()}
 
 
-def local_origin(points: np.ndarray) -> np.ndarray:
-    """(3,) float64 centre of the bounding box of (N, 3) points, rounded to whole units (the
-    origin of a float32 local frame)."""
-    return np.round((points.min(axis=0) + points.max(axis=0)) / 2.0)
-
-
 def count_voxels(points: np.ndarray, voxel: float) -> int:
     """How many voxels of edge ``voxel`` the (N, 3) points occupy."""
     return int(np.unique(np.floor(points / voxel).astype(np.int64), axis=0).shape[0])
 
 
-def between_frames(local: np.ndarray, map_origin: np.ndarray, query_origin: np.ndarray) -> np.ndarray:
-    """A query-local -> map-local (4, 4) transform as caller query -> caller map coordinates."""
-    caller = np.array(local, dtype=np.float64)
-    caller[:3, 3] = local[:3, 3] + map_origin - local[:3, :3] @ query_origin
-    return caller
-
-
-def to_caller_frames(result: RegistrationResult, map_origin: np.ndarray,
-                     query_origin: np.ndarray) -> RegistrationResult:
+def to_caller_frames(result: RegistrationResult, map_frame: LocalFrame,
+                     query_frame: LocalFrame) -> RegistrationResult:
     """The result with its transform and correspondences in the caller's frames."""
     src, dst = result.correspondences
-    return replace(result, transformation=between_frames(result.transformation, map_origin,
-                                                         query_origin),
-                   correspondences=(np.asarray(src) + query_origin, np.asarray(dst) + map_origin))
+    back_q, back_m = query_frame.local_to_caller(), map_frame.local_to_caller()
+    return replace(result, transformation=between_frames(result.transformation, map_frame,
+                                                         query_frame),
+                   correspondences=(transform_points(back_q, np.asarray(src, np.float64)),
+                                    transform_points(back_m, np.asarray(dst, np.float64))))
 
 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:
