@@ -1,0 +1,83 @@
+"""`uppnet-train calibrate` end to end on a tiny index: evidence collected once (resumable), a
+calibration written beside the manifest, hash-checked, and used by the runtime's decision."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from uppnet.calibrate import calibrate_command, roc_auc
+from uppnet.data.pairs import PairRecord
+from uppnet_runtime.io import read_point_cloud
+from uppnet_runtime.manifest import load_model_dir
+from uppnet_runtime.pipeline import Registrar
+from uppnet_runtime.se3 import make_transform, rotation_about_z
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples"
+
+
+def _record(map_file: Path, query_file: Path, T, negative: bool) -> PairRecord:
+    return PairRecord(map=map_file, query=query_file, T=None if T is None else np.asarray(T),
+                      rho_s=1.0, rho_p=1.0, overlap=0.0 if negative else 1.0, sequence="ex",
+                      query_frame=0, map_frames=(0,), range=100, hop=10, negative=negative)
+
+
+def _write_index(path: Path, records: list) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r.to_json(path.parent)) + "\n" for r in records))
+    return path
+
+
+def test_roc_auc_counts_ties_half():
+    assert roc_auc([3, 2, 1, 0], [1, 1, 0, 0]) == 1.0
+    assert roc_auc([1, 1], [1, 0]) == 0.5
+    assert roc_auc([0, 1, 2, 3], [1, 1, 0, 0]) == 0.0
+
+
+def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(REPO / "models" / "uppnet-default", model)
+    scan = read_point_cloud(EXAMPLES / "scan.bin")
+    truth = np.asarray(json.loads((EXAMPLES / "scan_gt.json").read_text())["T"])
+    turn = make_transform(rotation_about_z(1.3), np.array([2.0, -1.0, 0.0]))
+    np.save(tmp_path / "turned.npy", (scan @ turn[:3, :3].T + turn[:3, 3]).astype(np.float32))
+    rng = np.random.default_rng(5)
+    np.save(tmp_path / "clutter.npy",
+            np.c_[rng.uniform(-30, 30, (20000, 2)), rng.uniform(-2, 5, 20000)].astype(np.float32))
+    np.save(tmp_path / "boxes.npy", np.concatenate(
+        [rng.uniform([x, y, 0], [x + 3, y + 3, 3], (400, 3))
+         for x, y in rng.uniform(-40, 40, (40, 2))]).astype(np.float32))
+    map_file = EXAMPLES / "map.ply"
+    positives = _write_index(tmp_path / "val" / "pairs.jsonl", [
+        _record(map_file, EXAMPLES / "scan.bin", truth, False),
+        _record(map_file, tmp_path / "turned.npy", truth @ np.linalg.inv(turn), False)])
+    negatives = _write_index(tmp_path / "neg" / "pairs.jsonl", [
+        _record(map_file, tmp_path / "clutter.npy", None, True),
+        _record(map_file, tmp_path / "boxes.npy", None, True)])
+    evidence = tmp_path / "evidence.jsonl"
+    argv = ["--model", str(model), "--positives", str(positives), "--negatives", str(negatives),
+            "--threads", "1", "--evidence", str(evidence)]
+    assert calibrate_command(argv) == 0
+    rows = [json.loads(line) for line in evidence.read_text().splitlines()]
+    assert len(rows) == 4 and [row["right"] for row in rows] == [True, True, False, False]
+
+    manifest = load_model_dir(model)
+    calibration = manifest.calibration
+    assert calibration is not None and 0.5 <= calibration.threshold <= 1.0
+    assert calibration.fitted_on["positives"] == 2 and calibration.fitted_on["negatives"] == 2
+    assert calibration.fitted_on["false_accepts"] == 0
+    assert calibration.fitted_on["roc_auc"]["fitness"] == 1.0
+
+    assert calibrate_command(argv) == 0                  # resumed: nothing registered again
+    assert len(evidence.read_text().splitlines()) == 4
+
+    registrar = Registrar(model, threads=1)
+    right = registrar.register(read_point_cloud(map_file), scan)
+    assert right.registered and right.confidence >= calibration.threshold
+    clutter = registrar.register(read_point_cloud(map_file), np.load(tmp_path / "clutter.npy"))
+    assert not clutter.registered and clutter.confidence < calibration.threshold
+    assert "confidence" in clutter.reason
