@@ -157,3 +157,18 @@ def make_frame(points: np.ndarray, voxel: float, level: bool, gravity: np.ndarra
         return LocalFrame(origin, np.eye(3))
     return LocalFrame(origin, levelling_rotation(np.asarray(points, np.float64) - origin, voxel,
                                                  criteria))
+
+
+def to_caller_frames(result, map_frame: LocalFrame, query_frame: LocalFrame):
+    """A RegistrationResult computed in local frames, with its transform and correspondences in
+    the caller's frames."""
+    from dataclasses import replace
+
+    from uppnet_runtime.se3 import transform_points
+
+    src, dst = result.correspondences
+    return replace(result,
+                   transformation=between_frames(result.transformation, map_frame, query_frame),
+                   correspondences=(
+                       transform_points(query_frame.local_to_caller(), np.asarray(src, np.float64)),
+                       transform_points(map_frame.local_to_caller(), np.asarray(dst, np.float64))))

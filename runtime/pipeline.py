@@ -25,17 +25,15 @@ import numpy as np
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
-from uppnet_runtime.local_frame import LocalFrame, between_frames, make_frame
+from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.se3 import transform_points
 from uppnet_runtime.timing import Stopwatch
-from uppnet_runtime.verification import (Evidence, decide, margin_to_far_alternative,
-                                         translation_constraint)
+from uppnet_runtime.verification import translation_constraint, verify_pair
 
 __all__ = ["RegistrationOutcome", "Registrar", "scale_transform"]
 
@@ -230,8 +228,9 @@ class Registrar:
                 report = self._refine(map_cache, query_cloud, coarse)
             transformation = report.transformation
         with stopwatch.stage("verify"):
-            registered, confidence, reason, evidence = self._verify(
-                map_cache, query_cloud, pair, transformation, min_confidence)
+            registered, confidence, reason, evidence = verify_pair(
+                map_cache.verifier, query_cloud.points, pair, transformation,
+                self.manifest.calibration, config.pose, min_confidence)
         result = pair.result(stopwatch.finish(), transformation=transformation)
         result = replace(result, registered=registered, reason=reason, confidence=confidence,
                          evidence=evidence)
@@ -246,49 +245,10 @@ class Registrar:
         return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
                                      self.config, self.icp)
 
-    def _verify(self, map_cache: MapCache, query_cloud, pair, transformation: np.ndarray,
-                min_confidence: float | None) -> tuple[bool, float | None, str, dict]:
-        """The decision on the winner from its evidence (and the runner-up's evidence)."""
-        verifier, pose = map_cache.verifier, self.config.pose
-        candidates = list(pair.candidates)
-        poses = [np.asarray(c.ransac.transformation) for c in candidates]
-        counts = [int(c.ransac.inlier_count) for c in candidates]
-        winner = candidates.index(pair.chosen)
-        chosen = pair.chosen.ransac
-        evidence = Evidence(chosen.inlier_count, chosen.inlier_ratio,
-                            *verifier.fit(query_cloud.points, transformation),
-                            margin_to_far_alternative(winner, poses, counts, verifier.criteria,
-                                                      verifier.voxel))
-        others = [i for i in range(len(candidates)) if i != winner]
-        runner_up = None
-        if others:
-            second = max(others, key=lambda i: (counts[i], -i))
-            other = candidates[second].ransac
-            runner_up = Evidence(other.inlier_count, other.inlier_ratio,
-                                 *verifier.fit(query_cloud.points, poses[second]),
-                                 margin_to_far_alternative(second, poses, counts,
-                                                           verifier.criteria, verifier.voxel))
-        registered, confidence, reason = decide(evidence, self.manifest.calibration, pose,
-                                                min_confidence)
-        return registered, confidence, reason, {
-            "winner": evidence.to_dict(),
-            "runner_up": None if runner_up is None else runner_up.to_dict()}
-
 
 def count_voxels(points: np.ndarray, voxel: float) -> int:
     """How many voxels of edge ``voxel`` the (N, 3) points occupy."""
     return int(np.unique(np.floor(points / voxel).astype(np.int64), axis=0).shape[0])
-
-
-def to_caller_frames(result: RegistrationResult, map_frame: LocalFrame,
-                     query_frame: LocalFrame) -> RegistrationResult:
-    """The result with its transform and correspondences in the caller's frames."""
-    src, dst = result.correspondences
-    back_q, back_m = query_frame.local_to_caller(), map_frame.local_to_caller()
-    return replace(result, transformation=between_frames(result.transformation, map_frame,
-                                                         query_frame),
-                   correspondences=(transform_points(back_q, np.asarray(src, np.float64)),
-                                    transform_points(back_m, np.asarray(dst, np.float64))))
 
 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:

@@ -266,3 +266,32 @@ def translation_constraint(normals: np.ndarray) -> tuple[float, np.ndarray]:
     moments = normals.T @ normals / normals.shape[0]
     values, vectors = np.linalg.eigh(moments)
     return float(values[0]), vectors[:, 0]
+
+
+def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transformation: np.ndarray,
+                calibration: Calibration | None, pose,
+                min_confidence: float | None = None) -> tuple[bool, float | None, str, dict]:
+    """The decision on a ``PairRegistration``'s winner under ``transformation`` (its refined
+    pose, (4, 4), local frames) from its evidence; the runner-up (the candidate with the most
+    inliers after the winner) gets its evidence too. query_points: (Q, 3) level-0 query points.
+    Returns (registered, confidence or None, reason, {"winner": ..., "runner_up": ... or None})."""
+    candidates = list(pair.candidates)
+    poses = [np.asarray(c.ransac.transformation) for c in candidates]
+    counts = [int(c.ransac.inlier_count) for c in candidates]
+    winner = candidates.index(pair.chosen)
+
+    def evidence_of(index: int, pose_matrix: np.ndarray) -> Evidence:
+        ransac = candidates[index].ransac
+        return Evidence(int(ransac.inlier_count), float(ransac.inlier_ratio),
+                        *verifier.fit(query_points, pose_matrix),
+                        margin_to_far_alternative(index, poses, counts, verifier.criteria,
+                                                  verifier.voxel))
+
+    evidence = evidence_of(winner, transformation)
+    others = [i for i in range(len(candidates)) if i != winner]
+    second = max(others, key=lambda i: (counts[i], -i)) if others else None
+    runner_up = None if second is None else evidence_of(second, poses[second])
+    registered, confidence, reason = decide(evidence, calibration, pose, min_confidence)
+    return registered, confidence, reason, {
+        "winner": evidence.to_dict(),
+        "runner_up": None if runner_up is None else runner_up.to_dict()}

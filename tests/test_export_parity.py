@@ -299,9 +299,9 @@ def test_cached_map_index_creates_reuses_and_refuses(exported: Exported, tmp_pat
                                   first.cloud.computed.super_features)
     rescaled = registrar.cached_map_index(map_file, cache_file, scale=0.5)
     assert rescaled.scale == 0.5 and load_map_cache(cache_file).scale == 0.5  # stale: rebuilt
+    local = rescaled.frame.to_local(exported.map_points[::4] * np.float32(0.5)).astype(np.float32)
     np.testing.assert_allclose(rescaled.cloud.pyramid.points[0].max(axis=0),
-                               voxel_subsample(exported.map_points[::4] * np.float32(0.5),
-                                               exported.model.config.geometry.voxel).max(axis=0),
+                               voxel_subsample(local, exported.model.config.geometry.voxel).max(axis=0),
                                atol=1e-4)
     foreign = tmp_path / "notes.txt"
     foreign.write_text("keep me")

@@ -82,7 +82,7 @@ def test_clutter_and_another_place_are_not_registered(registrar, example):
 def test_unusable_and_degenerate_scans(registrar, example):
     map_points = example[0]
     with pytest.raises(UnusableCloud, match="3 points after the 1 voxel grid"):
-        registrar.register(map_points, np.random.default_rng(1).normal(size=(3, 3)))
+        registrar.register(map_points, np.array([[0.0, 0, 0], [5, 0, 0], [0, 5, 0]]))
     with pytest.raises(UnusableCloud, match="1 points after"):
         registrar.register(map_points, np.ones((400, 3)))
     rng = np.random.default_rng(2)
@@ -106,8 +106,7 @@ def test_unusable_and_degenerate_scans(registrar, example):
     ("same.npy", "unusable query: 1 points after the 1 voxel grid (at least 50 needed)"),
 ])
 def test_cli_unusable_scan_is_exit_2_naming_the_file(tmp_path, torch_free_env, scan, message):
-    rng = np.random.default_rng(3)
-    np.save(tmp_path / "three.npy", rng.normal(size=(3, 3)).astype(np.float32))
+    np.save(tmp_path / "three.npy", np.array([[0, 0, 0], [5, 0, 0], [0, 5, 0]], np.float32))
     np.save(tmp_path / "same.npy", np.ones((500, 3), np.float32))
     completed = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli",
                                 str(EXAMPLES / "map.ply"), str(tmp_path / scan), "--threads", "1"],

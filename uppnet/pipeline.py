@@ -10,16 +10,20 @@ ground-truth transform.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
 from uppnet.model import UPPNet
 from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.local_frame import make_frame, to_caller_frames
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.timing import Stopwatch
+from uppnet_runtime.verification import MapVerifier, verify_pair
 
 
 def _tensors(arrays) -> tuple[torch.Tensor, ...]:
@@ -70,7 +74,8 @@ class TorchBlocks:
 
 def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.ndarray,
                        config: ModelConfig, seed: int = 0, topk: int | None = None,
-                       use_submaps: bool = True, use_structured: bool = True) -> RegistrationResult:
+                       use_submaps: bool = True, use_structured: bool = True,
+                       level: bool = True) -> RegistrationResult:
     """Register ``query_points`` against ``map_points`` with the torch model.
 
     Args:
@@ -81,6 +86,10 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
         topk: submaps to try (None: the config's submap_topk).
         use_submaps: False = the whole map is one submap (the ablation without proposal).
         use_structured: False = no structured matching (the ablation).
+        level: level both clouds by their dominant plane, as the runtime does (local frames
+            around float64 origins, ``uppnet_runtime.local_frame``; the answer is in the
+            caller's frames). The decision is the runtime's uncalibrated one
+            (``uppnet_runtime.verification.verify_pair``).
 
     Returns:
         RegistrationResult (transformation maps query -> map). Timings (s): "pyramid" (both
@@ -90,13 +99,22 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
     stopwatch = Stopwatch()
     model.eval()
     blocks = TorchBlocks(model)
+    voxel = config.geometry.voxel
     with stopwatch.stage("pyramid"):
-        map_cloud = prepare_cloud(map_points, config)
-        query_cloud = prepare_cloud(query_points, config)
+        map_frame = make_frame(map_points, voxel, level)
+        query_frame = make_frame(query_points, voxel, level)
+        map_cloud = prepare_cloud(map_frame.to_local(map_points).astype(np.float32), config)
+        query_cloud = prepare_cloud(query_frame.to_local(query_points).astype(np.float32), config)
     with stopwatch.stage("backbone"):
         map_cloud = map_cloud.with_features(blocks.backbone)
         query_cloud = query_cloud.with_features(blocks.backbone)
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
                           stopwatch=stopwatch, caller="register_reference")
-    return pair.result(stopwatch.finish())
+    transformation = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
+    registered, confidence, reason, evidence = verify_pair(
+        MapVerifier.build(map_cloud.points, voxel), query_cloud.points, pair, transformation,
+        None, config.pose)
+    result = replace(pair.result(stopwatch.finish()), registered=registered, reason=reason,
+                     confidence=confidence, evidence=evidence)
+    return to_caller_frames(result, map_frame, query_frame)
