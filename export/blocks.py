@@ -226,8 +226,6 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
         model, map_points, crop_ground_radius(query_points, settings.check_radius),
         settings.check_pairs)
     levels = config.geometry.num_levels
-    dims = tuple(int(d) for d in config.network.encoder_dims)
-    backbone = model.backbone
     examples = []
 
     def add(name, module, input_names, output_names, shapes, export_inputs, check_inputs):
@@ -237,6 +235,35 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
                                      export_inputs=tuple(export_inputs),
                                      check_inputs=tuple(check_inputs)))
 
+    _backbone_examples(model, export, check, add)
+    width, point_dim, patch = config.network.super_dim, config.network.point_dim, config.geometry.patch_size
+    add("attention", model.attention, ("query_features", "submap_features", "submap_mask"),
+        ("query_tokens", "submap_tokens"),
+        (("q", width), ("s", "k", width), ("s", "k")),
+        export.attention_inputs, check.attention_inputs)
+    add("proposal", model.proposal, ("query_tokens", "submap_tokens", "submap_mask"),
+        ("distances",), (("s", "q", width), ("s", "k", width), ("s", "k")),
+        export.attention_outputs, check.attention_outputs)
+    add("super_matching", model.super_matching,
+        ("map_tokens", "query_tokens", "map_neighbor_features", "query_neighbor_features"),
+        ("scores",), (("b", "k", width), ("b", "q", width), ("b", "k", point_dim),
+                      ("b", "q", point_dim)),
+        export.matching_inputs, check.matching_inputs)
+    add("point_matching", model.point_matching, ("map_patch_features", "query_patch_features"),
+        ("scores",), (("b", patch, point_dim), ("b", patch, point_dim)),
+        export.point_inputs, check.point_inputs)
+    names = [example.name for example in examples]
+    if names != list(block_names(levels)):
+        raise UppnetError(f"export blocks {names} differ from {list(block_names(levels))}")
+    return examples
+
+
+def _backbone_examples(model: nn.Module, export: _Scene, check: _Scene, add) -> None:
+    """``add`` the BlockExample of every encoder stage, the super point head and every decoder
+    stage, in ``block_names`` order."""
+    config, backbone = model.config, model.backbone
+    levels = config.geometry.num_levels
+    dims = tuple(int(d) for d in config.network.encoder_dims)
     for level in range(levels):
         n, k = f"n{level}", config.geometry.neighbor_limits[level]
         if level == 0:
@@ -262,27 +289,6 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
             ("coarse_features", "skip_features", "upsample"), ("features_out",),
             ((f"n{level + 1}", coarse_width), (f"n{level}", dims[level]), (f"n{level}",)),
             export.decoder_inputs[level], check.decoder_inputs[level])
-
-    width, point_dim, patch = config.network.super_dim, config.network.point_dim, config.geometry.patch_size
-    add("attention", model.attention, ("query_features", "submap_features", "submap_mask"),
-        ("query_tokens", "submap_tokens"),
-        (("q", width), ("s", "k", width), ("s", "k")),
-        export.attention_inputs, check.attention_inputs)
-    add("proposal", model.proposal, ("query_tokens", "submap_tokens", "submap_mask"),
-        ("distances",), (("s", "q", width), ("s", "k", width), ("s", "k")),
-        export.attention_outputs, check.attention_outputs)
-    add("super_matching", model.super_matching,
-        ("map_tokens", "query_tokens", "map_neighbor_features", "query_neighbor_features"),
-        ("scores",), (("b", "k", width), ("b", "q", width), ("b", "k", point_dim),
-                      ("b", "q", point_dim)),
-        export.matching_inputs, check.matching_inputs)
-    add("point_matching", model.point_matching, ("map_patch_features", "query_patch_features"),
-        ("scores",), (("b", patch, point_dim), ("b", patch, point_dim)),
-        export.point_inputs, check.point_inputs)
-    names = [example.name for example in examples]
-    if names != list(block_names(levels)):
-        raise UppnetError(f"export blocks {names} differ from {list(block_names(levels))}")
-    return examples
 
 
 def _encoder_output(backbone: nn.Module, scene: _Scene) -> torch.Tensor:

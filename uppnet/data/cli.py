@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.errors import run_command
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -138,12 +138,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        return _run(args)
-    except UppnetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(_run, _parser().parse_args(argv))
 
 
 if __name__ == "__main__":
