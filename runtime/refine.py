@@ -9,9 +9,9 @@ and RMSE change less than the relative thresholds (the same rule and the same nu
 ``registration_icp``, which this replaces; ``benchmarks/icp_vs_open3d.py`` compares the two).
 
 The linearisation is taken about the centroid of the matched source points, so clouds in survey
-coordinates (1e5-1e7 m) give a well-conditioned system. The refinement is accepted only when it
-does not lower the fraction of source points that have a target point within the ICP distance
-("fitness"); otherwise the coarse transform is kept.
+coordinates (1e5-1e7 m) give a well-conditioned system. The refinement is accepted unless it
+lowers the fraction of source points that have a target point within the ICP distance
+("fitness") by more than ``IcpCriteria.fitness_tolerance``; otherwise the coarse transform is kept.
 """
 
 from __future__ import annotations
