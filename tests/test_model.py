@@ -12,7 +12,8 @@ from uppnet.data import synthetic_pair
 from uppnet.kpconv import KPConv
 from uppnet.model import UPPNet
 from uppnet.pipeline import register_reference
-from uppnet.sample import make_sample
+from uppnet.sample import make_sample, select_step_submaps
+from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet.train_config import SupervisionConfig
 from uppnet.sinkhorn import log_sinkhorn as torch_log_sinkhorn
 from uppnet_runtime import metrics
@@ -97,7 +98,10 @@ def test_sample_and_model_shapes(pair, crop_radius):
     M, Q = num_map[-1], num_query[-1]
     S, K = sample.submap_members.shape
     P = SMALL.geometry.patch_size
-    assert 1 <= S <= SUPERVISION.train_submaps
+    # train_submaps = 0: every submap of the query's tiling, the best first
+    tiling = _tiling(map_points, query_points, SMALL)
+    assert S == tiling.num_submaps <= SUPERVISION.max_train_submaps
+    np.testing.assert_array_equal(np.sort(sample.submap_indices), np.arange(tiling.num_submaps))
     np.testing.assert_array_equal(sample.submap_mask, sample.submap_members < M)
     assert sample.submap_mask[:, 0].all() and sample.submap_mask.sum(axis=1).max() == K
     assert sample.map_patches.shape == (M, P) and sample.query_patches.shape == (Q, P)
@@ -150,6 +154,54 @@ def test_sample_and_model_shapes(pair, crop_radius):
         losses = model.training_losses(ts, SUPERVISION)
     for value in losses.as_floats().values():
         assert np.isfinite(value) and value > 0
+
+
+def _tiling(map_points, query_points, config):
+    """The submap tiling inference makes for this pair (``tile_for_query``'s arguments)."""
+    map_cloud, query_cloud = prepare_cloud(map_points, config), prepare_cloud(query_points, config)
+    return tile_submaps(map_cloud.super_points, query_cloud.points,
+                        overlap=config.matching.submap_overlap,
+                        extent_quantile=config.matching.submap_extent_quantile)
+
+
+def test_all_submaps_labels_cover_the_tiling_and_the_cap_keeps_the_hardest(pair):
+    map_points, query_points, T = pair
+    query_points = _crop(query_points, np.zeros(3), 30.0)  # a small query: a fine tiling
+    tiling = _tiling(map_points, query_points, SMALL)
+    S = tiling.num_submaps
+    assert S > 6
+    full = make_sample(map_points, query_points, T, SMALL, SUPERVISION, rng=np.random.default_rng(0))
+    assert full.submap_labels.shape == (S + 1, 2) and full.submap_members.shape[0] == S
+    overlap = np.empty(S)
+    overlap[full.submap_indices] = full.submap_labels[:S, 0]
+    # capped at 5: the best, round(0.5 * 4) = 2 hardest negatives, 2 random others, all distinct
+    capped_config = SupervisionConfig(train_point_patches=32, max_train_submaps=5,
+                                      hard_negative_fraction=0.5)
+    capped = make_sample(map_points, query_points, T, SMALL, capped_config, rng=np.random.default_rng(0))
+    chosen = capped.submap_indices
+    assert chosen.shape == (5,) and np.unique(chosen).size == 5
+    assert chosen[0] == int(np.argmax(overlap))
+    ranked = np.argsort(-overlap, kind="stable")
+    np.testing.assert_array_equal(chosen[1:3], ranked[1:3])
+    assert not set(chosen[3:].tolist()) & set(ranked[:3].tolist())
+    np.testing.assert_allclose(capped.submap_labels[:5, 0], overlap[chosen].astype(np.float32))
+    # the slack row is the same whatever the selection
+    np.testing.assert_allclose(capped.submap_labels[5], full.submap_labels[S])
+
+
+def test_select_step_submaps_counts_and_order():
+    overlap = np.array([0.1, 0.5, 0.0, 0.3, 0.45, 0.2, 0.05, 0.0])
+    rng = np.random.default_rng(0)
+    every = select_step_submaps(overlap, SupervisionConfig(), rng)
+    np.testing.assert_array_equal(every, [1, 0, 2, 3, 4, 5, 6, 7])
+    three = select_step_submaps(overlap, SupervisionConfig(train_submaps=3, hard_negative_fraction=1.0), rng)
+    np.testing.assert_array_equal(three, [1, 4, 3])
+    random_only = select_step_submaps(overlap, SupervisionConfig(max_train_submaps=4,
+                                                                 hard_negative_fraction=0.0), rng)
+    assert random_only[0] == 1 and np.unique(random_only).size == 4
+    assert SupervisionConfig(train_submaps=0, max_train_submaps=0).step_submap_count(100) == 100
+    assert SupervisionConfig(train_submaps=0, max_train_submaps=48).step_submap_count(100) == 48
+    assert SupervisionConfig(train_submaps=3, max_train_submaps=48).step_submap_count(2) == 2
 
 
 def test_gradients_reach_every_parameter(pair):

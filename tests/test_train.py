@@ -332,6 +332,11 @@ def test_evaluate_command_reports_the_pairs(tiny_index, tmp_path, capsys):
     assert pair["registered"] == registered
     assert summary["registration_recall"] == (1.0 if registered else 0.0)
     assert 0.0 <= pair["inlier_ratio"] <= 1.0
+    # proposal recall: ranks of the ground-truth best / a half-overlap submap in the proposal
+    assert 1 <= pair["half_overlap_rank"] <= pair["best_submap_rank"] <= pair["num_submaps"]
+    assert summary["recall_best_at_5"] == (1.0 if pair["best_submap_rank"] <= 5 else 0.0)
+    assert summary["recall_half_at_1"] == (1.0 if pair["half_overlap_rank"] == 1 else 0.0)
+    assert "proposal (best/half)" in printed
 
 
 def test_release_keeps_the_weights_and_drops_the_optimiser(tiny_index, tmp_path, capsys):
@@ -351,3 +356,123 @@ def test_release_keeps_the_weights_and_drops_the_optimiser(tiny_index, tmp_path,
     assert main(["release", str(source), str(released)]) == 2
     assert "exists already" in capsys.readouterr().err
     assert released.read_bytes() == before
+
+
+# tilt augmentation, workers, device, warm start, proposal recall ---------------------------
+def test_tilt_mixture_bounds_and_shares():
+    from uppnet.augment import augmentation_rotation, rotation_tilt_deg
+
+    config = AugmentConfig(max_tilt_deg=30.0, tilt_core_deg=10.0, tilt_core_probability=0.7)
+    rng = np.random.default_rng(11)
+    tilts = np.array([rotation_tilt_deg(augmentation_rotation(rng, config)) for _ in range(4000)])
+    largest = np.abs(tilts).max(axis=1)
+    assert np.abs(tilts).max() <= 30.0 + 1e-9
+    assert np.abs(tilts).max() > 29.0  # the full interval is reached
+    # P(max(|pitch|, |roll|) <= 10) = 0.7 + 0.3 * (1/3)^2 = 0.7333; beyond 20 deg: 0.3 * (1 - (2/3)^2)
+    assert np.mean(largest <= 10.0) == pytest.approx(0.7 + 0.3 / 9.0, abs=0.025)
+    assert np.mean(largest > 20.0) == pytest.approx(0.3 * (1 - 4.0 / 9.0), abs=0.02)
+    # each angle is symmetric about 0
+    assert abs(float(np.mean(tilts))) < 0.5
+    # tilt_core_probability = 0: one uniform interval (the old rule); core clipped to the max
+    single = AugmentConfig(max_tilt_deg=5.0, tilt_core_probability=0.0)
+    flat = np.array([rotation_tilt_deg(augmentation_rotation(rng, single)) for _ in range(2000)])
+    assert np.abs(flat).max() <= 5.0 + 1e-9 and np.mean(np.abs(flat) <= 2.5) == pytest.approx(0.5, abs=0.04)
+    narrow = AugmentConfig(max_tilt_deg=2.5)  # tilt_core_deg 10 > max: clipped to 2.5
+    assert np.abs(rotation_tilt_deg(augmentation_rotation(rng, narrow))).max() <= 2.5 + 1e-9
+    with pytest.raises(UppnetError):
+        AugmentConfig(tilt_core_probability=1.5)
+    default = load_train_config(DEFAULT_CONFIG)
+    assert (default.augment.max_tilt_deg, default.augment.tilt_core_deg,
+            default.augment.tilt_core_probability) == (30.0, 10.0, 0.7)
+    assert default.supervision.train_submaps == 0 and default.supervision.max_train_submaps == 48
+
+
+def test_loader_workers_give_the_samples_of_the_steps(tiny_index):
+    from uppnet.dataset import step_loader
+
+    model_config = ModelConfig().replace(**TINY_MODEL)
+    dataset = PairDataset(tiny_index, model_config, AugmentConfig(), seed=2)
+    direct = [dataset.numpy_sample_at_step(step) for step in range(2, 5)]
+    loaded = list(step_loader(dataset, 2, 5, num_workers=2, prefetch_factor=1, seed=2))
+    assert len(loaded) == 3
+    for one, other in zip(direct, loaded):
+        np.testing.assert_array_equal(one.query_points[0], other.query_points[0])
+        np.testing.assert_array_equal(one.submap_labels, other.submap_labels)
+        np.testing.assert_array_equal(one.patch_pairs, other.patch_pairs)
+
+
+def test_cpu_device_with_a_worker_matches_the_in_process_run(tiny_index, tmp_path):
+    plain = run_training(tiny_config(tiny_index, tmp_path / "plain", steps=2))
+    worker = run_training(tiny_config(tiny_index, tmp_path / "worker", steps=2, device="cpu",
+                                      num_workers=1))
+    for a, b in zip(plain.rows, worker.rows):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-6)
+    assert all(math.isfinite(row["total"]) for row in worker.rows)
+    payload = load_checkpoint(worker.last_checkpoint)
+    assert all(tensor.device.type == "cpu" for tensor in payload["model"].values())
+    with pytest.raises(UppnetError, match="device"):
+        tiny_config(tiny_index, tmp_path / "bad", device="tpu")
+    if not torch.cuda.is_available():
+        from uppnet.train import resolve_device
+
+        assert resolve_device("auto").type == "cpu"
+        with pytest.raises(UppnetError, match="no GPU"):
+            resolve_device("cuda")
+
+
+def test_warm_start_loads_identical_weights_and_a_fresh_optimiser(tiny_index, tmp_path, capsys):
+    from uppnet.checkpoint import load_initial_weights
+    from uppnet.model import UPPNet
+
+    source = run_training(tiny_config(tiny_index, tmp_path / "source", steps=2)).last_checkpoint
+    released = tmp_path / "weights.pt"
+    assert main(["release", str(source), str(released)]) == 0
+    weights = load_checkpoint(released)["model"]
+    model_config = ModelConfig().replace(**TINY_MODEL)
+    model = UPPNet(model_config)
+    load_initial_weights(model, released, model_config)
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, weights[name]), name
+    # a warm-started run of 0 updates would be pointless; after 1 step its first loss is the
+    # loss of the released weights, i.e. not the random-init loss of the same seed
+    warm = run_training(tiny_config(tiny_index, tmp_path / "warm", steps=1, init_weights=str(released)))
+    cold = run_training(tiny_config(tiny_index, tmp_path / "cold", steps=1))
+    assert warm.rows[0]["total"] != pytest.approx(cold.rows[0]["total"], rel=1e-4)
+    payload = load_checkpoint(warm.last_checkpoint)
+    assert payload["step"] == 1
+    assert all(state["step"] == 1 for state in payload["optimizer"]["state"].values())  # fresh Adam
+    # a different model config is refused with one line
+    other = ModelConfig().replace(**{**TINY_MODEL, "super_dim": 32, "descriptor_dim": 32})
+    with pytest.raises(UppnetError, match="model config differs"):
+        load_initial_weights(UPPNet(other), released, other)
+    capsys.readouterr()
+    assert main(["--config", str(DEFAULT_CONFIG), "--train-index", str(tiny_index),
+                 "--out", str(tmp_path / "mismatch"), "--init-weights", str(released)]) == 2
+    assert "model config differs" in capsys.readouterr().err
+
+
+def test_proposal_recall_on_a_constructed_case():
+    from uppnet.evaluate import PairEvaluation, proposal_ranks, recall_at, summarize
+
+    overlap = np.array([0.10, 0.60, 0.35, 0.00, 0.25])
+    # proposal order: 3, 2, 0, 1, 4 -> the best (1) is 4th, the first good one (2: 0.35 >= 0.3) 2nd
+    distances = np.array([0.3, 0.4, 0.2, 0.1, 0.5])
+    assert proposal_ranks(distances, overlap) == (4, 2)
+    assert proposal_ranks(np.array([0.9, 0.0, 0.5, 0.5, 0.5]), overlap) == (1, 1)
+    # ties in distance go by submap index (as rank_submaps' stable argsort)
+    assert proposal_ranks(np.zeros(5), overlap) == (2, 2)
+    with pytest.raises(UppnetError):
+        proposal_ranks(np.zeros(3), overlap)
+    assert recall_at([4, 1, 2, 6], (1, 3, 5)) == (0.25, 0.5, 0.75)
+
+    def row(best_rank, half_rank):
+        return PairEvaluation(sequence="s", query_frame=0, registered=True, pipeline_registered=True,
+                              rotation_error_deg=1.0, translation_error=0.1, inlier_ratio=0.5,
+                              inlier_count=10, correspondences=20, reason="ok", rho_s=0.0,
+                              rho_p=0.0, seconds=1.0, num_submaps=9, best_submap_rank=best_rank,
+                              half_overlap_rank=half_rank, best_submap_overlap=0.5)
+
+    summary = summarize([row(4, 2), row(1, 1), row(7, 6), row(3, 1)])
+    assert summary.recalls() == {"recall_best_at_1": 0.25, "recall_best_at_3": 0.5,
+                                 "recall_best_at_5": 0.75, "recall_half_at_1": 0.5,
+                                 "recall_half_at_3": 0.75, "recall_half_at_5": 0.75}

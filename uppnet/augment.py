@@ -1,7 +1,7 @@
 """Training-time augmentation of the query, with the ground truth updated to match.
 
 The query is cut to a random range around its sensor origin (optional), rotated about that origin
-(a uniform yaw and a small roll / pitch) and jittered. If the rigid part of the change is
+(a uniform yaw and a roll / pitch from a core-or-full mixture, ``AugmentConfig``) and jittered. If the rigid part of the change is
 query' = A query, the new ground truth is T' = T A^-1, so T' query' = T query: the moved query still
 lies where the original one did on the map. Jitter and cropping move or drop points without
 changing the frame, so they leave T' as it is.
@@ -33,18 +33,34 @@ class AugmentedQuery:
     crop_radius: float | None
 
 
+def tilt_half_width(rng: np.random.Generator, config: AugmentConfig) -> float:
+    """The half-width (degrees) of this draw's roll / pitch interval: min(tilt_core_deg,
+    max_tilt_deg) with probability ``tilt_core_probability``, else ``max_tilt_deg``. Always
+    consumes exactly one uniform draw."""
+    core = rng.uniform() < config.tilt_core_probability
+    return min(config.tilt_core_deg, config.max_tilt_deg) if core else config.max_tilt_deg
+
+
 def augmentation_rotation(rng: np.random.Generator, config: AugmentConfig) -> np.ndarray:
     """A random rotation (3, 3) float64: R = Rz(yaw) Ry(pitch) Rx(roll).
 
-    yaw is uniform in [0, 2 pi) when ``config.random_yaw`` (else 0); roll and pitch are each uniform
-    in [-max_tilt_deg, max_tilt_deg] degrees. The draws happen in a fixed order (yaw, pitch, roll)
-    so the same generator state always gives the same rotation.
+    yaw is uniform in [0, 2 pi) when ``config.random_yaw`` (else 0); roll and pitch are each
+    uniform in [-h, h] degrees, h from ``tilt_half_width`` (the core / full mixture of
+    ``AugmentConfig``). The draws happen in a fixed order (yaw, interval, pitch, roll) so the same
+    generator state always gives the same rotation.
     """
     yaw = rng.uniform(0.0, 2.0 * np.pi)
-    pitch, roll = np.deg2rad(rng.uniform(-config.max_tilt_deg, config.max_tilt_deg, size=2))
+    half_width = tilt_half_width(rng, config)
+    pitch, roll = np.deg2rad(rng.uniform(-half_width, half_width, size=2))
     if not config.random_yaw:
         yaw = 0.0
     return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+
+
+def rotation_tilt_deg(rotation: np.ndarray) -> np.ndarray:
+    """(2,) float64 (pitch, roll) in degrees of R = Rz(yaw) Ry(pitch) Rx(roll) (3, 3)."""
+    _, pitch, roll = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_euler("ZYX")
+    return np.rad2deg(np.array([pitch, roll]))
 
 
 def range_crop_mask(points: np.ndarray, radius: float) -> np.ndarray:

@@ -173,3 +173,25 @@ def load_model_from_checkpoint(path: str | Path):
         raise UppnetError(f"weights do not fit the model of its config ({first_line})", path) from None
     model.eval()
     return model, config, payload
+
+
+def load_initial_weights(model: UPPNet, path: str | Path, config: ModelConfig) -> dict:
+    """Warm start: copy the weights of a checkpoint or released weights-only file into ``model``.
+
+    The file's model config must equal ``config`` (the run's [model]); only the weights are
+    taken (no optimiser state, step or RNG state). Returns the payload read.
+
+    Raises:
+        UppnetError: the file is missing or not a checkpoint, its model config differs, or its
+            weights do not fit the model.
+    """
+    payload = load_checkpoint(path)
+    if checkpoint_model_config(payload, path) != config:
+        raise UppnetError("--init-weights: its model config differs from the [model] of the "
+                          "training config", path)
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UppnetError(f"--init-weights: weights do not fit the model ({first_line})", path) from None
+    return payload

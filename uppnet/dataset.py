@@ -26,6 +26,7 @@ from uppnet_runtime.errors import UppnetError
 _ORDER_STREAM = 0
 _AUGMENT_STREAM = 1
 _SAMPLE_STREAM = 2
+_WORKER_STREAM = 3
 
 
 class PairDataset(torch.utils.data.Dataset):
@@ -91,6 +92,15 @@ class PairDataset(torch.utils.data.Dataset):
 
     def sample(self, epoch: int, position: int):
         """Load, augment and prepare one pair; returns ``make_sample(...).to_torch()``."""
+        return self.numpy_sample(epoch, position).to_torch()
+
+    def numpy_sample_at_step(self, step: int):
+        """``sample_at_step`` before ``to_torch`` (the NumPy PairSample)."""
+        epoch, position = divmod(int(step), len(self))
+        return self.numpy_sample(epoch, position)
+
+    def numpy_sample(self, epoch: int, position: int):
+        """Load, augment and prepare one pair; returns the NumPy ``make_sample(...)``."""
         index = self.pair_index(epoch, position)
         record = self.records[index]
         map_points = record.load_map()
@@ -101,6 +111,71 @@ class PairDataset(torch.utils.data.Dataset):
             augmented = augment_query(query_points, T, self.augment, augment_rng)
             query_points, T = augmented.points, augmented.T
         sample_rng = np.random.default_rng([self.seed, epoch, index, _SAMPLE_STREAM])
-        sample = make_sample(map_points, query_points, T, self.model_config, self.supervision,
-                             rng=sample_rng)
-        return sample.to_torch()
+        return make_sample(map_points, query_points, T, self.model_config, self.supervision,
+                           rng=sample_rng)
+
+
+class StepSamples(torch.utils.data.Dataset):
+    """The samples of training steps ``first_step`` .. ``end_step - 1`` of a ``PairDataset``, as a
+    map-style dataset for a ``torch.utils.data.DataLoader`` (item i = the NumPy PairSample of
+    step first_step + i), so worker processes prepare the next steps while one trains. Each item
+    depends only on (seed, step), whatever worker makes it, so worker count and prefetching do
+    not change what a step sees.
+    """
+
+    def __init__(self, pairs: PairDataset, first_step: int, end_step: int):
+        if not 0 <= first_step <= end_step:
+            raise UppnetError(f"StepSamples: need 0 <= first_step <= end_step, got {first_step}, {end_step}")
+        self.pairs = pairs
+        self.first_step = int(first_step)
+        self.end_step = int(end_step)
+
+    def __len__(self) -> int:
+        return self.end_step - self.first_step
+
+    def __getitem__(self, item: int):
+        if not 0 <= item < len(self):
+            raise IndexError(f"step item {item} out of range for {len(self)} steps")
+        return self.pairs.numpy_sample_at_step(self.first_step + item)
+
+
+def keep_sample(sample):
+    """DataLoader ``collate_fn``: the single sample unchanged (no batching)."""
+    return sample
+
+
+def seed_worker_from(seed: int):
+    """A DataLoader ``worker_init_fn`` that seeds NumPy, ``random`` and torch of worker w from
+    (seed, w) and gives the worker one torch thread (the samples use explicit generators; this
+    makes anything else a worker draws reproducible too)."""
+    return _WorkerSeeder(int(seed))
+
+
+class _WorkerSeeder:
+    """Picklable worker_init_fn (see ``seed_worker_from``)."""
+
+    def __init__(self, seed: int):
+        self.seed = seed
+
+    def __call__(self, worker_id: int) -> None:
+        import random
+
+        words = np.random.SeedSequence([self.seed, _WORKER_STREAM, int(worker_id)]).generate_state(2)
+        np.random.seed(int(words[0]))
+        random.seed(int(words[1]))
+        torch.manual_seed(int(words[0]))
+        torch.set_num_threads(1)
+
+
+def step_loader(pairs: PairDataset, first_step: int, end_step: int, num_workers: int,
+                prefetch_factor: int, seed: int) -> torch.utils.data.DataLoader:
+    """A DataLoader over ``StepSamples(pairs, first_step, end_step)`` in step order yielding
+    NumPy PairSamples; ``num_workers`` processes (0: in this process), each seeded by
+    ``seed_worker_from(seed)``."""
+    options = {}
+    if num_workers > 0:
+        options = dict(prefetch_factor=prefetch_factor, persistent_workers=False,
+                       worker_init_fn=seed_worker_from(seed))
+    return torch.utils.data.DataLoader(StepSamples(pairs, first_step, end_step), batch_size=None,
+                                       shuffle=False, num_workers=num_workers,
+                                       collate_fn=keep_sample, **options)

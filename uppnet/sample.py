@@ -6,8 +6,10 @@ inference sees):
 * both prepared clouds (``uppnet_runtime.prepared_cloud.prepare_cloud``: KPConv pyramid and the
   point-to-super-point groups of the level-0 points), exactly as inference makes them;
 * the submap tiling of the map (``uppnet_runtime.submaps.tile_submaps``, sized by the query's
-  level-0 points), of which ``supervision.train_submaps`` go into the step: the ground-truth best submap
-  (highest Zhat_s(s, query)) first, then others drawn at random;
+  level-0 points), of which every submap goes into the step by default
+  (``supervision.train_submaps = 0``), capped at ``supervision.max_train_submaps``: the
+  ground-truth best submap (highest Zhat_s(s, query)) first, then the hardest negatives (largest
+  overlap below the best) and random others (``select_step_submaps``);
 * the ground truth of the three losses (formulas in ``uppnet.losses``): the submap label matrix,
   the super point label matrix of the best submap, and ``supervision.train_point_patches`` super
   point pairs (Zhat_g > 0, anywhere in the map, drawn at random) with their binary point labels.
@@ -232,6 +234,34 @@ def point_labels(map_points: np.ndarray, query_points_in_map: np.ndarray, map_pa
     return labels
 
 
+def select_step_submaps(overlap: np.ndarray, supervision: SupervisionConfig,
+                        rng: np.random.Generator) -> np.ndarray:
+    """The submaps one step supervises, as (S',) int64 tiling indices; entry 0 is the best.
+
+    overlap: (S,) float, Zhat_s(s, query) of every submap of the tiling. S' =
+    ``supervision.step_submap_count(S)``. When S' = S every submap is kept (the best first, then
+    the others in tiling order). Otherwise, after the best: the round(hard_negative_fraction *
+    (S' - 1)) others with the largest overlap (ties by tiling index), then others drawn at random
+    without replacement from the rest. The rng is used only in the capped case.
+    """
+    overlap = np.asarray(overlap, dtype=np.float64)
+    if overlap.ndim != 1 or overlap.size == 0:
+        raise UppnetError(f"select_step_submaps: need (S,) overlaps with S >= 1, got {overlap.shape}")
+    num_submaps = overlap.shape[0]
+    best = int(np.argmax(overlap))
+    others = np.array([s for s in range(num_submaps) if s != best], dtype=np.int64)
+    count = supervision.step_submap_count(num_submaps)
+    if count >= num_submaps:
+        return np.concatenate([[best], others]).astype(np.int64)
+    slots = count - 1
+    num_hard = min(int(round(supervision.hard_negative_fraction * slots)), slots)
+    by_overlap = others[np.argsort(-overlap[others], kind="stable")]
+    hard, rest = by_overlap[:num_hard], by_overlap[num_hard:]
+    random_part = rng.choice(rest, size=slots - num_hard, replace=False) if slots > num_hard \
+        else np.zeros(0, dtype=np.int64)
+    return np.concatenate([[best], hard, random_part]).astype(np.int64)
+
+
 def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarray,
                 config: ModelConfig, supervision: SupervisionConfig = SupervisionConfig(),
                 rng: np.random.Generator | None = None, workers: int = 1) -> PairSample:
@@ -242,7 +272,7 @@ def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarr
         query_points: (Q, 3) float query cloud, in its own frame.
         T_gt: (4, 4) float, map ~= T_gt @ query.
         config: the model config. supervision: what the step supervises (training config).
-        rng: draws the extra submaps and the patch pairs; None = ``np.random.default_rng(0)``.
+        rng: draws the random capped submaps and the patch pairs; None = ``np.random.default_rng(0)``.
         workers: threads of the tree queries.
 
     Returns:
@@ -265,20 +295,16 @@ def make_sample(map_points: np.ndarray, query_points: np.ndarray, T_gt: np.ndarr
     overlaps = overlap_pairs(map_level0, query_in_map, map_grouping, query_grouping,
                              map_super.shape[0], query_super.shape[0], supervision.overlap_threshold)
 
-    # submaps of this step: the best one, then random others
+    # submaps of this step: the best one, then (all, or capped: hardest negatives + random) others
     all_submap_labels = submap_labels(overlaps, submaps.member_matrix(map_super.shape[0]),
                                       query_level0.shape[0])
-    num_submaps = submaps.num_submaps
-    best = int(np.argmax(all_submap_labels[:num_submaps, 0]))
-    others = np.array([s for s in range(num_submaps) if s != best], dtype=np.int64)
-    extra = min(max(int(supervision.train_submaps) - 1, 0), others.size)
-    chosen = np.concatenate([[best], rng.choice(others, size=extra, replace=False)]).astype(np.int64) \
-        if extra else np.array([best], dtype=np.int64)
+    chosen = select_step_submaps(all_submap_labels[:submaps.num_submaps, 0], supervision, rng)
     counts = submaps.counts[chosen]
     width = int(counts.max())
     members = submaps.members[chosen, :width]
     mask = submaps.mask[chosen, :width]
-    step_labels = np.concatenate([all_submap_labels[chosen], all_submap_labels[num_submaps:]], axis=0)
+    step_labels = np.concatenate([all_submap_labels[chosen], all_submap_labels[submaps.num_submaps:]],
+                                 axis=0)
 
     pair_map, pair_query, pair_ratio = super_point_overlaps(overlaps)
     super_labels = super_point_labels(overlaps, pair_map, pair_query, pair_ratio, members[0],

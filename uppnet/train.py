@@ -21,6 +21,7 @@ the reference pipeline (model.eval(), no grad) and RR / RE / TE / IR are logged.
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import math
@@ -44,6 +45,7 @@ from uppnet.checkpoint import (
     checkpoint_path,
     latest_checkpoint,
     load_checkpoint,
+    load_initial_weights,
     load_model_from_checkpoint,
     prune_checkpoints,
     release_checkpoint,
@@ -51,15 +53,17 @@ from uppnet.checkpoint import (
     save_checkpoint,
 )
 from uppnet.data.pairs import load_pairs
-from uppnet.dataset import PairDataset
-from uppnet.evaluate import EvaluationSummary, evaluate_records, format_summary, summarize
+from uppnet.dataset import PairDataset, step_loader
+from uppnet.evaluate import (RECALL_COLUMNS, EvaluationSummary, evaluate_records, format_summary,
+                             summarize)
 from uppnet.model import UPPNet
 from uppnet.train_config import SupervisionConfig, TrainConfig, load_train_config
 from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
 
 LOSS_TERMS = ("total", "submap", "super_point", "point")
-VAL_COLUMNS = ("val_pairs", "val_rr", "val_re", "val_te", "val_ir")
+VAL_COLUMNS = ("val_pairs", "val_rr", "val_re", "val_te", "val_ir",
+               *(f"val_{name}" for name in RECALL_COLUMNS))
 METRICS_COLUMNS = ("step", "time_s", "data_s", "step_s", *LOSS_TERMS, "lr", "grad_norm",
                    "skipped", "max_rss_mb", *VAL_COLUMNS)
 
@@ -72,6 +76,7 @@ class DistributedContext:
     rank: int = 0
     world_size: int = 1
     initialised_here: bool = False
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
     @property
     def is_main(self) -> bool:
@@ -82,17 +87,19 @@ class DistributedContext:
         return self.world_size > 1
 
     @classmethod
-    def from_environment(cls) -> "DistributedContext":
-        """Read RANK / WORLD_SIZE (set by torchrun); start a gloo process group when WORLD_SIZE > 1."""
+    def from_environment(cls, device: torch.device = torch.device("cpu")) -> "DistributedContext":
+        """Read RANK / WORLD_SIZE (set by torchrun); start a process group (gloo on the CPU,
+        nccl when ``device`` is a GPU) when WORLD_SIZE > 1."""
+        backend = "nccl" if device.type == "cuda" else "gloo"
         world_size = int(os.environ.get("WORLD_SIZE", "1"))
         rank = int(os.environ.get("RANK", "0"))
         if world_size <= 1:
             return cls()
         initialised_here = False
         if not dist.is_initialized():
-            dist.init_process_group(backend="gloo", rank=rank, world_size=world_size)
+            dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
             initialised_here = True
-        return cls(rank=rank, world_size=world_size, initialised_here=initialised_here)
+        return cls(rank=rank, world_size=world_size, initialised_here=initialised_here, device=device)
 
     def all_gather(self, value) -> list:
         """``value`` of every rank, by rank (a list of one entry when not distributed)."""
@@ -103,18 +110,18 @@ class DistributedContext:
         return gathered
 
     def mean(self, values: torch.Tensor) -> torch.Tensor:
-        """The element-wise mean of ``values`` over ranks."""
+        """The element-wise mean of ``values`` over ranks (returned on the CPU)."""
         if not self.distributed:
-            return values
+            return values.cpu()
         values = values.clone()
         dist.all_reduce(values, op=dist.ReduceOp.SUM)
-        return values / self.world_size
+        return (values / self.world_size).cpu()
 
     def agree(self, flags: tuple[bool, ...]) -> tuple[bool, ...]:
         """Rank 0's ``flags`` on every rank (decisions that depend on each rank's own clock)."""
         if not self.distributed:
             return tuple(flags)
-        values = torch.tensor([int(flag) for flag in flags], dtype=torch.int64)
+        values = torch.tensor([int(flag) for flag in flags], dtype=torch.int64, device=self.device)
         dist.broadcast(values, src=0)
         return tuple(bool(v) for v in values.tolist())
 
@@ -188,17 +195,36 @@ class TrainingOutcome:
     stopped_by_time_limit: bool = False
 
 
+def resolve_device(name: str, rank: int = 0) -> torch.device:
+    """The torch device of ``name`` ("cpu", "cuda", "auto": cuda when available); under torchrun
+    each rank takes GPU ``LOCAL_RANK``. Raises UppnetError for cuda without a visible GPU."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return torch.device("cpu")
+    if name != "cuda":
+        raise UppnetError(f"device must be cpu, cuda or auto, got {name!r}")
+    if not torch.cuda.is_available():
+        raise UppnetError("device cuda requested but torch sees no GPU (use --device cpu or auto)")
+    local_rank = int(os.environ.get("LOCAL_RANK", str(rank)))
+    return torch.device("cuda", local_rank % torch.cuda.device_count())
+
+
 def run_training(config: TrainConfig, resume: bool = False) -> TrainingOutcome:
     """Train with ``config``; distributed when launched by torchrun. See the module docstring."""
-    context = DistributedContext.from_environment()
+    device = resolve_device(config.device, int(os.environ.get("RANK", "0")))
+    context = DistributedContext.from_environment(device)
     try:
-        return _train(config, resume, context)
+        return _train(config, resume, context, device)
     finally:
         context.close()
 
 
-def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> TrainingOutcome:
+def _train(config: TrainConfig, resume: bool, context: DistributedContext,
+           device: torch.device = torch.device("cpu")) -> TrainingOutcome:
     torch.set_num_threads(config.num_threads)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if not config.train_index:
         raise UppnetError("train_index is not set in the training config")
     out_dir = Path(config.out_dir)
@@ -213,6 +239,13 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
     np.random.seed(config.seed)
     random.seed(config.seed)
     model = UPPNet(config.model)
+    if config.init_weights and not resume:
+        load_initial_weights(model, config.init_weights, config.model)
+        if context.is_main:
+            print(f"uppnet-train: warm start from {config.init_weights} (fresh optimiser, step 0)")
+    elif config.init_weights and context.is_main:
+        print("uppnet-train: --resume: the checkpoint's weights are used, init_weights is ignored")
+    model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_step, elapsed_before = 0, 0.0
     if resume:
@@ -243,7 +276,8 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
         val_records = spread_selection(load_pairs(config.val_index), config.val_pairs)
 
     loss_module = LossModule(model, config.supervision)
-    trainer = (DistributedDataParallel(loss_module, find_unused_parameters=config.find_unused_parameters)
+    trainer = (DistributedDataParallel(loss_module, find_unused_parameters=config.find_unused_parameters,
+                                       device_ids=[device] if device.type == "cuda" else None)
                if context.distributed else loss_module)
     model.train()
 
@@ -263,9 +297,15 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
                disable=not (context.is_main and config.log.progress_bar))
     session_start = time.perf_counter()
     schedule = Schedule(config, session_start)
+    loader = step_loader(dataset, start_step, config.steps, config.num_workers,
+                         config.prefetch_factor, config.seed + context.rank)
+    samples = iter(loader)
     try:
         for step in range(start_step, config.steps):
-            row = _train_step(step, config, dataset, trainer, model, optimizer, context)
+            waited = time.perf_counter()
+            sample = next(samples).to_torch(device)
+            row = _train_step(step, config, sample, trainer, model, optimizer, context)
+            row["data_s"] = time.perf_counter() - waited - row["step_s"]
             completed = step + 1
             row["time_s"] = elapsed_before + time.perf_counter() - session_start
             validate_now, checkpoint_now, stop_now = context.agree(schedule.decide(completed))
@@ -274,7 +314,8 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
                 schedule.validated()
                 row.update(val_pairs=summary.num_pairs, val_rr=summary.registration_recall,
                            val_re=summary.rotation_error_deg, val_te=summary.translation_error,
-                           val_ir=summary.inlier_ratio)
+                           val_ir=summary.inlier_ratio,
+                           **{f"val_{name}": value for name, value in summary.recalls().items()})
                 if context.is_main:
                     tqdm.write(f"step {completed} validation: {format_summary(summary)}")
             outcome.rows.append(row)
@@ -308,6 +349,7 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext) -> Tr
                                f"step {completed} of {config.steps}; --resume continues")
                 break
     finally:
+        del samples  # shuts the loader's worker processes down
         bar.close()
         if metrics_log is not None:
             metrics_log.close()
@@ -364,11 +406,10 @@ def spread_selection(records: list, count: int) -> list:
     return [records[(i * len(records)) // count] for i in range(count)]
 
 
-def _train_step(step: int, config: TrainConfig, dataset: PairDataset, trainer, model: UPPNet,
+def _train_step(step: int, config: TrainConfig, sample, trainer, model: UPPNet,
                 optimizer: torch.optim.Optimizer, context: DistributedContext) -> dict:
-    """One optimiser step on the sample of ``step``; returns its metrics row (without time_s)."""
-    started = time.perf_counter()
-    sample = dataset.sample_at_step(step)
+    """One optimiser step on ``sample`` (the PairSample of ``step``, torch tensors on the model's
+    device); returns its metrics row (without time_s; data_s is set by the caller)."""
     loaded = time.perf_counter()
     lr = config.learning_rate(step)
     for group in optimizer.param_groups:
@@ -387,7 +428,10 @@ def _train_step(step: int, config: TrainConfig, dataset: PairDataset, trainer, m
         optimizer.step()
     losses = context.mean(torch.stack([term.detach().reshape(()) for term in terms]))
     finished = time.perf_counter()
-    row = {"step": step + 1, "data_s": loaded - started, "step_s": finished - loaded,
+    if any(p.is_cuda for p in model.parameters()):
+        torch.cuda.synchronize()
+        finished = time.perf_counter()
+    row = {"step": step + 1, "data_s": 0.0, "step_s": finished - loaded,
            "lr": lr, "grad_norm": grad_norm, "skipped": int(skipped),
            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     row.update({name: float(value) for name, value in zip(LOSS_TERMS, losses.tolist())})
@@ -405,7 +449,11 @@ def validate(model: UPPNet, records: list, config: TrainConfig,
     """Register ``records`` with the reference pipeline, split over the ranks; every rank gets the
     same summary. The model goes back to train mode afterwards."""
     mine = records[context.rank::context.world_size]
-    rows = evaluate_records(model, mine, config.model, seed=config.seed)
+    # the reference pipeline runs its learned blocks on NumPy arrays: a CPU copy of the model
+    on_cpu = model if all(p.device.type == "cpu" for p in model.parameters()) \
+        else copy.deepcopy(model).cpu()
+    rows = evaluate_records(on_cpu, mine, config.model, seed=config.seed,
+                            supervision=config.supervision)
     gathered = [row for part in context.all_gather(rows) for row in part]
     model.train()
     return summarize(gathered)
@@ -423,6 +471,11 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, help="torch threads per process (overrides num_threads)")
     parser.add_argument("--train-index", help="train pairs.jsonl (overrides train_index of the config)")
     parser.add_argument("--val-index", help="val pairs.jsonl (overrides val_index; '' = no validation)")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"),
+                        help="where the model trains (overrides device; default cpu)")
+    parser.add_argument("--workers", type=int, help="DataLoader worker processes (overrides num_workers)")
+    parser.add_argument("--init-weights", help="warm start from this checkpoint / released .pt "
+                        "(overrides init_weights; '' = random init); ignored with --resume")
     return parser
 
 
@@ -450,7 +503,12 @@ def train_command(argv: list[str]) -> int:
         changes["steps"] = args.steps
     if args.threads is not None:
         changes["num_threads"] = args.threads
-    for option, key in ((args.train_index, "train_index"), (args.val_index, "val_index")):
+    if args.device is not None:
+        changes["device"] = args.device
+    if args.workers is not None:
+        changes["num_workers"] = args.workers
+    for option, key in ((args.train_index, "train_index"), (args.val_index, "val_index"),
+                        (args.init_weights, "init_weights")):
         if option is not None:  # relative to the current folder, like --out
             changes[key] = str(Path(option).resolve()) if option else ""
     config = config.replace(**changes) if changes else config

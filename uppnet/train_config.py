@@ -25,6 +25,9 @@ from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 
 
+DEVICES = ("cpu", "cuda", "auto")
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     """Random changes applied to each training query (the map is never changed).
@@ -32,7 +35,14 @@ class AugmentConfig:
     The ground truth T (query -> map) is updated consistently: query' = A query, T' = T A^-1.
 
     random_yaw:       rotate the query about its z axis by a uniform angle in [0, 360) degrees.
-    max_tilt_deg:     roll and pitch, each uniform in [-max_tilt_deg, max_tilt_deg] degrees.
+    max_tilt_deg:     the largest roll and pitch (degrees). A step draws its tilt from a mixture:
+                      with probability ``tilt_core_probability`` roll and pitch are each uniform in
+                      [-c, c] with c = min(tilt_core_deg, max_tilt_deg) (the residual tilt a query
+                      keeps after the runtime levels it by its ground plane), otherwise each is
+                      uniform in [-max_tilt_deg, max_tilt_deg] (levelling failed or was skipped).
+    tilt_core_deg:    the half-width c of the core interval (degrees).
+    tilt_core_probability: the share of steps drawn from the core interval (0: every step uniform
+                      in [-max_tilt_deg, max_tilt_deg], the old single-interval behaviour).
     jitter_sigma:     standard deviation (m) of Gaussian noise added to every query coordinate.
     jitter_clip:      the noise is clipped to [-jitter_clip, jitter_clip] (m).
     crop_probability: chance that the query is cut to a random range around its sensor origin.
@@ -42,7 +52,9 @@ class AugmentConfig:
     """
 
     random_yaw: bool = True
-    max_tilt_deg: float = 5.0
+    max_tilt_deg: float = 30.0
+    tilt_core_deg: float = 10.0
+    tilt_core_probability: float = 0.7
     jitter_sigma: float = 0.02
     jitter_clip: float = 0.05
     crop_probability: float = 0.5
@@ -53,6 +65,12 @@ class AugmentConfig:
     def __post_init__(self) -> None:
         if self.max_tilt_deg < 0 or self.jitter_sigma < 0 or self.jitter_clip < 0:
             raise UppnetError("augment: max_tilt_deg, jitter_sigma and jitter_clip must be >= 0")
+        if not 0.0 <= self.max_tilt_deg <= 90.0 or not self.tilt_core_deg >= 0:
+            raise UppnetError("augment: need 0 <= max_tilt_deg <= 90 and tilt_core_deg >= 0, got "
+                              f"{self.max_tilt_deg}, {self.tilt_core_deg}")
+        if not 0.0 <= self.tilt_core_probability <= 1.0:
+            raise UppnetError("augment: tilt_core_probability must be in [0, 1], got "
+                              f"{self.tilt_core_probability}")
         if not 0.0 <= self.crop_probability <= 1.0:
             raise UppnetError(f"augment: crop_probability must be in [0, 1], got {self.crop_probability}")
         if not 0.0 < self.crop_radius_min <= self.crop_radius_max:
@@ -69,8 +87,14 @@ class SupervisionConfig:
 
     overlap_threshold: tau_g (m), a map point and a moved query point closer than this overlap.
     point_positive_radius: a point pair closer than this (m) under T_gt is a positive of L_p.
-    train_submaps: submaps that go through the attention per step: the ground-truth best submap
-        plus (train_submaps - 1) others drawn at random; L_s is computed over these.
+    train_submaps: submaps that go through the attention per step; L_s is computed over these.
+        0 (the default): every submap of the query's tiling. N > 0: at most N of them.
+    max_train_submaps: a memory cap on the submaps of one step (0: no cap). When the tiling (or
+        train_submaps) asks for more, the step keeps the ground-truth best submap, the
+        ``hard_negative_fraction`` of the remaining slots with the largest overlap label below
+        the best (the negatives closest to being positives) and fills the rest at random.
+    hard_negative_fraction: the share, in [0, 1], of the non-best slots given to the
+        largest-overlap negatives when the submaps are capped (0: all random, the old rule).
     train_point_patches: ground-truth super point pairs (overlap ratio > 0) sampled for L_p.
     train_sinkhorn_grad_iters: final Sinkhorn iterations autograd tracks (the earlier ones run
         without recording: same forward values, truncated backpropagation).
@@ -79,15 +103,28 @@ class SupervisionConfig:
 
     overlap_threshold: float = 1.0
     point_positive_radius: float = 0.6
-    train_submaps: int = 3
+    train_submaps: int = 0
+    max_train_submaps: int = 48
+    hard_negative_fraction: float = 0.5
     train_point_patches: int = 128
     train_sinkhorn_grad_iters: int = 10
     lambda_g: float = 1.0
     lambda_p: float = 1.0
 
+    def step_submap_count(self, num_submaps: int) -> int:
+        """How many of a tiling's ``num_submaps`` submaps one step supervises (>= 1)."""
+        count = num_submaps if self.train_submaps == 0 else min(self.train_submaps, num_submaps)
+        if self.max_train_submaps > 0:
+            count = min(count, self.max_train_submaps)
+        return max(count, 1)
+
     def __post_init__(self) -> None:
-        if self.train_submaps < 1 or self.train_point_patches < 0:
-            raise UppnetError("supervision: need train_submaps >= 1 and train_point_patches >= 0")
+        if self.train_submaps < 0 or self.max_train_submaps < 0 or self.train_point_patches < 0:
+            raise UppnetError("supervision: need train_submaps >= 0 (0: all), max_train_submaps >= 0 "
+                              "(0: no cap) and train_point_patches >= 0")
+        if not 0.0 <= self.hard_negative_fraction <= 1.0:
+            raise UppnetError("supervision: hard_negative_fraction must be in [0, 1], got "
+                              f"{self.hard_negative_fraction}")
         if self.overlap_threshold <= 0 or self.point_positive_radius <= 0:
             raise UppnetError("supervision: overlap_threshold and point_positive_radius must be > 0")
 
@@ -140,6 +177,15 @@ class TrainConfig:
                       continues); 0: no limit.
     grad_clip_norm:   clip the global gradient norm to this value (0: no clipping).
     num_threads:      torch.set_num_threads for each process.
+    device:           "cpu", "cuda" (fails when no GPU is visible) or "auto" (cuda when available).
+    num_workers:      DataLoader worker processes that prepare the samples (NumPy / cKDTree work)
+                      while the step runs; 0: in the training process. Worker w is seeded from
+                      (seed, w); the sample of a step depends only on (seed, step) either way.
+    prefetch_factor:  samples each worker prepares ahead (only with num_workers > 0).
+    init_weights:     warm start: a checkpoint or released weights-only file (``models/*.pt``)
+                      whose model config must equal [model]; its weights initialise a fresh run
+                      (new optimiser, step 0). Ignored by --resume (the checkpoint holds the
+                      weights). Relative to the config file; "" = random initial weights.
     find_unused_parameters: passed to DistributedDataParallel when WORLD_SIZE > 1.
     """
 
@@ -161,6 +207,10 @@ class TrainConfig:
     time_limit_s: float = 0.0
     grad_clip_norm: float = 0.0
     num_threads: int = 2
+    device: str = "cpu"
+    num_workers: int = 0
+    prefetch_factor: int = 2
+    init_weights: str = ""
     find_unused_parameters: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
@@ -183,6 +233,10 @@ class TrainConfig:
                 raise UppnetError(f"train: {name} must be >= 0, got {getattr(self, name)}")
         if self.grad_clip_norm < 0:
             raise UppnetError(f"train: grad_clip_norm must be >= 0, got {self.grad_clip_norm}")
+        if self.device not in DEVICES:
+            raise UppnetError(f"train: device must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        if self.num_workers < 0 or self.prefetch_factor < 1:
+            raise UppnetError("train: need num_workers >= 0 and prefetch_factor >= 1")
 
     def learning_rate(self, step: int) -> float:
         """The learning rate used by the update of (0-based) step ``step``."""
@@ -228,7 +282,7 @@ class TrainConfig:
                 kwargs[name] = _section(LogConfig, value, source, "log")
             else:
                 kwargs[name] = _typed_value(value, hints[name], source, name)
-        for name in ("train_index", "val_index", "out_dir"):
+        for name in ("train_index", "val_index", "out_dir", "init_weights"):
             if base_dir is not None and kwargs.get(name):
                 path = Path(kwargs[name]).expanduser()
                 kwargs[name] = str(path if path.is_absolute() else (base_dir / path).resolve())
