@@ -36,9 +36,13 @@ def summarise(rows: list[dict]) -> dict:
         "wall_s": float(steps[-1]["time_s"]),
         "step_s": {"median": float(np.median(step_s)), "p90": float(np.percentile(step_s, 90))},
         "step_with_data_s": {"median": float(np.median(with_data)), "p90": float(np.percentile(with_data, 90))},
+        "steps_per_s": float(1.0 / np.median(with_data)) if np.median(with_data) > 0 else float("nan"),
         "peak_rss_mb": float(max(row.get("max_rss_mb") or 0.0 for row in steps)),
         "last_losses": {key: steps[-1][key] for key in ("total", "submap", "super_point", "point")},
-        "validations": [{key: row[key] for key in ("step", "val_pairs", "val_rr", "val_re", "val_te", "val_ir")}
+        "validations": [{key: row.get(key) for key in ("step", "val_pairs", "val_rr", "val_re", "val_te",
+                                                       "val_ir", "val_recall_best_at_1", "val_recall_best_at_3",
+                                                       "val_recall_best_at_5", "val_recall_half_at_1",
+                                                       "val_recall_half_at_3", "val_recall_half_at_5")}
                         for row in validations],
     }
 
@@ -59,10 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     args.output.write_text(json.dumps(document, indent=2) + "\n")
     print(f"training cost over {summary['rows']} steps (last step {summary['steps']}, {summary['wall_s'] / 60:.1f} min):")
     print(f"  s/step median {summary['step_s']['median']:.2f} (p90 {summary['step_s']['p90']:.2f}); "
-          f"with data {summary['step_with_data_s']['median']:.2f} (p90 {summary['step_with_data_s']['p90']:.2f})")
+          f"with data {summary['step_with_data_s']['median']:.2f} (p90 {summary['step_with_data_s']['p90']:.2f}); "
+          f"{summary['steps_per_s']:.4f} steps/s")
     print(f"  peak RSS {summary['peak_rss_mb']:.0f} MB")
     for row in summary["validations"]:
-        print(f"  validation at step {row['step']}: RR {row['val_rr']} RE {row['val_re']} TE {row['val_te']} IR {row['val_ir']}")
+        print(f"  validation at step {row['step']}: RR {row['val_rr']} RE {row['val_re']} TE {row['val_te']} "
+              f"IR {row['val_ir']} proposal recall@1/3/5 best {row['val_recall_best_at_1']}/"
+              f"{row['val_recall_best_at_3']}/{row['val_recall_best_at_5']} half "
+              f"{row['val_recall_half_at_1']}/{row['val_recall_half_at_3']}/{row['val_recall_half_at_5']}")
     print(f"wrote {args.output}")
     return 0
 

@@ -476,3 +476,15 @@ def test_proposal_recall_on_a_constructed_case():
     assert summary.recalls() == {"recall_best_at_1": 0.25, "recall_best_at_3": 0.5,
                                  "recall_best_at_5": 0.75, "recall_half_at_1": 0.5,
                                  "recall_half_at_3": 0.75, "recall_half_at_5": 0.75}
+
+
+def test_validation_logs_proposal_recall_in_the_csv(tiny_index, tmp_path):
+    outcome = run_training(tiny_config(tiny_index, tmp_path / "val", steps=1, val_index=str(tiny_index),
+                                       val_pairs=1, validate_at_end=True))
+    rows = read_metrics(tmp_path / "val" / "metrics.csv")
+    assert rows[-1]["val_pairs"] == 1
+    for name in ("val_recall_best_at_1", "val_recall_best_at_3", "val_recall_best_at_5",
+                 "val_recall_half_at_1", "val_recall_half_at_3", "val_recall_half_at_5"):
+        assert rows[-1][name] in (0.0, 1.0) and outcome.rows[-1][name] == rows[-1][name]
+    assert rows[-1]["val_recall_best_at_1"] <= rows[-1]["val_recall_best_at_5"]
+    assert rows[-1]["val_recall_half_at_1"] >= rows[-1]["val_recall_best_at_1"]

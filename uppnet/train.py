@@ -540,6 +540,8 @@ def evaluate_command(argv: list[str]) -> int:
         print(f"[{i + 1}/{len(records)}] {verdict} seq {row.sequence} frame {row.query_frame}: "
               f"RE {row.rotation_error_deg:.3f} deg  TE {row.translation_error:.3f} m  "
               f"IR {100 * row.inlier_ratio:.1f}%  inliers {row.inlier_count}  ({row.reason})  "
+              f"best submap ranked {row.best_submap_rank}/{row.num_submaps}, half-overlap "
+              f"{row.half_overlap_rank}  "
               f"{row.seconds:.1f} s", flush=True)
 
     rows = evaluate_records(model, records, config, seed=args.seed, on_pair=report)
