@@ -288,8 +288,18 @@ def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrai
             s += design.length + gap
         s += rng.uniform(*cfg.building_gap)
 
+    _parked_cars(builder, rng, terrain, at, (s0, s1), inner, yaw, cfg, counts)
+    _poles_and_trees(builder, rng, terrain, at, (s0, s1), inner, cfg, counts, crown_rng)
+
+
+
+def _parked_cars(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrain, at,
+                 span: tuple[float, float], inner: float, yaw: float, cfg: WorldConfig,
+                 counts: dict) -> None:
+    """Cars in the parking strip of one street side; ``at(s, lateral)`` gives (2,) positions
+    along the side, ``span`` the (start, end) of the side along the road."""
     # parked cars in the parking strip
-    slots = np.arange(s0, s1 - cfg.car_slot_length, cfg.car_slot_length) + cfg.car_slot_length / 2.0
+    slots = np.arange(span[0], span[1] - cfg.car_slot_length, cfg.car_slot_length) + cfg.car_slot_length / 2.0
     parked = slots[rng.random(len(slots)) < cfg.car_probability]
     if len(parked):
         centers = np.stack([at(p, inner - 1.25) for p in parked])
@@ -304,15 +314,20 @@ def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrai
                           np.stack([body_top, body_top + rng.uniform(0.4, 0.6, n)], 1), yaws), Material.GLASS)
         counts["cars"] = counts.get("cars", 0) + n
 
+
+def _poles_and_trees(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrain, at,
+                     span: tuple[float, float], inner: float, cfg: WorldConfig, counts: dict,
+                     crown_rng: np.random.Generator | None) -> None:
+    """Poles near the curb and trees further in along one street side (see ``_parked_cars``)."""
     # poles near the curb, trees further in
-    for p in np.arange(s0 + rng.uniform(0, cfg.pole_spacing), s1, cfg.pole_spacing):
+    for p in np.arange(span[0] + rng.uniform(0, cfg.pole_spacing), span[1], cfg.pole_spacing):
         xy = at(p, inner + cfg.curb_width + 0.4)
         ground = terrain(xy[:1], xy[1:])[0]
         builder.add(cylinder(xy, 0.12, (ground - 0.3, ground + rng.uniform(*cfg.pole_height)), 6), Material.METAL)
         counts["poles"] = counts.get("poles", 0) + 1
     if rng.random() < cfg.tree_side_probability:
-        p = s0 + rng.uniform(*cfg.tree_spacing) / 2.0
-        while p < s1:
+        p = span[0] + rng.uniform(*cfg.tree_spacing) / 2.0
+        while p < span[1]:
             xy = at(p, inner + cfg.curb_width + 1.8)
             ground = terrain(xy[:1], xy[1:])[0]
             trunk = rng.uniform(*cfg.tree_trunk_height)
@@ -322,7 +337,6 @@ def _street_side(builder: MeshBuilder, rng: np.random.Generator, terrain: Terrai
                        (radius, radius, 0.9 * radius), cfg)
             counts["trees"] = counts.get("trees", 0) + 1
             p += rng.uniform(*cfg.tree_spacing)
-
 
 def _ground(builder: MeshBuilder, roads: RoadNetwork, terrain: Terrain, cfg: WorldConfig) -> None:
     """Terrain grid over the network's extent; triangles on a road axis strip are asphalt."""
