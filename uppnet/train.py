@@ -225,47 +225,10 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext,
     torch.set_num_threads(config.num_threads)
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    if not config.train_index:
-        raise UppnetError("train_index is not set in the training config")
-    out_dir = Path(config.out_dir)
-    existing = latest_checkpoint(out_dir)
-    if resume and existing is None:
-        raise UppnetError("--resume given but there is no checkpoint-*.pt to resume from", out_dir)
-    if not resume and existing is not None:
-        raise UppnetError(f"already holds {existing.name}: pass --resume to continue it, or choose "
-                          f"another --out", out_dir)
+    out_dir, existing = _checked_out_dir(config, resume)
 
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    random.seed(config.seed)
-    model = UPPNet(config.model)
-    if config.init_weights and not resume:
-        load_initial_weights(model, config.init_weights, config.model)
-        if context.is_main:
-            print(f"uppnet-train: warm start from {config.init_weights} (fresh optimiser, step 0)")
-    elif config.init_weights and context.is_main:
-        print("uppnet-train: --resume: the checkpoint's weights are used, init_weights is ignored")
-    model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    start_step, elapsed_before = 0, 0.0
-    if resume:
-        payload = load_checkpoint(existing)
-        if checkpoint_model_config(payload, existing) != config.model:
-            raise UppnetError("the checkpoint's model config differs from the [model] of the "
-                              "training config", existing)
-        if "optimizer" not in payload:
-            raise UppnetError("the checkpoint holds no optimiser state, so training cannot resume "
-                              "from it", existing)
-        model.load_state_dict(payload["model"])
-        optimizer.load_state_dict(payload["optimizer"])
-        start_step = int(payload["step"])
-        elapsed_before = float(payload.get("elapsed_s", 0.0))
-        rng_states = payload.get("rng", [])
-        if len(rng_states) == context.world_size:
-            restore_rng_state(rng_states[context.rank])
-        elif context.is_main:
-            print(f"uppnet-train: the checkpoint was written by {len(rng_states)} process(es), this run "
-                  f"has {context.world_size}: the pair shards and RNG states start afresh")
+    model, optimizer, start_step, elapsed_before = _model_and_optimizer(
+        config, resume, existing, context, device)
 
     dataset = PairDataset(config.train_index, config.model, config.augment, seed=config.seed,
                           rank=context.rank, world_size=context.world_size,
@@ -310,14 +273,8 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext,
             row["time_s"] = elapsed_before + time.perf_counter() - session_start
             validate_now, checkpoint_now, stop_now = context.agree(schedule.decide(completed))
             if val_records and validate_now:
-                summary = validate(model, val_records, config, context)
+                row.update(_validation_columns(model, val_records, config, context, completed))
                 schedule.validated()
-                row.update(val_pairs=summary.num_pairs, val_rr=summary.registration_recall,
-                           val_re=summary.rotation_error_deg, val_te=summary.translation_error,
-                           val_ir=summary.inlier_ratio,
-                           **{f"val_{name}": value for name, value in summary.recalls().items()})
-                if context.is_main:
-                    tqdm.write(f"step {completed} validation: {format_summary(summary)}")
             outcome.rows.append(row)
             outcome.final_step = completed
             if metrics_log is not None:
@@ -327,21 +284,10 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext,
             if context.is_main and config.log.print_every and completed % config.log.print_every == 0:
                 tqdm.write(_progress_line(row, config.steps))
             if checkpoint_now:
-                rng_states = context.all_gather(capture_rng_state())
+                path = _checkpoint(out_dir, completed, model, optimizer, config, context,
+                                   row["time_s"])
                 schedule.checkpointed()
-                if context.is_main:
-                    path = save_checkpoint(checkpoint_path(out_dir, completed), {
-                        "step": completed,
-                        "model": model.state_dict(),
-                        "optimizer": optimizer.state_dict(),
-                        "model_config": config.model.to_dict(),
-                        "train_config": config.to_dict(),
-                        "rng": rng_states,
-                        "world_size": context.world_size,
-                        "elapsed_s": row["time_s"],
-                    })
-                    prune_checkpoints(out_dir, config.log.keep_checkpoints)
-                    outcome.last_checkpoint = path
+                outcome.last_checkpoint = path or outcome.last_checkpoint
             if stop_now:
                 outcome.stopped_by_time_limit = completed < config.steps
                 if outcome.stopped_by_time_limit and context.is_main:
@@ -354,6 +300,86 @@ def _train(config: TrainConfig, resume: bool, context: DistributedContext,
         if metrics_log is not None:
             metrics_log.close()
     return outcome
+
+
+def _checked_out_dir(config: TrainConfig, resume: bool) -> tuple[Path, Path | None]:
+    """(output folder, its newest checkpoint or None); UppnetError when --resume has nothing to
+    resume or a fresh run would mix with an old one."""
+    if not config.train_index:
+        raise UppnetError("train_index is not set in the training config")
+    out_dir = Path(config.out_dir)
+    existing = latest_checkpoint(out_dir)
+    if resume and existing is None:
+        raise UppnetError("--resume given but there is no checkpoint-*.pt to resume from", out_dir)
+    if not resume and existing is not None:
+        raise UppnetError(f"already holds {existing.name}: pass --resume to continue it, or choose "
+                          f"another --out", out_dir)
+    return out_dir, existing
+
+
+def _model_and_optimizer(config: TrainConfig, resume: bool, existing: Path | None,
+                         context: DistributedContext, device: torch.device):
+    """(model on ``device``, Adam, start step, seconds trained before): seeded fresh weights,
+    the warm start's, or the resumed checkpoint's (with its optimiser and RNG state)."""
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    model = UPPNet(config.model)
+    if config.init_weights and not resume:
+        load_initial_weights(model, config.init_weights, config.model)
+        if context.is_main:
+            print(f"uppnet-train: warm start from {config.init_weights} (fresh optimiser, step 0)")
+    elif config.init_weights and context.is_main:
+        print("uppnet-train: --resume: the checkpoint's weights are used, init_weights is ignored")
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    start_step, elapsed_before = 0, 0.0
+    if resume:
+        payload = load_checkpoint(existing)
+        if checkpoint_model_config(payload, existing) != config.model:
+            raise UppnetError("the checkpoint's model config differs from the [model] of the "
+                              "training config", existing)
+        if "optimizer" not in payload:
+            raise UppnetError("the checkpoint holds no optimiser state, so training cannot resume "
+                              "from it", existing)
+        model.load_state_dict(payload["model"])
+        optimizer.load_state_dict(payload["optimizer"])
+        start_step = int(payload["step"])
+        elapsed_before = float(payload.get("elapsed_s", 0.0))
+        rng_states = payload.get("rng", [])
+        if len(rng_states) == context.world_size:
+            restore_rng_state(rng_states[context.rank])
+        elif context.is_main:
+            print(f"uppnet-train: the checkpoint was written by {len(rng_states)} process(es), this run "
+                  f"has {context.world_size}: the pair shards and RNG states start afresh")
+    return model, optimizer, start_step, elapsed_before
+
+
+def _validation_columns(model: UPPNet, val_records: list, config: TrainConfig,
+                        context: DistributedContext, completed: int) -> dict:
+    """The val_* columns of the metrics row of step ``completed`` (and the printed line)."""
+    summary = validate(model, val_records, config, context)
+    if context.is_main:
+        tqdm.write(f"step {completed} validation: {format_summary(summary)}")
+    return dict(val_pairs=summary.num_pairs, val_rr=summary.registration_recall,
+                val_re=summary.rotation_error_deg, val_te=summary.translation_error,
+                val_ir=summary.inlier_ratio,
+                **{f"val_{name}": value for name, value in summary.recalls().items()})
+
+
+def _checkpoint(out_dir: Path, completed: int, model: UPPNet, optimizer, config: TrainConfig,
+                context: DistributedContext, elapsed_s: float) -> Path | None:
+    """Write the checkpoint of step ``completed`` (rank 0; every rank gathers its RNG state)
+    and prune old ones; returns its path on rank 0, None elsewhere."""
+    rng_states = context.all_gather(capture_rng_state())
+    if not context.is_main:
+        return None
+    path = save_checkpoint(checkpoint_path(out_dir, completed), {
+        "step": completed, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model_config": config.model.to_dict(), "train_config": config.to_dict(),
+        "rng": rng_states, "world_size": context.world_size, "elapsed_s": elapsed_s})
+    prune_checkpoints(out_dir, config.log.keep_checkpoints)
+    return path
 
 
 class Schedule:
