@@ -76,6 +76,7 @@ def collect_evidence(registrar, records: list, evidence_file: Path) -> list[dict
                 done[row["key"]] = row
     evidence_file.parent.mkdir(parents=True, exist_ok=True)
     rows, caches = [], {}
+    records = sorted(records, key=lambda r: str(r.map))       # one map preparation per map
     with open(evidence_file, "a") as handle:
         for record in tqdm(records, desc="calibrate", unit="pair"):
             key = f"{record.map}|{record.query}|{int(record.negative)}"
