@@ -37,6 +37,7 @@ def test_bev_search_recovers_known_transform(outdoor_pair):
     assert translation_error(result.transformation, truth) < 0.3
     assert result.correspondences is None
     assert result.extra["fitness"] > 0.8
+    assert result.accepted and result.score == result.extra["fitness"]  # fitness > 0 accepts
 
 
 def test_bev_map_cache_gives_the_same_pose(outdoor_pair):
@@ -61,9 +62,11 @@ def test_fpfh_ransac_recovers_known_transform(outdoor_pair):
     assert translation_error(coarse.transformation, truth) < 2.0
     src, dst = coarse.correspondences
     assert src.shape == dst.shape and src.shape[0] == coarse.extra["query_points_down"]
+    assert coarse.accepted and coarse.score == coarse.extra["global_fitness"]
     refined = build("fpfh_ransac_icp").register(map_points, query_points, seed=0)
     assert rotation_error_deg(refined.transformation, truth) < 1.0
     assert translation_error(refined.transformation, truth) < 0.5
+    assert refined.score == refined.extra["icp_fitness"]  # the final stage's fitness
 
 
 def test_bev_levelling_undoes_a_tilt():

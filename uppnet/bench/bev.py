@@ -32,7 +32,8 @@ from scipy import fft as scipy_fft
 from scipy import ndimage
 
 from uppnet.bench.classical import IcpParams, refine_icp
-from uppnet.bench.method_types import MethodResult, PreparedMapRegistration, Stopwatch, params_of
+from uppnet.bench.method_types import (AcceptanceParams, MethodResult, PreparedMapRegistration,
+                                       Stopwatch, params_of)
 
 
 @dataclass(frozen=True)
@@ -219,20 +220,31 @@ class _Candidate:
 
 
 class BevCorrelativeSearch(PreparedMapRegistration):
-    """The BEV correlative search (see the module docstring). Supports a map cache."""
+    """The BEV correlative search (see the module docstring). Supports a map cache.
+
+    The score is the winner's ICP fitness; the answer is accepted by ``acceptance`` on it.
+    """
 
     supports_map_cache = True
+    score_kind = "fitness"
 
-    def __init__(self, params: BevParams = BevParams(), name: str = "bev") -> None:
+    def __init__(self, params: BevParams = BevParams(), name: str = "bev",
+                 acceptance: AcceptanceParams = AcceptanceParams()) -> None:
         self.name = name
         self.bev = params
+        self.acceptance = acceptance
+
+    @property
+    def acceptance_rule(self) -> str:
+        """One line for the tables: the rule on the winner's ICP fitness."""
+        return self.acceptance.rule()
 
     @property
     def params(self) -> dict:
-        return params_of(self.bev)
+        return params_of(self.bev, self.acceptance)
 
     def parameter_sets(self) -> dict[str, str]:
-        return {"BevParams": "bev"}
+        return {"BevParams": "bev", "AcceptanceParams": "acceptance"}
 
     # map side -----------------------------------------------------------------------------
     def prepare_map(self, map_points: np.ndarray, timer: Stopwatch | None = None) -> PreparedBevMap:
@@ -293,7 +305,9 @@ class BevCorrelativeSearch(PreparedMapRegistration):
                                        centre, radius, candidates)
         extra = {"candidates": tried, "fitness": best[1], "inlier_rmse": best[2],
                  "query_radius": radius, "map_grid_shape": list(prepared.grid.shape)}
-        return MethodResult(best[0], None, timer.timings, extra)
+        return MethodResult(best[0], None, timer.timings, extra,
+                            accepted=self.acceptance.accepts(best[1]),
+                            score=max(float(best[1]), 0.0))  # -1: no candidate was refined
 
     def _search(self, prepared: PreparedBevMap, structure_xy: np.ndarray, radius: float,
                 timer: Stopwatch) -> list[_Candidate]:

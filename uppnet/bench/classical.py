@@ -21,7 +21,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from uppnet.bench.method_types import MethodResult, PreparedMapRegistration, Stopwatch, params_of
+from uppnet.bench.method_types import (AcceptanceParams, MethodResult, PreparedMapRegistration,
+                                       Stopwatch, params_of)
 
 reg = o3d.pipelines.registration
 
@@ -149,6 +150,9 @@ def refine_icp(query_cloud: Any, map_cloud: Any, initial: np.ndarray, params: Ic
 class FeatureRegistration(PreparedMapRegistration):
     """FPFH + RANSAC or FPFH + FGR, optionally + ICP. Supports a map cache.
 
+    The score is the final stage's fitness (the ICP's when it ran, else the global solver's);
+    the answer is accepted by ``acceptance`` (``AcceptanceParams``) on that fitness.
+
     Args:
         name: row name.
         solver: "ransac" or "fgr".
@@ -156,26 +160,35 @@ class FeatureRegistration(PreparedMapRegistration):
     """
 
     supports_map_cache = True
+    score_kind = "fitness"
 
     def __init__(self, name: str, solver: str, icp: bool,
                  features: FeatureParams = FeatureParams(), ransac: RansacParams = RansacParams(),
-                 fgr: FgrParams = FgrParams(), icp_params: IcpParams = IcpParams()) -> None:
+                 fgr: FgrParams = FgrParams(), icp_params: IcpParams = IcpParams(),
+                 acceptance: AcceptanceParams = AcceptanceParams()) -> None:
         if solver not in ("ransac", "fgr"):
             raise ValueError(f"solver must be 'ransac' or 'fgr', got {solver!r}")
         self.name, self.solver, self.icp = name, solver, icp
         self.features, self.ransac, self.fgr, self.icp_params = features, ransac, fgr, icp_params
+        self.acceptance = acceptance
+
+    @property
+    def acceptance_rule(self) -> str:
+        """One line for the tables: the rule on the final fitness."""
+        return self.acceptance.rule()
 
     @property
     def params(self) -> dict:
         parts: list[object] = [self.features, self.ransac if self.solver == "ransac" else self.fgr]
         if self.icp:
             parts.append(self.icp_params)
+        parts.append(self.acceptance)
         return {"solver": self.solver, "icp": self.icp, **params_of(*parts)}
 
     def parameter_sets(self) -> dict[str, str]:
         """Attribute name of each parameter dataclass, keyed by its class name (for overrides)."""
         return {"FeatureParams": "features", "RansacParams": "ransac", "FgrParams": "fgr",
-                "IcpParams": "icp_params"}
+                "IcpParams": "icp_params", "AcceptanceParams": "acceptance"}
 
     def prepare_map(self, map_points: np.ndarray, timer: Stopwatch | None = None) -> PreparedCloud:
         timer = timer if timer is not None else Stopwatch()
@@ -218,14 +231,15 @@ class FeatureRegistration(PreparedMapRegistration):
             # Outside the timed stages: the putative matches FGR starts from, for the inlier ratio.
             pairs = putative_correspondences(query, prepared_map, self.features.matching_workers)
         transformation = np.asarray(result.transformation, dtype=np.float64).copy()
-        extra["global_fitness"] = float(result.fitness)
+        extra["global_fitness"] = fitness = float(result.fitness)
         if self.icp:
             with timer.stage("icp"):
                 refined = refine_icp(query.cloud, prepared_map.cloud, transformation, self.icp_params)
             transformation = np.asarray(refined.transformation, dtype=np.float64).copy()
-            extra["icp_fitness"] = float(refined.fitness)
+            extra["icp_fitness"] = fitness = float(refined.fitness)
         correspondences = (query.points[pairs[:, 0]], prepared_map.points[pairs[:, 1]])
-        return MethodResult(transformation, correspondences, timer.timings, extra)
+        return MethodResult(transformation, correspondences, timer.timings, extra,
+                            accepted=self.acceptance.accepts(fitness), score=fitness)
 
 
 def build(kind: str) -> FeatureRegistration:

@@ -2,12 +2,16 @@
 
     uppnet-bench run      [--index PAIRS.jsonl ...] [--methods a,b] [--limit N] [--out DIR] ...
     uppnet-bench scaling  [--index PAIRS.jsonl] [--methods bev,fpfh_ransac] [--tiles 1,2,4] ...
+    uppnet-bench tilt     [--real KITTI_ROOT] [--angles 0,10,20,30,45,60,90] [--out DIR] ...
     uppnet-bench report   [--out DIR]        (tables, JSON, Markdown, plots from DIR/pairs.jsonl)
     uppnet-bench methods                     (the registry, with availability)
 
 ``run`` appends every finished (method, index, pair) to DIR/pairs.jsonl and skips those already
-there, so an interrupted run resumes; then it writes DIR/summary.json, DIR/results.md and
-DIR/recall_vs_imbalance.png and prints the table.
+there, so an interrupted run resumes; then it writes DIR/summary.json, DIR/results.md,
+DIR/recall_vs_imbalance.png and, for the methods with a score, DIR/pr_curve.png and
+DIR/reliability.png, and prints the tables. Negative pairs (``uppnet-data negatives``) are given
+as one more ``--index``. ``tilt`` tips the real excerpt's queries and writes DIR/tilt.json and
+DIR/rr_vs_tilt.png (default DIR results/bench/tilt).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from uppnet_runtime.errors import UppnetError
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = Path("results/bench")
+DEFAULT_TILT_OUT = DEFAULT_OUT / "tilt"
 # The test split at range 300 / hop 10, where the data tools write it.
 DEFAULT_INDEX_CANDIDATES = (REPO / "data" / "kitti-upp" / "test" / "pairs.jsonl",
                             REPO.parent / "data" / "kitti-upp" / "test" / "pairs.jsonl")
@@ -70,6 +75,31 @@ def _parser() -> argparse.ArgumentParser:
                      help="never reuse a method's map work (latency cold only)")
     run.add_argument("--fresh", action="store_true",
                      help="discard earlier results in --out instead of resuming")
+    run.add_argument("--no-proposal-recall", action="store_true",
+                     help="skip the ONNX rows' submap ranking (proposal recall; it reruns the "
+                          "query's backbone and attention after each timed call)")
+
+    tilt = commands.add_parser("tilt", help="RR against the query's tilt on the real excerpt")
+    tilt.add_argument("--real", type=Path, default=None, metavar="KITTI_ROOT",
+                      help=f"real KITTI excerpt (default {DEFAULT_REAL_EXCERPT}; skipped when "
+                           "the default is absent)")
+    tilt.add_argument("--angles", default=None,
+                      help="tilt angles in degrees (default 0,10,20,30,45,60,90)")
+    tilt.add_argument("--repeats", type=int, default=None,
+                      help="random (yaw, axis, offset) draws per frame (default 1)")
+    tilt.add_argument("--methods", default=None,
+                      help="comma-separated method names (default uppnet_onnx,uppnet_onnx_no_level)")
+    tilt.add_argument("--model-dir", type=Path, default=None,
+                      help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
+    tilt.add_argument("--checkpoint", type=Path, default=None,
+                      help="training checkpoint, for torch rows named in --methods")
+    tilt.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
+    tilt.add_argument("--seed", type=int, default=0)
+    tilt.add_argument("--threads", type=int, default=1)
+    tilt.add_argument("--out", type=Path, default=DEFAULT_TILT_OUT)
+    tilt.add_argument("--fresh", action="store_true",
+                      help="discard earlier results in --out instead of resuming")
+    tilt.add_argument("--no-progress", action="store_true")
 
     scaling = commands.add_parser("scaling", help="time and memory against map size")
     common(scaling)
@@ -156,7 +186,8 @@ def _build_methods(args, default: str) -> tuple[list, dict[str, str]]:
     checkpoint = args.checkpoint
     if checkpoint is None and DEFAULT_CHECKPOINT.is_file():
         checkpoint = DEFAULT_CHECKPOINT
-    sources = MethodSources(checkpoint=checkpoint, model_dir=model_dir)
+    sources = MethodSources(checkpoint=checkpoint, model_dir=model_dir,
+                            proposal_recall=not getattr(args, "no_proposal_recall", False))
     methods, skipped = [], {}
     known = set(METHODS)
     for text in args.param:
@@ -182,10 +213,8 @@ def _settings(args, methods, indexes: list[str]) -> dict:
 
 
 def _run(args) -> int:
-    from uppnet.bench import report
-    from uppnet.bench.evaluate import (RESULTS_FILE, ResultStore, aggregate, pairs_from_index,
-                                       run_benchmark, runtime_ratios)
-    from uppnet.bench.methods import METHODS, CLASSICAL_METHODS
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, pairs_from_index, run_benchmark
+    from uppnet.bench.methods import METHODS
 
     methods, skipped = _build_methods(args, ",".join(METHODS))
     if not methods:
@@ -217,20 +246,34 @@ def _run(args) -> int:
                   progress=not args.no_progress)
     wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
     rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+    settings = _settings(args, methods, indexes)
+    settings["map_cache"] = not args.no_cache
+    settings["proposal_recall"] = not args.no_proposal_recall
+    _write_outputs(args.out, rows, settings, skipped)
+    return 0
+
+
+def _write_outputs(out: Path, rows: list[dict], settings: dict, skipped: dict | None = None) -> None:
+    """The tables, summary.json, results.md and the plots of ``rows``; prints the tables."""
+    from uppnet.bench import report
+    from uppnet.bench.evaluate import aggregate, runtime_ratios, score_curves
+    from uppnet.bench.methods import CLASSICAL_METHODS, METHODS
+
     order = list(CLASSICAL_METHODS) + [m for m in METHODS if m not in CLASSICAL_METHODS]
     table = aggregate(rows, order)
     ratios = runtime_ratios(rows)
-    settings = _settings(args, methods, indexes)
-    settings["map_cache"] = not args.no_cache
-    report.write_summary(args.out, table, settings, ratios, skipped)
-    report.plot_recall_vs_imbalance(table, rows, args.out / "recall_vs_imbalance.png")
-    print(report.format_table(table))
+    curves = score_curves(rows, order)
+    report.write_summary(out, table, settings, ratios, skipped, curves=curves)
+    written = [out / "summary.json", out / "results.md",
+               report.plot_recall_vs_imbalance(table, rows, out / "recall_vs_imbalance.png")]
+    if curves:
+        written += [report.plot_precision_recall(curves, out / "pr_curve.png"),
+                    report.plot_reliability(curves, out / "reliability.png")]
+    print(report.format_table(table, curves))
     for ratio in ratios:
         print(f"ONNX / torch eager median latency: {ratio['ratio']:.2f} "
               f"({ratio['num_pairs']} pairs, {Path(ratio['index']).parent.name})")
-    print(f"wrote {args.out / 'summary.json'}, {args.out / 'results.md'}, "
-          f"{args.out / 'recall_vs_imbalance.png'}")
-    return 0
+    print("wrote " + ", ".join(str(path) for path in written))
 
 
 def _scaling(args) -> int:
@@ -266,8 +309,7 @@ def _scaling(args) -> int:
 
 def _report(args) -> int:
     from uppnet.bench import report
-    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, aggregate, runtime_ratios
-    from uppnet.bench.methods import CLASSICAL_METHODS, METHODS
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore
 
     path = args.out / RESULTS_FILE
     if not path.is_file():
@@ -275,9 +317,6 @@ def _report(args) -> int:
     rows = ResultStore(path).rows
     if not rows:
         raise UppnetError("the results file holds no rows", path)
-    order = list(CLASSICAL_METHODS) + [m for m in METHODS if m not in CLASSICAL_METHODS]
-    table = aggregate(rows, order)
-    ratios = runtime_ratios(rows)
     previous = {}
     summary = args.out / "summary.json"
     if summary.is_file():
@@ -285,12 +324,60 @@ def _report(args) -> int:
             previous = json.loads(summary.read_text()).get("settings", {})
         except json.JSONDecodeError:
             previous = {}
-    report.write_summary(args.out, table, previous or {"command": "report"}, ratios)
-    report.plot_recall_vs_imbalance(table, rows, args.out / "recall_vs_imbalance.png")
-    print(report.format_table(table))
+    _write_outputs(args.out, rows, previous or {"command": "report"})
     if args.readme is not None:
         report.splice_into_readme(args.readme, (args.out / "results.md").read_text())
         print(f"updated {args.readme}")
+    return 0
+
+
+def _tilt(args) -> int:
+    import dataclasses
+
+    from uppnet.bench import report
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, _jsonable, run_benchmark
+    from uppnet.bench.real import RealPairParams, excerpt_available, tilted_pairs
+    from uppnet.bench.tilt import DEFAULT_METHODS, TiltParams, format_tilt, summarize_tilt
+
+    root = args.real if args.real is not None else DEFAULT_REAL_EXCERPT
+    if not excerpt_available(root):
+        if args.real is not None:
+            raise UppnetError("real KITTI excerpt not found", root)
+        print(f"tilt skipped: no real KITTI excerpt at {root}", file=sys.stderr)
+        return 0
+    params = TiltParams()
+    if args.angles is not None:
+        try:
+            angles = tuple(float(a) for a in args.angles.split(",") if a.strip())
+        except ValueError:
+            raise UppnetError(f"--angles must be numbers like 0,10,20, got {args.angles!r}") from None
+        params = TiltParams(angles_deg=angles, repeats=params.repeats)
+    if args.repeats is not None:
+        params = TiltParams(angles_deg=params.angles_deg, repeats=args.repeats)
+    methods, skipped = _build_methods(args, ",".join(DEFAULT_METHODS))
+    if not methods:
+        raise UppnetError("no method can run (see the messages above)")
+    pairs = tilted_pairs(root, params.angles_deg, RealPairParams(), seed=args.seed,
+                         repeats=params.repeats)
+    results_path = args.out / RESULTS_FILE
+    if args.fresh and results_path.exists():
+        results_path.unlink()
+    store = ResultStore(results_path)
+    run_benchmark(methods, pairs, store, seed=args.seed, progress=not args.no_progress)
+    wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
+    rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+    tilt = summarize_tilt(rows, [m.name for m in methods])
+    settings = {"command": "tilt", "real": str(Path(root).resolve()), "seed": args.seed,
+                "threads": args.threads, "angles_deg": list(params.angles_deg),
+                "repeats": params.repeats, "real_pairs": dataclasses.asdict(RealPairParams()),
+                "methods": {m.name: m.params for m in methods}}
+    document = {"machine": report.machine_info(), "git_commit": report.git_commit(),
+                "settings": settings, "skipped_methods": skipped, "tilt": tilt}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "tilt.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
+    report.plot_tilt(tilt, args.out / "rr_vs_tilt.png")
+    print(format_tilt(tilt))
+    print(f"wrote {args.out / 'tilt.json'}, {args.out / 'rr_vs_tilt.png'}")
     return 0
 
 
@@ -314,7 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)
-        handler = {"run": _run, "scaling": _scaling, "report": _report, "methods": _methods}
+        handler = {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report,
+                   "methods": _methods}
         return handler[args.command](args)
     except UppnetError as exc:
         print(f"error: {exc}", file=sys.stderr)

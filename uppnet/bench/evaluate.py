@@ -5,6 +5,12 @@ folder (flushed at once), so an interrupted run resumes where it stopped: pairs 
 are skipped. All methods see the same pairs, loaded once per pair, and the same metrics code
 (``uppnet_runtime.metrics``).
 
+Decisions: a row's ``registered`` says the pose is right (RE < 5 deg, TE < 2 m) whatever the
+method decided; ``accepted`` is the method's own decision (``MethodResult.accepted``; a method
+without a rule accepts every answer; a failed run accepts nothing). Negative pairs (a query of no
+place in its map, ``T`` None) are never right; on them only ``accepted`` counts, and the summary
+gives the false-accept rate. On positives it gives RR and "accepted and right" (AR).
+
 Latency: the wall time of every call. For a method with a map cache the map stage is measured once
 per map; a pair's "cold" latency is map stage + query stages, its "cached" latency the query stages
 only. Peak resident memory per pair: the kernel's high-water mark (VmHWM) reset before each call
@@ -26,7 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from uppnet.bench.method_types import ALWAYS_ACCEPTED
 from uppnet.bench.methods import Method, supports_map_cache
+from uppnet.bench.proposal import ProposalParams, proposal_row, summarize_proposals
+from uppnet.bench.scores import ScoreParams, score_summary
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.metrics import evaluate_registration, registration_recall
 
@@ -42,14 +51,16 @@ class BenchPair:
     """One map/query pair as the benchmark sees it.
 
     load_map / load_query: callables returning (N, 3) / (M, 3) float32. T: (4, 4) float64, query ->
-    map. map_key: identifies the map (pairs sharing it share a map cache entry).
+    map, or None for a negative pair. map_key: identifies the map (pairs sharing it share a map
+    cache entry). negative: the query shows no place of the map (T is None). labels: small
+    JSON values copied into the pair's rows (a negative's ``kind``, a tilt angle).
     """
 
     pair_id: str
     index: str
     load_map: Callable[[], np.ndarray]
     load_query: Callable[[], np.ndarray]
-    T: np.ndarray
+    T: np.ndarray | None
     map_key: str
     rho_s: float = math.nan
     rho_p: float = math.nan
@@ -58,11 +69,23 @@ class BenchPair:
     query_frame: int = -1
     range: int = -1
     hop: int = -1
+    negative: bool = False
+    labels: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.negative != (self.T is None):
+            raise UppnetError(f"pair {self.pair_id}: a negative pair has no T and a positive one "
+                              "needs one")
 
 
 def pairs_from_index(index_path: str | Path, limit: int | None = None,
                      range_: int | None = None, hop: int | None = None) -> list[BenchPair]:
-    """The pairs of a ``pairs.jsonl`` index (``uppnet.data.pairs.load_pairs``).
+    """The pairs of a ``pairs.jsonl`` index (``uppnet.data.pairs.load_pairs``), negatives
+    included (``negative`` True, T None, their ``kind`` in ``labels``).
+
+    A pair is named ``sequence/query_frame@map`` (negatives: ``sequence/query file@map``, since
+    clutter queries share a frame number); a name seen twice gets ``#k`` appended (k:
+    the pair's position in the whole index, so a ``limit`` subset keeps the names).
 
     Args:
         index_path: the index file.
@@ -73,23 +96,40 @@ def pairs_from_index(index_path: str | Path, limit: int | None = None,
     from uppnet.data.pairs import load_pairs
 
     index_path = Path(index_path)
-    records = load_pairs(index_path)
+    named = _named_records(load_pairs(index_path))
     if range_ is not None:
-        records = [r for r in records if int(r.range) == int(range_)]
+        named = [(n, r) for n, r in named if int(r.range) == int(range_)]
     if hop is not None:
-        records = [r for r in records if int(r.hop) == int(hop)]
-    records = evenly_spaced(records, limit)
+        named = [(n, r) for n, r in named if int(r.hop) == int(hop)]
+    named = evenly_spaced(named, limit)
     name = str(index_path.resolve())
     pairs = []
-    for record in records:
-        pair_id = f"{record.sequence}/{int(record.query_frame):06d}@{Path(record.map).name}"
+    for pair_id, record in named:
+        negative = bool(record.negative)
+        labels = {"kind": str(record.extra.get("kind", "negative"))} if negative else {}
         pairs.append(BenchPair(
             pair_id=pair_id, index=name, load_map=record.load_map, load_query=record.load_query,
-            T=np.asarray(record.T, dtype=np.float64), map_key=str(record.map),
+            T=None if negative else np.asarray(record.T, dtype=np.float64),
+            map_key=str(record.map),
             rho_s=float(record.rho_s), rho_p=float(record.rho_p), overlap=float(record.overlap),
             sequence=str(record.sequence), query_frame=int(record.query_frame),
-            range=int(record.range), hop=int(record.hop)))
+            range=int(record.range), hop=int(record.hop), negative=negative, labels=labels))
     return pairs
+
+
+def _named_records(records: Sequence) -> list[tuple[str, Any]]:
+    """(pair_id, record) of every record of an index, in order (``pairs_from_index``'s names;
+    a repeated name gets ``#k`` appended, k the record's 1-based position in the index)."""
+    named, seen = [], set()
+    for number, record in enumerate(records, start=1):
+        query_name = (Path(record.query).stem if record.negative
+                      else f"{int(record.query_frame):06d}")
+        pair_id = f"{record.sequence}/{query_name}@{Path(record.map).name}"
+        if pair_id in seen:
+            pair_id = f"{pair_id}#{number}"
+        seen.add(pair_id)
+        named.append((pair_id, record))
+    return named
 
 
 def evenly_spaced(items: Sequence, limit: int | None) -> list:
@@ -281,17 +321,22 @@ class _PreparedMap:
 
 
 def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query_points: np.ndarray,
-                  seed: int, cache: dict[str, _PreparedMap] | None) -> dict:
+                  seed: int, cache: dict[str, _PreparedMap] | None,
+                  proposal: ProposalParams = ProposalParams()) -> dict:
     """Run ``method`` on one pair and return its result row (see the module docstring).
 
     ``cache``: this method's map cache (one entry kept), or None to run ``register`` cold.
+    ``proposal``: how a positive pair's submap ranking (when the method gives one) is scored.
     """
     row: dict[str, Any] = {
         "method": method.name, "index": pair.index, "pair_id": pair.pair_id,
         "sequence": pair.sequence, "query_frame": pair.query_frame, "range": pair.range,
         "hop": pair.hop, "rho_s": pair.rho_s, "rho_p": pair.rho_p, "overlap": pair.overlap,
+        "negative": bool(pair.negative), **pair.labels,
         "num_map_points": int(map_points.shape[0]), "num_query_points": int(query_points.shape[0]),
         "seed": int(seed), "error": None,
+        "acceptance_rule": str(getattr(method, "acceptance_rule", ALWAYS_ACCEPTED)),
+        "score_kind": getattr(method, "score_kind", None),
     }
     try:
         if cache is not None and supports_map_cache(method):
@@ -331,26 +376,35 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
         raise
     except Exception as exc:  # a failing method on one pair is a failed registration, not a crash
         row.update(error=f"{type(exc).__name__}: {exc}".splitlines()[0], registered=False,
-                   re_deg=None, te_m=None, inlier_ratio=None, num_correspondences=None)
+                   accepted=False, score=None, re_deg=None, te_m=None, inlier_ratio=None,
+                   num_correspondences=None)
         return row
     correspondences = result.correspondences
     src, dst = (correspondences if correspondences is not None else (None, None))
+    row.update(accepted=True if result.accepted is None else bool(result.accepted),
+               score=None if result.score is None else float(result.score),
+               num_correspondences=None if src is None else int(src.shape[0]),
+               transformation=np.asarray(result.transformation, dtype=np.float64),
+               extra=result.extra)
+    if pair.T is None:
+        row.update(registered=False, re_deg=None, te_m=None, inlier_ratio=None)
+        return row
     metrics = evaluate_registration(result.transformation, pair.T, src, dst)
-    row.update(
-        registered=metrics.registered, re_deg=metrics.rotation_error_deg,
-        te_m=metrics.translation_error, inlier_ratio=metrics.inlier_ratio,
-        num_correspondences=None if src is None else int(src.shape[0]),
-        transformation=np.asarray(result.transformation, dtype=np.float64),
-        extra=result.extra)
+    row.update(registered=metrics.registered, re_deg=metrics.rotation_error_deg,
+               te_m=metrics.translation_error, inlier_ratio=metrics.inlier_ratio)
+    if result.proposal is not None:
+        row["proposal"] = proposal_row(result.proposal(), pair.T,
+                                       result.extra.get("submap_index"), proposal)
     return row
 
 
 def run_benchmark(methods: Sequence[Method], pairs: Sequence[BenchPair], store: ResultStore,
-                  seed: int = 0, use_map_cache: bool = True, progress: bool = True) -> list[dict]:
+                  seed: int = 0, use_map_cache: bool = True, progress: bool = True,
+                  proposal: ProposalParams = ProposalParams()) -> list[dict]:
     """Run every method on every pair not yet in ``store``; returns the new rows.
 
     Pairs are visited grouped by map (so a map cache is hit); each pair is loaded once for all
-    methods.
+    methods. ``proposal``: how submap rankings are scored (``evaluate_pair``).
     """
     from tqdm import tqdm
 
@@ -374,7 +428,7 @@ def run_benchmark(methods: Sequence[Method], pairs: Sequence[BenchPair], store: 
             for method in pending:
                 bar.set_postfix_str(f"{method.name} {pair.pair_id}", refresh=False)
                 cache = caches[method.name] if use_map_cache else None
-                row = evaluate_pair(method, pair, map_points, query_points, seed, cache)
+                row = evaluate_pair(method, pair, map_points, query_points, seed, cache, proposal)
                 store.append(row)
                 new_rows.append(row)
                 bar.update(1)
@@ -400,32 +454,60 @@ def _quantile(values: Iterable, q: float) -> float | None:
     return float(np.quantile(array, q)) if array.size else None
 
 
-def summarize_rows(rows: Sequence[dict]) -> dict:
+def _share(count: int, total: int) -> float | None:
+    return float(count / total) if total else None
+
+
+def summarize_rows(rows: Sequence[dict], proposal: ProposalParams = ProposalParams(),
+                   scores: ScoreParams = ScoreParams()) -> dict:
     """One benchmark row from per-pair rows of one method on one pair set.
 
-    RR over all pairs (failed runs count as not registered); mean RE and TE over the registered
-    pairs only; IR averaged over the pairs that have correspondences; rho_s / rho_p averaged over
-    all pairs; latency median / p90 (cold, cached where measured) and per stage; peak RSS.
+    On the positive pairs: RR (pose right, whatever the decision; failed runs count as not
+    registered), AR (accepted and right), mean RE and TE over the right poses, IR averaged over the
+    pairs that have correspondences, rho_s / rho_p averaged (over all pairs when there are no
+    positives); proposal recall where the rows carry one. On the negatives: how many the method
+    accepted and the false-accept rate (None without negatives). Over all pairs: the score's
+    AUC-PR and ECE (``uppnet.bench.scores``; None for a method without a score), latency median /
+    p90 (cold, cached where measured) and per stage, peak RSS, and the acceptance rule.
     """
     if not rows:
         raise UppnetError("cannot summarise zero pairs")
-    registered = [r for r in rows if r.get("registered")]
-    ratios = [r.get("inlier_ratio") for r in rows if r.get("inlier_ratio") is not None]
+    positives = [r for r in rows if not r.get("negative")]
+    negatives = [r for r in rows if r.get("negative")]
+    registered = [r for r in positives if r.get("registered")]
+    accepted_right = [r for r in registered if r.get("accepted", True)]
+    false_accepts = [r for r in negatives if r.get("accepted", True)]
+    ratios = [r.get("inlier_ratio") for r in positives if r.get("inlier_ratio") is not None]
+    imbalance_rows = positives or rows
     stages: dict[str, list[float]] = {}
     for row in rows:
         for stage, seconds in (row.get("timings") or {}).items():
             stages.setdefault(stage, []).append(seconds)
     cached = [r.get("latency_cached_s") for r in rows if r.get("latency_cached_s") is not None]
+    rules = list(dict.fromkeys(str(r.get("acceptance_rule") or ALWAYS_ACCEPTED) for r in rows))
+    score = score_summary(rows, scores)
     return {
         "num_pairs": len(rows),
+        "num_positives": len(positives),
+        "num_negatives": len(negatives),
         "num_errors": sum(1 for r in rows if r.get("error")),
         "num_registered": len(registered),
-        "rr": registration_recall(bool(r.get("registered")) for r in rows),
+        "num_accepted_right": len(accepted_right),
+        "num_false_accepts": len(false_accepts),
+        "rr": (registration_recall(bool(r.get("registered")) for r in positives)
+               if positives else None),
+        "ar": _share(len(accepted_right), len(positives)),
+        "fa_rate": _share(len(false_accepts), len(negatives)),
+        "acceptance_rule": "; ".join(rules),
+        "score_kind": next((r.get("score_kind") for r in rows if r.get("score_kind")), None),
+        "ap": None if score is None else score["ap"],
+        "ece": None if score is None else score["ece"],
+        "proposal": summarize_proposals(positives, proposal),
         "re_deg": _mean(r["re_deg"] for r in registered),
         "te_m": _mean(r["te_m"] for r in registered),
         "ir": _mean(ratios) if ratios else None,
-        "rho_s": _mean(r.get("rho_s") for r in rows),
-        "rho_p": _mean(r.get("rho_p") for r in rows),
+        "rho_s": _mean(r.get("rho_s") for r in imbalance_rows),
+        "rho_p": _mean(r.get("rho_p") for r in imbalance_rows),
         "latency_cold_median_s": _quantile((r.get("latency_cold_s") for r in rows), 0.5),
         "latency_cold_p90_s": _quantile((r.get("latency_cold_s") for r in rows), 0.9),
         "latency_cached_median_s": _quantile(cached, 0.5) if cached else None,
@@ -436,6 +518,25 @@ def summarize_rows(rows: Sequence[dict]) -> dict:
                             if _finite(r.get("peak_rss_mb") for r in rows).size else None),
         "peak_rss_median_mb": _quantile((r.get("peak_rss_mb") for r in rows), 0.5),
     }
+
+
+def score_curves(rows: Sequence[dict], method_order: Sequence[str] = (),
+                 params: ScoreParams = ScoreParams()) -> dict[str, dict]:
+    """method -> ``score_summary`` over all of that method's rows (every pair set of the run,
+    positives and negatives pooled), for the methods that report a score."""
+    by_method: dict[str, list[dict]] = {}
+    for row in rows:
+        by_method.setdefault(row["method"], []).append(row)
+    order = {name: i for i, name in enumerate(method_order)}
+    out = {}
+    for method in sorted(by_method, key=lambda m: (order.get(m, len(order)), m)):
+        summary = score_summary(by_method[method], params)
+        if summary is not None:
+            method_rows = by_method[method]
+            summary["score_kind"] = next((r.get("score_kind") for r in method_rows
+                                          if r.get("score_kind")), None)
+            out[method] = summary
+    return out
 
 
 def aggregate(rows: Sequence[dict], method_order: Sequence[str] = ()) -> list[dict]:

@@ -16,8 +16,9 @@ import numpy as np
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.timing import Stopwatch
 
-__all__ = ["MAP_STAGE_PREFIX", "Method", "MapCachingMethod", "MethodResult", "MethodUnavailable",
-           "PreparedMapRegistration", "Stopwatch", "params_of", "replace_param"]
+__all__ = ["ALWAYS_ACCEPTED", "AcceptanceParams", "MAP_STAGE_PREFIX", "Method", "MapCachingMethod",
+           "MethodResult", "MethodUnavailable", "PreparedMapRegistration", "Stopwatch", "params_of",
+           "replace_param"]
 
 # Stage names with this prefix depend on the map only; a map cache removes them from the latency.
 MAP_STAGE_PREFIX = "map_"
@@ -35,16 +36,53 @@ class MethodResult:
         timings: stage name -> seconds. Stages whose name starts with ``map_`` depend on the map
             only (a map cache skips them).
         extra: small JSON-serialisable diagnostics (fitness, candidate counts, flags).
+        accepted: the method's own decision that its pose is an answer (our rows: the runtime's
+            ``registered``; classical rows: their fitness rule); None = the method has no rule, so
+            every answer counts as accepted.
+        score: how sure the method is, in [0, 1] (our rows: the calibrated confidence, None for a
+            model without calibration; classical rows: their fitness), or None without one.
+        proposal: a zero-argument callable returning the pair's submap ranking
+            (``uppnet.bench.proposal.ProposalRanking``), called by the evaluator after the timed
+            call, for the proposal recall; None for methods without a submap proposal.
     """
 
     transformation: np.ndarray
     correspondences: tuple[np.ndarray, np.ndarray] | None = None
     timings: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    accepted: bool | None = None
+    score: float | None = None
+    proposal: Any = None
+
+
+# What a row says about a method that has no acceptance rule of its own.
+ALWAYS_ACCEPTED = "none (every answer accepted)"
+
+
+@dataclass(frozen=True)
+class AcceptanceParams:
+    """The acceptance rule of a classical method: its answer is accepted when its fitness (the
+    share of the downsampled query within the solver's inlier distance of the map under the
+    pose) exceeds ``min_fitness``. The default 0 accepts every pose the solver found inliers for
+    and refuses only "no solution" (open3d's identity answer with fitness 0); the score curves
+    (precision-recall over the fitness) show what any other threshold would give."""
+
+    min_fitness: float = 0.0
+
+    def rule(self) -> str:
+        """The rule in one line, for the tables."""
+        return f"fitness > {self.min_fitness:g}"
+
+    def accepts(self, fitness: float) -> bool:
+        return bool(fitness > self.min_fitness)
 
 
 @runtime_checkable
 class Method(Protocol):
+    """A benchmark method. Optional attributes: ``acceptance_rule`` (one line: how the method
+    decides to accept its answer; ``ALWAYS_ACCEPTED`` when absent) and ``score_kind`` (what its
+    ``MethodResult.score`` is, e.g. "confidence" or "fitness"; None when it has no score)."""
+
     name: str
     params: dict
 

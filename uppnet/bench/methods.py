@@ -36,7 +36,9 @@ __all__ = ["CLASSICAL_METHODS", "MAP_STAGE_PREFIX", "METHODS", "MapCachingMethod
 
 
 def _from_registration_result(result: Any, timings: dict[str, float]) -> MethodResult:
-    """Convert a ``uppnet_runtime.result.RegistrationResult`` into a MethodResult."""
+    """Convert a ``uppnet_runtime.result.RegistrationResult`` into a MethodResult: accepted = its
+    ``registered`` decision, score = its calibrated ``confidence`` (None without calibration);
+    the winner's evidence goes into ``extra``."""
     correspondences = getattr(result, "correspondences", None)
     if correspondences is not None:
         src, dst = correspondences
@@ -45,14 +47,22 @@ def _from_registration_result(result: Any, timings: dict[str, float]) -> MethodR
             correspondences = None
     stage_timings = {str(k): float(v) for k, v in dict(getattr(result, "timings", {}) or {}).items()}
     stage_timings.update(timings)
-    extra = {"registered_flag": bool(getattr(result, "registered", False)),
+    registered = bool(getattr(result, "registered", False))
+    confidence = getattr(result, "confidence", None)
+    extra = {"registered_flag": registered,
              "inlier_count": int(getattr(result, "inlier_count", 0) or 0),
-             "inlier_ratio_method": float(getattr(result, "inlier_ratio", 0.0) or 0.0)}
+             "inlier_ratio_method": float(getattr(result, "inlier_ratio", 0.0) or 0.0),
+             "reason": str(getattr(result, "reason", "")),
+             "confidence": None if confidence is None else float(confidence)}
+    evidence = dict(getattr(result, "evidence", {}) or {})
+    if evidence.get("winner"):
+        extra["evidence"] = evidence["winner"]
     submap = getattr(result, "submap_index", None)
     if submap is not None:
         extra["submap_index"] = int(submap)
     return MethodResult(np.asarray(result.transformation, dtype=np.float64), correspondences,
-                        stage_timings, extra)
+                        stage_timings, extra, accepted=registered,
+                        score=None if confidence is None else float(confidence))
 
 
 class TorchReferenceMethod:
@@ -61,6 +71,9 @@ class TorchReferenceMethod:
     ``use_submaps`` / ``use_structured`` switch off the submap proposal and the structured matching
     (the paper's ablation rows).
     """
+
+    acceptance_rule = "the reference pipeline's registered decision"
+    score_kind = "confidence"
 
     def __init__(self, checkpoint: str | Path | None, use_submaps: bool = True,
                  use_structured: bool = True, name: str = "uppnet_torch") -> None:
@@ -113,13 +126,22 @@ class OnnxRuntimeMethod:
 
     The map side (pyramid, backbone, normals) is prepared once with ``Registrar.index_map`` and
     reused (the map's backbone output does not depend on the query), so the benchmark reports
-    cold and cached latency. ``use_submaps`` / ``use_structured`` give the ablation rows.
+    cold and cached latency. ``use_submaps`` / ``use_structured`` give the ablation rows,
+    ``level`` False the row without levelling (both clouds keep their z axis as up).
+
+    Accepted = the runtime's ``registered``; score = its calibrated confidence (None for a
+    model without calibration). With ``proposal_recall`` (and submaps on) every answer also
+    carries a callable that computes the proposal's full ranking
+    (``uppnet.bench.proposal.rank_proposal``); the evaluator calls it after the timed call.
     """
 
     supports_map_cache = True
+    acceptance_rule = "the runtime's registered decision"
+    score_kind = "confidence"
 
     def __init__(self, model_dir: str | Path | None, use_submaps: bool = True,
-                 use_structured: bool = True, name: str = "uppnet_onnx") -> None:
+                 use_structured: bool = True, name: str = "uppnet_onnx", level: bool = True,
+                 proposal_recall: bool = True) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -134,26 +156,38 @@ class OnnxRuntimeMethod:
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
-        self.use_submaps, self.use_structured = use_submaps, use_structured
+        self.use_submaps, self.use_structured, self.level = use_submaps, use_structured, level
+        self.proposal_recall = proposal_recall and use_submaps
         self.params = {"model_dir": str(model_dir), "use_submaps": use_submaps,
-                       "use_structured": use_structured, "refine": True}
+                       "use_structured": use_structured, "level": level, "refine": True,
+                       "calibrated": self.registrar.manifest.calibration is not None}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+        """Cold: the map's index and the query, timed together (what ``register`` does inside)."""
         start = time.perf_counter()
-        result = self.registrar.register(map_points, query_points, seed=seed,
-                                         use_submaps=self.use_submaps,
-                                         use_structured=self.use_structured)
-        return _from_registration_result(result, {"total_call": time.perf_counter() - start})
+        prepared = self.prepare_map(map_points)
+        map_seconds = time.perf_counter() - start
+        result = self.register_prepared(prepared, query_points, seed)
+        result.timings["map_index"] = map_seconds
+        result.timings["total_call"] += map_seconds
+        return result
 
     def prepare_map(self, map_points: np.ndarray) -> Any:
-        return self.registrar.index_map(map_points)
+        return self.registrar.index_map(map_points, level=self.level)
 
     def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int) -> MethodResult:
         start = time.perf_counter()
         result = self.registrar.register(None, query_points, seed=seed, map_cache=prepared_map,
                                          use_submaps=self.use_submaps,
-                                         use_structured=self.use_structured)
-        return _from_registration_result(result, {"total_call": time.perf_counter() - start})
+                                         use_structured=self.use_structured, level=self.level)
+        converted = _from_registration_result(result, {"total_call": time.perf_counter() - start})
+        if self.proposal_recall:
+            from uppnet.bench.proposal import rank_proposal
+
+            def ranking(cache=prepared_map, query=query_points):
+                return rank_proposal(self.registrar, cache, query, level=self.level)
+            converted.proposal = ranking
+        return converted
 
 
 # --------------------------------------------------------------------------------------------
@@ -162,10 +196,12 @@ class OnnxRuntimeMethod:
 
 @dataclass(frozen=True)
 class MethodSources:
-    """Where our own method's rows get their model: a training checkpoint and an exported folder."""
+    """Where our own method's rows get their model: a training checkpoint and an exported folder;
+    ``proposal_recall``: the ONNX rows also rank every submap for the proposal recall."""
 
     checkpoint: Path | None = None
     model_dir: Path | None = None
+    proposal_recall: bool = True
 
 
 def _classical(kind: str) -> Callable[[MethodSources], Method]:
@@ -184,9 +220,11 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
     return build
 
 
-def _onnx(use_submaps: bool, use_structured: bool, name: str) -> Callable[[MethodSources], Method]:
+def _onnx(use_submaps: bool, use_structured: bool, name: str,
+          level: bool = True) -> Callable[[MethodSources], Method]:
     def build(sources: MethodSources) -> Method:
-        return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name)
+        return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name, level=level,
+                                 proposal_recall=sources.proposal_recall)
     return build
 
 
@@ -203,6 +241,8 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
                               "UPPNet ONNX runtime, without submap proposal"),
     "uppnet_onnx_no_structured": (_onnx(True, False, "uppnet_onnx_no_structured"),
                                   "UPPNet ONNX runtime, without structured matching"),
+    "uppnet_onnx_no_level": (_onnx(True, True, "uppnet_onnx_no_level", level=False),
+                             "UPPNet ONNX runtime, without levelling (level=False)"),
     "uppnet_torch": (_torch(True, True, "uppnet_torch"), "UPPNet, torch reference pipeline"),
     "uppnet_torch_no_submap": (_torch(False, True, "uppnet_torch_no_submap"),
                                "UPPNet torch, without submap proposal"),

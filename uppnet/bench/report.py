@@ -32,16 +32,61 @@ def index_label(row: dict) -> str:
     return name
 
 
-COLUMNS = ("method", "pairs", "rho_s", "rho_p", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
-           "cold med (s)", "cold p90 (s)", "cached med (s)", "peak RSS (MiB)")
+COLUMNS = ("method", "pairs", "neg", "rho_s", "rho_p", "RR (%)", "AR (%)", "FA (%)", "TE (m)",
+           "RE (deg)", "IR (%)", "cold med (s)", "cold p90 (s)", "cached med (s)", "peak RSS (MiB)")
 
 
 def table_cells(row: dict) -> list[str]:
-    return [row["method"], str(row["num_pairs"]), _fmt(row["rho_s"], 1), _fmt(row["rho_p"], 1),
-            _fmt(row["rr"], 1, 100.0), _fmt(row["te_m"]), _fmt(row["re_deg"]),
+    return [row["method"], str(row.get("num_positives", row["num_pairs"])),
+            str(row.get("num_negatives", 0)), _fmt(row["rho_s"], 1), _fmt(row["rho_p"], 1),
+            _fmt(row["rr"], 1, 100.0), _fmt(row.get("ar"), 1, 100.0),
+            _fmt(row.get("fa_rate"), 1, 100.0), _fmt(row["te_m"]), _fmt(row["re_deg"]),
             _fmt(row["ir"], 1, 100.0), _fmt(row["latency_cold_median_s"], 2),
             _fmt(row["latency_cold_p90_s"], 2), _fmt(row["latency_cached_median_s"], 2),
             _fmt(row["peak_rss_max_mb"], 0)]
+
+
+DECISION_COLUMNS = ("method", "acceptance rule", "score", "samples", "right", "negatives",
+                    "AUC-PR", "ECE")
+
+
+def decision_cells(method: str, rule: str, curve: dict | None) -> list[str]:
+    """One line of the decisions-and-scores table (``curve``: ``score_curves``' entry or None)."""
+    if curve is None:
+        return [method, rule, "-", "-", "-", "-", "-", "-"]
+    return [method, rule, str(curve.get("score_kind") or "-"), str(curve["num_samples"]),
+            str(curve["num_right"]), str(curve["num_negatives"]), _fmt(curve["ap"]),
+            _fmt(curve["ece"])]
+
+
+def _proposal_columns(ks: Sequence[int]) -> tuple[str, ...]:
+    return (("method", "pairs") + tuple(f"best@{k} (%)" for k in ks)
+            + tuple(f"half@{k} (%)" for k in ks) + ("submaps", "chosen in top-k (%)"))
+
+
+def proposal_cells(row: dict, ks: Sequence[int]) -> list[str]:
+    """One line of the proposal recall table from a benchmark row with a ``proposal`` summary."""
+    summary = row["proposal"]
+    return ([row["method"], str(summary["num_ranked"])]
+            + [_fmt(summary.get(f"recall_best_at_{k}"), 1, 100.0) for k in ks]
+            + [_fmt(summary.get(f"recall_half_at_{k}"), 1, 100.0) for k in ks]
+            + [_fmt(summary["mean_num_submaps"], 1), _fmt(summary["chosen_in_proposed"], 1, 100.0)])
+
+
+def _recall_ks(table: Sequence[dict]) -> tuple[int, ...]:
+    """The k of the proposal recall columns present in the table (sorted)."""
+    ks = set()
+    for row in table:
+        for key in (row.get("proposal") or {}):
+            if key.startswith("recall_best_at_"):
+                ks.add(int(key.rsplit("_", 1)[1]))
+    return tuple(sorted(ks))
+
+
+def _markdown_table(columns: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
+    return (["| " + " | ".join(columns) + " |",
+             "|" + "|".join(["---"] + ["---:"] * (len(columns) - 1)) + "|"]
+            + ["| " + " | ".join(line) + " |" for line in lines])
 
 
 def _grouped(table: Sequence[dict]) -> dict[str, list[dict]]:
@@ -51,40 +96,85 @@ def _grouped(table: Sequence[dict]) -> dict[str, list[dict]]:
     return groups
 
 
-def format_table(table: Sequence[dict]) -> str:
-    """Plain-text table, one block per pair set."""
-    lines = []
+def _text_block(title: str, columns: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
+    cells = [list(columns)] + [list(line) for line in lines]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(columns))]
+    out = [f"== {title}"]
+    for number, line in enumerate(cells):
+        out.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                             for i, (c, w) in enumerate(zip(line, widths))))
+        if number == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return out + [""]
+
+
+def format_table(table: Sequence[dict], curves: dict | None = None) -> str:
+    """Plain-text tables: one block per pair set, then the proposal recall and (with
+    ``curves``, from ``score_curves``) the decisions and scores."""
+    lines: list[str] = []
     for label, rows in _grouped(table).items():
-        cells = [list(COLUMNS)] + [table_cells(r) for r in rows]
-        widths = [max(len(c[i]) for c in cells) for i in range(len(COLUMNS))]
-        lines.append(f"== {label}")
-        for number, line in enumerate(cells):
-            lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
-                                   for i, (c, w) in enumerate(zip(line, widths))))
-            if number == 0:
-                lines.append("  ".join("-" * w for w in widths))
-        lines.append("")
+        lines += _text_block(label, COLUMNS, [table_cells(r) for r in rows])
+    ks = _recall_ks(table)
+    with_proposal = [r for r in table if r.get("proposal")]
+    if with_proposal:
+        lines += _text_block("submap proposal recall (positives)",
+                             ("pair set",) + _proposal_columns(ks),
+                             [[index_label(r)] + proposal_cells(r, ks) for r in with_proposal])
+    if curves is not None:
+        lines += _text_block("decisions and scores (all pair sets)", DECISION_COLUMNS,
+                             [decision_cells(m, rule, curves.get(m))
+                              for m, rule in _rules(table).items()])
     return "\n".join(lines)
 
 
+def _rules(table: Sequence[dict]) -> dict[str, str]:
+    """method -> its acceptance rule, in table order."""
+    rules: dict[str, str] = {}
+    for row in table:
+        rules.setdefault(row["method"], row.get("acceptance_rule") or "-")
+    return rules
+
+
 def format_markdown(table: Sequence[dict], machine: dict, commit: str | None,
-                    settings: dict, ratios: Sequence[dict] = ()) -> str:
-    """The Markdown results page (tables per pair set, latency ratios, provenance)."""
+                    settings: dict, ratios: Sequence[dict] = (), curves: dict | None = None) -> str:
+    """The Markdown results page (tables per pair set, proposal recall, decisions and scores,
+    latency ratios, provenance)."""
     out = ["# uppnet-bench results", "",
            f"Machine: {machine.get('cpu_model')} ({machine.get('usable_cores')} usable cores), "
            f"{machine.get('platform')}; commit `{commit}`; seed {settings.get('seed')}; "
            f"threads {settings.get('threads')}.", "",
-           "RR: registered (RE < 5 deg and TE < 2 m) / all pairs. TE and RE: means over the "
-           "registered pairs. IR: fraction of a method's correspondences within 0.6 m under the "
-           "ground truth (- where a method yields none). Latency: wall clock per pair, cold = "
-           "map and query work, cached = query work with the map's work reused.", ""]
+           "pairs: positive pairs, neg: negative pairs (a query of no place in its map). "
+           "RR: pose right (RE < 5 deg and TE < 2 m) / positives, whatever the method decided. "
+           "AR: accepted by the method's own rule and right / positives. FA: accepted / "
+           "negatives. TE and RE: means over the right poses. IR: fraction of a method's "
+           "correspondences within 0.6 m under the ground truth (- where a method yields none). "
+           "Latency: wall clock per pair, cold = map and query work, cached = query work with "
+           "the map's work reused.", ""]
     if settings.get("limit"):
         out += [f"Subset: at most {settings['limit']} pairs per index, evenly spaced over the "
                 f"index (`--limit {settings['limit']}`).", ""]
     for label, rows in _grouped(table).items():
-        out += [f"## {label}", "", "| " + " | ".join(COLUMNS) + " |",
-                "|" + "|".join(["---"] + ["---:"] * (len(COLUMNS) - 1)) + "|"]
-        out += ["| " + " | ".join(table_cells(r)) + " |" for r in rows]
+        out += [f"## {label}", ""] + _markdown_table(COLUMNS, [table_cells(r) for r in rows]) + [""]
+    with_proposal = [r for r in table if r.get("proposal")]
+    if with_proposal:
+        ks = _recall_ks(table)
+        out += ["## Submap proposal recall", "",
+                "Share of positive pairs whose ground-truth best submap (best@k), or a submap with "
+                "at least half the best one's overlap (half@k), is among the proposal's first k "
+                "(`uppnet.bench.proposal`); chosen in top-k: the pipeline's winner is one of the "
+                "submaps it tried (a check of the recomputed ranking).", ""]
+        out += _markdown_table(("pair set",) + _proposal_columns(ks),
+                               [[index_label(r)] + proposal_cells(r, ks) for r in with_proposal])
+        out.append("")
+    if curves is not None:
+        out += ["## Decisions and scores", "",
+                "Over every pair set of the run, positives and negatives pooled: a sample is "
+                "right when the pair is positive and the pose right. AUC-PR: average precision "
+                "of the score; ECE: expected calibration error over 10 equal bins "
+                "(`pr_curve.png`, `reliability.png`). A row without a score counts as score 0. "
+                "A method without a rule of its own accepts every answer.", ""]
+        out += _markdown_table(DECISION_COLUMNS, [decision_cells(m, rule, curves.get(m))
+                                                  for m, rule in _rules(table).items()])
         out.append("")
     if ratios:
         out += ["## ONNX runtime / torch eager", "",
@@ -97,8 +187,9 @@ def format_markdown(table: Sequence[dict], machine: dict, commit: str | None,
 
 def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
                   ratios: Sequence[dict] = (), skipped: dict | None = None,
-                  extra: dict | None = None) -> dict:
-    """Write ``summary.json`` and ``results.md`` into ``out_dir``; return the JSON document."""
+                  extra: dict | None = None, curves: dict | None = None) -> dict:
+    """Write ``summary.json`` and ``results.md`` into ``out_dir``; return the JSON document.
+    ``curves``: ``score_curves`` (AUC-PR, ECE, the curve and the diagram per scored method)."""
     from uppnet.bench.evaluate import _jsonable
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -106,9 +197,10 @@ def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
     commit = git_commit()
     document = {"machine": machine, "git_commit": commit, "settings": settings,
                 "skipped_methods": skipped or {}, "results": list(table),
-                "onnx_torch_ratio": list(ratios), **(extra or {})}
+                "onnx_torch_ratio": list(ratios), "score_curves": curves or {}, **(extra or {})}
     (out_dir / "summary.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
-    (out_dir / "results.md").write_text(format_markdown(table, machine, commit, settings, ratios))
+    (out_dir / "results.md").write_text(format_markdown(table, machine, commit, settings, ratios,
+                                                        curves))
     return document
 
 
@@ -143,13 +235,15 @@ def plot_recall_vs_imbalance(table: Sequence[dict], rows: Sequence[dict], path: 
             (axes[0], "rho_p", "range", fixed_range, r"point imbalance $\rho_p$"),
             (axes[1], "rho_s", "hop", fixed_hop, r"spatial imbalance $\rho_s$")):
         for method in methods:
-            sets = [r for r in table if r["method"] == method and r.get(fixed_key) == fixed_value]
+            sets = [r for r in table if r["method"] == method and r.get(fixed_key) == fixed_value
+                    and r.get("rr") is not None]
             if len(sets) >= 2:
                 sets.sort(key=lambda r: r[key] or 0.0)
                 axis.plot([r[key] for r in sets], [100.0 * r["rr"] for r in sets], "o-", label=method)
                 title = f"{fixed_key} {fixed_value}: one point per pair set"
             else:
-                x, y = _binned_recall([r for r in rows if r["method"] == method], key, bins)
+                x, y = _binned_recall([r for r in rows if r["method"] == method
+                                       and not r.get("negative")], key, bins)
                 axis.plot(x, y, "o-", label=method)
                 title = f"pairs binned by {key} ({bins} quantile bins)"
             axis.set_title(title, fontsize=9)
@@ -208,6 +302,88 @@ def plot_scaling(scaling: dict, path: Path) -> Path:
         axis.set_xlabel("map area (occupied m$^2$ at 1 m cells)")
         axis.grid(alpha=0.3, which="both")
         axis.legend(fontsize=8)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def plot_precision_recall(curves: dict, path: Path) -> Path:
+    """Precision against recall, one step curve per scored method (``score_curves``), AUC-PR in
+    the legend."""
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(5.5, 4.5))
+    for method, curve in curves.items():
+        recall, precision = curve["curve"]["recall"], curve["curve"]["precision"]
+        if not recall or recall[0] is None:
+            continue
+        label = f"{method} ({curve.get('score_kind') or 'score'}, AP {_fmt(curve['ap'])})"
+        axis.step([0.0] + list(recall), [precision[0]] + list(precision), where="pre", label=label)
+    axis.set_xlabel("recall (right poses accepted / right poses)")
+    axis.set_ylabel("precision (right / accepted)")
+    axis.set_xlim(-0.02, 1.02)
+    axis.set_ylim(-0.02, 1.02)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7, loc="lower left")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def plot_reliability(curves: dict, path: Path) -> Path:
+    """Reliability diagrams, one panel per scored method: share right per score bin (bars, with
+    the count above) against the diagonal, the ECE in the title."""
+    plt = _pyplot()
+    count = max(len(curves), 1)
+    columns = min(count, 3)
+    rows = int(math.ceil(count / columns))
+    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.8 * rows), squeeze=False)
+    for axis in axes.ravel()[len(curves):]:
+        axis.set_visible(False)
+    for axis, (method, curve) in zip(axes.ravel(), curves.items()):
+        bins = curve["reliability"]
+        width = bins[0]["upper"] - bins[0]["lower"] if bins else 0.1
+        for entry in bins:
+            if entry["count"]:
+                axis.bar(entry["lower"], entry["right"], width=width, align="edge",
+                         color="tab:blue", alpha=0.7, edgecolor="black", linewidth=0.5)
+                axis.text(entry["lower"] + width / 2, min(entry["right"] + 0.03, 0.97),
+                          str(entry["count"]), ha="center", fontsize=6)
+        axis.plot([0, 1], [0, 1], "k--", linewidth=0.8)
+        axis.set_title(f"{method}: ECE {_fmt(curve['ece'])}", fontsize=9)
+        axis.set_xlabel(f"{curve.get('score_kind') or 'score'} (bin)")
+        axis.set_ylabel("share right")
+        axis.set_xlim(0, 1)
+        axis.set_ylim(0, 1.02)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def plot_tilt(tilt: dict, path: Path) -> Path:
+    """RR (solid) and accepted-and-right (dashed) against the query's tilt, one colour per
+    method (``uppnet.bench.tilt.summarize_tilt``)."""
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(6.5, 4.5))
+    for number, (method, points) in enumerate(tilt["methods"].items()):
+        colour = f"C{number}"
+        angles = [p["tilt_deg"] for p in points]
+        axis.plot(angles, [100.0 * p["rr"] for p in points], "o-", color=colour,
+                  label=f"{method} RR")
+        axis.plot(angles, [100.0 * p["ar"] for p in points], "s--", color=colour,
+                  label=f"{method} accepted and right")
+    axis.set_xlabel("tilt of the query about a random horizontal axis (deg)")
+    axis.set_ylabel("share of pairs (%)")
+    axis.set_ylim(-2, 102)
+    axis.set_title(f"real KITTI excerpt, {tilt.get('pairs_per_angle', '?')} pairs per angle",
+                   fontsize=9)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7)
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
