@@ -287,7 +287,11 @@ def _scaling(args) -> int:
     index_paths = _index_paths(args.index)
     if not index_paths:
         raise UppnetError("scaling needs --index PAIRS.jsonl (no default test split found)")
-    pairs = pairs_from_index(index_paths[0], None, args.range_, args.hop)
+    pairs = [p for p in pairs_from_index(index_paths[0], None, args.range_, args.hop)
+             if not p.negative]  # scaling needs a ground truth
+    if not pairs:
+        raise UppnetError("scaling needs positive pairs; the index holds only negatives",
+                          index_paths[0])
     try:
         tiles = tuple(int(t) for t in args.tiles.split(",") if t.strip())
     except ValueError:

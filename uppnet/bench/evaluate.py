@@ -11,6 +11,11 @@ without a rule accepts every answer; a failed run accepts nothing). Negative pai
 place in its map, ``T`` None) are never right; on them only ``accepted`` counts, and the summary
 gives the false-accept rate. On positives it gives RR and "accepted and right" (AR).
 
+A method's ``score`` (our calibrated confidence, a classical method's fitness) is kept per row;
+``summarize_rows`` and ``score_curves`` turn it into AUC-PR and ECE (``uppnet.bench.scores``). A
+method that gives a submap ranking (the ONNX rows) gets a ``proposal`` record per positive pair,
+made after the timed call (``uppnet.bench.proposal``), summarised as recall@k.
+
 Latency: the wall time of every call. For a method with a map cache the map stage is measured once
 per map; a pair's "cold" latency is map stage + query stages, its "cached" latency the query stages
 only. Peak resident memory per pair: the kernel's high-water mark (VmHWM) reset before each call
@@ -393,8 +398,13 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
     row.update(registered=metrics.registered, re_deg=metrics.rotation_error_deg,
                te_m=metrics.translation_error, inlier_ratio=metrics.inlier_ratio)
     if result.proposal is not None:
-        row["proposal"] = proposal_row(result.proposal(), pair.T,
-                                       result.extra.get("submap_index"), proposal)
+        try:
+            row["proposal"] = proposal_row(result.proposal(), pair.T,
+                                           result.extra.get("submap_index"), proposal)
+        except (KeyboardInterrupt, MemoryError):
+            raise
+        except Exception as exc:  # the pose stands; only the proposal recall lacks this pair
+            row["proposal_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
     return row
 
 

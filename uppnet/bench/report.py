@@ -1,8 +1,10 @@
 """Reporting: the printed table, ``summary.json``, ``results.md`` and the PNG plots.
 
 The JSON holds the machine (platform, CPU model, cores), the git commit, the settings (methods with
-their parameters, indexes, seed, limits, threads) and every aggregated number; the Markdown table
-is what the README includes.
+their parameters, indexes, seed, limits, threads) and every aggregated number (with the score
+curves of the methods that report a score); the Markdown tables are what the README includes.
+Plots: RR against imbalance, time and memory against map size, precision-recall and reliability
+diagrams of the scores, RR against the query's tilt.
 """
 
 from __future__ import annotations
@@ -83,9 +85,11 @@ def _recall_ks(table: Sequence[dict]) -> tuple[int, ...]:
     return tuple(sorted(ks))
 
 
-def _markdown_table(columns: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
+def _markdown_table(columns: Sequence[str], lines: Sequence[Sequence[str]],
+                    text_columns: int = 1) -> list[str]:
+    """A Markdown table, the first ``text_columns`` left-aligned, the numbers right-aligned."""
     return (["| " + " | ".join(columns) + " |",
-             "|" + "|".join(["---"] + ["---:"] * (len(columns) - 1)) + "|"]
+             "|" + "|".join(["---"] * text_columns + ["---:"] * (len(columns) - text_columns)) + "|"]
             + ["| " + " | ".join(line) + " |" for line in lines])
 
 
@@ -164,7 +168,8 @@ def format_markdown(table: Sequence[dict], machine: dict, commit: str | None,
                 "(`uppnet.bench.proposal`); chosen in top-k: the pipeline's winner is one of the "
                 "submaps it tried (a check of the recomputed ranking).", ""]
         out += _markdown_table(("pair set",) + _proposal_columns(ks),
-                               [[index_label(r)] + proposal_cells(r, ks) for r in with_proposal])
+                               [[index_label(r)] + proposal_cells(r, ks) for r in with_proposal],
+                               text_columns=2)
         out.append("")
     if curves is not None:
         out += ["## Decisions and scores", "",
@@ -174,7 +179,8 @@ def format_markdown(table: Sequence[dict], machine: dict, commit: str | None,
                 "(`pr_curve.png`, `reliability.png`). A row without a score counts as score 0. "
                 "A method without a rule of its own accepts every answer.", ""]
         out += _markdown_table(DECISION_COLUMNS, [decision_cells(m, rule, curves.get(m))
-                                                  for m, rule in _rules(table).items()])
+                                                  for m, rule in _rules(table).items()],
+                               text_columns=3)
         out.append("")
     if ratios:
         out += ["## ONNX runtime / torch eager", "",
