@@ -215,7 +215,9 @@ def _settings(args, methods, indexes: list[str]) -> dict:
 def _run(args) -> int:
     from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, pairs_from_index, run_benchmark
     from uppnet.bench.methods import METHODS
+    from uppnet_runtime.provenance import git_commit
 
+    commit = git_commit()  # the code that runs the pairs (the tree may change while it runs)
     methods, skipped = _build_methods(args, ",".join(METHODS))
     if not methods:
         raise UppnetError("no method can run (see the messages above)")
@@ -249,12 +251,14 @@ def _run(args) -> int:
     settings = _settings(args, methods, indexes)
     settings["map_cache"] = not args.no_cache
     settings["proposal_recall"] = not args.no_proposal_recall
-    _write_outputs(args.out, rows, settings, skipped)
+    _write_outputs(args.out, rows, settings, skipped, commit)
     return 0
 
 
-def _write_outputs(out: Path, rows: list[dict], settings: dict, skipped: dict | None = None) -> None:
-    """The tables, summary.json, results.md and the plots of ``rows``; prints the tables."""
+def _write_outputs(out: Path, rows: list[dict], settings: dict, skipped: dict | None = None,
+                   commit: str | None = None) -> None:
+    """The tables, summary.json, results.md and the plots of ``rows``; prints the tables.
+    ``commit``: the git commit when the run started (None: now)."""
     from uppnet.bench import report
     from uppnet.bench.evaluate import aggregate, runtime_ratios, score_curves
     from uppnet.bench.methods import CLASSICAL_METHODS, METHODS
@@ -263,7 +267,7 @@ def _write_outputs(out: Path, rows: list[dict], settings: dict, skipped: dict | 
     table = aggregate(rows, order)
     ratios = runtime_ratios(rows)
     curves = score_curves(rows, order)
-    report.write_summary(out, table, settings, ratios, skipped, curves=curves)
+    report.write_summary(out, table, settings, ratios, skipped, curves=curves, commit=commit)
     written = [out / "summary.json", out / "results.md",
                report.plot_recall_vs_imbalance(table, rows, out / "recall_vs_imbalance.png")]
     if curves:
@@ -358,6 +362,7 @@ def _tilt(args) -> int:
         params = TiltParams(angles_deg=angles, repeats=params.repeats)
     if args.repeats is not None:
         params = TiltParams(angles_deg=params.angles_deg, repeats=args.repeats)
+    commit = report.git_commit()  # the code that runs the pairs (the tree may change meanwhile)
     methods, skipped = _build_methods(args, ",".join(DEFAULT_METHODS))
     if not methods:
         raise UppnetError("no method can run (see the messages above)")
@@ -375,7 +380,7 @@ def _tilt(args) -> int:
                 "threads": args.threads, "angles_deg": list(params.angles_deg),
                 "repeats": params.repeats, "real_pairs": dataclasses.asdict(RealPairParams()),
                 "methods": {m.name: m.params for m in methods}}
-    document = {"machine": report.machine_info(), "git_commit": report.git_commit(),
+    document = {"machine": report.machine_info(), "git_commit": commit,
                 "settings": settings, "skipped_methods": skipped, "tilt": tilt}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "tilt.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")

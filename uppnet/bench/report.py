@@ -193,14 +193,16 @@ def format_markdown(table: Sequence[dict], machine: dict, commit: str | None,
 
 def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
                   ratios: Sequence[dict] = (), skipped: dict | None = None,
-                  extra: dict | None = None, curves: dict | None = None) -> dict:
+                  extra: dict | None = None, curves: dict | None = None,
+                  commit: str | None = None) -> dict:
     """Write ``summary.json`` and ``results.md`` into ``out_dir``; return the JSON document.
-    ``curves``: ``score_curves`` (AUC-PR, ECE, the curve and the diagram per scored method)."""
+    ``curves``: ``score_curves`` (AUC-PR, ECE, the curve and the diagram per scored method).
+    ``commit``: the code that produced the rows (taken when the run started; None: now)."""
     from uppnet.bench.evaluate import _jsonable
 
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = machine_info()
-    commit = git_commit()
+    commit = git_commit() if commit is None else commit
     document = {"machine": machine, "git_commit": commit, "settings": settings,
                 "skipped_methods": skipped or {}, "results": list(table),
                 "onnx_torch_ratio": list(ratios), "score_curves": curves or {}, **(extra or {})}
