@@ -100,12 +100,14 @@ def _grouped(table: Sequence[dict]) -> dict[str, list[dict]]:
     return groups
 
 
-def _text_block(title: str, columns: Sequence[str], lines: Sequence[Sequence[str]]) -> list[str]:
+def _text_block(title: str, columns: Sequence[str], lines: Sequence[Sequence[str]],
+                text_columns: int = 1) -> list[str]:
+    """A plain-text table under ``== title``, the first ``text_columns`` left-aligned."""
     cells = [list(columns)] + [list(line) for line in lines]
     widths = [max(len(c[i]) for c in cells) for i in range(len(columns))]
     out = [f"== {title}"]
     for number, line in enumerate(cells):
-        out.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+        out.append("  ".join(c.ljust(w) if i < text_columns else c.rjust(w)
                              for i, (c, w) in enumerate(zip(line, widths))))
         if number == 0:
             out.append("  ".join("-" * w for w in widths))
@@ -123,11 +125,12 @@ def format_table(table: Sequence[dict], curves: dict | None = None) -> str:
     if with_proposal:
         lines += _text_block("submap proposal recall (positives)",
                              ("pair set",) + _proposal_columns(ks),
-                             [[index_label(r)] + proposal_cells(r, ks) for r in with_proposal])
+                             [[index_label(r)] + proposal_cells(r, ks) for r in with_proposal],
+                             text_columns=2)
     if curves is not None:
         lines += _text_block("decisions and scores (all pair sets)", DECISION_COLUMNS,
                              [decision_cells(m, rule, curves.get(m))
-                              for m, rule in _rules(table).items()])
+                              for m, rule in _rules(table).items()], text_columns=3)
     return "\n".join(lines)
 
 
