@@ -51,6 +51,14 @@ def test_false_accept_rate_and_accepted_and_right():
     assert summary["acceptance_rule"] == "fitness > 0"
 
 
+def test_rows_without_a_recorded_decision():
+    old_onnx = {**_row("p0", True, None), "extra": {"registered_flag": False}}
+    old_classical = {**_row("p1", True, None), "extra": {}}
+    old_classical.pop("accepted")
+    summary = summarize_rows([old_onnx, old_classical])
+    assert summary["rr"] == 1.0 and summary["ar"] == 0.5   # the flag declines, no rule accepts
+
+
 def test_summary_of_only_negatives_or_only_positives():
     negatives = summarize_rows([_row("n0", False, True, negative=True),
                                 _row("n1", False, False, negative=True)])

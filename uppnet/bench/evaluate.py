@@ -468,6 +468,14 @@ def _share(count: int, total: int) -> float | None:
     return float(count / total) if total else None
 
 
+def _accepted(row: dict) -> bool:
+    """The row's decision; rows written before decisions were recorded fall back on our rows'
+    ``extra.registered_flag`` and otherwise count as accepted (those methods had no rule)."""
+    if row.get("accepted") is not None:
+        return bool(row["accepted"])
+    return bool((row.get("extra") or {}).get("registered_flag", not row.get("error")))
+
+
 def summarize_rows(rows: Sequence[dict], proposal: ProposalParams = ProposalParams(),
                    scores: ScoreParams = ScoreParams()) -> dict:
     """One benchmark row from per-pair rows of one method on one pair set.
@@ -485,8 +493,8 @@ def summarize_rows(rows: Sequence[dict], proposal: ProposalParams = ProposalPara
     positives = [r for r in rows if not r.get("negative")]
     negatives = [r for r in rows if r.get("negative")]
     registered = [r for r in positives if r.get("registered")]
-    accepted_right = [r for r in registered if r.get("accepted", True)]
-    false_accepts = [r for r in negatives if r.get("accepted", True)]
+    accepted_right = [r for r in registered if _accepted(r)]
+    false_accepts = [r for r in negatives if _accepted(r)]
     ratios = [r.get("inlier_ratio") for r in positives if r.get("inlier_ratio") is not None]
     imbalance_rows = positives or rows
     stages: dict[str, list[float]] = {}
