@@ -34,6 +34,7 @@ from scipy import ndimage
 from uppnet.bench.classical import IcpParams, refine_icp
 from uppnet.bench.method_types import (AcceptanceParams, MethodResult, PreparedMapRegistration,
                                        Stopwatch, params_of)
+from uppnet_runtime.local_frame import rotation_taking
 
 
 @dataclass(frozen=True)
@@ -89,25 +90,6 @@ class BevParams:
 # geometry helpers
 # ---------------------------------------------------------------------------------------------
 
-def _rotation_taking(vector: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation taking unit ``vector`` onto unit ``target`` (Rodrigues)."""
-    vector = vector / np.linalg.norm(vector)
-    target = target / np.linalg.norm(target)
-    axis = np.cross(vector, target)
-    sine, cosine = np.linalg.norm(axis), float(np.dot(vector, target))
-    if sine < 1e-12:
-        if cosine > 0:
-            return np.eye(3)
-        # opposite vectors: a half turn about any axis perpendicular to them
-        helper = np.array([1.0, 0.0, 0.0]) if abs(vector[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        axis = np.cross(vector, helper)
-        axis /= np.linalg.norm(axis)
-        return 2.0 * np.outer(axis, axis) - np.eye(3)
-    axis /= sine
-    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + sine * cross + (1.0 - cosine) * (cross @ cross)
-
-
 def _yaw_rotation(yaw_rad: float) -> np.ndarray:
     cosine, sine = np.cos(yaw_rad), np.sin(yaw_rad)
     return np.array([[cosine, -sine, 0.0], [sine, cosine, 0.0], [0.0, 0.0, 1.0]])
@@ -128,7 +110,7 @@ def levelling_rotation(points: np.ndarray, params: BevParams, seed: int) -> np.n
     off_plane[np.asarray(inliers, dtype=np.int64)] = False
     if off_plane.any() and np.median(offsets[off_plane]) < 0:
         normal = -normal
-    return _rotation_taking(normal, np.array([0.0, 0.0, 1.0]))
+    return rotation_taking(normal, np.array([0.0, 0.0, 1.0]))
 
 
 @dataclass
