@@ -46,6 +46,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--limit-positives", type=int, default=60)
     parser.add_argument("--limit-negatives", type=int, default=60)
     parser.add_argument("--max-false-accept", type=float, default=0.01)
+    parser.add_argument("--l2", type=float, default=1.0,
+                        help="ridge penalty on the standardised features (larger: flatter, "
+                             "better-behaved confidences; 1.0 kept every weight's sign sensible "
+                             "on the validation evidence)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--evidence", type=Path, default=None,
                         help="evidence JSON lines (default: <model>/../<model>.evidence.jsonl)")
@@ -113,13 +117,14 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(greater + 0.5 * ties)
 
 
-def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict) -> Calibration:
+def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
+                    l2: float = 1.0) -> Calibration:
     """The Calibration of evidence rows (module docstring)."""
     usable = [row for row in rows if row["evidence"] is not None]
     evidence = [Evidence(**row["evidence"]) for row in usable]
     labels = np.array([row["right"] for row in usable], dtype=bool)
     features = np.array([evidence_features(e) for e in evidence])
-    weights, bias = fit_logistic(features, labels.astype(np.float64))
+    weights, bias = fit_logistic(features, labels.astype(np.float64), l2=l2)
     draft = Calibration(tuple(float(w) for w in weights), bias, 0.5)
     confidences = np.array([draft.confidence(e) for e in evidence])
     threshold = acceptance_threshold(confidences[~labels], max_false_accept)
@@ -127,7 +132,7 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict) ->
     names = list(Evidence.__dataclass_fields__)
     auc = {name: roc_auc([getattr(e, name) * (-1 if name == "rmse" else 1) for e in evidence],
                          labels) for name in names}
-    fitted_on = dict(sources, positives=int(labels.sum()), negatives=int((~labels).sum()),
+    fitted_on = dict(sources, l2=l2, positives=int(labels.sum()), negatives=int((~labels).sum()),
                      negative_pairs=int(sum(row["negative"] for row in usable)),
                      wrong_poses=int(sum((not row["negative"]) and not row["right"]
                                          for row in usable)),
@@ -154,7 +159,7 @@ def calibrate_command(argv: list[str]) -> int:
     rows = collect_evidence(registrar, positives + negatives, evidence_file)
     calibration = fit_calibration(rows, args.max_false_accept, {
         "positives_index": str(args.positives), "negatives_index": str(args.negatives),
-        "command": "uppnet-train calibrate " + " ".join(argv)})
+        "command": "uppnet-train calibrate " + " ".join(argv)}, l2=args.l2)
     manifest = registrar.manifest.with_calibration(calibration)
     manifest.save(args.model)
     report = calibration.to_dict()
