@@ -5,7 +5,7 @@ Prints and saves (JSON, default results/training_cost.json) the median / p90 sec
 time of the run, with the machine and the commit. Steps that ran while validation or other jobs
 shared the machine are included as they were logged; the median is the robust number.
 
-Usage: python benchmarks/training_cost.py /work/runs/default [--output results/training_cost.json]
+Usage: python benchmarks/training_cost.py runs/default [--output results/training_cost.json]
 """
 
 from __future__ import annotations

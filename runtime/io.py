@@ -15,6 +15,8 @@ functions that need them, so ``import uppnet_runtime.io`` stays fast.
 
 from __future__ import annotations
 
+import os
+
 import io as _io
 import warnings
 from dataclasses import dataclass
@@ -629,3 +631,9 @@ def _prepare_destination(path: Path, overwrite: bool) -> None:
         if not path.is_file():
             raise UppnetError("destination exists and is not a regular file", path)
     path.parent.mkdir(parents=True, exist_ok=True)
+
+
+def portable_path(path: str | Path) -> str:
+    """``path`` as recorded in outputs other machines read: relative to the current folder
+    (POSIX separators), never an absolute path of this machine."""
+    return Path(os.path.relpath(Path(path).resolve(), Path.cwd())).as_posix()

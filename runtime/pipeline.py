@@ -32,6 +32,7 @@ from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_po
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
+from uppnet_runtime.subsample import count_voxels
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import translation_constraint, verify_pair
 
@@ -110,8 +111,7 @@ class Registrar:
     def _usable(self, points: np.ndarray, which: str) -> None:
         """UnusableCloud when the voxel grid leaves fewer than ``pose.min_points`` of (N, 3)."""
         geometry, least = self.config.geometry, self.config.pose.min_points
-        occupied = count_voxels(points - points.min(axis=0), geometry.voxel) \
-            if points.shape[0] else 0
+        occupied = count_voxels(points, geometry.voxel)
         if occupied < least:
             raise UnusableCloud(f"{which}: {occupied} points after the {geometry.voxel:g} voxel "
                                 f"grid (at least {least} needed)", which)
@@ -244,11 +244,6 @@ class Registrar:
             else map_normals(map_cloud.points, self.config, self.icp)
         return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
                                      self.config, self.icp)
-
-
-def count_voxels(points: np.ndarray, voxel: float) -> int:
-    """How many voxels of edge ``voxel`` the (N, 3) points occupy."""
-    return int(np.unique(np.floor(points / voxel).astype(np.int64), axis=0).shape[0])
 
 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:

@@ -76,6 +76,12 @@ def _group_means(values: np.ndarray, groups: np.ndarray, counts: np.ndarray) -> 
     return means
 
 
+def count_voxels(points: np.ndarray, voxel: float) -> int:
+    """How many voxels of edge ``voxel`` the (N, 3) points occupy (0 for no points)."""
+    points = np.asarray(points, dtype=np.float64)
+    return 0 if points.shape[0] == 0 else _voxel_groups(points - points.min(axis=0), voxel)[1]
+
+
 def voxel_subsample(points: np.ndarray, voxel: float, features: np.ndarray | None = None):
     """Replace the points of every occupied voxel by their centroid.
 

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Training / validation / test data for the retraining on several world styles and LiDARs.
 #
-#   nice -n 10 bash scripts/make_generalisation_data.sh > /work/data/make.log 2>&1 &
+#   nice -n 10 bash scripts/make_generalisation_data.sh > data/make.log 2>&1 &
 #
-# Everything goes under ${DATA:-/work/data}/generalisation:
+# Everything goes under ${DATA:-data}/generalisation:
 #   sim/<sensor>/                 KITTI-layout roots, one per sensor (hdl64, vlp32, vlp16, vls128)
 #   upp/<query>[-on-<map>]/<split>/pairs.jsonl   KITTI-UPP (range 300, hop 10) per sensor combination
 #   index/train/pairs.jsonl       all training pairs (urban, suburban, rural, square; 4 sensors)
@@ -18,7 +18,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-DATA=${DATA:-/work/data}
+DATA=${DATA:-data}
 OUT=$DATA/generalisation
 FRAMES=${FRAMES:-600}
 BLOCKS=${BLOCKS:-"4 4"}

@@ -30,6 +30,7 @@ from uppnet.data.pairs import load_pairs
 from uppnet_runtime import metrics
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.io import portable_path
 from uppnet_runtime.verification import (Calibration, Evidence, acceptance_threshold,
                                          evidence_features, fit_logistic)
 
@@ -158,8 +159,10 @@ def calibrate_command(argv: list[str]) -> int:
     evidence_file = args.evidence or args.model.parent / f"{args.model.name}.evidence.jsonl"
     rows = collect_evidence(registrar, positives + negatives, evidence_file)
     calibration = fit_calibration(rows, args.max_false_accept, {
-        "positives_index": str(args.positives), "negatives_index": str(args.negatives),
-        "command": "uppnet-train calibrate " + " ".join(argv)}, l2=args.l2)
+        "positives_index": portable_path(args.positives),
+        "negatives_index": portable_path(args.negatives),
+        "command": "uppnet-train calibrate " + " ".join(
+            portable_path(a) if Path(a).is_absolute() else a for a in argv)}, l2=args.l2)
     manifest = registrar.manifest.with_calibration(calibration)
     manifest.save(args.model)
     report = calibration.to_dict()

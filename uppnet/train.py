@@ -59,6 +59,7 @@ from uppnet.evaluate import (RECALL_COLUMNS, EvaluationSummary, evaluate_records
 from uppnet.model import UPPNet
 from uppnet.train_config import SupervisionConfig, TrainConfig, load_train_config
 from uppnet_runtime.atomic import atomic_path
+from uppnet_runtime.io import portable_path
 from uppnet_runtime.errors import UppnetError
 
 LOSS_TERMS = ("total", "submap", "super_point", "point")
@@ -574,8 +575,8 @@ def evaluate_command(argv: list[str]) -> int:
     summary = summarize(rows)
     print(f"checkpoint step {payload['step']}: {format_summary(summary)}")
     if args.json:
-        document = {"checkpoint": str(Path(args.checkpoint).resolve()), "step": int(payload["step"]),
-                    "index": str(Path(args.index).resolve()), "summary": summary.as_dict(),
+        document = {"checkpoint": portable_path(args.checkpoint), "step": int(payload["step"]),
+                    "index": portable_path(args.index), "summary": summary.as_dict(),
                     "pairs": [asdict(row) for row in rows]}
         Path(args.json).write_text(json.dumps(_finite_or_null(document), indent=2) + "\n")
     return 0
