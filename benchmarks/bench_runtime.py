@@ -7,7 +7,14 @@ never imports torch), ``--repeats`` times per mode; the JSON holds every run and
   onnx_cold      Registrar.register from the raw map (map pyramid + backbone in the call), ICP off
   onnx_cached    the same with the map cache (Registrar.index_map, built once, timed separately)
   onnx_refined   cached, with the final point-to-plane ICP (its "refine" stage)
-  torch          register_reference (eager, no grad); it has no cache and no ICP
+  torch          register_reference (eager, no grad); it has no cache and no ICP (--no-torch:
+                 skipped)
+
+The stage profile (``profile`` in the JSON, the second table) splits the cached pipeline's
+matching stages into their parts (``register_sides(..., profile=...)``): super point matching
+(scores = the learned block, sinkhorn, topk, cap, structured), point matching (scores, sinkhorn,
+topk, dedup = merge and cap, structured) and RANSAC (hypotheses, scoring, refine), with the work
+sizes of every proposed submap (super point matches, point matches, RANSAC hypotheses, inliers).
 
 Model: ``--checkpoint`` (a training checkpoint; exported to a temporary model folder unless
 ``--model`` names its export) or, without one, an untrained UPPNet seeded with ``--model-seed``
@@ -16,7 +23,7 @@ correspondences survive, so report which model was used). Pair: examples/map.ply
 examples/scan.bin (default) or ``--map`` / ``--scan``.
 
 Usage: python benchmarks/bench_runtime.py [--threads 1] [--repeats 3] [--checkpoint CKPT]
-       [--model DIR] [--map FILE --scan FILE] [--output PATH]
+       [--model DIR] [--map FILE --scan FILE] [--no-torch] [--output PATH]
 Default output: results/bench_runtime-<host>.json.
 """
 
@@ -55,6 +62,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--scan", type=Path, default=DEFAULT_SCAN)
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
     parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--no-torch", action="store_true",
+                        help="skip the torch reference (the ONNX modes and the profile only)")
     parser.add_argument("--worker", choices=("onnx", "torch"), default=None, help=argparse.SUPPRESS)
     parser.add_argument("--worker-checkpoint", type=Path, default=None, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
@@ -115,6 +124,7 @@ def onnx_worker(args: argparse.Namespace) -> dict:
                            args.repeats)
     return {"load_seconds": load_seconds, "index_map_seconds": index_seconds,
             "icp_seconds": icp_seconds, "runs": runs,
+            "profile": stage_profile(registrar, cache, scan, args.seed, args.repeats),
             "medians": {mode: median_timings(r) for mode, r in runs.items()},
             "results": {mode: _summary(r) for mode, r in results.items()},
             "torch_imported": "torch" in sys.modules, "peak_rss_mib": peak_rss_mib()}
@@ -134,6 +144,61 @@ def time_icp(registrar, cache, scan, transformation, repeats: int) -> list[float
                               transformation, registrar.config, registrar.icp)
         seconds.append(time.perf_counter() - started)
     return seconds
+
+
+def prepared_query(registrar, scan):
+    """The query's PreparedCloud with features, in the local frame ``Registrar.register`` uses
+    (float32 around the bounding-box centre)."""
+    import numpy as np
+
+    from uppnet_runtime.pipeline import local_origin
+    from uppnet_runtime.prepared_cloud import prepare_cloud
+
+    query = np.asarray(scan, dtype=np.float64)
+    local = (query - local_origin(query)).astype(np.float32)
+    return prepare_cloud(local, registrar.config, workers=registrar.threads).with_features(
+        registrar.blocks.backbone)
+
+
+def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
+    """The matching stages and their sub-stages on the cached map, ``repeats`` runs of
+    ``register_sides`` with a profile stopwatch: {"runs": [{stage: s}], "medians": {stage: s},
+    "work": per proposed submap {submap, super_matches, point_matches, hypotheses, inliers}}."""
+    from uppnet_runtime.registration import register_sides
+    from uppnet_runtime.super_point_matching import match_super_points
+    from uppnet_runtime.timing import Stopwatch
+
+    query_cloud = prepared_query(registrar, scan)
+    runs, pair = [], None
+    for _ in range(repeats):
+        stopwatch, profile = Stopwatch(), Stopwatch()
+        pair = register_sides(registrar.blocks, cache.cloud, query_cloud, registrar.config,
+                              seed=seed, stopwatch=stopwatch, profile=profile)
+        runs.append({**stopwatch.timings, **profile.timings})
+    work = []
+    for candidate in pair.candidates:
+        supers = match_super_points(registrar.blocks, cache.cloud, query_cloud, pair.proposal,
+                                    candidate.submap_index, registrar.config.matching)
+        work.append({"submap": candidate.submap_index, "super_matches": supers.count,
+                     "point_matches": int(candidate.src.shape[0]),
+                     "hypotheses": int(candidate.ransac.iterations),
+                     "inliers": int(candidate.ransac.inlier_count)})
+    return {"runs": runs, "medians": median_timings(runs), "work": work}
+
+
+def print_profile(profile: dict) -> None:
+    """The profile's stage table: each matching stage, then its parts indented."""
+    medians = profile["medians"]
+    print(f"{'stage (cached, median)':32s}{'seconds':>10s}")
+    for stage in ("submaps", "attention", "proposal", "super_matching", "point_matching", "ransac"):
+        if stage not in medians:
+            continue
+        print(f"{stage:32s}{medians[stage]:10.3f}")
+        for part in sorted(name for name in medians if name.startswith(stage + ".")):
+            print(f"{'  ' + part.split('.', 1)[1]:32s}{medians[part]:10.3f}")
+    for entry in profile["work"]:
+        print("  submap {submap}: {super_matches} super point matches, {point_matches} point "
+              "matches, {hypotheses} RANSAC hypotheses, {inliers} inliers".format(**entry))
 
 
 def torch_worker(args: argparse.Namespace) -> dict:
@@ -214,8 +279,9 @@ def main(argv: list[str] | None = None) -> int:
         model_dir = args.model if args.model is not None else \
             export_for_bench(args, Path(temporary) / "model")
         onnx = run_worker("onnx", args, model_dir, args.checkpoint)
-        reference = run_worker("torch", args, model_dir, args.checkpoint)
-    medians = {**onnx["medians"], **reference["medians"]}
+        reference = None if args.no_torch else \
+            run_worker("torch", args, model_dir, args.checkpoint)
+    medians = {**onnx["medians"], **({} if reference is None else reference["medians"])}
     report = {
         "benchmark": "bench_runtime", "machine": {**machine_info(), "onnxruntime": onnxruntime_version()},
         "git_commit": git_commit(),
@@ -225,15 +291,16 @@ def main(argv: list[str] | None = None) -> int:
                      else str(args.checkpoint)},
         "medians": medians,
         "onnx": {key: onnx[key] for key in ("load_seconds", "index_map_seconds", "icp_seconds",
-                                            "runs",
+                                            "runs", "profile",
                                             "results", "torch_imported", "peak_rss_mib")},
-        "torch": {key: reference[key] for key in ("runs", "results", "peak_rss_mib")},
+        "torch": None if reference is None else
+        {key: reference[key] for key in ("runs", "results", "peak_rss_mib")},
     }
     output = args.output or REPO / "results" / f"bench_runtime-{socket.gethostname()}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(report, indent=2) + "\n")
 
-    stages = [s for s in medians["torch"] if s != "total"] + ["map_index", "refine", "total"]
+    stages = [s for s in medians["onnx_cold"] if s != "total"] + ["map_index", "refine", "total"]
     print(f"{'stage':16s}" + "".join(f"{mode:>14s}" for mode in medians))
     for stage in dict.fromkeys(stages):
         print(f"{stage:16s}" + "".join(
@@ -241,9 +308,10 @@ def main(argv: list[str] | None = None) -> int:
             for mode in medians))
     print(f"index_map median {statistics.median(onnx['index_map_seconds']):.3f} s, ICP median "
           f"{statistics.median(onnx['icp_seconds']):.3f} s, model load "
-          f"{onnx['load_seconds']:.3f} s; peak RSS onnx {onnx['peak_rss_mib']:.0f} MiB, torch "
-          f"{reference['peak_rss_mib']:.0f} MiB; torch imported by the onnx worker: "
-          f"{onnx['torch_imported']}")
+          f"{onnx['load_seconds']:.3f} s; peak RSS onnx {onnx['peak_rss_mib']:.0f} MiB" +
+          ("" if reference is None else f", torch {reference['peak_rss_mib']:.0f} MiB") +
+          f"; torch imported by the onnx worker: {onnx['torch_imported']}")
+    print_profile(onnx["profile"])
     print(f"wrote {output}")
     return 0
 

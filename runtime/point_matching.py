@@ -17,6 +17,7 @@ from uppnet_runtime.learned_blocks import LearnedBlocks
 from uppnet_runtime.matches import Matches, cap_matches, probabilities, structured_matches
 from uppnet_runtime.prepared_cloud import PreparedCloud, gather_padded
 from uppnet_runtime.sinkhorn import log_sinkhorn
+from uppnet_runtime.timing import Stopwatch
 
 
 def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
@@ -32,49 +33,64 @@ def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
 
 def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_patches: np.ndarray,
                   map_points: np.ndarray, query_points: np.ndarray, matching: MatchingConfig,
-                  use_structured: bool = True) -> Matches:
+                  use_structured: bool = True, profile: Stopwatch | None = None) -> Matches:
     """Point correspondences from the patch pairs' Sinkhorn outputs.
 
     log_assignments: (B, P+1, P'+1) log Sinkhorn outputs of the patch pairs.
     map_patches: (B, P) int64 level-0 map point indices (padding N); query_patches: (B, P') int64
         (padding Q). map_points (N, 3), query_points (Q, 3): level-0 points.
+    profile: receives "point_matching.topk", ".dedup" (merge and cap) and ".structured" seconds.
     Returns Matches (map_index into map_points, query_index into query_points), duplicates
     merged (highest probability kept), capped and structured-filtered over the whole submap.
     """
+    profile = Stopwatch() if profile is None else profile
     num_pairs = log_assignments.shape[0]
     if num_pairs == 0:
         return Matches.empty()
-    scores_bpq = probabilities(log_assignments)                        # (B, P, P')
-    patch, query_patch = scores_bpq.shape[1], scores_bpq.shape[2]
-    by_query = scores_bpq.transpose(0, 2, 1).reshape(num_pairs * query_patch, patch)
-    rows, cols, scores = topk_candidates(by_query, matching.point_topk, matching.point_threshold)
-    pair = rows // query_patch
-    map_index = map_patches[pair, cols]
-    query_index = query_patches[pair, rows - pair * query_patch]
-    real = (map_index < map_points.shape[0]) & (query_index < query_points.shape[0])
+    with profile.stage("point_matching.topk"):
+        scores_bpq = probabilities(log_assignments)                    # (B, P, P')
+        patch, query_patch = scores_bpq.shape[1], scores_bpq.shape[2]
+        by_query = scores_bpq.transpose(0, 2, 1).reshape(num_pairs * query_patch, patch)
+        rows, cols, scores = topk_candidates(by_query, matching.point_topk,
+                                             matching.point_threshold)
+        pair = rows // query_patch
+        map_index = map_patches[pair, cols]
+        query_index = query_patches[pair, rows - pair * query_patch]
+        real = (map_index < map_points.shape[0]) & (query_index < query_points.shape[0])
     if not real.any():
         return Matches.empty()
-    matches = _merge_duplicates(map_index[real], query_index[real], scores[real])
-    matches = cap_matches(matches, matching.max_correspondences)
+    with profile.stage("point_matching.dedup"):
+        matches = _merge_duplicates(map_index[real], query_index[real], scores[real])
+        matches = cap_matches(matches, matching.max_correspondences)
     if use_structured:
-        matches = structured_matches(matches, map_points, query_points,
-                                     matching.point_compatibility)
+        with profile.stage("point_matching.structured"):
+            matches = structured_matches(matches, map_points, query_points,
+                                         matching.point_compatibility)
     return matches
 
 
 def match_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: PreparedCloud,
                  super_matches: Matches, matching: MatchingConfig,
-                 use_structured: bool = True) -> Matches:
-    """The point matches (indices into the level-0 points) of one submap's super point matches."""
+                 use_structured: bool = True, profile: Stopwatch | None = None) -> Matches:
+    """The point matches (indices into the level-0 points) of one submap's super point matches.
+
+    profile: receives the "point_matching.*" sub-stage seconds ("scores": patch gathering and the
+    learned block, "sinkhorn", then ``point_matches``'s); None: not kept.
+    """
+    profile = Stopwatch() if profile is None else profile
     if super_matches.count == 0:
         return Matches.empty()
     map_patches = map_cloud.patches[super_matches.map_index]
     query_patches = query_cloud.patches[super_matches.query_index]
-    scores = blocks.point_matching(gather_padded(map_cloud.computed.point_features, map_patches),
-                                   gather_padded(query_cloud.computed.point_features, query_patches))
-    log_assignments = log_sinkhorn(np.asarray(scores), float(blocks.point_slack),
-                                   matching.sinkhorn_iters,
-                                   row_mask=map_cloud.patch_mask[super_matches.map_index],
-                                   col_mask=query_cloud.patch_mask[super_matches.query_index])
+    with profile.stage("point_matching.scores"):
+        scores = blocks.point_matching(
+            gather_padded(map_cloud.computed.point_features, map_patches),
+            gather_padded(query_cloud.computed.point_features, query_patches))
+    with profile.stage("point_matching.sinkhorn"):
+        log_assignments = log_sinkhorn(np.asarray(scores), float(blocks.point_slack),
+                                       matching.sinkhorn_iters,
+                                       row_mask=map_cloud.patch_mask[super_matches.map_index],
+                                       col_mask=query_cloud.patch_mask[super_matches.query_index])
     return point_matches(log_assignments, map_patches, query_patches, map_cloud.points,
-                         query_cloud.points, matching, use_structured=use_structured)
+                         query_cloud.points, matching, use_structured=use_structured,
+                         profile=profile)

@@ -21,6 +21,7 @@ import numpy as np
 
 from uppnet_runtime.correspondences import validated_pairs
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.timing import Stopwatch
 
 MINIMAL_SET_SIZE = 3
 
@@ -175,6 +176,26 @@ def _inlier_mask(rotation: np.ndarray, translation: np.ndarray, src: np.ndarray,
     return np.sum(residual * residual, axis=1) < threshold * threshold
 
 
+def _refined(rotation: np.ndarray, translation: np.ndarray, src: np.ndarray, dst: np.ndarray,
+             criteria: RansacCriteria) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares refits on the inliers while their count does not drop (at most
+    ``criteria.refinement_rounds``). rotation (3, 3), translation (3,), src, dst (K, 3) ->
+    (rotation, translation, inliers (K,) bool)."""
+    inliers = _inlier_mask(rotation, translation, src, dst, criteria.threshold)
+    for _ in range(criteria.refinement_rounds):
+        if np.count_nonzero(inliers) < MINIMAL_SET_SIZE:
+            break
+        refit = kabsch(src[inliers], dst[inliers])
+        refit_inliers = _inlier_mask(refit[:3, :3], refit[:3, 3], src, dst, criteria.threshold)
+        if np.count_nonzero(refit_inliers) < np.count_nonzero(inliers):
+            break
+        converged = np.array_equal(refit_inliers, inliers)
+        rotation, translation, inliers = refit[:3, :3], refit[:3, 3], refit_inliers
+        if converged:
+            break
+    return rotation, translation, inliers
+
+
 def _required_iterations(inlier_ratio: float, confidence: float) -> float:
     """Hypotheses needed to draw one all-inlier minimal set with probability ``confidence``."""
     all_inlier = inlier_ratio ** MINIMAL_SET_SIZE
@@ -185,13 +206,17 @@ def _required_iterations(inlier_ratio: float, confidence: float) -> float:
     return np.log(1.0 - confidence) / np.log1p(-all_inlier)
 
 
-def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = RansacCriteria()) -> RansacResult:
+def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = RansacCriteria(),
+                 profile: Stopwatch | None = None) -> RansacResult:
     """Robust rigid transform from putative correspondences src[i] <-> dst[i].
 
     src, dst: (K, 3) float. criteria: see ``RansacCriteria``.
+    profile: receives "ransac.hypotheses" (drawing and solving minimal sets), "ransac.scoring"
+        and "ransac.refine" seconds (None: not kept).
     Returns a ``RansacResult`` whose transformation maps src to dst. K < 3, or no non-degenerate
     minimal set, gives the identity with 0 inliers (not an exception).
     """
+    profile = Stopwatch() if profile is None else profile
     src, dst = validated_pairs(src, dst, "ransac_rigid")
     count = len(src)
     empty = RansacResult(np.eye(4), 0, 0.0, 0, np.zeros(count, dtype=bool))
@@ -207,18 +232,22 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
     drawn = 0
     while drawn < criteria.max_iterations:
         size = min(criteria.batch_size, criteria.max_iterations - drawn)
-        triples = _distinct_triples(rng, count, size)
-        drawn += size
-        src_sets, dst_sets = src_c[triples], dst_c[triples]                  # (B, 3, 3)
-        usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
-            _non_degenerate(dst_sets, criteria.collinearity_tolerance)
+        with profile.stage("ransac.hypotheses"):
+            triples = _distinct_triples(rng, count, size)
+            drawn += size
+            src_sets, dst_sets = src_c[triples], dst_c[triples]              # (B, 3, 3)
+            usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
+                _non_degenerate(dst_sets, criteria.collinearity_tolerance)
         if np.any(usable):
-            src_sets, dst_sets = src_sets[usable], dst_sets[usable]
-            src_centroids, dst_centroids = src_sets.mean(axis=1), dst_sets.mean(axis=1)
-            rotations = _batched_rotations(src_sets - src_centroids[:, None], dst_sets - dst_centroids[:, None],
-                                           np.ones(src_sets.shape[:2]))
-            translations = dst_centroids - np.einsum("bij,bj->bi", rotations, src_centroids)
-            counts = scorer.inlier_counts(rotations, translations)
+            with profile.stage("ransac.hypotheses"):
+                src_sets, dst_sets = src_sets[usable], dst_sets[usable]
+                src_centroids, dst_centroids = src_sets.mean(axis=1), dst_sets.mean(axis=1)
+                rotations = _batched_rotations(src_sets - src_centroids[:, None],
+                                               dst_sets - dst_centroids[:, None],
+                                               np.ones(src_sets.shape[:2]))
+                translations = dst_centroids - np.einsum("bij,bj->bi", rotations, src_centroids)
+            with profile.stage("ransac.scoring"):
+                counts = scorer.inlier_counts(rotations, translations)
             winner = int(np.argmax(counts))
             if counts[winner] > best_count:
                 best_count = int(counts[winner])
@@ -229,19 +258,9 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
     if best_rotation is None:
         return RansacResult(np.eye(4), 0, 0.0, drawn, np.zeros(count, dtype=bool))
 
-    inliers = _inlier_mask(best_rotation, best_translation, src_c, dst_c, criteria.threshold)
-    rotation, translation = best_rotation, best_translation
-    for _ in range(criteria.refinement_rounds):
-        if np.count_nonzero(inliers) < MINIMAL_SET_SIZE:
-            break
-        refit = kabsch(src_c[inliers], dst_c[inliers])
-        refit_inliers = _inlier_mask(refit[:3, :3], refit[:3, 3], src_c, dst_c, criteria.threshold)
-        if np.count_nonzero(refit_inliers) < np.count_nonzero(inliers):
-            break
-        converged = np.array_equal(refit_inliers, inliers)
-        rotation, translation, inliers = refit[:3, :3], refit[:3, 3], refit_inliers
-        if converged:
-            break
+    with profile.stage("ransac.refine"):
+        rotation, translation, inliers = _refined(best_rotation, best_translation, src_c, dst_c,
+                                                  criteria)
 
     transform = np.eye(4)
     transform[:3, :3] = rotation

@@ -64,7 +64,8 @@ class PairRegistration:
 def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: PreparedCloud,
                    config: ModelConfig, *, seed: int = 0, topk: int | None = None,
                    use_submaps: bool = True, use_structured: bool = True,
-                   stopwatch: Stopwatch | None = None, caller: str = "register") -> PairRegistration:
+                   stopwatch: Stopwatch | None = None, caller: str = "register",
+                   profile: Stopwatch | None = None) -> PairRegistration:
     """Register two prepared clouds whose features are computed.
 
     Args:
@@ -74,6 +75,9 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
         use_structured: False = no structured matching (the ablation).
         stopwatch: receives the stages "submaps", "attention", "proposal", "super_matching",
             "point_matching", "ransac" (None: not timed). caller: name in error messages.
+        profile: receives the sub-stages of the last three ("super_matching.sinkhorn",
+            "point_matching.structured", "ransac.scoring", ...; benchmarks/bench_runtime.py
+            prints them); None: not kept.
 
     Returns:
         PairRegistration (the winner's transformation maps query -> map).
@@ -82,6 +86,7 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
         UppnetError: topk < 1 (before any work is done).
     """
     stopwatch = Stopwatch() if stopwatch is None else stopwatch
+    profile = Stopwatch() if profile is None else profile
     matching, pose = config.matching, config.pose
     with stopwatch.stage("submaps"):
         submaps = tile_for_query(map_cloud, query_cloud, matching, use_submaps)
@@ -96,12 +101,14 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
     for submap in proposal.proposed:
         with stopwatch.stage("super_matching"):
             supers = match_super_points(blocks, map_cloud, query_cloud, proposal, int(submap),
-                                        matching, use_structured)
+                                        matching, use_structured, profile=profile)
         with stopwatch.stage("point_matching"):
-            points = match_points(blocks, map_cloud, query_cloud, supers, matching, use_structured)
+            points = match_points(blocks, map_cloud, query_cloud, supers, matching, use_structured,
+                                  profile=profile)
         with stopwatch.stage("ransac"):
             candidates.append(estimate_candidate(int(submap), points, map_cloud.points,
-                                                 query_cloud.points, pose, seed=seed))
+                                                 query_cloud.points, pose, seed=seed,
+                                                 profile=profile))
 
     chosen = candidates[choose_candidate(candidates)]
     registered, reason = registration_decision(chosen.ransac.inlier_count,
