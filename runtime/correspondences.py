@@ -15,7 +15,8 @@ A correspondence is kept when its score is at least the mean score over all corr
 Memory: the (K, K) compatibility matrix is stored as bool (K = 5,000: 25 MB) and built in row
 chunks, so the float temporaries stay at ``chunk x K`` (a few tens of MB). The mean coherence is
 computed without forming C @ C: mean_j (C @ C)_ij = (1/K) sum_l C_il * deg_l with deg = the column
-sums of C, which is the same number, exact in integer arithmetic, and O(K^2) instead of O(K^3).
+sums of C, which is the same number, exact in integer arithmetic, and O(K^2) instead of O(K^3)
+(float32 products up to K = 4,096, where every partial sum is still an exact float32 integer).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from scipy.spatial.distance import cdist
 from uppnet_runtime.errors import UppnetError
 
 STRUCTURED_MODES = ("coherence", "count")
+FLOAT32_EXACT_INTEGERS = 2 ** 24  # float32 represents every integer up to this exactly
 
 
 def topk_candidates(
@@ -120,11 +122,14 @@ def mean_coherence(compatibility: np.ndarray, chunk_rows: int = 1024) -> np.ndar
     float64 (at most K^3 < 2^53 for any K that fits in memory).
     """
     count = len(compatibility)
-    degree = compatibility.sum(axis=0).astype(np.float64)  # (K,)
+    # Every partial sum is an integer <= K^2: float32 holds them exactly while K^2 <= 2^24
+    # (K <= 4096, the default cap), and its products move half the bytes.
+    dtype = np.float32 if count * count <= FLOAT32_EXACT_INTEGERS else np.float64
+    degree = compatibility.sum(axis=0).astype(dtype)  # (K,)
     totals = np.empty(count, dtype=np.float64)
     for start in range(0, count, max(int(chunk_rows), 1)):
         stop = min(start + max(int(chunk_rows), 1), count)
-        totals[start:stop] = compatibility[start:stop].astype(np.float64) @ degree
+        totals[start:stop] = compatibility[start:stop].astype(dtype) @ degree
     return totals
 
 

@@ -1,14 +1,41 @@
 """Correspondences as index pairs, and the two filters every matching stage applies to them:
 the cap by score and structured matching (``uppnet_runtime.correspondences.structured_filter``,
-the paper's coherence rule)."""
+the paper's coherence rule); ``MatchingCriteria``: the stages' runtime settings outside the model
+config."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from uppnet_runtime.correspondences import structured_filter
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.sinkhorn import SinkhornCriteria
+
+
+@dataclass(frozen=True)
+class MatchingCriteria:
+    """Settings of the two matching stages that the model config (``MatchingConfig``) does not
+    hold: they trade work for no measurable change of the registration.
+
+    sinkhorn: both stages' Sinkhorn settings; ``MatchingConfig.sinkhorn_iters`` is the most
+        iterations, ``tolerance`` stops earlier (probabilities within about 1e-5 of the fixed
+        count on the example pair).
+    super_cap: the most super point correspondences (highest probability first) that go on to
+        point matching, applied after structured matching (GeoTransformer keeps 256); 0 = no
+        cap beyond ``MatchingConfig.max_correspondences``.
+    super_cap_first: True = the cap before structured matching (structured matching on the
+        capped set); False = after it.
+    """
+
+    sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
+    super_cap: int = 256
+    super_cap_first: bool = False
+
+    def __post_init__(self) -> None:
+        if self.super_cap < 0:
+            raise UppnetError(f"MatchingCriteria: super_cap must be >= 0, got {self.super_cap}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,8 +71,9 @@ def probabilities(log_assignment: np.ndarray) -> np.ndarray:
 
 
 def cap_matches(matches: Matches, limit: int) -> Matches:
-    """The ``limit`` highest-scoring matches (ties: earlier first), in their original order."""
-    if matches.count <= limit:
+    """The ``limit`` highest-scoring matches (ties: earlier first), in their original order;
+    limit 0 = all."""
+    if limit == 0 or matches.count <= limit:
         return matches
     order = np.argsort(-matches.scores, kind="stable")[:limit]
     return matches.subset(np.sort(order))

@@ -14,7 +14,8 @@ import numpy as np
 from uppnet_runtime.config import MatchingConfig
 from uppnet_runtime.correspondences import topk_candidates
 from uppnet_runtime.learned_blocks import LearnedBlocks
-from uppnet_runtime.matches import Matches, cap_matches, probabilities, structured_matches
+from uppnet_runtime.matches import (Matches, MatchingCriteria, cap_matches, probabilities,
+                                    structured_matches)
 from uppnet_runtime.prepared_cloud import PreparedCloud, gather_padded
 from uppnet_runtime.sinkhorn import log_sinkhorn
 from uppnet_runtime.timing import Stopwatch
@@ -71,11 +72,13 @@ def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_pa
 
 def match_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: PreparedCloud,
                  super_matches: Matches, matching: MatchingConfig,
-                 use_structured: bool = True, profile: Stopwatch | None = None) -> Matches:
+                 use_structured: bool = True, profile: Stopwatch | None = None,
+                 criteria: MatchingCriteria = MatchingCriteria()) -> Matches:
     """The point matches (indices into the level-0 points) of one submap's super point matches.
 
     profile: receives the "point_matching.*" sub-stage seconds ("scores": patch gathering and the
     learned block, "sinkhorn", then ``point_matches``'s); None: not kept.
+    criteria: the Sinkhorn settings (``MatchingCriteria.sinkhorn``).
     """
     profile = Stopwatch() if profile is None else profile
     if super_matches.count == 0:
@@ -90,7 +93,8 @@ def match_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: P
         log_assignments = log_sinkhorn(np.asarray(scores), float(blocks.point_slack),
                                        matching.sinkhorn_iters,
                                        row_mask=map_cloud.patch_mask[super_matches.map_index],
-                                       col_mask=query_cloud.patch_mask[super_matches.query_index])
+                                       col_mask=query_cloud.patch_mask[super_matches.query_index],
+                                       criteria=criteria.sinkhorn)
     return point_matches(log_assignments, map_patches, query_patches, map_cloud.points,
                          query_cloud.points, matching, use_structured=use_structured,
                          profile=profile)

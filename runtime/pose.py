@@ -44,12 +44,12 @@ def ransac_criteria(pose: PoseConfig, seed: int = 0) -> RansacCriteria:
 def estimate_candidate(submap_index: int, matches: Matches, map_points: np.ndarray,
                        query_points: np.ndarray, pose: PoseConfig, seed: int = 0,
                        profile: Stopwatch | None = None) -> Candidate:
-    """RANSAC on one submap's point matches (query -> map); points (N, 3), (Q, 3).
-    profile: receives the "ransac.*" sub-stage seconds (``ransac_rigid``)."""
+    """RANSAC on one submap's point matches (query -> map), minimal sets drawn by match score;
+    points (N, 3), (Q, 3). profile: receives the "ransac.*" sub-stage seconds (``ransac_rigid``)."""
     src = np.asarray(query_points, dtype=np.float64)[matches.query_index]
     dst = np.asarray(map_points, dtype=np.float64)[matches.map_index]
     return Candidate(submap_index, ransac_rigid(src, dst, ransac_criteria(pose, seed),
-                                                profile=profile), src, dst)
+                                                profile=profile, scores=matches.scores), src, dst)
 
 
 def choose_candidate(candidates: list[Candidate]) -> int:

@@ -40,6 +40,18 @@ class RansacCriteria:
     refinement_rounds: most least-squares refit -> re-score rounds on the winner's inliers.
     score_chunk: most hypothesis x correspondence residuals computed at once (memory bound:
         about 8 bytes each).
+    sample_power: with correspondence scores given, minimal sets are drawn with probability
+        proportional to score ** sample_power (0 = uniform). The stopping bound then uses the
+        sampling weight w of the best hypothesis's inliers instead of their share, which is the
+        probability that one draw is an inlier: the same confidence with fewer hypotheses when
+        high scores are more often inliers.
+    rigidity_check: skip (without solving or scoring) a minimal set whose three pairwise lengths
+        in src and dst differ by 2 x threshold or more. Such a set cannot be all inliers of any
+        transform (two inliers' residuals below the threshold change their distance by less
+        than 2 x threshold), so the bound's all-inlier draws are never skipped.
+    local_optimisation: each new best hypothesis is refined on its inliers (as the winner is,
+        ``refinement_rounds``) before it is compared and before the bound is computed, so the
+        bound sees the consensus the hypothesis leads to (LO-RANSAC).
     """
 
     threshold: float = 0.6
@@ -50,6 +62,9 @@ class RansacCriteria:
     collinearity_tolerance: float = 1e-3
     refinement_rounds: int = 3
     score_chunk: int = 2_000_000
+    sample_power: float = 2.0
+    rigidity_check: bool = True
+    local_optimisation: bool = True
 
     def __post_init__(self) -> None:
         if not self.threshold > 0:
@@ -58,8 +73,10 @@ class RansacCriteria:
             raise UppnetError("RansacCriteria: max_iterations, batch_size and score_chunk must be >= 1")
         if not 0 < self.confidence < 1:
             raise UppnetError(f"RansacCriteria: confidence must be in (0, 1), got {self.confidence}")
-        if self.refinement_rounds < 0 or self.collinearity_tolerance < 0:
-            raise UppnetError("RansacCriteria: refinement_rounds and collinearity_tolerance must be >= 0")
+        if self.refinement_rounds < 0 or self.collinearity_tolerance < 0 or \
+                not self.sample_power >= 0:
+            raise UppnetError("RansacCriteria: refinement_rounds, collinearity_tolerance and "
+                              "sample_power must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -131,6 +148,30 @@ def _distinct_triples(rng: np.random.Generator, count: int, size: int) -> np.nda
     return np.stack([first, second, third], axis=1)
 
 
+def _weighted_triples(rng: np.random.Generator, cumulative: np.ndarray, size: int) -> np.ndarray:
+    """(n <= size, 3) int64 triples of distinct indices, each index drawn with probability
+    proportional to its weight (cumulative: (K,) running sum of the weights); of ``size`` draws
+    of three, those that repeat an index are dropped."""
+    draws = np.searchsorted(cumulative, rng.random((size, MINIMAL_SET_SIZE)) * cumulative[-1],
+                            side="right")
+    draws = np.minimum(draws, len(cumulative) - 1)
+    distinct = (draws[:, 0] != draws[:, 1]) & (draws[:, 0] != draws[:, 2]) & \
+        (draws[:, 1] != draws[:, 2])
+    return draws[distinct]
+
+
+def _side_lengths(triangles: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) triangles (vertex, xyz) -> (B, 3) lengths of the sides 01, 02, 12."""
+    return np.stack([np.linalg.norm(triangles[:, a] - triangles[:, b], axis=1)
+                     for a, b in ((0, 1), (0, 2), (1, 2))], axis=1)
+
+
+def _rigid_consistent(src_sets: np.ndarray, dst_sets: np.ndarray, tolerance: float) -> np.ndarray:
+    """(B, 3, 3) src and dst triangles -> (B,) bool: every side length changes by < tolerance."""
+    change = np.abs(_side_lengths(src_sets) - _side_lengths(dst_sets))
+    return np.all(change < tolerance, axis=1)
+
+
 def _non_degenerate(triangles: np.ndarray, tolerance: float) -> np.ndarray:
     """(B, 3, 3) triangles (vertex, xyz) -> (B,) bool: True when not (nearly) collinear."""
     edge_a = triangles[:, 1] - triangles[:, 0]
@@ -148,9 +189,10 @@ class _ResidualScorer:
     def __init__(self, src: np.ndarray, dst: np.ndarray, threshold: float, chunk: int):
         count = len(src)
         outer = (dst[:, :, None] * src[:, None, :]).reshape(count, 9)           # q p^T, (K, 9)
-        self.features = np.concatenate([outer, dst, src, np.ones((count, 1))], axis=1).T  # (16, K)
-        self.base = np.sum(src * src, axis=1) + np.sum(dst * dst, axis=1)        # (K,)
-        self.threshold_sq = threshold * threshold
+        self.features = np.ascontiguousarray(
+            np.concatenate([outer, dst, src, np.ones((count, 1))], axis=1).T)       # (16, K)
+        # |R p + t - q|^2 < threshold^2  <=>  g . f < threshold^2 - |p|^2 - |q|^2
+        self.limit = threshold * threshold - np.sum(src * src, axis=1) - np.sum(dst * dst, axis=1)
         self.rows_per_chunk = max(1, chunk // max(count, 1))
 
     def inlier_counts(self, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
@@ -164,9 +206,8 @@ class _ResidualScorer:
         counts = np.empty(len(rotations), dtype=np.int64)
         for start in range(0, len(rotations), self.rows_per_chunk):
             stop = start + self.rows_per_chunk
-            squared = weights[start:stop] @ self.features
-            squared += self.base
-            counts[start:stop] = np.count_nonzero(squared < self.threshold_sq, axis=1)
+            inside = (weights[start:stop] @ self.features) < self.limit
+            counts[start:stop] = inside.sum(axis=1)
         return counts
 
 
@@ -196,9 +237,25 @@ def _refined(rotation: np.ndarray, translation: np.ndarray, src: np.ndarray, dst
     return rotation, translation, inliers
 
 
-def _required_iterations(inlier_ratio: float, confidence: float) -> float:
-    """Hypotheses needed to draw one all-inlier minimal set with probability ``confidence``."""
-    all_inlier = inlier_ratio ** MINIMAL_SET_SIZE
+def _all_inlier_probability(inliers: np.ndarray, weights: np.ndarray | None) -> float:
+    """Probability that one draw gives a minimal set of three distinct inliers.
+
+    inliers: (K,) bool. weights: (K,) sampling weights, or None for uniform sampling of distinct
+    triples (then w^3 with w the inlier share, the usual bound). With weights, three indices are
+    drawn with replacement (p = weights / sum) and a draw with a repeated index is dropped, so
+    the probability is sum over distinct inlier triples of p_i p_j p_k
+    = S1^3 - 3 S1 S2 + 2 S3 with Sn = sum over the inliers of p^n.
+    """
+    if weights is None:
+        return float(np.count_nonzero(inliers) / inliers.shape[0]) ** MINIMAL_SET_SIZE
+    share = weights[inliers] / weights.sum()
+    first, second, third = share.sum(), np.sum(share ** 2), np.sum(share ** 3)
+    return float(max(first ** 3 - 3.0 * first * second + 2.0 * third, 0.0))
+
+
+def _required_iterations(all_inlier: float, confidence: float) -> float:
+    """Draws needed to get one all-inlier minimal set with probability ``confidence`` when one
+    draw succeeds with probability ``all_inlier``."""
     if all_inlier >= 1.0:
         return 0.0
     if all_inlier <= 0.0:
@@ -206,13 +263,28 @@ def _required_iterations(inlier_ratio: float, confidence: float) -> float:
     return np.log(1.0 - confidence) / np.log1p(-all_inlier)
 
 
+def _sampling_weights(scores: np.ndarray | None, count: int, power: float) -> np.ndarray | None:
+    """(K,) float64 sampling weights score ** power, or None (uniform sampling: no scores,
+    power 0, or fewer than three positive weights)."""
+    if scores is None or power == 0:
+        return None
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.shape != (count,) or not np.all(np.isfinite(scores)) or np.any(scores < 0):
+        raise UppnetError(f"ransac_rigid: scores must be ({count},) finite and non-negative")
+    weights = scores ** power
+    return weights if np.count_nonzero(weights > 0) >= MINIMAL_SET_SIZE else None
+
+
 def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = RansacCriteria(),
-                 profile: Stopwatch | None = None) -> RansacResult:
+                 profile: Stopwatch | None = None, scores: np.ndarray | None = None) -> RansacResult:
     """Robust rigid transform from putative correspondences src[i] <-> dst[i].
 
     src, dst: (K, 3) float. criteria: see ``RansacCriteria``.
-    profile: receives "ransac.hypotheses" (drawing and solving minimal sets), "ransac.scoring"
-        and "ransac.refine" seconds (None: not kept).
+    profile: receives "ransac.hypotheses" (drawing, checking and solving minimal sets),
+        "ransac.scoring" and "ransac.refine" (local optimisation and the final refit) seconds
+        (None: not kept).
+    scores: (K,) non-negative correspondence scores (matching probabilities) for sampling by
+        score (``RansacCriteria.sample_power``); None = uniform sampling.
     Returns a ``RansacResult`` whose transformation maps src to dst. K < 3, or no non-degenerate
     minimal set, gives the identity with 0 inliers (not an exception).
     """
@@ -222,22 +294,28 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
     empty = RansacResult(np.eye(4), 0, 0.0, 0, np.zeros(count, dtype=bool))
     if count < MINIMAL_SET_SIZE:
         return empty
+    weights = _sampling_weights(scores, count, criteria.sample_power)
+    cumulative = None if weights is None else np.cumsum(weights)
 
     src_mean, dst_mean = src.mean(axis=0), dst.mean(axis=0)
     src_c, dst_c = src - src_mean, dst - dst_mean
     scorer = _ResidualScorer(src_c, dst_c, criteria.threshold, criteria.score_chunk)
     rng = np.random.default_rng(criteria.seed)
 
-    best_count, best_rotation, best_translation = 0, None, None
+    best_count, best = 0, None          # best: (rotation, translation, inliers (K,) bool)
+    success = 0.0                       # probability that a draw is three inliers of the best
     drawn = 0
     while drawn < criteria.max_iterations:
         size = min(criteria.batch_size, criteria.max_iterations - drawn)
         with profile.stage("ransac.hypotheses"):
-            triples = _distinct_triples(rng, count, size)
+            triples = _distinct_triples(rng, count, size) if cumulative is None else \
+                _weighted_triples(rng, cumulative, size)
             drawn += size
             src_sets, dst_sets = src_c[triples], dst_c[triples]              # (B, 3, 3)
             usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
                 _non_degenerate(dst_sets, criteria.collinearity_tolerance)
+            if criteria.rigidity_check:
+                usable &= _rigid_consistent(src_sets, dst_sets, 2.0 * criteria.threshold)
         if np.any(usable):
             with profile.stage("ransac.hypotheses"):
                 src_sets, dst_sets = src_sets[usable], dst_sets[usable]
@@ -250,17 +328,24 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
                 counts = scorer.inlier_counts(rotations, translations)
             winner = int(np.argmax(counts))
             if counts[winner] > best_count:
-                best_count = int(counts[winner])
-                best_rotation, best_translation = rotations[winner], translations[winner]
-        if drawn >= _required_iterations(best_count / count, criteria.confidence):
+                with profile.stage("ransac.refine"):
+                    candidate = _refined(rotations[winner], translations[winner], src_c, dst_c,
+                                         criteria) if criteria.local_optimisation else \
+                        (rotations[winner], translations[winner],
+                         _inlier_mask(rotations[winner], translations[winner], src_c, dst_c,
+                                      criteria.threshold))
+                    candidate_count = int(np.count_nonzero(candidate[2]))
+                if candidate_count > best_count:
+                    best_count, best = candidate_count, candidate
+                    success = _all_inlier_probability(best[2], weights)
+        if drawn >= _required_iterations(success, criteria.confidence):
             break
 
-    if best_rotation is None:
+    if best is None:
         return RansacResult(np.eye(4), 0, 0.0, drawn, np.zeros(count, dtype=bool))
 
     with profile.stage("ransac.refine"):
-        rotation, translation, inliers = _refined(best_rotation, best_translation, src_c, dst_c,
-                                                  criteria)
+        rotation, translation, inliers = _refined(best[0], best[1], src_c, dst_c, criteria)
 
     transform = np.eye(4)
     transform[:3, :3] = rotation

@@ -16,6 +16,7 @@ import numpy as np
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.learned_blocks import LearnedBlocks
+from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.point_matching import match_points
 from uppnet_runtime.pose import Candidate, choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import PreparedCloud
@@ -65,7 +66,8 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
                    config: ModelConfig, *, seed: int = 0, topk: int | None = None,
                    use_submaps: bool = True, use_structured: bool = True,
                    stopwatch: Stopwatch | None = None, caller: str = "register",
-                   profile: Stopwatch | None = None) -> PairRegistration:
+                   profile: Stopwatch | None = None,
+                   criteria: MatchingCriteria = MatchingCriteria()) -> PairRegistration:
     """Register two prepared clouds whose features are computed.
 
     Args:
@@ -77,7 +79,7 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
             "point_matching", "ransac" (None: not timed). caller: name in error messages.
         profile: receives the sub-stages of the last three ("super_matching.sinkhorn",
             "point_matching.structured", "ransac.scoring", ...; benchmarks/bench_runtime.py
-            prints them); None: not kept.
+            prints them); None: not kept. criteria: the matching stages' runtime settings.
 
     Returns:
         PairRegistration (the winner's transformation maps query -> map).
@@ -101,10 +103,11 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
     for submap in proposal.proposed:
         with stopwatch.stage("super_matching"):
             supers = match_super_points(blocks, map_cloud, query_cloud, proposal, int(submap),
-                                        matching, use_structured, profile=profile)
+                                        matching, use_structured, profile=profile,
+                                        criteria=criteria)
         with stopwatch.stage("point_matching"):
             points = match_points(blocks, map_cloud, query_cloud, supers, matching, use_structured,
-                                  profile=profile)
+                                  profile=profile, criteria=criteria)
         with stopwatch.stage("ransac"):
             candidates.append(estimate_candidate(int(submap), points, map_cloud.points,
                                                  query_cloud.points, pose, seed=seed,

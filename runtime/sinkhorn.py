@@ -28,9 +28,21 @@ Two evaluations of the same iterates:
   (no exp per entry and iteration).
 * log domain: the plain stable loop (``_logsumexp_of_sum``), in the input dtype, for wider
   score ranges.
+
+In the exp domain the batch is iterated in groups cropped to how far their valid rows and columns
+reach (``SinkhornCriteria.crop_step``; padded patches are mostly padding), which changes no value.
+With ``SinkhornCriteria.tolerance`` > 0 the iterations stop once every valid row's marginal is
+within that relative error (``iterations`` is then the most); the columns are exact after every
+iteration either way. Measured on the example pair's 1,740 point patches (33 x 33, 15 x 10 valid
+on average): cropping 2x, tolerance 1e-5 another 3x (about 30 instead of 100 iterations), with
+probabilities within 1.1e-5 of the fixed 100 iterations. A float32 kernel was no faster there
+(the cropped products are small) and moved super point probabilities by 1.3e-4, so the kernel
+stays float64.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -70,29 +82,121 @@ def _finite_max(values: np.ndarray, axis: int | tuple[int, ...]) -> np.ndarray:
     return np.where(np.isfinite(peak), peak, 0.0)
 
 
+@dataclass(frozen=True)
+class SinkhornCriteria:
+    """How ``log_sinkhorn`` iterates and evaluates (the iteration count is its own argument: the
+    most iterations).
+
+    tolerance: stop early once every valid row's mass is within this relative error of its
+        target, i.e. max |log(row sum) - log(mu)| < tolerance after a column update (the change
+        the next row update would make; the columns are exact after every iteration). 0 = run
+        every iteration (the fixed-count recipe of training and the torch twin).
+    exp_domain_max_range: the exp-domain evaluation is used when, in every batch element, the
+        valid couplings (scores and slack) span less than this (float64 exp(-x) is a normal
+        number for x < 708); 0 = always the log-domain loop. Both give the same iterates.
+    crop_step: batch elements are grouped by how far their valid rows and columns reach (rounded
+        up to a multiple of this) and each group is iterated on that crop plus the slack row and
+        column: rows and columns past the last valid one carry no mass, so the crop changes no
+        value. 0 = one group at the full size.
+    """
+
+    tolerance: float = 0.0
+    exp_domain_max_range: float = 600.0
+    crop_step: int = 8
+
+    def __post_init__(self) -> None:
+        if not self.tolerance >= 0 or not self.exp_domain_max_range >= 0 or \
+                self.crop_step < 0:
+            raise UppnetError(f"SinkhornCriteria: every field must be >= 0, got {self}")
+
+
+def _converged(u: np.ndarray, previous: np.ndarray, row_has_mass: np.ndarray,
+               tolerance: float) -> bool:
+    """True when tolerance > 0 and every row with mass moved its potential by less than it.
+    u, previous: (B, R) row potentials after and before a row update (-inf = no mass); the
+    change is the log row-marginal error of the plan before the update."""
+    if tolerance <= 0:
+        return False
+    with np.errstate(invalid="ignore"):
+        change = np.where(row_has_mass, np.abs(u - previous), 0.0)
+    return not np.any(change >= tolerance)
+
+
+def _extent(mask: np.ndarray) -> np.ndarray:
+    """(B, M) bool -> (B,) int64: 1 + the index of the last True per row (0 when none)."""
+    last = mask.shape[1] - np.argmax(mask[:, ::-1], axis=1)
+    return np.where(mask.any(axis=1), last, 0).astype(np.int64)
+
+
+def _crop_groups(row_mask: np.ndarray, col_mask: np.ndarray,
+                 step: int) -> list[tuple[np.ndarray, int, int]]:
+    """The batch split by valid extent: [(batch indices (b,), rows, cols)], rows / cols = the
+    group's extent rounded up to a multiple of ``step`` (at most M / N). step 0: one group."""
+    batch, rows, cols = row_mask.shape[0], row_mask.shape[1], col_mask.shape[1]
+    if step == 0 or batch == 0:
+        return [(np.arange(batch), rows, cols)]
+    row_crop = np.minimum(-(-_extent(row_mask) // step) * step, rows)
+    col_crop = np.minimum(-(-_extent(col_mask) // step) * step, cols)
+    keys = row_crop * (cols + 1) + col_crop
+    groups = []
+    for key in np.unique(keys):
+        members = np.flatnonzero(keys == key)
+        groups.append((members, int(key // (cols + 1)), int(key % (cols + 1))))
+    return groups
+
+
 def _exp_domain_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.ndarray,
-                           iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """The potentials (u (B, M+1), v (B, N+1), float64) after ``iterations`` row/column updates,
-    evaluated in the exp domain (module docstring). couplings (B, M+1, N+1) with -inf at
-    invalid entries; log_mu, log_nu the log marginals (-inf = no mass)."""
+                           iterations: int, tolerance: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """The potentials (u (B, R), v (B, C), float64) after at most ``iterations`` row/column
+    updates (fewer once the row marginals are within ``tolerance``, see SinkhornCriteria),
+    evaluated in the exp domain (module docstring), and the iterations run.
+
+    couplings (B, R, C) with -inf at invalid entries; log_mu (B, R), log_nu (B, C) the log
+    marginals (-inf = no mass).
+    """
     couplings = couplings.astype(np.float64, copy=False)
     log_mu = log_mu.astype(np.float64, copy=False)
     log_nu = log_nu.astype(np.float64, copy=False)
     row_has_mass, col_has_mass = np.isfinite(log_mu), np.isfinite(log_nu)
     peak = _finite_max(couplings, axis=(1, 2))                            # (B, 1, 1)
-    kernel = np.exp(couplings - peak)                                     # (B, M+1, N+1), 0 = invalid
+    kernel = np.exp(couplings - peak)                                     # (B, R, C), 0 = invalid
     peak = peak[:, :, 0]                                                  # (B, 1)
     u = np.where(row_has_mass, 0.0, -np.inf)
     v = np.where(col_has_mass, 0.0, -np.inf)
+    done = 0
     # masked rows/columns give log(0) and -inf - -inf before np.where drops them
     with np.errstate(divide="ignore", invalid="ignore"):
-        for _ in range(int(iterations)):
+        while done < int(iterations):
             shift = _finite_max(v, axis=1)                                # (B, 1)
-            sums = np.matmul(kernel, np.exp(v - shift)[:, :, None])[:, :, 0]         # (B, M+1)
+            sums = np.matmul(kernel, np.exp(v - shift)[:, :, None])[:, :, 0]         # (B, R)
+            previous = u
             u = np.where(row_has_mass, log_mu - (np.log(sums) + shift + peak), -np.inf)
             shift = _finite_max(u, axis=1)
-            sums = np.matmul(np.exp(u - shift)[:, None, :], kernel)[:, 0, :]         # (B, N+1)
+            sums = np.matmul(np.exp(u - shift)[:, None, :], kernel)[:, 0, :]         # (B, C)
             v = np.where(col_has_mass, log_nu - (np.log(sums) + shift + peak), -np.inf)
+            done += 1
+            if done > 1 and _converged(u, previous, row_has_mass, tolerance):
+                break
+    return u, v, done
+
+
+def _cropped_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.ndarray,
+                        row_mask: np.ndarray, col_mask: np.ndarray, iterations: int,
+                        criteria: SinkhornCriteria) -> tuple[np.ndarray, np.ndarray]:
+    """``_exp_domain_potentials`` per crop group (``_crop_groups``), scattered back to
+    u (B, M+1), v (B, N+1) float64 (-inf at the cropped-away rows and columns, which are masked).
+    couplings (B, M+1, N+1); row_mask (B, M), col_mask (B, N)."""
+    batch, rows, cols = couplings.shape[0], couplings.shape[1] - 1, couplings.shape[2] - 1
+    u = np.full((batch, rows + 1), -np.inf)
+    v = np.full((batch, cols + 1), -np.inf)
+    for members, row_crop, col_crop in _crop_groups(row_mask, col_mask, criteria.crop_step):
+        row_index = np.r_[np.arange(row_crop), rows]                      # crop + the slack row
+        col_index = np.r_[np.arange(col_crop), cols]
+        u_group, v_group, _ = _exp_domain_potentials(
+            couplings[np.ix_(members, row_index, col_index)], log_mu[np.ix_(members, row_index)],
+            log_nu[np.ix_(members, col_index)], iterations, criteria.tolerance)
+        u[np.ix_(members, row_index)] = u_group
+        v[np.ix_(members, col_index)] = v_group
     return u, v
 
 
@@ -113,18 +217,17 @@ def log_sinkhorn(
     iterations: int,
     row_mask: np.ndarray | None = None,
     col_mask: np.ndarray | None = None,
-    exp_domain_max_range: float = 600.0,
+    criteria: SinkhornCriteria = SinkhornCriteria(),
 ) -> np.ndarray:
     """Log assignment matrices of a batch of score matrices, with a slack row and column.
 
     scores: (B, M, N) float32 or float64, finite in the valid block (masked entries are ignored).
     slack: the score z written into the appended row and column (a learned scalar).
-    iterations: number of (row, column) normalisation pairs, >= 0.
+    iterations: number of (row, column) normalisation pairs, >= 0 (the most, with a tolerance).
     row_mask: (B, M) bool, True = real row; None = all rows valid.
     col_mask: (B, N) bool, True = real column; None = all columns valid.
-    exp_domain_max_range: the exp-domain evaluation is used when, in every batch element, the
-        valid couplings (scores and slack) span less than this (float64 exp(-x) is a normal
-        number for x < 708); 0 = always the log-domain loop. Both give the same iterates.
+    criteria: tolerance (early stop), evaluation domain and cropping (``SinkhornCriteria``; the
+        default runs every iteration).
     Returns (B, M+1, N+1) of the input dtype: log assignment, normalisation removed (see the module
     docstring); -inf for every entry of a masked row or column.
     """
@@ -167,8 +270,10 @@ def log_sinkhorn(
     row_has_mass = np.isfinite(log_mu)
     col_has_mass = np.isfinite(log_nu)
 
-    if couplings.size and _coupling_range(couplings, entry_valid) < exp_domain_max_range:
-        u, v = _exp_domain_potentials(couplings, log_mu, log_nu, iterations)
+    span = _coupling_range(couplings, entry_valid) if couplings.size else np.inf
+    if span < criteria.exp_domain_max_range:
+        u, v = _cropped_potentials(couplings, log_mu, log_nu, row_mask, col_mask, iterations,
+                                   criteria)
         log_assignment = (couplings.astype(np.float64) + u[:, :, None] + v[:, None, :]
                           - log_norm[:, None, None])
         return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
@@ -176,11 +281,14 @@ def log_sinkhorn(
     u = np.where(row_has_mass, 0.0, -np.inf).astype(dtype)  # (B, M+1) row potentials
     v = np.where(col_has_mass, 0.0, -np.inf).astype(dtype)  # (B, N+1) column potentials
     buffer = np.empty_like(couplings)
-    for _ in range(int(iterations)):
+    for done in range(int(iterations)):
         row_lse = _logsumexp_of_sum(couplings, v[:, None, :], 2, buffer)
+        previous = u
         u = np.where(row_has_mass, log_mu - np.where(row_has_mass, row_lse, 0.0), -np.inf).astype(dtype)
         col_lse = _logsumexp_of_sum(couplings, u[:, :, None], 1, buffer)
         v = np.where(col_has_mass, log_nu - np.where(col_has_mass, col_lse, 0.0), -np.inf).astype(dtype)
+        if done > 0 and _converged(u, previous, row_has_mass, criteria.tolerance):
+            break
 
     log_assignment = couplings + u[:, :, None] + v[:, None, :] - log_norm.astype(dtype)[:, None, None]
     return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)

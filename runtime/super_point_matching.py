@@ -13,7 +13,8 @@ from uppnet_runtime.config import MatchingConfig
 from uppnet_runtime.correspondences import topk_candidates
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.learned_blocks import LearnedBlocks
-from uppnet_runtime.matches import Matches, cap_matches, probabilities, structured_matches
+from uppnet_runtime.matches import (Matches, MatchingCriteria, cap_matches, probabilities,
+                                    structured_matches)
 from uppnet_runtime.prepared_cloud import PreparedCloud, gather_padded
 from uppnet_runtime.sinkhorn import log_sinkhorn
 from uppnet_runtime.submap_proposal import Proposal
@@ -23,7 +24,8 @@ from uppnet_runtime.timing import Stopwatch
 def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
                         map_super_points: np.ndarray, query_super_points: np.ndarray,
                         matching: MatchingConfig, use_structured: bool = True,
-                        profile: Stopwatch | None = None) -> Matches:
+                        profile: Stopwatch | None = None,
+                        criteria: MatchingCriteria = MatchingCriteria()) -> Matches:
     """Super point correspondences of one submap from its Sinkhorn output.
 
     log_assignment: (K+1, Q'+1) float log Sinkhorn output, rows = the submap's member slots.
@@ -31,6 +33,7 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         rows must be -inf in ``log_assignment``).
     map_super_points: (M, 3); query_super_points: (Q', 3).
     profile: receives "super_matching.topk", ".cap" and ".structured" seconds (None: not kept).
+    criteria: ``super_cap`` and where it applies (``MatchingCriteria``).
     Returns Matches with map_index into the map super points, query_index into the query's.
     """
     profile = Stopwatch() if profile is None else profile
@@ -46,19 +49,25 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         matches = Matches(member_indices[member_cols], query_rows, scores.astype(np.float64))
     with profile.stage("super_matching.cap"):
         matches = cap_matches(matches, matching.max_correspondences)
+        if criteria.super_cap_first or not use_structured:
+            matches = cap_matches(matches, criteria.super_cap)
     if use_structured:
         with profile.stage("super_matching.structured"):
             matches = structured_matches(matches, map_super_points, query_super_points,
                                          matching.super_compatibility)
+        with profile.stage("super_matching.cap"):
+            matches = cap_matches(matches, criteria.super_cap)
     return matches
 
 
 def match_super_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: PreparedCloud,
                        proposal: Proposal, submap: int, matching: MatchingConfig,
-                       use_structured: bool = True, profile: Stopwatch | None = None) -> Matches:
+                       use_structured: bool = True, profile: Stopwatch | None = None,
+                       criteria: MatchingCriteria = MatchingCriteria()) -> Matches:
     """The super point matches of submap ``submap`` of ``proposal`` (indices into the map's and
     the query's super points). profile: receives the "super_matching.*" sub-stage seconds
-    ("scores": the learned block, "sinkhorn", then ``super_point_matches``'s)."""
+    ("scores": the learned block, "sinkhorn", then ``super_point_matches``'s). criteria: the
+    Sinkhorn settings and the cap (``MatchingCriteria``)."""
     profile = Stopwatch() if profile is None else profile
     members = proposal.submaps.members[submap]
     with profile.stage("super_matching.scores"):
@@ -69,7 +78,8 @@ def match_super_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cl
     with profile.stage("super_matching.sinkhorn"):
         log_assignment = log_sinkhorn(np.asarray(scores), float(blocks.super_slack),
                                       matching.sinkhorn_iters,
-                                      row_mask=proposal.submaps.mask[submap][None])[0]
+                                      row_mask=proposal.submaps.mask[submap][None],
+                                      criteria=criteria.sinkhorn)[0]
     return super_point_matches(log_assignment, members, map_cloud.super_points,
                                query_cloud.super_points, matching, use_structured=use_structured,
-                               profile=profile)
+                               profile=profile, criteria=criteria)

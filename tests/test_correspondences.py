@@ -120,6 +120,17 @@ def test_mean_coherence_equals_the_row_mean_of_c_times_c():
     np.testing.assert_array_equal(keep, row_means >= row_means.mean() - 1e-9)
 
 
+@pytest.mark.parametrize("count", [4096, 4097])
+def test_mean_coherence_is_exact_at_the_float32_limit(count):
+    """K = 4096 (float32 products: every total K^2 = 2^24 is still exact) and K = 4097 (float64),
+    on the densest matrix, against integer arithmetic; one row cleared to vary the totals."""
+    compat = np.ones((count, count), dtype=bool)
+    compat[0, 1:] = compat[1:, 0] = False
+    degree = compat.sum(axis=0).astype(np.int64)
+    expected = compat.astype(np.int64) @ degree
+    np.testing.assert_array_equal(mean_coherence(compat), expected)
+
+
 @pytest.mark.parametrize("mode", ["coherence", "count"])
 def test_tiny_sets(mode):
     assert structured_filter(np.zeros((0, 3)), np.zeros((0, 3)), TAU, mode).shape == (0,)

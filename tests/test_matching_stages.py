@@ -8,7 +8,7 @@ import numpy as np
 
 from uppnet_runtime import metrics
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.matches import Matches, cap_matches
+from uppnet_runtime.matches import Matches, MatchingCriteria, cap_matches
 from uppnet_runtime.point_matching import point_matches
 from uppnet_runtime.pose import choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -37,6 +37,28 @@ def test_super_point_matches_topk_threshold_and_structure():
     structured = super_point_matches(log_assignment, members, map_super, query_super, config.matching)
     pairs = set(zip(structured.map_index.tolist(), structured.query_index.tolist()))
     assert {(i, i) for i in range(30)} <= pairs and len(pairs) < 38
+
+
+def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
+    rng = np.random.default_rng(2)
+    config = ModelConfig().replace(super_topk=1, super_threshold=0.05)
+    query_super = rng.uniform(-40, 40, size=(30, 3))
+    turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
+    map_super = transform_points(turn, query_super)
+    probabilities = np.full((30, 30), 1e-4)
+    probabilities[np.arange(30), np.arange(30)] = np.linspace(0.2, 0.9, 30)   # true partners
+    log_assignment = np.full((31, 31), -np.inf)
+    log_assignment[:30, :30] = np.log(probabilities)
+    members = np.arange(30)
+    uncapped = super_point_matches(log_assignment, members, map_super, query_super,
+                                   config.matching, criteria=MatchingCriteria(super_cap=0))
+    assert uncapped.count == 30
+    for first in (False, True):
+        capped = super_point_matches(log_assignment, members, map_super, query_super,
+                                     config.matching,
+                                     criteria=MatchingCriteria(super_cap=8, super_cap_first=first))
+        np.testing.assert_array_equal(capped.query_index, np.arange(22, 30))   # the 8 best
+        np.testing.assert_array_equal(capped.map_index, np.arange(22, 30))
 
 
 def test_point_matches_merge_cap_and_ransac():

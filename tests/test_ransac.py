@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.ransac import RansacCriteria, RansacResult, kabsch, ransac_rigid
+from uppnet_runtime.ransac import (RansacCriteria, RansacResult, _all_inlier_probability,
+                                   _rigid_consistent, _weighted_triples, kabsch, ransac_rigid)
+
+UNIFORM_PLAIN = dict(sample_power=0.0, rigidity_check=False, local_optimisation=False)
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -60,6 +63,58 @@ def test_noisy_recovery_with_95_percent_outliers():
     assert result.inliers[is_inlier].mean() >= 0.99
     assert result.inlier_count <= 260  # 250 inliers plus the odd outlier near its true match
     assert result.iterations == 60000
+
+
+def informative_scores(is_inlier: np.ndarray, seed: int) -> np.ndarray:
+    """Matching probabilities that favour the inliers without separating them: inliers uniform
+    in [0.2, 1], outliers in [0, 0.6]."""
+    rng = np.random.default_rng(seed)
+    return np.where(is_inlier, rng.uniform(0.2, 1.0, is_inlier.shape),
+                    rng.uniform(0.0, 0.6, is_inlier.shape))
+
+
+def test_sampling_by_score_recovers_95_percent_outliers_with_far_fewer_hypotheses():
+    src, dst, expected, is_inlier = correspondences(5000, 0.95, noise=0.025, seed=2)
+    scores = informative_scores(is_inlier, seed=11)
+    result = ransac_rigid(src, dst, RansacCriteria(seed=4), scores=scores)
+    assert rotation_error_deg(result.transformation[:3, :3], expected[:3, :3]) < 1.0
+    assert np.linalg.norm(result.transformation[:3, 3] - expected[:3, 3]) < 0.1
+    assert result.inliers[is_inlier].mean() >= 0.99
+    # uniform sampling needs the full 60,000 here (test above; its bound is ~73,700); by score,
+    # p^2 puts ~15% of the sampling weight on the inliers: the bound is ~2,600 draws
+    assert result.iterations <= 5000
+    uniform = ransac_rigid(src, dst, RansacCriteria(seed=4, **UNIFORM_PLAIN), scores=scores)
+    assert uniform.iterations == 20000 and result.iterations < uniform.iterations / 4
+
+
+def test_weighted_sampling_bound_is_the_probability_of_three_distinct_inliers():
+    rng = np.random.default_rng(12)
+    weights = rng.uniform(0.0, 1.0, 40) ** 3     # skewed: repeated indices are common
+    inliers = rng.random(40) < 0.6
+    draws = 200_000
+    triples = _weighted_triples(rng, np.cumsum(weights), draws)
+    observed = np.count_nonzero(inliers[triples].all(axis=1)) / draws
+    expected = _all_inlier_probability(inliers, weights)                       # ~0.1
+    assert observed == pytest.approx(expected, rel=0.03)
+    share = weights[inliers].sum() / weights.sum()
+    assert expected < share ** 3    # the draws that repeat an index are not counted
+    np.testing.assert_array_less(0, np.diff(np.sort(triples, axis=1), axis=1))   # distinct
+    assert _all_inlier_probability(inliers, None) == pytest.approx(inliers.mean() ** 3)
+
+
+def test_rigidity_check_keeps_every_set_of_inliers():
+    """Three correspondences whose residuals are all below the threshold pass the 2 x threshold
+    length check (so the bound's all-inlier draws are never skipped); a far outlier fails it."""
+    rng = np.random.default_rng(13)
+    threshold = 0.6
+    src = rng.uniform(-30, 30, size=(20000, 3, 3))
+    offsets = rng.normal(size=(20000, 3, 3))
+    offsets *= threshold * rng.uniform(0, 0.999, (20000, 3, 1)) / np.linalg.norm(offsets, axis=2,
+                                                                                 keepdims=True)
+    assert np.all(_rigid_consistent(src, src + offsets, 2 * threshold))
+    sides = np.linalg.norm(src - np.roll(src, 1, axis=1), axis=2).min(axis=1)
+    wide = src[sides > 2 * threshold]
+    assert not np.any(_rigid_consistent(wide, 2.0 * wide, 2 * threshold))  # lengths doubled
 
 
 def test_same_seed_same_result_and_other_seed_same_answer():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.sinkhorn import log_sinkhorn, masked_logsumexp
+from uppnet_runtime.sinkhorn import SinkhornCriteria, log_sinkhorn, masked_logsumexp
 
 SLACK = 0.7
 ITERATIONS = 100
@@ -140,7 +140,7 @@ def test_exp_domain_and_log_domain_give_the_same_result(dtype, scale):
     for masks in ((row_mask, col_mask), (None, None)):
         fast = log_sinkhorn(scores, SLACK, ITERATIONS, *masks)
         slow = log_sinkhorn(scores.astype(np.float64), SLACK, ITERATIONS, *masks,
-                            exp_domain_max_range=0.0)
+                            criteria=SinkhornCriteria(exp_domain_max_range=0.0))
         assert fast.dtype == dtype
         finite = np.isfinite(slow)
         np.testing.assert_array_equal(np.isfinite(fast), finite)
@@ -157,3 +157,63 @@ def test_wide_score_ranges_use_the_log_domain_and_stay_finite():
     result = log_sinkhorn(scores, SLACK, ITERATIONS)
     assert np.all(np.isfinite(result))
     np.testing.assert_allclose(np.exp(result)[:, :, :6].sum(axis=1), 1.0, atol=1e-5)
+
+
+def _patch_like_batch(seed: int, batch: int = 40, size: int = 32):
+    """Point-patch-like scores (B, 32, 32) with prefix masks of 1..32 valid rows / columns."""
+    rng = np.random.default_rng(seed)
+    scores = rng.normal(scale=2.0, size=(batch, size, size)).astype(np.float32)
+    rows = rng.integers(1, size + 1, batch)
+    cols = rng.integers(1, size + 1, batch)
+    row_mask = np.arange(size)[None] < rows[:, None]
+    col_mask = np.arange(size)[None] < cols[:, None]
+    return scores, row_mask, col_mask
+
+
+@pytest.mark.parametrize("step", [1, 3, 8, 32])
+def test_cropping_changes_no_value(step):
+    """Cropped groups give the full-size iterates: prefix masks (patches) and scattered masks."""
+    scores, row_mask, col_mask = _patch_like_batch(1)
+    scattered = np.random.default_rng(2).random(row_mask.shape) > 0.4
+    for rows in (row_mask, scattered):
+        full = log_sinkhorn(scores.astype(np.float64), SLACK, ITERATIONS, rows, col_mask,
+                            criteria=SinkhornCriteria(crop_step=0))
+        cropped = log_sinkhorn(scores.astype(np.float64), SLACK, ITERATIONS, rows, col_mask,
+                               criteria=SinkhornCriteria(crop_step=step))
+        np.testing.assert_array_equal(np.isfinite(cropped), np.isfinite(full))
+        finite = np.isfinite(full)
+        np.testing.assert_allclose(cropped[finite], full[finite], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("evaluation", ["exp", "log"])
+def test_tolerance_matches_the_fixed_count_within_a_bound(evaluation):
+    """Stopping at tolerance 1e-5 (at most 100 iterations) gives probabilities within 1e-4 of
+    100 fixed iterations, after far fewer iterations; the columns stay exact."""
+    scores, row_mask, col_mask = _patch_like_batch(3)
+    domain = 600.0 if evaluation == "exp" else 0.0
+    fixed = log_sinkhorn(scores, SLACK, ITERATIONS, row_mask, col_mask,
+                         criteria=SinkhornCriteria(exp_domain_max_range=domain))
+    early = log_sinkhorn(scores, SLACK, ITERATIONS, row_mask, col_mask,
+                         criteria=SinkhornCriteria(tolerance=1e-5, exp_domain_max_range=domain))
+    np.testing.assert_array_equal(np.isfinite(early), np.isfinite(fixed))
+    difference = np.abs(np.exp(early.astype(np.float64)) - np.exp(fixed.astype(np.float64)))
+    assert difference.max() < 1e-4
+    columns = np.exp(early.astype(np.float64))[:, :, :-1].sum(axis=1)      # slack row included
+    np.testing.assert_allclose(columns[col_mask], 1.0, atol=1e-5)
+
+    # one group (no cropping): the early stop is exactly some fixed count, far below 100
+    one_group = log_sinkhorn(scores, SLACK, ITERATIONS, row_mask, col_mask,
+                             criteria=SinkhornCriteria(tolerance=1e-5, crop_step=0,
+                                                       exp_domain_max_range=domain))
+    stopped_at = [count for count in range(1, ITERATIONS // 2) if np.array_equal(
+        log_sinkhorn(scores, SLACK, count, row_mask, col_mask,
+                     criteria=SinkhornCriteria(crop_step=0, exp_domain_max_range=domain)),
+        one_group)]
+    assert len(stopped_at) == 1
+
+
+def test_bad_criteria_raise_uppnet_error():
+    with pytest.raises(UppnetError):
+        SinkhornCriteria(tolerance=-1.0)
+    with pytest.raises(UppnetError):
+        SinkhornCriteria(crop_step=-1)
