@@ -4,9 +4,13 @@ Stages (all inputs synthetic and seeded, so every machine times the same work):
   voxel_subsample    1,000,000 points uniform in 200 x 200 x 10 m, voxel 1.0 m
   radius_neighbors   the subsampled cloud against itself, radius 2.5 m, limit 32
   log_sinkhorn       8 x 300 x 300 float32 scores, 100 iterations
+  patch_sinkhorn     1,740 point-patch pairs (32 x 32 float32 scores, prefix masks of 1-32 valid
+                     rows / columns), the matching stages' criteria (tolerance, at most 100)
   structured_filter  2,000 correspondences (30% inliers; 35% repeated structure at
                      -12/-6/+6/+12 m along x; 35% random), coherence rule, tau 1 m
   ransac_rigid       5,000 correspondences, 95% outliers, default RansacCriteria
+  ransac_scored      the same with matching scores that favour the inliers (inliers uniform in
+                     [0.2, 1], outliers in [0, 0.6]): minimal sets drawn by score
 
 Each stage runs ``--repeats`` times; the table gives the median and the minimum wall time. The JSON
 (default results/bench_core-<host>.json) holds machine info, the git commit, the settings, the
@@ -46,6 +50,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from uppnet_runtime.correspondences import structured_filter  # noqa: E402
+from uppnet_runtime.matches import MatchingCriteria  # noqa: E402
 from uppnet_runtime.provenance import git_commit, machine_info  # noqa: E402
 from uppnet_runtime.neighbors import radius_neighbors  # noqa: E402
 from uppnet_runtime.ransac import RansacCriteria, ransac_rigid  # noqa: E402
@@ -68,6 +73,9 @@ class BenchSettings:
     sinkhorn_size: int = 300
     sinkhorn_iterations: int = 100
     sinkhorn_slack: float = 1.0
+    patch_pairs: int = 1740
+    patch_size: int = 32
+    patch_score_scale: float = 2.0
     filter_correspondences: int = 2000
     filter_inlier_fraction: float = 0.3
     filter_repeat_shift: float = 6.0
@@ -76,6 +84,8 @@ class BenchSettings:
     ransac_outlier_fraction: float = 0.95
     correspondence_extent: tuple[float, float, float] = (60.0, 60.0, 5.0)
     correspondence_noise: float = 0.025
+    inlier_score_range: tuple[float, float] = (0.2, 1.0)
+    outlier_score_range: tuple[float, float] = (0.0, 0.6)
 
 
 def rotation_about_z(yaw: float) -> np.ndarray:
@@ -104,6 +114,22 @@ def synthetic_correspondences(rng: np.random.Generator, count: int, inlier_fract
     transform = np.eye(4)
     transform[:3, :3], transform[:3, 3] = rotation, translation
     return src, dst, transform
+
+
+def _true_inliers(src: np.ndarray, dst: np.ndarray, transform: np.ndarray,
+                  threshold: float) -> np.ndarray:
+    """(K,) bool: |T src - dst| < threshold under the true transform."""
+    residual = src @ transform[:3, :3].T + transform[:3, 3] - dst
+    return np.linalg.norm(residual, axis=1) < threshold
+
+
+def _pose_checks(result, expected: np.ndarray) -> dict:
+    """Hypotheses drawn, inliers and the pose errors of a RansacResult against the truth."""
+    cosine = (np.trace(result.transformation[:3, :3].T @ expected[:3, :3]) - 1.0) / 2.0
+    return {"iterations": result.iterations, "inlier_count": result.inlier_count,
+            "rotation_error_deg": float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))),
+            "translation_error_m": float(np.linalg.norm(result.transformation[:3, 3] -
+                                                        expected[:3, 3]))}
 
 
 def time_stage(function, repeats: int) -> tuple[list[float], object]:
@@ -140,6 +166,22 @@ def run(args: argparse.Namespace) -> dict:
     stages["log_sinkhorn"] = {"seconds": seconds, "checks": {
         "shape": list(log_assignment.shape), "max_row_sum_error": float(np.abs(row_sums - 1.0).max())}}
 
+    size = settings.patch_size
+    patch_scores = (rng.normal(size=(settings.patch_pairs, size, size)) *
+                    settings.patch_score_scale).astype(np.float32)
+    row_mask = np.arange(size)[None] < rng.integers(1, size + 1, settings.patch_pairs)[:, None]
+    col_mask = np.arange(size)[None] < rng.integers(1, size + 1, settings.patch_pairs)[:, None]
+    sinkhorn_criteria = MatchingCriteria().sinkhorn
+    seconds, log_assignment = time_stage(
+        lambda: log_sinkhorn(patch_scores, settings.sinkhorn_slack, settings.sinkhorn_iterations,
+                             row_mask, col_mask, criteria=sinkhorn_criteria), args.repeats)
+    fixed = log_sinkhorn(patch_scores, settings.sinkhorn_slack, settings.sinkhorn_iterations,
+                         row_mask, col_mask)
+    stages["patch_sinkhorn"] = {"seconds": seconds, "checks": {
+        "shape": list(log_assignment.shape), "tolerance": sinkhorn_criteria.tolerance,
+        "max_probability_change_vs_fixed": float(np.abs(
+            np.exp(log_assignment.astype(np.float64)) - np.exp(fixed.astype(np.float64))).max())}}
+
     shifts = np.array([[-2.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]) * settings.filter_repeat_shift
     src, dst, _ = synthetic_correspondences(rng, settings.filter_correspondences, settings.filter_inlier_fraction,
                                             shifts, settings)
@@ -153,12 +195,16 @@ def run(args: argparse.Namespace) -> dict:
                                                    1.0 - settings.ransac_outlier_fraction, np.zeros((0, 3)), settings)
     criteria = RansacCriteria()
     seconds, result = time_stage(lambda: ransac_rigid(src, dst, criteria), args.repeats)
-    cosine = (np.trace(result.transformation[:3, :3].T @ expected[:3, :3]) - 1.0) / 2.0
-    stages["ransac_rigid"] = {"seconds": seconds, "checks": {
-        "iterations": result.iterations, "inlier_count": result.inlier_count,
-        "rotation_error_deg": float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))),
-        "translation_error_m": float(np.linalg.norm(result.transformation[:3, 3] - expected[:3, 3])),
-        "criteria": asdict(criteria)}}
+    stages["ransac_rigid"] = {"seconds": seconds, "checks": {**_pose_checks(result, expected),
+                                                             "criteria": asdict(criteria)}}
+
+    inliers = np.zeros(len(src), dtype=bool)
+    inliers[_true_inliers(src, dst, expected, criteria.threshold)] = True
+    scores = np.where(inliers, rng.uniform(*settings.inlier_score_range, len(src)),
+                      rng.uniform(*settings.outlier_score_range, len(src)))
+    seconds, result = time_stage(lambda: ransac_rigid(src, dst, criteria, scores=scores),
+                                 args.repeats)
+    stages["ransac_scored"] = {"seconds": seconds, "checks": _pose_checks(result, expected)}
 
     for stage in stages.values():
         stage["median_s"] = statistics.median(stage["seconds"])

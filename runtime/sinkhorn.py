@@ -189,7 +189,11 @@ def _cropped_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.nd
     batch, rows, cols = couplings.shape[0], couplings.shape[1] - 1, couplings.shape[2] - 1
     u = np.full((batch, rows + 1), -np.inf)
     v = np.full((batch, cols + 1), -np.inf)
-    for members, row_crop, col_crop in _crop_groups(row_mask, col_mask, criteria.crop_step):
+    groups = _crop_groups(row_mask, col_mask, criteria.crop_step)
+    if len(groups) == 1 and groups[0][1:] == (rows, cols):               # nothing to crop
+        u, v, _ = _exp_domain_potentials(couplings, log_mu, log_nu, iterations, criteria.tolerance)
+        return u, v
+    for members, row_crop, col_crop in groups:
         row_index = np.r_[np.arange(row_crop), rows]                      # crop + the slack row
         col_index = np.r_[np.arange(col_crop), cols]
         u_group, v_group, _ = _exp_domain_potentials(
