@@ -23,18 +23,18 @@ class MatchingCriteria:
         iterations, ``tolerance`` stops earlier (probabilities within about 1e-5 of the fixed
         count on the example pair).
     super_cap: the most super point correspondences (highest probability first) that go on to
-        point matching (GeoTransformer keeps 256); 0 = no cap beyond
-        ``MatchingConfig.max_correspondences``. Each one is a patch pair of point matching.
-    super_cap_first: True = the cap before structured matching, which then runs on the capped
-        set; False = after it. Measured on the example pair and six simulated pairs (model
-        uppnet-default): before it, super point matching took 0.21 s instead of 0.58 s per query
-        (structured matching on 256 instead of ~1,700 candidates) and RANSAC found more inliers
-        (e.g. 338 instead of 208), every pose within 2 deg / 0.5 m of the truth either way.
+        point matching, applied after structured matching (GeoTransformer keeps 256); 0 = no
+        cap beyond ``MatchingConfig.max_correspondences``. Off by default: measured with model
+        uppnet-default, a cap of 256 made point matching 2-3x faster and kept every positive
+        pair right (example + six simulated: within 2.3 deg / 0.5 m of the truth), but it
+        raised the inlier ratio of wrong places (six negative pairs) from 0.014-0.028 to
+        0.015-0.057 (0.078 with the cap before structured matching), past the decision's
+        ``min_inlier_ratio`` 0.05: tests/test_trust.py's "another place" registered. Enable it
+        only together with a decision recalibrated on its evidence.
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
-    super_cap: int = 256
-    super_cap_first: bool = True
+    super_cap: int = 0
 
     def __post_init__(self) -> None:
         if self.super_cap < 0:
@@ -68,7 +68,7 @@ class Matches:
 
 def probabilities(log_assignment: np.ndarray) -> np.ndarray:
     """Inner block probabilities of (..., M+1, N+1) log assignments; -inf stays -inf (excluded)."""
-    inner = np.asarray(log_assignment, dtype=np.float64)[..., :-1, :-1]
+    inner = np.asarray(log_assignment)[..., :-1, :-1].astype(np.float64)
     with np.errstate(over="ignore"):
         return np.where(np.isfinite(inner), np.exp(inner), -np.inf)
 

@@ -23,8 +23,10 @@ from uppnet_runtime.timing import Stopwatch
 
 def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
                       scores: np.ndarray) -> Matches:
-    """One entry per (map, query) pair, the highest score kept; (K,) arrays -> Matches."""
-    order = np.lexsort((-scores, query_index, map_index))
+    """One entry per (map, query) pair, the highest score kept, ordered by map then query index;
+    (K,) arrays -> Matches."""
+    pair_key = map_index * (int(query_index.max()) + 1) + query_index   # (map, query) order
+    order = np.lexsort((-scores, pair_key))
     map_index, query_index, scores = map_index[order], query_index[order], scores[order]
     first = np.ones(map_index.size, dtype=bool)
     first[1:] = (map_index[1:] != map_index[:-1]) | (query_index[1:] != query_index[:-1])
@@ -49,14 +51,13 @@ def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_pa
     if num_pairs == 0:
         return Matches.empty()
     with profile.stage("point_matching.topk"):
-        scores_bpq = probabilities(log_assignments)                    # (B, P, P')
-        patch, query_patch = scores_bpq.shape[1], scores_bpq.shape[2]
-        by_query = scores_bpq.transpose(0, 2, 1).reshape(num_pairs * query_patch, patch)
-        rows, cols, scores = topk_candidates(by_query, matching.point_topk,
+        by_query = probabilities(log_assignments).transpose(0, 2, 1)   # (B, P', P)
+        # only the query slots with a valid entry (most patches are padded) go to the top-k
+        pair, slot = np.nonzero((by_query > -np.inf).any(axis=2))         # (R,), (R,)
+        rows, cols, scores = topk_candidates(by_query[pair, slot], matching.point_topk,
                                              matching.point_threshold)
-        pair = rows // query_patch
-        map_index = map_patches[pair, cols]
-        query_index = query_patches[pair, rows - pair * query_patch]
+        map_index = map_patches[pair[rows], cols]
+        query_index = query_patches[pair[rows], slot[rows]]
         real = (map_index < map_points.shape[0]) & (query_index < query_points.shape[0])
     if not real.any():
         return Matches.empty()

@@ -33,7 +33,7 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         rows must be -inf in ``log_assignment``).
     map_super_points: (M, 3); query_super_points: (Q', 3).
     profile: receives "super_matching.topk", ".cap" and ".structured" seconds (None: not kept).
-    criteria: ``super_cap`` and where it applies (``MatchingCriteria``).
+    criteria: ``super_cap``, applied last (``MatchingCriteria``).
     Returns Matches with map_index into the map super points, query_index into the query's.
     """
     profile = Stopwatch() if profile is None else profile
@@ -49,15 +49,12 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         matches = Matches(member_indices[member_cols], query_rows, scores.astype(np.float64))
     with profile.stage("super_matching.cap"):
         matches = cap_matches(matches, matching.max_correspondences)
-        if criteria.super_cap_first or not use_structured:
-            matches = cap_matches(matches, criteria.super_cap)
     if use_structured:
         with profile.stage("super_matching.structured"):
             matches = structured_matches(matches, map_super_points, query_super_points,
                                          matching.super_compatibility)
-        with profile.stage("super_matching.cap"):
-            matches = cap_matches(matches, criteria.super_cap)
-    return matches
+    with profile.stage("super_matching.cap"):
+        return cap_matches(matches, criteria.super_cap)
 
 
 def match_super_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: PreparedCloud,

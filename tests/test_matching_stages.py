@@ -53,12 +53,10 @@ def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
     uncapped = super_point_matches(log_assignment, members, map_super, query_super,
                                    config.matching, criteria=MatchingCriteria(super_cap=0))
     assert uncapped.count == 30
-    for first in (False, True):
-        capped = super_point_matches(log_assignment, members, map_super, query_super,
-                                     config.matching,
-                                     criteria=MatchingCriteria(super_cap=8, super_cap_first=first))
-        np.testing.assert_array_equal(capped.query_index, np.arange(22, 30))   # the 8 best
-        np.testing.assert_array_equal(capped.map_index, np.arange(22, 30))
+    capped = super_point_matches(log_assignment, members, map_super, query_super,
+                                 config.matching, criteria=MatchingCriteria(super_cap=8))
+    np.testing.assert_array_equal(capped.query_index, np.arange(22, 30))   # the 8 best
+    np.testing.assert_array_equal(capped.map_index, np.arange(22, 30))
 
 
 def test_point_matches_merge_cap_and_ransac():
