@@ -11,10 +11,12 @@ accuracy: rotation / translation error against the ground truth (simulated pairs
 baseline's transform (every pair).
 
 Pairs: examples/map.ply + examples/scan.bin, and ``uppnet.data.synthetic_pair(seed, range_=100,
-hop=10, sensor="hdl64")`` for each ``--synthetic`` seed (generated once, kept in ``--pairs-dir``).
+hop=10, sensor="hdl64")`` for each ``--synthetic`` seed (generated once, kept in ``--pairs-dir``);
+with ``--negatives`` also queries against the maps of other places, which must come out "not
+registered" (the table marks a wrong decision).
 
 Usage: python benchmarks/bench_speed.py --baseline ../wt-base [--threads 2] [--rounds 3]
-       [--repeats 2] [--synthetic 0 1 2] [--pairs-dir DIR] [--output PATH]
+       [--repeats 2] [--synthetic 0 1 2] [--negatives] [--pairs-dir DIR] [--output PATH]
 Default output: results/bench_speed-<host>.json.
 """
 
@@ -54,6 +56,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=2, help="timed registrations per child")
     parser.add_argument("--synthetic", type=int, nargs="*", default=[0, 1, 2])
     parser.add_argument("--pairs-dir", type=Path, default=Path(tempfile.gettempdir()) / "uppnet-pairs")
+    parser.add_argument("--negatives", action="store_true",
+                        help="also register queries against maps of other places (must fail)")
     parser.add_argument("--model", type=Path, default=REPO / "models" / "uppnet-default")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
     parser.add_argument("--output", type=Path, default=None)
@@ -73,11 +77,15 @@ def import_from(root: Path) -> None:
 
 # --- pairs -----------------------------------------------------------------------------------
 def pair_files(args: argparse.Namespace, settings: PairSettings) -> list[dict]:
-    """[{name, map, scan, truth (None) or file}] for the example and the simulated pairs; the
-    simulated ones are written to ``--pairs-dir`` when missing."""
-    pairs = [{"name": "example", "map": str(REPO / "examples" / "map.ply"),
-              "scan": str(REPO / "examples" / "scan.bin")}]
+    """The pairs as {name, map, query, truth, negative}: map / query = (file, key) with key None
+    for a point cloud file or the array's name in a .npz; truth = (file, key) or None. The
+    simulated pairs are written to ``--pairs-dir`` when missing. Negatives: the example map
+    with the first simulated query, and each simulated map with the next seed's query."""
+    example = {"map": (str(REPO / "examples" / "map.ply"), None),
+               "query": (str(REPO / "examples" / "scan.bin"), None)}
+    pairs = [{"name": "example", **example, "truth": None, "negative": False}]
     args.pairs_dir.mkdir(parents=True, exist_ok=True)
+    simulated = []
     for seed in args.synthetic:
         path = args.pairs_dir / f"seed{seed}-range{settings.range_}-hop{settings.hop}-{settings.sensor}.npz"
         if not path.exists():
@@ -88,20 +96,32 @@ def pair_files(args: argparse.Namespace, settings: PairSettings) -> list[dict]:
             map_points, query, truth = synthetic_pair(seed, range_=settings.range_,
                                                       hop=settings.hop, sensor=settings.sensor)
             np.savez(path, map=map_points, query=query, truth=truth)
-        pairs.append({"name": f"synthetic-{seed}", "npz": str(path)})
+        simulated.append((seed, str(path)))
+        pairs.append({"name": f"synthetic-{seed}", "map": (str(path), "map"),
+                      "query": (str(path), "query"), "truth": (str(path), "truth"),
+                      "negative": False})
+    if args.negatives and simulated:
+        pairs.append({"name": f"negative-example-{simulated[0][0]}", "map": example["map"],
+                      "query": (simulated[0][1], "query"), "truth": None, "negative": True})
+        for (seed, path), (other, other_path) in zip(simulated, simulated[1:]):
+            pairs.append({"name": f"negative-{seed}-{other}", "map": (path, "map"),
+                          "query": (other_path, "query"), "truth": None, "negative": True})
     return pairs
 
 
-def load_pair(pair: dict):
-    """(map (N, 3), query (Q, 3), truth (4, 4) or None)."""
+def _load(source):
     import numpy as np
 
     from uppnet_runtime.io import read_point_cloud
 
-    if "npz" in pair:
-        data = np.load(pair["npz"])
-        return data["map"], data["query"], data["truth"]
-    return read_point_cloud(pair["map"]), read_point_cloud(pair["scan"]), None
+    path, key = source
+    return read_point_cloud(path) if key is None else np.load(path)[key]
+
+
+def load_pair(pair: dict):
+    """(map (N, 3), query (Q, 3), truth (4, 4) or None)."""
+    truth = None if pair["truth"] is None else _load(pair["truth"])
+    return _load(pair["map"]), _load(pair["query"]), truth
 
 
 # --- the worker (one checkout, one child process) -----------------------------------------------
@@ -194,6 +214,7 @@ def summarise(rounds: dict[str, list[dict]], pairs: list[dict], settings: PairSe
         rotation, translation = errors(entry["current"]["transformation"],
                                        entry["baseline"]["transformation"])
         entry["current_vs_baseline"] = {"rotation_deg": rotation, "translation_m": translation}
+        entry["negative"] = pair["negative"]
         summary[name] = entry
     return summary
 
@@ -212,7 +233,9 @@ def print_summary(summary: dict) -> None:
                 f"{side['medians'].get(s, float('nan')):15.3f}" for s in STAGES) +
                 (f"{errs['rotation_deg']:9.2f}{errs['translation_m']:8.2f}" if errs else
                  f"{'-':>9s}{'-':>8s}") +
-                f"{side['num_correspondences']:6d}{side['inlier_count']:6d}")
+                f"{side['num_correspondences']:6d}{side['inlier_count']:6d}" +
+                ("  registered" if side["registered"] else "  not registered") +
+                ("  WRONG" if side["registered"] == entry["negative"] else ""))
         diff = entry["current_vs_baseline"]
         print(f"{'':14s}current vs baseline: {diff['rotation_deg']:.3f} deg, "
               f"{diff['translation_m']:.3f} m")
