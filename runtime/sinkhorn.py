@@ -146,10 +146,10 @@ def _crop_groups(row_mask: np.ndarray, col_mask: np.ndarray,
 
 
 def _exp_domain_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.ndarray,
-                           iterations: int, tolerance: float) -> tuple[np.ndarray, np.ndarray, int]:
+                           iterations: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """The potentials (u (B, R), v (B, C), float64) after at most ``iterations`` row/column
     updates (fewer once the row marginals are within ``tolerance``, see SinkhornCriteria),
-    evaluated in the exp domain (module docstring), and the iterations run.
+    evaluated in the exp domain (module docstring).
 
     couplings (B, R, C) with -inf at invalid entries; log_mu (B, R), log_nu (B, C) the log
     marginals (-inf = no mass).
@@ -177,7 +177,7 @@ def _exp_domain_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np
             done += 1
             if done > 1 and _converged(u, previous, row_has_mass, tolerance):
                 break
-    return u, v, done
+    return u, v
 
 
 def _cropped_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.ndarray,
@@ -191,12 +191,11 @@ def _cropped_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.nd
     v = np.full((batch, cols + 1), -np.inf)
     groups = _crop_groups(row_mask, col_mask, criteria.crop_step)
     if len(groups) == 1 and groups[0][1:] == (rows, cols):               # nothing to crop
-        u, v, _ = _exp_domain_potentials(couplings, log_mu, log_nu, iterations, criteria.tolerance)
-        return u, v
+        return _exp_domain_potentials(couplings, log_mu, log_nu, iterations, criteria.tolerance)
     for members, row_crop, col_crop in groups:
         row_index = np.r_[np.arange(row_crop), rows]                      # crop + the slack row
         col_index = np.r_[np.arange(col_crop), cols]
-        u_group, v_group, _ = _exp_domain_potentials(
+        u_group, v_group = _exp_domain_potentials(
             couplings[np.ix_(members, row_index, col_index)], log_mu[np.ix_(members, row_index)],
             log_nu[np.ix_(members, col_index)], iterations, criteria.tolerance)
         u[np.ix_(members, row_index)] = u_group
