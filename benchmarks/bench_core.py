@@ -4,13 +4,14 @@ Stages (all inputs synthetic and seeded, so every machine times the same work):
   voxel_subsample    1,000,000 points uniform in 200 x 200 x 10 m, voxel 1.0 m
   radius_neighbors   the subsampled cloud against itself, radius 2.5 m, limit 32
   log_sinkhorn       8 x 300 x 300 float32 scores, 100 iterations
-  patch_sinkhorn     1,740 point-patch pairs (32 x 32 float32 scores, prefix masks of 1-32 valid
-                     rows / columns), the matching stages' criteria (tolerance, at most 100)
   structured_filter  2,000 correspondences (30% inliers; 35% repeated structure at
                      -12/-6/+6/+12 m along x; 35% random), coherence rule, tau 1 m
   ransac_rigid       5,000 correspondences, 95% outliers, default RansacCriteria
   ransac_scored      the same with matching scores that favour the inliers (inliers uniform in
                      [0.2, 1], outliers in [0, 0.6]): minimal sets drawn by score
+  patch_sinkhorn     1,740 point-patch pairs (32 x 32 float32 scores, prefix masks of 1-32 valid
+                     rows / columns), the matching stages' criteria (tolerance, at most 100,
+                     cropped); the checks give the fixed 100 uncropped iterations' median too
 
 Each stage runs ``--repeats`` times; the table gives the median and the minimum wall time. The JSON
 (default results/bench_core-<host>.json) holds machine info, the git commit, the settings, the
@@ -54,7 +55,7 @@ from uppnet_runtime.matches import MatchingCriteria  # noqa: E402
 from uppnet_runtime.provenance import git_commit, machine_info  # noqa: E402
 from uppnet_runtime.neighbors import radius_neighbors  # noqa: E402
 from uppnet_runtime.ransac import RansacCriteria, ransac_rigid  # noqa: E402
-from uppnet_runtime.sinkhorn import log_sinkhorn  # noqa: E402
+from uppnet_runtime.sinkhorn import SinkhornCriteria, log_sinkhorn  # noqa: E402
 from uppnet_runtime.subsample import voxel_subsample  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -166,22 +167,6 @@ def run(args: argparse.Namespace) -> dict:
     stages["log_sinkhorn"] = {"seconds": seconds, "checks": {
         "shape": list(log_assignment.shape), "max_row_sum_error": float(np.abs(row_sums - 1.0).max())}}
 
-    size = settings.patch_size
-    patch_scores = (rng.normal(size=(settings.patch_pairs, size, size)) *
-                    settings.patch_score_scale).astype(np.float32)
-    row_mask = np.arange(size)[None] < rng.integers(1, size + 1, settings.patch_pairs)[:, None]
-    col_mask = np.arange(size)[None] < rng.integers(1, size + 1, settings.patch_pairs)[:, None]
-    sinkhorn_criteria = MatchingCriteria().sinkhorn
-    seconds, log_assignment = time_stage(
-        lambda: log_sinkhorn(patch_scores, settings.sinkhorn_slack, settings.sinkhorn_iterations,
-                             row_mask, col_mask, criteria=sinkhorn_criteria), args.repeats)
-    fixed = log_sinkhorn(patch_scores, settings.sinkhorn_slack, settings.sinkhorn_iterations,
-                         row_mask, col_mask)
-    stages["patch_sinkhorn"] = {"seconds": seconds, "checks": {
-        "shape": list(log_assignment.shape), "tolerance": sinkhorn_criteria.tolerance,
-        "max_probability_change_vs_fixed": float(np.abs(
-            np.exp(log_assignment.astype(np.float64)) - np.exp(fixed.astype(np.float64))).max())}}
-
     shifts = np.array([[-2.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]) * settings.filter_repeat_shift
     src, dst, _ = synthetic_correspondences(rng, settings.filter_correspondences, settings.filter_inlier_fraction,
                                             shifts, settings)
@@ -205,6 +190,26 @@ def run(args: argparse.Namespace) -> dict:
     seconds, result = time_stage(lambda: ransac_rigid(src, dst, criteria, scores=scores),
                                  args.repeats)
     stages["ransac_scored"] = {"seconds": seconds, "checks": _pose_checks(result, expected)}
+
+    # the stages added later draw their inputs last, so the ones above keep their inputs
+    size = settings.patch_size
+    patch_scores = (rng.normal(size=(settings.patch_pairs, size, size)) *
+                    settings.patch_score_scale).astype(np.float32)
+    row_mask = np.arange(size)[None] < rng.integers(1, size + 1, settings.patch_pairs)[:, None]
+    col_mask = np.arange(size)[None] < rng.integers(1, size + 1, settings.patch_pairs)[:, None]
+    sinkhorn_criteria = MatchingCriteria().sinkhorn
+    seconds, log_assignment = time_stage(
+        lambda: log_sinkhorn(patch_scores, settings.sinkhorn_slack, settings.sinkhorn_iterations,
+                             row_mask, col_mask, criteria=sinkhorn_criteria), args.repeats)
+    fixed_seconds, fixed = time_stage(
+        lambda: log_sinkhorn(patch_scores, settings.sinkhorn_slack, settings.sinkhorn_iterations,
+                             row_mask, col_mask, criteria=SinkhornCriteria(crop_step=0)),
+        args.repeats)
+    stages["patch_sinkhorn"] = {"seconds": seconds, "checks": {
+        "shape": list(log_assignment.shape), "tolerance": sinkhorn_criteria.tolerance,
+        "fixed_median_s": statistics.median(fixed_seconds),
+        "max_probability_change_vs_fixed": float(np.abs(
+            np.exp(log_assignment.astype(np.float64)) - np.exp(fixed.astype(np.float64))).max())}}
 
     for stage in stages.values():
         stage["median_s"] = statistics.median(stage["seconds"])
