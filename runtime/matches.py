@@ -1,14 +1,44 @@
 """Correspondences as index pairs, and the two filters every matching stage applies to them:
 the cap by score and structured matching (``uppnet_runtime.correspondences.structured_filter``,
-the paper's coherence rule)."""
+the paper's coherence rule); ``MatchingCriteria``: the stages' runtime settings outside the model
+config."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from uppnet_runtime.correspondences import structured_filter
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.sinkhorn import SinkhornCriteria
+
+
+@dataclass(frozen=True)
+class MatchingCriteria:
+    """Settings of the two matching stages that the model config (``MatchingConfig``) does not
+    hold: they trade work for no measurable change of the registration.
+
+    sinkhorn: both stages' Sinkhorn settings; ``MatchingConfig.sinkhorn_iters`` is the most
+        iterations, ``tolerance`` stops earlier (probabilities within about 1e-5 of the fixed
+        count on the example pair).
+    super_cap: the most super point correspondences (highest probability first) that go on to
+        point matching, applied after structured matching (GeoTransformer keeps 256); 0 = no
+        cap beyond ``MatchingConfig.max_correspondences``. Off by default: measured with model
+        uppnet-default, a cap of 256 made point matching 2-3x faster and kept every positive
+        pair right (example + six simulated: within 2.3 deg / 0.5 m of the truth), but it
+        raised the inlier ratio of wrong places (six negative pairs) from 0.014-0.028 to
+        0.015-0.057 (0.078 with the cap before structured matching), past the decision's
+        ``min_inlier_ratio`` 0.05: tests/test_trust.py's "another place" registered. Enable it
+        only together with a decision recalibrated on its evidence.
+    """
+
+    sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
+    super_cap: int = 0
+
+    def __post_init__(self) -> None:
+        if self.super_cap < 0:
+            raise UppnetError(f"MatchingCriteria: super_cap must be >= 0, got {self.super_cap}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,14 +68,15 @@ class Matches:
 
 def probabilities(log_assignment: np.ndarray) -> np.ndarray:
     """Inner block probabilities of (..., M+1, N+1) log assignments; -inf stays -inf (excluded)."""
-    inner = np.asarray(log_assignment, dtype=np.float64)[..., :-1, :-1]
+    inner = np.asarray(log_assignment)[..., :-1, :-1].astype(np.float64)
     with np.errstate(over="ignore"):
         return np.where(np.isfinite(inner), np.exp(inner), -np.inf)
 
 
 def cap_matches(matches: Matches, limit: int) -> Matches:
-    """The ``limit`` highest-scoring matches (ties: earlier first), in their original order."""
-    if matches.count <= limit:
+    """The ``limit`` highest-scoring matches (ties: earlier first), in their original order;
+    limit 0 = all."""
+    if limit == 0 or matches.count <= limit:
         return matches
     order = np.argsort(-matches.scores, kind="stable")[:limit]
     return matches.subset(np.sort(order))
