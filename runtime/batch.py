@@ -67,6 +67,7 @@ def result_summary(outcome, transform: np.ndarray, scale: float, map_path: Path,
                                                  1.0 / scale).tolist(),
         "refinement": None if outcome.refinement is None else outcome.refinement.to_dict(),
         "map_cache": None if map_cache is None else str(map_cache),
+        "submaps_tried": outcome.submaps_tried,
     })
     return summary
 

@@ -2,6 +2,7 @@
 
     uppnet-infer MAP SCAN [SCAN ...] [--model DIR] [--json OUT] [--poses POSES.txt]
                  [--save-aligned OUT.ply] [--plot CHECK.png] [--voxel V] [--topk K]
+                 [--max-submaps N]
                  [--no-submap] [--no-structured] [--no-refine] [--seed S] [--threads N]
                  [--map-cache FILE] [--gravity GX,GY,GZ] [--assume-upright]
                  [--min-confidence C]
@@ -25,6 +26,9 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --gravity GX,GY,GZ: the scan's gravity (pointing down, scan coordinates), e.g. from an IMU; by
     default both clouds are levelled by their dominant plane (uppnet_runtime.local_frame).
 --assume-upright: no levelling (both clouds' z axes point up).
+--topk K / --max-submaps N: by default the ranked submaps are searched adaptively (the model's
+    ``submap_topk`` first, then 3 more per round until the answer is registered, at most N);
+    ``--topk K`` matches exactly the K best (uppnet_runtime.submap_proposal.SearchCriteria).
 --min-confidence C: register when the calibrated confidence reaches C (default: the threshold
     the model's calibration chose for <= 1% false accepts on its validation negatives).
 
@@ -48,6 +52,7 @@ import numpy as np
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, naming_the_file, run_command
+from uppnet_runtime.submap_proposal import SearchCriteria
 from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
                                            default_model_dir)
 
@@ -99,7 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="voxel size of the clouds' units matching the model's voxel "
                              "(default: the model's)")
     parser.add_argument("--topk", type=_positive_int, default=None,
-                        help="submaps to match (default: the model's submap_topk)")
+                        help="match exactly the K best-ranked submaps (the fixed mode, for "
+                             "ablations; default: the adaptive search)")
+    parser.add_argument("--max-submaps", type=_positive_int, default=SearchCriteria().max_submaps,
+                        help="the adaptive search's budget: it matches the model's submap_topk "
+                             "best-ranked submaps, then the next ones in rounds while the answer "
+                             "is not registered, at most this many (default %(default)s)")
     parser.add_argument("--no-submap", action="store_true",
                         help="match against the whole map (no submap proposal)")
     parser.add_argument("--no-structured", action="store_true",
@@ -190,7 +200,8 @@ def _run(args: argparse.Namespace) -> int:
     _check_outputs(args)
     _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
-                          threads=args.threads)
+                          threads=args.threads,
+                          search=SearchCriteria(max_submaps=args.max_submaps))
     if len(args.scans) > 1:
         return run_batch(args, registrar)
     config = registrar.config
@@ -219,7 +230,8 @@ def _run(args: argparse.Namespace) -> int:
         print("  " + " ".join(f"{value: .6f}" for value in row))
     print(result.reason)
     print(f"inliers {result.inlier_count} of {result.num_correspondences} correspondences "
-          f"(ratio {result.inlier_ratio:.3f}), submap {result.submap_index}")
+          f"(ratio {result.inlier_ratio:.3f}), submap {result.submap_index} "
+          f"({outcome.submaps_tried} submaps matched)")
     if outcome.refinement is not None:
         refinement = outcome.refinement
         print(f"refine (point-to-plane ICP): fitness {refinement.fitness_before:.3f} -> "

@@ -30,13 +30,14 @@ from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
-from uppnet_runtime.registration import register_sides
+from uppnet_runtime.registration import PairRegistration, register_sides
 from uppnet_runtime.result import RegistrationResult
+from uppnet_runtime.submap_proposal import SearchCriteria
 from uppnet_runtime.subsample import count_voxels
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import translation_constraint, verify_pair
 
-__all__ = ["RegistrationOutcome", "Registrar", "scale_transform"]
+__all__ = ["RegistrationOutcome", "Registrar", "SearchRound", "scale_transform"]
 
 
 def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
@@ -47,18 +48,46 @@ def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class SearchRound:
+    """One round of the adaptive search, decided: the winner among the first ``tried`` ranked
+    submaps after its ICP, and the verification's decision on it.
+
+    tried: submaps matched so far. transformation: (4, 4) float64 query -> map in the caller's
+    frames (refined when the ICP ran). registered / confidence / reason / evidence: as in
+    RegistrationResult. refinement: the ICP's numbers (None: not run).
+    """
+
+    tried: int
+    transformation: np.ndarray
+    registered: bool
+    confidence: float | None
+    reason: str
+    evidence: dict
+    refinement: IcpReport | None = None
+    coarse_transformation: np.ndarray | None = None
+    local_transformation: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
 class RegistrationOutcome:
     """``register_detailed``'s answer.
 
     result: the RegistrationResult (its transformation is the refined one when the ICP ran and
         was accepted). coarse_transformation: (4, 4) float64 before the ICP.
     refinement: the ICP's before/after numbers, None when the ICP did not run (refine off, or
-        the pair was not registered).
+        the pair was not registered). rounds: every decided round of the search, in order (one
+        in the fixed mode); the last is the answer.
     """
 
     result: RegistrationResult
     coarse_transformation: np.ndarray
     refinement: IcpReport | None
+    rounds: tuple[SearchRound, ...] = ()
+
+    @property
+    def submaps_tried(self) -> int:
+        """Submaps matched (0 when registration stopped before matching)."""
+        return self.rounds[-1].tried if self.rounds else 0
 
 
 class Registrar:
@@ -67,18 +96,20 @@ class Registrar:
     Args:
         model_dir: a model folder (uppnet_runtime.manifest): manifest.json + ONNX graphs.
         threads: onnxruntime intra-op threads and tree-query workers; None = all cores.
-        icp: settings of the final ICP.
+        icp: settings of the final ICP. search: the adaptive search over the ranked submaps
+            (used unless a call gives ``topk``, the fixed mode).
 
     Raises:
         UppnetError: a bad model folder (one line naming the file).
     """
 
     def __init__(self, model_dir: str | Path, threads: int | None = None,
-                 icp: IcpCriteria = IcpCriteria()):
+                 icp: IcpCriteria = IcpCriteria(), search: SearchCriteria = SearchCriteria()):
         self.manifest: Manifest = load_model_dir(model_dir)
         self.threads = default_threads() if threads is None else threads
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
         self.icp = icp
+        self.search = search
         self._fingerprint = self.manifest.fingerprint()
 
     @property
@@ -162,7 +193,8 @@ class Registrar:
                  seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                  use_structured: bool = True, refine: bool = True,
                  map_cache: MapCache | None = None, min_confidence: float | None = None,
-                 level: bool = True, gravity: np.ndarray | None = None) -> RegistrationResult:
+                 level: bool = True, gravity: np.ndarray | None = None,
+                 search: SearchCriteria | None = None) -> RegistrationResult:
         """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
 
         Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
@@ -180,20 +212,23 @@ class Registrar:
                                       use_submaps=use_submaps, use_structured=use_structured,
                                       refine=refine, map_cache=map_cache,
                                       min_confidence=min_confidence, level=level,
-                                      gravity=gravity).result
+                                      gravity=gravity, search=search).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                           use_structured: bool = True, refine: bool = True,
                           map_cache: MapCache | None = None,
                           min_confidence: float | None = None, level: bool = True,
-                          gravity: np.ndarray | None = None) -> RegistrationOutcome:
+                          gravity: np.ndarray | None = None,
+                          search: SearchCriteria | None = None) -> RegistrationOutcome:
         """``register`` that also returns the coarse transform and the ICP's numbers.
 
         Both clouds run in float32 local frames (``uppnet_runtime.local_frame``) around float64
         origins, levelled by their dominant plane (``level``; the query by ``gravity``, a (3,)
         vector pointing down in query coordinates, when given); the answer is in the caller's
-        frames. ``min_confidence`` overrides the calibration's threshold.
+        frames. ``min_confidence`` overrides the calibration's threshold. Without ``topk`` the
+        ranked submaps are searched adaptively (``search``, None: the Registrar's): each round's
+        winner is refined and verified, and the search stops at the first registered answer.
 
         Raises:
             UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
@@ -218,25 +253,52 @@ class Registrar:
             return _unregistered(reason, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query_cloud = query_cloud.with_features(self.blocks.backbone)
+        rounds: list[SearchRound] = []
+        refined: dict[int, IcpReport] = {}
+
+        def settle(pair: PairRegistration) -> bool:
+            rounds.append(self._decide_round(map_cache, query_cloud, pair, frames, refine,
+                                             refined, min_confidence, stopwatch))
+            return rounds[-1].registered
+
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
-                              stopwatch=stopwatch, caller="register")
-        coarse = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
+                              stopwatch=stopwatch, caller="register",
+                              search=self.search if search is None else search, settled=settle)
+        if not rounds or rounds[-1].tried != len(pair.candidates):
+            settle(pair)
+        answer = rounds[-1]
+        result = pair.result(stopwatch.finish(), transformation=answer.local_transformation)
+        result = replace(result, registered=answer.registered, reason=answer.reason,
+                         confidence=answer.confidence, evidence=answer.evidence)
+        return RegistrationOutcome(result=to_caller_frames(result, *frames),
+                                   coarse_transformation=answer.coarse_transformation,
+                                   refinement=answer.refinement, rounds=tuple(rounds))
+
+    def _decide_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
+                      frames: tuple, refine: bool, refined: dict, min_confidence: float | None,
+                      stopwatch: Stopwatch) -> SearchRound:
+        """The winner of ``pair`` refined (once per winning submap, kept in ``refined``) and
+        verified: one SearchRound."""
+        chosen = pair.chosen
+        coarse = np.asarray(chosen.ransac.transformation, dtype=np.float64)
         transformation, report = coarse, None
-        if refine and pair.chosen.ransac.inlier_count >= 3:
-            with stopwatch.stage("refine"):
-                report = self._refine(map_cache, query_cloud, coarse)
+        if refine and chosen.ransac.inlier_count >= 3:
+            if chosen.submap_index not in refined:
+                with stopwatch.stage("refine"):
+                    refined[chosen.submap_index] = self._refine(map_cache, query_cloud, coarse)
+            report = refined[chosen.submap_index]
             transformation = report.transformation
         with stopwatch.stage("verify"):
             registered, confidence, reason, evidence = verify_pair(
                 map_cache.verifier, query_cloud.points, pair, transformation,
-                self.manifest.calibration, config.pose, min_confidence)
-        result = pair.result(stopwatch.finish(), transformation=transformation)
-        result = replace(result, registered=registered, reason=reason, confidence=confidence,
-                         evidence=evidence)
-        return RegistrationOutcome(result=to_caller_frames(result, *frames),
-                                   coarse_transformation=between_frames(coarse, *frames),
-                                   refinement=report)
+                self.manifest.calibration, self.config.pose, min_confidence)
+        return SearchRound(tried=len(pair.candidates),
+                           transformation=between_frames(transformation, *frames),
+                           registered=registered, confidence=confidence, reason=reason,
+                           evidence=evidence, refinement=report,
+                           coarse_transformation=between_frames(coarse, *frames),
+                           local_transformation=transformation)
 
     def _refine(self, map_cache: MapCache, query_cloud, coarse: np.ndarray) -> IcpReport:
         map_cloud = map_cache.cloud

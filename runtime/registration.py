@@ -10,7 +10,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Callable
 
 import numpy as np
 
@@ -21,8 +22,8 @@ from uppnet_runtime.point_matching import match_points
 from uppnet_runtime.pose import Candidate, choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import PreparedCloud
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.submap_proposal import (Proposal, attention_per_submap, proposal_count,
-                                            rank_submaps, tile_for_query)
+from uppnet_runtime.submap_proposal import (Proposal, SearchCriteria, attention_per_submap,
+                                            proposal_count, rank_submaps, tile_for_query)
 from uppnet_runtime.super_point_matching import match_super_points
 from uppnet_runtime.timing import Stopwatch
 
@@ -67,7 +68,9 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
                    use_submaps: bool = True, use_structured: bool = True,
                    stopwatch: Stopwatch | None = None, caller: str = "register",
                    profile: Stopwatch | None = None,
-                   criteria: MatchingCriteria = MatchingCriteria()) -> PairRegistration:
+                   criteria: MatchingCriteria = MatchingCriteria(),
+                   search: SearchCriteria | None = None,
+                   settled: Callable[[PairRegistration], bool] | None = None) -> PairRegistration:
     """Register two prepared clouds whose features are computed.
 
     Args:
@@ -80,9 +83,13 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
         profile: receives the sub-stages of the last three ("super_matching.sinkhorn",
             "point_matching.structured", "ransac.scoring", ...; benchmarks/bench_runtime.py
             prints them); None: not kept. criteria: the matching stages' runtime settings.
+        search, settled: the adaptive search (used when both are given, ``topk`` is None and
+            submaps are on): the ranked submaps are tried in ``search.rounds``; after each round
+            ``settled(pair so far)`` says whether the answer stands (the caller's verification)
+            and the search stops there. Otherwise the fixed mode tries the first ``topk``.
 
     Returns:
-        PairRegistration (the winner's transformation maps query -> map).
+        PairRegistration (the winner's transformation maps query -> map) of every submap tried.
 
     Raises:
         UppnetError: topk < 1 (before any work is done).
@@ -90,29 +97,39 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
     stopwatch = Stopwatch() if stopwatch is None else stopwatch
     profile = Stopwatch() if profile is None else profile
     matching, pose = config.matching, config.pose
+    adaptive = search is not None and settled is not None and topk is None and use_submaps
     with stopwatch.stage("submaps"):
         submaps = tile_for_query(map_cloud, query_cloud, matching, use_submaps)
         count = proposal_count(submaps.num_submaps, matching, topk, use_submaps, caller)
+        rounds = search.rounds(submaps.num_submaps, count) if adaptive else [count]
     with stopwatch.stage("attention"):
         tokens = attention_per_submap(blocks, query_cloud.computed.super_features,
                                       map_cloud.computed.super_features, submaps)
     with stopwatch.stage("proposal"):
-        proposal = rank_submaps(blocks, submaps, *tokens, count)
+        proposal = rank_submaps(blocks, submaps, *tokens, rounds[-1])
 
     candidates: list[Candidate] = []
-    for submap in proposal.proposed:
-        with stopwatch.stage("super_matching"):
-            supers = match_super_points(blocks, map_cloud, query_cloud, proposal, int(submap),
-                                        matching, use_structured, profile=profile,
-                                        criteria=criteria)
-        with stopwatch.stage("point_matching"):
-            points = match_points(blocks, map_cloud, query_cloud, supers, matching, use_structured,
-                                  profile=profile, criteria=criteria)
-        with stopwatch.stage("ransac"):
-            candidates.append(estimate_candidate(int(submap), points, map_cloud.points,
-                                                 query_cloud.points, pose, seed=seed,
-                                                 profile=profile))
+    for end in rounds:
+        for submap in proposal.proposed[len(candidates):end]:
+            with stopwatch.stage("super_matching"):
+                supers = match_super_points(blocks, map_cloud, query_cloud, proposal, int(submap),
+                                            matching, use_structured, profile=profile,
+                                            criteria=criteria)
+            with stopwatch.stage("point_matching"):
+                points = match_points(blocks, map_cloud, query_cloud, supers, matching,
+                                      use_structured, profile=profile, criteria=criteria)
+            with stopwatch.stage("ransac"):
+                candidates.append(estimate_candidate(int(submap), points, map_cloud.points,
+                                                     query_cloud.points, pose, seed=seed,
+                                                     profile=profile))
+        pair = _decided(candidates, replace(proposal, proposed=proposal.proposed[:end]), pose)
+        if adaptive and settled(pair) and search.stop_when_registered:
+            break
+    return pair
 
+
+def _decided(candidates: list[Candidate], proposal: Proposal, pose) -> PairRegistration:
+    """The PairRegistration of the candidates so far: the winner and the minimum-based decision."""
     chosen = candidates[choose_candidate(candidates)]
     registered, reason = registration_decision(chosen.ransac.inlier_count,
                                                chosen.ransac.inlier_ratio, pose)

@@ -1,6 +1,7 @@
 """Submap proposal (paper Sec. 3.3; docs/design.md stage 4-6): tile the map around super points
 at the query's extent, attend the query with every submap, rank the submaps by descriptor
-distance and keep the best ``topk``.
+distance and keep the best ``topk`` (fixed mode) or a ranked budget that the adaptive search
+(``SearchCriteria``) tries in rounds until the answer is registered.
 """
 
 from __future__ import annotations
@@ -30,6 +31,40 @@ class Proposal:
     submap_tokens: np.ndarray
     distances: np.ndarray
     proposed: np.ndarray
+
+
+@dataclass(frozen=True)
+class SearchCriteria:
+    """The adaptive search over the ranked submaps (issue 11): match the ``first`` best, decide,
+    and while the answer is not registered match the next ``step`` until ``max_submaps`` were
+    tried. The winner is always chosen among every submap tried so far.
+
+    first: submaps in the first round (None: the model's ``submap_topk``). step: submaps per
+    later round. max_submaps: the budget (at most this many submaps per query).
+    stop_when_registered: False tries the whole budget and only reports each round's decision
+    (calibration needs every round's evidence).
+    """
+
+    first: int | None = None
+    step: int = 3
+    max_submaps: int = 9
+    stop_when_registered: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("step", "max_submaps") + (("first",) if self.first is not None else ()):
+            if int(getattr(self, name)) < 1:
+                raise UppnetError(f"SearchCriteria: {name} must be >= 1, got "
+                                  f"{getattr(self, name)}")
+
+    def rounds(self, available: int, default_first: int) -> list[int]:
+        """The cumulative number of submaps tried after each round, e.g. [3, 6, 9] for
+        first 3, step 3, budget 9 (never more than ``available``)."""
+        budget = min(int(self.max_submaps), int(available))
+        first = min(int(default_first if self.first is None else self.first), budget)
+        ends = [first]
+        while ends[-1] < budget:
+            ends.append(min(ends[-1] + int(self.step), budget))
+        return ends
 
 
 def proposal_count(num_submaps: int, matching: MatchingConfig, topk: int | None,

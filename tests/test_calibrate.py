@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uppnet.calibrate import calibrate_command, roc_auc
+from uppnet.calibrate import calibrate_command, replay_search, roc_auc, search_threshold
 from uppnet.data.pairs import PairRecord
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.manifest import load_model_dir
@@ -36,6 +36,24 @@ def test_roc_auc_counts_ties_half():
     assert roc_auc([3, 2, 1, 0], [1, 1, 0, 0]) == 1.0
     assert roc_auc([1, 1], [1, 0]) == 0.5
     assert roc_auc([0, 1, 2, 3], [1, 1, 0, 0]) == 0.0
+
+
+def test_replayed_search_stops_at_the_first_round_that_clears_the_threshold():
+    rounds = [(0.4, False), (0.7, False), (0.9, True)]
+    assert replay_search(rounds, 0.5) == (True, False)       # stopped at round 2: wrong
+    assert replay_search(rounds, 0.8) == (True, True)        # went on to round 3: right
+    assert replay_search(rounds, 0.95) == (False, False)
+
+
+def test_search_threshold_is_the_least_that_keeps_wrong_answers_out():
+    records = [[(0.4, False), (0.7, False), (0.9, True)],    # can end wrong (round 2)
+               [(0.6, False)],                               # negative pair
+               [(0.95, True)]]
+    threshold, false_accepts, can_end_wrong = search_threshold(records, max_false_accept=0.0)
+    assert can_end_wrong == 2 and false_accepts == 0
+    assert threshold == float(np.nextafter(0.7, 2.0))
+    # a 50% allowance lets one of the two through: just above the negative pair's 0.6
+    assert search_threshold(records, max_false_accept=0.5)[:2] == (float(np.nextafter(0.6, 2.0)), 1)
 
 
 def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
@@ -68,8 +86,17 @@ def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
     manifest = load_model_dir(model)
     calibration = manifest.calibration
     assert calibration is not None and 0.5 <= calibration.threshold <= 1.0
-    assert calibration.fitted_on["positives"] == 2 and calibration.fitted_on["negatives"] == 2
-    assert calibration.fitted_on["false_accepts"] == 0
+    fitted = calibration.fitted_on
+    assert fitted["positive_pairs"] == 2 and fitted["negative_pairs"] == 2
+    # the example map tiles into 4 submaps at the scan's extent: rounds after 3 and 4 submaps;
+    # the clutter scans are wider (more submaps): rounds of 3 up to the budget of 9
+    tried = [[r["tried"] for r in row["rounds"]] for row in rows]
+    assert tried[:2] == [[3, 4], [3, 4]]
+    assert all(t[0] == 3 and t[-1] <= 9 and all(0 < b - a <= 3 for a, b in zip(t, t[1:]))
+               for t in tried)
+    assert fitted["rounds"] == sum(map(len, tried)) and fitted["positives"] == 4
+    assert fitted["negatives"] == fitted["rounds"] - 4
+    assert fitted["false_accepts"] == 0 and fitted["accepted_positives"] == 2
     assert calibration.fitted_on["roc_auc"]["fitness"] == 1.0
 
     assert calibrate_command(argv) == 0                  # resumed: nothing registered again

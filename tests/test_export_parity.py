@@ -150,7 +150,10 @@ def test_every_block_matches_torch_at_two_sizes(exported: Exported, examples: li
         assert len(sizes) == 2, example.name  # really two different input sizes
 
 
-def _assert_same_registration(onnx_result, torch_result) -> dict:
+def _assert_same_registration(onnx_result, torch_result, need_inliers: bool = True) -> dict:
+    """Same submaps, decision, pose, counts; ``need_inliers``: RANSAC must have found >= 3
+    inliers (False where random-weight matches hold no rigid triple: the rigidity pre-check
+    then leaves RANSAC without a hypothesis on both sides)."""
     comparison = compare_results(onnx_result, torch_result)
     assert comparison["same_submaps"], comparison
     assert comparison["same_registered"], comparison
@@ -159,7 +162,11 @@ def _assert_same_registration(onnx_result, torch_result) -> dict:
     assert onnx_result.inlier_count == torch_result.inlier_count
     assert onnx_result.num_correspondences == torch_result.num_correspondences
     # both empty would compare equal: parity needs real correspondences on both sides
-    assert onnx_result.num_correspondences >= 3 and onnx_result.inlier_count >= 3
+    assert onnx_result.num_correspondences >= 3
+    assert onnx_result.inlier_count >= 3 or not need_inliers
+    src_onnx, dst_onnx = onnx_result.correspondences
+    src_torch, dst_torch = torch_result.correspondences
+    assert np.allclose(src_onnx, src_torch, atol=1e-4) and np.allclose(dst_onnx, dst_torch, atol=1e-4)
     return comparison
 
 
@@ -181,7 +188,8 @@ def test_onnx_pipeline_matches_reference_on_a_simulated_pair(exported: Exported)
     with torch.no_grad():
         torch_result = register_reference(exported.model, exported.map_points, query,
                                           exported.model.config, **options)
-    _assert_same_registration(onnx_result, torch_result)
+    # untrained weights, no structured matching, the whole map: 4000 random-weight matches
+    _assert_same_registration(onnx_result, torch_result, need_inliers=False)
     assert "refine" not in onnx_result.timings
 
 

@@ -13,6 +13,7 @@ from uppnet_runtime.point_matching import point_matches
 from uppnet_runtime.pose import choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import register_sides
+from uppnet_runtime.submap_proposal import SearchCriteria
 from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
 from uppnet_runtime.super_point_matching import super_point_matches
 from uppnet_runtime.timing import Stopwatch
@@ -184,3 +185,63 @@ def test_register_sides_refuses_topk_zero_before_any_attention():
     with pytest.raises(UppnetError, match="topk must be >= 1"):
         register_sides(blocks, cloud, cloud, config, topk=0)
     assert blocks.attention_calls == 0
+
+
+class ReversedProposalBlocks(FrameBlocks):
+    """FrameBlocks whose proposal ranks the submaps worst first: the true place comes last."""
+
+    def proposal(self, query_tokens, submap_tokens, submap_mask):
+        return -super().proposal(query_tokens, submap_tokens, submap_mask)
+
+
+def test_search_rounds_plan():
+    assert SearchCriteria().rounds(available=20, default_first=3) == [3, 6, 9]
+    assert SearchCriteria(first=2, step=4, max_submaps=9).rounds(20, 3) == [2, 6, 9]
+    assert SearchCriteria(max_submaps=12).rounds(available=4, default_first=3) == [3, 4]
+    assert SearchCriteria(first=5).rounds(available=2, default_first=3) == [2]
+
+
+def test_adaptive_search_goes_on_until_the_answer_is_registered():
+    rng = np.random.default_rng(7)
+    map_points = _street_scene(rng)
+    centre = np.array([70.0, 90.0, 0.0])
+    near = np.linalg.norm(map_points[:, :2] - centre[:2], axis=1) < 22.0
+    T_true = make_transform(rotation_about_z(2.1), centre + np.array([0.0, 0.0, 1.7]))
+    query_points = transform_points(np.linalg.inv(T_true), map_points[near].astype(np.float64))
+    query_points = query_points[rng.random(len(query_points)) < 0.5].astype(np.float32)
+    config = ModelConfig().replace(submap_topk=2)
+    blocks = ReversedProposalBlocks(score_scale=config.geometry.voxel ** 2)
+    map_cloud = prepare_cloud(map_points, config, blocks.backbone)
+    blocks.frame = T_true
+    query_cloud = prepare_cloud(query_points, config, blocks.backbone)
+
+    def right(pair) -> bool:
+        """The right place (a partial submap's RANSAC pose: 2 deg / 1 m, not the 0.5 deg / 0.4 m
+        of the whole place above)."""
+        estimate = pair.chosen.ransac.transformation
+        return metrics.rotation_error_deg(estimate[:3, :3], T_true[:3, :3]) < 2.0 and \
+            metrics.translation_error(estimate[:3, 3], T_true[:3, 3]) < 1.0
+
+    fixed = register_sides(blocks, map_cloud, query_cloud, config, seed=0)
+    assert len(fixed.candidates) == 2 and not right(fixed)       # the worst two places
+
+    seen: list[int] = []
+
+    def settled(pair) -> bool:
+        seen.append(len(pair.candidates))
+        return pair.registered and pair.chosen.ransac.inlier_count >= 50
+
+    search = SearchCriteria(step=2, max_submaps=64)
+    found = register_sides(blocks, map_cloud, query_cloud, config, seed=0, search=search,
+                           settled=settled)
+    count = found.proposal.submaps.num_submaps
+    plan = search.rounds(count, 2)
+    assert right(found) and found.registered
+    assert seen == plan[:len(seen)] and len(found.candidates) == seen[-1] < count
+    assert found.proposed.shape == (seen[-1],) and len(seen) > 2
+    # exhaustive: every round decided, the whole budget matched, the same winner
+    seen.clear()
+    exhaustive = register_sides(blocks, map_cloud, query_cloud, config, seed=0, settled=settled,
+                                search=SearchCriteria(step=2, max_submaps=64,
+                                                      stop_when_registered=False))
+    assert seen == plan and len(exhaustive.candidates) == count and right(exhaustive)

@@ -6,12 +6,15 @@
         [--evidence results/calibration/evidence.jsonl] [--report results/calibration/report.json]
 
 Every pair is registered with the exported model (``uppnet_runtime.pipeline.Registrar``, one map
-preparation per map file) and its evidence (``uppnet_runtime.verification.Evidence``) is kept in
-an evidence file (JSON lines, resumable: pairs already there are not registered again). A pose is a
-positive example when the pair is a positive pair and the pose is right (RE < 5 deg, TE < 2 m);
-negative pairs and wrong poses are negative examples. A logistic regression on the evidence
-features gives the confidence; the threshold is the least one (>= 0.5) that accepts at most
-``--max-false-accept`` of the negative examples. The result (``Calibration``, with what it was
+preparation per map file) over the adaptive search's whole budget, and the evidence
+(``uppnet_runtime.verification.Evidence``) of every round's winner is kept in an evidence file
+(JSON lines, resumable: pairs already there are not registered again). A pose is a positive
+example when the pair is a positive pair and the pose is right (RE < 5 deg, TE < 2 m); negative
+pairs and wrong poses are negative examples. A logistic regression on every round's evidence gives
+the confidence. The threshold is the least one (>= 0.5) at which the adaptive search, replayed on
+the recorded rounds (it stops at the first round whose confidence clears the threshold), accepts
+a wrong pose on at most ``--max-false-accept`` of the pairs that can end wrong (negative pairs and
+positive pairs with a wrong round). The result (``Calibration``, with what it was
 fitted on, the ROC AUC of every evidence item and the medians on the positives) is written into
 the model folder as ``calibration.json`` and recorded by sha256 in its manifest.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +35,7 @@ from uppnet_runtime import metrics
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
-from uppnet_runtime.verification import (Calibration, Evidence, acceptance_threshold,
+from uppnet_runtime.verification import (Calibration, Evidence,
                                          evidence_features, fit_logistic)
 
 RIGHT_ROTATION_DEG = 5.0
@@ -72,7 +76,8 @@ def pose_is_right(transformation: np.ndarray, truth: np.ndarray) -> bool:
 
 def collect_evidence(registrar, records: list, evidence_file: Path) -> list[dict]:
     """Register every record (skipping those already in ``evidence_file``); returns one row per
-    record: {"key", "negative", "right", "evidence"}."""
+    record: {"key", "negative", "right", "evidence", "rounds": [{"tried", "right", "evidence"}]}
+    ("right" / "evidence": the last round's)."""
     done: dict[str, dict] = {}
     if evidence_file.is_file():
         for line in evidence_file.read_text().splitlines():
@@ -98,13 +103,50 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
         caches.clear()                                   # one map in memory at a time
         caches[record.map] = registrar.index_map(record.load_map())
     try:
-        result = registrar.register(None, record.load_query(), map_cache=caches[record.map])
+        outcome = registrar.register_detailed(
+            None, record.load_query(), map_cache=caches[record.map],
+            search=replace(registrar.search, stop_when_registered=False))
     except UppnetError as exc:
         return {"key": key, "negative": record.negative, "right": False, "evidence": None,
-                "error": str(exc)}
-    right = (not record.negative) and pose_is_right(result.transformation, record.T)
-    return {"key": key, "negative": bool(record.negative), "right": bool(right),
-            "evidence": result.evidence.get("winner")}
+                "error": str(exc), "rounds": []}
+    rounds = [{"tried": r.tried,
+               "right": bool((not record.negative) and pose_is_right(r.transformation, record.T)),
+               "evidence": r.evidence.get("winner")} for r in outcome.rounds]
+    return {"key": key, "negative": bool(record.negative), "right": rounds[-1]["right"],
+            "evidence": rounds[-1]["evidence"], "rounds": rounds}
+
+
+def record_rounds(row: dict) -> list[tuple[Evidence, bool]]:
+    """(evidence, right) of every decided round of an evidence row, in order (rows written
+    before rounds were recorded: their one answer)."""
+    rounds = row.get("rounds") or [{"evidence": row["evidence"], "right": row["right"]}]
+    return [(Evidence(**r["evidence"]), bool(r["right"])) for r in rounds
+            if r["evidence"] is not None]
+
+
+def replay_search(rounds: list[tuple[float, bool]], threshold: float) -> tuple[bool, bool]:
+    """(accepted, right) of the adaptive search on one pair's (confidence, right) rounds: it
+    stops at the first round whose confidence clears ``threshold``."""
+    for confidence, right in rounds:
+        if confidence >= threshold:
+            return True, right
+    return False, False
+
+
+def search_threshold(records: list[list[tuple[float, bool]]], max_false_accept: float,
+                     floor: float = 0.5) -> tuple[float, int, int]:
+    """The least threshold (>= ``floor``) at which the replayed search accepts a wrong pose on at
+    most ``max_false_accept`` of the pairs that can end wrong; returns (threshold, false
+    accepts, pairs that can end wrong)."""
+    can_end_wrong = sum(1 for rounds in records if any(not right for _, right in rounds))
+    allowed = int(math.floor(max_false_accept * can_end_wrong))
+    values = sorted({c for rounds in records for c, _ in rounds if c >= floor})
+    for threshold in [floor] + [float(np.nextafter(c, 2.0)) for c in values]:
+        false_accepts = sum(1 for rounds in records
+                            if replay_search(rounds, threshold) == (True, False))
+        if false_accepts <= allowed:
+            return min(threshold, 1.0), false_accepts, can_end_wrong
+    return 1.0, 0, can_end_wrong
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -122,24 +164,35 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                     l2: float = 1.0) -> Calibration:
     """The Calibration of evidence rows (module docstring)."""
     usable = [row for row in rows if row["evidence"] is not None]
-    evidence = [Evidence(**row["evidence"]) for row in usable]
-    labels = np.array([row["right"] for row in usable], dtype=bool)
+    per_record = [record_rounds(row) for row in usable]
+    examples = [example for rounds in per_record for example in rounds]
+    evidence = [e for e, _ in examples]
+    labels = np.array([right for _, right in examples], dtype=bool)
     features = np.array([evidence_features(e) for e in evidence])
     weights, bias = fit_logistic(features, labels.astype(np.float64), l2=l2)
     draft = Calibration(tuple(float(w) for w in weights), bias, 0.5)
     confidences = np.array([draft.confidence(e) for e in evidence])
-    threshold = acceptance_threshold(confidences[~labels], max_false_accept)
-    accepted = confidences >= threshold
+    replayed = [[(draft.confidence(e), right) for e, right in rounds] for rounds in per_record]
+    threshold, false_accepts, can_end_wrong = search_threshold(replayed, max_false_accept)
+    outcomes = [replay_search(rounds, threshold) for rounds in replayed]
+    stops = [next((r["tried"] for r, (c, _) in zip(row.get("rounds") or [], rounds)
+                   if c >= threshold), None) for row, rounds in zip(usable, replayed)]
     names = list(Evidence.__dataclass_fields__)
     auc = {name: roc_auc([getattr(e, name) * (-1 if name == "rmse" else 1) for e in evidence],
                          labels) for name in names}
     fitted_on = dict(sources, l2=l2, positives=int(labels.sum()), negatives=int((~labels).sum()),
+                     pairs=len(usable), rounds=len(examples),
                      negative_pairs=int(sum(row["negative"] for row in usable)),
-                     wrong_poses=int(sum((not row["negative"]) and not row["right"]
-                                         for row in usable)),
+                     positive_pairs=int(sum(not row["negative"] for row in usable)),
+                     wrong_poses=int(sum((not right) for row, rounds in zip(usable, per_record)
+                                         if not row["negative"] for _, right in rounds)),
                      unusable=len(rows) - len(usable), max_false_accept=max_false_accept,
-                     false_accepts=int((accepted & ~labels).sum()),
-                     accepted_positives=int((accepted & labels).sum()),
+                     pairs_that_can_end_wrong=can_end_wrong, false_accepts=false_accepts,
+                     accepted_positives=int(sum(o == (True, True) for o in outcomes)),
+                     positive_pairs_with_a_right_round=int(sum(
+                         any(right for _, right in rounds) for rounds in per_record)),
+                     median_submaps_at_acceptance=(float(np.median([t for t in stops if t]))
+                                                   if any(stops) else None),
                      roc_auc=auc, roc_auc_confidence=roc_auc(confidences, labels),
                      positive_medians={name: float(np.median([getattr(e, name) for e, good in
                                                               zip(evidence, labels) if good]))
@@ -169,15 +222,17 @@ def calibrate_command(argv: list[str]) -> int:
     if args.report is not None:
         write_text_atomic(args.report, json.dumps(report, indent=2) + "\n")
     fitted = calibration.fitted_on
-    print(f"calibration: threshold {calibration.threshold:.3f}; {fitted['positives']} right poses, "
-          f"{fitted['negatives']} negatives ({fitted['negative_pairs']} negative pairs, "
-          f"{fitted['wrong_poses']} wrong poses); false accepts {fitted['false_accepts']}, "
-          f"accepted right poses {fitted['accepted_positives']}; AUC {fitted['roc_auc']}")
+    print(f"calibration: threshold {calibration.threshold:.3f}; {fitted['pairs']} pairs "
+          f"({fitted['positive_pairs']} positive, {fitted['negative_pairs']} negative), "
+          f"{fitted['rounds']} rounds ({fitted['positives']} right poses, {fitted['negatives']} "
+          f"negatives); replayed search: false accepts {fitted['false_accepts']} of "
+          f"{fitted['pairs_that_can_end_wrong']}, right poses accepted "
+          f"{fitted['accepted_positives']} of {fitted['positive_pairs_with_a_right_round']} "
+          f"pairs with a right round; AUC {fitted['roc_auc']}")
     return 0
 
 
 def _without_calibration(manifest):
     """The manifest without its calibration: evidence does not depend on it, and the fit must not
     see the old threshold's decisions."""
-    from dataclasses import replace
     return replace(manifest, calibration=None, calibration_file=None)

@@ -22,6 +22,7 @@ from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
+from uppnet_runtime.submap_proposal import SearchCriteria
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import MapVerifier, verify_pair
 
@@ -75,7 +76,8 @@ class TorchBlocks:
 def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.ndarray,
                        config: ModelConfig, seed: int = 0, topk: int | None = None,
                        use_submaps: bool = True, use_structured: bool = True,
-                       level: bool = True) -> RegistrationResult:
+                       level: bool = True,
+                       search: SearchCriteria = SearchCriteria()) -> RegistrationResult:
     """Register ``query_points`` against ``map_points`` with the torch model.
 
     Args:
@@ -90,6 +92,9 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
             around float64 origins, ``uppnet_runtime.local_frame``; the answer is in the
             caller's frames). The decision is the runtime's uncalibrated one
             (``uppnet_runtime.verification.verify_pair``).
+        search: the runtime's adaptive search (used when ``topk`` is None), stopping at the
+            first round whose coarse winner that decision registers (the runtime's with
+            ``refine=False``).
 
     Returns:
         RegistrationResult (transformation maps query -> map). Timings (s): "pyramid" (both
@@ -108,13 +113,18 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
     with stopwatch.stage("backbone"):
         map_cloud = map_cloud.with_features(blocks.backbone)
         query_cloud = query_cloud.with_features(blocks.backbone)
+    verifier = MapVerifier.build(map_cloud.points, voxel)
+
+    def decision(pair):
+        return verify_pair(verifier, query_cloud.points, pair,
+                           np.asarray(pair.chosen.ransac.transformation, dtype=np.float64),
+                           None, config.pose)
+
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
-                          stopwatch=stopwatch, caller="register_reference")
-    transformation = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
-    registered, confidence, reason, evidence = verify_pair(
-        MapVerifier.build(map_cloud.points, voxel), query_cloud.points, pair, transformation,
-        None, config.pose)
+                          stopwatch=stopwatch, caller="register_reference", search=search,
+                          settled=lambda pair: decision(pair)[0])
+    registered, confidence, reason, evidence = decision(pair)
     result = replace(pair.result(stopwatch.finish()), registered=registered, reason=reason,
                      confidence=confidence, evidence=evidence)
     return to_caller_frames(result, map_frame, query_frame)

@@ -141,7 +141,7 @@ class OnnxRuntimeMethod:
 
     def __init__(self, model_dir: str | Path | None, use_submaps: bool = True,
                  use_structured: bool = True, name: str = "uppnet_onnx", level: bool = True,
-                 proposal_recall: bool = True) -> None:
+                 proposal_recall: bool = True, topk: int | None = None) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -157,9 +157,11 @@ class OnnxRuntimeMethod:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
         self.use_submaps, self.use_structured, self.level = use_submaps, use_structured, level
+        self.topk = topk
         self.proposal_recall = proposal_recall and use_submaps
         self.params = {"model_dir": str(model_dir), "use_submaps": use_submaps,
                        "use_structured": use_structured, "level": level, "refine": True,
+                       "topk": topk, "max_submaps": self.registrar.search.max_submaps,
                        "calibrated": self.registrar.manifest.calibration is not None}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
@@ -177,10 +179,12 @@ class OnnxRuntimeMethod:
 
     def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int) -> MethodResult:
         start = time.perf_counter()
-        result = self.registrar.register(None, query_points, seed=seed, map_cache=prepared_map,
-                                         use_submaps=self.use_submaps,
-                                         use_structured=self.use_structured, level=self.level)
-        converted = _from_registration_result(result, {"total_call": time.perf_counter() - start})
+        outcome = self.registrar.register_detailed(
+            None, query_points, seed=seed, map_cache=prepared_map, topk=self.topk,
+            use_submaps=self.use_submaps, use_structured=self.use_structured, level=self.level)
+        converted = _from_registration_result(outcome.result,
+                                              {"total_call": time.perf_counter() - start})
+        converted.extra["submaps_tried"] = outcome.submaps_tried
         if self.proposal_recall:
             from uppnet.bench.proposal import rank_proposal
 
@@ -220,11 +224,11 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
     return build
 
 
-def _onnx(use_submaps: bool, use_structured: bool, name: str,
-          level: bool = True) -> Callable[[MethodSources], Method]:
+def _onnx(use_submaps: bool, use_structured: bool, name: str, level: bool = True,
+          topk: int | None = None) -> Callable[[MethodSources], Method]:
     def build(sources: MethodSources) -> Method:
         return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name, level=level,
-                                 proposal_recall=sources.proposal_recall)
+                                 proposal_recall=sources.proposal_recall, topk=topk)
     return build
 
 
@@ -237,6 +241,8 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
     "bev": (_bev, "BEV occupancy correlative search (FFT over yaw) + ICP"),
     "uppnet_onnx": (_onnx(True, True, "uppnet_onnx"),
                     "UPPNet, ONNX runtime (uppnet_runtime.pipeline.Registrar)"),
+    "uppnet_onnx_top3": (_onnx(True, True, "uppnet_onnx_top3", topk=3),
+                         "UPPNet ONNX runtime, fixed mode: the 3 best-ranked submaps only"),
     "uppnet_onnx_no_submap": (_onnx(False, True, "uppnet_onnx_no_submap"),
                               "UPPNet ONNX runtime, without submap proposal"),
     "uppnet_onnx_no_structured": (_onnx(True, False, "uppnet_onnx_no_structured"),

@@ -51,7 +51,7 @@ class ProposalRanking:
     """One pair's submap proposal, every submap ranked.
 
     distances: (S,) descriptor distances (smaller = proposed earlier; ties by submap index).
-    submaps: the tiling. proposed: (k,) int64 the submaps the pipeline tries, best first.
+    submaps: the tiling. proposed: (k,) int64 the submaps the pipeline may try (the adaptive search's budget), best first.
     map_points: (N, 3) float32 map level-0 points (map local frame); map_assignment: (N,) int64
     their super points; num_super_points: M. query_points: (Q, 3) float32 query level-0 points
     (query local frame). map_frame / query_frame: the LocalFrames. voxel: the model's voxel.
@@ -91,7 +91,8 @@ def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, leve
     submaps = tile_for_query(map_cloud, query_cloud, config.matching, use_submaps=True)
     tokens = attention_per_submap(registrar.blocks, query_cloud.computed.super_features,
                                   map_cloud.computed.super_features, submaps)
-    tried = proposal_count(submaps.num_submaps, config.matching, None, True, "bench proposal")
+    first = proposal_count(submaps.num_submaps, config.matching, None, True, "bench proposal")
+    tried = registrar.search.rounds(submaps.num_submaps, first)[-1]    # the adaptive budget
     ranked = rank_submaps(registrar.blocks, submaps, *tokens, submaps.num_submaps)
     return ProposalRanking(
         distances=np.asarray(ranked.distances, dtype=np.float64), submaps=submaps,
