@@ -143,7 +143,10 @@ def _street_scene(rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([ground, *walls]).astype(np.float32)
 
 
-def test_register_sides_recovers_a_known_transform_with_stand_in_blocks():
+def _known_place(blocks_class):
+    """A street scene map and a half-density 22 m query cut from it at a known pose, prepared
+    with stand-in blocks of ``blocks_class``: (config (submap_topk 2), blocks, map cloud, query
+    cloud, T_true (4, 4) query -> map)."""
     rng = np.random.default_rng(7)
     map_points = _street_scene(rng)
     centre = np.array([70.0, 90.0, 0.0])
@@ -151,12 +154,15 @@ def test_register_sides_recovers_a_known_transform_with_stand_in_blocks():
     T_true = make_transform(rotation_about_z(2.1), centre + np.array([0.0, 0.0, 1.7]))
     query_points = transform_points(np.linalg.inv(T_true), map_points[near].astype(np.float64))
     query_points = query_points[rng.random(len(query_points)) < 0.5].astype(np.float32)
-
     config = ModelConfig().replace(submap_topk=2)
-    blocks = FrameBlocks(score_scale=config.geometry.voxel ** 2)
+    blocks = blocks_class(score_scale=config.geometry.voxel ** 2)
     map_cloud = prepare_cloud(map_points, config, blocks.backbone)
     blocks.frame = T_true
-    query_cloud = prepare_cloud(query_points, config, blocks.backbone)
+    return config, blocks, map_cloud, prepare_cloud(query_points, config, blocks.backbone), T_true
+
+
+def test_register_sides_recovers_a_known_transform_with_stand_in_blocks():
+    config, blocks, map_cloud, query_cloud, T_true = _known_place(FrameBlocks)
     stopwatch = Stopwatch()
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=0, stopwatch=stopwatch)
 
@@ -202,18 +208,7 @@ def test_search_rounds_plan():
 
 
 def test_adaptive_search_goes_on_until_the_answer_is_registered():
-    rng = np.random.default_rng(7)
-    map_points = _street_scene(rng)
-    centre = np.array([70.0, 90.0, 0.0])
-    near = np.linalg.norm(map_points[:, :2] - centre[:2], axis=1) < 22.0
-    T_true = make_transform(rotation_about_z(2.1), centre + np.array([0.0, 0.0, 1.7]))
-    query_points = transform_points(np.linalg.inv(T_true), map_points[near].astype(np.float64))
-    query_points = query_points[rng.random(len(query_points)) < 0.5].astype(np.float32)
-    config = ModelConfig().replace(submap_topk=2)
-    blocks = ReversedProposalBlocks(score_scale=config.geometry.voxel ** 2)
-    map_cloud = prepare_cloud(map_points, config, blocks.backbone)
-    blocks.frame = T_true
-    query_cloud = prepare_cloud(query_points, config, blocks.backbone)
+    config, blocks, map_cloud, query_cloud, T_true = _known_place(ReversedProposalBlocks)
 
     def right(pair) -> bool:
         """The right place (a partial submap's RANSAC pose: 2 deg / 1 m, not the 0.5 deg / 0.4 m
