@@ -9,6 +9,11 @@ never imports torch), ``--repeats`` times per mode; the JSON holds every run and
   onnx_refined   cached, with the final point-to-plane ICP (its "refine" stage)
   torch          register_reference (eager, no grad); it has no cache and no ICP (--no-torch:
                  skipped)
+  bev            the benchmark's BEV correlative search + ICP (uppnet.bench.bev), cold (map and
+                 query) and cached (the query against its prepared map) (--no-bev: skipped)
+
+It prints the ratios the speed issue asks for: ONNX cold / torch, ONNX cached / BEV cached and
+ONNX cold / BEV cold (``ratios`` in the JSON).
 
 The stage profile (``profile`` in the JSON, the second table) splits the cached pipeline's
 matching stages into their parts (``register_sides(..., profile=...)``): super point matching
@@ -41,6 +46,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from uppnet_runtime.io import portable_path
 from uppnet_runtime.provenance import git_commit, machine_info
 
 REPO = Path(__file__).resolve().parents[1]
@@ -64,7 +70,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--output", type=Path, default=None)
     parser.add_argument("--no-torch", action="store_true",
                         help="skip the torch reference (the ONNX modes and the profile only)")
-    parser.add_argument("--worker", choices=("onnx", "torch"), default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--no-bev", action="store_true", help="skip the BEV baseline")
+    parser.add_argument("--worker", choices=("onnx", "torch", "bev"), default=None,
+                        help=argparse.SUPPRESS)
     parser.add_argument("--worker-checkpoint", type=Path, default=None, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
@@ -148,14 +156,15 @@ def time_icp(registrar, cache, scan, transformation, repeats: int) -> list[float
 
 def prepared_query(registrar, scan):
     """The query's PreparedCloud with features, in the local frame ``Registrar.register`` uses
-    (float32 around the bounding-box centre)."""
+    (float32 around the bounding-box centre, levelled by the dominant plane)."""
     import numpy as np
 
-    from uppnet_runtime.pipeline import local_origin
+    from uppnet_runtime.local_frame import make_frame
     from uppnet_runtime.prepared_cloud import prepare_cloud
 
     query = np.asarray(scan, dtype=np.float64)
-    local = (query - local_origin(query)).astype(np.float32)
+    local = make_frame(query, registrar.config.geometry.voxel, True).to_local(query).astype(
+        np.float32)
     return prepare_cloud(local, registrar.config, workers=registrar.threads).with_features(
         registrar.blocks.backbone)
 
@@ -219,6 +228,40 @@ def torch_worker(args: argparse.Namespace) -> dict:
             "results": {"torch": _summary(result)}, "peak_rss_mib": peak_rss_mib()}
 
 
+def bev_worker(args: argparse.Namespace) -> dict:
+    """The BEV baseline on the same pair: cold (prepare the map + register) and cached."""
+    from uppnet.bench.bev import BevCorrelativeSearch
+    from uppnet_runtime.io import read_point_cloud
+
+    method = BevCorrelativeSearch()
+    map_points, scan = read_point_cloud(args.map), read_point_cloud(args.scan)
+    cold, cached = [], []
+    for _ in range(args.repeats):
+        started = time.perf_counter()
+        prepared = method.prepare_map(map_points)
+        method.register_prepared(prepared, scan, args.seed)
+        cold.append({"total": time.perf_counter() - started})
+    for _ in range(args.repeats):
+        started = time.perf_counter()
+        result = method.register_prepared(prepared, scan, args.seed)
+        cached.append({"total": time.perf_counter() - started})
+    return {"runs": {"bev_cold": cold, "bev_cached": cached},
+            "medians": {"bev_cold": median_timings(cold), "bev_cached": median_timings(cached)},
+            "transformation": [list(map(float, row)) for row in result.transformation],
+            "peak_rss_mib": peak_rss_mib()}
+
+
+def speed_ratios(medians: dict) -> dict:
+    """The speed issue's ratios from the median totals (None where a row was skipped)."""
+    def ratio(top: str, bottom: str):
+        if top not in medians or bottom not in medians:
+            return None
+        return medians[top]["total"] / medians[bottom]["total"]
+    return {"torch_over_onnx_cold": ratio("torch", "onnx_cold"),
+            "onnx_cached_over_bev_cached": ratio("onnx_cached", "bev_cached"),
+            "onnx_cold_over_bev_cold": ratio("onnx_cold", "bev_cold")}
+
+
 def load_torch_model(checkpoint: Path | None, model_seed: int):
     import torch
 
@@ -272,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     pin_threads(args.threads)
     if args.worker is not None:
-        worker = onnx_worker if args.worker == "onnx" else torch_worker
+        worker = {"onnx": onnx_worker, "torch": torch_worker, "bev": bev_worker}[args.worker]
         print(json.dumps(worker(args)))
         return 0
     with tempfile.TemporaryDirectory(prefix="uppnet-bench-") as temporary:
@@ -281,20 +324,24 @@ def main(argv: list[str] | None = None) -> int:
         onnx = run_worker("onnx", args, model_dir, args.checkpoint)
         reference = None if args.no_torch else \
             run_worker("torch", args, model_dir, args.checkpoint)
-    medians = {**onnx["medians"], **({} if reference is None else reference["medians"])}
+        bev = None if args.no_bev else run_worker("bev", args, model_dir, None)
+    medians = {**onnx["medians"], **({} if reference is None else reference["medians"]),
+               **({} if bev is None else bev["medians"])}
+    ratios = speed_ratios(medians)
     report = {
         "benchmark": "bench_runtime", "machine": {**machine_info(), "onnxruntime": onnxruntime_version()},
         "git_commit": git_commit(),
-        "settings": {"threads": args.threads, "repeats": args.repeats, "map": str(args.map),
-                     "scan": str(args.scan), "seed": args.seed,
+        "settings": {"threads": args.threads, "repeats": args.repeats, "map": portable_path(args.map),
+                     "scan": portable_path(args.scan), "seed": args.seed,
                      "model": "untrained (seed %d)" % args.model_seed if args.checkpoint is None
-                     else str(args.checkpoint)},
+                     else portable_path(args.checkpoint)},
         "medians": medians,
         "onnx": {key: onnx[key] for key in ("load_seconds", "index_map_seconds", "icp_seconds",
                                             "runs", "profile",
                                             "results", "torch_imported", "peak_rss_mib")},
         "torch": None if reference is None else
         {key: reference[key] for key in ("runs", "results", "peak_rss_mib")},
+        "bev": bev, "ratios": ratios,
     }
     output = args.output or REPO / "results" / f"bench_runtime-{socket.gethostname()}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -312,6 +359,8 @@ def main(argv: list[str] | None = None) -> int:
           ("" if reference is None else f", torch {reference['peak_rss_mib']:.0f} MiB") +
           f"; torch imported by the onnx worker: {onnx['torch_imported']}")
     print_profile(onnx["profile"])
+    print("ratios: " + ", ".join(f"{name} {value:.2f}" if value is not None else f"{name} -"
+                                 for name, value in ratios.items()))
     print(f"wrote {output}")
     return 0
 
