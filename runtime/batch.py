@@ -68,6 +68,12 @@ def result_summary(outcome, transform: np.ndarray, scale: float, map_path: Path,
         "refinement": None if outcome.refinement is None else outcome.refinement.to_dict(),
         "map_cache": None if map_cache is None else str(map_cache),
     })
+    retrieval = getattr(outcome, "retrieval", None)
+    if retrieval is not None:
+        summary["retrieval"] = {"half_size": retrieval.half_size,
+                                "query_half_size": retrieval.query_half_size,
+                                "retrieved": retrieval.retrieved.tolist(),
+                                "similarities": retrieval.similarities.tolist()}
     return summary
 
 
@@ -90,7 +96,11 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
 
     config = registrar.config
     scale = 1.0 if args.voxel is None else config.geometry.voxel / args.voxel
-    if args.map_cache is not None:
+    map_index = cache = None
+    if getattr(args, "index", None) is not None:
+        map_index = registrar.open_index(args.map, args.index, scale=scale,
+                                         level=not args.assume_upright)
+    elif args.map_cache is not None:
         cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale,
                                            level=not args.assume_upright)
     else:
@@ -112,7 +122,7 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
                         use_submaps=not args.no_submap, use_structured=not args.no_structured,
                         refine=not args.no_refine, map_cache=cache,
                         min_confidence=args.min_confidence, level=not args.assume_upright,
-                        gravity=args.gravity)
+                        gravity=args.gravity, map_index=map_index)
             except UppnetError as exc:
                 bad_scans += 1
                 progress.write(f"error: {exc}", file=sys.stderr)

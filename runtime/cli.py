@@ -3,7 +3,7 @@
     uppnet-infer MAP SCAN [SCAN ...] [--model DIR] [--json OUT] [--poses POSES.txt]
                  [--save-aligned OUT.ply] [--plot CHECK.png] [--voxel V] [--topk K]
                  [--no-submap] [--no-structured] [--no-refine] [--seed S] [--threads N]
-                 [--map-cache FILE] [--gravity GX,GY,GZ] [--assume-upright]
+                 [--map-cache FILE | --index FILE.uppidx] [--gravity GX,GY,GZ] [--assume-upright]
                  [--min-confidence C]
 
 MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_cloud).
@@ -22,6 +22,10 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --map-cache FILE: the map's pyramid and backbone features (uppnet_runtime.pipeline.MapCache).
     When FILE exists and was built from these map bytes with this model it is reused; when it is
     a stale cache it is rebuilt and rewritten; a file that is not a map cache is refused.
+--index FILE.uppidx: a prepared map index (``uppnet-index MAP --out FILE``; uppnet_runtime.
+    map_index): the scan's descriptor retrieves the index's best submaps and only those are
+    attended and matched. An index built by another model, from other map bytes, or with
+    another --voxel / --assume-upright is refused with one line naming it; never written.
 --gravity GX,GY,GZ: the scan's gravity (pointing down, scan coordinates), e.g. from an IMU; by
     default both clouds are levelled by their dominant plane (uppnet_runtime.local_frame).
 --assume-upright: no levelling (both clouds' z axes point up).
@@ -119,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="threads (default: all cores)")
     parser.add_argument("--map-cache", type=Path, default=None,
                         help="map cache file to reuse or create")
+    parser.add_argument("--index", type=Path, default=None,
+                        help="prepared map index (uppnet-index MAP --out FILE) to query")
     return parser
 
 
@@ -142,6 +148,12 @@ def _check_outputs(args: argparse.Namespace) -> None:
             raise UppnetError(f"{flag} would overwrite the {inputs[path]} input", path)
         if path.is_dir():
             raise UppnetError(f"{flag} names a folder", path)
+    if args.index is not None and args.map_cache is not None:
+        raise UppnetError("--index and --map-cache exclude each other", args.index)
+    if args.index is not None and args.no_submap:
+        raise UppnetError("--index always proposes submaps; it excludes --no-submap", args.index)
+    if args.index is not None and args.index.resolve() in {p for p, _ in named}:
+        raise UppnetError("--index names an output file", args.index)
     if len({path for path, _ in named}) != len(named):
         raise UppnetError(", ".join(flag for _, flag in OUTPUT_FLAGS) + " must name different files")
     if args.save_aligned is not None and args.save_aligned.suffix.lower() not in (".ply", ".npy"):
@@ -199,8 +211,12 @@ def _run(args: argparse.Namespace) -> int:
     scan = read_point_cloud(args.scan, dtype=np.float64)
     cache = None
     map_points = None
+    map_index = None
     with naming_the_file({"map": args.map, "query": args.scan}):
-        if args.map_cache is not None:
+        if args.index is not None:
+            map_index = registrar.open_index(args.map, args.index, scale=scale,
+                                             level=not args.assume_upright)
+        elif args.map_cache is not None:
             cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale,
                                                level=not args.assume_upright)
         else:
@@ -210,7 +226,7 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
             use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
             min_confidence=args.min_confidence, level=not args.assume_upright,
-            gravity=args.gravity)
+            gravity=args.gravity, map_index=map_index)
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)
 

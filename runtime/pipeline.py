@@ -27,6 +27,8 @@ from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
+from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval, build_index,
+                                      check_writable, load_index)
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -54,11 +56,14 @@ class RegistrationOutcome:
         was accepted). coarse_transformation: (4, 4) float64 before the ICP.
     refinement: the ICP's before/after numbers, None when the ICP did not run (refine off, or
         the pair was not registered).
+    retrieval: with a map index, the submaps its retrieval kept (``result.submap_index`` is
+        then a submap of the index's tiling ``retrieval.tiling``); None without an index.
     """
 
     result: RegistrationResult
     coarse_transformation: np.ndarray
     refinement: IcpReport | None
+    retrieval: Retrieval | None = None
 
 
 class Registrar:
@@ -145,6 +150,35 @@ class Registrar:
         cache.save(cache_file)
         return cache
 
+    def build_index(self, map_file: str | Path, index_path: str | Path,
+                    config: IndexConfig = IndexConfig(), scale: float = 1.0, level: bool = True,
+                    progress: bool = False) -> MapIndex:
+        """Build the map index (uppnet_runtime.map_index) of a map file at ``index_path``,
+        recording the file's sha256.
+
+        Raises:
+            UppnetError: ``index_path`` exists and is not an index (it is never overwritten).
+        """
+        from uppnet_runtime.io import read_point_cloud
+
+        map_file, index_path = Path(map_file), Path(index_path)
+        check_writable(index_path)
+        source_sha256 = sha256_file(map_file)
+        map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
+        return build_index(self, map_points, index_path, config, source_sha256=source_sha256,
+                           scale=scale, level=level, progress=progress)
+
+    def open_index(self, map_file: str | Path | None, index_path: str | Path,
+                   scale: float = 1.0, level: bool = True) -> MapIndex:
+        """Open a map index and check it was built by this model (and, when ``map_file`` is
+        given, from that file's bytes) with this scale and levelling; one line naming the
+        index otherwise."""
+        index = load_index(index_path)
+        index.check_matches(self._fingerprint,
+                            None if map_file is None else sha256_file(Path(map_file)),
+                            scale, level)
+        return index
+
     def _map_side(self, map_points: np.ndarray | None, map_cache: MapCache | None,
                   need_normals: bool, level: bool) -> MapCache:
         if map_cache is None:
@@ -187,7 +221,8 @@ class Registrar:
                           use_structured: bool = True, refine: bool = True,
                           map_cache: MapCache | None = None,
                           min_confidence: float | None = None, level: bool = True,
-                          gravity: np.ndarray | None = None) -> RegistrationOutcome:
+                          gravity: np.ndarray | None = None, map_index: MapIndex | None = None,
+                          retrieval_topn: int | None = None) -> RegistrationOutcome:
         """``register`` that also returns the coarse transform and the ICP's numbers.
 
         Both clouds run in float32 local frames (``uppnet_runtime.local_frame``) around float64
@@ -195,12 +230,28 @@ class Registrar:
         vector pointing down in query coordinates, when given); the answer is in the caller's
         frames. ``min_confidence`` overrides the calibration's threshold.
 
+        ``map_index`` (uppnet_runtime.map_index; then map_points and map_cache stay None): the
+        query's descriptor retrieves ``retrieval_topn`` submaps of the index (None: the index's
+        setting), the map is cut to them, and the proposal and everything after run on the cut
+        (stage "retrieval" in the timings).
+
         Raises:
             UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
+            UppnetError: an index of another model, or an index with ``use_submaps=False``.
         """
         config, stopwatch = self.config, Stopwatch()
         with stopwatch.stage("map_index"):
-            map_cache = self._map_side(map_points, map_cache, need_normals=refine, level=level)
+            if map_index is None:
+                map_cache = self._map_side(map_points, map_cache, need_normals=refine,
+                                           level=level)
+                map_frame = map_cache.frame
+            else:
+                if map_index.model_fingerprint != self._fingerprint:
+                    raise UppnetError("map index was built by another model", map_index.path)
+                if not use_submaps:
+                    raise UppnetError("register: a map index always proposes submaps "
+                                      "(use_submaps=False needs the map itself)")
+                map_frame = map_index.frame
         query64 = np.asarray(query_points, dtype=np.float64)
         self._usable(query64, "query")
         with stopwatch.stage("level"):
@@ -208,7 +259,7 @@ class Registrar:
         with stopwatch.stage("pyramid"):
             query_cloud = prepare_cloud(query_frame.to_local(query64).astype(np.float32), config,
                                         workers=self.threads)
-        frames = (map_cache.frame, query_frame)
+        frames = (map_frame, query_frame)
         constraint, weakest = translation_constraint(
             map_normals(query_cloud.points, config, self.icp))
         if constraint < config.pose.min_constraint:
@@ -218,9 +269,18 @@ class Registrar:
             return _unregistered(reason, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query_cloud = query_cloud.with_features(self.blocks.backbone)
+        retrieval, submaps = None, None
+        if map_index is not None:
+            with stopwatch.stage("retrieval"):
+                retrieval = map_index.retrieve(query_cloud.computed.super_features,
+                                               query_cloud.points,
+                                               config.matching.submap_extent_quantile,
+                                               retrieval_topn)
+                local = map_index.local_map(retrieval)
+            map_cache, submaps = local.cache, local.submaps
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
-                              stopwatch=stopwatch, caller="register")
+                              stopwatch=stopwatch, caller="register", submaps=submaps)
         coarse = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
         transformation, report = coarse, None
         if refine and pair.chosen.ransac.inlier_count >= 3:
@@ -234,9 +294,11 @@ class Registrar:
         result = pair.result(stopwatch.finish(), transformation=transformation)
         result = replace(result, registered=registered, reason=reason, confidence=confidence,
                          evidence=evidence)
+        if retrieval is not None:
+            result = replace(result, submap_index=int(retrieval.retrieved[result.submap_index]))
         return RegistrationOutcome(result=to_caller_frames(result, *frames),
                                    coarse_transformation=between_frames(coarse, *frames),
-                                   refinement=report)
+                                   refinement=report, retrieval=retrieval)
 
     def _refine(self, map_cache: MapCache, query_cloud, coarse: np.ndarray) -> IcpReport:
         map_cloud = map_cache.cloud

@@ -107,7 +107,16 @@ def build_pyramid(points: np.ndarray, config: ModelConfig, workers: int = 1) -> 
     points = check_points(points, "build_pyramid: points")
     if points.shape[0] == 0:
         raise UppnetError("build_pyramid: the point cloud is empty")
-    levels = subsample_levels(points, config.geometry.level_voxels)
+    return pyramid_from_levels(subsample_levels(points, config.geometry.level_voxels), config,
+                               workers)
+
+
+def pyramid_from_levels(levels: tuple[np.ndarray, ...], config: ModelConfig,
+                        workers: int = 1) -> Pyramid:
+    """The Pyramid of given level points (``levels[l]``: (N_l, 3) float32, N_l >= 1, each level
+    the voxel subsampling of the one before): neighbours, pools and upsamples as ``build_pyramid``.
+    The map index builds tiles of a map from the whole map's levels with it."""
+    levels = tuple(levels)
     trees = [cKDTree(level) for level in levels]
     radii = config.geometry.level_radii
     neighbors = tuple(

@@ -23,6 +23,7 @@ from uppnet_runtime.prepared_cloud import PreparedCloud
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.submap_proposal import (Proposal, attention_per_submap, proposal_count,
                                             rank_submaps, tile_for_query)
+from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.super_point_matching import match_super_points
 from uppnet_runtime.timing import Stopwatch
 
@@ -67,7 +68,8 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
                    use_submaps: bool = True, use_structured: bool = True,
                    stopwatch: Stopwatch | None = None, caller: str = "register",
                    profile: Stopwatch | None = None,
-                   criteria: MatchingCriteria = MatchingCriteria()) -> PairRegistration:
+                   criteria: MatchingCriteria = MatchingCriteria(),
+                   submaps: Submaps | None = None) -> PairRegistration:
     """Register two prepared clouds whose features are computed.
 
     Args:
@@ -91,7 +93,8 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
     profile = Stopwatch() if profile is None else profile
     matching, pose = config.matching, config.pose
     with stopwatch.stage("submaps"):
-        submaps = tile_for_query(map_cloud, query_cloud, matching, use_submaps)
+        if submaps is None:
+            submaps = tile_for_query(map_cloud, query_cloud, matching, use_submaps)
         count = proposal_count(submaps.num_submaps, matching, topk, use_submaps, caller)
     with stopwatch.stage("attention"):
         tokens = attention_per_submap(blocks, query_cloud.computed.super_features,

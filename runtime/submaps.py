@@ -143,3 +143,43 @@ def tile_submaps(map_super_points: np.ndarray, query_points: np.ndarray, overlap
     members[rows, np.arange(rows.size) - starts[rows]] = cols
     return Submaps(centers=centers, half_size=half_size, members=members,
                    mask=members < num_super)
+
+
+def tile_at_half_size(map_super_points: np.ndarray, half_size: float,
+                      overlap: float = 0.5) -> Submaps:
+    """``tile_submaps`` for a given half-size v instead of a query, with memory that grows
+    with the members, not with S x M (the map index tiles city maps of 10^5-10^6 super points).
+
+    map_super_points: (M, 3) float, M >= 1; half_size: v > 0; overlap: as ``tile_submaps``.
+    Returns the Submaps ``tile_submaps`` gives for a query of half-size v (the same centres; a
+    member is a super point within L-infinity distance v of the centre in x-y).
+    """
+    from scipy.spatial import cKDTree
+
+    map_super_points = check_points(map_super_points, "tile_at_half_size: map_super_points")
+    if map_super_points.shape[0] == 0:
+        raise UppnetError("tile_at_half_size: the map has no super points")
+    if not (np.isfinite(half_size) and half_size > 0):
+        raise UppnetError(f"tile_at_half_size: half_size must be positive, got {half_size}")
+    if not 0.0 <= overlap < 1.0:
+        raise UppnetError(f"tile_at_half_size: overlap must be in [0, 1), got {overlap}")
+    stride = 2.0 * half_size * (1.0 - overlap)
+    xy = map_super_points[:, :2].astype(np.float64)
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    xs = _axis_centres(low[0], high[0], half_size, stride)
+    ys = _axis_centres(low[1], high[1], half_size, stride)
+    centers = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    found = cKDTree(xy).query_ball_point(centers, r=half_size, p=np.inf)
+    lists = [np.sort(np.asarray(item, dtype=np.int64)) for item in found]
+    # the tree's test is d <= r, as tile_submaps'; recheck in the same float64 arithmetic
+    lists = [item[np.max(np.abs(xy[item] - centre), axis=1) <= half_size] if item.size else item
+             for item, centre in zip(lists, centers)]
+    keep = np.array([item.size > 0 for item in lists])
+    centers = centers[keep]
+    lists = [item for item, kept in zip(lists, keep) if kept]
+    num_super = map_super_points.shape[0]
+    members = np.full((len(lists), max(item.size for item in lists)), num_super, dtype=np.int64)
+    for row, item in enumerate(lists):
+        members[row, :item.size] = item
+    return Submaps(centers=centers, half_size=float(half_size), members=members,
+                   mask=members < num_super)

@@ -1,0 +1,97 @@
+"""`uppnet-index MAP --out MAP.uppidx`: build the prepared map index (uppnet_runtime.map_index).
+
+    uppnet-index MAP --out FILE.uppidx [--model DIR] [--voxel V] [--assume-upright]
+                 [--tile-size T] [--half-sizes V1,V2,...] [--threads N] [--no-progress]
+
+The index (a folder) holds the map's level-0 points and super points, their backbone features,
+the groups, the ICP normals, and the submap tilings at the stored half-sizes with one
+query-independent descriptor per submap; it records the model's fingerprint and the map file's
+sha256, so ``uppnet-infer MAP SCAN --index FILE`` refuses an index of another model or map. The
+backbone runs tile by tile (``--tile-size`` metres in the model's units, plus a margin of the
+receptive field), with a progress bar. FILE is rebuilt when it is an index; anything else there
+is never overwritten. Exit 0 built, 2 bad input (one ``error:`` line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+from uppnet_runtime.cli import _Parser, _positive_float, _positive_int
+from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
+from uppnet_runtime.model_location import default_model_dir
+
+
+def _half_sizes(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or any(not math.isfinite(v) or v <= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"must be positive numbers v1,v2,...; got {text!r}")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from uppnet_runtime.map_index import IndexConfig
+
+    defaults = IndexConfig()
+    parser = _Parser(prog="uppnet-index",
+                     description="Build a prepared map index for uppnet-infer --index.")
+    parser.add_argument("map", type=Path, help="map point cloud (.ply .pcd .xyz .las .bin .npy)")
+    parser.add_argument("--out", type=Path, required=True, help="index to write (a folder, "
+                        "conventionally MAP.uppidx)")
+    parser.add_argument("--model", type=Path, default=None, help="model folder (default: "
+                        "$UPPNET_MODEL_DIR or the shipped models/uppnet-default)")
+    parser.add_argument("--voxel", type=_positive_float, default=None,
+                        help="voxel of the map's units matching the model's (as uppnet-infer)")
+    parser.add_argument("--assume-upright", action="store_true",
+                        help="do not level the map (its z axis points up)")
+    parser.add_argument("--tile-size", type=_positive_float, default=defaults.tile_size,
+                        help=f"tile edge in model units (default {defaults.tile_size:g})")
+    parser.add_argument("--half-sizes", type=_half_sizes, default=defaults.half_sizes,
+                        help="submap half-sizes to store (default "
+                             f"{','.join(f'{v:g}' for v in defaults.half_sizes)})")
+    parser.add_argument("--threads", type=_positive_int, default=None,
+                        help="threads (default: all cores)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(_run, build_parser().parse_args(argv))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from uppnet_runtime.map_index import IndexConfig, check_writable
+    from uppnet_runtime.pipeline import Registrar
+
+    if not args.map.is_file():
+        raise UppnetError("map file not found", args.map)
+    if args.out.resolve() == args.map.resolve():
+        raise UppnetError("--out would overwrite the MAP input", args.out)
+    check_writable(args.out)
+    registrar = Registrar(args.model if args.model is not None else default_model_dir(),
+                          threads=args.threads)
+    scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
+    config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes)
+    started = time.perf_counter()
+    with naming_the_file({"map": args.map}):
+        index = registrar.build_index(args.map, args.out, config, scale=scale,
+                                      level=not args.assume_upright,
+                                      progress=not args.no_progress)
+    meta = index.meta
+    tilings = ", ".join(f"v {t['half_size']:g}: {t['submaps']}" for t in meta["tilings"])
+    print(f"{args.out}: {meta['num_points']} points, {meta['num_super_points']} super points, "
+          f"{meta['tiles']} tiles, submaps ({tilings}), {index.size_bytes() / 2**20:.1f} MiB, "
+          f"{time.perf_counter() - started:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
