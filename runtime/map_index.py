@@ -53,7 +53,9 @@ from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.map_cache import MapCache, points_sha256
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
-from uppnet_runtime.retrieval import RetrievalConfig, descriptor_of, rank_by_descriptor
+from uppnet_runtime.retrieval import (PlaceConfig, RetrievalConfig, descriptor_of, map_places,
+                                      place_scores, query_place_descriptor, rank_by_descriptor,
+                                      submap_scores)
 from uppnet_runtime.subsample import subsample_levels
 from uppnet_runtime.submaps import Submaps, query_half_size, tile_at_half_size
 
@@ -82,6 +84,7 @@ class IndexConfig:
     half_sizes: tuple[float, ...] = (35.0, 50.0, 70.0, 100.0, 140.0)
     feature_chunk: int = 20000
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    places: PlaceConfig = field(default_factory=PlaceConfig)
 
     def to_dict(self) -> dict:
         values = asdict(self)
@@ -95,6 +98,7 @@ class IndexConfig:
         values["half_sizes"] = tuple(float(v) for v in values["half_sizes"])
         values["tile_size"] = math.inf if values["tile_size"] is None else float(values["tile_size"])
         values["retrieval"] = RetrievalConfig(**values["retrieval"])
+        values["places"] = PlaceConfig(**values["places"])
         return cls(**values)
 
 
@@ -278,6 +282,9 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     pooled.flush()
     del pooled
 
+    place_xy, place_descriptors = map_places(levels[0], config.places)
+    writer.save("place_xy", place_xy)
+    writer.save("place_descriptors", place_descriptors)
     tilings = []
     super_points = levels[-1]
     for number, half_size in enumerate(config.half_sizes):
@@ -298,6 +305,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
             "rotation": np.asarray(frame.rotation, dtype=np.float64).tolist(),
             "config": config.to_dict(), "num_points": int(num_points),
             "num_super_points": int(num_super), "tiles": built, "margin": margin,
+            "num_places": int(place_xy.shape[0]),
             "tilings": tilings, "build_seconds": time.perf_counter() - started}
     writer.finish(meta)
     return load_index(path)
@@ -310,7 +318,7 @@ class Retrieval:
 
     half_size: the stored tiling's v. tiling: its number. retrieved: (N,) int64 submap indices
     of that tiling, best first. similarities: (N,) float32 cosine similarities. query_half_size:
-    the query's own v.
+    the query's own v. scores: (S,) float32 the similarity of every submap of the tiling.
     """
 
     half_size: float
@@ -318,6 +326,7 @@ class Retrieval:
     retrieved: np.ndarray
     similarities: np.ndarray
     query_half_size: float
+    scores: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -399,21 +408,37 @@ class MapIndex:
         return int(np.argmin(ratios))
 
     def retrieve(self, query_super_features: np.ndarray, query_points: np.ndarray,
-                 extent_quantile: float, topn: int | None = None) -> Retrieval:
-        """The ``topn`` stored submaps (None: the config's ``retrieval_topn``) of nearest
-        descriptor to the query's (super features (Q', C), level-0 points (Q, 3))."""
+                 extent_quantile: float, topn: int | None = None,
+                 sensor_xy: np.ndarray | None = None, method: str | None = None) -> Retrieval:
+        """The ``topn`` stored submaps (None: the config's ``retrieval_topn``) that best match
+        the query (super features (Q', C), level-0 points (Q, 3) in its levelled frame, the
+        sensor's x-y (2,) there; None: the centre of the points' x-y bounding box).
+        ``method``: "places" or "features" (None: the config's)."""
         own = query_half_size(query_points, extent_quantile)
         number = self.choose_tiling(own)
         retrieval = self.config.retrieval
+        method = retrieval.method if method is None else method
         topn = retrieval.retrieval_topn if topn is None else int(topn)
         if topn < 1:
             raise UppnetError(f"retrieval_topn must be >= 1, got {topn}")
-        query = descriptor_of(np.asarray(query_super_features, dtype=np.float32), retrieval)
-        order, similarity = rank_by_descriptor(
-            np.asarray(self.array(f"tiling_{number}_descriptors")), query)
+        if method == "features":
+            query = descriptor_of(np.asarray(query_super_features, dtype=np.float32), retrieval)
+            similarity = rank_by_descriptor(
+                np.asarray(self.array(f"tiling_{number}_descriptors")), query)[1]
+        else:
+            xy = np.asarray(query_points[:, :2], dtype=np.float64)
+            if sensor_xy is None:
+                sensor_xy = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+            seen, free = query_place_descriptor(query_points, sensor_xy, self.config.places)
+            scores = place_scores(self.array("place_descriptors"), seen, free,
+                                  self.config.places.free_weight)
+            tiling = self.tiling(number)
+            similarity = submap_scores(np.asarray(self.array("place_xy")), scores,
+                                       tiling.centers, tiling.half_size)
+        order = np.argsort(-similarity, kind="stable").astype(np.int64)
         return Retrieval(half_size=self.half_sizes[number], tiling=number,
                          retrieved=order[:topn], similarities=similarity[order[:topn]],
-                         query_half_size=own)
+                         query_half_size=own, scores=similarity)
 
     def local_map(self, retrieval: Retrieval) -> LocalMap:
         """The map cut to the retrieved submaps' super points (``LocalMap``)."""

@@ -196,12 +196,15 @@ class Registrar:
                  seed: int = 0, topk: int | None = None, use_submaps: bool = True,
                  use_structured: bool = True, refine: bool = True,
                  map_cache: MapCache | None = None, min_confidence: float | None = None,
-                 level: bool = True, gravity: np.ndarray | None = None) -> RegistrationResult:
+                 level: bool = True, gravity: np.ndarray | None = None,
+                 map_index: MapIndex | None = None,
+                 retrieval_topn: int | None = None) -> RegistrationResult:
         """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
 
         Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
         when the pair is registered) and ``map_cache`` (the map's precomputed side; then
-        map_points may be None, and when given must be the points the cache was built from).
+        map_points may be None, and when given must be the points the cache was built from);
+        ``map_index`` / ``retrieval_topn`` as ``register_detailed``.
 
         Returns:
             RegistrationResult (transformation maps query -> map). Timings (s) per stage:
@@ -214,7 +217,8 @@ class Registrar:
                                       use_submaps=use_submaps, use_structured=use_structured,
                                       refine=refine, map_cache=map_cache,
                                       min_confidence=min_confidence, level=level,
-                                      gravity=gravity).result
+                                      gravity=gravity, map_index=map_index,
+                                      retrieval_topn=retrieval_topn).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           seed: int = 0, topk: int | None = None, use_submaps: bool = True,
@@ -275,7 +279,8 @@ class Registrar:
                 retrieval = map_index.retrieve(query_cloud.computed.super_features,
                                                query_cloud.points,
                                                config.matching.submap_extent_quantile,
-                                               retrieval_topn)
+                                               retrieval_topn, sensor_xy=_sensor_xy(
+                                                   query_frame, query_cloud.points))
                 local = map_index.local_map(retrieval)
             map_cache, submaps = local.cache, local.submaps
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
@@ -306,6 +311,17 @@ class Registrar:
             else map_normals(map_cloud.points, self.config, self.icp)
         return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
                                      self.config, self.icp)
+
+
+def _sensor_xy(frame, local_points: np.ndarray) -> np.ndarray:
+    """Where the scanner stood, in the query's local frame: the caller's origin (a LiDAR scan's
+    sensor) when it lies inside the points' x-y bounding box, else that box's centre (2,)."""
+    origin = frame.to_local(np.zeros((1, 3)))[0, :2]
+    xy = np.asarray(local_points[:, :2], dtype=np.float64)
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    if np.all(origin >= low) and np.all(origin <= high):
+        return origin
+    return 0.5 * (low + high)
 
 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:

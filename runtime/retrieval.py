@@ -24,13 +24,19 @@ from uppnet_runtime.errors import UppnetError
 POOLINGS = ("mean", "gem", "max", "mean_max")
 
 
+METHODS = ("places", "features")
+
+
 @dataclass(frozen=True)
 class RetrievalConfig:
-    """pooling: one of POOLINGS. gem_p: GeM exponent. gem_eps: lower clamp before x^p.
-    retrieval_topn: submaps kept for the cross-attention proposal (the paper's top-k of
-    ``submap_topk`` is then taken among these)."""
+    """method: "places" (submaps ranked by the top-down place descriptors of ``PlaceConfig``)
+    or "features" (by the pooled backbone super point features, ``pooling``). pooling: one of
+    POOLINGS. gem_p: GeM exponent. gem_eps: lower clamp before x^p. retrieval_topn: submaps
+    kept for the cross-attention proposal (the paper's top-k of ``submap_topk`` is then taken
+    among these). Both descriptors are stored in an index; ``method`` picks the one used."""
 
-    pooling: str = "mean_max"
+    method: str = "places"
+    pooling: str = "gem"
     gem_p: float = 3.0
     gem_eps: float = 1e-6
     retrieval_topn: int = 24
@@ -38,6 +44,8 @@ class RetrievalConfig:
     def __post_init__(self) -> None:
         if self.pooling not in POOLINGS:
             raise UppnetError(f"retrieval pooling must be one of {POOLINGS}, got {self.pooling!r}")
+        if self.method not in METHODS:
+            raise UppnetError(f"retrieval method must be one of {METHODS}, got {self.method!r}")
 
 
 def _unit(vector: np.ndarray) -> np.ndarray:
@@ -69,3 +77,146 @@ def rank_by_descriptor(descriptors: np.ndarray, query: np.ndarray) -> tuple[np.n
     similarity = (np.asarray(descriptors, dtype=np.float32) @
                   np.asarray(query, dtype=np.float32)).astype(np.float32)
     return np.argsort(-similarity, kind="stable").astype(np.int64), similarity
+
+
+# --- place descriptors from the map's top-down structure ------------------------------------------
+@dataclass(frozen=True)
+class PlaceConfig:
+    """A training-free place descriptor (in the spirit of Scan Context) of the structure around
+    a point of the ground plane, used to retrieve submaps by the places they contain.
+
+    cell: edge (m) of the top-down raster. structure_extent: a cell holds structure when its
+    points span at least this height (m): walls, poles, cars, trees, not the ground.
+    rings / sectors / radius: the polar grid around a place (radius m); a bin is 1 when any of
+    its cells holds structure. place_stride: spacing (m) of the candidate places on the map; a
+    place is kept where its own cell holds ground points but no structure (a road or an open
+    space, where a scanner stands). free_weight: weight of the penalty for map structure in
+    bins the query sees as free ground (``place_scores``; measured on the 3 x 3 block city: 0.5
+    put the first place within 12 m of the truth in the top 3 for 8 of 12 queries, 1.0 for 8,
+    0 for 5, 2.0 for 5).
+    """
+
+    cell: float = 2.0
+    structure_extent: float = 1.0
+    rings: int = 16
+    sectors: int = 60
+    radius: float = 64.0
+    place_stride: float = 8.0
+    free_weight: float = 0.5
+
+
+def structure_raster(points: np.ndarray, cell: float, extent: float,
+                     low: np.ndarray | None = None,
+                     shape: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Top-down raster of (N, 3) points: (structure (H, W) bool, ground (H, W) bool, low (2,)):
+    a cell holds structure when its points span >= ``extent`` in z, ground when it has points
+    but no structure. ``low``/``shape``: the raster's corner and size (default: the points')."""
+    xy = np.asarray(points[:, :2], dtype=np.float64)
+    low = xy.min(axis=0) if low is None else np.asarray(low, dtype=np.float64)
+    cells = np.floor((xy - low) / cell).astype(np.int64)
+    if shape is None:
+        shape = tuple(int(v) for v in cells.max(axis=0) + 1)
+    inside = np.all((cells >= 0) & (cells < shape), axis=1)
+    flat = cells[inside, 0] * shape[1] + cells[inside, 1]
+    z = np.asarray(points[inside, 2], dtype=np.float64)
+    top = np.full(shape[0] * shape[1], -np.inf)
+    bottom = np.full(shape[0] * shape[1], np.inf)
+    np.maximum.at(top, flat, z)
+    np.minimum.at(bottom, flat, z)
+    occupied = np.isfinite(top)
+    structure = occupied & (top - bottom >= extent)
+    return (structure.reshape(shape), (occupied & ~structure).reshape(shape), low)
+
+
+def _polar_offsets(config: PlaceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Cell offsets (K, 2) within ``radius`` and their polar bin (K,) (ring * sectors + sector)."""
+    reach = int(np.ceil(config.radius / config.cell))
+    di, dj = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
+    dx, dy = di.ravel() * config.cell, dj.ravel() * config.cell
+    distance = np.hypot(dx, dy)
+    keep = (distance < config.radius) & (distance > 0)
+    ring = (distance[keep] / config.radius * config.rings).astype(np.int64)
+    angle = np.mod(np.arctan2(dy[keep], dx[keep]), 2 * np.pi)
+    sector = np.minimum((angle / (2 * np.pi) * config.sectors).astype(np.int64), config.sectors - 1)
+    return np.stack([di.ravel()[keep], dj.ravel()[keep]], axis=1), ring * config.sectors + sector
+
+
+def polar_descriptors(structure: np.ndarray, centres: np.ndarray,
+                      config: PlaceConfig = PlaceConfig(), chunk: int = 512) -> np.ndarray:
+    """(P, rings, sectors) bool polar descriptors of raster cells ``centres`` (P, 2) int."""
+    offsets, bins = _polar_offsets(config)
+    padded = np.pad(structure, int(np.ceil(config.radius / config.cell)) + 1)
+    shift = int(np.ceil(config.radius / config.cell)) + 1
+    out = np.zeros((centres.shape[0], config.rings * config.sectors), dtype=bool)
+    for start in range(0, centres.shape[0], chunk):
+        block = centres[start:start + chunk] + shift
+        values = padded[block[:, None, 0] + offsets[None, :, 0], block[:, None, 1] + offsets[None, :, 1]]
+        rows = np.repeat(np.arange(block.shape[0]), bins.size)
+        np.logical_or.at(out[start:start + chunk], (rows, np.tile(bins, block.shape[0])),
+                         values.ravel())
+    return out.reshape(-1, config.rings, config.sectors)
+
+
+def place_scores(map_descriptors: np.ndarray, query_structure: np.ndarray,
+                 query_free: np.ndarray, free_weight: float) -> np.ndarray:
+    """(P,) float32 score of every map place (P, R, S) bool for the query's polar structure and
+    free-ground bins (R, S) bool, best over the S sector shifts (the query's unknown yaw):
+    share of the query's structure bins that the place has too, minus ``free_weight`` x share of
+    the query's free bins where the place has structure. A single scan sees less than the map
+    (occlusion), so the score asks "is what the scan sees there", not "are the two equal"."""
+    places = np.asarray(map_descriptors).reshape(map_descriptors.shape[0], -1).astype(np.float32)
+    best = np.full(places.shape[0], -np.inf, dtype=np.float32)
+    seen = max(int(query_structure.sum()), 1)
+    free = max(int(query_free.sum()), 1)
+    for shift in range(query_structure.shape[1]):
+        structure = np.roll(query_structure, shift, axis=1).reshape(-1).astype(np.float32)
+        open_ground = np.roll(query_free, shift, axis=1).reshape(-1).astype(np.float32)
+        score = places @ structure / seen - free_weight * (places @ open_ground) / free
+        np.maximum(best, score, out=best)
+    return best
+
+
+def query_place_descriptor(points: np.ndarray, sensor_xy: np.ndarray,
+                           config: PlaceConfig = PlaceConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """The query's polar (structure, free ground) bins (R, S) bool around ``sensor_xy`` (2,)
+    from its level-0 points (Q, 3), in the query's levelled frame."""
+    reach = int(np.ceil(config.radius / config.cell)) + 1
+    low = np.asarray(sensor_xy, dtype=np.float64) - (reach + 0.5) * config.cell
+    structure, ground, _ = structure_raster(points, config.cell, config.structure_extent, low,
+                                            (2 * reach + 1, 2 * reach + 1))
+    centre = np.array([[reach, reach]])
+    seen = polar_descriptors(structure, centre, config)[0]
+    free = polar_descriptors(ground, centre, config)[0] & ~seen
+    return seen, free
+
+
+def map_places(points: np.ndarray, config: PlaceConfig = PlaceConfig()
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The map's places and their descriptors: (P, 2) float64 x-y, (P, R, S) bool, from its
+    level-0 points (N, 3) in the map's levelled frame (``PlaceConfig``)."""
+    structure, ground, low = structure_raster(points, config.cell, config.structure_extent)
+    step = max(1, int(round(config.place_stride / config.cell)))
+    rows, cols = np.meshgrid(np.arange(0, structure.shape[0], step),
+                             np.arange(0, structure.shape[1], step), indexing="ij")
+    cells = np.stack([rows.ravel(), cols.ravel()], axis=1)
+    cells = cells[ground[cells[:, 0], cells[:, 1]]]
+    return low + (cells + 0.5) * config.cell, polar_descriptors(structure, cells, config)
+
+
+def submap_scores(place_xy: np.ndarray, scores: np.ndarray, centers: np.ndarray,
+                  half_size: float) -> np.ndarray:
+    """(S,) float32 score of each submap: the best score of the places (P, 2) in its core, the
+    square of half-size v/2 about its centre (S, 2) (with 50% overlap the cores tile the plane,
+    and a query standing in the core lies well inside the submap); -inf for a core without
+    places."""
+    from scipy.spatial import cKDTree
+
+    best = np.full(centers.shape[0], -np.inf, dtype=np.float32)
+    if place_xy.shape[0] == 0:
+        return best
+    found = cKDTree(np.asarray(centers, dtype=np.float64)).query(
+        np.asarray(place_xy, dtype=np.float64), k=1, p=np.inf)
+    gaps, owner = np.asarray(found[0]), np.asarray(found[1])
+    inside = gaps <= 0.5 * half_size + 1e-9
+    np.maximum.at(best, owner[inside], np.asarray(scores, dtype=np.float32)[inside])
+    return best

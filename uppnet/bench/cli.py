@@ -2,6 +2,7 @@
 
     uppnet-bench run      [--index PAIRS.jsonl ...] [--methods a,b] [--limit N] [--out DIR] ...
     uppnet-bench scaling  [--index PAIRS.jsonl] [--methods bev,fpfh_ransac] [--tiles 1,2,4] ...
+    uppnet-bench city     [--blocks 3,7,15] [--queries N] [--topn N] [--data DIR] [--out DIR] ...
     uppnet-bench tilt     [--real KITTI_ROOT] [--angles 0,10,20,30,45,60,90] [--out DIR] ...
     uppnet-bench report   [--out DIR]        (tables, JSON, Markdown, plots from DIR/pairs.jsonl)
     uppnet-bench methods                     (the registry, with availability)
@@ -105,6 +106,25 @@ def _parser() -> argparse.ArgumentParser:
     common(scaling)
     scaling.add_argument("--tiles", default="1,2,4", help="map tiles per step (default 1,2,4)")
     scaling.add_argument("--repeats", type=int, default=1)
+
+    city = commands.add_parser("city", help="city-scale maps of one simulated world: RR, "
+                               "retrieval recall, query time and memory against area")
+    city.add_argument("--blocks", default="3,7", help="world sizes in 130 m street blocks "
+                      "(NX = NY; 3 ~ 0.26 km^2, 7 ~ 1.1 km^2, 15 ~ 4.3 km^2 of map; default 3,7)")
+    city.add_argument("--queries", type=int, default=12, help="query scans per map (default 12)")
+    city.add_argument("--topn", type=int, default=None,
+                      help="retrieved submaps per query (default: the index config's)")
+    city.add_argument("--tile-size", type=float, default=256.0, help="index tile edge (m)")
+    city.add_argument("--poolings", default="",
+                      help="also measure the retrieval recall of these descriptor poolings "
+                           "(comma-separated: mean,gem,max,mean_max)")
+    city.add_argument("--data", type=Path, default=Path("data/city"),
+                      help="where the simulated cities and their indexes are kept (reused)")
+    city.add_argument("--model-dir", type=Path, default=None)
+    city.add_argument("--seed", type=int, default=0)
+    city.add_argument("--threads", type=int, default=1)
+    city.add_argument("--out", type=Path, default=DEFAULT_OUT / "city")
+    city.add_argument("--no-progress", action="store_true")
 
     report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl")
     report.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -405,12 +425,30 @@ def _methods(args) -> int:
     return 0
 
 
+def _city(args) -> int:
+    from uppnet.bench.city import CityParams, run_city
+
+    try:
+        sizes = tuple(int(part) for part in args.blocks.split(","))
+    except ValueError:
+        raise UppnetError(f"--blocks must be integers like 3,7; got {args.blocks!r}") from None
+    if not sizes or min(sizes) < 1 or args.queries < 1:
+        raise UppnetError("--blocks and --queries must be positive")
+    params = CityParams(sizes=sizes, queries=args.queries, topn=args.topn,
+                        tile_size=args.tile_size, threads=args.threads, seed=args.seed,
+                        poolings=tuple(p for p in args.poolings.split(",") if p))
+    model_dir = args.model_dir if args.model_dir is not None else DEFAULT_MODEL_DIR
+    run_city(params, args.data, args.out, model_dir, progress=not args.no_progress)
+    print(f"wrote {args.out / 'city.json'}, {args.out / 'city.png'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)
-        handler = {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report,
+        handler = {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report, "city": _city,
                    "methods": _methods}
         return handler[args.command](args)
     except UppnetError as exc:
