@@ -32,7 +32,8 @@ RECALL_AT = (1, 3, 5, 10, 24, 50)
 @dataclass(frozen=True)
 class CityParams:
     """sizes: world sizes in blocks (NX = NY). queries: query scans per map. topn: the
-    retrieval's N (None: the index config's). tile_size: index tile edge (m). poolings: extra
+    retrieval's N (None: the index config's). topk: submaps matched (None: the model's
+    ``submap_topk``). tile_size: index tile edge (m). poolings: extra
     descriptor poolings whose recall is measured beside the index's own (no registration)."""
 
     sizes: tuple[int, ...] = (3, 7)
@@ -42,6 +43,7 @@ class CityParams:
     threads: int = 1
     poolings: tuple[str, ...] = ()
     seed: int = 0
+    topk: int | None = None
 
 
 def _peak_rss_mib() -> float:
@@ -90,7 +92,7 @@ def true_submap_counts(index, tiling: int, world_points: np.ndarray, voxel: floa
 
 
 def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, limit: int,
-                topn: int | None, poolings: list[str]) -> dict:
+                topn: int | None, poolings: list[str], topk: int | None = None) -> dict:
     """Run the city's queries against the index (child process): per-query rows and peak RSS."""
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
     from uppnet_runtime.pipeline import Registrar
@@ -108,7 +110,8 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
         scan = np.load(Path(city_dir) / query["file"]).astype(np.float64)
         truth = np.asarray(query["T"], dtype=np.float64)
         started = time.perf_counter()
-        outcome = registrar.register_detailed(None, scan, map_index=index, retrieval_topn=topn)
+        outcome = registrar.register_detailed(None, scan, map_index=index, retrieval_topn=topn,
+                                              topk=topk)
         seconds = time.perf_counter() - started
         result, retrieval = outcome.result, outcome.retrieval
         transform = np.asarray(result.transformation)
@@ -210,7 +213,8 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
         queried = _child(["query", str(folder), str(index_path), str(model_dir),
                           str(params.threads), str(params.queries),
                           "none" if params.topn is None else str(params.topn),
-                          ",".join(params.poolings)])
+                          ",".join(params.poolings),
+                          "none" if params.topk is None else str(params.topk)])
         maps.append({"blocks": blocks, "area_km2": city["map_area_km2"],
                      "map_points": city["map_points"], "drive_length_m": city["drive_length_m"],
                      "survey_scans": city["survey_scans"], "city_seconds": city_seconds,
@@ -225,8 +229,32 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                 "settings": {**asdict(params), "topn": topn}, "maps": maps}
     out.mkdir(parents=True, exist_ok=True)
     (out / "city.json").write_text(json.dumps(document, indent=1) + "\n")
+    (out / "city.md").write_text(format_markdown(document))
     plot_city(maps, out / "city.png")
     return document
+
+
+def format_markdown(document: dict) -> str:
+    """The rows of ``city.json`` as a Markdown table."""
+    topn = document["settings"]["topn"]
+    lines = [f"Machine: {document['machine'].get('cpu_model', '')} ({document['machine'].get('usable_cores', '')}"
+             f" cores); commit `{document['git_commit']}`; threads "
+             f"{document['settings']['threads']}; retrieval top {topn}.", "",
+             "| blocks | map km^2 | map points | queries | RR (%) | recall@3 / 5 / 24 (%) | "
+             "submaps | query median / p90 (s) | query peak RSS (MiB) | index build (s) | "
+             "index size (MiB) | index build peak RSS (MiB) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for entry in document["maps"]:
+        summary, index = entry["summary"], entry["index"]
+        recall = " / ".join(f"{100 * summary['recall_at'][n]:.0f}" for n in ("3", "5", "24"))
+        lines.append(
+            f"| {entry['blocks']}x{entry['blocks']} | {entry['area_km2']:.2f} | "
+            f"{entry['map_points']} | {summary['queries']} | {100 * summary['rr']:.1f} | {recall} | "
+            f"{summary['submaps']} | {summary['query_seconds_median']:.1f} / "
+            f"{summary['query_seconds_p90']:.1f} | {entry['query_peak_rss_mib']:.0f} | "
+            f"{index['seconds']:.0f} | {index['bytes'] / 2**20:.0f} | "
+            f"{index.get('peak_rss_mib', float('nan')):.0f} |")
+    return "\n".join(lines) + "\n"
 
 
 def format_map_row(entry: dict) -> str:
@@ -265,6 +293,7 @@ def plot_city(maps: list[dict], path: Path) -> None:
     axes[3].plot(area, [e["index"]["bytes"] / 2**20 for e in maps], "s--", label="size (MiB)")
     axes[3].legend(fontsize=8), axes[3].set_ylim(bottom=0)
     for axis in axes:
+        axis.set_xscale("log")
         axis.set_xlabel("map area (km$^2$)")
         axis.grid(alpha=0.3)
     figure.tight_layout()
@@ -279,8 +308,9 @@ def _main(argv: list[str]) -> int:
     elif kind == "query":
         topn = None if argv[6] == "none" else int(argv[6])
         poolings = [p for p in argv[7].split(",") if p] if len(argv) > 7 else []
+        topk = int(argv[8]) if len(argv) > 8 and argv[8] != "none" else None
         result = query_child(argv[1], argv[2], argv[3], int(argv[4]), int(argv[5]), topn,
-                             poolings)
+                             poolings, topk)
     else:
         raise SystemExit(f"unknown child {kind}")
     print(json.dumps(result, default=float))

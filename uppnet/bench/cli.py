@@ -114,6 +114,8 @@ def _parser() -> argparse.ArgumentParser:
     city.add_argument("--queries", type=int, default=12, help="query scans per map (default 12)")
     city.add_argument("--topn", type=int, default=None,
                       help="retrieved submaps per query (default: the index config's)")
+    city.add_argument("--topk", type=int, default=None,
+                      help="submaps matched per query (default: the model's submap_topk)")
     city.add_argument("--tile-size", type=float, default=256.0, help="index tile edge (m)")
     city.add_argument("--poolings", default="",
                       help="also measure the retrieval recall of these descriptor poolings "
@@ -436,6 +438,7 @@ def _city(args) -> int:
         raise UppnetError("--blocks and --queries must be positive")
     params = CityParams(sizes=sizes, queries=args.queries, topn=args.topn,
                         tile_size=args.tile_size, threads=args.threads, seed=args.seed,
+                        topk=args.topk,
                         poolings=tuple(p for p in args.poolings.split(",") if p))
     model_dir = args.model_dir if args.model_dir is not None else DEFAULT_MODEL_DIR
     run_city(params, args.data, args.out, model_dir, progress=not args.no_progress)
