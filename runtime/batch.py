@@ -122,7 +122,8 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
                         use_submaps=not args.no_submap, use_structured=not args.no_structured,
                         refine=not args.no_refine, map_cache=cache,
                         min_confidence=args.min_confidence, level=not args.assume_upright,
-                        gravity=args.gravity, map_index=map_index)
+                        gravity=args.gravity, map_index=map_index,
+                        retrieval_topn=getattr(args, "retrieval_topn", None))
             except UppnetError as exc:
                 bad_scans += 1
                 progress.write(f"error: {exc}", file=sys.stderr)

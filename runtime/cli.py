@@ -23,8 +23,8 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
     When FILE exists and was built from these map bytes with this model it is reused; when it is
     a stale cache it is rebuilt and rewritten; a file that is not a map cache is refused.
 --index FILE.uppidx: a prepared map index (``uppnet-index MAP --out FILE``; uppnet_runtime.
-    map_index): the scan's descriptor retrieves the index's best submaps and only those are
-    attended and matched. An index built by another model, from other map bytes, or with
+    map_index): the scan's descriptor retrieves the index's best submaps (``--retrieval-topn N``;
+    default the index's setting) and only those are attended and matched. An index built by another model, from other map bytes, or with
     another --voxel / --assume-upright is refused with one line naming it; never written.
 --gravity GX,GY,GZ: the scan's gravity (pointing down, scan coordinates), e.g. from an IMU; by
     default both clouds are levelled by their dominant plane (uppnet_runtime.local_frame).
@@ -125,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="map cache file to reuse or create")
     parser.add_argument("--index", type=Path, default=None,
                         help="prepared map index (uppnet-index MAP --out FILE) to query")
+    parser.add_argument("--retrieval-topn", type=_positive_int, default=None,
+                        help="with --index: submaps the retrieval keeps (default: the index's)")
     return parser
 
 
@@ -226,7 +228,7 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
             use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
             min_confidence=args.min_confidence, level=not args.assume_upright,
-            gravity=args.gravity, map_index=map_index)
+            gravity=args.gravity, map_index=map_index, retrieval_topn=args.retrieval_topn)
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)
 

@@ -33,13 +33,17 @@ class RetrievalConfig:
     or "features" (by the pooled backbone super point features, ``pooling``). pooling: one of
     POOLINGS. gem_p: GeM exponent. gem_eps: lower clamp before x^p. retrieval_topn: submaps
     kept for the cross-attention proposal (the paper's top-k of ``submap_topk`` is then taken
-    among these). Both descriptors are stored in an index; ``method`` picks the one used."""
+    among these; measured with ``uppnet-bench city`` on the 3 x 3 block city, 12 queries:
+    N = 3 RR 67%, median 5.5 s; N = 6 RR 42%, 7.3 s; N = 24 RR 42%, 14 s; N = 6 matching all
+    six (``--topk 6``) RR 75%, 17.5 s: among look-alikes the cross-attention proposal ranks
+    worse than the place descriptors). Both descriptors are stored in an index; ``method``
+    picks the one used."""
 
     method: str = "places"
     pooling: str = "gem"
     gem_p: float = 3.0
     gem_eps: float = 1e-6
-    retrieval_topn: int = 24
+    retrieval_topn: int = 3
 
     def __post_init__(self) -> None:
         if self.pooling not in POOLINGS:
@@ -158,21 +162,29 @@ def polar_descriptors(structure: np.ndarray, centres: np.ndarray,
 
 
 def place_scores(map_descriptors: np.ndarray, query_structure: np.ndarray,
-                 query_free: np.ndarray, free_weight: float) -> np.ndarray:
+                 query_free: np.ndarray, free_weight: float, chunk: int = 8192) -> np.ndarray:
     """(P,) float32 score of every map place (P, R, S) bool for the query's polar structure and
     free-ground bins (R, S) bool, best over the S sector shifts (the query's unknown yaw):
     share of the query's structure bins that the place has too, minus ``free_weight`` x share of
     the query's free bins where the place has structure. A single scan sees less than the map
-    (occlusion), so the score asks "is what the scan sees there", not "are the two equal"."""
-    places = np.asarray(map_descriptors).reshape(map_descriptors.shape[0], -1).astype(np.float32)
-    best = np.full(places.shape[0], -np.inf, dtype=np.float32)
+    (occlusion), so the score asks "is what the scan sees there", not "are the two equal".
+    Places are scored ``chunk`` at a time (memory bounded for memory-mapped descriptors)."""
+    sectors = query_structure.shape[1]
     seen = max(int(query_structure.sum()), 1)
     free = max(int(query_free.sum()), 1)
-    for shift in range(query_structure.shape[1]):
-        structure = np.roll(query_structure, shift, axis=1).reshape(-1).astype(np.float32)
-        open_ground = np.roll(query_free, shift, axis=1).reshape(-1).astype(np.float32)
-        score = places @ structure / seen - free_weight * (places @ open_ground) / free
-        np.maximum(best, score, out=best)
+    shifted = np.stack(
+        [np.roll(query_structure, shift, axis=1).reshape(-1) for shift in range(sectors)]
+        + [np.roll(query_free, shift, axis=1).reshape(-1) for shift in range(sectors)],
+        axis=1).astype(np.float32)                                          # (R S, 2 S)
+    weights = np.concatenate([np.full(sectors, 1.0 / seen), np.full(sectors, -free_weight / free)])
+    shifted *= weights.astype(np.float32)
+    total = map_descriptors.shape[0]
+    best = np.empty(total, dtype=np.float32)
+    for start in range(0, total, chunk):
+        block = np.asarray(map_descriptors[start:start + chunk]).reshape(
+            -1, shifted.shape[0]).astype(np.float32)
+        both = block @ shifted                                              # (chunk, 2 S)
+        best[start:start + chunk] = (both[:, :sectors] + both[:, sectors:]).max(axis=1)
     return best
 
 

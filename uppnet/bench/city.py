@@ -190,11 +190,16 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
     commit = git_commit()
     topn = params.topn
     if topn is None:
-        from uppnet_runtime.map_index import IndexConfig
+        from uppnet_runtime.retrieval import RetrievalConfig
 
-        topn = IndexConfig().retrieval.retrieval_topn
+        topn = RetrievalConfig().retrieval_topn
+    settings = {**asdict(params), "topn": topn}
+    done = _earlier_maps(out / "city.json", settings, commit)
     maps = []
     for blocks in params.sizes:
+        if blocks in done:
+            maps.append(done[blocks])
+            continue
         folder = data_root / f"city-{blocks}x{blocks}"
         started = time.perf_counter()
         city = make_city(folder, CityConfig(blocks=(blocks, blocks), queries=params.queries,
@@ -212,8 +217,7 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                      "num_points": meta["num_points"], "tilings": meta["tilings"]}
         queried = _child(["query", str(folder), str(index_path), str(model_dir),
                           str(params.threads), str(params.queries),
-                          "none" if params.topn is None else str(params.topn),
-                          ",".join(params.poolings),
+                          str(topn), ",".join(params.poolings),
                           "none" if params.topk is None else str(params.topk)])
         maps.append({"blocks": blocks, "area_km2": city["map_area_km2"],
                      "map_points": city["map_points"], "drive_length_m": city["drive_length_m"],
@@ -225,13 +229,27 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                      "summary": summarise(queried["rows"], topn), "rows": queried["rows"]})
         if progress:
             print(format_map_row(maps[-1]), flush=True)
-    document = {"machine": machine_info(), "git_commit": commit,
-                "settings": {**asdict(params), "topn": topn}, "maps": maps}
+    document = {"machine": machine_info(), "git_commit": commit, "settings": settings,
+                "maps": maps}
     out.mkdir(parents=True, exist_ok=True)
     (out / "city.json").write_text(json.dumps(document, indent=1) + "\n")
     (out / "city.md").write_text(format_markdown(document))
     plot_city(maps, out / "city.png")
     return document
+
+
+def _earlier_maps(path: Path, settings: dict, commit: str | None) -> dict:
+    """Map rows of an earlier ``city.json`` made by the same commit with the same settings
+    (other sizes allowed), by block count: a run with one more size reuses them."""
+    if not path.is_file() or commit is None or commit.endswith("+dirty"):
+        return {}
+    earlier = json.loads(path.read_text())
+    same = {key: value for key, value in earlier.get("settings", {}).items() if key != "sizes"}
+    wanted = {key: value for key, value in json.loads(json.dumps(settings)).items()
+              if key != "sizes"}
+    if earlier.get("git_commit") != commit or same != wanted:
+        return {}
+    return {entry["blocks"]: entry for entry in earlier.get("maps", [])}
 
 
 def format_markdown(document: dict) -> str:

@@ -113,7 +113,7 @@ def _parser() -> argparse.ArgumentParser:
                       "(NX = NY; 3 ~ 0.26 km^2, 7 ~ 1.1 km^2, 15 ~ 4.3 km^2 of map; default 3,7)")
     city.add_argument("--queries", type=int, default=12, help="query scans per map (default 12)")
     city.add_argument("--topn", type=int, default=None,
-                      help="retrieved submaps per query (default: the index config's)")
+                      help="retrieved submaps per query (default: RetrievalConfig's)")
     city.add_argument("--topk", type=int, default=None,
                       help="submaps matched per query (default: the model's submap_topk)")
     city.add_argument("--tile-size", type=float, default=256.0, help="index tile edge (m)")
