@@ -206,15 +206,14 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                                             seed=params.seed), progress=progress)
         city_seconds = time.perf_counter() - started
         index_path = folder / f"map-tile{params.tile_size:g}.uppidx"
-        built = None
-        if not (index_path / "index.json").is_file():
+        record = index_path.with_name(index_path.name + ".build.json")
+        if (index_path / "index.json").is_file() and record.is_file():
+            built = {**json.loads(record.read_text()), "reused": True}
+            built["bytes"] = load_index(index_path).size_bytes()
+        else:
             built = _child(["index", str(folder / "map.npy"), str(index_path), str(model_dir),
                             str(params.threads), str(params.tile_size)])
-        else:
-            meta = load_index(index_path).meta
-            built = {"seconds": meta["build_seconds"], "reused": True,
-                     "bytes": load_index(index_path).size_bytes(),
-                     "num_points": meta["num_points"], "tilings": meta["tilings"]}
+            record.write_text(json.dumps(built) + "\n")
         queried = _child(["query", str(folder), str(index_path), str(model_dir),
                           str(params.threads), str(params.queries),
                           str(topn), ",".join(params.poolings),
