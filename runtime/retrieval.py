@@ -92,7 +92,11 @@ class PlaceConfig:
     cell: edge (m) of the top-down raster. structure_extent: a cell holds structure when its
     points span at least this height (m): walls, poles, cars, trees, not the ground.
     rings / sectors / radius: the polar grid around a place (radius m); a bin is 1 when any of
-    its cells holds structure. place_stride: spacing (m) of the candidate places on the map; a
+    its cells holds structure. The radius is the simulated HDL-64E's range: measured on the 12
+    queries of the 7 x 7 block city (1.07 km^2, 7,663 places), a place within 12 m of the truth
+    ranked first for 25% / 42% / 75% / 50% of the queries at radius 48 / 64 / 120 / 160 m, and
+    in the top 10 for 50% / 42% / 83% / 67% (on the 3 x 3 block city at 64 / 120 m: 75% / 100%);
+    chosen on these same queries, no held-out set. place_stride: spacing (m) of the candidate places on the map; a
     place is kept where its own cell holds ground points but no structure (a road or an open
     space, where a scanner stands). free_weight: weight of the penalty for map structure in
     bins the query sees as free ground (``place_scores``; measured on the 3 x 3 block city: 0.5
@@ -104,7 +108,7 @@ class PlaceConfig:
     structure_extent: float = 1.0
     rings: int = 16
     sectors: int = 60
-    radius: float = 64.0
+    radius: float = 120.0
     place_stride: float = 8.0
     free_weight: float = 0.5
 
