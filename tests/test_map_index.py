@@ -201,7 +201,7 @@ def test_retrieval_keeps_the_true_submap_of_the_example_pair(registrar, whole_in
     assert places.half_size == 35.0 and places.scores.shape == (48,)
     best, counts = _true_submap(whole_index, places.tiling, crop @ truth[:3, :3].T + truth[:3, 3])
     assert counts[best] == counts.max() > 100
-    assert best in places.retrieved                      # measured: ranked 1st of 48
+    assert best in places.retrieved                      # measured: ranked 2nd of 48
     features = whole_index.retrieve(cloud.computed.super_features, cloud.points, 0.9, topn=3,
                                     sensor_xy=sensor, method="features")
     # the pooled backbone features are the weak untrained option (measured: 37th of 48)
