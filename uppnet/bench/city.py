@@ -181,7 +181,7 @@ def summarise(rows: list[dict], topn: int) -> dict:
 
 
 def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
-             progress: bool = True) -> dict:
+             progress: bool = True, fresh: bool = False) -> dict:
     """Every size of ``params``: the city, its index, its queries; returns the JSON document."""
     from uppnet.bench.city_world import CityConfig, make_city
     from uppnet_runtime.map_index import load_index
@@ -194,7 +194,7 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
 
         topn = RetrievalConfig().retrieval_topn
     settings = {**asdict(params), "topn": topn}
-    done = _earlier_maps(out / "city.json", settings, commit)
+    done = _earlier_maps(out / "city.json", settings, fresh)
     maps = []
     for blocks in params.sizes:
         if blocks in done:
@@ -218,7 +218,7 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                           str(params.threads), str(params.queries),
                           str(topn), ",".join(params.poolings),
                           "none" if params.topk is None else str(params.topk)])
-        maps.append({"blocks": blocks, "area_km2": city["map_area_km2"],
+        maps.append({"blocks": blocks, "git_commit": commit, "area_km2": city["map_area_km2"],
                      "map_points": city["map_points"], "drive_length_m": city["drive_length_m"],
                      "survey_scans": city["survey_scans"], "city_seconds": city_seconds,
                      "city_build_seconds": city["build_seconds"], "index": built,
@@ -237,18 +237,21 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
     return document
 
 
-def _earlier_maps(path: Path, settings: dict, commit: str | None) -> dict:
-    """Map rows of an earlier ``city.json`` made by the same commit with the same settings
-    (other sizes allowed), by block count: a run with one more size reuses them."""
-    if not path.is_file() or commit is None or commit.endswith("+dirty"):
+def _earlier_maps(path: Path, settings: dict, fresh: bool) -> dict:
+    """Map rows of an earlier ``city.json`` with the same settings (other sizes allowed), by
+    block count: a run with one more size reuses them (each row records the commit that made
+    it). ``fresh``: none."""
+    if fresh or not path.is_file():
         return {}
     earlier = json.loads(path.read_text())
     same = {key: value for key, value in earlier.get("settings", {}).items() if key != "sizes"}
     wanted = {key: value for key, value in json.loads(json.dumps(settings)).items()
               if key != "sizes"}
-    if earlier.get("git_commit") != commit or same != wanted:
+    if same != wanted:
         return {}
-    return {entry["blocks"]: entry for entry in earlier.get("maps", [])}
+    return {entry["blocks"]: {**entry, "git_commit": entry.get("git_commit",
+                                                              earlier.get("git_commit"))}
+            for entry in earlier.get("maps", [])}
 
 
 def format_markdown(document: dict) -> str:

@@ -127,6 +127,9 @@ def _parser() -> argparse.ArgumentParser:
     city.add_argument("--threads", type=int, default=1)
     city.add_argument("--out", type=Path, default=DEFAULT_OUT / "city")
     city.add_argument("--no-progress", action="store_true")
+    city.add_argument("--fresh", action="store_true",
+                      help="rerun every size (default: reuse the rows of --out/city.json made "
+                           "with the same settings)")
 
     report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl")
     report.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -441,7 +444,8 @@ def _city(args) -> int:
                         topk=args.topk,
                         poolings=tuple(p for p in args.poolings.split(",") if p))
     model_dir = args.model_dir if args.model_dir is not None else DEFAULT_MODEL_DIR
-    run_city(params, args.data, args.out, model_dir, progress=not args.no_progress)
+    run_city(params, args.data, args.out, model_dir, progress=not args.no_progress,
+             fresh=args.fresh)
     print(f"wrote {args.out / 'city.json'}, {args.out / 'city.png'}")
     return 0
 
