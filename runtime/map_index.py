@@ -73,8 +73,8 @@ class IndexConfig:
         map at once (the MapCache's computation).
     margin_factor: the tile margin as a multiple of ``receptive_field`` (1 = the whole field).
     half_sizes: the submap half-sizes v (m) whose tilings are stored; a query uses the nearest
-        (a raw HDL-64E scan at the 0.9 quantile gives v ~ 100 m, a 50 m crop ~ 45 m; the paper sizes submaps by the
-        query, so the stored sizes bracket the queries met).
+        (a raw HDL-64E scan at the 0.9 quantile gives v ~ 70-100 m, a 50 m crop ~ 40 m; the
+        paper sizes submaps by the query, so the stored sizes bracket the queries met).
     feature_chunk: super points per chunk when pooling neighbour features.
     retrieval: the descriptor and the top N (uppnet_runtime.retrieval.RetrievalConfig).
     """
@@ -96,7 +96,8 @@ class IndexConfig:
     def from_dict(cls, values: dict) -> "IndexConfig":
         values = dict(values)
         values["half_sizes"] = tuple(float(v) for v in values["half_sizes"])
-        values["tile_size"] = math.inf if values["tile_size"] is None else float(values["tile_size"])
+        tile = values["tile_size"]
+        values["tile_size"] = math.inf if tile is None else float(tile)
         values["retrieval"] = RetrievalConfig(**values["retrieval"])
         values["places"] = PlaceConfig(**values["places"])
         return cls(**values)
@@ -363,7 +364,8 @@ class MapIndex:
             try:
                 self.arrays[name] = np.load(file, mmap_mode="r", allow_pickle=False)
             except (OSError, ValueError):
-                raise UppnetError(f"map index lacks or cannot read {file.name}", self.path) from None
+                raise UppnetError(f"map index lacks or cannot read {file.name}",
+                                  self.path) from None
         return self.arrays[name]
 
     @property
@@ -484,7 +486,8 @@ class MapIndex:
     def whole_cache(self) -> MapCache:
         """The whole map as a MapCache (features only, no KPConv neighbours; for tests and for
         comparing with the untiled pipeline: reads every array)."""
-        points, super_points = np.asarray(self.array("points")), np.asarray(self.array("super_points"))
+        points = np.asarray(self.array("points"))
+        super_points = np.asarray(self.array("super_points"))
         cloud = PreparedCloud(
             pyramid=_points_only_pyramid(points, super_points),
             grouping=Grouping(assignment=np.asarray(self.array("assignment")),

@@ -94,14 +94,14 @@ class PlaceConfig:
     rings / sectors / radius: the polar grid around a place (radius m); a bin is 1 when any of
     its cells holds structure. The radius is the simulated HDL-64E's range: measured on the 12
     queries of the 7 x 7 block city (1.07 km^2, 7,663 places), a place within 12 m of the truth
-    ranked first for 25% / 42% / 75% / 50% of the queries at radius 48 / 64 / 120 / 160 m, and
+    ranked first for 8% / 33% / 75% / 50% of the queries at radius 48 / 64 / 120 / 160 m, and
     in the top 10 for 50% / 42% / 83% / 67% (on the 3 x 3 block city at 64 / 120 m: 75% / 100%);
-    chosen on these same queries, no held-out set. place_stride: spacing (m) of the candidate places on the map; a
-    place is kept where its own cell holds ground points but no structure (a road or an open
-    space, where a scanner stands). free_weight: weight of the penalty for map structure in
-    bins the query sees as free ground (``place_scores``; measured on the 3 x 3 block city: 0.5
-    put the first place within 12 m of the truth in the top 3 for 8 of 12 queries, 1.0 for 8,
-    0 for 5, 2.0 for 5).
+    chosen on these same queries, no held-out set. place_stride: spacing (m) of the candidate
+    places on the map; a place is kept where its own cell holds ground points but no structure
+    (a road or an open space, where a scanner stands). free_weight: weight of the penalty for
+    map structure in bins the query sees as free ground (``place_scores``; measured on the
+    3 x 3 block city at radius 64 m: with 0 / 0.5 / 1 / 2 a place within 12 m of the truth was
+    in the top 3 for 3 / 7 / 7 / 4 of the 12 queries, in the top 10 for 7 / 9 / 8 / 5).
     """
 
     cell: float = 2.0
@@ -114,8 +114,8 @@ class PlaceConfig:
 
 
 def structure_raster(points: np.ndarray, cell: float, extent: float,
-                     low: np.ndarray | None = None,
-                     shape: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     low: np.ndarray | None = None, shape: tuple[int, int] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Top-down raster of (N, 3) points: (structure (H, W) bool, ground (H, W) bool, low (2,)):
     a cell holds structure when its points span >= ``extent`` in z, ground when it has points
     but no structure. ``low``/``shape``: the raster's corner and size (default: the points')."""
@@ -158,7 +158,8 @@ def polar_descriptors(structure: np.ndarray, centres: np.ndarray,
     out = np.zeros((centres.shape[0], config.rings * config.sectors), dtype=bool)
     for start in range(0, centres.shape[0], chunk):
         block = centres[start:start + chunk] + shift
-        values = padded[block[:, None, 0] + offsets[None, :, 0], block[:, None, 1] + offsets[None, :, 1]]
+        values = padded[block[:, None, 0] + offsets[None, :, 0],
+                        block[:, None, 1] + offsets[None, :, 1]]                  # (B, K)
         rows = np.repeat(np.arange(block.shape[0]), bins.size)
         np.logical_or.at(out[start:start + chunk], (rows, np.tile(bins, block.shape[0])),
                          values.ravel())

@@ -257,7 +257,8 @@ def _earlier_maps(path: Path, settings: dict, fresh: bool) -> dict:
 def format_markdown(document: dict) -> str:
     """The rows of ``city.json`` as a Markdown table."""
     topn = document["settings"]["topn"]
-    lines = [f"Machine: {document['machine'].get('cpu_model', '')} ({document['machine'].get('usable_cores', '')}"
+    machine = document["machine"]
+    lines = [f"Machine: {machine.get('cpu_model', '')} ({machine.get('usable_cores', '')}"
              f" cores); commit `{document['git_commit']}`; threads "
              f"{document['settings']['threads']}; retrieval top {topn}.", "",
              "| blocks | map km^2 | map points | queries | RR (%) | recall@3 / 5 / 24 (%) | "
@@ -269,7 +270,8 @@ def format_markdown(document: dict) -> str:
         recall = " / ".join(f"{100 * summary['recall_at'][n]:.0f}" for n in ("3", "5", "24"))
         lines.append(
             f"| {entry['blocks']}x{entry['blocks']} | {entry['area_km2']:.2f} | "
-            f"{entry['map_points']} | {summary['queries']} | {100 * summary['rr']:.1f} | {recall} | "
+            f"{entry['map_points']} | {summary['queries']} | {100 * summary['rr']:.1f} | "
+            f"{recall} | "
             f"{summary['submaps']} | {summary['query_seconds_median']:.1f} / "
             f"{summary['query_seconds_p90']:.1f} | {entry['query_peak_rss_mib']:.0f} | "
             f"{index['seconds']:.0f} | {index['bytes'] / 2**20:.0f} | "
