@@ -316,6 +316,8 @@ def plot_city(maps: list[dict], path: Path) -> None:
     axes[3].legend(fontsize=8), axes[3].set_ylim(bottom=0)
     for axis in axes:
         axis.set_xscale("log")
+        axis.set_xticks(area, [f"{value:.2f}" for value in area])
+        axis.minorticks_off()
         axis.set_xlabel("map area (km$^2$)")
         axis.grid(alpha=0.3)
     figure.tight_layout()
