@@ -27,6 +27,8 @@ from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
+from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval, build_index,
+                                      check_writable, load_index)
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -77,12 +79,15 @@ class RegistrationOutcome:
     refinement: the ICP's before/after numbers, None when the ICP did not run (refine off, or
         the pair was not registered). rounds: every decided round of the search, in order (one
         in the fixed mode); the last is the answer.
+    retrieval: with a map index, the submaps its retrieval kept (``result.submap_index`` is
+        then a submap of the index's tiling ``retrieval.tiling``); None without an index.
     """
 
     result: RegistrationResult
     coarse_transformation: np.ndarray
     refinement: IcpReport | None
     rounds: tuple[SearchRound, ...] = ()
+    retrieval: Retrieval | None = None
 
     @property
     def submaps_tried(self) -> int:
@@ -176,6 +181,35 @@ class Registrar:
         cache.save(cache_file)
         return cache
 
+    def build_index(self, map_file: str | Path, index_path: str | Path,
+                    config: IndexConfig = IndexConfig(), scale: float = 1.0, level: bool = True,
+                    progress: bool = False) -> MapIndex:
+        """Build the map index (uppnet_runtime.map_index) of a map file at ``index_path``,
+        recording the file's sha256.
+
+        Raises:
+            UppnetError: ``index_path`` exists and is not an index (it is never overwritten).
+        """
+        from uppnet_runtime.io import read_point_cloud
+
+        map_file, index_path = Path(map_file), Path(index_path)
+        check_writable(index_path)
+        source_sha256 = sha256_file(map_file)
+        map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
+        return build_index(self, map_points, index_path, config, source_sha256=source_sha256,
+                           scale=scale, level=level, progress=progress)
+
+    def open_index(self, map_file: str | Path | None, index_path: str | Path,
+                   scale: float = 1.0, level: bool = True) -> MapIndex:
+        """Open a map index and check it was built by this model (and, when ``map_file`` is
+        given, from that file's bytes) with this scale and levelling; one line naming the
+        index otherwise."""
+        index = load_index(index_path)
+        index.check_matches(self._fingerprint,
+                            None if map_file is None else sha256_file(Path(map_file)),
+                            scale, level)
+        return index
+
     def _map_side(self, map_points: np.ndarray | None, map_cache: MapCache | None,
                   need_normals: bool, level: bool) -> MapCache:
         if map_cache is None:
@@ -194,12 +228,14 @@ class Registrar:
                  use_structured: bool = True, refine: bool = True,
                  map_cache: MapCache | None = None, min_confidence: float | None = None,
                  level: bool = True, gravity: np.ndarray | None = None,
-                 search: SearchCriteria | None = None) -> RegistrationResult:
+                 search: SearchCriteria | None = None, map_index: MapIndex | None = None,
+                 retrieval_topn: int | None = None) -> RegistrationResult:
         """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
 
         Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
         when the pair is registered) and ``map_cache`` (the map's precomputed side; then
-        map_points may be None, and when given must be the points the cache was built from).
+        map_points may be None, and when given must be the points the cache was built from);
+        ``map_index`` / ``retrieval_topn`` as ``register_detailed``.
 
         Returns:
             RegistrationResult (transformation maps query -> map). Timings (s) per stage:
@@ -212,7 +248,8 @@ class Registrar:
                                       use_submaps=use_submaps, use_structured=use_structured,
                                       refine=refine, map_cache=map_cache,
                                       min_confidence=min_confidence, level=level,
-                                      gravity=gravity, search=search).result
+                                      gravity=gravity, search=search, map_index=map_index,
+                                      retrieval_topn=retrieval_topn).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           seed: int = 0, topk: int | None = None, use_submaps: bool = True,
@@ -220,7 +257,8 @@ class Registrar:
                           map_cache: MapCache | None = None,
                           min_confidence: float | None = None, level: bool = True,
                           gravity: np.ndarray | None = None,
-                          search: SearchCriteria | None = None) -> RegistrationOutcome:
+                          search: SearchCriteria | None = None, map_index: MapIndex | None = None,
+                          retrieval_topn: int | None = None) -> RegistrationOutcome:
         """``register`` that also returns the coarse transform and the ICP's numbers.
 
         Both clouds run in float32 local frames (``uppnet_runtime.local_frame``) around float64
@@ -230,12 +268,28 @@ class Registrar:
         ranked submaps are searched adaptively (``search``, None: the Registrar's): each round's
         winner is refined and verified, and the search stops at the first registered answer.
 
+        ``map_index`` (uppnet_runtime.map_index; then map_points and map_cache stay None): the
+        query's descriptor retrieves ``retrieval_topn`` submaps of the index (None: the index's
+        setting), the map is cut to them, and the proposal and everything after run on the cut
+        (stage "retrieval" in the timings).
+
         Raises:
             UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
+            UppnetError: an index of another model, or an index with ``use_submaps=False``.
         """
         config, stopwatch = self.config, Stopwatch()
         with stopwatch.stage("map_index"):
-            map_cache = self._map_side(map_points, map_cache, need_normals=refine, level=level)
+            if map_index is None:
+                map_cache = self._map_side(map_points, map_cache, need_normals=refine,
+                                           level=level)
+                map_frame = map_cache.frame
+            else:
+                if map_index.model_fingerprint != self._fingerprint:
+                    raise UppnetError("map index was built by another model", map_index.path)
+                if not use_submaps:
+                    raise UppnetError("register: a map index always proposes submaps "
+                                      "(use_submaps=False needs the map itself)")
+                map_frame = map_index.frame
         query64 = np.asarray(query_points, dtype=np.float64)
         self._usable(query64, "query")
         with stopwatch.stage("level"):
@@ -243,7 +297,7 @@ class Registrar:
         with stopwatch.stage("pyramid"):
             query_cloud = prepare_cloud(query_frame.to_local(query64).astype(np.float32), config,
                                         workers=self.threads)
-        frames = (map_cache.frame, query_frame)
+        frames = (map_frame, query_frame)
         constraint, weakest = translation_constraint(
             map_normals(query_cloud.points, config, self.icp))
         if constraint < config.pose.min_constraint:
@@ -253,6 +307,16 @@ class Registrar:
             return _unregistered(reason, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query_cloud = query_cloud.with_features(self.blocks.backbone)
+        retrieval, submaps = None, None
+        if map_index is not None:
+            with stopwatch.stage("retrieval"):
+                retrieval = map_index.retrieve(query_cloud.computed.super_features,
+                                               query_cloud.points,
+                                               config.matching.submap_extent_quantile,
+                                               retrieval_topn, sensor_xy=_sensor_xy(
+                                                   query_frame, query_cloud.points))
+                local = map_index.local_map(retrieval)
+            map_cache, submaps = local.cache, local.submaps
         rounds: list[SearchRound] = []
         refined: dict[int, IcpReport] = {}
 
@@ -264,16 +328,20 @@ class Registrar:
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
                               stopwatch=stopwatch, caller="register",
-                              search=self.search if search is None else search, settled=settle)
+                              search=self.search if search is None else search, settled=settle,
+                              submaps=submaps)
         if not rounds or rounds[-1].tried != len(pair.candidates):
             settle(pair)
         answer = rounds[-1]
         result = pair.result(stopwatch.finish(), transformation=answer.local_transformation)
         result = replace(result, registered=answer.registered, reason=answer.reason,
                          confidence=answer.confidence, evidence=answer.evidence)
+        if retrieval is not None:
+            result = replace(result, submap_index=int(retrieval.retrieved[result.submap_index]))
         return RegistrationOutcome(result=to_caller_frames(result, *frames),
                                    coarse_transformation=answer.coarse_transformation,
-                                   refinement=answer.refinement, rounds=tuple(rounds))
+                                   refinement=answer.refinement, rounds=tuple(rounds),
+                                   retrieval=retrieval)
 
     def _decide_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
                       frames: tuple, refine: bool, refined: dict, min_confidence: float | None,
@@ -306,6 +374,17 @@ class Registrar:
             else map_normals(map_cloud.points, self.config, self.icp)
         return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
                                      self.config, self.icp)
+
+
+def _sensor_xy(frame, local_points: np.ndarray) -> np.ndarray:
+    """Where the scanner stood, in the query's local frame: the caller's origin (a LiDAR scan's
+    sensor) when it lies inside the points' x-y bounding box, else that box's centre (2,)."""
+    origin = frame.to_local(np.zeros((1, 3)))[0, :2]
+    xy = np.asarray(local_points[:, :2], dtype=np.float64)
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    if np.all(origin >= low) and np.all(origin <= high):
+        return origin
+    return 0.5 * (low + high)
 
 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:

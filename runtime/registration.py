@@ -24,6 +24,7 @@ from uppnet_runtime.prepared_cloud import PreparedCloud
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.submap_proposal import (Proposal, SearchCriteria, attention_per_submap,
                                             proposal_count, rank_submaps, tile_for_query)
+from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.super_point_matching import match_super_points
 from uppnet_runtime.timing import Stopwatch
 
@@ -70,7 +71,8 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
                    profile: Stopwatch | None = None,
                    criteria: MatchingCriteria = MatchingCriteria(),
                    search: SearchCriteria | None = None,
-                   settled: Callable[[PairRegistration], bool] | None = None) -> PairRegistration:
+                   settled: Callable[[PairRegistration], bool] | None = None,
+                   submaps: Submaps | None = None) -> PairRegistration:
     """Register two prepared clouds whose features are computed.
 
     Args:
@@ -99,7 +101,8 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
     matching, pose = config.matching, config.pose
     adaptive = search is not None and settled is not None and topk is None and use_submaps
     with stopwatch.stage("submaps"):
-        submaps = tile_for_query(map_cloud, query_cloud, matching, use_submaps)
+        if submaps is None:
+            submaps = tile_for_query(map_cloud, query_cloud, matching, use_submaps)
         count = proposal_count(submaps.num_submaps, matching, topk, use_submaps, caller)
         rounds = search.rounds(submaps.num_submaps, count) if adaptive else [count]
     with stopwatch.stage("attention"):
