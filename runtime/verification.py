@@ -141,6 +141,11 @@ class Calibration:
 
     weights: (F,) per FEATURE_NAMES; bias. threshold: the least confidence that registers.
     fitted_on: what it was fitted on (indexes, counts, the false-accept rate, the command).
+    feature_ranges: (F,) (least, most) of each feature over the evidence the fit saw; features are
+        clipped into it before the regression, so evidence outside what the calibration saw is
+        not extrapolated (a clutter scan with 6 of 11 correspondences as inliers has an inlier
+        ratio of 0.55, twice the largest seen: unclipped, its ratio weight alone made it
+        "confident"). None (calibrations written before): no clipping.
     """
 
     weights: tuple[float, ...]
@@ -148,6 +153,7 @@ class Calibration:
     threshold: float
     feature_names: tuple[str, ...] = FEATURE_NAMES
     fitted_on: dict = field(default_factory=dict)
+    feature_ranges: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self) -> None:
         if tuple(self.feature_names) != FEATURE_NAMES or len(self.weights) != len(FEATURE_NAMES):
@@ -155,15 +161,27 @@ class Calibration:
                               f"{list(self.feature_names)} with {len(self.weights)} weights")
         if not 0.0 <= self.threshold <= 1.0:
             raise UppnetError(f"calibration: threshold must be in [0, 1], got {self.threshold}")
+        if self.feature_ranges is not None and (
+                len(self.feature_ranges) != len(FEATURE_NAMES)
+                or any(len(r) != 2 or r[0] > r[1] for r in self.feature_ranges)):
+            raise UppnetError(f"calibration: feature_ranges must hold {len(FEATURE_NAMES)} "
+                              "(least, most) pairs")
 
     def confidence(self, evidence: Evidence) -> float:
-        logit = float(np.dot(self.weights, evidence_features(evidence)) + self.bias)
+        features = evidence_features(evidence)
+        if self.feature_ranges is not None:
+            ranges = np.asarray(self.feature_ranges, np.float64)
+            features = np.clip(features, ranges[:, 0], ranges[:, 1])
+        logit = float(np.dot(self.weights, features) + self.bias)
         return float(1.0 / (1.0 + math.exp(-max(min(logit, 60.0), -60.0))))
 
     def to_dict(self) -> dict:
-        return {"weights": [float(w) for w in self.weights], "bias": float(self.bias),
-                "threshold": float(self.threshold), "feature_names": list(self.feature_names),
-                "fitted_on": self.fitted_on}
+        values = {"weights": [float(w) for w in self.weights], "bias": float(self.bias),
+                  "threshold": float(self.threshold), "feature_names": list(self.feature_names),
+                  "fitted_on": self.fitted_on}
+        if self.feature_ranges is not None:
+            values["feature_ranges"] = [[float(a), float(b)] for a, b in self.feature_ranges]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict, source: object = "calibration") -> "Calibration":
@@ -177,7 +195,9 @@ class Calibration:
             return cls(weights=tuple(float(w) for w in values["weights"]),
                        bias=float(values["bias"]), threshold=float(values["threshold"]),
                        feature_names=tuple(values.get("feature_names", FEATURE_NAMES)),
-                       fitted_on=dict(values.get("fitted_on", {})))
+                       fitted_on=dict(values.get("fitted_on", {})),
+                       feature_ranges=None if values.get("feature_ranges") is None else
+                       tuple((float(a), float(b)) for a, b in values["feature_ranges"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise UppnetError(f"calibration is malformed ({exc})", source) from None
 
@@ -227,8 +247,8 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
     """(registered, confidence or None, one-line reason).
 
     With a calibration: registered when confidence >= ``min_confidence`` (None: the calibration's
-    threshold); the reason names the evidence that fell below its median on the calibration's
-    positives. Without one: the minimums of ``pose`` (a PoseConfig), the first that fails named.
+    threshold) and the winner has at least ``pose.min_inliers`` RANSAC inliers; the reason names
+    the evidence that fell below its median on the calibration's positives. Without one: the minimums of ``pose`` (a PoseConfig), the first that fails named.
     """
     if calibration is None:
         for name, least in (("inlier_count", pose.min_inliers),
@@ -242,6 +262,9 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
                             f"occupancy {evidence.occupancy:.3f}")
     confidence = calibration.confidence(evidence)
     threshold = calibration.threshold if min_confidence is None else float(min_confidence)
+    if evidence.inlier_count < pose.min_inliers:      # too few to be a pose, whatever the rest
+        return False, confidence, (f"not registered: {evidence.inlier_count} RANSAC inliers < "
+                                   f"min_inliers {pose.min_inliers}")
     summary = (f"{evidence.inlier_count} inliers, fitness {evidence.fitness:.2f}, occupancy "
                f"{evidence.occupancy:.2f}, margin {evidence.margin:.2f}")
     if confidence >= threshold:

@@ -141,6 +141,25 @@ def test_logistic_calibration_separates_and_keeps_false_accepts_low():
     assert decide(negatives[0], calibration, PoseConfig(), min_confidence=0.0)[0]
 
 
+def test_calibration_clips_unseen_evidence_and_keeps_the_inlier_minimum():
+    # a calibration that trusts the inlier ratio: fitted on ratios up to 0.25
+    weights = (0.0, 40.0, 0.0, 0.0, 0.0, 0.0)
+    ranges = ((0.0, 6.0), (0.0, 0.25), (0.0, 1.0), (0.3, 1.0), (0.0, 1.0), (0.0, 1.0))
+    clipped = Calibration(weights, -8.0, 0.5, feature_ranges=ranges)
+    unclipped = Calibration(weights, -8.0, 0.5)
+    clutter = _evidence(6, 0.55, 0.04, 0.06, 1.0)     # 6 of 11 correspondences, fits nothing
+    assert unclipped.confidence(clutter) > 0.999                       # sigmoid(14)
+    assert clipped.confidence(clutter) == pytest.approx(1 / (1 + np.exp(-2.0)))  # ratio 0.25
+    registered, _, reason = decide(clutter, clipped, PoseConfig(), min_confidence=0.0)
+    assert not registered and "6 RANSAC inliers < min_inliers 10" in reason
+    enough = _evidence(12, 0.55, 0.04, 0.06, 1.0)
+    assert decide(enough, clipped, PoseConfig(), min_confidence=0.0)[0]
+    restored = Calibration.from_dict(clipped.to_dict())
+    assert restored.feature_ranges == ranges
+    with pytest.raises(UppnetError, match="feature_ranges"):
+        Calibration(weights, 0.0, 0.5, feature_ranges=ranges[:3])
+
+
 def test_calibration_is_stored_and_hash_checked(tmp_path):
     import shutil
 

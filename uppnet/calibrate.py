@@ -161,8 +161,9 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
-                    l2: float = 1.0) -> Calibration:
-    """The Calibration of evidence rows (module docstring)."""
+                    l2: float = 1.0, min_inliers: int = 0) -> Calibration:
+    """The Calibration of evidence rows (module docstring); ``min_inliers``: the runtime's
+    precondition (``PoseConfig.min_inliers``): a round with fewer inliers is never accepted."""
     usable = [row for row in rows if row["evidence"] is not None]
     per_record = [record_rounds(row) for row in usable]
     examples = [example for rounds in per_record for example in rounds]
@@ -170,9 +171,11 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     labels = np.array([right for _, right in examples], dtype=bool)
     features = np.array([evidence_features(e) for e in evidence])
     weights, bias = fit_logistic(features, labels.astype(np.float64), l2=l2)
-    draft = Calibration(tuple(float(w) for w in weights), bias, 0.5)
+    ranges = tuple((float(a), float(b)) for a, b in zip(features.min(axis=0), features.max(axis=0)))
+    draft = Calibration(tuple(float(w) for w in weights), bias, 0.5, feature_ranges=ranges)
     confidences = np.array([draft.confidence(e) for e in evidence])
-    replayed = [[(draft.confidence(e), right) for e, right in rounds] for rounds in per_record]
+    replayed = [[(draft.confidence(e) if e.inlier_count >= min_inliers else 0.0, right)
+                 for e, right in rounds] for rounds in per_record]
     threshold, false_accepts, can_end_wrong = search_threshold(replayed, max_false_accept)
     outcomes = [replay_search(rounds, threshold) for rounds in replayed]
     stops = [next((r["tried"] for r, (c, _) in zip(row.get("rounds") or [], rounds)
@@ -197,7 +200,7 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                      positive_medians={name: float(np.median([getattr(e, name) for e, good in
                                                               zip(evidence, labels) if good]))
                                        for name in names})
-    return Calibration(draft.weights, bias, threshold, fitted_on=fitted_on)
+    return Calibration(draft.weights, bias, threshold, fitted_on=fitted_on, feature_ranges=ranges)
 
 
 def calibrate_command(argv: list[str]) -> int:
@@ -215,7 +218,8 @@ def calibrate_command(argv: list[str]) -> int:
         "positives_index": portable_path(args.positives),
         "negatives_index": portable_path(args.negatives),
         "command": "uppnet-train calibrate " + " ".join(
-            portable_path(a) if Path(a).is_absolute() else a for a in argv)}, l2=args.l2)
+            portable_path(a) if Path(a).is_absolute() else a for a in argv)}, l2=args.l2,
+        min_inliers=registrar.config.pose.min_inliers)
     manifest = registrar.manifest.with_calibration(calibration)
     manifest.save(args.model)
     report = calibration.to_dict()
