@@ -335,7 +335,9 @@ def test_onnx_row_carries_decision_and_proposal_on_the_example_pair():
     assert row["score"] == row["extra"]["confidence"]         # None without a calibration
     proposal = row["proposal"]
     assert proposal["chosen_in_proposed"]                       # the recomputed ranking agrees
-    assert len(proposal["proposed"]) == min(method.registrar.config.matching.submap_topk,
-                                            proposal["num_submaps"])
+    # the submaps the adaptive search may try: its budget, at most every submap (4 here)
+    first = min(method.registrar.config.matching.submap_topk, proposal["num_submaps"])
+    assert len(proposal["proposed"]) == method.registrar.search.rounds(
+        proposal["num_submaps"], first)[-1] == min(9, proposal["num_submaps"])
     assert 1 <= proposal["half_rank"] <= proposal["best_rank"] <= proposal["num_submaps"]
     assert 0.0 < proposal["best_overlap"] <= 1.0
