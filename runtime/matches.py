@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from uppnet_runtime.correspondences import structured_filter
+from uppnet_runtime.correspondences import STRUCTURED_MODES, structured_filter
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.sinkhorn import SinkhornCriteria
 
@@ -31,14 +31,22 @@ class MatchingCriteria:
         0.015-0.057 (0.078 with the cap before structured matching), past the decision's
         ``min_inlier_ratio`` 0.05: tests/test_trust.py's "another place" registered. Enable it
         only together with a decision recalibrated on its evidence.
+    structured_mode: the score of structured matching at both levels: "coherence" (the paper's
+        rule, how many correspondences are compatible with both) or "count" (how many are
+        compatible with the correspondence: the paper's compatibility-score ablation,
+        appendix table "compatibility matrix of score and similarity").
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
     super_cap: int = 0
+    structured_mode: str = "coherence"
 
     def __post_init__(self) -> None:
         if self.super_cap < 0:
             raise UppnetError(f"MatchingCriteria: super_cap must be >= 0, got {self.super_cap}")
+        if self.structured_mode not in STRUCTURED_MODES:
+            raise UppnetError(f"MatchingCriteria: structured_mode must be one of {STRUCTURED_MODES}, "
+                              f"got {self.structured_mode!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,13 +91,14 @@ def cap_matches(matches: Matches, limit: int) -> Matches:
 
 
 def structured_matches(matches: Matches, map_points: np.ndarray, query_points: np.ndarray,
-                       tau: float) -> Matches:
-    """Keep the matches that pass structured matching (coherence); fewer than 3 stay as they are.
+                       tau: float, mode: str = "coherence") -> Matches:
+    """Keep the matches that pass structured matching; fewer than 3 stay as they are.
 
-    map_points (N, 3), query_points (Q, 3): the points the indices refer to; tau in metres.
+    map_points (N, 3), query_points (Q, 3): the points the indices refer to; tau in metres;
+    mode: "coherence" (the paper's rule) or "count" (``structured_filter``).
     """
     if matches.count < 3:
         return matches
     keep = structured_filter(query_points[matches.query_index], map_points[matches.map_index], tau,
-                             mode="coherence")
+                             mode=mode)
     return matches.subset(keep)

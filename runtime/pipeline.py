@@ -27,6 +27,7 @@ from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
+from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -68,22 +69,41 @@ class Registrar:
         model_dir: a model folder (uppnet_runtime.manifest): manifest.json + ONNX graphs.
         threads: onnxruntime intra-op threads and tree-query workers; None = all cores.
         icp: settings of the final ICP.
+        criteria: the matching stages' runtime settings (Sinkhorn tolerance, super point cap,
+            structured matching score).
+        matching: fields of the model config's matching section to change for this Registrar,
+            e.g. ``{"super_topk": 4, "point_topk": 4}`` (the candidates per query element, the
+            paper's KNN ablation); only values the runtime applies after the learned blocks
+            belong here, the graphs are unchanged. None: the manifest's values.
 
     Raises:
-        UppnetError: a bad model folder (one line naming the file).
+        UppnetError: a bad model folder (one line naming the file), a field ``matching`` does not
+            know.
     """
 
     def __init__(self, model_dir: str | Path, threads: int | None = None,
-                 icp: IcpCriteria = IcpCriteria()):
+                 icp: IcpCriteria = IcpCriteria(),
+                 criteria: MatchingCriteria = MatchingCriteria(),
+                 matching: dict | None = None):
         self.manifest: Manifest = load_model_dir(model_dir)
         self.threads = default_threads() if threads is None else threads
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
         self.icp = icp
+        self.criteria = criteria
+        self._config = self.manifest.config
+        if matching:
+            known = set(self._config.matching.__dataclass_fields__)
+            unknown = sorted(set(matching) - known)
+            if unknown:
+                raise UppnetError(f"Registrar: unknown matching fields {unknown} (known: "
+                                  f"{', '.join(sorted(known))})")
+            self._config = self._config.replace(**matching)
         self._fingerprint = self.manifest.fingerprint()
 
     @property
     def config(self) -> ModelConfig:
-        return self.manifest.config
+        """The manifest's config with the ``matching`` changes this Registrar was given."""
+        return self._config
 
     @property
     def model_dir(self) -> Path:
@@ -220,7 +240,7 @@ class Registrar:
             query_cloud = query_cloud.with_features(self.blocks.backbone)
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
-                              stopwatch=stopwatch, caller="register")
+                              stopwatch=stopwatch, caller="register", criteria=self.criteria)
         coarse = np.asarray(pair.chosen.ransac.transformation, dtype=np.float64)
         transformation, report = coarse, None
         if refine and pair.chosen.ransac.inlier_count >= 3:

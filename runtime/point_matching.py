@@ -36,13 +36,15 @@ def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
 
 def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_patches: np.ndarray,
                   map_points: np.ndarray, query_points: np.ndarray, matching: MatchingConfig,
-                  use_structured: bool = True, profile: Stopwatch | None = None) -> Matches:
+                  use_structured: bool = True, profile: Stopwatch | None = None,
+                  structured_mode: str = "coherence") -> Matches:
     """Point correspondences from the patch pairs' Sinkhorn outputs.
 
     log_assignments: (B, P+1, P'+1) log Sinkhorn outputs of the patch pairs.
     map_patches: (B, P) int64 level-0 map point indices (padding N); query_patches: (B, P') int64
         (padding Q). map_points (N, 3), query_points (Q, 3): level-0 points.
     profile: receives "point_matching.topk", ".dedup" (merge and cap) and ".structured" seconds.
+    structured_mode: the structured matching score, "coherence" or "count" (``structured_filter``).
     Returns Matches (map_index into map_points, query_index into query_points), duplicates
     merged (highest probability kept), capped and structured-filtered over the whole submap.
     """
@@ -67,7 +69,7 @@ def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_pa
     if use_structured:
         with profile.stage("point_matching.structured"):
             matches = structured_matches(matches, map_points, query_points,
-                                         matching.point_compatibility)
+                                         matching.point_compatibility, mode=structured_mode)
     return matches
 
 
@@ -79,7 +81,7 @@ def match_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: P
 
     profile: receives the "point_matching.*" sub-stage seconds ("scores": patch gathering and the
     learned block, "sinkhorn", then ``point_matches``'s); None: not kept.
-    criteria: the Sinkhorn settings (``MatchingCriteria.sinkhorn``).
+    criteria: the Sinkhorn settings and the structured matching score (``MatchingCriteria``).
     """
     profile = Stopwatch() if profile is None else profile
     if super_matches.count == 0:
@@ -98,4 +100,4 @@ def match_points(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud: P
                                        criteria=criteria.sinkhorn)
     return point_matches(log_assignments, map_patches, query_patches, map_cloud.points,
                          query_cloud.points, matching, use_structured=use_structured,
-                         profile=profile)
+                         profile=profile, structured_mode=criteria.structured_mode)

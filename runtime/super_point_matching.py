@@ -33,7 +33,7 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         rows must be -inf in ``log_assignment``).
     map_super_points: (M, 3); query_super_points: (Q', 3).
     profile: receives "super_matching.topk", ".cap" and ".structured" seconds (None: not kept).
-    criteria: ``super_cap``, applied last (``MatchingCriteria``).
+    criteria: ``super_cap``, applied last, and ``structured_mode`` (``MatchingCriteria``).
     Returns Matches with map_index into the map super points, query_index into the query's.
     """
     profile = Stopwatch() if profile is None else profile
@@ -52,7 +52,8 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
     if use_structured:
         with profile.stage("super_matching.structured"):
             matches = structured_matches(matches, map_super_points, query_super_points,
-                                         matching.super_compatibility)
+                                         matching.super_compatibility,
+                                         mode=criteria.structured_mode)
     with profile.stage("super_matching.cap"):
         return cap_matches(matches, criteria.super_cap)
 

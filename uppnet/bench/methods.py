@@ -141,7 +141,8 @@ class OnnxRuntimeMethod:
 
     def __init__(self, model_dir: str | Path | None, use_submaps: bool = True,
                  use_structured: bool = True, name: str = "uppnet_onnx", level: bool = True,
-                 proposal_recall: bool = True) -> None:
+                 proposal_recall: bool = True, structured_mode: str = "coherence",
+                 candidates_k: int | None = None) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -151,15 +152,24 @@ class OnnxRuntimeMethod:
             from uppnet_runtime.pipeline import Registrar
         except ImportError as exc:
             raise MethodUnavailable(f"{name}: uppnet_runtime.pipeline not importable ({exc})") from None
+        from uppnet_runtime.matches import MatchingCriteria
+
+        matching = (None if candidates_k is None
+                    else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
         try:
-            self.registrar = Registrar(model_dir)
+            self.registrar = Registrar(model_dir,
+                                       criteria=MatchingCriteria(structured_mode=structured_mode),
+                                       matching=matching)
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
         self.use_submaps, self.use_structured, self.level = use_submaps, use_structured, level
         self.proposal_recall = proposal_recall and use_submaps
+        config = self.registrar.config.matching
         self.params = {"model_dir": str(model_dir), "use_submaps": use_submaps,
                        "use_structured": use_structured, "level": level, "refine": True,
+                       "structured_mode": structured_mode, "super_topk": config.super_topk,
+                       "point_topk": config.point_topk,
                        "calibrated": self.registrar.manifest.calibration is not None}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
@@ -220,12 +230,19 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
     return build
 
 
-def _onnx(use_submaps: bool, use_structured: bool, name: str,
-          level: bool = True) -> Callable[[MethodSources], Method]:
+def _onnx(use_submaps: bool, use_structured: bool, name: str, level: bool = True,
+          structured_mode: str = "coherence",
+          candidates_k: int | None = None) -> Callable[[MethodSources], Method]:
     def build(sources: MethodSources) -> Method:
         return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name, level=level,
-                                 proposal_recall=sources.proposal_recall)
+                                 proposal_recall=sources.proposal_recall,
+                                 structured_mode=structured_mode, candidates_k=candidates_k)
     return build
+
+
+# The paper's KNN ablation (its Table "k-nearest-neighbors", range 500 / hop 25): candidates per
+# query element at both matching levels; the shipped model's value (16) is the uppnet_onnx row.
+KNN_ABLATION_K = (1, 4, 32)
 
 
 # name -> (builder, one-line description). The order is the order of the rows in the tables.
@@ -243,6 +260,11 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
                                   "UPPNet ONNX runtime, without structured matching"),
     "uppnet_onnx_no_level": (_onnx(True, True, "uppnet_onnx_no_level", level=False),
                              "UPPNet ONNX runtime, without levelling (level=False)"),
+    "uppnet_onnx_count": (_onnx(True, True, "uppnet_onnx_count", structured_mode="count"),
+                          "UPPNet ONNX runtime, structured matching by compatibility count"),
+    **{f"uppnet_onnx_k{k}": (_onnx(True, True, f"uppnet_onnx_k{k}", candidates_k=k),
+                             f"UPPNet ONNX runtime, top-{k} candidates per query element")
+       for k in KNN_ABLATION_K},
     "uppnet_torch": (_torch(True, True, "uppnet_torch"), "UPPNet, torch reference pipeline"),
     "uppnet_torch_no_submap": (_torch(False, True, "uppnet_torch_no_submap"),
                                "UPPNet torch, without submap proposal"),

@@ -5,6 +5,7 @@
     uppnet-data negatives --index OUT/val/pairs.jsonl --count 120 --out OUT/val-negatives
     uppnet-data merge --out ALL/train.jsonl OUT1/train/pairs.jsonl OUT2/train/pairs.jsonl
     uppnet-data check OUT/test/pairs.jsonl
+    uppnet-data grid --root DIR --out GRID [--cells all|300x10,500x25] [--yaw-seed 0]
     uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
 
 Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
@@ -80,6 +81,21 @@ def _parser() -> argparse.ArgumentParser:
     stats.add_argument("--sequences", nargs="+", default=["00"])
     stats.add_argument("--frames", type=int, nargs="+", default=[0])
 
+    from uppnet.data.grid import DEFAULT_YAW_SEED
+
+    grid = sub.add_parser("grid", help="the paper's range x hop grid of test splits, queries turned "
+                                       "by a seeded random yaw about the map's vertical")
+    grid.add_argument("--root", type=Path, required=True, help="KITTI root with sequences 08-10")
+    grid.add_argument("--out", type=Path, required=True,
+                      help="grid folder: OUT/r<R>_h<H>/test (upright) and test-yaw (turned)")
+    grid.add_argument("--cells", default="all",
+                      help="comma list RANGExHOP (e.g. 300x10,500x25) or 'all': ranges 100-400 x "
+                           "hops 25, 10, 5, 1 and 500x25 (default)")
+    grid.add_argument("--yaw-seed", type=int, default=DEFAULT_YAW_SEED)
+    grid.add_argument("--workers", type=int, default=1, help="sequences built in parallel processes")
+    grid.add_argument("--sequences", nargs="+", default=None,
+                      help="override the test sequences (default 08 09 10)")
+
     check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
     check.add_argument("index", type=Path)
     check.add_argument("--max-median", type=float, default=0.2)
@@ -118,6 +134,14 @@ def _run(args: argparse.Namespace) -> int:
         from uppnet.data.negatives import NegativeConfig, build_negatives
 
         print(build_negatives(args.index, args.out, NegativeConfig(count=args.count, seed=args.seed), root=args.root))
+        return 0
+    if args.command == "grid":
+        from uppnet.data.grid import build_grid, parse_cells
+
+        cells = parse_cells(args.cells)
+        for cell, index in zip(cells, build_grid(args.root, args.out, cells, args.yaw_seed,
+                                                 workers=args.workers, sequences=args.sequences)):
+            print(f"{cell.name}: {index} ({sum(1 for _ in open(index))} pairs)")
         return 0
     if args.command == "merge":
         from uppnet.data.pairs import merge_indexes
