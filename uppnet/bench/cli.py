@@ -3,7 +3,9 @@
     uppnet-bench run      [--index PAIRS.jsonl ...] [--methods a,b] [--limit N] [--out DIR] ...
     uppnet-bench scaling  [--index PAIRS.jsonl] [--methods bev,fpfh_ransac] [--tiles 1,2,4] ...
     uppnet-bench tilt     [--real KITTI_ROOT] [--angles 0,10,20,30,45,60,90] [--out DIR] ...
+    uppnet-bench grid     --grid GRID [--cells all|300x10,...] [--methods a,b] [--limit 50] [--out results/grid]
     uppnet-bench report   [--out DIR]        (tables, JSON, Markdown, plots from DIR/pairs.jsonl)
+    uppnet-bench report   --grid results/grid [--readme README.md]   (the grid's tables and figures)
     uppnet-bench methods                     (the registry, with availability)
 
 ``run`` appends every finished (method, index, pair) to DIR/pairs.jsonl and skips those already
@@ -28,6 +30,9 @@ from uppnet_runtime.errors import UppnetError
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = Path("results/bench")
 DEFAULT_TILT_OUT = DEFAULT_OUT / "tilt"
+DEFAULT_GRID_OUT = Path("results/grid")
+DEFAULT_GRID_METHODS = "uppnet_onnx,fpfh_ransac,fpfh_ransac_icp,fgr,fgr_icp,bev"
+DEFAULT_GRID_LIMIT = 50  # the pairs per cell
 # The test split at range 300 / hop 10, where the data tools write it.
 DEFAULT_INDEX_CANDIDATES = (REPO / "data" / "kitti-upp" / "test" / "pairs.jsonl",
                             REPO.parent / "data" / "kitti-upp" / "test" / "pairs.jsonl")
@@ -106,10 +111,41 @@ def _parser() -> argparse.ArgumentParser:
     scaling.add_argument("--tiles", default="1,2,4", help="map tiles per step (default 1,2,4)")
     scaling.add_argument("--repeats", type=int, default=1)
 
-    report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl")
+    grid = commands.add_parser("grid", help="the methods on the range x hop grid of "
+                                            "`uppnet-data grid` (resumable rows per cell and method)")
+    grid.add_argument("--grid", type=Path, required=True, metavar="GRID",
+                      help="the folder `uppnet-data grid --out` wrote")
+    grid.add_argument("--cells", default="all",
+                      help="comma list RANGExHOP (e.g. 300x10,500x25) or 'all' (every cell of the "
+                           "paper's tables; default)")
+    grid.add_argument("--methods", default=DEFAULT_GRID_METHODS,
+                      help=f"comma-separated method names (default {DEFAULT_GRID_METHODS}; the "
+                           "ablations: uppnet_onnx_no_submap, uppnet_onnx_no_structured, "
+                           "uppnet_onnx_count, uppnet_onnx_k1, _k4, _k32)")
+    grid.add_argument("--limit", type=int, default=DEFAULT_GRID_LIMIT,
+                      help=f"pairs per cell, the first in spread order (default {DEFAULT_GRID_LIMIT})")
+    grid.add_argument("--model-dir", type=Path, default=None,
+                      help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
+    grid.add_argument("--checkpoint", type=Path, default=None,
+                      help="training checkpoint, for torch rows named in --methods")
+    grid.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
+    grid.add_argument("--proposal-recall", action="store_true",
+                      help="also rank every submap after each ONNX call (costs a second "
+                           "backbone and attention pass; off by default here)")
+    grid.add_argument("--seed", type=int, default=0)
+    grid.add_argument("--threads", type=int, default=1)
+    grid.add_argument("--out", type=Path, default=DEFAULT_GRID_OUT)
+    grid.add_argument("--no-progress", action="store_true")
+
+    report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl "
+                                                "(or, with --grid, the grid's)")
     report.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    report.add_argument("--grid", type=Path, default=None, metavar="GRID_OUT",
+                        help="report the grid runs in this folder (`uppnet-bench grid --out`) "
+                             "instead: grid.md, grid.json, rr_vs_rho_p.png, rr_vs_rho_s.png, and "
+                             "the README section between the grid markers")
     report.add_argument("--readme", type=Path, default=None,
-                        help="also splice results.md into this README between its result markers")
+                        help="also splice the Markdown into this README between its markers")
 
     commands.add_parser("methods", help="list the methods and whether they can run here")
     return parser
@@ -315,9 +351,49 @@ def _scaling(args) -> int:
     return 0
 
 
+def _grid(args) -> int:
+    from uppnet.bench.grid import _relative, run_grid
+    from uppnet.data.grid import parse_cells
+    from uppnet_runtime.provenance import git_commit
+
+    commit = git_commit()
+    if args.limit is not None and args.limit < 1:
+        raise UppnetError(f"--limit must be >= 1, got {args.limit}")
+    cells = parse_cells(args.cells)
+    args.no_proposal_recall = not args.proposal_recall
+    methods, skipped = _build_methods(args, DEFAULT_GRID_METHODS)
+    if not methods:
+        raise UppnetError("no method can run (see the messages above)")
+    params = {}
+    for method in methods:
+        values = dict(method.params)
+        if "model_dir" in values:
+            values["model_dir"] = _relative(values["model_dir"])
+        if "checkpoint" in values:
+            values["checkpoint"] = _relative(values["checkpoint"])
+        params[method.name] = values
+    settings = {"threads": args.threads, "methods": params, "skipped_methods": skipped,
+                "proposal_recall": bool(args.proposal_recall)}
+    rows = run_grid(args.grid, args.out, cells, methods, args.limit, seed=args.seed,
+                    progress=not args.no_progress, settings=settings, commit=commit)
+    print(f"{len(rows)} new rows under {args.out} ({sum(r.get('run_s') or 0.0 for r in rows):.0f} s); "
+          f"`uppnet-bench report --grid {args.out}` writes the tables")
+    return 0
+
+
 def _report(args) -> int:
     from uppnet.bench import report
     from uppnet.bench.evaluate import RESULTS_FILE, ResultStore
+
+    if args.grid is not None:
+        from uppnet.bench.grid import GRID_MARKDOWN, grid_report
+
+        grid_report(args.grid, args.readme)
+        print((args.grid / GRID_MARKDOWN).read_text())
+        print(f"wrote {args.grid / GRID_MARKDOWN}, {args.grid / 'grid.json'}, "
+              f"{args.grid / 'rr_vs_rho_p.png'}, {args.grid / 'rr_vs_rho_s.png'}"
+              + (f"; updated {args.readme}" if args.readme is not None else ""))
+        return 0
 
     path = args.out / RESULTS_FILE
     if not path.is_file():
@@ -411,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)
         handler = {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report,
-                   "methods": _methods}
+                   "grid": _grid, "methods": _methods}
         return handler[args.command](args)
     except UppnetError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -20,6 +20,10 @@ ablation and runtime setting). ``build_grid`` builds each cell ``OUT/r<R>_h<H>/`
    ``rho_s_upright``; ``rho_s`` is recomputed on the turned query (the bounding-box volume of the
    axis-aligned box changes with the turn), ``rho_p`` and ``overlap`` do not change.
 
+``plan_grid`` writes ``OUT/plan.json`` first: the number of pairs of every cell of the paper's
+grid (one pair per selected query, which depends only on the poses and the hop), so the cost of
+the full benchmark can be stated before any cell is built.
+
 Both steps resume: a finished cell is not rebuilt, a turned query already written is kept, and
 other settings in an existing folder are refused (``build.json``).
 """
@@ -34,8 +38,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from uppnet.data.kitti import atomic_write_text
-from uppnet.data.kitti_upp import UppCriteria, build_split
+from uppnet.data.kitti import KittiSequence, atomic_write_text, list_sequences
+from uppnet.data.kitti_upp import SPLITS, UppCriteria, build_split, select_queries
 from uppnet.data.pairs import PairRecord, load_pairs, relative_path
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud
@@ -192,11 +196,37 @@ def build_yawed_split(source_index: Path, folder: Path, yaw_seed: int = DEFAULT_
     return index
 
 
+PLAN_FILE = "plan.json"
+
+
+def plan_grid(root: Path, out: Path, cells: list[GridCell],
+              sequences: list[str] | None = None) -> Path:
+    """Write ``out/plan.json``: per cell (the paper's and ``cells``) the pairs each test sequence
+    of ``root`` gives (no map is built: a pair per selected query). Returns its path."""
+    wanted = list(sequences) if sequences is not None else list(SPLITS[SPLIT])
+    present = [s for s in wanted if s in set(list_sequences(Path(root)))]
+    if not present:
+        raise UppnetError(f"none of the {SPLIT} sequences {wanted} found", Path(root) / "sequences")
+    positions = {name: KittiSequence(Path(root), name).positions() for name in present}
+    planned = {}
+    for cell in list(dict.fromkeys(paper_cells() + list(cells))):
+        criteria = UppCriteria(range_=cell.range_, hop=cell.hop)
+        counts = {name: len(select_queries(positions[name], criteria)) for name in present}
+        planned[cell.name] = {"range": cell.range_, "hop": cell.hop,
+                              "pairs": int(sum(counts.values())), "per_sequence": counts}
+    path = Path(out) / PLAN_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps({"sequences": present, "cells": planned}, indent=1) + "\n")
+    return path
+
+
 def build_grid(root: Path, out: Path, cells: list[GridCell], yaw_seed: int = DEFAULT_YAW_SEED,
                workers: int = 1, sequences: list[str] | None = None,
                progress: bool = True) -> list[Path]:
     """Build every cell's upright and turned test split under ``out`` (module docstring) from the
-    KITTI root ``root``; returns the turned indexes in the order of ``cells``."""
+    KITTI root ``root`` (after ``plan_grid``); returns the turned indexes in the order of
+    ``cells``."""
+    plan_grid(root, out, cells, sequences)
     indexes = []
     for cell in cells:
         criteria = UppCriteria(range_=cell.range_, hop=cell.hop)
