@@ -438,11 +438,14 @@ def run_benchmark(methods: Sequence[Method], pairs: Sequence[BenchPair], store: 
             for method in pending:
                 bar.set_postfix_str(f"{method.name} {pair.pair_id}", refresh=False)
                 cache = caches[method.name] if use_map_cache else None
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 row = evaluate_pair(method, pair, map_points, query_points, seed, cache, proposal)
                 # what this row cost the run: the call, the map work when not cached, the
-                # proposal ranking (not the pair's loading, shared by the methods)
+                # proposal ranking (not the pair's loading, shared by the methods); wall seconds
+                # and this process's CPU seconds (all its threads), which a busy machine does
+                # not inflate
                 row["run_s"] = time.perf_counter() - start
+                row["run_cpu_s"] = time.process_time() - cpu_start
                 store.append(row)
                 new_rows.append(row)
                 bar.update(1)
