@@ -22,7 +22,7 @@ def _row(method: str, cell: str, number: int, registered: bool, re_deg: float, t
             "negative": False, "registered": registered, "accepted": registered, "score": None,
             "re_deg": re_deg, "te_m": te_m, "inlier_ratio": ir, "rho_s": rho_s, "rho_p": rho_p,
             "overlap": overlap, "latency_cold_s": run_s, "latency_cached_s": None,
-            "peak_rss_mb": 100.0, "run_s": run_s, "range": int(cell[1:].split("_")[0]),
+            "peak_rss_mb": 100.0, "run_s": run_s, "run_cpu_s": run_s / 2.0, "range": int(cell[1:].split("_")[0]),
             "hop": int(cell.split("_h")[1]), "error": None, "timings": {}, **extra}
 
 
@@ -72,9 +72,9 @@ def test_report_tables_have_the_exact_values(grid_out: Path):
     document = grid_report(grid_out, readme)
     markdown = (grid_out / "grid.md").read_text()
     lines = markdown.splitlines()
-    assert "| r300_h10 | uppnet_onnx | 4 | 151 | 5.0 | 15.0 | 75.0 | 0.200 | 2.000 | 15.0 | 3.00 |" in lines
-    assert "| r300_h10 | fpfh_ransac | 4 | 151 | 4.0 | 10.0 | 25.0 | 0.500 | 1.500 | 5.0 | 1.00 |" in lines
-    assert "| r100_h25 | uppnet_onnx | 5 | 84 | 2.0 | 2.5 | 60.0 | 0.400 | 1.000 | 20.0 | 2.00 |" in lines
+    assert "| r300_h10 | uppnet_onnx | 4 | 151 | 5.0 | 15.0 | 75.0 | 0.200 | 2.000 | 15.0 | 3.00 | 1.50 |" in lines
+    assert "| r300_h10 | fpfh_ransac | 4 | 151 | 4.0 | 10.0 | 25.0 | 0.500 | 1.500 | 5.0 | 1.00 | 0.50 |" in lines
+    assert "| r100_h25 | uppnet_onnx | 5 | 84 | 2.0 | 2.5 | 60.0 | 0.400 | 1.000 | 20.0 | 2.00 | 1.00 |" in lines
     # cells by range, then hop descending
     order = [line.split(" | ")[0][2:] for line in lines if line.startswith("| r")]
     assert order[:4] == ["r100_h25", "r300_h10", "r300_h10", "r500_h25"]
@@ -84,7 +84,7 @@ def test_report_tables_have_the_exact_values(grid_out: Path):
     assert "| uppnet_onnx | mid (70%-85%) | 2 | 100.0 | 0.400 | 1.000 | 20.0 |" in lines
     assert "| uppnet_onnx | high (> 85%) | 2 | 50.0 | 0.400 | 1.000 | 20.0 |" in lines
     # ablation and runtime at range 500 / hop 25
-    assert "| uppnet_onnx_k4 | k = 4 | 2 | 50.0 | 1.000 | 2.000 | 40.0 | 3.00 |" in lines
+    assert "| uppnet_onnx_k4 | k = 4 | 2 | 50.0 | 1.000 | 2.000 | 40.0 | 3.00 | 1.50 |" in lines
     assert "| map_index | 5.000 | - |" in lines
     assert "| backbone | 0.200 | - |" in lines
     assert "| point_matching | 1.500 | - |" in lines
@@ -95,14 +95,16 @@ def test_report_tables_have_the_exact_values(grid_out: Path):
     assert "| uppnet_onnx RR at r500_h25 >= 90% | 2 | 100.0 | - | yes |" in lines
     assert "| uppnet_onnx RR at r300_h10 >= best classical (fpfh_ransac) | 4 | 75.0 | 25.0 | yes |" in lines
     # cost: rows and seconds per method, and the full grid from them
-    assert "| uppnet_onnx | 11 | 34 | 3.09 |" in lines
-    assert "| fpfh_ransac | 4 | 4 | 1.00 |" in lines
+    assert "| uppnet_onnx | 11 | 34 | 3.09 | 17 | 1.55 |" in lines
+    assert "| fpfh_ransac | 4 | 4 | 1.00 | 2 | 0.50 |" in lines
     # uppnet_onnx: own means in its 3 cells (50 x 3, 50 x 2, 40 x 6), 34/11 s in 14 others x 50;
     # fpfh_ransac: 1 s x (16 x 50 + 40); the other classical rows were not measured
     expected = 150.0 + 100.0 + 240.0 + 14 * 50 * 34.0 / 11.0 + 840.0
     assert document["cost"]["full_seconds"] == pytest.approx(expected)
+    assert document["cost"]["full_cpu_seconds"] == pytest.approx(expected / 2.0)
     assert document["cost"]["methods_without_measurement"] == ["fpfh_ransac_icp", "fgr", "fgr_icp", "bev"]
-    assert f"about {expected / 3600.0:.1f} h of one core" in markdown
+    assert f"about {expected / 3600.0:.1f} h at the wall-clock seconds" in markdown
+    assert f"and {expected / 7200.0:.1f} h of CPU time" in markdown
     # figures exist and the README got the section between its markers, nothing else changed
     assert (grid_out / "rr_vs_rho_p.png").stat().st_size > 1000
     assert (grid_out / "rr_vs_rho_s.png").stat().st_size > 1000
@@ -132,6 +134,7 @@ def test_cost_without_sizes_assumes_the_full_limit(grid_out: Path):
     table = summarize_grid(load_grid_rows(grid_out))
     cost = cost_estimate(table, {}, GridParams(full_methods=("fpfh_ransac",)))
     assert cost["full_seconds"] == pytest.approx(17 * 50 * 1.0)
+    assert cost["full_cpu_seconds"] == pytest.approx(17 * 50 * 0.5)
     assert len(cost["cells_without_size"]) == 17
 
 

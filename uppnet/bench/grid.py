@@ -153,6 +153,7 @@ def run_grid(grid: Path, out: Path, cells: Sequence[GridCell], methods: Sequence
                           f"{missing[0].range_}x{missing[0].hop})", missing[0].yaw_index(grid))
     _write_cells(grid, out, cells)
     started, wall = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), time.perf_counter()
+    load_before = _load_average()
     new_rows = []
     for cell in cells:
         pairs, _ = grid_pairs(grid, cell, limit)
@@ -161,14 +162,24 @@ def run_grid(grid: Path, out: Path, cells: Sequence[GridCell], methods: Sequence
             new_rows += run_benchmark([method], pairs, store, seed=seed, progress=progress,
                                       proposal=ProposalParams())
     record = {"started": started, "seconds": time.perf_counter() - wall,
+              "load_average_start": load_before, "load_average_end": _load_average(),
               "git_commit": commit if commit is not None else git_commit(),
               "machine": machine_info(), "grid": _relative(grid), "limit": limit, "seed": seed,
               "cells": [c.name for c in cells], "new_rows": len(new_rows),
               "new_rows_run_s": float(sum(r.get("run_s") or 0.0 for r in new_rows)),
+              "new_rows_run_cpu_s": float(sum(r.get("run_cpu_s") or 0.0 for r in new_rows)),
               **(settings or {})}
     with (out / RUNS_FILE).open("a") as handle:
         handle.write(json.dumps(_jsonable(record)) + "\n")
     return new_rows
+
+
+def _load_average() -> list[float] | None:
+    """The 1/5/15-minute load averages (None where the system has none)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,10 +222,13 @@ def summarize_grid(rows: dict[tuple[str, str], list[dict]]) -> list[dict]:
         cell = _cell_of(name)
         group = rows[(name, method)]
         run_s = [r["run_s"] for r in group if r.get("run_s") is not None]
+        cpu_s = [r["run_cpu_s"] for r in group if r.get("run_cpu_s") is not None]
         table.append({"cell": name, "range": cell.range_, "hop": cell.hop, "method": method,
                       **summarize_rows(group),
                       "run_s_total": float(sum(run_s)),
-                      "run_s_mean": float(np.mean(run_s)) if run_s else None})
+                      "run_s_mean": float(np.mean(run_s)) if run_s else None,
+                      "run_cpu_s_total": float(sum(cpu_s)) if cpu_s else None,
+                      "run_cpu_s_mean": float(np.mean(cpu_s)) if cpu_s else None})
     return table
 
 
@@ -246,16 +260,26 @@ def stage_medians(rows: Sequence[dict]) -> dict[str, float]:
 def cost_estimate(table: Sequence[dict], cells_info: dict, params: GridParams) -> dict:
     """Measured seconds per method, and the full grid's (params.full_methods on every paper cell
     at params.full_limit pairs) estimated from them: a cell measured for a method uses its own
-    mean seconds per pair, another cell the method's mean over all its measured rows."""
+    mean seconds per pair, another cell the method's mean over all its measured rows. Wall
+    seconds (``full_seconds``) and CPU seconds (``full_cpu_seconds``, from the rows' ``run_cpu_s``;
+    None when no row has them)."""
     per_method: dict[str, dict] = {}
     for entry in table:
-        method = per_method.setdefault(entry["method"], {"rows": 0, "seconds": 0.0})
+        method = per_method.setdefault(entry["method"], {"rows": 0, "seconds": 0.0,
+                                                         "cpu_rows": 0, "cpu_seconds": 0.0})
         method["rows"] += entry["num_pairs"]
         method["seconds"] += entry["run_s_total"]
+        if entry.get("run_cpu_s_total") is not None:
+            method["cpu_rows"] += entry["num_pairs"]
+            method["cpu_seconds"] += entry["run_cpu_s_total"]
     for method in per_method.values():
         method["mean_s"] = method["seconds"] / method["rows"] if method["rows"] else None
+        method["mean_cpu_s"] = (method["cpu_seconds"] / method["cpu_rows"]
+                                if method["cpu_rows"] else None)
     measured = {(e["cell"], e["method"]): e["run_s_mean"] for e in table}
-    full_seconds, unknown, lines = 0.0, [], []
+    measured_cpu = {(e["cell"], e["method"]): e.get("run_cpu_s_mean") for e in table}
+    full_seconds, full_cpu, unknown, lines = 0.0, 0.0, [], []
+    cpu_known = True
     for cell in paper_cells():
         info = cells_info.get(cell.name, {})
         size = info.get("built_pairs", info.get("planned_pairs"))
@@ -270,11 +294,19 @@ def cost_estimate(table: Sequence[dict], cells_info: dict, params: GridParams) -
             if mean is None:
                 continue
             full_seconds += pairs * mean
+            cpu = measured_cpu.get((cell.name, method))
+            if cpu is None:
+                cpu = (per_method.get(method) or {}).get("mean_cpu_s")
+            if cpu is None:
+                cpu_known = False
+            else:
+                full_cpu += pairs * cpu
         lines.append({"cell": cell.name, "pairs": pairs})
     missing = [m for m in params.full_methods if (per_method.get(m) or {}).get("mean_s") is None]
     return {"per_method": per_method, "full_limit": params.full_limit,
             "full_methods": list(params.full_methods), "full_cells": lines,
-            "full_seconds": full_seconds, "methods_without_measurement": missing,
+            "full_seconds": full_seconds, "full_cpu_seconds": full_cpu if cpu_known else None,
+            "methods_without_measurement": missing,
             "cells_without_size": unknown}
 
 
@@ -335,6 +367,8 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
     """The grid section of the README (module docstring)."""
     limits = sorted({r.get("limit") for r in runs if r.get("limit") is not None})
     threads = sorted({r.get("threads") for r in runs if r.get("threads") is not None})
+    loads = [v for r in runs for key in ("load_average_start", "load_average_end")
+             for v in (r.get(key) or [])[:1]]
     commits = list(dict.fromkeys(r.get("git_commit") for r in runs if r.get("git_commit")))
     sizes = [e["num_pairs"] for e in table]
     complete = all(e["num_pairs"] >= min(params.full_limit, int(_size(cells_info, e["cell"])))
@@ -349,15 +383,19 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
                f"{sum(sizes)} rows in all"
                + (f"; {', '.join(str(t) for t in threads)} thread(s)" if threads else "")
                + (f"; commit {', '.join('`' + c[:12] + '`' for c in commits)}" if commits else "")
+               + (f"; 1-minute load average {min(loads):.1f}-{max(loads):.1f} on "
+                  f"{runs[-1].get('machine', {}).get('usable_cores', '?')} cores at the starts and "
+                  "ends of the runs" if loads else "")
                + ". Queries turned by a random yaw about the map's vertical (`uppnet-data grid`). "
                "RR: RE < 5 deg and TE < 2 m over all pairs; TE and RE: means over the registered "
                "pairs; IR: correspondences within 0.6 m under the ground truth; s/pair: what a "
                "row cost the run (`run_s`).")
     out += ["", "### Range x hop", ""]
     out += _table(("cell", "method", "pairs", "of", "rho_s", "rho_p", "RR (%)", "TE (m)",
-                   "RE (deg)", "IR (%)", "s/pair"),
+                   "RE (deg)", "IR (%)", "s/pair", "CPU s/pair"),
                   [[e["cell"], e["method"], str(e["num_positives"]), _size(cells_info, e["cell"]),
-                    *_metric_cells(e), _fmt(e["run_s_mean"], 2)] for e in table], text_columns=2)
+                    *_metric_cells(e), _fmt(e["run_s_mean"], 2), _fmt(e.get("run_cpu_s_mean"), 2)]
+                   for e in table], text_columns=2)
 
     ablation = [e for e in table if e["cell"] == params.ablation_cell.name
                 and e["method"] in ABLATION_ROWS]
@@ -366,10 +404,11 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
         out += ["", f"### Ablations at range {params.ablation_cell.range_} / hop "
                     f"{params.ablation_cell.hop}", ""]
         out += _table(("method", "what changes", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
-                       "s/pair"),
+                       "s/pair", "CPU s/pair"),
                       [[e["method"], ABLATION_ROWS[e["method"]], str(e["num_positives"]),
                         _fmt(e["rr"], 1, 100.0), _fmt(e["te_m"]), _fmt(e["re_deg"]),
-                        _fmt(e["ir"], 1, 100.0), _fmt(e["run_s_mean"], 2)] for e in ablation],
+                        _fmt(e["ir"], 1, 100.0), _fmt(e["run_s_mean"], 2),
+                        _fmt(e.get("run_cpu_s_mean"), 2)] for e in ablation],
                       text_columns=2)
         onnx = [e for e in ablation if e["method"] in (MAIN_ROW, "uppnet_onnx_k4")]
         stages = {e["method"]: stage_medians(rows[(e["cell"], e["method"])]) for e in onnx}
@@ -408,15 +447,21 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
 
     cost = cost_estimate(table, cells_info, params)
     out += ["", "### Compute cost", ""]
-    out += _table(("method", "rows", "seconds", "s/pair"),
-                  [[m, str(v["rows"]), _fmt(v["seconds"], 0), _fmt(v["mean_s"], 2)]
+    out += _table(("method", "rows", "wall s", "wall s/pair", "CPU s", "CPU s/pair"),
+                  [[m, str(v["rows"]), _fmt(v["seconds"], 0), _fmt(v["mean_s"], 2),
+                    _fmt(v["cpu_seconds"] if v["cpu_rows"] else None, 0), _fmt(v["mean_cpu_s"], 2)]
                    for m, v in sorted(cost["per_method"].items(), key=lambda kv: _method_order(kv[0]))])
     pairs = sum(c["pairs"] for c in cost["full_cells"])
     measured_methods = [m for m in cost["full_methods"] if m not in cost["methods_without_measurement"]]
     out += ["", f"The full run ({', '.join(measured_methods)} on all {len(paper_cells())} cells, "
                 f"at most {params.full_limit} pairs each: {pairs} pairs per method) would take "
-                f"about {cost['full_seconds'] / 3600.0:.1f} h of one core at the measured "
-                "seconds per pair (a cell not measured for a method takes that method's mean)"
+                f"about {cost['full_seconds'] / 3600.0:.1f} h at the wall-clock seconds per pair "
+                "measured here"
+            + (f" and {cost['full_cpu_seconds'] / 3600.0:.1f} h of CPU time (what one idle core "
+               "would take)" if cost["full_cpu_seconds"] is not None else "")
+            + " (a cell not measured for a method takes that method's mean; the measured rows "
+              "rarely share a map, so each carries its map's preparation, which 50 pairs per cell "
+              "would share: an upper bound)"
             + (f"; not measured, so not counted: {', '.join(cost['methods_without_measurement'])}"
                if cost["methods_without_measurement"] else "") + "."]
 
