@@ -84,7 +84,7 @@ def test_report_tables_have_the_exact_values(grid_out: Path):
     assert "| uppnet_onnx | mid (70%-85%) | 2 | 100.0 | 0.400 | 1.000 | 20.0 |" in lines
     assert "| uppnet_onnx | high (> 85%) | 2 | 50.0 | 0.400 | 1.000 | 20.0 |" in lines
     # ablation and runtime at range 500 / hop 25
-    assert "| uppnet_onnx_k4 | k = 4 | 2 | 50.0 | 1.000 | 2.000 | 40.0 | 3.00 | 1.50 |" in lines
+    assert "| uppnet_onnx_k4 | k = 4 | 2 | 50.0 | 1.000 | 2.000 | 40.0 | 3.00 | 1.50 | 78.5 |" in lines
     assert "| map_index | 5.000 | - |" in lines
     assert "| backbone | 0.200 | - |" in lines
     assert "| point_matching | 1.500 | - |" in lines

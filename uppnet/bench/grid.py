@@ -55,6 +55,12 @@ ABLATION_ROWS = {  # method -> what it changes, for the ablation table
     "uppnet_onnx_k4": "k = 4",
     "uppnet_onnx_k32": "k = 32",
 }
+# The paper's RR (%) of the same rows on real KITTI-UPP at range 500 / hop 25 (its tables
+# "Ablation study on k-nearest-neighbors, submap proposal and structured matching" and
+# "compatibility matrix of score and similarity"), printed beside ours for reference.
+PAPER_ABLATION_RR = {"uppnet_onnx": 82.5, "uppnet_onnx_no_submap": 80.0,
+                     "uppnet_onnx_no_structured": 74.5, "uppnet_onnx_count": 81.1,
+                     "uppnet_onnx_k1": 65.5, "uppnet_onnx_k4": 78.5, "uppnet_onnx_k32": 81.5}
 # Stages of the runtime table (the runtime's stopwatch names), in pipeline order.
 RUNTIME_STAGES = ("map_index", "level", "pyramid", "backbone", "submaps", "attention", "proposal",
                   "super_matching", "point_matching", "ransac", "refine", "verify")
@@ -402,13 +408,16 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
     if ablation:
         ablation.sort(key=lambda e: list(ABLATION_ROWS).index(e["method"]))
         out += ["", f"### Ablations at range {params.ablation_cell.range_} / hop "
-                    f"{params.ablation_cell.hop}", ""]
+                    f"{params.ablation_cell.hop}", "",
+                "(paper RR: the paper's rows on real KITTI-UPP, for reference; its "
+                "structured-matching rows switch both levels together here)", ""]
         out += _table(("method", "what changes", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
-                       "s/pair", "CPU s/pair"),
+                       "s/pair", "CPU s/pair", "paper RR (%)"),
                       [[e["method"], ABLATION_ROWS[e["method"]], str(e["num_positives"]),
                         _fmt(e["rr"], 1, 100.0), _fmt(e["te_m"]), _fmt(e["re_deg"]),
                         _fmt(e["ir"], 1, 100.0), _fmt(e["run_s_mean"], 2),
-                        _fmt(e.get("run_cpu_s_mean"), 2)] for e in ablation],
+                        _fmt(e.get("run_cpu_s_mean"), 2),
+                        _fmt(PAPER_ABLATION_RR.get(e["method"]), 1)] for e in ablation],
                       text_columns=2)
         onnx = [e for e in ablation if e["method"] in (MAIN_ROW, "uppnet_onnx_k4")]
         stages = {e["method"]: stage_medians(rows[(e["cell"], e["method"])]) for e in onnx}
@@ -424,6 +433,8 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
             classical = [e for e in table if e["cell"] == params.ablation_cell.name
                          and e["method"] in CLASSICAL_ROWS]
             out += _table(("stage",) + tuple(stages), lines)
+            out += ["", "(The paper's runtime table, on a GPU: 1.03 s per pair with k = 4, 2.28 s "
+                        "with k = 16.)"]
             if classical:
                 out += ["", "Classical rows there, median cold seconds per pair: " + ", ".join(
                     f"{e['method']} {_fmt(e['latency_cold_median_s'], 2)}" for e in classical) + "."]
