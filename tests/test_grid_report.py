@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from uppnet.bench.grid import (README_END, README_START, GridParams, cost_estimate, grid_report,
-                               load_grid_rows, spread_order, summarize_grid)
+from uppnet.bench.grid import (README_END, README_START, GridParams, ablation_table, cost_estimate,
+                               grid_report, load_grid_rows, spread_order, summarize_grid)
+from uppnet.data.grid import GridCell
 from uppnet.bench.cli import main as bench_main
 from uppnet_runtime.errors import UppnetError
 
@@ -85,6 +86,7 @@ def test_report_tables_have_the_exact_values(grid_out: Path):
     assert "| uppnet_onnx | high (> 85%) | 2 | 50.0 | 0.400 | 1.000 | 20.0 |" in lines
     # ablation and runtime at range 500 / hop 25
     assert "| uppnet_onnx_k4 | k = 4 | 2 | 50.0 | 1.000 | 2.000 | 40.0 | 3.00 | 1.50 | 78.5 |" in lines
+    assert "On the 2 pairs every row below has run" in markdown
     assert "| map_index | 5.000 | - |" in lines
     assert "| backbone | 0.200 | - |" in lines
     assert "| point_matching | 1.500 | - |" in lines
@@ -128,6 +130,18 @@ def test_report_cli_and_bad_input(grid_out: Path, tmp_path: Path, capsys):
     assert "no grid rows here" in capsys.readouterr().err
     with pytest.raises(UppnetError):
         load_grid_rows(tmp_path / "empty")
+
+
+def test_ablation_rows_compare_on_common_pairs(grid_out: Path):
+    extra = _row("uppnet_onnx", "r500_h25", 7, False, 40.0, 9.0, 0.0, 11.0, 12.0, 6.0)
+    with (grid_out / "r500_h25" / "uppnet_onnx.jsonl").open("a") as handle:
+        handle.write(json.dumps(extra) + "\n")
+    table = ablation_table(load_grid_rows(grid_out), GridCell(500, 25))
+    assert [(e["method"], e["num_pairs"], e["rr"]) for e in table] == [
+        ("uppnet_onnx", 2, 1.0), ("uppnet_onnx_k4", 2, 0.5)]
+    main = [e for e in summarize_grid(load_grid_rows(grid_out))
+            if e["cell"] == "r500_h25" and e["method"] == "uppnet_onnx"]
+    assert main[0]["num_pairs"] == 3 and main[0]["rr"] == pytest.approx(2 / 3)
 
 
 def test_cost_without_sizes_assumes_the_full_limit(grid_out: Path):

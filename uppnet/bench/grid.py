@@ -247,6 +247,26 @@ def overlap_groups(rows: Sequence[dict], bounds: tuple[float, float]) -> list[tu
     return groups
 
 
+def ablation_table(rows: dict[tuple[str, str], list[dict]], cell: GridCell) -> list[dict]:
+    """The ablation rows of ``cell`` (``ABLATION_ROWS`` order), each summarised over the pairs
+    that all of them have run, so they compare on the same pairs; [] when none shares a pair."""
+    present = [m for m in ABLATION_ROWS if (cell.name, m) in rows]
+    if not present:
+        return []
+    common = set.intersection(*({r["pair_id"] for r in rows[(cell.name, m)]} for m in present))
+    if not common:
+        return []
+    table = []
+    for method in present:
+        group = [r for r in rows[(cell.name, method)] if r["pair_id"] in common]
+        run_s = [r["run_s"] for r in group if r.get("run_s") is not None]
+        cpu_s = [r["run_cpu_s"] for r in group if r.get("run_cpu_s") is not None]
+        table.append({"cell": cell.name, "method": method, **summarize_rows(group),
+                      "run_s_mean": float(np.mean(run_s)) if run_s else None,
+                      "run_cpu_s_mean": float(np.mean(cpu_s)) if cpu_s else None})
+    return table
+
+
 def stage_medians(rows: Sequence[dict]) -> dict[str, float]:
     """Median seconds per runtime stage over rows (a stage a row lacks counts 0 there: e.g.
     ``refine`` runs only on registered pairs); ``map_index`` from the rows that built their map."""
@@ -403,14 +423,13 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
                     *_metric_cells(e), _fmt(e["run_s_mean"], 2), _fmt(e.get("run_cpu_s_mean"), 2)]
                    for e in table], text_columns=2)
 
-    ablation = [e for e in table if e["cell"] == params.ablation_cell.name
-                and e["method"] in ABLATION_ROWS]
+    ablation = ablation_table(rows, params.ablation_cell)
     if ablation:
-        ablation.sort(key=lambda e: list(ABLATION_ROWS).index(e["method"]))
         out += ["", f"### Ablations at range {params.ablation_cell.range_} / hop "
                     f"{params.ablation_cell.hop}", "",
-                "(paper RR: the paper's rows on real KITTI-UPP, for reference; its "
-                "structured-matching rows switch both levels together here)", ""]
+                f"On the {ablation[0]['num_pairs']} pairs every row below has run (paper RR: the "
+                "paper's rows on real KITTI-UPP, for reference; its structured-matching rows "
+                "switch both levels together here).", ""]
         out += _table(("method", "what changes", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
                        "s/pair", "CPU s/pair", "paper RR (%)"),
                       [[e["method"], ABLATION_ROWS[e["method"]], str(e["num_positives"]),
