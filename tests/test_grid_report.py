@@ -111,7 +111,7 @@ def test_report_tables_have_the_exact_values(grid_out: Path):
     assert (grid_out / "rr_vs_rho_p.png").stat().st_size > 1000
     assert (grid_out / "rr_vs_rho_s.png").stat().st_size > 1000
     text = readme.read_text()
-    assert text.startswith(f"# x\n\nbefore\n{README_START}\n## Results on the range x hop grid")
+    assert text.startswith(f"# x\n\nbefore\n{README_START}\n### Results on the range x hop grid")
     assert text.endswith(f"{README_END}\nafter\n") and "old text" not in text
     assert "![rr_vs_rho_p](results/grid/rr_vs_rho_p.png)" in text
     summary = json.loads((grid_out / "grid.json").read_text())

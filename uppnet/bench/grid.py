@@ -399,7 +399,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
     sizes = [e["num_pairs"] for e in table]
     complete = all(e["num_pairs"] >= min(params.full_limit, int(_size(cells_info, e["cell"])))
                    for e in table if _size(cells_info, e["cell"]) != "-")
-    out = ["## Results on the range x hop grid", ""]
+    out = ["### Results on the range x hop grid", ""]
     status = "complete" if complete and len({e["cell"] for e in table}) == len(paper_cells()) \
         else "partial"
     out.append(f"**{status.capitalize()} run**: {len({e['cell'] for e in table})} of "
@@ -416,7 +416,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
                "RR: RE < 5 deg and TE < 2 m over all pairs; TE and RE: means over the registered "
                "pairs; IR: correspondences within 0.6 m under the ground truth; s/pair: what a "
                "row cost the run (`run_s`).")
-    out += ["", "### Range x hop", ""]
+    out += ["", "#### Range x hop", ""]
     out += _table(("cell", "method", "pairs", "of", "rho_s", "rho_p", "RR (%)", "TE (m)",
                    "RE (deg)", "IR (%)", "s/pair", "CPU s/pair"),
                   [[e["cell"], e["method"], str(e["num_positives"]), _size(cells_info, e["cell"]),
@@ -425,7 +425,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
 
     ablation = ablation_table(rows, params.ablation_cell)
     if ablation:
-        out += ["", f"### Ablations at range {params.ablation_cell.range_} / hop "
+        out += ["", f"#### Ablations at range {params.ablation_cell.range_} / hop "
                     f"{params.ablation_cell.hop}", "",
                 f"On the {ablation[0]['num_pairs']} pairs every row below has run (paper RR: the "
                 "paper's rows on real KITTI-UPP, for reference; its structured-matching rows "
@@ -460,7 +460,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
 
     overlap_rows = {m: r for (c, m), r in rows.items() if c == params.overlap_cell.name}
     if overlap_rows:
-        out += ["", f"### Overlap groups at range {params.overlap_cell.range_} / hop "
+        out += ["", f"#### Overlap groups at range {params.overlap_cell.range_} / hop "
                     f"{params.overlap_cell.hop}", ""]
         lines = []
         for method in sorted(overlap_rows, key=_method_order):
@@ -476,7 +476,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
                       lines, text_columns=2)
 
     cost = cost_estimate(table, cells_info, params)
-    out += ["", "### Compute cost", ""]
+    out += ["", "#### Compute cost", ""]
     out += _table(("method", "rows", "wall s", "wall s/pair", "CPU s", "CPU s/pair"),
                   [[m, str(v["rows"]), _fmt(v["seconds"], 0), _fmt(v["mean_s"], 2),
                     _fmt(v["cpu_seconds"] if v["cpu_rows"] else None, 0), _fmt(v["mean_cpu_s"], 2)]
@@ -497,7 +497,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
 
     checks = targets_check(table, params)
     if checks:
-        out += ["", "### Targets", ""]
+        out += ["", "#### Targets", ""]
         out += _table(("target", "pairs", "value (%)", "reference (%)", "met"),
                       [[c["what"], "-" if c["pairs"] is None else str(c["pairs"]),
                         _fmt(c["value"], 1, 100.0), _fmt(c.get("reference"), 1, 100.0),
