@@ -520,12 +520,18 @@ def plot_rr_against(table: Sequence[dict], key: str, fixed: str, value: int, pat
 
     plt = _pyplot()
     figure, axis = plt.subplots(figsize=(5.5, 4.0))
-    chosen = [e for e in table if e[fixed] == value and e[key] is not None]
+    varied = "hop" if fixed == "range" else "range"
+    chosen = [e for e in table if e[fixed] == value and e[key] is not None
+              and e["method"] in (MAIN_ROW,) + CLASSICAL_ROWS]
     for method in sorted({e["method"] for e in chosen}, key=_method_order):
-        points = sorted((e[key], 100.0 * e["rr"], e["num_positives"]) for e in chosen
+        points = sorted((e[key], 100.0 * e["rr"], e[varied]) for e in chosen
                         if e["method"] == method)
         axis.plot([p[0] for p in points], [p[1] for p in points], marker="o", label=method)
-    axis.set_xlabel(f"mean {key.replace('_', ' ')} of the cell")
+    for x in sorted({(e[key], e[varied], e["num_positives"]) for e in chosen
+                     if e["method"] == MAIN_ROW}):
+        axis.annotate(f"{varied} {x[1]} ({x[2]} pairs)", (x[0], 2.0), fontsize=6, rotation=90,
+                      ha="center", va="bottom", color="0.4")
+    axis.set_xlabel(rf"mean $\rho_{key[-1]}$ of the cell")
     axis.set_ylabel("RR (%)")
     axis.set_ylim(-2, 102)
     axis.set_title(title, fontsize=9)
