@@ -443,8 +443,9 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
         names = [s for s in RUNTIME_STAGES if any(s in v for v in stages.values())]
         if names:
             out += ["", f"Runtime at range {params.ablation_cell.range_} / hop "
-                        f"{params.ablation_cell.hop} (median seconds per stage; `map_index` once "
-                        "per map, the rest per query):", ""]
+                        f"{params.ablation_cell.hop} (median wall-clock seconds per stage, on the "
+                        "machine and load stated above; `map_index` once per map, the rest per "
+                        "query):", ""]
             lines = [[stage] + [_fmt(stages[m].get(stage), 3) for m in stages] for stage in names]
             lines.append(["query total (cached map)"] + [
                 _fmt(next(e for e in onnx if e["method"] == m)["latency_cached_median_s"], 2)
