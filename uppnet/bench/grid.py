@@ -127,7 +127,10 @@ def grid_pairs(grid: Path, cell: GridCell, limit: int | None) -> tuple[list, int
 def _write_cells(grid: Path, out: Path, cells: Sequence[GridCell]) -> dict:
     """Update OUT/cells.json with the planned size of every cell and the built ones' sizes."""
     path = out / CELLS_FILE
-    known = json.loads(path.read_text()) if path.is_file() else {}
+    try:
+        known = json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError:
+        known = {}  # rebuilt below from the plan and the indexes
     plan_path = Path(grid) / PLAN_FILE
     if plan_path.is_file():
         for name, entry in json.loads(plan_path.read_text())["cells"].items():
@@ -141,7 +144,9 @@ def _write_cells(grid: Path, out: Path, cells: Sequence[GridCell]) -> dict:
                                                    built_pairs=len(lines),
                                                    index=_relative(index))
     out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
+    temp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    temp.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
+    os.replace(temp, path)  # runs in parallel never read a half-written file
     return known
 
 
