@@ -532,7 +532,10 @@ def plot_rr_against(table: Sequence[dict], key: str, fixed: str, value: int, pat
     for method in sorted({e["method"] for e in chosen}, key=_method_order):
         points = sorted((e[key], 100.0 * e["rr"], e[varied]) for e in chosen
                         if e["method"] == method)
-        axis.plot([p[0] for p in points], [p[1] for p in points], marker="o", label=method)
+        main = method == MAIN_ROW  # drawn on top, solid; the classical rows dashed beneath
+        axis.plot([p[0] for p in points], [p[1] for p in points], marker="o" if main else "s",
+                  linestyle="-" if main else "--", linewidth=2.2 if main else 1.0,
+                  markersize=6 if main else 4, zorder=3 if main else 2, label=method)
     for x in sorted({(e[key], e[varied], e["num_positives"]) for e in chosen
                      if e["method"] == MAIN_ROW}):
         axis.annotate(f"{varied} {x[1]} ({x[2]} pairs)", (x[0], 2.0), fontsize=6, rotation=90,
