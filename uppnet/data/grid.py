@@ -215,8 +215,10 @@ def plan_grid(root: Path, out: Path, cells: list[GridCell],
         planned[cell.name] = {"range": cell.range_, "hop": cell.hop,
                               "pairs": int(sum(counts.values())), "per_sequence": counts}
     path = Path(out) / PLAN_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps({"sequences": present, "cells": planned}, indent=1) + "\n")
+    text = json.dumps({"sequences": present, "cells": planned}, indent=1) + "\n"
+    if not path.is_file() or path.read_text() != text:  # a finished grid is left as it is
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, text)
     return path
 
 
