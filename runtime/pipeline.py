@@ -29,6 +29,7 @@ from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_fra
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval, build_index,
                                       check_writable, load_index)
+from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -103,23 +104,42 @@ class Registrar:
         threads: onnxruntime intra-op threads and tree-query workers; None = all cores.
         icp: settings of the final ICP. search: the adaptive search over the ranked submaps
             (used unless a call gives ``topk``, the fixed mode).
+        criteria: the matching stages' runtime settings (Sinkhorn tolerance, super point cap,
+            structured matching score).
+        matching: fields of the model config's matching section to change for this Registrar,
+            e.g. ``{"super_topk": 4, "point_topk": 4}`` (the candidates per query element, the
+            paper's KNN ablation); only values the runtime applies after the learned blocks
+            belong here, the graphs are unchanged. None: the manifest's values.
 
     Raises:
-        UppnetError: a bad model folder (one line naming the file).
+        UppnetError: a bad model folder (one line naming the file), a field ``matching`` does not
+            know.
     """
 
     def __init__(self, model_dir: str | Path, threads: int | None = None,
-                 icp: IcpCriteria = IcpCriteria(), search: SearchCriteria = SearchCriteria()):
+                 icp: IcpCriteria = IcpCriteria(), search: SearchCriteria = SearchCriteria(),
+                 criteria: MatchingCriteria = MatchingCriteria(),
+                 matching: dict | None = None):
         self.manifest: Manifest = load_model_dir(model_dir)
         self.threads = default_threads() if threads is None else threads
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
         self.icp = icp
         self.search = search
+        self.criteria = criteria
+        self._config = self.manifest.config
+        if matching:
+            known = set(self._config.matching.__dataclass_fields__)
+            unknown = sorted(set(matching) - known)
+            if unknown:
+                raise UppnetError(f"Registrar: unknown matching fields {unknown} (known: "
+                                  f"{', '.join(sorted(known))})")
+            self._config = self._config.replace(**matching)
         self._fingerprint = self.manifest.fingerprint()
 
     @property
     def config(self) -> ModelConfig:
-        return self.manifest.config
+        """The manifest's config with the ``matching`` changes this Registrar was given."""
+        return self._config
 
     @property
     def model_dir(self) -> Path:
@@ -327,7 +347,7 @@ class Registrar:
 
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
-                              stopwatch=stopwatch, caller="register",
+                              stopwatch=stopwatch, caller="register", criteria=self.criteria,
                               search=self.search if search is None else search, settled=settle,
                               submaps=submaps)
         if not rounds or rounds[-1].tried != len(pair.candidates):
