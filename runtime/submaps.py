@@ -124,12 +124,8 @@ def tile_submaps(map_super_points: np.ndarray, query_points: np.ndarray, overlap
     if not 0.0 <= overlap < 1.0:
         raise UppnetError(f"tile_submaps: overlap must be in [0, 1), got {overlap}")
     half_size = query_half_size(query_points, extent_quantile)
-    stride = 2.0 * half_size * (1.0 - overlap)
     xy = map_super_points[:, :2].astype(np.float64)
-    low, high = xy.min(axis=0), xy.max(axis=0)
-    xs = _axis_centres(low[0], high[0], half_size, stride)
-    ys = _axis_centres(low[1], high[1], half_size, stride)
-    centers = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    centers = _grid_centres(xy, half_size, overlap)
 
     num_super = map_super_points.shape[0]
     inside = np.max(np.abs(xy[None, :, :] - centers[:, None, :]), axis=2) <= half_size  # (S, M)
@@ -143,6 +139,16 @@ def tile_submaps(map_super_points: np.ndarray, query_points: np.ndarray, overlap
     members[rows, np.arange(rows.size) - starts[rows]] = cols
     return Submaps(centers=centers, half_size=half_size, members=members,
                    mask=members < num_super)
+
+
+def _grid_centres(xy: np.ndarray, half_size: float, overlap: float) -> np.ndarray:
+    """(S, 2) float64 centres of the square tiles of half-size v covering (M, 2) ``xy``, spaced
+    2 v (1 - overlap) apart on both axes."""
+    stride = 2.0 * half_size * (1.0 - overlap)
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    xs = _axis_centres(low[0], high[0], half_size, stride)
+    ys = _axis_centres(low[1], high[1], half_size, stride)
+    return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
 
 
 def tile_at_half_size(map_super_points: np.ndarray, half_size: float,
@@ -163,12 +169,8 @@ def tile_at_half_size(map_super_points: np.ndarray, half_size: float,
         raise UppnetError(f"tile_at_half_size: half_size must be positive, got {half_size}")
     if not 0.0 <= overlap < 1.0:
         raise UppnetError(f"tile_at_half_size: overlap must be in [0, 1), got {overlap}")
-    stride = 2.0 * half_size * (1.0 - overlap)
     xy = map_super_points[:, :2].astype(np.float64)
-    low, high = xy.min(axis=0), xy.max(axis=0)
-    xs = _axis_centres(low[0], high[0], half_size, stride)
-    ys = _axis_centres(low[1], high[1], half_size, stride)
-    centers = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    centers = _grid_centres(xy, half_size, overlap)
     found = cKDTree(xy).query_ball_point(centers, r=half_size, p=np.inf)
     lists = [np.sort(np.asarray(item, dtype=np.int64)) for item in found]
     # the tree's test is d <= r, as tile_submaps'; recheck in the same float64 arithmetic

@@ -33,6 +33,7 @@ import numpy as np
 
 from uppnet.bench.evaluate import ResultStore, _jsonable, pairs_from_index, run_benchmark, summarize_rows
 from uppnet.bench.proposal import ProposalParams
+from uppnet.bench.report import splice_between
 from uppnet.data.grid import PLAN_FILE, GridCell, paper_cells
 from uppnet_runtime.errors import UppnetError
 
@@ -584,14 +585,3 @@ def grid_report(out: Path, readme: Path | None = None, params: GridParams = Grid
     return document
 
 
-def splice_between(readme: Path, start_marker: str, end_marker: str, markdown: str) -> Path:
-    """Replace the text between two marker lines of ``readme`` with ``markdown``."""
-    readme = Path(readme)
-    if not readme.is_file():
-        raise UppnetError("README not found", readme)
-    text = readme.read_text()
-    start, end = text.find(start_marker), text.find(end_marker)
-    if start < 0 or end < start:
-        raise UppnetError(f"the README lacks the markers {start_marker!r} ... {end_marker!r}", readme)
-    readme.write_text(f"{text[:start + len(start_marker)]}\n{markdown.strip()}\n{text[end:]}")
-    return readme
