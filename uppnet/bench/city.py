@@ -291,11 +291,9 @@ def format_map_row(entry: dict) -> str:
 
 def plot_city(maps: list[dict], path: Path) -> None:
     """RR and recall against area, time, memory and the index's cost against area (PNG)."""
-    import matplotlib
+    from uppnet.bench.report import _pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     area = [entry["area_km2"] for entry in maps]
     figure, axes = plt.subplots(1, 4, figsize=(16, 3.6))
     axes[0].plot(area, [100 * e["summary"]["rr"] for e in maps], "o-", label="RR")
@@ -320,9 +318,7 @@ def plot_city(maps: list[dict], path: Path) -> None:
         axis.minorticks_off()
         axis.set_xlabel("map area (km$^2$)")
         axis.grid(alpha=0.3)
-    figure.tight_layout()
-    figure.savefig(path, dpi=90)
-    plt.close(figure)
+    save_figure(figure, path, dpi=90)
 
 
 def _main(argv: list[str]) -> int:

@@ -33,7 +33,7 @@ import numpy as np
 
 from uppnet.bench.evaluate import ResultStore, _jsonable, pairs_from_index, run_benchmark, summarize_rows
 from uppnet.bench.proposal import ProposalParams
-from uppnet.bench.report import splice_between
+from uppnet.bench.report import save_figure, splice_between
 from uppnet.data.grid import PLAN_FILE, GridCell, paper_cells
 from uppnet_runtime.errors import UppnetError
 
@@ -548,11 +548,7 @@ def plot_rr_against(table: Sequence[dict], key: str, fixed: str, value: int, pat
     axis.grid(alpha=0.3)
     if chosen:
         axis.legend(fontsize=7)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path, dpi=110)
 
 
 def grid_report(out: Path, readme: Path | None = None, params: GridParams = GridParams()) -> dict:
