@@ -246,13 +246,18 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
            min_confidence: float | None = None) -> tuple[bool, float | None, str]:
     """(registered, confidence or None, one-line reason).
 
-    With a calibration: registered when confidence >= ``min_confidence`` (None: the calibration's
-    threshold) and the winner has at least ``pose.min_inliers`` RANSAC inliers; the reason names
-    the evidence that fell below its median on the calibration's positives. Without one: the minimums of ``pose`` (a PoseConfig), the first that fails named.
+    A winner with fewer than ``pose.min_inliers`` RANSAC inliers is never registered. Beyond
+    that, with a calibration: registered when confidence >= ``min_confidence`` (None: the
+    calibration's threshold); the reason names the evidence that fell below its median on the
+    calibration's positives. Without one: the other minimums of ``pose`` (a PoseConfig), the
+    first that fails named.
     """
+    if evidence.inlier_count < pose.min_inliers:      # too few to be a pose, whatever the rest
+        return False, None if calibration is None else calibration.confidence(evidence), (
+            f"not registered: {evidence.inlier_count} RANSAC inliers < min_inliers "
+            f"{pose.min_inliers}")
     if calibration is None:
-        for name, least in (("inlier_count", pose.min_inliers),
-                            ("inlier_ratio", pose.min_inlier_ratio),
+        for name, least in (("inlier_ratio", pose.min_inlier_ratio),
                             ("fitness", pose.min_fitness), ("occupancy", pose.min_occupancy)):
             value = getattr(evidence, name)
             if value < least:
@@ -262,9 +267,6 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
                             f"occupancy {evidence.occupancy:.3f}")
     confidence = calibration.confidence(evidence)
     threshold = calibration.threshold if min_confidence is None else float(min_confidence)
-    if evidence.inlier_count < pose.min_inliers:      # too few to be a pose, whatever the rest
-        return False, confidence, (f"not registered: {evidence.inlier_count} RANSAC inliers < "
-                                   f"min_inliers {pose.min_inliers}")
     summary = (f"{evidence.inlier_count} inliers, fitness {evidence.fitness:.2f}, occupancy "
                f"{evidence.occupancy:.2f}, margin {evidence.margin:.2f}")
     if confidence >= threshold:
