@@ -30,6 +30,9 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --gravity GX,GY,GZ: the scan's gravity (pointing down, scan coordinates), e.g. from an IMU; by
     default both clouds are levelled by their dominant plane (uppnet_runtime.local_frame).
 --assume-upright: no levelling (both clouds' z axes point up).
+--sensor-origin X,Y,Z|none: where the scanner stood in scan coordinates (default 0,0,0, a LiDAR
+    scan's own frame); the verification counts map points the pose puts in the scan's free
+    space. 'none' (a cloud merged from several scans) skips that check.
 --topk K / --max-submaps N: by default the ranked submaps are searched adaptively (the model's
     ``submap_topk`` first, then 3 more per round until the answer is registered, at most N);
     ``--topk K`` matches exactly the K best (uppnet_runtime.submap_proposal.SearchCriteria).
@@ -124,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gravity", type=_gravity, default=None, metavar="GX,GY,GZ",
                         help="gravity in scan coordinates (pointing down, e.g. from an IMU); "
                              "levels the scan instead of its dominant plane")
+    parser.add_argument("--sensor-origin", type=_sensor_origin, default=(0.0, 0.0, 0.0),
+                        metavar="X,Y,Z|none",
+                        help="where the scanner stood, in scan coordinates, for the "
+                             "verification's free-space check (default: the origin, as in a "
+                             "LiDAR scan; 'none' for a cloud merged from several scans)")
     parser.add_argument("--assume-upright", action="store_true",
                         help="do not level the clouds (their z axes already point up)")
     parser.add_argument("--min-confidence", type=_unit_interval, default=None,
@@ -199,11 +207,28 @@ def _gravity(text: str) -> np.ndarray:
     return values
 
 
+def _sensor_origin(text: str) -> tuple[float, float, float] | None:
+    if text.strip().lower() == "none":
+        return None
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(np.isfinite(values)):
+        raise argparse.ArgumentTypeError(f"must be three numbers x,y,z or 'none'; got {text!r}")
+    return values
+
+
 def _unit_interval(text: str) -> float:
     value = float(text)
     if not 0.0 <= value <= 1.0:
         raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
     return value
+
+
+def _scaled(origin: tuple | None, scale: float) -> np.ndarray | None:
+    """The sensor origin in the scaled scan's units (None stays None)."""
+    return None if origin is None else np.asarray(origin, np.float64) * scale
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -239,7 +264,8 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
             use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
             min_confidence=args.min_confidence, level=not args.assume_upright,
-            gravity=args.gravity, map_index=map_index, retrieval_topn=args.retrieval_topn)
+            gravity=args.gravity, map_index=map_index, retrieval_topn=args.retrieval_topn,
+            sensor_origin=_scaled(args.sensor_origin, scale))
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)
 

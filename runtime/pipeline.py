@@ -24,6 +24,7 @@ import numpy as np
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UnusableCloud, UppnetError
+from uppnet_runtime.free_space import FreeSpaceCriteria, ScanRays
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
@@ -106,6 +107,8 @@ class Registrar:
             (used unless a call gives ``topk``, the fixed mode).
         criteria: the matching stages' runtime settings (Sinkhorn tolerance, super point cap,
             structured matching score).
+        free_space: the free-space check of the verification (uppnet_runtime.free_space); None
+            switches it off (no free-space evidence, whatever the sensor).
         matching: fields of the model config's matching section to change for this Registrar,
             e.g. ``{"super_topk": 4, "point_topk": 4}`` (the candidates per query element, the
             paper's KNN ablation); only values the runtime applies after the learned blocks
@@ -119,13 +122,15 @@ class Registrar:
     def __init__(self, model_dir: str | Path, threads: int | None = None,
                  icp: IcpCriteria = IcpCriteria(), search: SearchCriteria = SearchCriteria(),
                  criteria: MatchingCriteria = MatchingCriteria(),
-                 matching: dict | None = None):
+                 matching: dict | None = None,
+                 free_space: FreeSpaceCriteria | None = FreeSpaceCriteria()):
         self.manifest: Manifest = load_model_dir(model_dir)
         self.threads = default_threads() if threads is None else threads
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
         self.icp = icp
         self.search = search
         self.criteria = criteria
+        self.free_space = free_space
         self._config = self.manifest.config
         if matching:
             known = set(self._config.matching.__dataclass_fields__)
@@ -249,13 +254,14 @@ class Registrar:
                  map_cache: MapCache | None = None, min_confidence: float | None = None,
                  level: bool = True, gravity: np.ndarray | None = None,
                  search: SearchCriteria | None = None, map_index: MapIndex | None = None,
-                 retrieval_topn: int | None = None) -> RegistrationResult:
+                 retrieval_topn: int | None = None,
+                 sensor_origin=(0.0, 0.0, 0.0)) -> RegistrationResult:
         """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
 
         Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
         when the pair is registered) and ``map_cache`` (the map's precomputed side; then
         map_points may be None, and when given must be the points the cache was built from);
-        ``map_index`` / ``retrieval_topn`` as ``register_detailed``.
+        ``map_index`` / ``retrieval_topn`` / ``sensor_origin`` as ``register_detailed``.
 
         Returns:
             RegistrationResult (transformation maps query -> map). Timings (s) per stage:
@@ -269,7 +275,8 @@ class Registrar:
                                       refine=refine, map_cache=map_cache,
                                       min_confidence=min_confidence, level=level,
                                       gravity=gravity, search=search, map_index=map_index,
-                                      retrieval_topn=retrieval_topn).result
+                                      retrieval_topn=retrieval_topn,
+                                      sensor_origin=sensor_origin).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           seed: int = 0, topk: int | None = None, use_submaps: bool = True,
@@ -278,13 +285,16 @@ class Registrar:
                           min_confidence: float | None = None, level: bool = True,
                           gravity: np.ndarray | None = None,
                           search: SearchCriteria | None = None, map_index: MapIndex | None = None,
-                          retrieval_topn: int | None = None) -> RegistrationOutcome:
+                          retrieval_topn: int | None = None,
+                          sensor_origin=(0.0, 0.0, 0.0)) -> RegistrationOutcome:
         """``register`` that also returns the coarse transform and the ICP's numbers.
 
         Both clouds run in float32 local frames (``uppnet_runtime.local_frame``) around float64
         origins, levelled by their dominant plane (``level``; the query by ``gravity``, a (3,)
         vector pointing down in query coordinates, when given); the answer is in the caller's
-        frames. ``min_confidence`` overrides the calibration's threshold. Without ``topk`` the
+        frames. ``sensor_origin``: where the scanner stood, (3,) in query coordinates (a LiDAR
+        scan's origin; None: unknown, e.g. a cloud merged from several scans), for the
+        verification's free-space evidence. ``min_confidence`` overrides the calibration's threshold. Without ``topk`` the
         ranked submaps are searched adaptively (``search``, None: the Registrar's): each round's
         winner is refined and verified, and the search stops at the first registered answer.
 
@@ -315,8 +325,15 @@ class Registrar:
         with stopwatch.stage("level"):
             query_frame = make_frame(query64, config.geometry.voxel, level, gravity)
         with stopwatch.stage("pyramid"):
-            query_cloud = prepare_cloud(query_frame.to_local(query64).astype(np.float32), config,
+            query_local = query_frame.to_local(query64)
+            query_cloud = prepare_cloud(query_local.astype(np.float32), config,
                                         workers=self.threads)
+        rays = None
+        if sensor_origin is not None and self.free_space is not None:
+            with stopwatch.stage("verify"):
+                rays = ScanRays.build(query_local, query_frame.to_local(
+                    np.asarray(sensor_origin, np.float64).reshape(1, 3))[0],
+                    config.geometry.voxel, self.free_space)
         frames = (map_frame, query_frame)
         constraint, weakest = translation_constraint(
             map_normals(query_cloud.points, config, self.icp))
@@ -342,7 +359,7 @@ class Registrar:
 
         def settle(pair: PairRegistration) -> bool:
             rounds.append(self._decide_round(map_cache, query_cloud, pair, frames, refine,
-                                             refined, min_confidence, stopwatch))
+                                             refined, min_confidence, stopwatch, rays))
             return rounds[-1].registered
 
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
@@ -365,7 +382,7 @@ class Registrar:
 
     def _decide_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
                       frames: tuple, refine: bool, refined: dict, min_confidence: float | None,
-                      stopwatch: Stopwatch) -> SearchRound:
+                      stopwatch: Stopwatch, rays: ScanRays | None = None) -> SearchRound:
         """The winner of ``pair`` refined (once per winning submap, kept in ``refined``) and
         verified: one SearchRound."""
         chosen = pair.chosen
@@ -380,7 +397,7 @@ class Registrar:
         with stopwatch.stage("verify"):
             registered, confidence, reason, evidence = verify_pair(
                 map_cache.verifier, query_cloud.points, pair, transformation,
-                self.manifest.calibration, self.config.pose, min_confidence)
+                self.manifest.calibration, self.config.pose, min_confidence, rays)
         return SearchRound(tried=len(pair.candidates),
                            transformation=between_frames(transformation, *frames),
                            registered=registered, confidence=confidence, reason=reason,

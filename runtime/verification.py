@@ -9,7 +9,9 @@ After RANSAC (and the final ICP) the winner is checked against the whole map:
 * ``occupancy``: the share of the query's occupied coarse voxels that fall on occupied map voxels;
 * ``margin``: how far the winner's inlier count stands above the best candidate that is *far*
   from it (another pose more than ``far_translation`` / ``far_rotation_deg`` away), relative to
-  the winner's count (1.0 when no far alternative exists).
+  the winner's count (1.0 when no far alternative exists);
+* ``free_space_violations``: map points that the pose puts where the scan saw through
+  (``uppnet_runtime.free_space``; None when the scan's sensor position is unknown).
 
 ``Calibration`` turns the evidence into a confidence in [0, 1] with a logistic regression fitted on
 validation positives and negatives (``uppnet.calibrate``) and stored in the model's manifest; the
@@ -25,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.free_space import ScanRays, map_violations
 from uppnet_runtime.metrics import rotation_error_deg
 from uppnet_runtime.se3 import transform_points
 
@@ -54,9 +57,11 @@ class Evidence:
     rmse: float
     occupancy: float
     margin: float
+    free_space_violations: int | None = None
 
     def to_dict(self) -> dict:
-        return {name: (int(value) if isinstance(value, (int, np.integer)) else float(value))
+        return {name: (None if value is None else
+                       int(value) if isinstance(value, (int, np.integer)) else float(value))
                 for name, value in asdict(self).items()}
 
 
@@ -125,21 +130,35 @@ def _far(pose: np.ndarray, other: np.ndarray, criteria: VerificationCriteria, vo
 
 
 # --- the calibrated confidence --------------------------------------------------------------
-def evidence_features(evidence: Evidence) -> np.ndarray:
-    """The logistic model's inputs, (F,) float64 in ``FEATURE_NAMES`` order."""
+FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occupancy", "margin",
+                 "log1p_free_space_violations")
+# the features of calibrations fitted before the free-space check (still read)
+FEATURE_NAMES_V1 = FEATURE_NAMES[:6]
+
+
+def evidence_features(evidence: Evidence, names: tuple[str, ...] = FEATURE_NAMES,
+                      missing_violations: float = 0.0) -> np.ndarray:
+    """The logistic model's inputs, (F,) float64 in ``names`` order (a sub-sequence of
+    FEATURE_NAMES); evidence without free-space violations (sensor unknown) counts
+    ``missing_violations`` of them."""
     rmse = evidence.rmse if math.isfinite(evidence.rmse) else 1.0
-    return np.array([math.log1p(max(evidence.inlier_count, 0)), evidence.inlier_ratio,
-                     evidence.fitness, rmse, evidence.occupancy, evidence.margin], dtype=np.float64)
-
-
-FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occupancy", "margin")
+    violations = evidence.free_space_violations
+    values = {"log1p_inlier_count": math.log1p(max(evidence.inlier_count, 0)),
+              "inlier_ratio": evidence.inlier_ratio, "fitness": evidence.fitness, "rmse": rmse,
+              "occupancy": evidence.occupancy, "margin": evidence.margin,
+              "log1p_free_space_violations": math.log1p(
+                  missing_violations if violations is None else max(violations, 0))}
+    return np.array([values[name] for name in names], dtype=np.float64)
 
 
 @dataclass(frozen=True)
 class Calibration:
     """A logistic regression from evidence features to P(pose right), and the acceptance threshold.
 
-    weights: (F,) per FEATURE_NAMES; bias. threshold: the least confidence that registers.
+    weights: (F,) per ``feature_names`` (FEATURE_NAMES, or FEATURE_NAMES_V1 for calibrations
+    fitted before the free-space check; None: the one with as many names as weights); bias. threshold: the least confidence that registers.
+    Evidence without free-space violations (the scan's sensor unknown) counts as many as the
+    median right pose of the fit (``fitted_on["positive_medians"]``): neither for nor against.
     fitted_on: what it was fitted on (indexes, counts, the false-accept rate, the command).
     feature_ranges: (F,) (least, most) of each feature over the evidence the fit saw; features are
         clipped into it before the regression, so evidence outside what the calibration saw is
@@ -151,24 +170,35 @@ class Calibration:
     weights: tuple[float, ...]
     bias: float
     threshold: float
-    feature_names: tuple[str, ...] = FEATURE_NAMES
+    feature_names: tuple[str, ...] | None = None
     fitted_on: dict = field(default_factory=dict)
     feature_ranges: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self) -> None:
-        if tuple(self.feature_names) != FEATURE_NAMES or len(self.weights) != len(FEATURE_NAMES):
-            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES)}, got "
-                              f"{list(self.feature_names)} with {len(self.weights)} weights")
+        if self.feature_names is None:     # named by the number of weights
+            object.__setattr__(self, "feature_names", FEATURE_NAMES_V1
+                               if len(self.weights) == len(FEATURE_NAMES_V1) else FEATURE_NAMES)
+        names = tuple(self.feature_names)
+        if names not in (FEATURE_NAMES, FEATURE_NAMES_V1) or len(self.weights) != len(names):
+            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES)} (or the first "
+                              f"{len(FEATURE_NAMES_V1)}), got {list(self.feature_names)} with "
+                              f"{len(self.weights)} weights")
         if not 0.0 <= self.threshold <= 1.0:
             raise UppnetError(f"calibration: threshold must be in [0, 1], got {self.threshold}")
         if self.feature_ranges is not None and (
-                len(self.feature_ranges) != len(FEATURE_NAMES)
+                len(self.feature_ranges) != len(names)
                 or any(len(r) != 2 or r[0] > r[1] for r in self.feature_ranges)):
-            raise UppnetError(f"calibration: feature_ranges must hold {len(FEATURE_NAMES)} "
+            raise UppnetError(f"calibration: feature_ranges must hold {len(names)} "
                               "(least, most) pairs")
 
+    def features(self, evidence: Evidence) -> np.ndarray:
+        """(F,) the regression's inputs of ``evidence`` (before clipping)."""
+        typical = self.fitted_on.get("positive_medians", {}).get("free_space_violations")
+        return evidence_features(evidence, tuple(self.feature_names),
+                                 0.0 if typical is None else float(typical))
+
     def confidence(self, evidence: Evidence) -> float:
-        features = evidence_features(evidence)
+        features = self.features(evidence)
         if self.feature_ranges is not None:
             ranges = np.asarray(self.feature_ranges, np.float64)
             features = np.clip(features, ranges[:, 0], ranges[:, 1])
@@ -194,7 +224,8 @@ class Calibration:
         try:
             return cls(weights=tuple(float(w) for w in values["weights"]),
                        bias=float(values["bias"]), threshold=float(values["threshold"]),
-                       feature_names=tuple(values.get("feature_names", FEATURE_NAMES)),
+                       feature_names=None if values.get("feature_names") is None else
+                       tuple(values["feature_names"]),
                        fitted_on=dict(values.get("fitted_on", {})),
                        feature_ranges=None if values.get("feature_ranges") is None else
                        tuple((float(a), float(b)) for a, b in values["feature_ranges"]))
@@ -268,14 +299,19 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
     confidence = calibration.confidence(evidence)
     threshold = calibration.threshold if min_confidence is None else float(min_confidence)
     summary = (f"{evidence.inlier_count} inliers, fitness {evidence.fitness:.2f}, occupancy "
-               f"{evidence.occupancy:.2f}, margin {evidence.margin:.2f}")
+               f"{evidence.occupancy:.2f}, margin {evidence.margin:.2f}"
+               + ("" if evidence.free_space_violations is None else
+                  f", {evidence.free_space_violations} map points in the scan's free space"))
     if confidence >= threshold:
         return True, confidence, f"registered: confidence {confidence:.3f} >= {threshold:.3f} ({summary})"
     medians = calibration.fitted_on.get("positive_medians", {})
+    worse_when_higher = ("rmse", "free_space_violations")
     weak = [name for name, value in evidence.to_dict().items()
-            if name in medians and name != "rmse" and value < medians[name]]
-    if "rmse" in medians and evidence.rmse > medians["rmse"]:
-        weak.append("rmse")
+            if name in medians and value is not None and medians[name] is not None
+            and name not in worse_when_higher and value < medians[name]]
+    weak += [name for name in worse_when_higher
+             if medians.get(name) is not None and getattr(evidence, name) is not None
+             and getattr(evidence, name) > medians[name]]
     detail = f"; weak: {', '.join(weak)}" if weak else ""
     return False, confidence, (f"not registered: confidence {confidence:.3f} < {threshold:.3f} "
                                f"({summary}{detail})")
@@ -295,10 +331,13 @@ def translation_constraint(normals: np.ndarray) -> tuple[float, np.ndarray]:
 
 def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transformation: np.ndarray,
                 calibration: Calibration | None, pose,
-                min_confidence: float | None = None) -> tuple[bool, float | None, str, dict]:
+                min_confidence: float | None = None,
+                rays: ScanRays | None = None) -> tuple[bool, float | None, str, dict]:
     """The decision on a ``PairRegistration``'s winner under ``transformation`` (its refined
     pose, (4, 4), local frames) from its evidence; the runner-up (the candidate with the most
     inliers after the winner) gets its evidence too. query_points: (Q, 3) level-0 query points.
+    rays: the scan's free space in the query's local frame (None: sensor unknown, no
+    free-space evidence).
     Returns (registered, confidence or None, reason, {"winner": ..., "runner_up": ... or None})."""
     candidates = list(pair.candidates)
     poses = [np.asarray(c.ransac.transformation) for c in candidates]
@@ -307,10 +346,12 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
 
     def evidence_of(index: int, pose_matrix: np.ndarray) -> Evidence:
         ransac = candidates[index].ransac
+        violations = None if rays is None else map_violations(
+            rays, verifier.tree, verifier.tree.data, pose_matrix)
         return Evidence(int(ransac.inlier_count), float(ransac.inlier_ratio),
                         *verifier.fit(query_points, pose_matrix),
                         margin_to_far_alternative(index, poses, counts, verifier.criteria,
-                                                  verifier.voxel))
+                                                  verifier.voxel), violations)
 
     evidence = evidence_of(winner, transformation)
     others = [i for i in range(len(candidates)) if i != winner]

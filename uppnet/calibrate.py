@@ -35,8 +35,8 @@ from uppnet_runtime import metrics
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
-from uppnet_runtime.verification import (Calibration, Evidence,
-                                         evidence_features, fit_logistic)
+from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_V1, Calibration,
+                                         Evidence, evidence_features, fit_logistic)
 
 RIGHT_ROTATION_DEG = 5.0
 RIGHT_TRANSLATION_M = 2.0
@@ -111,7 +111,9 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
                 "error": str(exc), "rounds": []}
     rounds = [{"tried": r.tried,
                "right": bool((not record.negative) and pose_is_right(r.transformation, record.T)),
-               "evidence": r.evidence.get("winner")} for r in outcome.rounds]
+               "evidence": r.evidence.get("winner"),
+               "transformation": np.asarray(r.transformation).round(6).tolist()}
+              for r in outcome.rounds]
     return {"key": key, "negative": bool(record.negative), "right": rounds[-1]["right"],
             "evidence": rounds[-1]["evidence"], "rounds": rounds}
 
@@ -169,10 +171,14 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     examples = [example for rounds in per_record for example in rounds]
     evidence = [e for e, _ in examples]
     labels = np.array([right for _, right in examples], dtype=bool)
-    features = np.array([evidence_features(e) for e in evidence])
+    # the free-space feature only when every round has it (older evidence files do not)
+    names = FEATURE_NAMES if all(e.free_space_violations is not None for e in evidence) \
+        else FEATURE_NAMES_V1
+    features = np.array([evidence_features(e, names) for e in evidence])
     weights, bias = fit_logistic(features, labels.astype(np.float64), l2=l2)
     ranges = tuple((float(a), float(b)) for a, b in zip(features.min(axis=0), features.max(axis=0)))
-    draft = Calibration(tuple(float(w) for w in weights), bias, 0.5, feature_ranges=ranges)
+    draft = Calibration(tuple(float(w) for w in weights), bias, 0.5, feature_names=names,
+                        feature_ranges=ranges)
     confidences = np.array([draft.confidence(e) for e in evidence])
     replayed = [[(draft.confidence(e) if e.inlier_count >= min_inliers else 0.0, right)
                  for e, right in rounds] for rounds in per_record]
@@ -180,9 +186,11 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     outcomes = [replay_search(rounds, threshold) for rounds in replayed]
     stops = [next((r["tried"] for r, (c, _) in zip(row.get("rounds") or [], rounds)
                    if c >= threshold), None) for row, rounds in zip(usable, replayed)]
-    names = list(Evidence.__dataclass_fields__)
-    auc = {name: roc_auc([getattr(e, name) * (-1 if name == "rmse" else 1) for e in evidence],
-                         labels) for name in names}
+    names = [name for name in Evidence.__dataclass_fields__
+             if all(getattr(e, name) is not None for e in evidence)]
+    worse_when_higher = ("rmse", "free_space_violations")
+    auc = {name: roc_auc([getattr(e, name) * (-1 if name in worse_when_higher else 1)
+                          for e in evidence], labels) for name in names}
     fitted_on = dict(sources, l2=l2, positives=int(labels.sum()), negatives=int((~labels).sum()),
                      pairs=len(usable), rounds=len(examples),
                      negative_pairs=int(sum(row["negative"] for row in usable)),
@@ -200,7 +208,8 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                      positive_medians={name: float(np.median([getattr(e, name) for e, good in
                                                               zip(evidence, labels) if good]))
                                        for name in names})
-    return Calibration(draft.weights, bias, threshold, fitted_on=fitted_on, feature_ranges=ranges)
+    return Calibration(draft.weights, bias, threshold, feature_names=draft.feature_names,
+                       fitted_on=fitted_on, feature_ranges=ranges)
 
 
 def calibrate_command(argv: list[str]) -> int:

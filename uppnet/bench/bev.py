@@ -32,6 +32,7 @@ from scipy import fft as scipy_fft
 from scipy import ndimage
 
 from uppnet.bench.classical import IcpParams, refine_icp
+from uppnet.bench.method_types import ORIGIN
 from uppnet.bench.method_types import (AcceptanceParams, MethodResult, PreparedMapRegistration,
                                        Stopwatch, params_of)
 from uppnet_runtime.local_frame import rotation_taking
@@ -264,7 +265,7 @@ class BevCorrelativeSearch(PreparedMapRegistration):
 
     # full registration --------------------------------------------------------------------
     def register_prepared(self, prepared: PreparedBevMap, query_points: np.ndarray,
-                          seed: int) -> MethodResult:
+                          seed: int, sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         p = self.bev
         timer = Stopwatch()
         query_points = np.asarray(query_points, dtype=np.float64)

@@ -21,6 +21,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from uppnet.bench.method_types import ORIGIN
 from uppnet.bench.method_types import (AcceptanceParams, MethodResult, PreparedMapRegistration,
                                        Stopwatch, params_of)
 
@@ -198,7 +199,7 @@ class FeatureRegistration(PreparedMapRegistration):
         return prepared
 
     def register_prepared(self, prepared_map: PreparedCloud, query_points: np.ndarray,
-                          seed: int) -> MethodResult:
+                          seed: int, sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         timer = Stopwatch()
         o3d.utility.random.seed(int(seed))
         query = compute_features(query_points, self.features, timer, "query_", build_tree=False)

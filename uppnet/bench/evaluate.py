@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from uppnet.bench.method_types import ALWAYS_ACCEPTED
+from uppnet.bench.method_types import ALWAYS_ACCEPTED, ORIGIN
 from uppnet.bench.methods import Method, supports_map_cache
 from uppnet.bench.proposal import ProposalParams, proposal_row, summarize_proposals
 from uppnet.bench.scores import ScoreParams, score_summary
@@ -76,6 +76,7 @@ class BenchPair:
     hop: int = -1
     negative: bool = False
     labels: dict = field(default_factory=dict)
+    sensor_origin: tuple | None = ORIGIN
 
     def __post_init__(self) -> None:
         if self.negative != (self.T is None):
@@ -358,7 +359,8 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
                 cache[pair.map_key] = entry
             with PeakMemory() as memory:
                 start = time.perf_counter()
-                result = method.register_prepared(entry.prepared, query_points, seed)
+                result = method.register_prepared(entry.prepared, query_points, seed,
+                                                  pair.sensor_origin)
                 query_wall = time.perf_counter() - start
             row["latency_cold_s"] = entry.wall_s + query_wall
             row["latency_cached_s"] = query_wall
@@ -368,7 +370,7 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
         else:
             with PeakMemory() as memory:
                 start = time.perf_counter()
-                result = method.register(map_points, query_points, seed)
+                result = method.register(map_points, query_points, seed, pair.sensor_origin)
                 wall = time.perf_counter() - start
             row["map_cached"] = False
             row["latency_cold_s"] = wall

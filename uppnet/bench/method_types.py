@@ -16,6 +16,9 @@ import numpy as np
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.timing import Stopwatch
 
+# a scan's sensor stands at the origin of its own coordinates
+ORIGIN = (0.0, 0.0, 0.0)
+
 __all__ = ["ALWAYS_ACCEPTED", "AcceptanceParams", "MAP_STAGE_PREFIX", "Method", "MapCachingMethod",
            "MethodResult", "MethodUnavailable", "PreparedMapRegistration", "Stopwatch", "params_of",
            "replace_param"]
@@ -86,8 +89,11 @@ class Method(Protocol):
     name: str
     params: dict
 
-    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
-        """Register (M, 3) float32 ``query_points`` against (N, 3) float32 ``map_points``."""
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
+                 sensor_origin: tuple | None = ORIGIN) -> MethodResult:
+        """Register (M, 3) float32 ``query_points`` against (N, 3) float32 ``map_points``;
+        ``sensor_origin``: where the query's scanner stood (query coordinates; None: unknown),
+        for methods that check free space (the others ignore it)."""
 
 
 @runtime_checkable
@@ -95,7 +101,8 @@ class MapCachingMethod(Method, Protocol):
     def prepare_map(self, map_points: np.ndarray) -> Any:
         """Work that depends on the (N, 3) map only; the returned object is reusable."""
 
-    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int) -> MethodResult:
+    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int,
+                          sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         """Register (M, 3) ``query_points`` against a map returned by :meth:`prepare_map`."""
 
 
@@ -103,10 +110,11 @@ class PreparedMapRegistration:
     """Mixin: ``register`` = ``prepare_map(map, timer)`` then ``register_prepared``, with the
     timings of both halves, for methods whose map work can be done once and reused."""
 
-    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
+                 sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         timer = Stopwatch()
         prepared = self.prepare_map(map_points, timer)
-        result = self.register_prepared(prepared, query_points, seed)
+        result = self.register_prepared(prepared, query_points, seed, sensor_origin)
         result.timings = {**timer.timings, **result.timings}
         return result
 

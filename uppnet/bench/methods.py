@@ -26,6 +26,7 @@ from uppnet_runtime.errors import UppnetError
 
 from uppnet.bench import classical
 from uppnet.bench.bev import BevCorrelativeSearch
+from uppnet.bench.method_types import ORIGIN
 from uppnet.bench.method_types import (MAP_STAGE_PREFIX, MapCachingMethod, Method, MethodResult,
                                        MethodUnavailable, PreparedMapRegistration, params_of,
                                        replace_param)
@@ -96,7 +97,8 @@ class TorchReferenceMethod:
         self.params = {"checkpoint": str(checkpoint), "use_submaps": use_submaps,
                        "use_structured": use_structured, "config": self.config.to_dict()}
 
-    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
+                 sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         import torch
 
         start = time.perf_counter()
@@ -174,12 +176,13 @@ class OnnxRuntimeMethod:
                        "point_topk": config.point_topk,
                        "calibrated": self.registrar.manifest.calibration is not None}
 
-    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int) -> MethodResult:
+    def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
+                 sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         """Cold: the map's index and the query, timed together (what ``register`` does inside)."""
         start = time.perf_counter()
         prepared = self.prepare_map(map_points)
         map_seconds = time.perf_counter() - start
-        result = self.register_prepared(prepared, query_points, seed)
+        result = self.register_prepared(prepared, query_points, seed, sensor_origin)
         result.timings["map_index"] = map_seconds
         result.timings["total_call"] += map_seconds
         return result
@@ -187,11 +190,13 @@ class OnnxRuntimeMethod:
     def prepare_map(self, map_points: np.ndarray) -> Any:
         return self.registrar.index_map(map_points, level=self.level)
 
-    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int) -> MethodResult:
+    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int,
+                          sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         start = time.perf_counter()
         outcome = self.registrar.register_detailed(
             None, query_points, seed=seed, map_cache=prepared_map, topk=self.topk,
-            use_submaps=self.use_submaps, use_structured=self.use_structured, level=self.level)
+            use_submaps=self.use_submaps, use_structured=self.use_structured, level=self.level,
+            sensor_origin=sensor_origin)
         converted = _from_registration_result(outcome.result,
                                               {"total_call": time.perf_counter() - start})
         converted.extra["submaps_tried"] = outcome.submaps_tried

@@ -4,7 +4,8 @@ For every frame i: the query is scan i cropped to ``crop_radius`` metres (ground
 around the sensor, under a random rotation (about all axes, up to ``max_rotation_deg``) and a random
 horizontal offset; the map is the other frames aggregated in the frame-0 Velodyne frame (Velodyne
 pose of frame j = Tr^-1 P_j Tr, read with ``uppnet.data.kitti.KittiSequence``) and voxelised at
-``map_voxel``. Ground truth: map ~= T @ query with T = pose_i @ A^-1, A the applied motion.
+``map_voxel``. Ground truth: map ~= T @ query with T = pose_i @ A^-1, A the applied motion; the
+sensor then stands at A's translation in query coordinates (``BenchPair.sensor_origin``).
 Pairs are built in memory, deterministically from ``seed``.
 
 ``tilted_pairs`` builds the same pairs for the tilt experiment (``uppnet-bench tilt``): the
@@ -96,7 +97,7 @@ def _pair(excerpt: _Excerpt, frame: int, map_points: np.ndarray, query: np.ndarr
         load_query=(lambda q=moved: q), T=truth, map_key=map_key,
         rho_s=spatial_imbalance(map_points, moved), rho_p=point_imbalance(map_points, moved),
         sequence=params.sequence, query_frame=frame, range=len(excerpt.frames) - 1, hop=1,
-        labels=dict(labels or {}))
+        labels=dict(labels or {}), sensor_origin=tuple(float(v) for v in motion[:3, 3]))
 
 
 def real_pairs(root: str | Path, params: RealPairParams = RealPairParams(),
