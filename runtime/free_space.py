@@ -4,9 +4,13 @@ Every return of a LiDAR scan at range r says that the ray from the sensor crosse
 to r. Under a right pose the map's points lie on the scan's returns or behind them (occluded);
 under a wrong pose on a look-alike place (an identical shed elsewhere on the site) the local
 geometry fits, but the map's own surroundings (the next shed, a wall, a tree) stand inside the
-scan's free space. ``free_space_violations`` counts those map points. Classical LiDAR map
-localisers use the same visibility argument (free-space / ray-casting consistency); here it is one
-more number for the calibrated confidence (``uppnet_runtime.verification``).
+scan's free space. The evidence is the share of the map points in directions the scan saw that
+stand in its free space (violations / checked). A count alone does not carry across worlds: map
+foliage (a tree canopy aggregated from many scans) puts 50-260 map points into the free space of a
+right pose in a suburban validation world and 0-20 in an urban one, while the share stays under
+0.6% and 1.5% for right poses there and is 1-40% for wrong ones. Classical LiDAR map localisers
+use the same visibility argument (free-space / ray-casting consistency); here it is one more
+number for the calibrated confidence (``uppnet_runtime.verification``).
 
 The scan's free space is binned by direction from the sensor in the levelled query frame
 (azimuth x elevation bins); a bin's free range is its *nearest* return (conservative: any ray of
@@ -85,16 +89,17 @@ class ScanRays:
         return cls(sensor, unique, np.minimum.reduceat(ranges[order], first),
                    float(ranges.max()), float(voxel), criteria)
 
-    def violations(self, points: np.ndarray) -> int:
-        """How many of (M, 3) points (query frame) stand in the scan's free space."""
+    def violations(self, points: np.ndarray) -> tuple[int, int]:
+        """(violations, checked): how many of (M, 3) points (query frame) stand in the scan's
+        free space, and how many lie in a direction the scan saw (and were checked)."""
         keys, ranges = _direction_bins(np.asarray(points, np.float64) - self.sensor, self.criteria)
         if keys.size == 0:
-            return 0
+            return 0, 0
         position = np.searchsorted(self.keys, keys).clip(max=self.keys.size - 1)
         seen = self.keys[position] == keys
         bound = self.free_range[position[seen]]
         margin = self.criteria.tolerance * self.voxel + self.criteria.relative_tolerance * bound
-        return int(np.count_nonzero(ranges[seen] < bound - margin))
+        return int(np.count_nonzero(ranges[seen] < bound - margin)), int(np.count_nonzero(seen))
 
 
 def _direction_bins(offsets: np.ndarray, criteria: FreeSpaceCriteria
@@ -112,9 +117,10 @@ def _direction_bins(offsets: np.ndarray, criteria: FreeSpaceCriteria
 
 
 def map_violations(rays: ScanRays, map_tree, map_points: np.ndarray,
-                   transformation: np.ndarray) -> int:
-    """``rays.violations`` of the map points within the scan's reach under ``transformation``
-    (4, 4, query frame -> map frame). map_tree: a cKDTree over (N, 3) ``map_points``."""
+                   transformation: np.ndarray) -> tuple[int, int]:
+    """``rays.violations`` (violations, checked) of the map points within the scan's reach under
+    ``transformation`` (4, 4, query frame -> map frame). map_tree: a cKDTree over (N, 3)
+    ``map_points``."""
     transformation = np.asarray(transformation, np.float64)
     rotation, translation = transformation[:3, :3], transformation[:3, 3]
     sensor_in_map = rotation @ rays.sensor + translation
@@ -122,6 +128,6 @@ def map_violations(rays: ScanRays, map_tree, map_points: np.ndarray,
     near = np.asarray(map_tree.query_ball_point(sensor_in_map, reach, return_sorted=False),
                       dtype=np.int64)
     if near.size == 0:
-        return 0
+        return 0, 0
     in_query = (np.asarray(map_points, np.float64)[near] - translation) @ rotation
     return rays.violations(in_query)

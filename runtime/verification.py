@@ -10,8 +10,9 @@ After RANSAC (and the final ICP) the winner is checked against the whole map:
 * ``margin``: how far the winner's inlier count stands above the best candidate that is *far*
   from it (another pose more than ``far_translation`` / ``far_rotation_deg`` away), relative to
   the winner's count (1.0 when no far alternative exists);
-* ``free_space_violations``: map points that the pose puts where the scan saw through
-  (``uppnet_runtime.free_space``; None when the scan's sensor position is unknown).
+* ``free_space_violations`` / ``free_space_checked``: map points that the pose puts where the
+  scan saw through, of the map points in directions the scan saw (``uppnet_runtime.free_space``;
+  None when the scan's sensor position is unknown).
 
 ``Calibration`` turns the evidence into a confidence in [0, 1] with a logistic regression fitted on
 validation positives and negatives (``uppnet.calibrate``) and stored in the model's manifest; the
@@ -58,6 +59,14 @@ class Evidence:
     occupancy: float
     margin: float
     free_space_violations: int | None = None
+    free_space_checked: int | None = None
+
+    @property
+    def free_space_percent(self) -> float | None:
+        """100 x violations / checked (0.0 when nothing was checked; None when not measured)."""
+        if self.free_space_violations is None or self.free_space_checked is None:
+            return None
+        return 100.0 * self.free_space_violations / max(self.free_space_checked, 1)
 
     def to_dict(self) -> dict:
         return {name: (None if value is None else
@@ -131,23 +140,23 @@ def _far(pose: np.ndarray, other: np.ndarray, criteria: VerificationCriteria, vo
 
 # --- the calibrated confidence --------------------------------------------------------------
 FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occupancy", "margin",
-                 "log1p_free_space_violations")
+                 "log1p_free_space_percent")
 # the features of calibrations fitted before the free-space check (still read)
 FEATURE_NAMES_V1 = FEATURE_NAMES[:6]
 
 
 def evidence_features(evidence: Evidence, names: tuple[str, ...] = FEATURE_NAMES,
-                      missing_violations: float = 0.0) -> np.ndarray:
+                      missing_percent: float = 0.0) -> np.ndarray:
     """The logistic model's inputs, (F,) float64 in ``names`` order (a sub-sequence of
-    FEATURE_NAMES); evidence without free-space violations (sensor unknown) counts
-    ``missing_violations`` of them."""
+    FEATURE_NAMES); evidence without the free-space check (sensor unknown) counts
+    ``missing_percent`` per cent of violations."""
     rmse = evidence.rmse if math.isfinite(evidence.rmse) else 1.0
-    violations = evidence.free_space_violations
+    percent = evidence.free_space_percent
     values = {"log1p_inlier_count": math.log1p(max(evidence.inlier_count, 0)),
               "inlier_ratio": evidence.inlier_ratio, "fitness": evidence.fitness, "rmse": rmse,
               "occupancy": evidence.occupancy, "margin": evidence.margin,
-              "log1p_free_space_violations": math.log1p(
-                  missing_violations if violations is None else max(violations, 0))}
+              "log1p_free_space_percent": math.log1p(
+                  missing_percent if percent is None else percent)}
     return np.array([values[name] for name in names], dtype=np.float64)
 
 
@@ -157,8 +166,9 @@ class Calibration:
 
     weights: (F,) per ``feature_names`` (FEATURE_NAMES, or FEATURE_NAMES_V1 for calibrations
     fitted before the free-space check; None: the one with as many names as weights); bias. threshold: the least confidence that registers.
-    Evidence without free-space violations (the scan's sensor unknown) counts as many as the
-    median right pose of the fit (``fitted_on["positive_medians"]``): neither for nor against.
+    Evidence without the free-space check (the scan's sensor unknown) counts the per cent of
+    violations of the median right pose of the fit (``fitted_on["positive_medians"]``): neither
+    for nor against.
     fitted_on: what it was fitted on (indexes, counts, the false-accept rate, the command).
     feature_ranges: (F,) (least, most) of each feature over the evidence the fit saw; features are
         clipped into it before the regression, so evidence outside what the calibration saw is
@@ -193,7 +203,7 @@ class Calibration:
 
     def features(self, evidence: Evidence) -> np.ndarray:
         """(F,) the regression's inputs of ``evidence`` (before clipping)."""
-        typical = self.fitted_on.get("positive_medians", {}).get("free_space_violations")
+        typical = self.fitted_on.get("positive_medians", {}).get("free_space_percent")
         return evidence_features(evidence, tuple(self.feature_names),
                                  0.0 if typical is None else float(typical))
 
@@ -300,18 +310,19 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
     threshold = calibration.threshold if min_confidence is None else float(min_confidence)
     summary = (f"{evidence.inlier_count} inliers, fitness {evidence.fitness:.2f}, occupancy "
                f"{evidence.occupancy:.2f}, margin {evidence.margin:.2f}"
-               + ("" if evidence.free_space_violations is None else
-                  f", {evidence.free_space_violations} map points in the scan's free space"))
+               + ("" if evidence.free_space_percent is None else
+                  f", {evidence.free_space_percent:.1f}% of the map in the scan's free space"))
     if confidence >= threshold:
         return True, confidence, f"registered: confidence {confidence:.3f} >= {threshold:.3f} ({summary})"
     medians = calibration.fitted_on.get("positive_medians", {})
-    worse_when_higher = ("rmse", "free_space_violations")
-    weak = [name for name, value in evidence.to_dict().items()
+    worse_when_higher = ("rmse", "free_space_percent")
+    values = dict(evidence.to_dict(), free_space_percent=evidence.free_space_percent)
+    weak = [name for name, value in values.items()
             if name in medians and value is not None and medians[name] is not None
             and name not in worse_when_higher and value < medians[name]]
     weak += [name for name in worse_when_higher
-             if medians.get(name) is not None and getattr(evidence, name) is not None
-             and getattr(evidence, name) > medians[name]]
+             if medians.get(name) is not None and values[name] is not None
+             and values[name] > medians[name]]
     detail = f"; weak: {', '.join(weak)}" if weak else ""
     return False, confidence, (f"not registered: confidence {confidence:.3f} < {threshold:.3f} "
                                f"({summary}{detail})")
@@ -346,12 +357,12 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
 
     def evidence_of(index: int, pose_matrix: np.ndarray) -> Evidence:
         ransac = candidates[index].ransac
-        violations = None if rays is None else map_violations(
+        free_space = (None, None) if rays is None else map_violations(
             rays, verifier.tree, verifier.tree.data, pose_matrix)
         return Evidence(int(ransac.inlier_count), float(ransac.inlier_ratio),
                         *verifier.fit(query_points, pose_matrix),
                         margin_to_far_alternative(index, poses, counts, verifier.criteria,
-                                                  verifier.voxel), violations)
+                                                  verifier.voxel), *free_space)
 
     evidence = evidence_of(winner, transformation)
     others = [i for i in range(len(candidates)) if i != winner]

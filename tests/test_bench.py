@@ -152,7 +152,7 @@ class _CountingMethod:
     def __init__(self, name: str, offset: float, truths: dict) -> None:
         self.name, self.params, self.offset, self.truths, self.calls = name, {}, offset, truths, 0
 
-    def register(self, map_points, query_points, seed):
+    def register(self, map_points, query_points, seed, sensor_origin=None):
         self.calls += 1
         transformation = self.truths[float(query_points[0, 0])].copy()
         transformation[0, 3] += self.offset
@@ -207,7 +207,7 @@ def test_a_failing_method_counts_as_not_registered(tmp_path):
     class Broken:
         name, params = "broken", {}
 
-        def register(self, map_points, query_points, seed):
+        def register(self, map_points, query_points, seed, sensor_origin=None):
             raise RuntimeError("no features")
 
     pairs, _ = _toy_pairs(2)

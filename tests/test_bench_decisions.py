@@ -171,7 +171,7 @@ class _Fixed:
         self.transformation, self.accepted, self.score = transformation, accepted, score
         self.acceptance_rule, self.score_kind = "test rule", "fitness"
 
-    def register(self, map_points, query_points, seed):
+    def register(self, map_points, query_points, seed, sensor_origin=None):
         return MethodResult(self.transformation, None, {"solve": 0.0},
                             accepted=self.accepted, score=self.score)
 

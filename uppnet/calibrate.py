@@ -186,9 +186,9 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     outcomes = [replay_search(rounds, threshold) for rounds in replayed]
     stops = [next((r["tried"] for r, (c, _) in zip(row.get("rounds") or [], rounds)
                    if c >= threshold), None) for row, rounds in zip(usable, replayed)]
-    names = [name for name in Evidence.__dataclass_fields__
+    names = [name for name in [*Evidence.__dataclass_fields__, "free_space_percent"]
              if all(getattr(e, name) is not None for e in evidence)]
-    worse_when_higher = ("rmse", "free_space_violations")
+    worse_when_higher = ("rmse", "free_space_violations", "free_space_percent")
     auc = {name: roc_auc([getattr(e, name) * (-1 if name in worse_when_higher else 1)
                           for e in evidence], labels) for name in names}
     fitted_on = dict(sources, l2=l2, positives=int(labels.sum()), negatives=int((~labels).sum()),

@@ -360,7 +360,7 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
             with PeakMemory() as memory:
                 start = time.perf_counter()
                 result = method.register_prepared(entry.prepared, query_points, seed,
-                                                  pair.sensor_origin)
+                                                  sensor_origin=pair.sensor_origin)
                 query_wall = time.perf_counter() - start
             row["latency_cold_s"] = entry.wall_s + query_wall
             row["latency_cached_s"] = query_wall
@@ -370,7 +370,8 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
         else:
             with PeakMemory() as memory:
                 start = time.perf_counter()
-                result = method.register(map_points, query_points, seed, pair.sensor_origin)
+                result = method.register(map_points, query_points, seed,
+                                         sensor_origin=pair.sensor_origin)
                 wall = time.perf_counter() - start
             row["map_cached"] = False
             row["latency_cold_s"] = wall
