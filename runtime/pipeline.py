@@ -17,6 +17,7 @@ the query: ``index_map`` computes them once as a ``MapCache`` that many queries 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import numpy as np
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.free_space import FreeSpaceCriteria, ScanRays
+from uppnet_runtime.io import UppnetWarning
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
@@ -334,6 +336,10 @@ class Registrar:
                 rays = ScanRays.build(query_local, query_frame.to_local(
                     np.asarray(sensor_origin, np.float64).reshape(1, 3))[0],
                     config.geometry.voxel, self.free_space)
+            if rays is None:
+                warnings.warn(f"sensor origin {np.round(sensor_origin, 3).tolist()} lies outside "
+                              "the scan's x-y extent: the free-space check is skipped "
+                              "(--sensor-origin)", UppnetWarning, stacklevel=2)
         frames = (map_frame, query_frame)
         constraint, weakest = translation_constraint(
             map_normals(query_cloud.points, config, self.icp))

@@ -104,3 +104,28 @@ def test_infer_refuses_to_overwrite_its_inputs(tmp_path: Path):
         assert result.stderr.strip() == \
             f"error: {scan_file.resolve()}: {flag} would overwrite the SCAN input"
     assert scan_file.read_bytes() == before
+
+
+def test_infer_reports_the_free_space_check_and_can_skip_it(tmp_path: Path):
+    """The example scan is a LiDAR scan (sensor at its origin): under the right pose almost no
+    map point stands in its free space; `--sensor-origin none` switches the check off, an origin
+    outside the scan skips it with a warning, and a malformed one is refused."""
+    _require_shipped_files()
+    env = _torch_free_env(tmp_path)
+    out_json = tmp_path / "result.json"
+    base = [str(MAP_FILE), str(SCAN_FILE), "--json", str(out_json), "--threads", "1"]
+    checked = _infer(base, env)
+    assert checked.returncode == 0, checked.stderr
+    winner = json.loads(out_json.read_text())["evidence"]["winner"]
+    assert winner["free_space_checked"] > 1000
+    assert winner["free_space_violations"] < 0.01 * winner["free_space_checked"]
+    for origin, warned in (("none", False), ("500,0,0", True)):
+        skipped = _infer(base + ["--sensor-origin", origin], env)
+        assert skipped.returncode == 0, skipped.stderr
+        winner = json.loads(out_json.read_text())["evidence"]["winner"]
+        assert winner["free_space_violations"] is None and winner["free_space_checked"] is None
+        assert ("free-space check is skipped" in skipped.stderr) == warned
+    bad = _infer(base + ["--sensor-origin", "1,2"], env)
+    assert bad.returncode == 2
+    assert "--sensor-origin: must be three numbers x,y,z or 'none'" in bad.stderr
+    assert "Traceback" not in bad.stderr
