@@ -248,6 +248,12 @@ def test_real_pairs_have_consistent_ground_truth(kitti_excerpt):
     distances, _ = cKDTree(pair.load_map()).query(transform_points(pair.T, query[::20]))
     assert np.median(distances) < 0.1
     assert pair.rho_p > 1.0
+    # the scanner moved with the scan: T maps its recorded position onto the frame's sensor pose
+    from uppnet.data.kitti import KittiSequence
+
+    sensor_in_map = transform_points(pair.T, np.asarray(pair.sensor_origin)[None])[0]
+    sensor_pose = KittiSequence(kitti_excerpt, "00").velodyne_poses[pair.query_frame]
+    np.testing.assert_allclose(sensor_in_map, sensor_pose[:3, 3], atol=1e-6)
 
 
 def test_cli_missing_index_is_a_one_line_error(tmp_path, capsys):
