@@ -317,9 +317,10 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
     medians = calibration.fitted_on.get("positive_medians", {})
     worse_when_higher = ("rmse", "free_space_percent")
     values = dict(evidence.to_dict(), free_space_percent=evidence.free_space_percent)
+    counts = ("free_space_violations", "free_space_checked")   # the percent speaks for them
     weak = [name for name, value in values.items()
             if name in medians and value is not None and medians[name] is not None
-            and name not in worse_when_higher and value < medians[name]]
+            and name not in worse_when_higher + counts and value < medians[name]]
     weak += [name for name in worse_when_higher
              if medians.get(name) is not None and values[name] is not None
              and values[name] > medians[name]]

@@ -126,3 +126,21 @@ def test_evidence_features_and_calibrations_of_both_versions():
     assert new.confidence(evidence) < 0.5
     assert new.confidence(Evidence(40, 0.05, 0.8, 0.4, 0.8, 0.5, 1, 1000)) > 0.5
     assert Calibration.from_dict(new.to_dict()).feature_names == FEATURE_NAMES
+
+
+def test_the_reason_names_the_free_space_share_not_its_counts():
+    from types import SimpleNamespace
+
+    from uppnet_runtime.verification import decide
+
+    medians = {"inlier_count": 40, "fitness": 0.8, "free_space_violations": 60,
+               "free_space_checked": 20000, "free_space_percent": 0.3}
+    calibration = Calibration(weights=(0, 0, 0, 0, 0, 0, -1.0), bias=0.0, threshold=0.9,
+                              fitted_on={"positive_medians": medians})
+    pose = SimpleNamespace(min_inliers=10)
+    evidence = Evidence(50, 0.05, 0.9, 0.4, 0.9, 0.5, free_space_violations=50,
+                        free_space_checked=1000)              # 5% of a small check
+    registered, confidence, reason = decide(evidence, calibration, pose)
+    assert not registered and confidence == pytest.approx(1 / (1 + math.exp(math.log1p(5.0))))
+    assert "5.0% of the map in the scan's free space" in reason
+    assert reason.endswith("weak: free_space_percent)")
