@@ -85,7 +85,7 @@ def _progress(scans: list[Path]):
                 dynamic_ncols=True)
 
 
-def _scaled_origin(args: argparse.Namespace, scale: float) -> np.ndarray | None:
+def scaled_sensor_origin(args: argparse.Namespace, scale: float) -> np.ndarray | None:
     """``--sensor-origin`` in the scaled scan's units (None: the check is off)."""
     origin = getattr(args, "sensor_origin", (0.0, 0.0, 0.0))
     return None if origin is None else np.asarray(origin, np.float64) * scale
@@ -131,7 +131,7 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
                         min_confidence=args.min_confidence, level=not args.assume_upright,
                         gravity=args.gravity, map_index=map_index,
                         retrieval_topn=getattr(args, "retrieval_topn", None),
-                        sensor_origin=_scaled_origin(args, scale))
+                        sensor_origin=scaled_sensor_origin(args, scale))
             except UppnetError as exc:
                 bad_scans += 1
                 progress.write(f"error: {exc}", file=sys.stderr)

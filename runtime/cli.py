@@ -226,13 +226,8 @@ def _unit_interval(text: str) -> float:
     return value
 
 
-def _scaled(origin: tuple | None, scale: float) -> np.ndarray | None:
-    """The sensor origin in the scaled scan's units (None stays None)."""
-    return None if origin is None else np.asarray(origin, np.float64) * scale
-
-
 def _run(args: argparse.Namespace) -> int:
-    from uppnet_runtime.batch import pose_line, result_summary, run_batch
+    from uppnet_runtime.batch import pose_line, result_summary, run_batch, scaled_sensor_origin
     from uppnet_runtime.io import read_point_cloud, write_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
 
@@ -265,7 +260,7 @@ def _run(args: argparse.Namespace) -> int:
             use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
             min_confidence=args.min_confidence, level=not args.assume_upright,
             gravity=args.gravity, map_index=map_index, retrieval_topn=args.retrieval_topn,
-            sensor_origin=_scaled(args.sensor_origin, scale))
+            sensor_origin=scaled_sensor_origin(args, scale))
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)
 

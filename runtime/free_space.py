@@ -116,11 +116,10 @@ def _direction_bins(offsets: np.ndarray, criteria: FreeSpaceCriteria
     return elevation_bin * _AZIMUTH_BINS + azimuth_bin, ranges
 
 
-def map_violations(rays: ScanRays, map_tree, map_points: np.ndarray,
-                   transformation: np.ndarray) -> tuple[int, int]:
+def map_violations(rays: ScanRays, map_tree, transformation: np.ndarray) -> tuple[int, int]:
     """``rays.violations`` (violations, checked) of the map points within the scan's reach under
-    ``transformation`` (4, 4, query frame -> map frame). map_tree: a cKDTree over (N, 3)
-    ``map_points``."""
+    ``transformation`` (4, 4, query frame -> map frame). map_tree: a cKDTree over the (N, 3) map
+    points."""
     transformation = np.asarray(transformation, np.float64)
     rotation, translation = transformation[:3, :3], transformation[:3, 3]
     sensor_in_map = rotation @ rays.sensor + translation
@@ -129,5 +128,5 @@ def map_violations(rays: ScanRays, map_tree, map_points: np.ndarray,
                       dtype=np.int64)
     if near.size == 0:
         return 0, 0
-    in_query = (np.asarray(map_points, np.float64)[near] - translation) @ rotation
+    in_query = (np.asarray(map_tree.data, np.float64)[near] - translation) @ rotation
     return rays.violations(in_query)

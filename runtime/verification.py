@@ -139,6 +139,8 @@ def _far(pose: np.ndarray, other: np.ndarray, criteria: VerificationCriteria, vo
 
 
 # --- the calibrated confidence --------------------------------------------------------------
+# evidence where a larger value speaks against the pose
+WORSE_WHEN_HIGHER = ("rmse", "free_space_violations", "free_space_percent")
 FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occupancy", "margin",
                  "log1p_free_space_percent")
 # the features of calibrations fitted before the free-space check (still read)
@@ -315,15 +317,14 @@ def decide(evidence: Evidence, calibration: Calibration | None, pose,
     if confidence >= threshold:
         return True, confidence, f"registered: confidence {confidence:.3f} >= {threshold:.3f} ({summary})"
     medians = calibration.fitted_on.get("positive_medians", {})
-    worse_when_higher = ("rmse", "free_space_percent")
     values = dict(evidence.to_dict(), free_space_percent=evidence.free_space_percent)
     counts = ("free_space_violations", "free_space_checked")   # the percent speaks for them
-    weak = [name for name, value in values.items()
-            if name in medians and value is not None and medians[name] is not None
-            and name not in worse_when_higher + counts and value < medians[name]]
-    weak += [name for name in worse_when_higher
-             if medians.get(name) is not None and values[name] is not None
-             and values[name] > medians[name]]
+    known = {name: value for name, value in values.items()
+             if name not in counts and value is not None and medians.get(name) is not None}
+    weak = [name for name, value in known.items()
+            if name not in WORSE_WHEN_HIGHER and value < medians[name]]
+    weak += [name for name, value in known.items()          # these read: above the median
+             if name in WORSE_WHEN_HIGHER and value > medians[name]]
     detail = f"; weak: {', '.join(weak)}" if weak else ""
     return False, confidence, (f"not registered: confidence {confidence:.3f} < {threshold:.3f} "
                                f"({summary}{detail})")
@@ -359,7 +360,7 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
     def evidence_of(index: int, pose_matrix: np.ndarray) -> Evidence:
         ransac = candidates[index].ransac
         free_space = (None, None) if rays is None else map_violations(
-            rays, verifier.tree, verifier.tree.data, pose_matrix)
+            rays, verifier.tree, pose_matrix)
         return Evidence(int(ransac.inlier_count), float(ransac.inlier_ratio),
                         *verifier.fit(query_points, pose_matrix),
                         margin_to_far_alternative(index, poses, counts, verifier.criteria,

@@ -101,10 +101,10 @@ def test_map_violations_follow_the_pose():
     tree = cKDTree(map_points)
     rays = ScanRays.build(scan, np.zeros(3), VOXEL, CRITERIA)
     # every map point off the horizon is in a direction the scan saw (the wall's own on it)
-    assert map_violations(rays, tree, map_points, pose) == (
+    assert map_violations(rays, tree, pose) == (
         pillar.shape[0], off_horizon(np.concatenate([scan, pillar])))
     shifted = pose @ make_transform(np.eye(3), np.array([12.0, 0.0, 0.0]))
-    assert map_violations(rays, tree, map_points, shifted)[0] > pillar.shape[0]
+    assert map_violations(rays, tree, shifted)[0] > pillar.shape[0]
 
 
 def test_evidence_features_and_calibrations_of_both_versions():

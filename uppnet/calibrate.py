@@ -35,8 +35,8 @@ from uppnet_runtime import metrics
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
-from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_V1, Calibration,
-                                         Evidence, evidence_features, fit_logistic)
+from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_V1, WORSE_WHEN_HIGHER,
+                                         Calibration, Evidence, evidence_features, fit_logistic)
 
 RIGHT_ROTATION_DEG = 5.0
 RIGHT_TRANSLATION_M = 2.0
@@ -188,8 +188,7 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                    if c >= threshold), None) for row, rounds in zip(usable, replayed)]
     names = [name for name in [*Evidence.__dataclass_fields__, "free_space_percent"]
              if all(getattr(e, name) is not None for e in evidence)]
-    worse_when_higher = ("rmse", "free_space_violations", "free_space_percent")
-    auc = {name: roc_auc([getattr(e, name) * (-1 if name in worse_when_higher else 1)
+    auc = {name: roc_auc([getattr(e, name) * (-1 if name in WORSE_WHEN_HIGHER else 1)
                           for e in evidence], labels) for name in names}
     fitted_on = dict(sources, l2=l2, positives=int(labels.sum()), negatives=int((~labels).sum()),
                      pairs=len(usable), rounds=len(examples),
