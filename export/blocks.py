@@ -10,7 +10,9 @@ k: largest submap, b: batch of matched pairs, P = patch_size):
     super_head       features (n{L-1}, C_{L-1}) -> super_features (n{L-1}, super_dim)
     decoder_l        coarse_features (n{l+1}, C'), skip_features (n_l, C_l), upsample (n_l,)
                      -> features (n_l, C_l, or point_dim for l = 0)
-    attention        query_features (q, C), submap_features (s, k, C), submap_mask (s, k) bool
+    query_attention  query_features (q, C) -> attended_query (q, C): the query's first
+                     self-attention, once per query
+    attention        attended_query (q, C), submap_features (s, k, C), submap_mask (s, k) bool
                      -> query_tokens (s, q, C), submap_tokens (s, k, C)
     proposal         query_tokens, submap_tokens, submap_mask -> distances (s,)
     super_matching   map_tokens (b, k, C), query_tokens (b, q, C), map_neighbor_features
@@ -77,6 +79,30 @@ class FirstEncoder(nn.Module):
         return self.stage(features, points, points, neighbors, neighbors)
 
 
+class QueryAttention(nn.Module):
+    """The query's half of ``ContextAttention``: forward(query_features (q, C)) -> (q, C)."""
+
+    def __init__(self, attention: nn.Module):
+        super().__init__()
+        self.attention = attention
+
+    def forward(self, query_features: torch.Tensor) -> torch.Tensor:
+        return self.attention.attend_query(query_features)
+
+
+class SubmapAttention(nn.Module):
+    """The rest of ``ContextAttention``: forward(attended_query (q, C), submap_features
+    (s, k, C), submap_mask (s, k)) -> (query_tokens (s, q, C), submap_tokens (s, k, C))."""
+
+    def __init__(self, attention: nn.Module):
+        super().__init__()
+        self.attention = attention
+
+    def forward(self, attended_query: torch.Tensor, submap_features: torch.Tensor,
+                submap_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.attention.attend_submaps(attended_query, submap_features, submap_mask)
+
+
 def learned_constants(model: nn.Module) -> dict[str, float]:
     """The learned scalars used outside the graphs: Sinkhorn slack scores of the three matching
     levels and the submap score factor beta (scores = -beta * distance)."""
@@ -99,6 +125,7 @@ class _Scene:
     pyramid: Pyramid
     encoder_inputs: list
     decoder_inputs: dict
+    query_attention_inputs: tuple
     attention_inputs: tuple
     attention_outputs: tuple
     matching_inputs: tuple
@@ -159,8 +186,9 @@ def _scene(model: nn.Module, map_points: np.ndarray, query_points: np.ndarray, n
         members = torch.from_numpy(submaps.members[order, :int(counts.max())])
         mask = torch.from_numpy(submaps.mask[order, :int(counts.max())])
         submap_features = model.submap_features(map_super, members)
-        attention_inputs = (query_super, submap_features, mask)
-        query_tokens, submap_tokens = model.attention(*attention_inputs)
+        attended_query = model.attention.attend_query(query_super)
+        attention_inputs = (attended_query, submap_features, mask)
+        query_tokens, submap_tokens = model.attention.attend_submaps(*attention_inputs)
 
         map_neighbor = neighbor_features(map_point_features, torch.from_numpy(map_cloud.patches),
                                          torch.from_numpy(map_cloud.patch_mask))
@@ -180,6 +208,7 @@ def _scene(model: nn.Module, map_points: np.ndarray, query_points: np.ndarray, n
             patch_features(query_point_features, torch.from_numpy(query_cloud.patches[query_rows])))
     return _Scene(pyramid=query_pyramid, encoder_inputs=encoder_inputs,
                   decoder_inputs=decoder_inputs,
+                  query_attention_inputs=(query_super.contiguous(),),
                   attention_inputs=tuple(t.contiguous() for t in attention_inputs),
                   attention_outputs=(query_tokens.contiguous(), submap_tokens.contiguous(), mask),
                   matching_inputs=matching_inputs, point_inputs=point_inputs)
@@ -237,8 +266,11 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
 
     _backbone_examples(model, export, check, add)
     width, point_dim, patch = config.network.super_dim, config.network.point_dim, config.geometry.patch_size
-    add("attention", model.attention, ("query_features", "submap_features", "submap_mask"),
-        ("query_tokens", "submap_tokens"),
+    add("query_attention", QueryAttention(model.attention), ("query_features",),
+        ("attended_query",), (("q", width),),
+        export.query_attention_inputs, check.query_attention_inputs)
+    add("attention", SubmapAttention(model.attention),
+        ("attended_query", "submap_features", "submap_mask"), ("query_tokens", "submap_tokens"),
         (("q", width), ("s", "k", width), ("s", "k")),
         export.attention_inputs, check.attention_inputs)
     add("proposal", model.proposal, ("query_tokens", "submap_tokens", "submap_mask"),

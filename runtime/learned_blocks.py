@@ -24,10 +24,13 @@ class LearnedBlocks(Protocol):
     def backbone(self, pyramid: Pyramid) -> tuple[np.ndarray, np.ndarray]:
         """Pyramid -> (point features (N_0, point_dim), super point features (M, super_dim))."""
 
-    def attention(self, query_features: np.ndarray, submap_features: np.ndarray,
+    def query_attention(self, query_features: np.ndarray) -> np.ndarray:
+        """query (Q', C) -> the query after its first self-attention (Q', C), once per query."""
+
+    def attention(self, attended_query: np.ndarray, submap_features: np.ndarray,
                   submap_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """query (Q', C), submaps (S, K, C), mask (S, K) bool -> (query tokens (S, Q', C),
-        submap tokens (S, K, C))."""
+        """attended query (Q', C) from ``query_attention``, submaps (S, K, C), mask (S, K) bool
+        -> (query tokens (S, Q', C), submap tokens (S, K, C))."""
 
     def proposal(self, query_tokens: np.ndarray, submap_tokens: np.ndarray,
                  submap_mask: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.subsample import first_in_each_voxel
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -105,10 +106,8 @@ def dominant_plane(points: np.ndarray, voxel: float,
                    criteria: LevellingCriteria = LevellingCriteria()) -> tuple[np.ndarray, float]:
     """(unit normal (3,), inlier share) of the largest plane of (N, 3) points, the normal turned
     to the side where most off-plane points lie; share 0.0 for fewer than 3 voxels."""
-    size = criteria.plane_voxel * voxel
-    cells = np.floor(np.asarray(points, np.float64) / size).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
-    sample = np.asarray(points, np.float64)[np.sort(first)]
+    points = np.asarray(points, np.float64)
+    sample = points[first_in_each_voxel(points, criteria.plane_voxel * voxel)]
     if sample.shape[0] < 3:
         return UP.copy(), 0.0
     rng = np.random.default_rng(criteria.seed)

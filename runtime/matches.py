@@ -22,15 +22,20 @@ class MatchingCriteria:
     sinkhorn: both stages' Sinkhorn settings; ``MatchingConfig.sinkhorn_iters`` is the most
         iterations, ``tolerance`` stops earlier (probabilities within about 1e-5 of the fixed
         count on the example pair).
+    candidate_cap: the most candidates (highest probability first) that go on to structured
+        matching at either level, and at the point level on to RANSAC; 0 = the model's
+        ``MatchingConfig.max_correspondences`` (4,000), a smaller value wins over it. The
+        coherence score costs K^2 (two K x K distance matrices): at K = 4,000 it was 0.17 s per
+        call, 1.0 s of a range-300 pair's 3.4 s (six calls: two levels, three submaps).
     super_cap: the most super point correspondences (highest probability first) that go on to
-        point matching, applied after structured matching (GeoTransformer keeps 256); 0 = no
-        cap beyond ``MatchingConfig.max_correspondences``. Off by default: measured with model
-        uppnet-default, a cap of 256 made point matching 2-3x faster and kept every positive
-        pair right (example + six simulated: within 2.3 deg / 0.5 m of the truth), but it
-        raised the inlier ratio of wrong places (six negative pairs) from 0.014-0.028 to
-        0.015-0.057 (0.078 with the cap before structured matching), past the decision's
-        ``min_inlier_ratio`` 0.05: tests/test_trust.py's "another place" registered. Enable it
-        only together with a decision recalibrated on its evidence.
+        point matching, applied after structured matching; 0 = no further cap. Every
+        point-matching sub-stage scales with it (one patch pair per super point correspondence;
+        about 1,900 survive structured matching without it).
+        The pair (2,000, 512) was chosen on the range-300 test pair of
+        ``benchmarks/bench_runtime.py`` (matching stages 2.4 s -> 0.9 s) and five hard validation
+        pairs (sparse VLP-16 and dense VLS-128 queries that the first choice, 1,000 and
+        GeoTransformer's 256, lost 2 of: all 5 right with (2,000, 512) and without caps); the
+        calibration was refitted with them on, since they change the evidence a decision sees.
     structured_mode: the score of structured matching at both levels: "coherence" (the paper's
         rule, how many correspondences are compatible with both) or "count" (how many are
         compatible with the correspondence: the paper's compatibility-score ablation,
@@ -38,12 +43,21 @@ class MatchingCriteria:
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
-    super_cap: int = 0
+    candidate_cap: int = 2000
+    super_cap: int = 512
     structured_mode: str = "coherence"
 
+    def candidate_limit(self, max_correspondences: int) -> int:
+        """The candidates that go on per stage: the smaller of the model's limit and
+        ``candidate_cap`` (0 = no limit on either side)."""
+        limits = [int(v) for v in (max_correspondences, self.candidate_cap) if int(v) > 0]
+        return min(limits) if limits else 0
+
     def __post_init__(self) -> None:
-        if self.super_cap < 0:
-            raise UppnetError(f"MatchingCriteria: super_cap must be >= 0, got {self.super_cap}")
+        for name in ("candidate_cap", "super_cap"):
+            if getattr(self, name) < 0:
+                raise UppnetError(f"MatchingCriteria: {name} must be >= 0, got "
+                                  f"{getattr(self, name)}")
         if self.structured_mode not in STRUCTURED_MODES:
             raise UppnetError(f"MatchingCriteria: structured_mode must be one of {STRUCTURED_MODES}, "
                               f"got {self.structured_mode!r}")

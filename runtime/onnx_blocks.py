@@ -169,7 +169,7 @@ def block_names(num_levels: int) -> tuple[str, ...]:
     (the graphs uppnet_export writes; shapes in uppnet_export.blocks)."""
     return (tuple(encoder_name(level) for level in range(num_levels)) + ("super_head",)
             + tuple(decoder_name(level) for level in range(num_levels - 2, -1, -1))
-            + ("attention", "proposal", "super_matching", "point_matching"))
+            + ("query_attention", "attention", "proposal", "super_matching", "point_matching"))
 
 
 class OnnxBlocks(OnnxSessions):
@@ -192,8 +192,9 @@ class OnnxBlocks(OnnxSessions):
         expected = block_names(manifest.config.geometry.num_levels)
         missing = [name for name in expected if name not in manifest.graphs]
         if missing:
-            raise UppnetError(f"model lacks the graphs {missing} of a {len(expected)}-block UPPNet",
-                              manifest.model_dir)
+            raise UppnetError(f"model lacks the graphs {missing} of a {len(expected)}-block UPPNet "
+                              "(an export by an older uppnet: export its checkpoint again with "
+                              "uppnet-export)", manifest.model_dir)
 
     # backbone ---------------------------------------------------------------------------------
     def encoder(self, level: int, features: np.ndarray, points: np.ndarray,
@@ -247,12 +248,16 @@ class OnnxBlocks(OnnxSessions):
         return current, super_features
 
     # attention, proposal, matching --------------------------------------------------------------
-    def attention(self, query_features: np.ndarray, submap_features: np.ndarray,
+    def query_attention(self, query_features: np.ndarray) -> np.ndarray:
+        """query_features (q, C) float32 -> attended_query (q, C) float32."""
+        return self.run("query_attention", {"query_features": query_features})[0]
+
+    def attention(self, attended_query: np.ndarray, submap_features: np.ndarray,
                   submap_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """query_features (q, C), submap_features (s, k, C) float32, submap_mask (s, k) bool
-        -> (query_tokens (s, q, C), submap_tokens (s, k, C)) float32."""
+        """attended_query (q, C) from ``query_attention``, submap_features (s, k, C) float32,
+        submap_mask (s, k) bool -> (query_tokens (s, q, C), submap_tokens (s, k, C)) float32."""
         query_tokens, submap_tokens = self.run("attention", {
-            "query_features": query_features, "submap_features": submap_features,
+            "attended_query": attended_query, "submap_features": submap_features,
             "submap_mask": submap_mask})
         return query_tokens, submap_tokens
 

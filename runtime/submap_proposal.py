@@ -84,18 +84,20 @@ def proposal_count(num_submaps: int, matching: MatchingConfig, topk: int | None,
 def attention_per_submap(blocks: LearnedBlocks, query_features: np.ndarray,
                          map_super_features: np.ndarray,
                          submaps: Submaps) -> tuple[np.ndarray, np.ndarray]:
-    """The attention of the query with every submap, one submap per call on its real members.
+    """The attention of the query with every submap: the query's first self-attention once, then
+    one submap per call on its real members.
 
     query_features (Q', C), map_super_features (M, C) float32, submaps: the tiling.
     Returns (query tokens (S, Q', C), submap tokens (S, Kmax, C)) float32, zeros at padded
     member slots. A submap's real tokens do not depend on padding (padded keys get zero
     attention weight), so this gives the batched call's values without its S x Kmax^2 cost.
     """
+    attended_query = np.asarray(blocks.query_attention(query_features))
     query_tokens: list[np.ndarray] = []
     submap_tokens = None
     for submap, count in enumerate(submaps.counts):
         members = submaps.members[submap:submap + 1, :count]
-        query_one, submap_one = blocks.attention(query_features,
+        query_one, submap_one = blocks.attention(attended_query,
                                                  gather_padded(map_super_features, members),
                                                  submaps.mask[submap:submap + 1, :count])
         query_one, submap_one = np.asarray(query_one), np.asarray(submap_one)

@@ -65,6 +65,18 @@ def _voxel_groups(points: np.ndarray, voxel: float) -> tuple[np.ndarray, int]:
     return inverse.reshape(-1).astype(np.int64, copy=False), int(unique_coords.shape[0])
 
 
+def first_in_each_voxel(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Index of the first point of every occupied voxel, (M,) int64 ascending (the points in
+    their own order, one per voxel); empty for no points."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    groups, num_groups = _voxel_groups(points, voxel)
+    order = np.argsort(groups, kind="stable")
+    starts = np.searchsorted(groups[order], np.arange(num_groups))
+    return np.sort(order[starts])
+
+
 def _group_means(values: np.ndarray, groups: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Per-group mean of the columns of ``values`` (N, C): (M, C) float64."""
     num_groups = counts.size

@@ -234,3 +234,14 @@ def test_format_one_flat_config_is_converted(model_dir: Path):
     edit_manifest(model_dir, lambda v: v["config"].update(voxel_typo=1.0))
     with pytest.raises(UppnetError, match=r"unknown config keys \['voxel_typo'\]"):
         load_model_dir(model_dir)
+
+
+def test_a_folder_without_the_query_attention_graph_asks_for_a_new_export(model_dir: Path):
+    """An export made before the attention was split in two lacks ``query_attention``: the
+    runtime names the missing graphs and says to export the checkpoint again."""
+    from uppnet_runtime.onnx_blocks import OnnxBlocks
+
+    edit_manifest(model_dir, lambda v: v["constants"].update(point_slack=1.0))
+    with pytest.raises(UppnetError, match=r"lacks the graphs \[.*'query_attention'.*\].*"
+                                          r"export its checkpoint again"):
+        OnnxBlocks(load_model_dir(model_dir), threads=1)

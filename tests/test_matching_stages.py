@@ -60,6 +60,37 @@ def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
     np.testing.assert_array_equal(capped.map_index, np.arange(22, 30))
 
 
+def test_candidate_limit_is_the_smaller_of_the_model_limit_and_the_cap():
+    assert MatchingCriteria().candidate_limit(4000) == 2000          # the shipped defaults
+    assert MatchingCriteria(candidate_cap=0).candidate_limit(4000) == 4000
+    assert MatchingCriteria(candidate_cap=5000).candidate_limit(4000) == 4000
+    assert MatchingCriteria(candidate_cap=300).candidate_limit(0) == 300
+    assert MatchingCriteria(candidate_cap=0).candidate_limit(0) == 0
+    import pytest
+
+    from uppnet_runtime.errors import UppnetError
+    with pytest.raises(UppnetError, match="candidate_cap must be >= 0"):
+        MatchingCriteria(candidate_cap=-1)
+
+
+def test_candidate_cap_keeps_the_most_probable_before_structured_matching():
+    rng = np.random.default_rng(3)
+    config = ModelConfig().replace(super_topk=1, super_threshold=0.05)
+    query_super = rng.uniform(-40, 40, size=(30, 3))
+    turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
+    map_super = transform_points(turn, query_super)
+    probabilities = np.full((30, 30), 1e-4)
+    probabilities[np.arange(30), np.arange(30)] = np.linspace(0.2, 0.9, 30)   # true partners
+    log_assignment = np.full((31, 31), -np.inf)
+    log_assignment[:30, :30] = np.log(probabilities)
+    kept = super_point_matches(log_assignment, np.arange(30), map_super, query_super,
+                               config.matching,
+                               criteria=MatchingCriteria(candidate_cap=12, super_cap=0))
+    # the 12 most probable partners went on, and all of them agree with one transform
+    np.testing.assert_array_equal(kept.query_index, np.arange(18, 30))
+    np.testing.assert_array_equal(kept.map_index, np.arange(18, 30))
+
+
 def test_point_matches_merge_cap_and_ransac():
     rng = np.random.default_rng(1)
     config = ModelConfig().replace(point_topk=1, point_threshold=0.1, max_correspondences=50)
@@ -105,11 +136,16 @@ class FrameBlocks:
         self.frame = np.eye(4)
         self.score_scale = score_scale
         self.attention_calls = 0
+        self.query_attention_calls = 0
 
     def backbone(self, pyramid):
         moved = [transform_points(self.frame, level.astype(np.float64)).astype(np.float32)
                  for level in pyramid.points]
         return moved[0], moved[-1]
+
+    def query_attention(self, query_features):
+        self.query_attention_calls += 1
+        return query_features
 
     def attention(self, query_features, submap_features, submap_mask):
         self.attention_calls += 1
@@ -168,6 +204,7 @@ def test_register_sides_recovers_a_known_transform_with_stand_in_blocks():
 
     assert pair.proposal.submaps.num_submaps > 4
     assert blocks.attention_calls == pair.proposal.submaps.num_submaps
+    assert blocks.query_attention_calls == 1          # the query's half once per query
     assert pair.proposed.shape == (2,) and len(pair.candidates) == 2
     assert pair.registered, pair.reason
     assert pair.chosen.ransac.inlier_count >= 100

@@ -135,6 +135,10 @@ def test_sample_and_model_shapes(pair, crop_radius):
         query_tokens, submap_tokens = model.attention(query_super, submap_features, ts.submap_mask)
         assert query_tokens.shape == (S, Q, SMALL.network.super_dim)
         assert submap_tokens.shape == (S, K, SMALL.network.super_dim)
+        # the runtime's two halves (query once, then the submaps) are the same computation
+        halves = model.attention.attend_submaps(model.attention.attend_query(query_super),
+                                                submap_features, ts.submap_mask)
+        assert torch.equal(halves[0], query_tokens) and torch.equal(halves[1], submap_tokens)
         # padded submap slots do not reach the real tokens
         scrambled = torch.where(ts.submap_mask[:, :, None], submap_features,
                                 torch.randn_like(submap_features) * 10)

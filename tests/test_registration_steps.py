@@ -12,13 +12,19 @@ from uppnet_runtime.submaps import tile_submaps, whole_map_submap
 
 class RecordingSteps:
     """Attention stand-in: query tokens = query features + the submap's mean feature, submap
-    tokens = features x 2; records the shapes and masks it was called with."""
+    tokens = features x 2, the query's first half adds 1; records the shapes and masks it was
+    called with."""
 
     super_slack = 1.0
     point_slack = 1.0
 
     def __init__(self) -> None:
         self.calls: list[tuple[tuple[int, ...], bool]] = []
+        self.query_calls = 0
+
+    def query_attention(self, query_features):
+        self.query_calls += 1
+        return query_features + 1.0
 
     def attention(self, query_features, submap_features, submap_mask):
         self.calls.append((submap_features.shape, bool(submap_mask.all())))
@@ -41,12 +47,13 @@ def test_attention_per_submap_sees_only_real_members_and_pads_with_zeros():
     query_tokens, submap_tokens = attention_per_submap(steps, query_features, features, submaps)
     assert [shape for shape, _ in steps.calls] == [(1, int(c), 4) for c in submaps.counts]
     assert all(unpadded for _, unpadded in steps.calls)
+    assert steps.query_calls == 1
     assert query_tokens.shape == (submaps.num_submaps, 3, 4)
     assert submap_tokens.shape == (submaps.num_submaps, submaps.max_members, 4)
     gathered = gather_padded(features, submaps.members)
     np.testing.assert_array_equal(submap_tokens, 2.0 * gathered)       # zeros at the padding
     for submap, count in enumerate(submaps.counts):
-        expected = query_features + gathered[submap, :count].mean(axis=0)
+        expected = query_features + 1.0 + gathered[submap, :count].mean(axis=0)
         np.testing.assert_allclose(query_tokens[submap], expected, rtol=1e-6)
 
 

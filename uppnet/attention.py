@@ -5,7 +5,8 @@ A sequence of self-, cross- and self-attention layers over the super point featu
 submaps, so the cost is S x (Q' + Kmax)^2: linear in the number of submaps. Self-attention layers
 share their weights between the query and the submaps; the cross layer updates both sides from the
 previous layer's features (query <- submap and submap <- query). The first self-attention of the
-query does not depend on the submap, so it runs once and is broadcast to the S submaps.
+query does not depend on the submap, so it runs once and is broadcast to the S submaps (and the
+runtime runs it once per query: ``ContextAttention.attend_query``).
 
 Each layer is a transformer layer: x <- LayerNorm(x + W_o MHA(x, source)), then
 x <- LayerNorm(x + FFN(x)) with FFN = Linear(C, f C) -> ReLU -> Linear(f C, C). Multi-head attention
@@ -90,7 +91,10 @@ class ContextAttention(nn.Module):
         -> (query_tokens (S, Q', C), submap_tokens (S, Kmax, C))
 
     ``query_tokens[s]`` are the query's super point features conditioned on submap s. Padded
-    submap tokens come out finite but meaningless; consumers mask them.
+    submap tokens come out finite but meaningless; consumers mask them. The two halves are
+    exported as separate graphs (the runtime attends the query once per query and then each
+    submap with it): ``attend_query`` (the query's first self-attention, which no submap
+    changes) and ``attend_submaps`` (everything after it); ``forward`` is the two in a row.
     """
 
     def __init__(self, dim: int, num_heads: int, ffn_factor: int):
@@ -99,13 +103,23 @@ class ContextAttention(nn.Module):
         self.cross = TransformerLayer(dim, num_heads, ffn_factor)
         self.self_last = TransformerLayer(dim, num_heads, ffn_factor)
 
-    def forward(self, query_features: torch.Tensor, submap_features: torch.Tensor,
-                submap_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def attend_query(self, query_features: torch.Tensor) -> torch.Tensor:
+        """query_features (Q', C) -> the query after the first self-attention, (Q', C)."""
         query = query_features.unsqueeze(0)                                      # (1, Q', C)
-        query = self.self_first(query, query)
-        query = query.expand(submap_features.shape[0], -1, -1)                   # (S, Q', C)
+        return self.self_first(query, query)[0]
+
+    def attend_submaps(self, attended_query: torch.Tensor, submap_features: torch.Tensor,
+                       submap_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """attended_query (Q', C) from ``attend_query``, submap_features (S, Kmax, C),
+        submap_mask (S, Kmax) -> (query_tokens (S, Q', C), submap_tokens (S, Kmax, C))."""
+        query = attended_query.unsqueeze(0).expand(submap_features.shape[0], -1, -1)
         submap = self.self_first(submap_features, submap_features, submap_mask)
         query, submap = (self.cross(query, submap, submap_mask), self.cross(submap, query))
         query = self.self_last(query, query)
         submap = self.self_last(submap, submap, submap_mask)
         return query, submap
+
+    def forward(self, query_features: torch.Tensor, submap_features: torch.Tensor,
+                submap_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.attend_submaps(self.attend_query(query_features), submap_features,
+                                   submap_mask)

@@ -48,10 +48,14 @@ class TorchBlocks:
         return point_features.numpy(), super_features.numpy()
 
     @torch.no_grad()
-    def attention(self, query_features: np.ndarray, submap_features: np.ndarray,
+    def query_attention(self, query_features: np.ndarray) -> np.ndarray:
+        return self.model.attention.attend_query(*_tensors((query_features,))).numpy()
+
+    @torch.no_grad()
+    def attention(self, attended_query: np.ndarray, submap_features: np.ndarray,
                   submap_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        query_tokens, submap_tokens = self.model.attention(*_tensors(
-            (query_features, submap_features, submap_mask)))
+        query_tokens, submap_tokens = self.model.attention.attend_submaps(*_tensors(
+            (attended_query, submap_features, submap_mask)))
         return query_tokens.numpy(), submap_tokens.numpy()
 
     @torch.no_grad()
