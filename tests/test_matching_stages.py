@@ -40,8 +40,11 @@ def test_super_point_matches_topk_threshold_and_structure():
     assert {(i, i) for i in range(30)} <= pairs and len(pairs) < 38
 
 
-def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
-    rng = np.random.default_rng(2)
+def _ranked_partners(seed: int):
+    """30 query super points, their map partners under one rigid transform and a log
+    assignment in which partner i has probability 0.2 + 0.7 i / 29 (the best last):
+    (config with top-1 candidates, log_assignment (31, 31), map_super, query_super)."""
+    rng = np.random.default_rng(seed)
     config = ModelConfig().replace(super_topk=1, super_threshold=0.05)
     query_super = rng.uniform(-40, 40, size=(30, 3))
     turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
@@ -50,6 +53,11 @@ def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
     probabilities[np.arange(30), np.arange(30)] = np.linspace(0.2, 0.9, 30)   # true partners
     log_assignment = np.full((31, 31), -np.inf)
     log_assignment[:30, :30] = np.log(probabilities)
+    return config, log_assignment, map_super, query_super
+
+
+def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
+    config, log_assignment, map_super, query_super = _ranked_partners(2)
     members = np.arange(30)
     uncapped = super_point_matches(log_assignment, members, map_super, query_super,
                                    config.matching, criteria=MatchingCriteria(super_cap=0))
@@ -74,15 +82,7 @@ def test_candidate_limit_is_the_smaller_of_the_model_limit_and_the_cap():
 
 
 def test_candidate_cap_keeps_the_most_probable_before_structured_matching():
-    rng = np.random.default_rng(3)
-    config = ModelConfig().replace(super_topk=1, super_threshold=0.05)
-    query_super = rng.uniform(-40, 40, size=(30, 3))
-    turn = make_transform(rotation_about_z(0.4), np.array([5.0, 1.0, 0.0]))
-    map_super = transform_points(turn, query_super)
-    probabilities = np.full((30, 30), 1e-4)
-    probabilities[np.arange(30), np.arange(30)] = np.linspace(0.2, 0.9, 30)   # true partners
-    log_assignment = np.full((31, 31), -np.inf)
-    log_assignment[:30, :30] = np.log(probabilities)
+    config, log_assignment, map_super, query_super = _ranked_partners(3)
     kept = super_point_matches(log_assignment, np.arange(30), map_super, query_super,
                                config.matching,
                                criteria=MatchingCriteria(candidate_cap=12, super_cap=0))
