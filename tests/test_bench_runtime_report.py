@@ -1,0 +1,56 @@
+"""benchmarks/bench_runtime.py's README section: totals, the speed targets judged from the numbers,
+and the splice between its markers (no pipeline run: a made-up result)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _bench_runtime():
+    spec = importlib.util.spec_from_file_location("bench_runtime",
+                                                  REPO / "benchmarks" / "bench_runtime.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _report(bench) -> dict:
+    medians = {"onnx_cold": {"total": 1.8, "map_index": 0.7, "level": 0.04},
+               "onnx_cached": {"total": 0.9, "level": 0.05, "backbone": 0.2},
+               "torch": {"total": 4.0}, "bev_cold": {"total": 2.0}, "bev_cached": {"total": 1.5}}
+    return {"medians": medians, "ratios": bench.speed_ratios(medians),
+            "machine": {"cpu_model": "test CPU", "usable_cores": 2}, "git_commit": "abc123",
+            "settings": {"map": "m.npy", "scan": "s.bin", "model": "x.pt", "threads": 2,
+                         "repeats": 3},
+            "onnx": {"peak_rss_mib": 512.0,
+                     "profile": {"medians": {"attention": 0.5, "super_matching": 0.2,
+                                             "super_matching.sinkhorn": 0.1}}}}
+
+
+def test_readme_section_judges_each_target_from_the_numbers():
+    bench = _bench_runtime()
+    text = bench.readme_section(_report(bench))
+    assert "| total (s) | 1.80 | 0.90 | 4.00 | 2.00 | 1.50 |" in text
+    assert "onnx_cached 0.90 s (target <= 1.0 s: met)" in text
+    assert "onnx_cold 1.80 s (target <= 2.0 s: met)" in text
+    # 0.9 / 1.5 = 0.60 > 0.5; 1.8 / 2.0 = 0.90 <= 1.0; 1.8 / 4.0 = 0.45 <= 0.5
+    assert "onnx_cached_over_bev_cached 0.60 (target <= 0.5: not met)" in text
+    assert "onnx_cold_over_bev_cold 0.90 (target <= 1.0: met)" in text
+    assert "onnx_over_torch 0.45 (target <= 0.5: met)" in text
+    assert "| &nbsp;&nbsp;sinkhorn | 0.100 |" in text and "| map_index (onnx_cold) | 0.700 |" in text
+
+
+def test_from_json_rewrites_only_the_marked_block(tmp_path):
+    bench = _bench_runtime()
+    result = tmp_path / "result.json"
+    result.write_text(json.dumps(_report(bench)))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\nbefore\n{bench.README_START}\nstale table\n{bench.README_END}\nafter\n")
+    assert bench.main(["--from-json", str(result), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith("# x\n\nbefore\n") and text.endswith(f"{bench.README_END}\nafter\n")
+    assert "stale table" not in text and "| total (s) | 1.80 |" in text
