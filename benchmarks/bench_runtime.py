@@ -64,6 +64,10 @@ README_END = "<!-- bench_runtime: end -->"
 RATIO_TARGETS = {"onnx_cached_over_bev_cached": 0.5, "onnx_cold_over_bev_cold": 1.0,
                  "onnx_over_torch": 0.5}
 SECONDS_TARGETS = {"onnx_cached": 1.0, "onnx_cold": 2.0}
+# The stages outside the matching profile, each from the mode that runs it per query.
+QUERY_STAGE_SOURCES = {"level": "onnx_cached", "pyramid": "onnx_cached",
+                       "backbone": "onnx_cached", "verify": "onnx_cached",
+                       "refine": "onnx_refined", "map_index": "onnx_cold"}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -359,9 +363,7 @@ def readme_section(report: dict) -> str:
             lines.append(f"| {stage} | {profile[stage]:.3f} |")
             for part in sorted(n for n in profile if n.startswith(stage + ".")):
                 lines.append(f"| &nbsp;&nbsp;{part.split('.', 1)[1]} | {profile[part]:.3f} |")
-    for stage in ("level", "pyramid", "backbone", "verify", "refine", "map_index"):
-        source = "onnx_refined" if stage == "refine" else "onnx_cold" if stage == "map_index" \
-            else "onnx_cached"
+    for stage, source in QUERY_STAGE_SOURCES.items():
         if stage in medians.get(source, {}):
             lines.append(f"| {stage} ({source}) | {medians[source][stage]:.3f} |")
     peak = report["onnx"].get("peak_rss_mib")

@@ -32,10 +32,12 @@ class MatchingCriteria:
         point-matching sub-stage scales with it (one patch pair per super point correspondence;
         about 1,900 survive structured matching without it).
         The pair (2,000, 512) was chosen on the range-300 test pair of
-        ``benchmarks/bench_runtime.py`` (matching stages 2.4 s -> 0.9 s) and five hard validation
-        pairs (sparse VLP-16 and dense VLS-128 queries that the first choice, 1,000 and
-        GeoTransformer's 256, lost 2 of: all 5 right with (2,000, 512) and without caps); the
-        calibration was refitted with them on, since they change the evidence a decision sees.
+        ``benchmarks/bench_runtime.py`` (matching stages 2.62 s -> 1.12 s on the same VM,
+        results/bench_runtime-base-145027e.json and results/bench_runtime-caps.json) and on five
+        hard validation pairs (sparse VLP-16 and dense VLS-128 queries): a tighter pair, 1,000
+        and GeoTransformer's 256, lost 2 of the 5; (2,000, 512) and no caps kept all 5. The
+        calibration was refitted with the caps on, since they change the evidence a decision
+        sees.
     structured_mode: the score of structured matching at both levels: "coherence" (the paper's
         rule, how many correspondences are compatible with both) or "count" (how many are
         compatible with the correspondence: the paper's compatibility-score ablation,

@@ -71,10 +71,8 @@ def first_in_each_voxel(points: np.ndarray, voxel: float) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.shape[0] == 0:
         return np.zeros(0, np.int64)
-    groups, num_groups = _voxel_groups(points, voxel)
-    order = np.argsort(groups, kind="stable")
-    starts = np.searchsorted(groups[order], np.arange(num_groups))
-    return np.sort(order[starts])
+    _, first = np.unique(_voxel_groups(points, voxel)[0], return_index=True)
+    return np.sort(first).astype(np.int64, copy=False)
 
 
 def _group_means(values: np.ndarray, groups: np.ndarray, counts: np.ndarray) -> np.ndarray:
