@@ -69,6 +69,49 @@ def test_fpfh_ransac_recovers_known_transform(outdoor_pair):
     assert refined.score == refined.extra["icp_fitness"]  # the final stage's fitness
 
 
+def test_icp_row_refines_the_global_stage_of_its_row_without_icp(outdoor_pair):
+    from uppnet.bench.classical import GlobalStageStore, build
+
+    map_points, query_points, truth = outdoor_pair
+    store = GlobalStageStore(capacity=1)
+    coarse_method, refined_method = build("fpfh_ransac"), build("fpfh_ransac_icp")
+    coarse_method.global_stages = refined_method.global_stages = store
+    coarse = coarse_method.register(map_points, query_points, seed=0)
+    refined = refined_method.register(map_points, query_points, seed=0)
+    assert len(store) == 1 and not coarse.extra["global_stage_reused"] and coarse.reused_s == 0.0
+    assert refined.extra["global_stage_reused"]
+    assert refined.reused_s == pytest.approx(sum(
+        seconds for stage, seconds in coarse.timings.items() if not stage.startswith("map_")),
+        rel=0.2)
+    assert refined.extra["global_fitness"] == coarse.extra["global_fitness"]
+    assert set(coarse.timings) < set(refined.timings)  # the global stages, then "icp"
+    assert rotation_error_deg(refined.transformation, truth) < 1.0
+    # another seed is another global stage; the store keeps the newest only
+    build_again = build("fpfh_ransac_icp")
+    build_again.global_stages = store
+    other = build_again.register(map_points, query_points, seed=1)
+    assert not other.extra["global_stage_reused"] and len(store) == 1
+    # a method without a store solves every call
+    alone = build("fpfh_ransac_icp")
+    alone.global_stages = None
+    assert not alone.register(map_points, query_points, seed=0).extra["global_stage_reused"]
+
+
+def test_reused_seconds_count_in_the_latency(tmp_path):
+    pairs, truths = _toy_pairs(1)
+
+    class Reusing(_CountingMethod):
+        def register(self, map_points, query_points, seed, sensor_origin=None):
+            result = super().register(map_points, query_points, seed, sensor_origin)
+            result.reused_s = 7.5
+            return result
+
+    rows = run_benchmark([Reusing("reusing", 0.0, truths)], pairs,
+                         ResultStore(tmp_path / "r.jsonl"), progress=False)
+    assert 7.5 <= rows[0]["latency_cold_s"] < 7.5 + rows[0]["run_s"]
+    assert rows[0]["run_s"] < 7.5
+
+
 def test_bev_levelling_undoes_a_tilt():
     from uppnet.bench.bev import BevParams, levelling_rotation
 

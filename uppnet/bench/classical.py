@@ -9,11 +9,20 @@ known and give the inlier ratio. FGR runs on the descriptors (with its own mutua
 its inlier ratio is measured on the same putative correspondences, computed after the timed
 stages. Everything that depends on the map alone is done by ``prepare_map`` and can be cached.
 
+A +ICP row refines the same global answer as its row without ICP: the global stage of a pair
+(query features, putative correspondences, the solver's pose) is kept in a small store
+(``GlobalStageStore``) keyed by the solver, its parameters, the seed and the two clouds, and the
+second row takes it from there instead of solving again. Its latency still counts the global
+stage (``MethodResult.reused_s``), so both rows report what the method costs a user.
+
 Every parameter lives in a frozen dataclass with documented defaults and is written to the output.
 """
 
 from __future__ import annotations
 
+import hashlib
+import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -148,6 +157,55 @@ def refine_icp(query_cloud: Any, map_cloud: Any, initial: np.ndarray, params: Ic
     return result
 
 
+@dataclass
+class GlobalStage:
+    """The global stage of one pair: the query's features, the putative correspondences
+    ((K, 2) int32, query index, map index), the solver's (4, 4) pose and fitness, the stage
+    timings and the wall seconds it took."""
+
+    query: PreparedCloud
+    pairs: np.ndarray
+    transformation: np.ndarray
+    fitness: float
+    timings: dict[str, float]
+    seconds: float
+
+
+class GlobalStageStore:
+    """The last ``capacity`` global stages, oldest dropped first (a grid cell runs all its pairs
+    with one method before the next method, so the capacity covers a cell of 50-100 pairs)."""
+
+    def __init__(self, capacity: int = 128) -> None:
+        self.capacity = int(capacity)
+        self._stages: OrderedDict[str, GlobalStage] = OrderedDict()
+
+    @staticmethod
+    def key(settings: object, seed: int, map_points: np.ndarray, query_points: np.ndarray) -> str:
+        """A digest of the solver settings, the seed and the bytes of both clouds."""
+        digest = hashlib.blake2b(repr((settings, int(seed))).encode(), digest_size=16)
+        for cloud in (map_points, query_points):
+            array = np.ascontiguousarray(cloud)
+            digest.update(repr((array.shape, array.dtype.str)).encode())
+            digest.update(array.tobytes())
+        return digest.hexdigest()
+
+    def get(self, key: str) -> GlobalStage | None:
+        return self._stages.get(key)
+
+    def put(self, key: str, stage: GlobalStage) -> None:
+        self._stages[key] = stage
+        self._stages.move_to_end(key)
+        while len(self._stages) > self.capacity:
+            self._stages.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._stages)
+
+
+# Shared by the methods of one process (fpfh_ransac and fpfh_ransac_icp, fgr and fgr_icp).
+GLOBAL_STAGES = GlobalStageStore()
+
+
 class FeatureRegistration(PreparedMapRegistration):
     """FPFH + RANSAC or FPFH + FGR, optionally + ICP. Supports a map cache.
 
@@ -158,6 +216,8 @@ class FeatureRegistration(PreparedMapRegistration):
         name: row name.
         solver: "ransac" or "fgr".
         icp: run the ICP refinement after the global stage.
+        global_stages: where global stages are kept for the row with (or without) ICP on the same
+            pair (module docstring); None solves every call afresh.
     """
 
     supports_map_cache = True
@@ -166,12 +226,14 @@ class FeatureRegistration(PreparedMapRegistration):
     def __init__(self, name: str, solver: str, icp: bool,
                  features: FeatureParams = FeatureParams(), ransac: RansacParams = RansacParams(),
                  fgr: FgrParams = FgrParams(), icp_params: IcpParams = IcpParams(),
-                 acceptance: AcceptanceParams = AcceptanceParams()) -> None:
+                 acceptance: AcceptanceParams = AcceptanceParams(),
+                 global_stages: GlobalStageStore | None = GLOBAL_STAGES) -> None:
         if solver not in ("ransac", "fgr"):
             raise ValueError(f"solver must be 'ransac' or 'fgr', got {solver!r}")
         self.name, self.solver, self.icp = name, solver, icp
         self.features, self.ransac, self.fgr, self.icp_params = features, ransac, fgr, icp_params
         self.acceptance = acceptance
+        self.global_stages = global_stages
 
     @property
     def acceptance_rule(self) -> str:
@@ -200,11 +262,41 @@ class FeatureRegistration(PreparedMapRegistration):
 
     def register_prepared(self, prepared_map: PreparedCloud, query_points: np.ndarray,
                           seed: int, sensor_origin: tuple | None = ORIGIN) -> MethodResult:
+        settings = (self.solver, self.features,
+                    self.ransac if self.solver == "ransac" else self.fgr)
+        key = GlobalStageStore.key(settings, seed, prepared_map.points, query_points)
+        stage = self.global_stages.get(key) if self.global_stages is not None else None
+        reused_s = 0.0
+        if stage is None:
+            stage = self.global_stage(prepared_map, query_points, seed)
+            if self.global_stages is not None:
+                self.global_stages.put(key, stage)
+        else:
+            reused_s = stage.seconds
         timer = Stopwatch()
+        timer.timings.update(stage.timings)
+        query = stage.query
+        extra: dict[str, Any] = {"query_points_down": int(query.points.shape[0]),
+                                 "map_points_down": int(prepared_map.points.shape[0]),
+                                 "global_stage_reused": bool(reused_s)}
+        transformation = stage.transformation.copy()
+        extra["global_fitness"] = fitness = stage.fitness
+        if self.icp:
+            with timer.stage("icp"):
+                refined = refine_icp(query.cloud, prepared_map.cloud, transformation, self.icp_params)
+            transformation = np.asarray(refined.transformation, dtype=np.float64).copy()
+            extra["icp_fitness"] = fitness = float(refined.fitness)
+        correspondences = (query.points[stage.pairs[:, 0]], prepared_map.points[stage.pairs[:, 1]])
+        return MethodResult(transformation, correspondences, timer.timings, extra,
+                            accepted=self.acceptance.accepts(fitness), score=fitness,
+                            reused_s=reused_s)
+
+    def global_stage(self, prepared_map: PreparedCloud, query_points: np.ndarray,
+                     seed: int) -> GlobalStage:
+        """Query features, putative correspondences and the global solver on one pair."""
+        start, timer = time.perf_counter(), Stopwatch()
         o3d.utility.random.seed(int(seed))
         query = compute_features(query_points, self.features, timer, "query_", build_tree=False)
-        extra: dict[str, Any] = {"query_points_down": int(query.points.shape[0]),
-                                 "map_points_down": int(prepared_map.points.shape[0])}
         if self.solver == "ransac":
             with timer.stage("feature_matching"):
                 pairs = putative_correspondences(query, prepared_map, self.features.matching_workers)
@@ -217,6 +309,7 @@ class FeatureRegistration(PreparedMapRegistration):
                     [reg.CorrespondenceCheckerBasedOnEdgeLength(criteria.edge_length_ratio),
                      reg.CorrespondenceCheckerBasedOnDistance(criteria.max_correspondence_distance)],
                     reg.RANSACConvergenceCriteria(criteria.max_iteration, criteria.confidence))
+            seconds = time.perf_counter() - start
         else:
             with timer.stage("fgr"):
                 option = reg.FastGlobalRegistrationOption(
@@ -229,18 +322,11 @@ class FeatureRegistration(PreparedMapRegistration):
                     maximum_tuple_count=self.fgr.maximum_tuple_count)
                 result = reg.registration_fgr_based_on_feature_matching(
                     query.cloud, prepared_map.cloud, query.fpfh, prepared_map.fpfh, option)
+            seconds = time.perf_counter() - start
             # Outside the timed stages: the putative matches FGR starts from, for the inlier ratio.
             pairs = putative_correspondences(query, prepared_map, self.features.matching_workers)
-        transformation = np.asarray(result.transformation, dtype=np.float64).copy()
-        extra["global_fitness"] = fitness = float(result.fitness)
-        if self.icp:
-            with timer.stage("icp"):
-                refined = refine_icp(query.cloud, prepared_map.cloud, transformation, self.icp_params)
-            transformation = np.asarray(refined.transformation, dtype=np.float64).copy()
-            extra["icp_fitness"] = fitness = float(refined.fitness)
-        correspondences = (query.points[pairs[:, 0]], prepared_map.points[pairs[:, 1]])
-        return MethodResult(transformation, correspondences, timer.timings, extra,
-                            accepted=self.acceptance.accepts(fitness), score=fitness)
+        return GlobalStage(query, pairs, np.asarray(result.transformation, dtype=np.float64).copy(),
+                           float(result.fitness), dict(timer.timings), seconds)
 
 
 def build(kind: str) -> FeatureRegistration:
@@ -252,4 +338,5 @@ def build(kind: str) -> FeatureRegistration:
 
 
 __all__ = ["FeatureParams", "RansacParams", "FgrParams", "IcpParams", "FeatureRegistration",
+           "GlobalStage", "GlobalStageStore", "GLOBAL_STAGES",
            "PreparedCloud", "compute_features", "putative_correspondences", "refine_icp", "build"]

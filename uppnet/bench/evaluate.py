@@ -361,7 +361,7 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
                 start = time.perf_counter()
                 result = method.register_prepared(entry.prepared, query_points, seed,
                                                   sensor_origin=pair.sensor_origin)
-                query_wall = time.perf_counter() - start
+                query_wall = time.perf_counter() - start + result.reused_s
             row["latency_cold_s"] = entry.wall_s + query_wall
             row["latency_cached_s"] = query_wall
             row["map_prepare_s"] = entry.wall_s
@@ -372,7 +372,7 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
                 start = time.perf_counter()
                 result = method.register(map_points, query_points, seed,
                                          sensor_origin=pair.sensor_origin)
-                wall = time.perf_counter() - start
+                wall = time.perf_counter() - start + result.reused_s
             row["map_cached"] = False
             row["latency_cold_s"] = wall
             row["latency_cached_s"] = None

@@ -47,6 +47,10 @@ class MethodResult:
         proposal: a zero-argument callable returning the pair's submap ranking
             (``uppnet.bench.proposal.ProposalRanking``), called by the evaluator after the timed
             call, for the proposal recall; None for methods without a submap proposal.
+        reused_s: seconds of this answer's work that an earlier call already did and this call
+            took from it instead of repeating (a +ICP row refining the global stage of its
+            non-ICP row); the evaluator adds them to the latency, so a row's latency is the whole
+            method's while its ``run_s`` stays what the call cost.
     """
 
     transformation: np.ndarray
@@ -56,6 +60,7 @@ class MethodResult:
     accepted: bool | None = None
     score: float | None = None
     proposal: Any = None
+    reused_s: float = 0.0
 
 
 # What a row says about a method that has no acceptance rule of its own.
