@@ -22,22 +22,27 @@ class MatchingCriteria:
     sinkhorn: both stages' Sinkhorn settings; ``MatchingConfig.sinkhorn_iters`` is the most
         iterations, ``tolerance`` stops earlier (probabilities within about 1e-5 of the fixed
         count on the example pair).
-    candidate_cap: the most candidates (highest probability first) that go on to structured
-        matching at either level, and at the point level on to RANSAC; 0 = the model's
+    candidate_cap: the most point candidates (highest probability first) that go on to
+        structured matching and from there to RANSAC; 0 (the default) = the model's
         ``MatchingConfig.max_correspondences`` (4,000), a smaller value wins over it. The
-        coherence score costs K^2 (two K x K distance matrices): at K = 4,000 it was 0.17 s per
-        call, 1.0 s of a range-300 pair's 3.4 s (six calls: two levels, three submaps).
+        coherence score costs K^2 (two K x K distance matrices): at K = 4,000 about 0.17 s per
+        call, six calls per query (two levels, three submaps).
+    super_candidate_cap: the same cap for the super point candidates before their structured
+        matching (same rule against ``max_correspondences``; default 0).
+        Both caps were 2,000 for one session (chosen for speed on one range-300 pair and five
+        hard validation pairs) and are back at 0: on the two validation positives that lost
+        their right round with them (v1/000505 VLP-16, v0/000385 VLS-128), on v1/000185 and on
+        a test query the grid lost in two cells (10/000687), the uncapped matching found the
+        right pose in all 9 runs (RANSAC seeds 0-2), the caps (2,000 / 2,000 or 4,000 / 2,000)
+        in 8 of 16 (seeds 0-1): a cap by probability cuts the less confident members of the
+        right cluster before structured matching can find it.
     super_cap: the most super point correspondences (highest probability first) that go on to
         point matching, applied after structured matching; 0 = no further cap. Every
         point-matching sub-stage scales with it (one patch pair per super point correspondence;
-        about 1,900 survive structured matching without it).
-        The pair (2,000, 512) was chosen on the range-300 test pair of
-        ``benchmarks/bench_runtime.py`` (matching stages 2.62 s -> 1.12 s on the same VM,
-        results/bench_runtime-base-145027e.json and results/bench_runtime-caps.json) and on five
-        hard validation pairs (sparse VLP-16 and dense VLS-128 queries): a tighter pair, 1,000
-        and GeoTransformer's 256, lost 2 of the 5; (2,000, 512) and no caps kept all 5. The
-        calibration was refitted with the caps on, since they change the evidence a decision
-        sees.
+        about 1,900 survive structured matching without it). 512 (GeoTransformer keeps 256,
+        which lost 2 of the five hard validation pairs); the runs above that were right used it.
+        The calibration is fitted with the shipped criteria, since they change the evidence a
+        decision sees.
     structured_mode: the score of structured matching at both levels: "coherence" (the paper's
         rule, how many correspondences are compatible with both) or "count" (how many are
         compatible with the correspondence: the paper's compatibility-score ablation,
@@ -45,18 +50,22 @@ class MatchingCriteria:
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
-    candidate_cap: int = 2000
+    candidate_cap: int = 0
+    super_candidate_cap: int = 0
     super_cap: int = 512
     structured_mode: str = "coherence"
 
-    def candidate_limit(self, max_correspondences: int) -> int:
-        """The candidates that go on per stage: the smaller of the model's limit and
-        ``candidate_cap`` (0 = no limit on either side)."""
-        limits = [int(v) for v in (max_correspondences, self.candidate_cap) if int(v) > 0]
+    def candidate_limit(self, max_correspondences: int, level: str = "point") -> int:
+        """The candidates that go on at ``level`` ("point" or "super"): the smaller of the
+        model's limit and that level's cap (0 = no limit on either side)."""
+        if level not in ("point", "super"):
+            raise UppnetError(f"MatchingCriteria: level must be 'point' or 'super', got {level!r}")
+        cap = self.candidate_cap if level == "point" else self.super_candidate_cap
+        limits = [int(v) for v in (max_correspondences, cap) if int(v) > 0]
         return min(limits) if limits else 0
 
     def __post_init__(self) -> None:
-        for name in ("candidate_cap", "super_cap"):
+        for name in ("candidate_cap", "super_candidate_cap", "super_cap"):
             if getattr(self, name) < 0:
                 raise UppnetError(f"MatchingCriteria: {name} must be >= 0, got "
                                   f"{getattr(self, name)}")

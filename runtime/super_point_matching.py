@@ -33,7 +33,7 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         rows must be -inf in ``log_assignment``).
     map_super_points: (M, 3); query_super_points: (Q', 3).
     profile: receives "super_matching.topk", ".cap" and ".structured" seconds (None: not kept).
-    criteria: ``candidate_limit`` (before structured matching), ``super_cap`` (applied last) and
+    criteria: ``candidate_limit(level="super")`` (before structured matching), ``super_cap`` (applied last) and
         ``structured_mode`` (``MatchingCriteria``).
     Returns Matches with map_index into the map super points, query_index into the query's.
     """
@@ -49,7 +49,8 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
                                                           matching.super_threshold)
         matches = Matches(member_indices[member_cols], query_rows, scores.astype(np.float64))
     with profile.stage("super_matching.cap"):
-        matches = cap_matches(matches, criteria.candidate_limit(matching.max_correspondences))
+        matches = cap_matches(matches, criteria.candidate_limit(matching.max_correspondences,
+                                                                   level="super"))
     if use_structured:
         with profile.stage("super_matching.structured"):
             matches = structured_matches(matches, map_super_points, query_super_points,

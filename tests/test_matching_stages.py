@@ -69,23 +69,31 @@ def test_super_point_cap_keeps_the_best_scores_after_structured_matching():
 
 
 def test_candidate_limit_is_the_smaller_of_the_model_limit_and_the_cap():
-    assert MatchingCriteria().candidate_limit(4000) == 2000          # the shipped defaults
+    assert MatchingCriteria().candidate_limit(4000) == 4000          # the shipped defaults
+    assert MatchingCriteria().candidate_limit(4000, "super") == 4000
+    assert MatchingCriteria(candidate_cap=2000).candidate_limit(4000) == 2000
     assert MatchingCriteria(candidate_cap=0).candidate_limit(4000) == 4000
     assert MatchingCriteria(candidate_cap=5000).candidate_limit(4000) == 4000
     assert MatchingCriteria(candidate_cap=300).candidate_limit(0) == 300
     assert MatchingCriteria(candidate_cap=0).candidate_limit(0) == 0
+    levels = MatchingCriteria(candidate_cap=100, super_candidate_cap=300)
+    assert levels.candidate_limit(4000) == 100 and levels.candidate_limit(4000, "super") == 300
     import pytest
 
     from uppnet_runtime.errors import UppnetError
+    with pytest.raises(UppnetError, match="level must be"):
+        levels.candidate_limit(4000, "patch")
     with pytest.raises(UppnetError, match="candidate_cap must be >= 0"):
         MatchingCriteria(candidate_cap=-1)
+    with pytest.raises(UppnetError, match="super_candidate_cap must be >= 0"):
+        MatchingCriteria(super_candidate_cap=-1)
 
 
 def test_candidate_cap_keeps_the_most_probable_before_structured_matching():
     config, log_assignment, map_super, query_super = _ranked_partners(3)
     kept = super_point_matches(log_assignment, np.arange(30), map_super, query_super,
                                config.matching,
-                               criteria=MatchingCriteria(candidate_cap=12, super_cap=0))
+                               criteria=MatchingCriteria(super_candidate_cap=12, super_cap=0))
     # the 12 most probable partners went on, and all of them agree with one transform
     np.testing.assert_array_equal(kept.query_index, np.arange(18, 30))
     np.testing.assert_array_equal(kept.map_index, np.arange(18, 30))
