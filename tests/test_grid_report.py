@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from uppnet.bench.grid import (README_END, README_START, GridParams, ablation_table, cost_estimate,
-                               grid_report, load_grid_rows, spread_order, summarize_grid)
+                               grid_report, load_grid_rows, spread_order, summarize_grid,
+                               targets_check)
 from uppnet.data.grid import GridCell
 from uppnet.bench.cli import main as bench_main
 from uppnet_runtime.errors import UppnetError
@@ -161,3 +162,19 @@ def test_spread_order_is_nested_and_complete():
     prefix = sorted(spread_order(151)[:10])
     gaps = [b - a for a, b in zip(prefix, prefix[1:])]
     assert prefix[0] == 0 and prefix[-1] == 150 and max(gaps) <= 2 * min(gaps) + 1
+
+
+def test_main_row_meets_a_classical_row_on_the_pairs_both_have_run(grid_out: Path):
+    # bev ran 3 of the 4 pairs, all right; uppnet_onnx is right on those 3 and wrong on the 4th:
+    # 100% against 100% on the shared pairs, though 75% against 100% on each row's own pairs
+    _write(grid_out, "r300_h10", "bev",
+           [_row("bev", "r300_h10", i, True, 0.5, 0.1, 0.0, 4.0, 10.0, 1.0) for i in range(3)])
+    rows = load_grid_rows(grid_out)
+    table = summarize_grid(rows)
+    check = next(c for c in targets_check(table, GridParams(), rows)
+                 if c["cell"] == "r300_h10" and "classical" in c["what"])
+    assert (check["what"], check["pairs"], check["value"], check["reference"], check["met"]) == (
+        "uppnet_onnx RR at r300_h10 >= best classical (bev)", 3, 1.0, 1.0, True)
+    unshared = next(c for c in targets_check(table, GridParams())
+                    if c["cell"] == "r300_h10" and "classical" in c["what"])
+    assert (unshared["value"], unshared["reference"], unshared["met"]) == (0.75, 1.0, False)

@@ -342,9 +342,12 @@ def cost_estimate(table: Sequence[dict], cells_info: dict, params: GridParams) -
             "cells_without_size": unknown}
 
 
-def targets_check(table: Sequence[dict], params: GridParams) -> list[dict]:
+def targets_check(table: Sequence[dict], params: GridParams,
+                  rows: dict[tuple[str, str], list[dict]] | None = None) -> list[dict]:
     """The issue's targets against the rows: the main row's RR in the target cells, and in every
-    cell the main row's RR against the best classical row measured there."""
+    cell the main row's RR against the best classical row measured there. With ``rows``, that
+    comparison is made on the pairs both rows have run (``pairs``: how many), so rows run to
+    different limits still compare like with like; without, on each row's own pairs."""
     by_key = {(e["cell"], e["method"]): e for e in table}
     checks = []
     for cell, target in params.targets.items():
@@ -355,14 +358,28 @@ def targets_check(table: Sequence[dict], params: GridParams) -> list[dict]:
                        "met": None if entry is None else bool(entry["rr"] >= target - 1e-12)})
     for cell in dict.fromkeys(e["cell"] for e in table):
         main = by_key.get((cell, MAIN_ROW))
-        classical = [by_key[(cell, m)] for m in CLASSICAL_ROWS if (cell, m) in by_key]
-        if main is None or not classical:
+        if main is None:
             continue
-        best = max(classical, key=lambda e: e["rr"])
-        checks.append({"what": f"{MAIN_ROW} RR at {cell} >= best classical ({best['method']})",
-                       "cell": cell, "value": main["rr"], "reference": best["rr"],
-                       "pairs": main["num_positives"],
-                       "met": bool(main["rr"] >= best["rr"] - 1e-12)})
+        compared = []  # (classical RR, main RR, pairs, method) per classical row of the cell
+        for method in CLASSICAL_ROWS:
+            if (cell, method) not in by_key:
+                continue
+            if rows is None:
+                entry = by_key[(cell, method)]
+                compared.append((entry["rr"], main["rr"], main["num_positives"], method))
+                continue
+            theirs = {r["pair_id"]: r for r in rows[(cell, method)] if not r.get("negative")}
+            ours = [r for r in rows[(cell, MAIN_ROW)]
+                    if not r.get("negative") and r["pair_id"] in theirs]
+            if ours:
+                compared.append((summarize_rows([theirs[r["pair_id"]] for r in ours])["rr"],
+                                 summarize_rows(ours)["rr"], len(ours), method))
+        if not compared:
+            continue
+        reference, value, pairs, method = max(compared, key=lambda c: (c[0], -c[1]))
+        checks.append({"what": f"{MAIN_ROW} RR at {cell} >= best classical ({method})",
+                       "cell": cell, "value": value, "reference": reference, "pairs": pairs,
+                       "met": bool(value >= reference - 1e-12)})
     return checks
 
 
@@ -502,7 +519,7 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
             + (f"; not measured, so not counted: {', '.join(cost['methods_without_measurement'])}"
                if cost["methods_without_measurement"] else "") + "."]
 
-    checks = targets_check(table, params)
+    checks = targets_check(table, params, rows)
     if checks:
         out += ["", "#### Targets", ""]
         out += _table(("target", "pairs", "value (%)", "reference (%)", "met"),
@@ -574,7 +591,7 @@ def grid_report(out: Path, readme: Path | None = None, params: GridParams = Grid
     document = {"params": {**asdict(params), "ablation_cell": params.ablation_cell.name,
                            "overlap_cell": params.overlap_cell.name},
                 "table": table, "cost": cost_estimate(table, cells_info, params),
-                "targets": targets_check(table, params), "cells": cells_info}
+                "targets": targets_check(table, params, rows), "cells": cells_info}
     (out / GRID_SUMMARY).write_text(json.dumps(_jsonable(document), indent=1) + "\n")
     if readme is not None:
         splice_between(readme, README_START, README_END, markdown)
