@@ -34,8 +34,11 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
     scan's own frame); the verification counts map points the pose puts in the scan's free
     space. 'none' (a cloud merged from several scans) skips that check.
 --topk K / --max-submaps N: by default the ranked submaps are searched adaptively (the model's
-    ``submap_topk`` first, then 3 more per round until the answer is registered, at most N);
+    ``submap_topk`` first, then 3 more per round until an answer is registered with at least
+    the stop confidence, at most N; the answer is the registered round of highest confidence);
     ``--topk K`` matches exactly the K best (uppnet_runtime.submap_proposal.SearchCriteria).
+--stop-confidence S: the confidence that ends the adaptive search (default 0.95; 0 ends it at
+    the first registered answer).
 --min-confidence C: register when the calibrated confidence reaches C (default: the threshold
     the model's calibration chose for <= 1% false accepts on its validation negatives).
 
@@ -117,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the adaptive search's budget: it matches the model's submap_topk "
                              "best-ranked submaps, then the next ones in rounds while the answer "
                              "is not registered, at most this many (default %(default)s)")
+    parser.add_argument("--stop-confidence", type=_unit_interval,
+                        default=SearchCriteria().stop_confidence,
+                        help="the adaptive search ends at a registered answer with at least this "
+                             "confidence, else goes on and keeps the most confident one "
+                             "(default %(default)s; 0: the first registered answer)")
     parser.add_argument("--no-submap", action="store_true",
                         help="match against the whole map (no submap proposal)")
     parser.add_argument("--no-structured", action="store_true",
@@ -235,7 +243,8 @@ def _run(args: argparse.Namespace) -> int:
     _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads,
-                          search=SearchCriteria(max_submaps=args.max_submaps))
+                          search=SearchCriteria(max_submaps=args.max_submaps,
+                                                stop_confidence=args.stop_confidence))
     if len(args.scans) > 1:
         return run_batch(args, registrar)
     config = registrar.config

@@ -298,7 +298,9 @@ class Registrar:
         scan's origin; None: unknown, e.g. a cloud merged from several scans), for the
         verification's free-space evidence. ``min_confidence`` overrides the calibration's threshold. Without ``topk`` the
         ranked submaps are searched adaptively (``search``, None: the Registrar's): each round's
-        winner is refined and verified, and the search stops at the first registered answer.
+        winner is refined and verified, and the search stops at the first registered answer whose
+        confidence reaches ``search.stop_confidence``; the answer is the registered round of
+        highest confidence (``SearchCriteria.answer``).
 
         ``map_index`` (uppnet_runtime.map_index; then map_points and map_cache stay None): the
         query's descriptor retrieves ``retrieval_topn`` submaps of the index (None: the index's
@@ -360,22 +362,25 @@ class Registrar:
                                                    query_frame, query_cloud.points))
                 local = map_index.local_map(retrieval)
             map_cache, submaps = local.cache, local.submaps
+        search = self.search if search is None else search
         rounds: list[SearchRound] = []
+        decided: list[PairRegistration] = []
         refined: dict[int, IcpReport] = {}
 
         def settle(pair: PairRegistration) -> bool:
             rounds.append(self._decide_round(map_cache, query_cloud, pair, frames, refine,
                                              refined, min_confidence, stopwatch, rays))
-            return rounds[-1].registered
+            decided.append(pair)
+            return search.stops(rounds[-1].registered, rounds[-1].confidence)
 
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
                               stopwatch=stopwatch, caller="register", criteria=self.criteria,
-                              search=self.search if search is None else search, settled=settle,
-                              submaps=submaps)
+                              search=search, settled=settle, submaps=submaps)
         if not rounds or rounds[-1].tried != len(pair.candidates):
             settle(pair)
-        answer = rounds[-1]
+        best = search.answer([(r.registered, r.confidence) for r in rounds])
+        answer, pair = rounds[best], decided[best]
         result = pair.result(stopwatch.finish(), transformation=answer.local_transformation)
         result = replace(result, registered=answer.registered, reason=answer.reason,
                          confidence=answer.confidence, evidence=answer.evidence)

@@ -43,18 +43,45 @@ class SearchCriteria:
     later round. max_submaps: the budget (at most this many submaps per query).
     stop_when_registered: False tries the whole budget and only reports each round's decision
     (calibration needs every round's evidence).
+    stop_confidence: a registered round ends the search only with at least this confidence; one
+    registered below it is kept while the search goes on, and the answer is the registered round
+    of highest confidence (``answer``). In a world of repeated blocks the first submaps can hold
+    a look-alike place that clears the acceptance threshold (0.75 and 0.92 on two grid pairs
+    whose right place, found in later submaps, scored 1.00 and 0.95). None: stop at the first
+    registered round. A decision without a confidence (uncalibrated) stops when registered.
     """
 
     first: int | None = None
     step: int = 3
     max_submaps: int = 9
     stop_when_registered: bool = True
+    stop_confidence: float | None = 0.95
 
     def __post_init__(self) -> None:
         for name in ("step", "max_submaps") + (("first",) if self.first is not None else ()):
             if int(getattr(self, name)) < 1:
                 raise UppnetError(f"SearchCriteria: {name} must be >= 1, got "
                                   f"{getattr(self, name)}")
+        if self.stop_confidence is not None and not 0.0 <= float(self.stop_confidence) <= 1.0:
+            raise UppnetError(f"SearchCriteria: stop_confidence must lie in [0, 1], got "
+                              f"{self.stop_confidence}")
+
+    def stops(self, registered: bool, confidence: float | None) -> bool:
+        """Whether a round decided (registered, confidence) ends the search."""
+        if not registered:
+            return False
+        return confidence is None or self.stop_confidence is None \
+            or confidence >= self.stop_confidence
+
+    @staticmethod
+    def answer(decisions: list[tuple[bool, float | None]]) -> int:
+        """The index of the round that answers among the (registered, confidence) decisions so
+        far: the registered one of highest confidence (the earliest among equals; a missing
+        confidence counts as 0), else the last."""
+        registered = [i for i, (ok, _) in enumerate(decisions) if ok]
+        if not registered:
+            return len(decisions) - 1
+        return max(registered, key=lambda i: (decisions[i][1] or 0.0, -i))
 
     def rounds(self, available: int, default_first: int) -> list[int]:
         """The cumulative number of submaps tried after each round, e.g. [3, 6, 9] for

@@ -49,11 +49,26 @@ def test_search_threshold_is_the_least_that_keeps_wrong_answers_out():
     records = [[(0.4, False), (0.7, False), (0.9, True)],    # can end wrong (round 2)
                [(0.6, False)],                               # negative pair
                [(0.95, True)]]
-    threshold, false_accepts, can_end_wrong = search_threshold(records, max_false_accept=0.0)
+    threshold, false_accepts, can_end_wrong = search_threshold(records, max_false_accept=0.0,
+                                                               stop_confidence=None)
     assert can_end_wrong == 2 and false_accepts == 0
     assert threshold == float(np.nextafter(0.7, 2.0))
     # a 50% allowance lets one of the two through: just above the negative pair's 0.6
-    assert search_threshold(records, max_false_accept=0.5)[:2] == (float(np.nextafter(0.6, 2.0)), 1)
+    assert search_threshold(records, max_false_accept=0.5, stop_confidence=None)[:2] == (
+        float(np.nextafter(0.6, 2.0)), 1)
+    # a search that goes on below 0.95 answers the first pair with its right 0.9 round, so only
+    # the negative pair's 0.6 has to be kept out
+    assert search_threshold(records, max_false_accept=0.0, stop_confidence=0.95)[:2] == (
+        float(np.nextafter(0.6, 2.0)), 0)
+
+
+def test_replayed_search_goes_on_below_the_stop_confidence():
+    rounds = [(0.7, False), (0.9, True), (0.8, False)]
+    assert replay_search(rounds, 0.5, stop_confidence=0.95) == (True, True)   # best of the three
+    assert replay_search(rounds, 0.5, stop_confidence=0.85) == (True, True)   # stopped at round 2
+    assert replay_search(rounds, 0.5, stop_confidence=None) == (True, False)  # stopped at round 1
+    assert replay_search([(0.7, False), (0.6, True)], 0.5, stop_confidence=0.95) == (True, False)
+    assert replay_search([(0.4, True)], 0.5, stop_confidence=0.95) == (False, False)
 
 
 def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):

@@ -175,3 +175,46 @@ def test_calibration_is_stored_and_hash_checked(tmp_path):
     path.write_text(path.read_text().replace('"threshold": 0.7', '"threshold": 0.1'))
     with pytest.raises(UppnetError, match="sha256 of the calibration does not match"):
         load_model_dir(folder)
+
+
+@pytest.mark.parametrize("stop_confidence, tried, confidence", [
+    (0.95, 3, 0.9),    # 0.7 and 0.9 are accepted but below the stop: all three rounds, best kept
+    (0.85, 2, 0.9),    # the second round reaches the stop
+    (None, 1, 0.7),    # no stop confidence: the first accepted round ends the search
+])
+def test_search_goes_on_below_the_stop_confidence_and_answers_with_the_best_round(
+        registrar, example, monkeypatch, stop_confidence, tried, confidence):
+    from dataclasses import replace
+
+    from uppnet_runtime.submap_proposal import SearchCriteria
+
+    scripted = iter([0.7, 0.9, 0.3])
+    decide_round = registrar._decide_round
+
+    def decided(*args, **kwargs):
+        real = decide_round(*args, **kwargs)
+        value = next(scripted)
+        return replace(real, registered=value >= 0.5, confidence=value)
+
+    monkeypatch.setattr(registrar, "_decide_round", decided)
+    search = SearchCriteria(first=1, step=1, max_submaps=3, stop_confidence=stop_confidence)
+    outcome = registrar.register_detailed(example[0], example[1], search=search)
+    assert outcome.submaps_tried == tried == len(outcome.rounds)
+    best = max(range(len(outcome.rounds)), key=lambda i: outcome.rounds[i].confidence)
+    assert outcome.result.registered and outcome.result.confidence == confidence
+    np.testing.assert_array_equal(outcome.result.transformation, outcome.rounds[best].transformation)
+    assert outcome.result.submap_index == int(outcome.result.submap_index)
+
+
+def test_search_rule_stops_and_answers():
+    from uppnet_runtime.submap_proposal import SearchCriteria
+
+    search = SearchCriteria(stop_confidence=0.95)
+    assert search.stops(True, 0.95) and search.stops(True, None)
+    assert not search.stops(True, 0.94) and not search.stops(False, 0.99)
+    assert SearchCriteria(stop_confidence=None).stops(True, 0.51)
+    assert SearchCriteria.answer([(False, 0.1), (True, 0.8), (True, 0.8), (False, 0.99)]) == 1
+    assert SearchCriteria.answer([(True, 0.6), (True, 0.9), (True, 0.7)]) == 1
+    assert SearchCriteria.answer([(False, 0.2), (False, 0.3)]) == 1
+    with pytest.raises(UppnetError):
+        SearchCriteria(stop_confidence=1.5)

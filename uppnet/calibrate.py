@@ -12,7 +12,9 @@ preparation per map file) over the adaptive search's whole budget, and the evide
 example when the pair is a positive pair and the pose is right (RE < 5 deg, TE < 2 m); negative
 pairs and wrong poses are negative examples. A logistic regression on every round's evidence gives
 the confidence. The threshold is the least one (>= 0.5) at which the adaptive search, replayed on
-the recorded rounds (it stops at the first round whose confidence clears the threshold), accepts
+the recorded rounds by the runtime's rule (``SearchCriteria``: it stops at the first registered
+round whose confidence reaches ``stop_confidence`` and answers with the registered round of
+highest confidence), accepts
 a wrong pose on at most ``--max-false-accept`` of the pairs that can end wrong (negative pairs and
 positive pairs with a wrong round). The result (``Calibration``, with what it was
 fitted on, the ROC AUC of every evidence item and the medians on the positives) is written into
@@ -35,6 +37,7 @@ from uppnet_runtime import metrics
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
+from uppnet_runtime.submap_proposal import SearchCriteria
 from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_V1, WORSE_WHEN_HIGHER,
                                          Calibration, Evidence, evidence_features, fit_logistic)
 
@@ -126,17 +129,36 @@ def record_rounds(row: dict) -> list[tuple[Evidence, bool]]:
             if r["evidence"] is not None]
 
 
-def replay_search(rounds: list[tuple[float, bool]], threshold: float) -> tuple[bool, bool]:
-    """(accepted, right) of the adaptive search on one pair's (confidence, right) rounds: it
-    stops at the first round whose confidence clears ``threshold``."""
-    for confidence, right in rounds:
-        if confidence >= threshold:
-            return True, right
-    return False, False
+def replay_search(rounds: list[tuple[float, bool]], threshold: float,
+                  stop_confidence: float | None = None) -> tuple[bool, bool]:
+    """(accepted, right) of the adaptive search on one pair's (confidence, right) rounds, by the
+    runtime's rule (``SearchCriteria.stops`` / ``answer``): a round clearing ``threshold`` is
+    registered; the search ends at the first registered round with at least
+    ``stop_confidence`` (None: the first registered one) and answers with the registered round
+    of highest confidence."""
+    accepted, right, _ = replay_rounds(rounds, threshold, stop_confidence)
+    return accepted, right
+
+
+def replay_rounds(rounds: list[tuple[float, bool]], threshold: float,
+                  stop_confidence: float | None = None) -> tuple[bool, bool, int]:
+    """``replay_search`` and the number of rounds the search decided (0 for no rounds)."""
+    search = SearchCriteria(stop_confidence=stop_confidence)
+    decisions = []
+    for confidence, _ in rounds:
+        decisions.append((confidence >= threshold, confidence))
+        if search.stops(*decisions[-1]):
+            break
+    if not decisions:
+        return False, False, 0
+    best = SearchCriteria.answer(decisions)
+    return decisions[best][0], decisions[best][0] and rounds[best][1], len(decisions)
 
 
 def search_threshold(records: list[list[tuple[float, bool]]], max_false_accept: float,
-                     floor: float = 0.5) -> tuple[float, int, int]:
+                     floor: float = 0.5,
+                     stop_confidence: float | None = SearchCriteria().stop_confidence
+                     ) -> tuple[float, int, int]:
     """The least threshold (>= ``floor``) at which the replayed search accepts a wrong pose on at
     most ``max_false_accept`` of the pairs that can end wrong; returns (threshold, false
     accepts, pairs that can end wrong)."""
@@ -145,7 +167,7 @@ def search_threshold(records: list[list[tuple[float, bool]]], max_false_accept: 
     values = sorted({c for rounds in records for c, _ in rounds if c >= floor})
     for threshold in [floor] + [float(np.nextafter(c, 2.0)) for c in values]:
         false_accepts = sum(1 for rounds in records
-                            if replay_search(rounds, threshold) == (True, False))
+                            if replay_search(rounds, threshold, stop_confidence) == (True, False))
         if false_accepts <= allowed:
             return min(threshold, 1.0), false_accepts, can_end_wrong
     return 1.0, 0, can_end_wrong
@@ -163,9 +185,12 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
-                    l2: float = 1.0, min_inliers: int = 0) -> Calibration:
+                    l2: float = 1.0, min_inliers: int = 0,
+                    stop_confidence: float | None = SearchCriteria().stop_confidence
+                    ) -> Calibration:
     """The Calibration of evidence rows (module docstring); ``min_inliers``: the runtime's
-    precondition (``PoseConfig.min_inliers``): a round with fewer inliers is never accepted."""
+    precondition (``PoseConfig.min_inliers``): a round with fewer inliers is never accepted;
+    ``stop_confidence``: the adaptive search's (``SearchCriteria``), for the replay."""
     usable = [row for row in rows if row["evidence"] is not None]
     per_record = [record_rounds(row) for row in usable]
     examples = [example for rounds in per_record for example in rounds]
@@ -182,10 +207,13 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     confidences = np.array([draft.confidence(e) for e in evidence])
     replayed = [[(draft.confidence(e) if e.inlier_count >= min_inliers else 0.0, right)
                  for e, right in rounds] for rounds in per_record]
-    threshold, false_accepts, can_end_wrong = search_threshold(replayed, max_false_accept)
-    outcomes = [replay_search(rounds, threshold) for rounds in replayed]
-    stops = [next((r["tried"] for r, (c, _) in zip(row.get("rounds") or [], rounds)
-                   if c >= threshold), None) for row, rounds in zip(usable, replayed)]
+    threshold, false_accepts, can_end_wrong = search_threshold(
+        replayed, max_false_accept, stop_confidence=stop_confidence)
+    replays = [replay_rounds(rounds, threshold, stop_confidence) for rounds in replayed]
+    outcomes = [(accepted, right) for accepted, right, _ in replays]
+    stops = [(row.get("rounds") or [])[decided - 1]["tried"]
+             if accepted and len(row.get("rounds") or []) >= decided else None
+             for row, (accepted, _, decided) in zip(usable, replays)]
     names = [name for name in [*Evidence.__dataclass_fields__, "free_space_percent"]
              if all(getattr(e, name) is not None for e in evidence)]
     auc = {name: roc_auc([getattr(e, name) * (-1 if name in WORSE_WHEN_HIGHER else 1)
@@ -198,6 +226,7 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                                          if not row["negative"] for _, right in rounds)),
                      unusable=len(rows) - len(usable), max_false_accept=max_false_accept,
                      pairs_that_can_end_wrong=can_end_wrong, false_accepts=false_accepts,
+                     stop_confidence=stop_confidence,
                      accepted_positives=int(sum(o == (True, True) for o in outcomes)),
                      positive_pairs_with_a_right_round=int(sum(
                          any(right for _, right in rounds) for rounds in per_record)),
@@ -227,7 +256,8 @@ def calibrate_command(argv: list[str]) -> int:
         "negatives_index": portable_path(args.negatives),
         "command": "uppnet-train calibrate " + " ".join(
             portable_path(a) if Path(a).is_absolute() else a for a in argv)}, l2=args.l2,
-        min_inliers=registrar.config.pose.min_inliers)
+        min_inliers=registrar.config.pose.min_inliers,
+        stop_confidence=registrar.search.stop_confidence)
     manifest = registrar.manifest.with_calibration(calibration)
     manifest.save(args.model)
     report = calibration.to_dict()

@@ -127,7 +127,7 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
                           stopwatch=stopwatch, caller="register_reference", search=search,
-                          settled=lambda pair: decision(pair)[0])
+                          settled=lambda pair: search.stops(*decision(pair)[:2]))
     registered, confidence, reason, evidence = decision(pair)
     result = replace(pair.result(stopwatch.finish()), registered=registered, reason=reason,
                      confidence=confidence, evidence=evidence)
