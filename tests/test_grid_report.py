@@ -175,6 +175,5 @@ def test_main_row_meets_a_classical_row_on_the_pairs_both_have_run(grid_out: Pat
                  if c["cell"] == "r300_h10" and "classical" in c["what"])
     assert (check["what"], check["pairs"], check["value"], check["reference"], check["met"]) == (
         "uppnet_onnx RR at r300_h10 >= best classical (bev)", 3, 1.0, 1.0, True)
-    unshared = next(c for c in targets_check(table, GridParams())
-                    if c["cell"] == "r300_h10" and "classical" in c["what"])
-    assert (unshared["value"], unshared["reference"], unshared["met"]) == (0.75, 1.0, False)
+    own = {e["method"]: e["rr"] for e in table if e["cell"] == "r300_h10"}
+    assert (own["uppnet_onnx"], own["bev"]) == (0.75, 1.0)   # on each row's own pairs: below

@@ -343,11 +343,10 @@ def cost_estimate(table: Sequence[dict], cells_info: dict, params: GridParams) -
 
 
 def targets_check(table: Sequence[dict], params: GridParams,
-                  rows: dict[tuple[str, str], list[dict]] | None = None) -> list[dict]:
+                  rows: dict[tuple[str, str], list[dict]]) -> list[dict]:
     """The issue's targets against the rows: the main row's RR in the target cells, and in every
-    cell the main row's RR against the best classical row measured there. With ``rows``, that
-    comparison is made on the pairs both rows have run (``pairs``: how many), so rows run to
-    different limits still compare like with like; without, on each row's own pairs."""
+    cell the main row's RR against the best classical row measured there, on the pairs both rows
+    have run (``pairs``: how many), so rows run to different limits compare like with like."""
     by_key = {(e["cell"], e["method"]): e for e in table}
     checks = []
     for cell, target in params.targets.items():
@@ -363,10 +362,6 @@ def targets_check(table: Sequence[dict], params: GridParams,
         compared = []  # (classical RR, main RR, pairs, method) per classical row of the cell
         for method in CLASSICAL_ROWS:
             if (cell, method) not in by_key:
-                continue
-            if rows is None:
-                entry = by_key[(cell, method)]
-                compared.append((entry["rr"], main["rr"], main["num_positives"], method))
                 continue
             theirs = {r["pair_id"]: r for r in rows[(cell, method)] if not r.get("negative")}
             ours = [r for r in rows[(cell, MAIN_ROW)]
