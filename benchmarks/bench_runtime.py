@@ -25,14 +25,18 @@ Model: ``--checkpoint`` (a training checkpoint; exported to a temporary model fo
 ``--model`` names its export) or, without one, an untrained UPPNet seeded with ``--model-seed``
 (then the timings are those of an untrained model: the matching stages depend on how many
 correspondences survive, so report which model was used). Pair: examples/map.ply +
-examples/scan.bin (default) or ``--map`` / ``--scan``.
+examples/scan.bin (default) or ``--map`` / ``--scan``; or ``--index PAIRS --limit N``: N positive
+pairs of a pairs.jsonl, evenly spaced, each run ``--repeats`` times per mode, and the medians are
+over all those runs (what the speed issue's "median on range-300 test pairs" asks for); the stage
+profile and the ICP timing are the first pair's.
 
 With ``--readme README.md`` the README's section between the markers ``README_START`` and
 ``README_END`` (below) is rewritten from the run: the totals, the ratios against the speed issue's
 targets and the cached stage profile. ``--from-json RESULT`` does only that, from a saved run.
 
 Usage: python benchmarks/bench_runtime.py [--threads 1] [--repeats 3] [--checkpoint CKPT]
-       [--model DIR] [--map FILE --scan FILE] [--no-torch] [--output PATH] [--readme README.md]
+       [--model DIR] [--map FILE --scan FILE | --index PAIRS.jsonl --limit N] [--no-torch]
+       [--output PATH] [--readme README.md]
        python benchmarks/bench_runtime.py --from-json RESULT --readme README.md
 Default output: results/bench_runtime-<host>.json.
 """
@@ -81,6 +85,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="seed of the untrained model used without --checkpoint")
     parser.add_argument("--map", type=Path, default=DEFAULT_MAP)
     parser.add_argument("--scan", type=Path, default=DEFAULT_SCAN)
+    parser.add_argument("--index", type=Path, default=None,
+                        help="a pairs.jsonl: time --limit of its pairs instead of --map/--scan "
+                             "(medians over pairs x repeats; the stage profile is the first pair's)")
+    parser.add_argument("--limit", type=int, default=10,
+                        help="pairs of --index, evenly spaced over it (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
     parser.add_argument("--output", type=Path, default=None)
     parser.add_argument("--no-torch", action="store_true",
@@ -93,6 +102,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--worker", choices=("onnx", "torch", "bev"), default=None,
                         help=argparse.SUPPRESS)
     parser.add_argument("--worker-checkpoint", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-pairs", type=Path, default=None, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
@@ -122,33 +132,66 @@ def _summary(result) -> dict:
             "transformation": [list(map(float, row)) for row in result.transformation]}
 
 
+def index_pairs(index: Path, limit: int) -> list[dict]:
+    """``limit`` positive pairs of a pairs.jsonl, evenly spaced over it, as
+    [{"map": path, "scan": path}] (the index's paths are relative to its folder)."""
+    if limit < 1:
+        raise SystemExit(f"bench: --limit must be >= 1, got {limit}")
+    try:
+        records = [json.loads(line) for line in index.read_text().splitlines() if line.strip()]
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"bench: {index}: not a readable pairs.jsonl ({exc})") from None
+    records = [r for r in records if r.get("T") is not None]
+    if not records:
+        raise SystemExit(f"bench: {index}: no positive pairs")
+    count = min(limit, len(records))
+    chosen = sorted({round(i * (len(records) - 1) / max(count - 1, 1)) for i in range(count)})
+    return [{"map": str(index.parent / records[i]["map"]),
+             "scan": str(index.parent / records[i]["query"])} for i in chosen]
+
+
+def worker_pairs(args: argparse.Namespace) -> list[dict]:
+    """The pairs a worker times: the parent's list, or the one --map / --scan pair."""
+    if args.worker_pairs is not None:
+        return json.loads(args.worker_pairs.read_text())
+    return [{"map": str(args.map), "scan": str(args.scan)}]
+
+
+def read_pair(pair: dict):
+    from uppnet_runtime.io import read_point_cloud
+
+    return read_point_cloud(pair["map"]), read_point_cloud(pair["scan"])
+
+
 # --- workers (child processes) ---------------------------------------------------------------
 def onnx_worker(args: argparse.Namespace) -> dict:
-    from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.pipeline import Registrar
 
     started = time.perf_counter()
     registrar = Registrar(args.model, threads=args.threads)
     load_seconds = time.perf_counter() - started
-    map_points, scan = read_point_cloud(args.map), read_point_cloud(args.scan)
     runs: dict[str, list[dict]] = {mode: [] for mode in ONNX_MODES}
-    index_seconds, results = [], {}
-    for _ in range(args.repeats):
-        result = registrar.register(map_points, scan, seed=args.seed, refine=False)
-        runs["onnx_cold"].append(dict(result.timings))
-        results["onnx_cold"] = result
-    for _ in range(args.repeats):
-        started = time.perf_counter()
-        cache = registrar.index_map(map_points)
-        index_seconds.append(time.perf_counter() - started)
-    for mode, refine in (("onnx_cached", False), ("onnx_refined", True)):
+    index_seconds, results, first = [], {}, None
+    for pair in worker_pairs(args):
+        map_points, scan = read_pair(pair)
         for _ in range(args.repeats):
-            result = registrar.register(None, scan, seed=args.seed, refine=refine,
-                                        map_cache=cache)
-            runs[mode].append(dict(result.timings))
-            results[mode] = result
-    icp_seconds = time_icp(registrar, cache, scan, results["onnx_cached"].transformation,
-                           args.repeats)
+            result = registrar.register(map_points, scan, seed=args.seed, refine=False)
+            runs["onnx_cold"].append(dict(result.timings))
+            results["onnx_cold"] = result
+        for _ in range(args.repeats):
+            started = time.perf_counter()
+            cache = registrar.index_map(map_points)
+            index_seconds.append(time.perf_counter() - started)
+        for mode, refine in (("onnx_cached", False), ("onnx_refined", True)):
+            for _ in range(args.repeats):
+                result = registrar.register(None, scan, seed=args.seed, refine=refine,
+                                            map_cache=cache)
+                runs[mode].append(dict(result.timings))
+                results[mode] = result
+        if first is None:
+            first = (cache, scan, results["onnx_cached"].transformation)
+    cache, scan, transformation = first
+    icp_seconds = time_icp(registrar, cache, scan, transformation, args.repeats)
     return {"load_seconds": load_seconds, "index_map_seconds": index_seconds,
             "icp_seconds": icp_seconds, "runs": runs,
             "profile": stage_profile(registrar, cache, scan, args.seed, args.repeats),
@@ -201,12 +244,14 @@ def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
     for _ in range(repeats):
         stopwatch, profile = Stopwatch(), Stopwatch()
         pair = register_sides(registrar.blocks, cache.cloud, query_cloud, registrar.config,
-                              seed=seed, stopwatch=stopwatch, profile=profile)
+                              seed=seed, stopwatch=stopwatch, profile=profile,
+                              criteria=registrar.criteria)
         runs.append({**stopwatch.timings, **profile.timings})
     work = []
     for candidate in pair.candidates:
         supers = match_super_points(registrar.blocks, cache.cloud, query_cloud, pair.proposal,
-                                    candidate.submap_index, registrar.config.matching)
+                                    candidate.submap_index, registrar.config.matching,
+                                    criteria=registrar.criteria)
         work.append({"submap": candidate.submap_index, "super_matches": supers.count,
                      "point_matches": int(candidate.src.shape[0]),
                      "hypotheses": int(candidate.ransac.iterations),
@@ -233,37 +278,40 @@ def torch_worker(args: argparse.Namespace) -> dict:
     import torch
 
     from uppnet.pipeline import register_reference
-    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.matches import MatchingCriteria
 
     torch.set_num_threads(args.threads)
+    criteria = MatchingCriteria().with_workers(args.threads)  # as the Registrar sets it
     model = load_torch_model(args.worker_checkpoint, args.model_seed)
-    map_points, scan = read_point_cloud(args.map), read_point_cloud(args.scan)
     runs, result = [], None
     with torch.no_grad():
-        for _ in range(args.repeats):
-            result = register_reference(model, map_points, scan, model.config, seed=args.seed)
-            runs.append(dict(result.timings))
+        for pair in worker_pairs(args):
+            map_points, scan = read_pair(pair)
+            for _ in range(args.repeats):
+                result = register_reference(model, map_points, scan, model.config,
+                                            seed=args.seed, criteria=criteria)
+                runs.append(dict(result.timings))
     return {"runs": {"torch": runs}, "medians": {"torch": median_timings(runs)},
             "results": {"torch": _summary(result)}, "peak_rss_mib": peak_rss_mib()}
 
 
 def bev_worker(args: argparse.Namespace) -> dict:
-    """The BEV baseline on the same pair: cold (prepare the map + register) and cached."""
+    """The BEV baseline on the same pairs: cold (prepare the map + register) and cached."""
     from uppnet.bench.bev import BevCorrelativeSearch
-    from uppnet_runtime.io import read_point_cloud
 
     method = BevCorrelativeSearch()
-    map_points, scan = read_point_cloud(args.map), read_point_cloud(args.scan)
     cold, cached = [], []
-    for _ in range(args.repeats):
-        started = time.perf_counter()
-        prepared = method.prepare_map(map_points)
-        method.register_prepared(prepared, scan, args.seed)
-        cold.append({"total": time.perf_counter() - started})
-    for _ in range(args.repeats):
-        started = time.perf_counter()
-        result = method.register_prepared(prepared, scan, args.seed)
-        cached.append({"total": time.perf_counter() - started})
+    for pair in worker_pairs(args):
+        map_points, scan = read_pair(pair)
+        for _ in range(args.repeats):
+            started = time.perf_counter()
+            prepared = method.prepare_map(map_points)
+            method.register_prepared(prepared, scan, args.seed)
+            cold.append({"total": time.perf_counter() - started})
+        for _ in range(args.repeats):
+            started = time.perf_counter()
+            result = method.register_prepared(prepared, scan, args.seed)
+            cached.append({"total": time.perf_counter() - started})
     return {"runs": {"bev_cold": cold, "bev_cached": cached},
             "medians": {"bev_cold": median_timings(cold), "bev_cached": median_timings(cached)},
             "transformation": [list(map(float, row)) for row in result.transformation],
@@ -303,13 +351,15 @@ def onnxruntime_version() -> str:
 
 
 def run_worker(kind: str, args: argparse.Namespace, model_dir: Path,
-               checkpoint: Path | None) -> dict:
+               checkpoint: Path | None, pairs_file: Path | None = None) -> dict:
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", kind,
                "--threads", str(args.threads), "--repeats", str(args.repeats),
                "--model", str(model_dir), "--map", str(args.map), "--scan", str(args.scan),
                "--seed", str(args.seed), "--model-seed", str(args.model_seed)]
     if checkpoint is not None:
         command += ["--worker-checkpoint", str(checkpoint)]
+    if pairs_file is not None:
+        command += ["--worker-pairs", str(pairs_file)]
     completed = subprocess.run(command, capture_output=True, text=True, cwd=REPO, check=False)
     if completed.returncode != 0:
         raise SystemExit(f"bench: the {kind} worker failed:\n{completed.stderr[-4000:]}")
@@ -337,8 +387,14 @@ def readme_section(report: dict) -> str:
     settings = report["settings"]
     modes = [m for m in ("onnx_cold", "onnx_cached", "onnx_refined", "torch", "bev_cold",
                          "bev_cached") if m in medians]
-    lines = [f"Pair `{settings['map']}` + `{settings['scan']}`, model `{settings['model']}`, "
-             f"{settings['threads']} threads, medians of {settings['repeats']} runs; "
+    if settings.get("pairs"):
+        subject = (f"{len(settings['pairs'])} pairs of `{settings['index']}` (evenly spaced), "
+                   f"model `{settings['model']}`, {settings['threads']} threads, medians over "
+                   f"pairs x {settings['repeats']} runs (the stage profile: the first pair's); ")
+    else:
+        subject = (f"Pair `{settings['map']}` + `{settings['scan']}`, model `{settings['model']}`, "
+                   f"{settings['threads']} threads, medians of {settings['repeats']} runs; ")
+    lines = [subject +
              f"{machine.get('cpu_model', '?')} ({machine.get('usable_cores', '?')} cores), "
              f"commit `{str(report['git_commit'])[:12]}`.", "",
              "| | " + " | ".join(modes) + " |", "|---|" + "---:|" * len(modes),
@@ -391,21 +447,31 @@ def main(argv: list[str] | None = None) -> int:
         worker = {"onnx": onnx_worker, "torch": torch_worker, "bev": bev_worker}[args.worker]
         print(json.dumps(worker(args)))
         return 0
+    pairs = None if args.index is None else index_pairs(args.index, args.limit)
     with tempfile.TemporaryDirectory(prefix="uppnet-bench-") as temporary:
+        pairs_file = None
+        if pairs is not None:
+            pairs_file = Path(temporary) / "pairs.json"
+            pairs_file.write_text(json.dumps(pairs))
         model_dir = args.model if args.model is not None else \
             export_for_bench(args, Path(temporary) / "model")
-        onnx = run_worker("onnx", args, model_dir, args.checkpoint)
+        onnx = run_worker("onnx", args, model_dir, args.checkpoint, pairs_file)
         reference = None if args.no_torch else \
-            run_worker("torch", args, model_dir, args.checkpoint)
-        bev = None if args.no_bev else run_worker("bev", args, model_dir, None)
+            run_worker("torch", args, model_dir, args.checkpoint, pairs_file)
+        bev = None if args.no_bev else run_worker("bev", args, model_dir, None, pairs_file)
     medians = {**onnx["medians"], **({} if reference is None else reference["medians"]),
                **({} if bev is None else bev["medians"])}
     ratios = speed_ratios(medians)
     report = {
         "benchmark": "bench_runtime", "machine": {**machine_info(), "onnxruntime": onnxruntime_version()},
         "git_commit": git_commit(),
-        "settings": {"threads": args.threads, "repeats": args.repeats, "map": portable_path(args.map),
-                     "scan": portable_path(args.scan), "seed": args.seed,
+        "settings": {"threads": args.threads, "repeats": args.repeats,
+                     "map": portable_path(args.map) if pairs is None else None,
+                     "scan": portable_path(args.scan) if pairs is None else None,
+                     "index": None if pairs is None else portable_path(args.index),
+                     "pairs": None if pairs is None else
+                     [{k: portable_path(Path(v)) for k, v in p.items()} for p in pairs],
+                     "seed": args.seed,
                      "model": "untrained (seed %d)" % args.model_seed if args.checkpoint is None
                      else portable_path(args.checkpoint)},
         "medians": medians,

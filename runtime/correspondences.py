@@ -12,17 +12,31 @@ compatibility: two correspondences (p_i, q_i) and (p_j, q_j) are compatible when
 
 A correspondence is kept when its score is at least the mean score over all correspondences.
 
-Memory: the (K, K) compatibility matrix is stored as bool (K = 5,000: 25 MB) and built in row
-chunks, so the float temporaries stay at ``chunk x K`` (a few tens of MB). The mean coherence is
-computed without forming C @ C: mean_j (C @ C)_ij = (1/K) sum_l C_il * deg_l with deg = the column
-sums of C, which is the same number, exact in integer arithmetic, and O(K^2) instead of O(K^3)
-(float32 products up to K = 4,096, where every partial sum is still an exact float32 integer).
+Memory and speed: the (K, K) compatibility matrix is stored as bool (K = 5,000: 25 MB) and built
+in row blocks (``CompatibilityCriteria``), so the float temporaries stay at ``block x K``. Each
+block's squared distances come from one matrix product of augmented float32 coordinates, centred
+on their mean: [-2p, |p|^2, 1] . [q, 1, |q|^2] = |p - q|^2, which is about three times cheaper
+than two float64 ``cdist`` calls. Its rounding error is largest for short distances between
+points far from the centre (measured: at most 0.03 m for points within 50 m of it, 0.18 m within
+300 m) and flips about 4 in 10^6 entries of C at tau = 1 m (40 of 9 x 10^6 at +-300 m), where
+the length change lies that close to tau. Only the blocks on and right of the diagonal are
+computed; the rest is their transpose, so C is exactly symmetric. Blocks run on ``workers``
+threads (NumPy releases the GIL; BLAS is held to one thread inside them through threadpoolctl, or
+two thread pools would oversubscribe the cores).
+The mean coherence is computed without forming C @ C: mean_j (C @ C)_ij = (1/K) sum_l C_il * deg_l
+with deg = the column sums of C, which is the same number, exact in integer arithmetic, and
+O(K^2) instead of O(K^3) (float32 products up to K = 4,096, where every partial sum is still an
+exact float32 integer).
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable
+
 import numpy as np
-from scipy.spatial.distance import cdist
 
 from uppnet_runtime.errors import UppnetError
 
@@ -84,65 +98,141 @@ def _validated_pairs(src: np.ndarray, dst: np.ndarray, tau: float, caller: str) 
     return validated_pairs(src, dst, caller)
 
 
+@dataclass(frozen=True)
+class CompatibilityCriteria:
+    """How the (K, K) compatibility matrix and the coherence totals are computed.
+
+    block_rows: rows computed at once (float32 temporaries of about 4 x block_rows x K bytes
+        each; 256 rows at K = 4,000: 4 MB, which stays in cache). workers: threads over the row
+        blocks (1: the calling thread only).
+    """
+
+    block_rows: int = 256
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("block_rows", "workers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise UppnetError(f"CompatibilityCriteria: {name} must be an integer >= 1, got "
+                                  f"{value!r}")
+
+
+@lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS libraries (inspected once per process)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def _run_blocks(work: Callable[[int, int], None], count: int, criteria: CompatibilityCriteria
+                ) -> None:
+    """work(start, stop) for every row block of ``count`` rows, on ``criteria.workers`` threads
+    (BLAS held to one thread meanwhile)."""
+    step = int(criteria.block_rows)
+    starts = range(0, count, step)
+    if criteria.workers == 1 or len(starts) == 1:
+        for start in starts:
+            work(start, min(start + step, count))
+        return
+    with _blas_controller().limit(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=int(criteria.workers)) as pool:
+        # list() re-raises the first error of any block
+        list(pool.map(lambda start: work(start, min(start + step, count)), starts))
+
+
+def _augmented(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 3) points -> left (K, 5) and right (5, K) float32 factors whose product is the (K, K)
+    matrix of squared distances (coordinates centred on their mean first)."""
+    centred = (points - points.mean(axis=0)).astype(np.float32)
+    norms = np.einsum("ij,ij->i", centred, centred)[:, None]
+    ones = np.ones_like(norms)
+    left = np.hstack([-2.0 * centred, norms, ones])
+    right = np.ascontiguousarray(np.hstack([centred, ones, norms]).T)
+    return left, right
+
+
+def _block_distances(left: np.ndarray, right: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """Distances (stop - start, K - start) of rows start:stop to columns start: (float32)."""
+    squared = left[start:stop] @ right[:, start:]
+    np.maximum(squared, 0.0, out=squared)
+    return np.sqrt(squared, out=squared)
+
+
 def spatial_compatibility(
-    src: np.ndarray, dst: np.ndarray, tau: float, chunk_rows: int = 1024
+    src: np.ndarray, dst: np.ndarray, tau: float,
+    criteria: CompatibilityCriteria = CompatibilityCriteria()
 ) -> np.ndarray:
     """Pairwise spatial compatibility of K correspondences (src[i] <-> dst[i]).
 
     src, dst: (K, 3) float. tau: length tolerance (> 0, same unit as the points).
-    chunk_rows: rows of the matrix computed at once (bounds the float64 temporaries to about
-        2 x chunk_rows x K x 8 bytes).
-    Returns (K, K) bool, C[i, j] = |d(src_i, src_j) - d(dst_i, dst_j)| < tau; symmetric, diagonal True.
+    criteria: row blocks and threads (``CompatibilityCriteria``).
+    Returns (K, K) bool, C[i, j] = |d(src_i, src_j) - d(dst_i, dst_j)| < tau with the distances
+    of the float32 products (module docstring); symmetric, diagonal True.
     """
     src, dst = _validated_pairs(src, dst, tau, "spatial_compatibility")
     count = len(src)
-    step = max(int(chunk_rows), 1)
     compatible = np.empty((count, count), dtype=bool)
-    for start in range(0, count, step):
-        stop = min(start + step, count)
-        # Only the blocks on and right of the diagonal are computed; the block below is their
-        # transpose. cdist sums the squared coordinate differences (no |a|^2 - 2ab + |b|^2
-        # cancellation), so d(a, b) == d(b, a) bit for bit and the mirrored entries are the
-        # ones a full computation would give.
-        length_change = cdist(src[start:stop], src[start:])
-        length_change -= cdist(dst[start:stop], dst[start:])
-        np.abs(length_change, out=length_change)
-        np.less(length_change, tau, out=compatible[start:stop, start:])
+    if count == 0:
+        return compatible
+    src_left, src_right = _augmented(src)
+    dst_left, dst_right = _augmented(dst)
+
+    def upper(start: int, stop: int) -> None:
+        change = _block_distances(src_left, src_right, start, stop)
+        change -= _block_distances(dst_left, dst_right, start, stop)
+        np.abs(change, out=change)
+        np.less(change, tau, out=compatible[start:stop, start:])
+
+    def lower(start: int, stop: int) -> None:
         compatible[stop:, start:stop] = compatible[start:stop, stop:].T
+
+    _run_blocks(upper, count, criteria)
+    _run_blocks(lower, count, criteria)
     np.fill_diagonal(compatible, True)
     return compatible
 
 
-def mean_coherence(compatibility: np.ndarray, chunk_rows: int = 1024) -> np.ndarray:
+def mean_coherence(compatibility: np.ndarray,
+                   criteria: CompatibilityCriteria = CompatibilityCriteria()) -> np.ndarray:
     """Mean compatibility coherence of each correspondence, times K.
 
-    compatibility: (K, K) bool, symmetric.
-    Returns (K,) float64, entry i = sum_j (C @ C)_ij = sum_l C_il * deg_l (deg = column sums of C),
-    i.e. K times the mean of row i of the coherence matrix C @ C. The values are integers, exact in
-    float64 (at most K^3 < 2^53 for any K that fits in memory).
+    compatibility: (K, K) bool, symmetric. criteria: row blocks and threads.
+    Returns (K,) float64, entry i = sum_j (C @ C)_ij = sum_l C_il * deg_l (deg = column sums of C,
+    here the row sums, C being symmetric), i.e. K times the mean of row i of the coherence matrix
+    C @ C. The values are integers, exact in float64 (at most K^3 < 2^53 for any K that fits in
+    memory).
     """
     count = len(compatibility)
     # Every partial sum is an integer <= K^2: float32 holds them exactly while K^2 <= 2^24
     # (K <= 4096, the default cap), and its products move half the bytes.
     dtype = np.float32 if count * count <= FLOAT32_EXACT_INTEGERS else np.float64
-    degree = compatibility.sum(axis=0).astype(dtype)  # (K,)
+    degree = np.empty(count, dtype=dtype)
     totals = np.empty(count, dtype=np.float64)
-    for start in range(0, count, max(int(chunk_rows), 1)):
-        stop = min(start + max(int(chunk_rows), 1), count)
+
+    def degrees(start: int, stop: int) -> None:
+        degree[start:stop] = np.count_nonzero(compatibility[start:stop], axis=1)
+
+    def products(start: int, stop: int) -> None:
         totals[start:stop] = compatibility[start:stop].astype(dtype) @ degree
+
+    _run_blocks(degrees, count, criteria)
+    _run_blocks(products, count, criteria)
     return totals
 
 
-def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = "coherence") -> np.ndarray:
+def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = "coherence",
+                      criteria: CompatibilityCriteria = CompatibilityCriteria()) -> np.ndarray:
     """Keep mask of the structured matching rule.
 
     src, dst: (K, 3) float, correspondence i = (src[i], dst[i]). tau: compatibility tolerance (> 0).
     mode: "coherence" (score = mean of the correspondence's row of C @ C) or "count" (score =
         number of other correspondences compatible with it).
+    criteria: row blocks and threads of the compatibility matrix and its totals.
     Returns (K,) bool: True where the score is >= the mean score over all K correspondences. The
     comparison is done on exact integer totals, so equal scores are never split by rounding.
     K = 0 gives an empty mask; K = 1 and K = 2 keep everything (all scores equal the mean).
-    Memory: one (K, K) bool matrix plus chunked float64 temporaries (K = 5,000: about 100 MB peak).
+    Memory: one (K, K) bool matrix plus per-block float32 temporaries (K = 5,000: about 30 MB).
     """
     if mode not in STRUCTURED_MODES:
         raise UppnetError(f"structured_filter: mode must be one of {STRUCTURED_MODES}, got {mode!r}")
@@ -150,9 +240,9 @@ def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = 
     count = len(src)
     if count == 0:
         return np.zeros(0, dtype=bool)
-    compatibility = spatial_compatibility(src, dst, tau)
+    compatibility = spatial_compatibility(src, dst, tau, criteria)
     if mode == "coherence":
-        totals = mean_coherence(compatibility)  # K x mean coherence, exact integers
+        totals = mean_coherence(compatibility, criteria)  # K x mean coherence, exact integers
     else:
         totals = compatibility.sum(axis=1).astype(np.float64) - 1.0  # compatible others
     # score_i >= mean(score)  <=>  K * total_i >= sum(total), compared as exact int64

@@ -5,11 +5,12 @@ config."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from uppnet_runtime.correspondences import STRUCTURED_MODES, structured_filter
+from uppnet_runtime.correspondences import (STRUCTURED_MODES, CompatibilityCriteria,
+                                            structured_filter)
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.sinkhorn import SinkhornCriteria
 
@@ -47,6 +48,10 @@ class MatchingCriteria:
         rule, how many correspondences are compatible with both) or "count" (how many are
         compatible with the correspondence: the paper's compatibility-score ablation,
         appendix table "compatibility matrix of score and similarity").
+    compatibility: row blocks and threads of structured matching's (K, K) compatibility matrix
+        (``CompatibilityCriteria``; the Registrar gives it its own thread count). Three times
+        faster on 2 threads than the float64 ``cdist`` it replaced (K = 4,000: 27 ms against
+        80 ms, ``benchmarks/bench_core.py``), six calls per query.
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))
@@ -54,6 +59,11 @@ class MatchingCriteria:
     super_candidate_cap: int = 0
     super_cap: int = 512
     structured_mode: str = "coherence"
+    compatibility: CompatibilityCriteria = field(default_factory=CompatibilityCriteria)
+
+    def with_workers(self, workers: int) -> "MatchingCriteria":
+        """These criteria with structured matching on ``workers`` threads."""
+        return replace(self, compatibility=replace(self.compatibility, workers=int(workers)))
 
     def candidate_limit(self, max_correspondences: int, level: str = "point") -> int:
         """The candidates that go on at ``level`` ("point" or "super"): the smaller of the
@@ -116,14 +126,16 @@ def cap_matches(matches: Matches, limit: int) -> Matches:
 
 
 def structured_matches(matches: Matches, map_points: np.ndarray, query_points: np.ndarray,
-                       tau: float, mode: str = "coherence") -> Matches:
+                       tau: float, mode: str = "coherence",
+                       compatibility: CompatibilityCriteria = CompatibilityCriteria()) -> Matches:
     """Keep the matches that pass structured matching; fewer than 3 stay as they are.
 
     map_points (N, 3), query_points (Q, 3): the points the indices refer to; tau in metres;
-    mode: "coherence" (the paper's rule) or "count" (``structured_filter``).
+    mode: "coherence" (the paper's rule) or "count" (``structured_filter``). compatibility:
+    its row blocks and threads.
     """
     if matches.count < 3:
         return matches
     keep = structured_filter(query_points[matches.query_index], map_points[matches.map_index], tau,
-                             mode=mode)
+                             mode=mode, criteria=compatibility)
     return matches.subset(keep)

@@ -104,7 +104,8 @@ class Registrar:
 
     Args:
         model_dir: a model folder (uppnet_runtime.manifest): manifest.json + ONNX graphs.
-        threads: onnxruntime intra-op threads and tree-query workers; None = all cores.
+        threads: onnxruntime intra-op threads, tree-query workers and structured matching's
+            threads (``criteria.compatibility.workers`` is set to it); None = all cores.
         icp: settings of the final ICP. search: the adaptive search over the ranked submaps
             (used unless a call gives ``topk``, the fixed mode).
         criteria: the matching stages' runtime settings (Sinkhorn tolerance, super point cap,
@@ -131,7 +132,7 @@ class Registrar:
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
         self.icp = icp
         self.search = search
-        self.criteria = criteria
+        self.criteria = criteria.with_workers(self.threads)
         self.free_space = free_space
         self._config = self.manifest.config
         if matching:

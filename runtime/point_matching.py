@@ -73,7 +73,8 @@ def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_pa
         with profile.stage("point_matching.structured"):
             matches = structured_matches(matches, map_points, query_points,
                                          matching.point_compatibility,
-                                         mode=criteria.structured_mode)
+                                         mode=criteria.structured_mode,
+                                         compatibility=criteria.compatibility)
     return matches
 
 

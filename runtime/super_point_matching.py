@@ -55,7 +55,8 @@ def super_point_matches(log_assignment: np.ndarray, member_indices: np.ndarray,
         with profile.stage("super_matching.structured"):
             matches = structured_matches(matches, map_super_points, query_super_points,
                                          matching.super_compatibility,
-                                         mode=criteria.structured_mode)
+                                         mode=criteria.structured_mode,
+                                         compatibility=criteria.compatibility)
     with profile.stage("super_matching.cap"):
         return cap_matches(matches, criteria.super_cap)
 

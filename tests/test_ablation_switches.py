@@ -49,11 +49,12 @@ def test_registrar_matching_overrides_change_only_what_they_name():
 
 
 def test_switches_reach_the_matching_stages(monkeypatch):
-    modes, ks = [], []
+    modes, ks, workers = [], [], []
 
-    def recording_filter(src, dst, tau, mode="coherence"):
+    def recording_filter(src, dst, tau, mode="coherence", criteria=None):
         modes.append(mode)
-        return structured_filter(src, dst, tau, mode=mode)
+        workers.append(criteria.workers)
+        return structured_filter(src, dst, tau, mode=mode, criteria=criteria)
 
     def recording_topk(original):
         def wrapped(scores, k, threshold):
@@ -64,11 +65,12 @@ def test_switches_reach_the_matching_stages(monkeypatch):
     monkeypatch.setattr(matches_module, "structured_filter", recording_filter)
     monkeypatch.setattr(super_module, "topk_candidates", recording_topk(super_module.topk_candidates))
     monkeypatch.setattr(point_module, "topk_candidates", recording_topk(point_module.topk_candidates))
-    registrar = Registrar(MODEL, threads=1, criteria=MatchingCriteria(structured_mode="count"),
+    registrar = Registrar(MODEL, threads=2, criteria=MatchingCriteria(structured_mode="count"),
                           matching={"super_topk": 4, "point_topk": 4})
     result = registrar.register(read_point_cloud(EXAMPLES / "map.ply"),
                                 read_point_cloud(EXAMPLES / "scan.bin"), seed=0)
     assert modes and set(modes) == {"count"}
+    assert set(workers) == {2}  # the Registrar's threads
     assert ks and set(ks) == {4}
     assert result.inlier_count > 0
 

@@ -54,3 +54,26 @@ def test_from_json_rewrites_only_the_marked_block(tmp_path):
     text = readme.read_text()
     assert text.startswith("# x\n\nbefore\n") and text.endswith(f"{bench.README_END}\nafter\n")
     assert "stale table" not in text and "| total (s) | 1.80 |" in text
+
+
+def test_index_pairs_are_evenly_spaced_positives_with_paths_next_to_the_index(tmp_path):
+    bench = _bench_runtime()
+    lines = [json.dumps({"map": f"maps/m{i}.npy", "query": f"queries/q{i}.bin",
+                         "T": None if i == 3 else [[1, 0, 0, 0]] * 4}) for i in range(11)]
+    index = tmp_path / "pairs.jsonl"
+    index.write_text("\n".join(lines) + "\n")
+    pairs = bench.index_pairs(index, 4)
+    # 10 positives (pair 3 is a negative): positions 0, 3, 6, 9 of them
+    assert [Path(p["scan"]).name for p in pairs] == ["q0.bin", "q4.bin", "q7.bin", "q10.bin"]
+    assert all(Path(p["map"]).parent == tmp_path / "maps" for p in pairs)
+    assert len(bench.index_pairs(index, 50)) == 10
+
+
+def test_readme_section_names_the_pairs_of_an_index_run():
+    bench = _bench_runtime()
+    report = _report(bench)
+    report["settings"].update(map=None, scan=None, index="grid/pairs.jsonl",
+                              pairs=[{"map": "a", "scan": "b"}] * 12)
+    text = bench.readme_section(report)
+    assert text.startswith("12 pairs of `grid/pairs.jsonl` (evenly spaced)")
+    assert "| total (s) | 1.80 | 0.90 | 4.00 | 2.00 | 1.50 |" in text

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.correspondences import (
+    CompatibilityCriteria,
     mean_coherence,
     spatial_compatibility,
     structured_filter,
@@ -102,7 +103,7 @@ def test_compatibility_matches_a_brute_force_loop():
         for j in range(60):
             change = abs(np.linalg.norm(src[i] - src[j]) - np.linalg.norm(dst[i] - dst[j]))
             expected[i, j] = change < TAU
-    compat = spatial_compatibility(src, dst, TAU, chunk_rows=7)
+    compat = spatial_compatibility(src, dst, TAU, CompatibilityCriteria(block_rows=7))
     np.testing.assert_array_equal(compat, expected)
     assert compat.diagonal().all()
     assert 0 < compat.mean() < 1
@@ -114,10 +115,49 @@ def test_mean_coherence_equals_the_row_mean_of_c_times_c():
     dst = src + rng.normal(0, 1.0, size=(150, 3))
     compat = spatial_compatibility(src, dst, TAU)
     coherence = compat.astype(np.float64) @ compat.astype(np.float64)
-    np.testing.assert_array_equal(mean_coherence(compat, chunk_rows=16), coherence.sum(axis=1))
+    np.testing.assert_array_equal(mean_coherence(compat, CompatibilityCriteria(block_rows=16)), coherence.sum(axis=1))
     keep = structured_filter(src, dst, TAU)
     row_means = coherence.mean(axis=1)
     np.testing.assert_array_equal(keep, row_means >= row_means.mean() - 1e-9)
+
+
+def test_compatibility_far_from_the_centre_against_float64():
+    """The float32 products against float64 distances on a 600 m map-sized spread: the same
+    filter output, and at most a few entries per million of C flipped (module docstring)."""
+    rng = np.random.default_rng(4)
+    src = rng.uniform(-300, 300, size=(1500, 3)) * [1.0, 1.0, 0.05]
+    dst = src + rng.normal(0, 0.5, size=src.shape)
+    dst[750:] = rng.uniform(-300, 300, size=(750, 3)) * [1.0, 1.0, 0.05]
+    exact = np.abs(np.linalg.norm(src[:, None] - src[None], axis=2)
+                   - np.linalg.norm(dst[:, None] - dst[None], axis=2)) < TAU
+    np.fill_diagonal(exact, True)
+    compat = spatial_compatibility(src, dst, TAU)
+    assert (compat != exact).sum() <= 10
+    assert (compat == compat.T).all()
+    coherence = exact.astype(np.float64) @ exact.astype(np.float64)
+    row_means = coherence.mean(axis=1)
+    np.testing.assert_array_equal(structured_filter(src, dst, TAU), row_means >= row_means.mean())
+
+
+@pytest.mark.parametrize("mode", ["coherence", "count"])
+def test_threads_and_block_sizes_give_the_same_answer(mode):
+    src, dst, _ = outdoor_correspondences(1200, 0.3, [[6.0, 0, 0]], seed=9)
+    single = structured_filter(src, dst, TAU, mode, CompatibilityCriteria(block_rows=1200))
+    for criteria in (CompatibilityCriteria(block_rows=64, workers=2),
+                     CompatibilityCriteria(block_rows=100, workers=3),
+                     CompatibilityCriteria(block_rows=1, workers=1)):
+        np.testing.assert_array_equal(structured_filter(src, dst, TAU, mode, criteria), single)
+    compat = spatial_compatibility(src, dst, TAU, CompatibilityCriteria(block_rows=64, workers=2))
+    np.testing.assert_array_equal(compat, spatial_compatibility(src, dst, TAU))
+    np.testing.assert_array_equal(mean_coherence(compat, CompatibilityCriteria(workers=2)),
+                                  mean_coherence(compat))
+
+
+@pytest.mark.parametrize("field,value", [("block_rows", 0), ("workers", 0), ("workers", 1.5),
+                                         ("workers", True)])
+def test_compatibility_criteria_rejects_bad_values(field, value):
+    with pytest.raises(UppnetError, match=field):
+        CompatibilityCriteria(**{field: value})
 
 
 @pytest.mark.parametrize("count", [4096, 4097])

@@ -18,6 +18,7 @@ import torch
 from uppnet.model import UPPNet
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.local_frame import make_frame, to_caller_frames
+from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.registration import register_sides
@@ -81,7 +82,8 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
                        config: ModelConfig, seed: int = 0, topk: int | None = None,
                        use_submaps: bool = True, use_structured: bool = True,
                        level: bool = True,
-                       search: SearchCriteria = SearchCriteria()) -> RegistrationResult:
+                       search: SearchCriteria = SearchCriteria(),
+                       criteria: MatchingCriteria = MatchingCriteria()) -> RegistrationResult:
     """Register ``query_points`` against ``map_points`` with the torch model.
 
     Args:
@@ -99,6 +101,8 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
         search: the runtime's adaptive search (used when ``topk`` is None), stopping at the
             first round whose coarse winner that decision registers (the runtime's with
             ``refine=False``).
+        criteria: the matching stages' runtime settings, as the runtime's Registrar takes them
+            (its structured matching threads included).
 
     Returns:
         RegistrationResult (transformation maps query -> map). Timings (s): "pyramid" (both
@@ -127,6 +131,7 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
                           stopwatch=stopwatch, caller="register_reference", search=search,
+                          criteria=criteria,
                           settled=lambda pair: search.stops(*decision(pair)[:2]))
     registered, confidence, reason, evidence = decision(pair)
     result = replace(pair.result(stopwatch.finish()), registered=registered, reason=reason,
