@@ -123,3 +123,13 @@ def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
     clutter = registrar.register(read_point_cloud(map_file), np.load(tmp_path / "clutter.npy"))
     assert not clutter.registered and clutter.confidence < calibration.threshold
     assert "confidence" in clutter.reason
+
+
+def test_evidence_keys_are_relative_and_old_absolute_keys_resume(tmp_path, monkeypatch):
+    from uppnet.calibrate import _portable_key, evidence_key
+
+    monkeypatch.chdir(tmp_path)
+    key = evidence_key(tmp_path / "data" / "maps" / "m.npy", tmp_path / "data" / "q.bin", True)
+    assert key == "data/maps/m.npy|data/q.bin|1"
+    absolute = f"{tmp_path}/data/maps/m.npy|{tmp_path}/data/q.bin|1"
+    assert _portable_key(absolute) == key and _portable_key(key) == key

@@ -77,22 +77,35 @@ def pose_is_right(transformation: np.ndarray, truth: np.ndarray) -> bool:
             and metrics.translation_error(transformation[:3, 3], truth[:3, 3]) < RIGHT_TRANSLATION_M)
 
 
+def evidence_key(map_path: str | Path, query_path: str | Path, negative: bool) -> str:
+    """The evidence file's key of a pair: both paths relative to the current folder (the form
+    every output records, so a checkout with the data beside it on another machine finds the
+    same keys), and whether the pair is a negative."""
+    return f"{portable_path(map_path)}|{portable_path(query_path)}|{int(bool(negative))}"
+
+
+def _portable_key(key: str) -> str:
+    """A key as ``evidence_key`` writes it (files written before it hold absolute paths)."""
+    map_path, query_path, negative = key.rsplit("|", 2)
+    return evidence_key(map_path, query_path, negative == "1")
+
+
 def collect_evidence(registrar, records: list, evidence_file: Path) -> list[dict]:
     """Register every record (skipping those already in ``evidence_file``); returns one row per
     record: {"key", "negative", "right", "evidence", "rounds": [{"tried", "right", "evidence"}]}
-    ("right" / "evidence": the last round's)."""
+    ("right" / "evidence": the last round's; "key": ``evidence_key``)."""
     done: dict[str, dict] = {}
     if evidence_file.is_file():
         for line in evidence_file.read_text().splitlines():
             if line.strip():
                 row = json.loads(line)
-                done[row["key"]] = row
+                done[_portable_key(row["key"])] = row
     evidence_file.parent.mkdir(parents=True, exist_ok=True)
     rows, caches = [], {}
     records = sorted(records, key=lambda r: str(r.map))       # one map preparation per map
     with open(evidence_file, "a") as handle:
         for record in tqdm(records, desc="calibrate", unit="pair"):
-            key = f"{record.map}|{record.query}|{int(record.negative)}"
+            key = evidence_key(record.map, record.query, record.negative)
             if key not in done:
                 done[key] = _evaluate(registrar, record, key, caches)
                 handle.write(json.dumps(done[key]) + "\n")
