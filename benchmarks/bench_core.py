@@ -9,6 +9,10 @@ Stages (all inputs synthetic and seeded, so every machine times the same work):
   ransac_rigid       5,000 correspondences, 95% outliers, default RansacCriteria
   ransac_scored      the same with matching scores that favour the inliers (inliers uniform in
                      [0.2, 1], outliers in [0, 0.6]): minimal sets drawn by score
+  structured_4000    4,000 correspondences drawn as for structured_filter (the runtime's
+                     largest set per level), one worker and --threads workers (rows
+                     structured_4000_w1 / _wN), against the float64 two-``cdist`` computation the
+                     runtime used before (structured_4000_cdist64; checks: kept masks equal)
   patch_sinkhorn     1,740 point-patch pairs (32 x 32 float32 scores, prefix masks of 1-32 valid
                      rows / columns), the matching stages' criteria (tolerance, at most 100,
                      cropped); the checks give the fixed 100 uncropped iterations' median too
@@ -50,7 +54,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from uppnet_runtime.correspondences import structured_filter  # noqa: E402
+from scipy.spatial.distance import cdist  # noqa: E402
+
+from uppnet_runtime.correspondences import CompatibilityCriteria, structured_filter  # noqa: E402
 from uppnet_runtime.matches import MatchingCriteria  # noqa: E402
 from uppnet_runtime.provenance import git_commit, machine_info  # noqa: E402
 from uppnet_runtime.neighbors import radius_neighbors  # noqa: E402
@@ -81,6 +87,7 @@ class BenchSettings:
     filter_inlier_fraction: float = 0.3
     filter_repeat_shift: float = 6.0
     filter_tau: float = 1.0
+    filter_large_correspondences: int = 4000
     ransac_correspondences: int = 5000
     ransac_outlier_fraction: float = 0.95
     correspondence_extent: tuple[float, float, float] = (60.0, 60.0, 5.0)
@@ -211,6 +218,18 @@ def run(args: argparse.Namespace) -> dict:
         "max_probability_change_vs_fixed": float(np.abs(
             np.exp(log_assignment.astype(np.float64)) - np.exp(fixed.astype(np.float64))).max())}}
 
+    src, dst, _ = synthetic_correspondences(rng, settings.filter_large_correspondences,
+                                            settings.filter_inlier_fraction, shifts, settings)
+    seconds, reference = time_stage(lambda: cdist64_structured_filter(src, dst, settings.filter_tau),
+                                    args.repeats)
+    stages["structured_4000_cdist64"] = {"seconds": seconds, "checks": {"kept": int(reference.sum())}}
+    for workers in sorted({1, max(1, args.threads)}):
+        criteria = CompatibilityCriteria(workers=workers)
+        seconds, keep = time_stage(
+            lambda: structured_filter(src, dst, settings.filter_tau, criteria=criteria), args.repeats)
+        stages[f"structured_4000_w{workers}"] = {"seconds": seconds, "checks": {
+            "kept": int(keep.sum()), "differs_from_cdist64": int((keep != reference).sum())}}
+
     for stage in stages.values():
         stage["median_s"] = statistics.median(stage["seconds"])
         stage["min_s"] = min(stage["seconds"])
@@ -225,6 +244,28 @@ def run(args: argparse.Namespace) -> dict:
         "settings": asdict(settings),
         "stages": stages,
     }
+
+
+def cdist64_structured_filter(src: np.ndarray, dst: np.ndarray, tau: float,
+                              chunk_rows: int = 1024) -> np.ndarray:
+    """The coherence rule as the runtime computed it before its float32 products (commit
+    f527bea): float64 ``cdist`` blocks of 1,024 rows on and right of the diagonal, mirrored, one
+    thread (a baseline for the timing)."""
+    count = len(src)
+    compatible = np.empty((count, count), dtype=bool)
+    for start in range(0, count, chunk_rows):
+        stop = min(start + chunk_rows, count)
+        change = cdist(src[start:stop], src[start:])
+        change -= cdist(dst[start:stop], dst[start:])
+        np.abs(change, out=change)
+        np.less(change, tau, out=compatible[start:stop, start:])
+        compatible[stop:, start:stop] = compatible[start:stop, stop:].T
+    np.fill_diagonal(compatible, True)
+    degree = compatible.sum(axis=0).astype(np.float32)
+    totals = np.concatenate([compatible[a:a + chunk_rows].astype(np.float32) @ degree
+                             for a in range(0, count, chunk_rows)]).astype(np.float64)
+    totals = np.rint(totals).astype(np.int64)
+    return count * totals >= totals.sum()
 
 
 def print_table(report: dict) -> None:

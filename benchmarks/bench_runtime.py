@@ -28,7 +28,8 @@ correspondences survive, so report which model was used). Pair: examples/map.ply
 examples/scan.bin (default) or ``--map`` / ``--scan``; or ``--index PAIRS --limit N``: N positive
 pairs of a pairs.jsonl, evenly spaced, each run ``--repeats`` times per mode, and the medians are
 over all those runs (what the speed issue's "median on range-300 test pairs" asks for); the stage
-profile and the ICP timing are the first pair's.
+profile, the ICP timing and the recorded answers ("results", the BEV "transformation") are the
+first pair's.
 
 With ``--readme README.md`` the README's section between the markers ``README_START`` and
 ``README_END`` (below) is rewritten from the run: the totals, the ratios against the speed issue's
@@ -171,13 +172,13 @@ def onnx_worker(args: argparse.Namespace) -> dict:
     registrar = Registrar(args.model, threads=args.threads)
     load_seconds = time.perf_counter() - started
     runs: dict[str, list[dict]] = {mode: [] for mode in ONNX_MODES}
-    index_seconds, results, first = [], {}, None
+    index_seconds, results, icp_seconds, profile = [], {}, None, None
     for pair in worker_pairs(args):
         map_points, scan = read_pair(pair)
         for _ in range(args.repeats):
             result = registrar.register(map_points, scan, seed=args.seed, refine=False)
             runs["onnx_cold"].append(dict(result.timings))
-            results["onnx_cold"] = result
+            results.setdefault("onnx_cold", result)
         for _ in range(args.repeats):
             started = time.perf_counter()
             cache = registrar.index_map(map_points)
@@ -187,14 +188,14 @@ def onnx_worker(args: argparse.Namespace) -> dict:
                 result = registrar.register(None, scan, seed=args.seed, refine=refine,
                                             map_cache=cache)
                 runs[mode].append(dict(result.timings))
-                results[mode] = result
-        if first is None:
-            first = (cache, scan, results["onnx_cached"].transformation)
-    cache, scan, transformation = first
-    icp_seconds = time_icp(registrar, cache, scan, transformation, args.repeats)
+                results.setdefault(mode, result)
+        if profile is None:        # the first pair's, while its cache is at hand
+            icp_seconds = time_icp(registrar, cache, scan,
+                                   results["onnx_cached"].transformation, args.repeats)
+            profile = stage_profile(registrar, cache, scan, args.seed, args.repeats)
+        del cache
     return {"load_seconds": load_seconds, "index_map_seconds": index_seconds,
-            "icp_seconds": icp_seconds, "runs": runs,
-            "profile": stage_profile(registrar, cache, scan, args.seed, args.repeats),
+            "icp_seconds": icp_seconds, "runs": runs, "profile": profile,
             "medians": {mode: median_timings(r) for mode, r in runs.items()},
             "results": {mode: _summary(r) for mode, r in results.items()},
             "torch_imported": "torch" in sys.modules, "peak_rss_mib": peak_rss_mib()}
@@ -288,9 +289,10 @@ def torch_worker(args: argparse.Namespace) -> dict:
         for pair in worker_pairs(args):
             map_points, scan = read_pair(pair)
             for _ in range(args.repeats):
-                result = register_reference(model, map_points, scan, model.config,
+                answer = register_reference(model, map_points, scan, model.config,
                                             seed=args.seed, criteria=criteria)
-                runs.append(dict(result.timings))
+                runs.append(dict(answer.timings))
+                result = answer if result is None else result
     return {"runs": {"torch": runs}, "medians": {"torch": median_timings(runs)},
             "results": {"torch": _summary(result)}, "peak_rss_mib": peak_rss_mib()}
 
@@ -300,7 +302,7 @@ def bev_worker(args: argparse.Namespace) -> dict:
     from uppnet.bench.bev import BevCorrelativeSearch
 
     method = BevCorrelativeSearch()
-    cold, cached = [], []
+    cold, cached, result = [], [], None
     for pair in worker_pairs(args):
         map_points, scan = read_pair(pair)
         for _ in range(args.repeats):
@@ -310,8 +312,9 @@ def bev_worker(args: argparse.Namespace) -> dict:
             cold.append({"total": time.perf_counter() - started})
         for _ in range(args.repeats):
             started = time.perf_counter()
-            result = method.register_prepared(prepared, scan, args.seed)
+            answer = method.register_prepared(prepared, scan, args.seed)
             cached.append({"total": time.perf_counter() - started})
+            result = answer if result is None else result
     return {"runs": {"bev_cold": cold, "bev_cached": cached},
             "medians": {"bev_cold": median_timings(cold), "bev_cached": median_timings(cached)},
             "transformation": [list(map(float, row)) for row in result.transformation],

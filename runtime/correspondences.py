@@ -15,14 +15,15 @@ A correspondence is kept when its score is at least the mean score over all corr
 Memory and speed: the (K, K) compatibility matrix is stored as bool (K = 5,000: 25 MB) and built
 in row blocks (``CompatibilityCriteria``), so the float temporaries stay at ``block x K``. Each
 block's squared distances come from one matrix product of augmented float32 coordinates, centred
-on their mean: [-2p, |p|^2, 1] . [q, 1, |q|^2] = |p - q|^2, which is about three times cheaper
-than two float64 ``cdist`` calls. Its rounding error is largest for short distances between
+on their mean: [-2p, |p|^2, 1] . [q, 1, |q|^2] = |p - q|^2, cheaper than two float64 ``cdist``
+calls (``benchmarks/bench_core.py``'s structured-filter rows time both). Its rounding error is largest for short distances between
 points far from the centre (measured: at most 0.03 m for points within 50 m of it, 0.18 m within
 300 m) and flips about 4 in 10^6 entries of C at tau = 1 m (40 of 9 x 10^6 at +-300 m), where
 the length change lies that close to tau. Only the blocks on and right of the diagonal are
-computed; the rest is their transpose, so C is exactly symmetric. Blocks run on ``workers``
-threads (NumPy releases the GIL; BLAS is held to one thread inside them through threadpoolctl, or
-two thread pools would oversubscribe the cores).
+computed and the rest is their transpose (inside a diagonal block, its upper triangle's), so C is
+exactly symmetric and the same for every block size. Blocks run on ``workers`` threads (NumPy
+releases the GIL; BLAS is held to one thread meanwhile through threadpoolctl, a process-wide
+setting, or two thread pools would oversubscribe the cores).
 The mean coherence is computed without forming C @ C: mean_j (C @ C)_ij = (1/K) sum_l C_il * deg_l
 with deg = the column sums of C, which is the same number, exact in integer arithmetic, and
 O(K^2) instead of O(K^3) (float32 products up to K = 4,096, where every partial sum is still an
@@ -31,7 +32,9 @@ exact float32 integer).
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Callable
@@ -102,9 +105,9 @@ def _validated_pairs(src: np.ndarray, dst: np.ndarray, tau: float, caller: str) 
 class CompatibilityCriteria:
     """How the (K, K) compatibility matrix and the coherence totals are computed.
 
-    block_rows: rows computed at once (float32 temporaries of about 4 x block_rows x K bytes
-        each; 256 rows at K = 4,000: 4 MB, which stays in cache). workers: threads over the row
-        blocks (1: the calling thread only).
+    block_rows: rows computed at once (each worker holds two float32 temporaries of about
+        4 x block_rows x K bytes: 4 MB each for 256 rows at K = 4,000). workers: threads over the
+        row blocks (1: the calling thread only, BLAS left as it is).
     """
 
     block_rows: int = 256
@@ -113,7 +116,7 @@ class CompatibilityCriteria:
     def __post_init__(self) -> None:
         for name in ("block_rows", "workers"):
             value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise UppnetError(f"CompatibilityCriteria: {name} must be an integer >= 1, got "
                                   f"{value!r}")
 
@@ -126,19 +129,59 @@ def _blas_controller():
     return ThreadpoolController()
 
 
-def _run_blocks(work: Callable[[int, int], None], count: int, criteria: CompatibilityCriteria
-                ) -> None:
-    """work(start, stop) for every row block of ``count`` rows, on ``criteria.workers`` threads
-    (BLAS held to one thread meanwhile)."""
-    step = int(criteria.block_rows)
-    starts = range(0, count, step)
-    if criteria.workers == 1 or len(starts) == 1:
-        for start in starts:
-            work(start, min(start + step, count))
-        return
-    with _blas_controller().limit(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=int(criteria.workers)) as pool:
+class _SingleThreadedBlas:
+    """BLAS held to one thread while any caller is inside (a process-wide setting: the first
+    caller in sets it, the last one out restores the original, so concurrent callers, e.g.
+    Registrars on several threads, never leave it changed)."""
+
+    _lock = threading.Lock()
+    _users = 0
+    _limiter = None
+
+    def __enter__(self) -> "_SingleThreadedBlas":
+        with self._lock:
+            if _SingleThreadedBlas._users == 0:
+                _SingleThreadedBlas._limiter = _blas_controller().limit(limits=1,
+                                                                        user_api="blas")
+            _SingleThreadedBlas._users += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            _SingleThreadedBlas._users -= 1
+            if _SingleThreadedBlas._users == 0:
+                _SingleThreadedBlas._limiter.restore_original_limits()
+                _SingleThreadedBlas._limiter = None
+
+
+class _BlockRunner:
+    """Runs work(start, stop) over the row blocks of ``count`` rows, on ``criteria.workers``
+    threads: one thread pool and one BLAS limit for everything a structured filter does."""
+
+    def __init__(self, criteria: CompatibilityCriteria):
+        self.criteria = criteria
+        self._stack = ExitStack()
+        self._pool = None
+
+    def __enter__(self) -> "_BlockRunner":
+        if self.criteria.workers > 1:
+            self._stack.enter_context(_SingleThreadedBlas())
+            self._pool = self._stack.enter_context(
+                ThreadPoolExecutor(max_workers=int(self.criteria.workers)))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stack.close()
+
+    def run(self, work: Callable[[int, int], None], count: int) -> None:
+        step = int(self.criteria.block_rows)
+        starts = range(0, count, step)
+        if self._pool is None or len(starts) == 1:
+            for start in starts:
+                work(start, min(start + step, count))
+            return
         # list() re-raises the first error of any block
-        list(pool.map(lambda start: work(start, min(start + step, count)), starts))
+        list(self._pool.map(lambda start: work(start, min(start + step, count)), starts))
 
 
 def _augmented(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -159,18 +202,9 @@ def _block_distances(left: np.ndarray, right: np.ndarray, start: int, stop: int)
     return np.sqrt(squared, out=squared)
 
 
-def spatial_compatibility(
-    src: np.ndarray, dst: np.ndarray, tau: float,
-    criteria: CompatibilityCriteria = CompatibilityCriteria()
-) -> np.ndarray:
-    """Pairwise spatial compatibility of K correspondences (src[i] <-> dst[i]).
-
-    src, dst: (K, 3) float. tau: length tolerance (> 0, same unit as the points).
-    criteria: row blocks and threads (``CompatibilityCriteria``).
-    Returns (K, K) bool, C[i, j] = |d(src_i, src_j) - d(dst_i, dst_j)| < tau with the distances
-    of the float32 products (module docstring); symmetric, diagonal True.
-    """
-    src, dst = _validated_pairs(src, dst, tau, "spatial_compatibility")
+def _compatibility(src: np.ndarray, dst: np.ndarray, tau: float, runner: _BlockRunner
+                   ) -> np.ndarray:
+    """``spatial_compatibility`` of validated (K, 3) float64 endpoints, on ``runner``."""
     count = len(src)
     compatible = np.empty((count, count), dtype=bool)
     if count == 0:
@@ -183,26 +217,39 @@ def spatial_compatibility(
         change -= _block_distances(dst_left, dst_right, start, stop)
         np.abs(change, out=change)
         np.less(change, tau, out=compatible[start:stop, start:])
+        # the diagonal block's two triangles come from separate float32 products, which may
+        # round differently: its lower triangle is taken from the upper one
+        diagonal = compatible[start:stop, start:stop]
+        rows, cols = np.tril_indices(stop - start, -1)
+        diagonal[rows, cols] = diagonal[cols, rows]
 
     def lower(start: int, stop: int) -> None:
         compatible[stop:, start:stop] = compatible[start:stop, stop:].T
 
-    _run_blocks(upper, count, criteria)
-    _run_blocks(lower, count, criteria)
+    runner.run(upper, count)
+    runner.run(lower, count)
     np.fill_diagonal(compatible, True)
     return compatible
 
 
-def mean_coherence(compatibility: np.ndarray,
-                   criteria: CompatibilityCriteria = CompatibilityCriteria()) -> np.ndarray:
-    """Mean compatibility coherence of each correspondence, times K.
+def spatial_compatibility(
+    src: np.ndarray, dst: np.ndarray, tau: float,
+    criteria: CompatibilityCriteria = CompatibilityCriteria()
+) -> np.ndarray:
+    """Pairwise spatial compatibility of K correspondences (src[i] <-> dst[i]).
 
-    compatibility: (K, K) bool, symmetric. criteria: row blocks and threads.
-    Returns (K,) float64, entry i = sum_j (C @ C)_ij = sum_l C_il * deg_l (deg = column sums of C,
-    here the row sums, C being symmetric), i.e. K times the mean of row i of the coherence matrix
-    C @ C. The values are integers, exact in float64 (at most K^3 < 2^53 for any K that fits in
-    memory).
+    src, dst: (K, 3) float. tau: length tolerance (> 0, same unit as the points).
+    criteria: row blocks and threads (``CompatibilityCriteria``).
+    Returns (K, K) bool, C[i, j] = |d(src_i, src_j) - d(dst_i, dst_j)| < tau with the distances
+    of the float32 products (module docstring); symmetric, diagonal True.
     """
+    src, dst = _validated_pairs(src, dst, tau, "spatial_compatibility")
+    with _BlockRunner(criteria) as runner:
+        return _compatibility(src, dst, tau, runner)
+
+
+def _coherence_totals(compatibility: np.ndarray, runner: _BlockRunner) -> np.ndarray:
+    """``mean_coherence`` on ``runner``."""
     count = len(compatibility)
     # Every partial sum is an integer <= K^2: float32 holds them exactly while K^2 <= 2^24
     # (K <= 4096, the default cap), and its products move half the bytes.
@@ -216,9 +263,23 @@ def mean_coherence(compatibility: np.ndarray,
     def products(start: int, stop: int) -> None:
         totals[start:stop] = compatibility[start:stop].astype(dtype) @ degree
 
-    _run_blocks(degrees, count, criteria)
-    _run_blocks(products, count, criteria)
+    runner.run(degrees, count)
+    runner.run(products, count)
     return totals
+
+
+def mean_coherence(compatibility: np.ndarray,
+                   criteria: CompatibilityCriteria = CompatibilityCriteria()) -> np.ndarray:
+    """Mean compatibility coherence of each correspondence, times K.
+
+    compatibility: (K, K) bool, symmetric. criteria: row blocks and threads.
+    Returns (K,) float64, entry i = sum_j (C @ C)_ij = sum_l C_il * deg_l (deg = column sums of C,
+    here the row sums, C being symmetric), i.e. K times the mean of row i of the coherence matrix
+    C @ C. The values are integers, exact in float64 (at most K^3 < 2^53 for any K that fits in
+    memory).
+    """
+    with _BlockRunner(criteria) as runner:
+        return _coherence_totals(compatibility, runner)
 
 
 def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = "coherence",
@@ -232,7 +293,8 @@ def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = 
     Returns (K,) bool: True where the score is >= the mean score over all K correspondences. The
     comparison is done on exact integer totals, so equal scores are never split by rounding.
     K = 0 gives an empty mask; K = 1 and K = 2 keep everything (all scores equal the mean).
-    Memory: one (K, K) bool matrix plus per-block float32 temporaries (K = 5,000: about 30 MB).
+    Memory: one (K, K) bool matrix plus, per worker, two float32 distance blocks and one cast
+    block (K = 5,000, 256 rows: 25 MB + about 20 MB per worker).
     """
     if mode not in STRUCTURED_MODES:
         raise UppnetError(f"structured_filter: mode must be one of {STRUCTURED_MODES}, got {mode!r}")
@@ -240,11 +302,12 @@ def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = 
     count = len(src)
     if count == 0:
         return np.zeros(0, dtype=bool)
-    compatibility = spatial_compatibility(src, dst, tau, criteria)
-    if mode == "coherence":
-        totals = mean_coherence(compatibility, criteria)  # K x mean coherence, exact integers
-    else:
-        totals = compatibility.sum(axis=1).astype(np.float64) - 1.0  # compatible others
+    with _BlockRunner(criteria) as runner:
+        compatibility = _compatibility(src, dst, tau, runner)
+        if mode == "coherence":
+            totals = _coherence_totals(compatibility, runner)  # K x mean coherence, exact integers
+        else:
+            totals = compatibility.sum(axis=1).astype(np.float64) - 1.0  # compatible others
     # score_i >= mean(score)  <=>  K * total_i >= sum(total), compared as exact int64
     # (K * total_i <= K^4 fits int64 for K < 55,000).
     totals = np.rint(totals).astype(np.int64)

@@ -26,8 +26,8 @@ class MatchingCriteria:
     candidate_cap: the most point candidates (highest probability first) that go on to
         structured matching and from there to RANSAC; 0 (the default) = the model's
         ``MatchingConfig.max_correspondences`` (4,000), a smaller value wins over it. The
-        coherence score costs K^2 (two K x K distance matrices): at K = 4,000 about 0.17 s per
-        call, six calls per query (two levels, three submaps).
+        coherence score costs K^2 (``compatibility`` below), six calls per query (two levels,
+        three submaps).
     super_candidate_cap: the same cap for the super point candidates before their structured
         matching (same rule against ``max_correspondences``; default 0).
         Both caps were 2,000 for one session (chosen for speed on one range-300 pair and five
@@ -49,9 +49,10 @@ class MatchingCriteria:
         compatible with the correspondence: the paper's compatibility-score ablation,
         appendix table "compatibility matrix of score and similarity").
     compatibility: row blocks and threads of structured matching's (K, K) compatibility matrix
-        (``CompatibilityCriteria``; the Registrar gives it its own thread count). Three times
-        faster on 2 threads than the float64 ``cdist`` it replaced (K = 4,000: 27 ms against
-        80 ms, ``benchmarks/bench_core.py``), six calls per query.
+        (``CompatibilityCriteria``; the Registrar gives it its own thread count). At K = 4,000
+        0.043 s on one thread and 0.038 s on two, against 0.095 s for the float64 ``cdist``
+        blocks it replaced (medians of ``benchmarks/bench_core.py --threads 2``,
+        ``results/bench_core-structured.json``).
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))

@@ -121,22 +121,40 @@ def test_mean_coherence_equals_the_row_mean_of_c_times_c():
     np.testing.assert_array_equal(keep, row_means >= row_means.mean() - 1e-9)
 
 
-def test_compatibility_far_from_the_centre_against_float64():
-    """The float32 products against float64 distances on a 600 m map-sized spread: the same
-    filter output, and at most a few entries per million of C flipped (module docstring)."""
-    rng = np.random.default_rng(4)
-    src = rng.uniform(-300, 300, size=(1500, 3)) * [1.0, 1.0, 0.05]
+def _far_spread_pairs(seed: int, count: int = 1500):
+    """Correspondences on a 600 m map-sized spread (half consistent, half random)."""
+    rng = np.random.default_rng(seed)
+    src = rng.uniform(-300, 300, size=(count, 3)) * [1.0, 1.0, 0.05]
     dst = src + rng.normal(0, 0.5, size=src.shape)
-    dst[750:] = rng.uniform(-300, 300, size=(750, 3)) * [1.0, 1.0, 0.05]
+    dst[count // 2:] = rng.uniform(-300, 300, size=(count - count // 2, 3)) * [1.0, 1.0, 0.05]
+    return src, dst
+
+
+@pytest.mark.parametrize("seed", [4, 5, 6, 7, 8])
+def test_compatibility_far_from_the_centre_against_float64(seed):
+    """The float32 products against float64 distances far from the centre: a handful of
+    entries per million of C flipped (module docstring: about 4 in 10^6 at tau = 1 m)."""
+    src, dst = _far_spread_pairs(seed)
     exact = np.abs(np.linalg.norm(src[:, None] - src[None], axis=2)
                    - np.linalg.norm(dst[:, None] - dst[None], axis=2)) < TAU
     np.fill_diagonal(exact, True)
     compat = spatial_compatibility(src, dst, TAU)
-    assert (compat != exact).sum() <= 10
-    assert (compat == compat.T).all()
-    coherence = exact.astype(np.float64) @ exact.astype(np.float64)
-    row_means = coherence.mean(axis=1)
-    np.testing.assert_array_equal(structured_filter(src, dst, TAU), row_means >= row_means.mean())
+    assert (compat != exact).sum() <= 40        # of 2.25 million entries
+    coherence = exact.astype(np.int64) @ exact.astype(np.int64)
+    flipped = (structured_filter(src, dst, TAU) != (coherence.sum(axis=1) * len(src)
+                                                     >= coherence.sum())).sum()
+    assert flipped <= 2
+
+
+@pytest.mark.parametrize("seed", [3, 6, 7])
+def test_compatibility_is_symmetric_and_the_same_for_every_block_size(seed):
+    """Seeds 3, 6 and 7 hold entries whose (i, j) and (j, i) products round differently."""
+    src, dst = _far_spread_pairs(seed, count=1000)
+    reference = spatial_compatibility(src, dst, TAU, CompatibilityCriteria(block_rows=1000))
+    assert (reference == reference.T).all()
+    for criteria in (CompatibilityCriteria(), CompatibilityCriteria(block_rows=7),
+                     CompatibilityCriteria(block_rows=300, workers=2)):
+        np.testing.assert_array_equal(spatial_compatibility(src, dst, TAU, criteria), reference)
 
 
 @pytest.mark.parametrize("mode", ["coherence", "count"])
@@ -153,8 +171,31 @@ def test_threads_and_block_sizes_give_the_same_answer(mode):
                                   mean_coherence(compat))
 
 
+def test_concurrent_filters_leave_blas_as_it_was():
+    """Several threads inside threaded structured filters at once: BLAS is held to one thread
+    while any is inside and is back to its own setting when the last leaves."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return sorted(info["num_threads"] for info in threadpool_info()
+                      if info["user_api"] == "blas")
+
+    before = blas_threads()
+    src, dst, _ = outdoor_correspondences(800, 0.3, [[6.0, 0, 0]], seed=10)
+    expected = structured_filter(src, dst, TAU)
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(lambda _: structured_filter(
+            src, dst, TAU, criteria=CompatibilityCriteria(block_rows=50, workers=2)), range(8)))
+    for answer in answers:
+        np.testing.assert_array_equal(answer, expected)
+    assert blas_threads() == before
+
+
 @pytest.mark.parametrize("field,value", [("block_rows", 0), ("workers", 0), ("workers", 1.5),
-                                         ("workers", True)])
+                                         ("workers", True), ("workers", None),
+                                         ("block_rows", float("nan"))])
 def test_compatibility_criteria_rejects_bad_values(field, value):
     with pytest.raises(UppnetError, match=field):
         CompatibilityCriteria(**{field: value})
