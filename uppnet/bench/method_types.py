@@ -157,8 +157,8 @@ def replace_param(params: object, name: str, text: str) -> object:
         elif isinstance(current, tuple):
             item_type = type(current[0]) if current else float
             value = tuple(item_type(x) for x in text.split(",") if x.strip())
-        elif current is None:
-            value = float(text)
+        elif current is None:            # an optional number: an int when written as one
+            value = int(text) if text.strip().lstrip("+-").isdigit() else float(text)
         else:
             value = type(current)(text)
     except ValueError:

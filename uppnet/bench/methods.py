@@ -14,6 +14,8 @@ their modules, checkpoint or model folder are missing, so a run skips them clean
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -174,7 +176,23 @@ class OnnxRuntimeMethod:
                        "topk": topk, "max_submaps": self.registrar.search.max_submaps,
                        "structured_mode": structured_mode, "super_topk": config.super_topk,
                        "point_topk": config.point_topk,
-                       "calibrated": self.registrar.manifest.calibration is not None}
+                       "calibrated": self.registrar.manifest.calibration is not None,
+                       "search": dataclasses.asdict(self.registrar.search)}
+
+    @property
+    def search(self):
+        """The Registrar's adaptive search (``SearchCriteria``): ``--param uppnet_onnx.first=1``
+        and the like set its fields."""
+        return self.registrar.search
+
+    @search.setter
+    def search(self, value) -> None:
+        self.registrar.search = value
+        self.params["max_submaps"] = value.max_submaps
+        self.params["search"] = dataclasses.asdict(value)
+
+    def parameter_sets(self) -> dict[str, str]:
+        return {"SearchCriteria": "search"}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
                  sensor_origin: tuple | None = ORIGIN) -> MethodResult:
