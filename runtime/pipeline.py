@@ -344,8 +344,9 @@ class Registrar:
                               "the scan's x-y extent: the free-space check is skipped "
                               "(--sensor-origin)", UppnetWarning, stacklevel=2)
         frames = (map_frame, query_frame)
-        constraint, weakest = translation_constraint(
-            map_normals(query_cloud.points, config, self.icp))
+        with stopwatch.stage("verify"):          # the geometry check before any matching
+            constraint, weakest = translation_constraint(
+                map_normals(query_cloud.points, config, self.icp))
         if constraint < config.pose.min_constraint:
             reason = (f"not registered: the scan's geometry cannot fix the pose (translation along "
                       f"{np.round(weakest, 2).tolist()} unconstrained: {constraint:.3f} < "
