@@ -134,21 +134,20 @@ def _summary(result) -> dict:
 
 
 def index_pairs(index: Path, limit: int) -> list[dict]:
-    """``limit`` positive pairs of a pairs.jsonl, evenly spaced over it, as
-    [{"map": path, "scan": path}] (the index's paths are relative to its folder)."""
+    """``limit`` positive pairs of a pairs.jsonl (``uppnet.data.pairs.load_pairs``), evenly
+    spaced over it as the benchmark picks them (``uppnet.bench.evaluate.evenly_spaced``), as
+    [{"map": path, "scan": path}]."""
+    from uppnet.bench.evaluate import evenly_spaced
+    from uppnet.data.pairs import load_pairs
+    from uppnet_runtime.errors import UppnetError
+
     if limit < 1:
         raise SystemExit(f"bench: --limit must be >= 1, got {limit}")
     try:
-        records = [json.loads(line) for line in index.read_text().splitlines() if line.strip()]
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SystemExit(f"bench: {index}: not a readable pairs.jsonl ({exc})") from None
-    records = [r for r in records if r.get("T") is not None]
-    if not records:
-        raise SystemExit(f"bench: {index}: no positive pairs")
-    count = min(limit, len(records))
-    chosen = sorted({round(i * (len(records) - 1) / max(count - 1, 1)) for i in range(count)})
-    return [{"map": str(index.parent / records[i]["map"]),
-             "scan": str(index.parent / records[i]["query"])} for i in chosen]
+        records = load_pairs(index, include_negatives=False)
+    except UppnetError as exc:
+        raise SystemExit(f"bench: {exc}") from None
+    return [{"map": str(r.map), "scan": str(r.query)} for r in evenly_spaced(records, limit)]
 
 
 def worker_pairs(args: argparse.Namespace) -> list[dict]:

@@ -58,8 +58,12 @@ def test_from_json_rewrites_only_the_marked_block(tmp_path):
 
 def test_index_pairs_are_evenly_spaced_positives_with_paths_next_to_the_index(tmp_path):
     bench = _bench_runtime()
+    identity = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
     lines = [json.dumps({"map": f"maps/m{i}.npy", "query": f"queries/q{i}.bin",
-                         "T": None if i == 3 else [[1, 0, 0, 0]] * 4}) for i in range(11)]
+                         "T": None if i == 3 else identity, "negative": i == 3,
+                         "rho_s": 1.0, "rho_p": 1.0, "overlap": 0.5, "sequence": "00",
+                         "query_frame": i, "map_frames": [0], "range": 300, "hop": 10})
+             for i in range(11)]
     index = tmp_path / "pairs.jsonl"
     index.write_text("\n".join(lines) + "\n")
     pairs = bench.index_pairs(index, 4)
