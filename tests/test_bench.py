@@ -309,6 +309,17 @@ def test_cli_missing_index_is_a_one_line_error(tmp_path, capsys):
     assert error[-1].startswith("error: ") and "none.jsonl" in error[-1]
 
 
+def test_every_subcommand_has_a_handler(capsys):
+    import argparse
+
+    from uppnet.bench.cli import _parser, command_handlers, main
+
+    actions = [a for a in _parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    assert sorted(actions[0].choices) == sorted(command_handlers())
+    assert main(["city", "--blocks", "three"]) == 2
+    assert "--blocks must be integers" in capsys.readouterr().err
+
+
 def test_readme_splice_replaces_only_the_marked_block(tmp_path):
     from uppnet.bench.report import README_END, README_START, splice_into_readme
 

@@ -526,16 +526,18 @@ def _city(args) -> int:
     return 0
 
 
+def command_handlers() -> dict:
+    """Each subcommand of ``uppnet-bench`` and the function that runs it."""
+    return {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report, "city": _city,
+            "grid": _grid, "methods": _methods}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)
-        handler = {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report, "city": _city,
-                   "methods": _methods}
-        handler = {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report,
-                   "grid": _grid, "methods": _methods}
-        return handler[args.command](args)
+        return command_handlers()[args.command](args)
     except UppnetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
