@@ -17,6 +17,9 @@ An index is a folder (``map.uppidx``) of ``.npy`` arrays and one ``index.json``:
     tiling_<i>_centers (S_i, 2) float64, tiling_<i>_members (S_i, K_i) int64 (padded with M),
     tiling_<i>_descriptors (S_i, D) float32: the submaps at the i-th stored half-size and their
                       query-independent descriptors (uppnet_runtime.retrieval)
+    place_xy (P, 2) float64, place_descriptors (P, R, S) bool: the candidate places and their
+                      polar descriptors; place_structure (H, W) bool: the top-down structure
+                      raster they come from (corner "place_structure_low" in index.json)
 
 Build (``build_index``): the map's voxel levels and groups are computed once for the whole map
 (voxel subsampling and nearest-super-point grouping are cheap and exact); the backbone and the
@@ -53,14 +56,14 @@ from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.map_cache import MapCache, points_sha256
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
-from uppnet_runtime.retrieval import (PlaceConfig, RetrievalConfig, descriptor_of, map_places,
-                                      place_scores, query_place_descriptor, rank_by_descriptor,
-                                      submap_scores)
+from uppnet_runtime.retrieval import (PlaceConfig, RetrievalConfig, align_places, descriptor_of,
+                                      map_places, place_scores, query_place_descriptor,
+                                      rank_by_descriptor, submap_coverage, submap_scores)
 from uppnet_runtime.subsample import subsample_levels
 from uppnet_runtime.submaps import Submaps, query_half_size, tile_at_half_size
 
 INDEX_FORMAT = "uppnet-map-index"
-INDEX_VERSION = 1
+INDEX_VERSION = 2
 INDEX_FILE = "index.json"
 INDEX_SUFFIX = ".uppidx"
 
@@ -283,9 +286,11 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     pooled.flush()
     del pooled
 
-    place_xy, place_descriptors = map_places(levels[0], config.places)
+    place_xy, place_descriptors, place_structure, structure_low = map_places(levels[0],
+                                                                              config.places)
     writer.save("place_xy", place_xy)
     writer.save("place_descriptors", place_descriptors)
+    writer.save("place_structure", place_structure)
     tilings = []
     super_points = levels[-1]
     for number, half_size in enumerate(config.half_sizes):
@@ -307,6 +312,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
             "config": config.to_dict(), "num_points": int(num_points),
             "num_super_points": int(num_super), "tiles": built, "margin": margin,
             "num_places": int(place_xy.shape[0]),
+            "place_structure_low": np.asarray(structure_low, dtype=np.float64).tolist(),
             "tilings": tilings, "build_seconds": time.perf_counter() - started}
     writer.finish(meta)
     return load_index(path)
@@ -431,16 +437,43 @@ class MapIndex:
             xy = np.asarray(query_points[:, :2], dtype=np.float64)
             if sensor_xy is None:
                 sensor_xy = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
-            seen, free = query_place_descriptor(query_points, sensor_xy, self.config.places)
-            scores = place_scores(self.array("place_descriptors"), seen, free,
-                                  self.config.places.free_weight)
+            places = self.config.places
+            query = query_place_descriptor(query_points, sensor_xy, places)
+            scores, shifts = place_scores(self.array("place_descriptors"), query.seen,
+                                          query.free, places.free_weight)
+            place_xy = np.asarray(self.array("place_xy"))
             tiling = self.tiling(number)
-            similarity = submap_scores(np.asarray(self.array("place_xy")), scores,
-                                       tiling.centers, tiling.half_size)
+            similarity = submap_scores(place_xy, scores, tiling.centers, tiling.half_size)
+            if places.aligned_places:
+                similarity = self._aligned_scores(similarity, scores, shifts, place_xy, query,
+                                                  tiling)
         order = np.argsort(-similarity, kind="stable").astype(np.int64)
         return Retrieval(half_size=self.half_sizes[number], tiling=number,
                          retrieved=order[:topn], similarities=similarity[order[:topn]],
                          query_half_size=own, scores=similarity)
+
+    def _aligned_scores(self, similarity: np.ndarray, scores: np.ndarray, shifts: np.ndarray,
+                        place_xy: np.ndarray, query, tiling: Submaps) -> np.ndarray:
+        """Submap scores (S,) after the ``aligned_places`` best places are re-scored on the
+        structure raster (``align_places``): a submap that an aligned place's pose puts part of
+        the query in scores 2 + free_weight + the best, over those places, of the aligned score
+        times that share (``submap_coverage``; > 1, above every polar-only submap, whose scores
+        are <= 1); the others keep their polar score."""
+        places = self.config.places
+        count = min(places.aligned_places, scores.size)
+        if count == 0:
+            return similarity
+        chosen = np.argpartition(-scores, count - 1)[:count]
+        yaws = shifts[chosen] * (2.0 * np.pi / places.sectors)
+        aligned, aligned_yaws, aligned_xy = align_places(
+            np.asarray(self.array("place_structure")),
+            np.asarray(self.meta["place_structure_low"]), place_xy[chosen], yaws, query, places)
+        coverage = submap_coverage(query.footprint_xy, aligned_yaws, aligned_xy, tiling.centers,
+                                   tiling.half_size)                         # (M, S)
+        covered = coverage.max(axis=0) > 0
+        verified = np.max(np.maximum(aligned, 0.0)[:, None] * coverage, axis=0)
+        offset = 2.0 + places.free_weight
+        return np.where(covered, offset + verified, similarity).astype(np.float32)
 
     def local_map(self, retrieval: Retrieval) -> LocalMap:
         """The map cut to the retrieved submaps' super points (``LocalMap``)."""

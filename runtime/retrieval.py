@@ -102,6 +102,14 @@ class PlaceConfig:
     map structure in bins the query sees as free ground (``place_scores``; measured on the
     3 x 3 block city at radius 64 m: with 0 / 0.5 / 1 / 2 a place within 12 m of the truth was
     in the top 3 for 3 / 7 / 7 / 4 of the 12 queries, in the top 10 for 7 / 9 / 8 / 5).
+
+    The polar bins are coarse (a 6 deg sector is 10 m wide at 100 m), so the ``aligned_places``
+    best places (0: none) are re-scored by ``align_places`` on the top-down raster itself: the
+    query's structure and free-ground cells, turned by the place's polar yaw plus offsets out to
+    ``align_yaw_reach_deg`` in steps of ``align_yaw_step_deg`` and moved by whole cells out to
+    ``align_reach`` (m; half the place stride reaches every point between places). A submap
+    then scores the best, over the aligned places, of the place's score times the share of the
+    query (``footprint_points`` of its points) that the place's pose puts in the submap.
     """
 
     cell: float = 2.0
@@ -111,6 +119,30 @@ class PlaceConfig:
     radius: float = 120.0
     place_stride: float = 8.0
     free_weight: float = 0.5
+    aligned_places: int = 64
+    align_reach: float = 4.0
+    align_yaw_reach_deg: float = 4.0
+    align_yaw_step_deg: float = 2.0
+    footprint_points: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.aligned_places < 0:
+            raise UppnetError(f"aligned_places must be >= 0, got {self.aligned_places}")
+        if self.align_reach < 0 or self.align_yaw_reach_deg < 0 or self.align_yaw_step_deg <= 0:
+            raise UppnetError("align_reach and align_yaw_reach_deg must be >= 0 and "
+                              "align_yaw_step_deg > 0")
+
+    def yaw_offsets(self) -> np.ndarray:
+        """(Y,) float64 yaw offsets (rad) tried about each place's polar yaw."""
+        steps = int(np.floor(self.align_yaw_reach_deg / self.align_yaw_step_deg + 1e-9))
+        return np.deg2rad(np.arange(-steps, steps + 1) * self.align_yaw_step_deg)
+
+    def shift_cells(self) -> np.ndarray:
+        """(T, 2) int64 raster offsets tried about each place (within ``align_reach``)."""
+        reach = int(np.floor(self.align_reach / self.cell + 1e-9))
+        steps = np.arange(-reach, reach + 1)
+        di, dj = np.meshgrid(steps, steps, indexing="ij")
+        return np.stack([di.ravel(), dj.ravel()], axis=1)
 
 
 def structure_raster(points: np.ndarray, cell: float, extent: float,
@@ -167,9 +199,11 @@ def polar_descriptors(structure: np.ndarray, centres: np.ndarray,
 
 
 def place_scores(map_descriptors: np.ndarray, query_structure: np.ndarray,
-                 query_free: np.ndarray, free_weight: float, chunk: int = 8192) -> np.ndarray:
+                 query_free: np.ndarray, free_weight: float, chunk: int = 8192
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """(P,) float32 score of every map place (P, R, S) bool for the query's polar structure and
-    free-ground bins (R, S) bool, best over the S sector shifts (the query's unknown yaw):
+    free-ground bins (R, S) bool, best over the S sector shifts (the query's unknown yaw), and
+    (P,) int64 the best shift k (the map sees the query turned by k 2 pi / S about the place):
     share of the query's structure bins that the place has too, minus ``free_weight`` x share of
     the query's free bins where the place has structure. A single scan sees less than the map
     (occlusion), so the score asks "is what the scan sees there", not "are the two equal".
@@ -185,18 +219,39 @@ def place_scores(map_descriptors: np.ndarray, query_structure: np.ndarray,
     shifted *= weights.astype(np.float32)
     total = map_descriptors.shape[0]
     best = np.empty(total, dtype=np.float32)
+    shifts = np.empty(total, dtype=np.int64)
     for start in range(0, total, chunk):
         block = np.asarray(map_descriptors[start:start + chunk]).reshape(
             -1, shifted.shape[0]).astype(np.float32)
         both = block @ shifted                                              # (chunk, 2 S)
-        best[start:start + chunk] = (both[:, :sectors] + both[:, sectors:]).max(axis=1)
-    return best
+        per_shift = both[:, :sectors] + both[:, sectors:]
+        shifts[start:start + chunk] = per_shift.argmax(axis=1)
+        best[start:start + chunk] = per_shift.max(axis=1)
+    return best, shifts
+
+
+@dataclass(frozen=True, eq=False)
+class QueryPlace:
+    """The query seen from above, around its sensor.
+
+    seen / free: polar structure and free-ground bins (R, S) bool (``polar_descriptors``).
+    structure_xy / free_xy: (K, 2) / (F, 2) float64 offsets from the sensor of the raster cells
+    within the radius that hold structure / only ground (the input of ``align_places``).
+    footprint_xy: (N, 2) float64 offsets from the sensor of an even subsample (at most
+    ``PlaceConfig.footprint_points``) of the query's points (``submap_coverage``).
+    """
+
+    seen: np.ndarray
+    free: np.ndarray
+    structure_xy: np.ndarray
+    free_xy: np.ndarray
+    footprint_xy: np.ndarray
 
 
 def query_place_descriptor(points: np.ndarray, sensor_xy: np.ndarray,
-                           config: PlaceConfig = PlaceConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """The query's polar (structure, free ground) bins (R, S) bool around ``sensor_xy`` (2,)
-    from its level-0 points (Q, 3), in the query's levelled frame."""
+                           config: PlaceConfig = PlaceConfig()) -> QueryPlace:
+    """The query's ``QueryPlace`` around ``sensor_xy`` (2,) from its level-0 points (Q, 3), in
+    the query's levelled frame."""
     reach = int(np.ceil(config.radius / config.cell)) + 1
     low = np.asarray(sensor_xy, dtype=np.float64) - (reach + 0.5) * config.cell
     structure, ground, _ = structure_raster(points, config.cell, config.structure_extent, low,
@@ -204,20 +259,105 @@ def query_place_descriptor(points: np.ndarray, sensor_xy: np.ndarray,
     centre = np.array([[reach, reach]])
     seen = polar_descriptors(structure, centre, config)[0]
     free = polar_descriptors(ground, centre, config)[0] & ~seen
-    return seen, free
+
+    def offsets(cells: np.ndarray) -> np.ndarray:
+        xy = (np.argwhere(cells) - reach).astype(np.float64) * config.cell
+        return xy[np.hypot(xy[:, 0], xy[:, 1]) < config.radius]
+
+    xy = np.asarray(points[:, :2], dtype=np.float64) - np.asarray(sensor_xy, dtype=np.float64)
+    stride = max(1, int(np.ceil(xy.shape[0] / max(config.footprint_points, 1))))
+    return QueryPlace(seen=seen, free=free, structure_xy=offsets(structure),
+                      free_xy=offsets(ground), footprint_xy=xy[::stride])
+
+
+def submap_coverage(footprint_xy: np.ndarray, yaws: np.ndarray, sensors_xy: np.ndarray,
+                    centers: np.ndarray, half_size: float) -> np.ndarray:
+    """(M, S) float32 share of the query's footprint (N, 2) (offsets from its sensor) that
+    falls in each submap square (centres (S, 2), half-size v) when the sensor stands at
+    ``sensors_xy`` (M, 2) turned by ``yaws`` (M,) rad: the submap a pose puts most of the scan
+    in is the one to match (the benchmark's "true submap" under that pose)."""
+    from scipy.spatial import cKDTree
+
+    sensors_xy = np.asarray(sensors_xy, dtype=np.float64).reshape(-1, 2)
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    coverage = np.zeros((sensors_xy.shape[0], centers.shape[0]), dtype=np.float32)
+    if footprint_xy.shape[0] == 0 or centers.shape[0] == 0:
+        return coverage
+    reach = float(np.max(np.abs(footprint_xy))) * np.sqrt(2.0) + half_size
+    near = cKDTree(centers).query_ball_point(sensors_xy, r=reach, p=np.inf)
+    for m, (yaw, sensor) in enumerate(zip(np.asarray(yaws, dtype=np.float64), sensors_xy)):
+        submaps = np.asarray(near[m], dtype=np.int64)
+        if submaps.size == 0:
+            continue
+        c, s = np.cos(yaw), np.sin(yaw)
+        x = c * footprint_xy[:, 0] - s * footprint_xy[:, 1] + sensor[0]
+        y = s * footprint_xy[:, 0] + c * footprint_xy[:, 1] + sensor[1]
+        inside = ((np.abs(x[None, :] - centers[submaps, 0, None]) <= half_size) &
+                  (np.abs(y[None, :] - centers[submaps, 1, None]) <= half_size))
+        coverage[m, submaps] = inside.mean(axis=1)
+    return coverage
+
+
+def align_places(structure: np.ndarray, low: np.ndarray, places_xy: np.ndarray,
+                 yaws: np.ndarray, query: QueryPlace, config: PlaceConfig = PlaceConfig()
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Re-score candidate places on the map's top-down structure raster (H, W) bool (corner
+    ``low`` (2,), cell ``config.cell``).
+
+    Each candidate (``places_xy`` (M, 2), polar yaw ``yaws`` (M,) rad) is tried at the yaw
+    offsets and cell shifts of ``config``; a pose's score is the share of the query's structure
+    cells that land on map structure minus ``free_weight`` x the share of its free-ground cells
+    that do (the polar score's two terms, cell by cell). Returns the best score (M,) float32 and
+    its yaw (M,) float64 and sensor x-y (M, 2) float64 in the map's frame.
+    """
+    places_xy = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
+    yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
+    count = places_xy.shape[0]
+    best = np.full(count, -np.inf, dtype=np.float32)
+    best_yaw, best_xy = yaws.copy(), places_xy.copy()
+    if count == 0 or query.structure_xy.shape[0] == 0:
+        return best, best_yaw, best_xy
+    offsets, shifts = config.yaw_offsets(), config.shift_cells()
+    height, width = structure.shape
+    flat = np.asarray(structure, dtype=bool).ravel()
+    low = np.asarray(low, dtype=np.float64)
+    terms = [(query.structure_xy, 1.0 / query.structure_xy.shape[0])]
+    if query.free_xy.shape[0] and config.free_weight:
+        terms.append((query.free_xy, -config.free_weight / query.free_xy.shape[0]))
+    for m in range(count):
+        angles = yaws[m] + offsets                                          # (Y,)
+        cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
+        score = np.zeros((angles.size, shifts.shape[0]), dtype=np.float64)  # (Y, T)
+        for cells_xy, weight in terms:
+            x = cos * cells_xy[None, :, 0] - sin * cells_xy[None, :, 1] + places_xy[m, 0]
+            y = sin * cells_xy[None, :, 0] + cos * cells_xy[None, :, 1] + places_xy[m, 1]
+            i = np.floor((x - low[0]) / config.cell).astype(np.int64)       # (Y, K)
+            j = np.floor((y - low[1]) / config.cell).astype(np.int64)
+            i = i[:, None, :] + shifts[None, :, 0, None]                    # (Y, T, K)
+            j = j[:, None, :] + shifts[None, :, 1, None]
+            inside = (i >= 0) & (i < height) & (j >= 0) & (j < width)
+            hit = flat[np.where(inside, i * width + j, 0)] & inside
+            score += weight * hit.sum(axis=2)
+        y_best, t_best = np.unravel_index(int(np.argmax(score)), score.shape)
+        best[m] = score[y_best, t_best]
+        best_yaw[m] = angles[y_best]
+        best_xy[m] = places_xy[m] + shifts[t_best] * config.cell
+    return best, best_yaw, best_xy
 
 
 def map_places(points: np.ndarray, config: PlaceConfig = PlaceConfig()
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """The map's places and their descriptors: (P, 2) float64 x-y, (P, R, S) bool, from its
-    level-0 points (N, 3) in the map's levelled frame (``PlaceConfig``)."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The map's places and their descriptors: (P, 2) float64 x-y, (P, R, S) bool, and the
+    structure raster (H, W) bool they come from with its corner (2,) float64 (the input of
+    ``align_places``), from its level-0 points (N, 3) in the map's levelled frame."""
     structure, ground, low = structure_raster(points, config.cell, config.structure_extent)
     step = max(1, int(round(config.place_stride / config.cell)))
     rows, cols = np.meshgrid(np.arange(0, structure.shape[0], step),
                              np.arange(0, structure.shape[1], step), indexing="ij")
     cells = np.stack([rows.ravel(), cols.ravel()], axis=1)
     cells = cells[ground[cells[:, 0], cells[:, 1]]]
-    return low + (cells + 0.5) * config.cell, polar_descriptors(structure, cells, config)
+    return (low + (cells + 0.5) * config.cell, polar_descriptors(structure, cells, config),
+            structure, low)
 
 
 def submap_scores(place_xy: np.ndarray, scores: np.ndarray, centers: np.ndarray,

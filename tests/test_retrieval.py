@@ -1,0 +1,99 @@
+"""Place retrieval (uppnet_runtime.retrieval): the polar place descriptor's yaw and the
+re-scoring of candidate places on the map's top-down structure raster recover a known scanner
+pose, and a far place scores lower."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.retrieval import (PlaceConfig, align_places, map_places, place_scores,
+                                      query_place_descriptor, submap_coverage)
+
+
+def _town(seed: int) -> np.ndarray:
+    """A 320 m x 320 m ground plane at 1 m with 60 boxes (walls 3-12 m high) on it."""
+    rng = np.random.default_rng(seed)
+    g = np.arange(0.0, 320.0, 1.0)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    parts = [np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)]
+    for _ in range(60):
+        x0, y0 = rng.uniform(10, 300, size=2)
+        w, d = rng.uniform(4, 20, size=2)
+        h = rng.uniform(3, 12)
+        edge = np.arange(0.0, max(w, d), 1.0)
+        zs = np.arange(0.0, h, 1.0)
+        for xs, ys in ((edge[edge <= w] + x0, np.full((edge <= w).sum(), y0)),
+                       (edge[edge <= w] + x0, np.full((edge <= w).sum(), y0 + d)),
+                       (np.full((edge <= d).sum(), x0), edge[edge <= d] + y0),
+                       (np.full((edge <= d).sum(), x0 + w), edge[edge <= d] + y0)):
+            px, pz = np.meshgrid(np.arange(xs.size), zs, indexing="ij")
+            parts.append(np.stack([xs[px.ravel()], ys[px.ravel()], pz.ravel()], axis=1))
+    return np.concatenate(parts)
+
+
+def _scan(town: np.ndarray, sensor: np.ndarray, yaw: float, radius: float) -> np.ndarray:
+    """The town within ``radius`` of ``sensor`` (2,), in a frame turned by -yaw about it."""
+    near = town[np.hypot(town[:, 0] - sensor[0], town[:, 1] - sensor[1]) < radius]
+    c, s = np.cos(yaw), np.sin(yaw)
+    offset = near[:, :2] - sensor
+    local = np.stack([c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1],
+                      near[:, 2]], axis=1)
+    return local[np.random.default_rng(1).random(local.shape[0]) < 0.7]
+
+
+@pytest.mark.parametrize("seed,yaw_deg", [(0, 37.0), (1, -121.0), (2, 170.0)])
+def test_places_recover_the_scanner_yaw_and_position(seed, yaw_deg):
+    config = PlaceConfig(radius=80.0)
+    town = _town(seed)
+    sensor = np.array([163.0, 151.0])
+    yaw = np.deg2rad(yaw_deg)
+    query = query_place_descriptor(_scan(town, sensor, yaw, 80.0), np.zeros(2), config)
+    place_xy, descriptors, structure, low = map_places(town, config)
+    scores, shifts = place_scores(descriptors, query.seen, query.free, config.free_weight)
+
+    nearest = int(np.argmin(np.linalg.norm(place_xy - sensor, axis=1)))
+    assert np.linalg.norm(place_xy[nearest] - sensor) <= config.place_stride
+    polar_yaw = shifts[nearest] * 2 * np.pi / config.sectors
+    assert abs(np.rad2deg(np.angle(np.exp(1j * (polar_yaw - yaw))))) <= 6.0 + 1e-6
+
+    far = int(np.argmax(np.linalg.norm(place_xy - sensor, axis=1) > 100.0))
+    aligned, aligned_yaw, aligned_xy = align_places(
+        structure, low, place_xy[[nearest, far]],
+        np.array([polar_yaw, shifts[far] * 2 * np.pi / config.sectors]), query, config)
+    # measured: 0.61-0.72 at the truth (2 m cells re-rasterised after the turn), <= 0.07 far off
+    assert aligned[0] > 0.5 and aligned[0] > aligned[1] + 0.4
+    assert abs(np.rad2deg(np.angle(np.exp(1j * (aligned_yaw[0] - yaw))))) <= 2.0 + 1e-6
+    assert np.linalg.norm(aligned_xy[0] - sensor) <= 1.5 * config.cell
+
+
+def test_align_places_handles_no_candidates_and_an_empty_query():
+    config = PlaceConfig()
+    structure = np.zeros((10, 10), dtype=bool)
+    query = query_place_descriptor(np.zeros((5, 3)), np.zeros(2), config)
+    assert query.structure_xy.shape == (0, 2)
+    scores, _, _ = align_places(structure, np.zeros(2), np.zeros((2, 2)), np.zeros(2), query,
+                                config)
+    assert scores.shape == (2,) and np.all(np.isneginf(scores))
+    assert align_places(structure, np.zeros(2), np.zeros((0, 2)), np.zeros(0), query,
+                        config)[0].shape == (0,)
+
+
+def test_place_config_refuses_bad_alignment_settings():
+    with pytest.raises(UppnetError):
+        PlaceConfig(aligned_places=-1)
+    with pytest.raises(UppnetError):
+        PlaceConfig(align_yaw_step_deg=0.0)
+    assert np.allclose(np.rad2deg(PlaceConfig().yaw_offsets()), [-4, -2, 0, 2, 4])
+    assert PlaceConfig().shift_cells().shape == (25, 2)
+
+
+def test_submap_coverage_counts_the_footprint_under_each_pose():
+    footprint = np.array([[1.0, 0.0], [3.0, 0.0], [5.0, 0.0], [7.0, 0.0]])
+    centers = np.array([[10.0, 10.0], [10.0, 30.0], [100.0, 100.0]])
+    # sensor at (10, 24) turned by +90 deg: the points go to (10, 25), (10, 27), (10, 29), (10, 31)
+    coverage = submap_coverage(footprint, np.array([np.pi / 2, 0.0]),
+                               np.array([[10.0, 24.0], [96.0, 100.0]]), centers, 3.0)
+    # (10, 25) lies outside [27, 33]; unturned from (96, 100) all four lie in [97, 103]
+    np.testing.assert_allclose(coverage, [[0.0, 0.75, 0.0], [0.0, 0.0, 1.0]], atol=1e-6)
