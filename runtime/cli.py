@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the adaptive search ends at a registered answer with at least this "
                              "confidence, else goes on and keeps the most confident one "
                              "(default %(default)s; 0: the first registered answer)")
+    parser.add_argument("--proposal", choices=("places", "learned"), default="places",
+                        help="how the submaps are ranked: by their top-down place match with the "
+                             "scan (default; attends only the submaps it tries) or by the "
+                             "paper's learned cross-attention proposal over every submap")
     parser.add_argument("--no-submap", action="store_true",
                         help="match against the whole map (no submap proposal)")
     parser.add_argument("--no-structured", action="store_true",
@@ -238,13 +242,15 @@ def _run(args: argparse.Namespace) -> int:
     from uppnet_runtime.batch import pose_line, result_summary, run_batch, scaled_sensor_origin
     from uppnet_runtime.io import read_point_cloud, write_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
+    from uppnet_runtime.retrieval import PlaceConfig
 
     _check_outputs(args)
     _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads,
                           search=SearchCriteria(max_submaps=args.max_submaps,
-                                                stop_confidence=args.stop_confidence))
+                                                stop_confidence=args.stop_confidence),
+                          places=PlaceConfig() if args.proposal == "places" else None)
     if len(args.scans) > 1:
         return run_batch(args, registrar)
     config = registrar.config

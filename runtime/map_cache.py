@@ -36,6 +36,7 @@ from uppnet_runtime.grouping import Grouping
 from uppnet_runtime.local_frame import LocalFrame
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
+from uppnet_runtime.retrieval import MapPlaces, PlaceConfig
 from uppnet_runtime.verification import MapVerifier
 
 CACHE_FORMAT = "uppnet-map-cache"
@@ -82,6 +83,17 @@ class MapCache:
     def verifier(self) -> MapVerifier:
         """The query-independent half of the verification (built on first use, not saved)."""
         return MapVerifier.build(self.cloud.points, self.voxel)
+
+    @cached_property
+    def _places(self) -> dict:
+        return {}
+
+    def places(self, config: PlaceConfig) -> MapPlaces:
+        """The map's places for the place ranking of submaps (built on first use per config,
+        kept with the cache in memory, not saved)."""
+        if config not in self._places:
+            self._places[config] = MapPlaces.build(self.cloud.points, config)
+        return self._places[config]
 
     def with_source(self, source_sha256: str, scale: float) -> "MapCache":
         """A copy that records the map file's hash and the scale applied to it."""

@@ -56,9 +56,8 @@ from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.map_cache import MapCache, points_sha256
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
-from uppnet_runtime.retrieval import (PlaceConfig, RetrievalConfig, align_places, descriptor_of,
-                                      map_places, place_scores, query_place_descriptor,
-                                      rank_by_descriptor, submap_coverage, submap_scores)
+from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, RetrievalConfig, descriptor_of,
+                                      map_places, query_place_descriptor, rank_by_descriptor)
 from uppnet_runtime.subsample import subsample_levels
 from uppnet_runtime.submaps import Submaps, query_half_size, tile_at_half_size
 
@@ -415,6 +414,14 @@ class MapIndex:
         ratios = [abs(math.log(v / half_size)) for v in self.half_sizes]
         return int(np.argmin(ratios))
 
+    @property
+    def places(self) -> MapPlaces:
+        """The stored places and structure raster (memory-mapped; the index's local frame)."""
+        return MapPlaces(xy=np.asarray(self.array("place_xy")),
+                         descriptors=self.array("place_descriptors"),
+                         structure=self.array("place_structure"),
+                         low=np.asarray(self.meta["place_structure_low"]))
+
     def retrieve(self, query_super_features: np.ndarray, query_points: np.ndarray,
                  extent_quantile: float, topn: int | None = None,
                  sensor_xy: np.ndarray | None = None, method: str | None = None) -> Retrieval:
@@ -437,43 +444,14 @@ class MapIndex:
             xy = np.asarray(query_points[:, :2], dtype=np.float64)
             if sensor_xy is None:
                 sensor_xy = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
-            places = self.config.places
-            query = query_place_descriptor(query_points, sensor_xy, places)
-            scores, shifts = place_scores(self.array("place_descriptors"), query.seen,
-                                          query.free, places.free_weight)
-            place_xy = np.asarray(self.array("place_xy"))
             tiling = self.tiling(number)
-            similarity = submap_scores(place_xy, scores, tiling.centers, tiling.half_size)
-            if places.aligned_places:
-                similarity = self._aligned_scores(similarity, scores, shifts, place_xy, query,
-                                                  tiling)
+            query = query_place_descriptor(query_points, sensor_xy, self.config.places)
+            similarity = self.places.submap_scores(query, tiling.centers, tiling.half_size,
+                                                   self.config.places)
         order = np.argsort(-similarity, kind="stable").astype(np.int64)
         return Retrieval(half_size=self.half_sizes[number], tiling=number,
                          retrieved=order[:topn], similarities=similarity[order[:topn]],
                          query_half_size=own, scores=similarity)
-
-    def _aligned_scores(self, similarity: np.ndarray, scores: np.ndarray, shifts: np.ndarray,
-                        place_xy: np.ndarray, query, tiling: Submaps) -> np.ndarray:
-        """Submap scores (S,) after the ``aligned_places`` best places are re-scored on the
-        structure raster (``align_places``): a submap that an aligned place's pose puts part of
-        the query in scores 2 + free_weight + the best, over those places, of the aligned score
-        times that share (``submap_coverage``; > 1, above every polar-only submap, whose scores
-        are <= 1); the others keep their polar score."""
-        places = self.config.places
-        count = min(places.aligned_places, scores.size)
-        if count == 0:
-            return similarity
-        chosen = np.argpartition(-scores, count - 1)[:count]
-        yaws = shifts[chosen] * (2.0 * np.pi / places.sectors)
-        aligned, aligned_yaws, aligned_xy = align_places(
-            np.asarray(self.array("place_structure")),
-            np.asarray(self.meta["place_structure_low"]), place_xy[chosen], yaws, query, places)
-        coverage = submap_coverage(query.footprint_xy, aligned_yaws, aligned_xy, tiling.centers,
-                                   tiling.half_size)                         # (M, S)
-        covered = coverage.max(axis=0) > 0
-        verified = np.max(np.maximum(aligned, 0.0)[:, None] * coverage, axis=0)
-        offset = 2.0 + places.free_weight
-        return np.where(covered, offset + verified, similarity).astype(np.float32)
 
     def local_map(self, retrieval: Retrieval) -> LocalMap:
         """The map cut to the retrieved submaps' super points (``LocalMap``)."""

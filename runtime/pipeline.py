@@ -38,7 +38,9 @@ from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_po
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import PairRegistration, register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.retrieval import (PlaceConfig, place_ranks, pose_place_score,
+                                      query_place_descriptor)
+from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
 from uppnet_runtime.subsample import count_voxels
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import translation_constraint, verify_pair
@@ -112,6 +114,11 @@ class Registrar:
             structured matching score).
         free_space: the free-space check of the verification (uppnet_runtime.free_space); None
             switches it off (no free-space evidence, whatever the sensor).
+        places: rank a map's submaps by their top-down place match with the query
+            (``uppnet_runtime.retrieval.MapPlaces.submap_scores``) instead of the paper's learned
+            cross-attention proposal, and attend only the submaps the search tries; None: the
+            learned proposal over every submap. With a map index the retrieved submaps keep the
+            retrieval's order.
         matching: fields of the model config's matching section to change for this Registrar,
             e.g. ``{"super_topk": 4, "point_topk": 4}`` (the candidates per query element, the
             paper's KNN ablation); only values the runtime applies after the learned blocks
@@ -126,7 +133,8 @@ class Registrar:
                  icp: IcpCriteria = IcpCriteria(), search: SearchCriteria = SearchCriteria(),
                  criteria: MatchingCriteria = MatchingCriteria(),
                  matching: dict | None = None,
-                 free_space: FreeSpaceCriteria | None = FreeSpaceCriteria()):
+                 free_space: FreeSpaceCriteria | None = FreeSpaceCriteria(),
+                 places: PlaceConfig | None = PlaceConfig()):
         self.manifest: Manifest = load_model_dir(model_dir)
         self.threads = default_threads() if threads is None else threads
         self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
@@ -134,6 +142,7 @@ class Registrar:
         self.search = search
         self.criteria = criteria.with_workers(self.threads)
         self.free_space = free_space
+        self.places = places
         self._config = self.manifest.config
         if matching:
             known = set(self._config.matching.__dataclass_fields__)
@@ -354,7 +363,7 @@ class Registrar:
             return _unregistered(reason, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query_cloud = query_cloud.with_features(self.blocks.backbone)
-        retrieval, submaps = None, None
+        retrieval, submaps, ranked = None, None, None
         if map_index is not None:
             with stopwatch.stage("retrieval"):
                 retrieval = map_index.retrieve(query_cloud.computed.super_features,
@@ -364,6 +373,24 @@ class Registrar:
                                                    query_frame, query_cloud.points))
                 local = map_index.local_map(retrieval)
             map_cache, submaps = local.cache, local.submaps
+            if self.places is not None:
+                ranked = -np.asarray(retrieval.similarities, dtype=np.float64)
+        place_score = None
+        if self._measures_places:
+            with stopwatch.stage("places"):
+                place_config = (self.places or PlaceConfig()) if map_index is None \
+                    else map_index.config.places
+                map_places = map_cache.places(place_config) if map_index is None \
+                    else map_index.places
+                query_place = query_place_descriptor(
+                    query_cloud.points, _sensor_xy(query_frame, query_cloud.points), place_config)
+                if map_index is None and self.places is not None and use_submaps:
+                    submaps = tile_for_query(map_cache.cloud, query_cloud, config.matching)
+                    ranked = place_ranks(map_places, query_place, submaps.centers,
+                                         submaps.half_size, place_config)
+
+            def place_score(transformation: np.ndarray) -> float:
+                return pose_place_score(map_places, query_place, transformation, place_config)
         search = self.search if search is None else search
         rounds: list[SearchRound] = []
         decided: list[PairRegistration] = []
@@ -371,14 +398,15 @@ class Registrar:
 
         def settle(pair: PairRegistration) -> bool:
             rounds.append(self._decide_round(map_cache, query_cloud, pair, frames, refine,
-                                             refined, min_confidence, stopwatch, rays))
+                                             refined, min_confidence, stopwatch, rays,
+                                             place_score))
             decided.append(pair)
             return search.stops(rounds[-1].registered, rounds[-1].confidence)
 
         pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
                               topk=topk, use_submaps=use_submaps, use_structured=use_structured,
                               stopwatch=stopwatch, caller="register", criteria=self.criteria,
-                              search=search, settled=settle, submaps=submaps)
+                              search=search, settled=settle, submaps=submaps, ranked=ranked)
         if not rounds or rounds[-1].tried != len(pair.candidates):
             settle(pair)
         best = search.answer([(r.registered, r.confidence) for r in rounds])
@@ -393,9 +421,31 @@ class Registrar:
                                    refinement=answer.refinement, rounds=tuple(rounds),
                                    retrieval=retrieval)
 
+    def place_ranking(self, map_cache: MapCache, query_points: np.ndarray, query_frame,
+                      submaps) -> np.ndarray | None:
+        """(S,) float64 ranks of the submaps (smaller first) by their place match with the
+        query (level-0 points (Q, 3) of its levelled ``query_frame``), or None when the place
+        ranking is off or finds no place in any submap (no open ground in the map: the learned
+        proposal ranks them instead)."""
+        if self.places is None:
+            return None
+        query = query_place_descriptor(query_points, _sensor_xy(query_frame, query_points),
+                                       self.places)
+        return place_ranks(map_cache.places(self.places), query, submaps.centers,
+                           submaps.half_size, self.places)
+
+    @property
+    def _measures_places(self) -> bool:
+        """Whether a query measures the places: for the ranking, or for the pose's place score
+        when the calibration weighs it (the evidence records it whenever the ranking is on)."""
+        calibration = self.manifest.calibration
+        return self.places is not None or (calibration is not None
+                                           and calibration.uses_place_score)
+
     def _decide_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
                       frames: tuple, refine: bool, refined: dict, min_confidence: float | None,
-                      stopwatch: Stopwatch, rays: ScanRays | None = None) -> SearchRound:
+                      stopwatch: Stopwatch, rays: ScanRays | None = None,
+                      place_score=None) -> SearchRound:
         """The winner of ``pair`` refined (once per winning submap, kept in ``refined``) and
         verified: one SearchRound."""
         chosen = pair.chosen
@@ -410,7 +460,7 @@ class Registrar:
         with stopwatch.stage("verify"):
             registered, confidence, reason, evidence = verify_pair(
                 map_cache.verifier, query_cloud.points, pair, transformation,
-                self.manifest.calibration, self.config.pose, min_confidence, rays)
+                self.manifest.calibration, self.config.pose, min_confidence, rays, place_score)
         return SearchRound(tried=len(pair.candidates),
                            transformation=between_frames(transformation, *frames),
                            registered=registered, confidence=confidence, reason=reason,

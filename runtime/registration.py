@@ -22,8 +22,9 @@ from uppnet_runtime.point_matching import match_points
 from uppnet_runtime.pose import Candidate, choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import PreparedCloud
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.submap_proposal import (Proposal, SearchCriteria, attention_per_submap,
-                                            proposal_count, rank_submaps, tile_for_query)
+from uppnet_runtime.submap_proposal import (Proposal, SearchCriteria, SubmapAttention,
+                                            proposal_count, rank_submaps, ranked_proposal,
+                                            tile_for_query)
 from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.super_point_matching import match_super_points
 from uppnet_runtime.timing import Stopwatch
@@ -72,7 +73,8 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
                    criteria: MatchingCriteria = MatchingCriteria(),
                    search: SearchCriteria | None = None,
                    settled: Callable[[PairRegistration], bool] | None = None,
-                   submaps: Submaps | None = None) -> PairRegistration:
+                   submaps: Submaps | None = None,
+                   ranked: np.ndarray | None = None) -> PairRegistration:
     """Register two prepared clouds whose features are computed.
 
     Args:
@@ -89,6 +91,10 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
             submaps are on): the ranked submaps are tried in ``search.rounds``; after each round
             ``settled(pair so far)`` says whether the answer stands (the caller's verification)
             and the search stops there. Otherwise the fixed mode tries the first ``topk``.
+        submaps: the tiling (None: ``tile_for_query``). ranked: (S,) float, a ranking of the
+            submaps made outside the network (smaller first, e.g. the place ranking's negated
+            scores): the learned proposal is then skipped and each round attends only the
+            submaps it tries (None: the paper's cross-attention proposal over every submap).
 
     Returns:
         PairRegistration (the winner's transformation maps query -> map) of every submap tried.
@@ -106,13 +112,24 @@ def register_sides(blocks: LearnedBlocks, map_cloud: PreparedCloud, query_cloud:
         count = proposal_count(submaps.num_submaps, matching, topk, use_submaps, caller)
         rounds = search.rounds(submaps.num_submaps, count) if adaptive else [count]
     with stopwatch.stage("attention"):
-        tokens = attention_per_submap(blocks, query_cloud.computed.super_features,
-                                      map_cloud.computed.super_features, submaps)
+        attention = SubmapAttention(blocks, query_cloud.computed.super_features,
+                                    map_cloud.computed.super_features, submaps)
+        if ranked is None:
+            attention.attend(np.arange(submaps.num_submaps))
     with stopwatch.stage("proposal"):
-        proposal = rank_submaps(blocks, submaps, *tokens, rounds[-1])
+        if ranked is None:
+            proposal = rank_submaps(blocks, submaps, attention.query_tokens,
+                                    attention.submap_tokens, rounds[-1])
+        else:
+            proposal = ranked_proposal(submaps, ranked, rounds[-1])
 
     candidates: list[Candidate] = []
     for end in rounds:
+        if ranked is not None:
+            with stopwatch.stage("attention"):
+                attention.attend(proposal.proposed[len(candidates):end])
+            proposal = replace(proposal, query_tokens=attention.query_tokens,
+                               submap_tokens=attention.submap_tokens)
         for submap in proposal.proposed[len(candidates):end]:
             with stopwatch.stage("super_matching"):
                 supers = match_super_points(blocks, map_cloud, query_cloud, proposal, int(submap),

@@ -15,7 +15,8 @@ and L2-normalised; submaps are ranked by cosine similarity. ``pooling``:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -183,18 +184,23 @@ def _polar_offsets(config: PlaceConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def polar_descriptors(structure: np.ndarray, centres: np.ndarray,
                       config: PlaceConfig = PlaceConfig(), chunk: int = 512) -> np.ndarray:
-    """(P, rings, sectors) bool polar descriptors of raster cells ``centres`` (P, 2) int."""
+    """(P, rings, sectors) bool polar descriptors of raster cells ``centres`` (P, 2) int: a bin
+    is set when any raster cell in it is (one gather of the cells within the radius per chunk
+    of places, OR-reduced over the cells of each bin, which are contiguous after a sort)."""
     offsets, bins = _polar_offsets(config)
-    padded = np.pad(structure, int(np.ceil(config.radius / config.cell)) + 1)
+    order = np.argsort(bins, kind="stable")
+    offsets, bins = offsets[order], bins[order]
+    num_bins = config.rings * config.sectors
+    starts = np.minimum(np.searchsorted(bins, np.arange(num_bins)), bins.size - 1)
+    present = np.isin(np.arange(num_bins), bins)        # bins holding at least one cell
     shift = int(np.ceil(config.radius / config.cell)) + 1
-    out = np.zeros((centres.shape[0], config.rings * config.sectors), dtype=bool)
+    padded = np.pad(structure, shift)
+    out = np.zeros((centres.shape[0], num_bins), dtype=bool)
     for start in range(0, centres.shape[0], chunk):
         block = centres[start:start + chunk] + shift
         values = padded[block[:, None, 0] + offsets[None, :, 0],
                         block[:, None, 1] + offsets[None, :, 1]]                  # (B, K)
-        rows = np.repeat(np.arange(block.shape[0]), bins.size)
-        np.logical_or.at(out[start:start + chunk], (rows, np.tile(bins, block.shape[0])),
-                         values.ravel())
+        out[start:start + chunk] = np.logical_or.reduceat(values, starts, axis=1) & present
     return out.reshape(-1, config.rings, config.sectors)
 
 
@@ -239,6 +245,7 @@ class QueryPlace:
     within the radius that hold structure / only ground (the input of ``align_places``).
     footprint_xy: (N, 2) float64 offsets from the sensor of an even subsample (at most
     ``PlaceConfig.footprint_points``) of the query's points (``submap_coverage``).
+    sensor_xy: (2,) float64 the sensor in the query's levelled frame.
     """
 
     seen: np.ndarray
@@ -246,6 +253,7 @@ class QueryPlace:
     structure_xy: np.ndarray
     free_xy: np.ndarray
     footprint_xy: np.ndarray
+    sensor_xy: np.ndarray
 
 
 def query_place_descriptor(points: np.ndarray, sensor_xy: np.ndarray,
@@ -267,7 +275,8 @@ def query_place_descriptor(points: np.ndarray, sensor_xy: np.ndarray,
     xy = np.asarray(points[:, :2], dtype=np.float64) - np.asarray(sensor_xy, dtype=np.float64)
     stride = max(1, int(np.ceil(xy.shape[0] / max(config.footprint_points, 1))))
     return QueryPlace(seen=seen, free=free, structure_xy=offsets(structure),
-                      free_xy=offsets(ground), footprint_xy=xy[::stride])
+                      free_xy=offsets(ground), footprint_xy=xy[::stride],
+                      sensor_xy=np.asarray(sensor_xy, dtype=np.float64).copy())
 
 
 def submap_coverage(footprint_xy: np.ndarray, yaws: np.ndarray, sensors_xy: np.ndarray,
@@ -318,26 +327,38 @@ def align_places(structure: np.ndarray, low: np.ndarray, places_xy: np.ndarray,
     if count == 0 or query.structure_xy.shape[0] == 0:
         return best, best_yaw, best_xy
     offsets, shifts = config.yaw_offsets(), config.shift_cells()
+    # pad the raster so that every cell a candidate's query can reach lies inside it: the
+    # lookups need no bounds test (the padding holds no structure)
+    reach = max(float(np.max(np.abs(query.structure_xy))),
+                float(np.max(np.abs(query.free_xy))) if query.free_xy.size else 0.0)
+    pad = int(np.ceil(reach / config.cell)) + int(np.abs(shifts).max()) + 2
     height, width = structure.shape
-    flat = np.asarray(structure, dtype=bool).ravel()
-    low = np.asarray(low, dtype=np.float64)
+    padded = np.zeros((height + 2 * pad, width + 2 * pad), dtype=bool)
+    padded[pad:pad + height, pad:pad + width] = np.asarray(structure, dtype=bool)
+    flat, stride = padded.ravel(), padded.shape[1]
+    shift_flat = (shifts[:, 0] * stride + shifts[:, 1]).astype(np.int64)     # (T,)
+    origin = np.asarray(low, dtype=np.float64) - pad * config.cell
     terms = [(query.structure_xy, 1.0 / query.structure_xy.shape[0])]
     if query.free_xy.shape[0] and config.free_weight:
         terms.append((query.free_xy, -config.free_weight / query.free_xy.shape[0]))
+    limit = np.array([height + 2 * pad - 1, width + 2 * pad - 1])
     for m in range(count):
         angles = yaws[m] + offsets                                          # (Y,)
         cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
+        corner = (places_xy[m] - origin) / config.cell
         score = np.zeros((angles.size, shifts.shape[0]), dtype=np.float64)  # (Y, T)
         for cells_xy, weight in terms:
-            x = cos * cells_xy[None, :, 0] - sin * cells_xy[None, :, 1] + places_xy[m, 0]
-            y = sin * cells_xy[None, :, 0] + cos * cells_xy[None, :, 1] + places_xy[m, 1]
-            i = np.floor((x - low[0]) / config.cell).astype(np.int64)       # (Y, K)
-            j = np.floor((y - low[1]) / config.cell).astype(np.int64)
-            i = i[:, None, :] + shifts[None, :, 0, None]                    # (Y, T, K)
-            j = j[:, None, :] + shifts[None, :, 1, None]
-            inside = (i >= 0) & (i < height) & (j >= 0) & (j < width)
-            hit = flat[np.where(inside, i * width + j, 0)] & inside
-            score += weight * hit.sum(axis=2)
+            u, v = cells_xy[None, :, 0] / config.cell, cells_xy[None, :, 1] / config.cell
+            i = np.floor(cos * u - sin * v + corner[0]).astype(np.int64)    # (Y, K)
+            j = np.floor(sin * u + cos * v + corner[1]).astype(np.int64)
+            # a candidate near the raster's edge may still reach past the padding: clip those
+            # cells onto its outermost ring, which holds no structure
+            np.clip(i, 0, limit[0], out=i)
+            np.clip(j, 0, limit[1], out=j)
+            base = i * stride + j
+            hits = flat[np.clip(base[:, None, :] + shift_flat[None, :, None], 0,
+                                flat.size - 1)]                             # (Y, T, K)
+            score += weight * hits.sum(axis=2)
         y_best, t_best = np.unravel_index(int(np.argmax(score)), score.shape)
         best[m] = score[y_best, t_best]
         best_yaw[m] = angles[y_best]
@@ -377,3 +398,77 @@ def submap_scores(place_xy: np.ndarray, scores: np.ndarray, centers: np.ndarray,
     inside = gaps <= 0.5 * half_size + 1e-9
     np.maximum.at(best, owner[inside], np.asarray(scores, dtype=np.float32)[inside])
     return best
+
+
+@dataclass(frozen=True, eq=False)
+class MapPlaces:
+    """A map's candidate places and the raster they come from (``map_places``), possibly
+    memory-mapped: xy (P, 2) float64, descriptors (P, R, S) bool, structure (H, W) bool with its
+    corner low (2,) float64."""
+
+    xy: np.ndarray
+    descriptors: np.ndarray
+    structure: np.ndarray
+    low: np.ndarray
+
+    @classmethod
+    def build(cls, points: np.ndarray, config: PlaceConfig = PlaceConfig()) -> "MapPlaces":
+        """From the map's level-0 points (N, 3) in its levelled frame."""
+        return cls(*map_places(points, config))
+
+    def submap_scores(self, query: QueryPlace, centers: np.ndarray, half_size: float,
+                      config: PlaceConfig = PlaceConfig()) -> np.ndarray:
+        """(S,) float32 score of each submap (centres (S, 2), half-size v) for the query
+        (``query_place_descriptor`` with the same ``config``); higher is better.
+
+        Every place gets its polar score (``place_scores``) and a submap the best score of the
+        places in its core (``submap_scores``). The ``aligned_places`` best places are then
+        re-scored on the raster (``align_places``); a submap that an aligned place's pose puts
+        part of the query in scores 2 + free_weight + the best, over those places, of the
+        aligned score times that share (``submap_coverage``): > 1, above every polar-only
+        submap (polar scores are <= 1).
+        """
+        scores, shifts = place_scores(self.descriptors, query.seen, query.free,
+                                      config.free_weight)
+        similarity = submap_scores(self.xy, scores, centers, half_size)
+        count = min(config.aligned_places, scores.size)
+        if count == 0:
+            return similarity
+        chosen = np.argpartition(-scores, count - 1)[:count]
+        yaws = shifts[chosen] * (2.0 * np.pi / config.sectors)
+        aligned, aligned_yaws, aligned_xy = align_places(
+            np.asarray(self.structure), self.low, self.xy[chosen], yaws, query, config)
+        coverage = submap_coverage(query.footprint_xy, aligned_yaws, aligned_xy, centers,
+                                   half_size)                                  # (M, S)
+        covered = coverage.max(axis=0) > 0
+        verified = np.max(np.maximum(aligned, 0.0)[:, None] * coverage, axis=0)
+        offset = 2.0 + config.free_weight
+        return np.where(covered, offset + verified, similarity).astype(np.float32)
+
+
+def place_ranks(places: MapPlaces, query: QueryPlace, centers: np.ndarray, half_size: float,
+                config: PlaceConfig = PlaceConfig()) -> np.ndarray | None:
+    """(S,) float64 ranks of submaps (smaller first: the negated ``MapPlaces.submap_scores``;
+    a submap without any place last), or None when no submap has a place (no open ground in
+    the map: nothing to rank by)."""
+    scores = places.submap_scores(query, centers, half_size, config)
+    if not np.isfinite(scores).any():
+        return None
+    return -np.where(np.isfinite(scores), scores, -1e9).astype(np.float64)
+
+
+def pose_place_score(places: MapPlaces, query: QueryPlace, transformation: np.ndarray,
+                     config: PlaceConfig = PlaceConfig()) -> float:
+    """The top-down consistency of a pose: ``align_places``'s score of the query (its cells
+    around its sensor at ``query.sensor_xy``) placed by ``transformation`` (4, 4, query ->
+    map, both levelled local frames) on the map's structure raster, with no search around it.
+    A right pose scores about as its place does (0.66-0.81 on 12 held-out industrial pairs); a
+    look-alike that fools the 3D checks scores low (-0.04-0.25 on the 9 industrial negatives
+    the shipped model accepted without it)."""
+    transformation = np.asarray(transformation, dtype=np.float64)
+    sensor = transformation[:2, :2] @ query.sensor_xy + transformation[:2, 3]
+    yaw = math.atan2(transformation[1, 0], transformation[0, 0])
+    exact = replace(config, align_reach=0.0, align_yaw_reach_deg=0.0)
+    score, _, _ = align_places(np.asarray(places.structure), places.low, sensor[None],
+                               np.array([yaw]), query, exact)
+    return float(score[0])

@@ -50,7 +50,9 @@ class VerificationCriteria:
 
 @dataclass(frozen=True)
 class Evidence:
-    """What speaks for (and against) one pose; every field is a plain number (JSON)."""
+    """What speaks for (and against) one pose; every field is a plain number (JSON).
+    place_score: the scan seen from above at the pose against the map's structure raster
+    (``uppnet_runtime.retrieval.pose_place_score``); None: not measured."""
 
     inlier_count: int
     inlier_ratio: float
@@ -60,6 +62,7 @@ class Evidence:
     margin: float
     free_space_violations: int | None = None
     free_space_checked: int | None = None
+    place_score: float | None = None
 
     @property
     def free_space_percent(self) -> float | None:
@@ -145,20 +148,26 @@ FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occup
                  "log1p_free_space_percent")
 # the features of calibrations fitted before the free-space check (still read)
 FEATURE_NAMES_V1 = FEATURE_NAMES[:6]
+# ... and with the top-down place score of the pose
+FEATURE_NAMES_PLACES = FEATURE_NAMES + ("place_score",)
+KNOWN_FEATURE_SETS = (FEATURE_NAMES_PLACES, FEATURE_NAMES, FEATURE_NAMES_V1)
 
 
 def evidence_features(evidence: Evidence, names: tuple[str, ...] = FEATURE_NAMES,
-                      missing_percent: float = 0.0) -> np.ndarray:
-    """The logistic model's inputs, (F,) float64 in ``names`` order (a sub-sequence of
-    FEATURE_NAMES); evidence without the free-space check (sensor unknown) counts
-    ``missing_percent`` per cent of violations."""
+                      missing_percent: float = 0.0, missing_place: float = 0.0) -> np.ndarray:
+    """The logistic model's inputs, (F,) float64 in ``names`` order (one of
+    KNOWN_FEATURE_SETS); evidence without the free-space check (sensor unknown) counts
+    ``missing_percent`` per cent of violations, evidence without a place score
+    ``missing_place``."""
     rmse = evidence.rmse if math.isfinite(evidence.rmse) else 1.0
     percent = evidence.free_space_percent
     values = {"log1p_inlier_count": math.log1p(max(evidence.inlier_count, 0)),
               "inlier_ratio": evidence.inlier_ratio, "fitness": evidence.fitness, "rmse": rmse,
               "occupancy": evidence.occupancy, "margin": evidence.margin,
               "log1p_free_space_percent": math.log1p(
-                  missing_percent if percent is None else percent)}
+                  missing_percent if percent is None else percent),
+              "place_score": missing_place if evidence.place_score is None
+              else evidence.place_score}
     return np.array([values[name] for name in names], dtype=np.float64)
 
 
@@ -166,11 +175,12 @@ def evidence_features(evidence: Evidence, names: tuple[str, ...] = FEATURE_NAMES
 class Calibration:
     """A logistic regression from evidence features to P(pose right), and the acceptance threshold.
 
-    weights: (F,) per ``feature_names`` (FEATURE_NAMES, or FEATURE_NAMES_V1 for calibrations
-    fitted before the free-space check; None: the one with as many names as weights); bias. threshold: the least confidence that registers.
-    Evidence without the free-space check (the scan's sensor unknown) counts the per cent of
-    violations of the median right pose of the fit (``fitted_on["positive_medians"]``): neither
-    for nor against.
+    weights: (F,) per ``feature_names`` (one of KNOWN_FEATURE_SETS: FEATURE_NAMES_PLACES,
+    FEATURE_NAMES for calibrations fitted before the place score, FEATURE_NAMES_V1 before the
+    free-space check; None: the one with as many names as weights); bias. threshold: the least
+    confidence that registers. Evidence without the free-space check (the scan's sensor
+    unknown) or without a place score counts the value of the median right pose of the fit
+    (``fitted_on["positive_medians"]``): neither for nor against.
     fitted_on: what it was fitted on (indexes, counts, the false-accept rate, the command).
     feature_ranges: (F,) (least, most) of each feature over the evidence the fit saw; features are
         clipped into it before the regression, so evidence outside what the calibration saw is
@@ -188,13 +198,14 @@ class Calibration:
 
     def __post_init__(self) -> None:
         if self.feature_names is None:     # named by the number of weights
-            object.__setattr__(self, "feature_names", FEATURE_NAMES_V1
-                               if len(self.weights) == len(FEATURE_NAMES_V1) else FEATURE_NAMES)
+            by_count = {len(names): names for names in KNOWN_FEATURE_SETS}
+            object.__setattr__(self, "feature_names",
+                               by_count.get(len(self.weights), FEATURE_NAMES))
         names = tuple(self.feature_names)
-        if names not in (FEATURE_NAMES, FEATURE_NAMES_V1) or len(self.weights) != len(names):
-            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES)} (or the first "
-                              f"{len(FEATURE_NAMES_V1)}), got {list(self.feature_names)} with "
-                              f"{len(self.weights)} weights")
+        if names not in KNOWN_FEATURE_SETS or len(self.weights) != len(names):
+            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES_PLACES)} (or "
+                              f"the first {len(FEATURE_NAMES)} or {len(FEATURE_NAMES_V1)}), got "
+                              f"{list(self.feature_names)} with {len(self.weights)} weights")
         if not 0.0 <= self.threshold <= 1.0:
             raise UppnetError(f"calibration: threshold must be in [0, 1], got {self.threshold}")
         if self.feature_ranges is not None and (
@@ -205,9 +216,16 @@ class Calibration:
 
     def features(self, evidence: Evidence) -> np.ndarray:
         """(F,) the regression's inputs of ``evidence`` (before clipping)."""
-        typical = self.fitted_on.get("positive_medians", {}).get("free_space_percent")
+        medians = self.fitted_on.get("positive_medians", {})
+        typical = medians.get("free_space_percent")
+        place = medians.get("place_score")
         return evidence_features(evidence, tuple(self.feature_names),
-                                 0.0 if typical is None else float(typical))
+                                 0.0 if typical is None else float(typical),
+                                 0.0 if place is None else float(place))
+
+    @property
+    def uses_place_score(self) -> bool:
+        return "place_score" in self.feature_names
 
     def confidence(self, evidence: Evidence) -> float:
         features = self.features(evidence)
@@ -345,12 +363,14 @@ def translation_constraint(normals: np.ndarray) -> tuple[float, np.ndarray]:
 def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transformation: np.ndarray,
                 calibration: Calibration | None, pose,
                 min_confidence: float | None = None,
-                rays: ScanRays | None = None) -> tuple[bool, float | None, str, dict]:
+                rays: ScanRays | None = None,
+                place_score=None) -> tuple[bool, float | None, str, dict]:
     """The decision on a ``PairRegistration``'s winner under ``transformation`` (its refined
     pose, (4, 4), local frames) from its evidence; the runner-up (the candidate with the most
     inliers after the winner) gets its evidence too. query_points: (Q, 3) level-0 query points.
     rays: the scan's free space in the query's local frame (None: sensor unknown, no
-    free-space evidence).
+    free-space evidence). place_score: (4, 4) pose -> the pose's top-down place score (None:
+    not measured).
     Returns (registered, confidence or None, reason, {"winner": ..., "runner_up": ... or None})."""
     candidates = list(pair.candidates)
     poses = [np.asarray(c.ransac.transformation) for c in candidates]
@@ -364,7 +384,8 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
         return Evidence(int(ransac.inlier_count), float(ransac.inlier_ratio),
                         *verifier.fit(query_points, pose_matrix),
                         margin_to_far_alternative(index, poses, counts, verifier.criteria,
-                                                  verifier.voxel), *free_space)
+                                                  verifier.voxel), *free_space,
+                        None if place_score is None else float(place_score(pose_matrix)))
 
     evidence = evidence_of(winner, transformation)
     others = [i for i in range(len(candidates)) if i != winner]

@@ -6,7 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from uppnet_runtime.prepared_cloud import gather_padded
-from uppnet_runtime.submap_proposal import attention_per_submap
+import pytest
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.submap_proposal import SubmapAttention, attention_per_submap, ranked_proposal
 from uppnet_runtime.submaps import tile_submaps, whole_map_submap
 
 
@@ -55,6 +58,40 @@ def test_attention_per_submap_sees_only_real_members_and_pads_with_zeros():
     for submap, count in enumerate(submaps.counts):
         expected = query_features + 1.0 + gathered[submap, :count].mean(axis=0)
         np.testing.assert_allclose(query_tokens[submap], expected, rtol=1e-6)
+
+
+def test_attention_on_demand_computes_each_submap_once_with_the_full_values():
+    rng = np.random.default_rng(1)
+    xs, ys = np.meshgrid(np.arange(0.0, 60.0, 2.0), np.arange(0.0, 14.0, 2.0), indexing="ij")
+    map_super = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    query = np.array([[10.0, 0, 0], [-10, 0, 0], [0, 10, 0], [0, -10, 0]])
+    submaps = tile_submaps(map_super, query, overlap=0.5)
+    features = rng.normal(size=(len(map_super), 4)).astype(np.float32)
+    query_features = rng.normal(size=(3, 4)).astype(np.float32)
+    full_query, full_submap = attention_per_submap(RecordingSteps(), query_features, features,
+                                                   submaps)
+    steps = RecordingSteps()
+    lazy = SubmapAttention(steps, query_features, features, submaps)
+    lazy.attend([2, 0])
+    lazy.attend([0, 1])                                     # 0 is not attended again
+    assert len(steps.calls) == 3 and steps.query_calls == 1
+    np.testing.assert_array_equal(lazy.done, np.arange(submaps.num_submaps) < 3)
+    np.testing.assert_array_equal(lazy.query_tokens[:3], full_query[:3])
+    np.testing.assert_array_equal(lazy.submap_tokens[:3], full_submap[:3])
+    assert not lazy.query_tokens[3:].any() and not lazy.submap_tokens[3:].any()
+
+
+def test_ranked_proposal_orders_by_rank_with_ties_by_index():
+    submaps = tile_submaps(np.array([[float(x), 0.0, 0.0] for x in range(0, 60, 2)]),
+                           np.array([[5.0, 0, 0], [-5, 0, 0]]), overlap=0.5)
+    ranks = np.arange(submaps.num_submaps, dtype=np.float64)[::-1].copy()
+    ranks[0] = ranks[1]                                     # a tie: submap 0 before 1
+    proposal = ranked_proposal(submaps, ranks, 3)
+    expected = np.argsort(ranks, kind="stable")[:3]
+    np.testing.assert_array_equal(proposal.proposed, expected)
+    assert proposal.proposed[0] == submaps.num_submaps - 1
+    with pytest.raises(UppnetError, match="ranks for"):
+        ranked_proposal(submaps, ranks[:-1], 3)
 
 
 def test_whole_map_submap_holds_every_super_point():

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.retrieval import (PlaceConfig, align_places, map_places, place_scores,
-                                      query_place_descriptor, submap_coverage)
+from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, align_places, map_places,
+                                      place_scores, pose_place_score, query_place_descriptor,
+                                      submap_coverage)
 
 
 def _town(seed: int) -> np.ndarray:
@@ -67,12 +68,24 @@ def test_places_recover_the_scanner_yaw_and_position(seed, yaw_deg):
     assert abs(np.rad2deg(np.angle(np.exp(1j * (aligned_yaw[0] - yaw))))) <= 2.0 + 1e-6
     assert np.linalg.norm(aligned_xy[0] - sensor) <= 1.5 * config.cell
 
+    # the pose's place score: the truth (query -> map: turn by yaw, move to the sensor) scores
+    # as its aligned place; 40 m off or 90 deg off it scores far lower
+    def pose(turn: float, xy: np.ndarray) -> np.ndarray:
+        c, s = np.cos(turn), np.sin(turn)
+        return np.array([[c, -s, 0, xy[0]], [s, c, 0, xy[1]], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+    places = MapPlaces(place_xy, descriptors, structure, low)
+    right = pose_place_score(places, query, pose(yaw, sensor), config)
+    assert right > 0.5
+    assert pose_place_score(places, query, pose(yaw, sensor + [40.0, 0.0]), config) < right - 0.3
+    assert pose_place_score(places, query, pose(yaw + np.pi / 2, sensor), config) < right - 0.3
+
 
 def test_align_places_handles_no_candidates_and_an_empty_query():
     config = PlaceConfig()
     structure = np.zeros((10, 10), dtype=bool)
     query = query_place_descriptor(np.zeros((5, 3)), np.zeros(2), config)
-    assert query.structure_xy.shape == (0, 2)
+    assert query.structure_xy.shape == (0, 2) and query.sensor_xy.shape == (2,)
     scores, _, _ = align_places(structure, np.zeros(2), np.zeros((2, 2)), np.zeros(2), query,
                                 config)
     assert scores.shape == (2,) and np.all(np.isneginf(scores))
@@ -97,3 +110,68 @@ def test_submap_coverage_counts_the_footprint_under_each_pose():
                                np.array([[10.0, 24.0], [96.0, 100.0]]), centers, 3.0)
     # (10, 25) lies outside [27, 33]; unturned from (96, 100) all four lie in [97, 103]
     np.testing.assert_allclose(coverage, [[0.0, 0.75, 0.0], [0.0, 0.0, 1.0]], atol=1e-6)
+
+
+def test_registrar_searches_the_example_pair_in_place_order():
+    import json
+    from pathlib import Path
+
+    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.local_frame import make_frame
+    from uppnet_runtime.metrics import rotation_error_deg, translation_error
+    from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.prepared_cloud import prepare_cloud
+    from uppnet_runtime.submap_proposal import tile_for_query
+
+    repo = Path(__file__).resolve().parents[1]
+    model = repo / "models" / "uppnet-default"
+    if not (model / "manifest.json").is_file():
+        pytest.skip("shipped model missing")
+    map_points = read_point_cloud(repo / "examples" / "map.ply", dtype=np.float64)
+    scan = read_point_cloud(repo / "examples" / "scan.bin", dtype=np.float64)
+    truth = np.asarray(json.loads((repo / "examples" / "scan_gt.json").read_text())["T"])
+    registrar = Registrar(model, threads=1)
+    cache = registrar.index_map(map_points)
+    outcome = registrar.register_detailed(None, scan, map_cache=cache)
+    result = outcome.result
+    assert result.registered and "places" in result.timings
+    assert rotation_error_deg(result.transformation[:3, :3], truth[:3, :3]) < 1.0
+    assert translation_error(result.transformation[:3, 3], truth[:3, 3]) < 0.3
+
+    frame = make_frame(scan, registrar.config.geometry.voxel, True)
+    query = prepare_cloud(frame.to_local(scan).astype(np.float32), registrar.config)
+    submaps = tile_for_query(cache.cloud, query, registrar.config.matching)
+    ranks = registrar.place_ranking(cache, query.points, frame, submaps)
+    assert ranks is not None and ranks.shape == (submaps.num_submaps,)
+    first_round = np.argsort(ranks, kind="stable")[:outcome.rounds[0].tried]
+    assert result.submap_index in first_round and len(outcome.rounds) == 1
+
+    learned = Registrar(model, threads=1, places=None)
+    assert learned.place_ranking(cache, query.points, frame, submaps) is None
+    other = learned.register(None, scan, map_cache=cache)
+    # the learned proposal ranks, but the calibration weighs the pose's place score: measured
+    assert learned.manifest.calibration.uses_place_score
+    assert other.evidence["winner"]["place_score"] > 0.5
+    assert rotation_error_deg(other.transformation[:3, :3], truth[:3, :3]) < 1.0
+
+
+def test_polar_descriptors_equal_a_cell_by_cell_count():
+    from uppnet_runtime.retrieval import polar_descriptors
+
+    config = PlaceConfig(radius=20.0, rings=4, sectors=12)
+    rng = np.random.default_rng(5)
+    structure = rng.random((40, 30)) < 0.15
+    centres = np.array([[0, 0], [20, 15], [39, 29], [5, 25]])
+    got = polar_descriptors(structure, centres, config, chunk=3)
+    expected = np.zeros_like(got)
+    for p, (ci, cj) in enumerate(centres):
+        for i, j in np.argwhere(structure):
+            dx, dy = (i - ci) * config.cell, (j - cj) * config.cell
+            distance = np.hypot(dx, dy)
+            if 0 < distance < config.radius:
+                ring = int(distance / config.radius * config.rings)
+                angle = np.mod(np.arctan2(dy, dx), 2 * np.pi)
+                sector = min(int(angle / (2 * np.pi) * config.sectors), config.sectors - 1)
+                expected[p, ring, sector] = True
+    np.testing.assert_array_equal(got, expected)
+    assert got.any() and not got.all()

@@ -38,8 +38,9 @@ from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
 from uppnet_runtime.submap_proposal import SearchCriteria
-from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_V1, WORSE_WHEN_HIGHER,
-                                         Calibration, Evidence, evidence_features, fit_logistic)
+from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_PLACES, FEATURE_NAMES_V1,
+                                         WORSE_WHEN_HIGHER, Calibration, Evidence,
+                                         evidence_features, fit_logistic)
 
 RIGHT_ROTATION_DEG = 5.0
 RIGHT_TRANSLATION_M = 2.0
@@ -62,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--evidence", type=Path, default=None,
                         help="evidence JSON lines (default: <model>/../<model>.evidence.jsonl)")
     parser.add_argument("--report", type=Path, default=None, help="also write the report here")
+    parser.add_argument("--proposal", choices=("places", "learned"), default="places",
+                        help="the submap ranking the evidence is collected with (as "
+                             "uppnet-infer --proposal; default places)")
     return parser
 
 
@@ -209,9 +213,12 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     examples = [example for rounds in per_record for example in rounds]
     evidence = [e for e, _ in examples]
     labels = np.array([right for _, right in examples], dtype=bool)
-    # the free-space feature only when every round has it (older evidence files do not)
+    # the free-space and place features only when every round has them (older evidence files
+    # do not)
     names = FEATURE_NAMES if all(e.free_space_violations is not None for e in evidence) \
         else FEATURE_NAMES_V1
+    if names == FEATURE_NAMES and all(e.place_score is not None for e in evidence):
+        names = FEATURE_NAMES_PLACES
     features = np.array([evidence_features(e, names) for e in evidence])
     weights, bias = fit_logistic(features, labels.astype(np.float64), l2=l2)
     ranges = tuple((float(a), float(b)) for a, b in zip(features.min(axis=0), features.max(axis=0)))
@@ -257,7 +264,10 @@ def calibrate_command(argv: list[str]) -> int:
     from uppnet_runtime.pipeline import Registrar
 
     args = _parser().parse_args(argv)
-    registrar = Registrar(args.model, threads=args.threads)
+    from uppnet_runtime.retrieval import PlaceConfig
+
+    registrar = Registrar(args.model, threads=args.threads,
+                          places=PlaceConfig() if args.proposal == "places" else None)
     registrar.manifest = _without_calibration(registrar.manifest)
     positives = spread([r for r in load_pairs(args.positives) if not r.negative],
                        args.limit_positives)
@@ -267,6 +277,7 @@ def calibrate_command(argv: list[str]) -> int:
     calibration = fit_calibration(rows, args.max_false_accept, {
         "positives_index": portable_path(args.positives),
         "negatives_index": portable_path(args.negatives),
+        "submap_ranking": args.proposal,
         "command": "uppnet-train calibrate " + " ".join(
             portable_path(a) if Path(a).is_absolute() else a for a in argv)}, l2=args.l2,
         min_inliers=registrar.config.pose.min_inliers,

@@ -19,11 +19,13 @@ from uppnet.model import UPPNet
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.local_frame import make_frame, to_caller_frames
 from uppnet_runtime.matches import MatchingCriteria
+from uppnet_runtime.pipeline import _sensor_xy
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, place_ranks, query_place_descriptor
+from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import MapVerifier, verify_pair
 
@@ -83,7 +85,8 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
                        use_submaps: bool = True, use_structured: bool = True,
                        level: bool = True,
                        search: SearchCriteria = SearchCriteria(),
-                       criteria: MatchingCriteria = MatchingCriteria()) -> RegistrationResult:
+                       criteria: MatchingCriteria = MatchingCriteria(),
+                       places: PlaceConfig | None = PlaceConfig()) -> RegistrationResult:
     """Register ``query_points`` against ``map_points`` with the torch model.
 
     Args:
@@ -103,6 +106,8 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
             ``refine=False``).
         criteria: the matching stages' runtime settings, as the runtime's Registrar takes them
             (its structured matching threads included).
+        places: the place ranking of the submaps, as the Registrar's ``places`` (the same NumPy
+            code, ``uppnet_runtime.retrieval.place_ranks``); None: the learned proposal.
 
     Returns:
         RegistrationResult (transformation maps query -> map). Timings (s): "pyramid" (both
@@ -128,11 +133,20 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
                            np.asarray(pair.chosen.ransac.transformation, dtype=np.float64),
                            None, config.pose)
 
+    submaps, ranked = None, None
+    if places is not None and use_submaps:
+        with stopwatch.stage("places"):
+            submaps = tile_for_query(map_cloud, query_cloud, config.matching)
+            query = query_place_descriptor(query_cloud.points,
+                                           _sensor_xy(query_frame, query_cloud.points), places)
+            ranked = place_ranks(MapPlaces.build(map_cloud.points, places), query,
+                                 submaps.centers, submaps.half_size, places)
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
                           stopwatch=stopwatch, caller="register_reference", search=search,
                           criteria=criteria,
-                          settled=lambda pair: search.stops(*decision(pair)[:2]))
+                          settled=lambda pair: search.stops(*decision(pair)[:2]),
+                          submaps=submaps, ranked=ranked)
     registered, confidence, reason, evidence = decision(pair)
     result = replace(pair.result(stopwatch.finish()), registered=registered, reason=reason,
                      confidence=confidence, evidence=evidence)

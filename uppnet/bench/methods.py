@@ -146,7 +146,8 @@ class OnnxRuntimeMethod:
     def __init__(self, model_dir: str | Path | None, use_submaps: bool = True,
                  use_structured: bool = True, name: str = "uppnet_onnx", level: bool = True,
                  proposal_recall: bool = True, topk: int | None = None,
-                 structured_mode: str = "coherence", candidates_k: int | None = None) -> None:
+                 structured_mode: str = "coherence", candidates_k: int | None = None,
+                 place_ranking: bool = True) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -157,13 +158,15 @@ class OnnxRuntimeMethod:
         except ImportError as exc:
             raise MethodUnavailable(f"{name}: uppnet_runtime.pipeline not importable ({exc})") from None
         from uppnet_runtime.matches import MatchingCriteria
+        from uppnet_runtime.retrieval import PlaceConfig
 
         matching = (None if candidates_k is None
                     else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
         try:
             self.registrar = Registrar(model_dir,
                                        criteria=MatchingCriteria(structured_mode=structured_mode),
-                                       matching=matching)
+                                       matching=matching,
+                                       places=PlaceConfig() if place_ranking else None)
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
@@ -177,6 +180,7 @@ class OnnxRuntimeMethod:
                        "structured_mode": structured_mode, "super_topk": config.super_topk,
                        "point_topk": config.point_topk,
                        "calibrated": self.registrar.manifest.calibration is not None,
+                       "place_ranking": place_ranking,
                        "search": dataclasses.asdict(self.registrar.search)}
 
     @property
@@ -259,11 +263,13 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
 
 def _onnx(use_submaps: bool, use_structured: bool, name: str, level: bool = True,
           topk: int | None = None, structured_mode: str = "coherence",
-          candidates_k: int | None = None) -> Callable[[MethodSources], Method]:
+          candidates_k: int | None = None,
+          place_ranking: bool = True) -> Callable[[MethodSources], Method]:
     def build(sources: MethodSources) -> Method:
         return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name, level=level,
                                  proposal_recall=sources.proposal_recall, topk=topk,
-                                 structured_mode=structured_mode, candidates_k=candidates_k)
+                                 structured_mode=structured_mode, candidates_k=candidates_k,
+                                 place_ranking=place_ranking)
     return build
 
 
@@ -281,6 +287,9 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
     "bev": (_bev, "BEV occupancy correlative search (FFT over yaw) + ICP"),
     "uppnet_onnx": (_onnx(True, True, "uppnet_onnx"),
                     "UPPNet, ONNX runtime (uppnet_runtime.pipeline.Registrar)"),
+    "uppnet_onnx_learned": (_onnx(True, True, "uppnet_onnx_learned", place_ranking=False),
+                            "UPPNet ONNX runtime, the paper's learned proposal over every "
+                            "submap instead of the place ranking"),
     "uppnet_onnx_top3": (_onnx(True, True, "uppnet_onnx_top3", topk=3),
                          "UPPNet ONNX runtime, fixed mode: the 3 best-ranked submaps only"),
     "uppnet_onnx_no_submap": (_onnx(False, True, "uppnet_onnx_no_submap"),

@@ -76,7 +76,8 @@ class ProposalRanking:
 def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, level: bool = True,
                   gravity: np.ndarray | None = None) -> ProposalRanking:
     """The proposal of ``Registrar.register_detailed`` for (Q, 3) ``query_points`` against
-    ``map_cache`` (a MapCache of the same registrar), with every submap ranked."""
+    ``map_cache`` (a MapCache of the same registrar), with every submap ranked: the place
+    ranking when the Registrar has one (``Registrar.places``), else the learned proposal."""
     from uppnet_runtime.local_frame import make_frame
     from uppnet_runtime.prepared_cloud import prepare_cloud
     from uppnet_runtime.submap_proposal import (attention_per_submap, proposal_count,
@@ -89,11 +90,17 @@ def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, leve
                                 registrar.blocks.backbone, workers=registrar.threads)
     map_cloud = map_cache.cloud
     submaps = tile_for_query(map_cloud, query_cloud, config.matching, use_submaps=True)
-    tokens = attention_per_submap(registrar.blocks, query_cloud.computed.super_features,
-                                  map_cloud.computed.super_features, submaps)
     first = proposal_count(submaps.num_submaps, config.matching, None, True, "bench proposal")
     tried = registrar.search.rounds(submaps.num_submaps, first)[-1]    # the adaptive budget
-    ranked = rank_submaps(registrar.blocks, submaps, *tokens, submaps.num_submaps)
+    places = registrar.place_ranking(map_cache, query_cloud.points, query_frame, submaps)
+    if places is not None:                 # the place ranking the Registrar searches by
+        from uppnet_runtime.submap_proposal import ranked_proposal
+
+        ranked = ranked_proposal(submaps, places, submaps.num_submaps)
+    else:
+        tokens = attention_per_submap(registrar.blocks, query_cloud.computed.super_features,
+                                      map_cloud.computed.super_features, submaps)
+        ranked = rank_submaps(registrar.blocks, submaps, *tokens, submaps.num_submaps)
     return ProposalRanking(
         distances=np.asarray(ranked.distances, dtype=np.float64), submaps=submaps,
         proposed=np.asarray(ranked.proposed[:tried], dtype=np.int64),
