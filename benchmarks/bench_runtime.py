@@ -217,35 +217,46 @@ def time_icp(registrar, cache, scan, transformation, repeats: int) -> list[float
 
 
 def prepared_query(registrar, scan):
-    """The query's PreparedCloud with features, in the local frame ``Registrar.register`` uses
-    (float32 around the bounding-box centre, levelled by the dominant plane)."""
+    """The query's PreparedCloud with features and its LocalFrame, the local frame
+    ``Registrar.register`` uses (float32 around the bounding-box centre, levelled by the
+    dominant plane)."""
     import numpy as np
 
     from uppnet_runtime.local_frame import make_frame
     from uppnet_runtime.prepared_cloud import prepare_cloud
 
     query = np.asarray(scan, dtype=np.float64)
-    local = make_frame(query, registrar.config.geometry.voxel, True).to_local(query).astype(
-        np.float32)
-    return prepare_cloud(local, registrar.config, workers=registrar.threads).with_features(
+    frame = make_frame(query, registrar.config.geometry.voxel, True)
+    local = frame.to_local(query).astype(np.float32)
+    cloud = prepare_cloud(local, registrar.config, workers=registrar.threads).with_features(
         registrar.blocks.backbone)
+    return cloud, frame
 
 
 def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
     """The matching stages and their sub-stages on the cached map, ``repeats`` runs of
-    ``register_sides`` with a profile stopwatch: {"runs": [{stage: s}], "medians": {stage: s},
-    "work": per proposed submap {submap, super_matches, point_matches, hypotheses, inliers}}."""
+    ``register_sides`` with a profile stopwatch, the submaps ranked as the Registrar ranks
+    them (its place ranking, timed as "places", or the learned proposal): {"runs": [{stage: s}],
+    "medians": {stage: s}, "work": per tried submap {submap, super_matches, point_matches,
+    hypotheses, inliers}}. The fixed mode (the first ``submap_topk`` submaps), without the
+    adaptive search's verification."""
     from uppnet_runtime.registration import register_sides
+    from uppnet_runtime.submap_proposal import tile_for_query
     from uppnet_runtime.super_point_matching import match_super_points
     from uppnet_runtime.timing import Stopwatch
 
-    query_cloud = prepared_query(registrar, scan)
+    query_cloud, frame = prepared_query(registrar, scan)
     runs, pair = [], None
     for _ in range(repeats):
         stopwatch, profile = Stopwatch(), Stopwatch()
+        submaps, ranked = None, None
+        if registrar.places is not None:
+            with stopwatch.stage("places"):
+                submaps = tile_for_query(cache.cloud, query_cloud, registrar.config.matching)
+                ranked = registrar.place_ranking(cache, query_cloud.points, frame, submaps)
         pair = register_sides(registrar.blocks, cache.cloud, query_cloud, registrar.config,
                               seed=seed, stopwatch=stopwatch, profile=profile,
-                              criteria=registrar.criteria)
+                              criteria=registrar.criteria, submaps=submaps, ranked=ranked)
         runs.append({**stopwatch.timings, **profile.timings})
     work = []
     for candidate in pair.candidates:
@@ -415,8 +426,8 @@ def readme_section(report: dict) -> str:
     lines += ["Against the speed issue's targets: " + "; ".join(checks) + ".", ""]
     profile = report["onnx"]["profile"]["medians"]
     lines += ["| stage (cached, median of the profile runs) | s |", "|---|---:|"]
-    for stage in ("submaps", "attention", "proposal", "super_matching", "point_matching",
-                  "ransac"):
+    for stage in ("places", "submaps", "attention", "proposal", "super_matching",
+                  "point_matching", "ransac"):
         if stage in profile:
             lines.append(f"| {stage} | {profile[stage]:.3f} |")
             for part in sorted(n for n in profile if n.startswith(stage + ".")):

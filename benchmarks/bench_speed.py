@@ -148,7 +148,7 @@ def worker(args: argparse.Namespace) -> dict:
         profile = None
         if profiled:
             stopwatch, parts = Stopwatch(), Stopwatch()
-            register_sides(registrar.blocks, cache.cloud, prepared_query(registrar, query),
+            register_sides(registrar.blocks, cache.cloud, prepared_query(registrar, query)[0],
                            registrar.config, seed=args.seed, stopwatch=stopwatch, profile=parts)
             profile = {**stopwatch.timings, **parts.timings}
         answers[pair["name"]] = {

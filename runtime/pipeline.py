@@ -168,7 +168,9 @@ class Registrar:
         """The map's PreparedCloud (with features) and (optionally) ICP normals as a MapCache.
 
         map_points: (N, 3) float map cloud (model units). level: level the map by its dominant
-        plane (False: keep its z axis as up).
+        plane (False: keep its z axis as up). The map's places (``MapCache.places``) are built
+        here too when the Registrar ranks by places or weighs the place score; a cache read from
+        a file builds them on its first query.
         """
         map_points = np.asarray(map_points, dtype=np.float64)
         self._usable(map_points, "map")
@@ -177,9 +179,12 @@ class Registrar:
         cloud = prepare_cloud(local, self.config, self.blocks.backbone, workers=self.threads)
         normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
             else np.zeros((0, 3), dtype=np.float32)
-        return MapCache(cloud=cloud, normals=normals, model_fingerprint=self._fingerprint,
-                        points_sha256=points_sha256(map_points), frame=frame, levelled=level,
-                        voxel=self.config.geometry.voxel)
+        cache = MapCache(cloud=cloud, normals=normals, model_fingerprint=self._fingerprint,
+                         points_sha256=points_sha256(map_points), frame=frame, levelled=level,
+                         voxel=self.config.geometry.voxel)
+        if self._measures_places:
+            cache.places(self.places or PlaceConfig())   # query-independent: the map's side
+        return cache
 
     def _usable(self, points: np.ndarray, which: str) -> None:
         """UnusableCloud when the voxel grid leaves fewer than ``pose.min_points`` of (N, 3)."""
