@@ -464,11 +464,13 @@ def pose_place_score(places: MapPlaces, query: QueryPlace, transformation: np.nd
     map, both levelled local frames) on the map's structure raster, with no search around it.
     A right pose scores about as its place does (0.66-0.81 on 12 held-out industrial pairs); a
     look-alike that fools the 3D checks scores low (-0.04-0.25 on the 9 industrial negatives
-    the shipped model accepted without it)."""
+    the shipped model accepted without it); -free_weight, the lowest score, for a scan
+    without structure cells."""
     transformation = np.asarray(transformation, dtype=np.float64)
     sensor = transformation[:2, :2] @ query.sensor_xy + transformation[:2, 3]
     yaw = math.atan2(transformation[1, 0], transformation[0, 0])
     exact = replace(config, align_reach=0.0, align_yaw_reach_deg=0.0)
     score, _, _ = align_places(np.asarray(places.structure), places.low, sensor[None],
                                np.array([yaw]), query, exact)
-    return float(score[0])
+    # a scan without structure cells has nothing to place: the lowest score a pose can get
+    return float(score[0]) if np.isfinite(score[0]) else -float(config.free_weight)

@@ -91,6 +91,8 @@ def test_align_places_handles_no_candidates_and_an_empty_query():
     assert scores.shape == (2,) and np.all(np.isneginf(scores))
     assert align_places(structure, np.zeros(2), np.zeros((0, 2)), np.zeros(0), query,
                         config)[0].shape == (0,)
+    places = MapPlaces(np.zeros((0, 2)), np.zeros((0, 16, 60), bool), structure, np.zeros(2))
+    assert pose_place_score(places, query, np.eye(4), config) == -config.free_weight
 
 
 def test_place_config_refuses_bad_alignment_settings():
