@@ -45,6 +45,7 @@ import math
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -56,8 +57,9 @@ from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.map_cache import MapCache, points_sha256
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
-from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, RetrievalConfig, descriptor_of,
-                                      map_places, query_place_descriptor, rank_by_descriptor)
+from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, QueryPlace, RetrievalConfig,
+                                      descriptor_of, map_places, query_place_descriptor,
+                                      rank_by_descriptor)
 from uppnet_runtime.subsample import subsample_levels
 from uppnet_runtime.submaps import Submaps, query_half_size, tile_at_half_size
 
@@ -325,6 +327,7 @@ class Retrieval:
     half_size: the stored tiling's v. tiling: its number. retrieved: (N,) int64 submap indices
     of that tiling, best first. similarities: (N,) float32 cosine similarities. query_half_size:
     the query's own v. scores: (S,) float32 the similarity of every submap of the tiling.
+    query_place: the query seen from above (``method="places"``; None for "features").
     """
 
     half_size: float
@@ -333,6 +336,7 @@ class Retrieval:
     similarities: np.ndarray
     query_half_size: float
     scores: np.ndarray
+    query_place: QueryPlace | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -414,9 +418,10 @@ class MapIndex:
         ratios = [abs(math.log(v / half_size)) for v in self.half_sizes]
         return int(np.argmin(ratios))
 
-    @property
+    @cached_property
     def places(self) -> MapPlaces:
-        """The stored places and structure raster (memory-mapped; the index's local frame)."""
+        """The stored places and structure raster (memory-mapped; the index's local frame;
+        one object per open index, so its padded raster is made once)."""
         return MapPlaces(xy=np.asarray(self.array("place_xy")),
                          descriptors=self.array("place_descriptors"),
                          structure=self.array("place_structure"),
@@ -436,6 +441,7 @@ class MapIndex:
         topn = retrieval.retrieval_topn if topn is None else int(topn)
         if topn < 1:
             raise UppnetError(f"retrieval_topn must be >= 1, got {topn}")
+        query_place = None
         if method == "features":
             query = descriptor_of(np.asarray(query_super_features, dtype=np.float32), retrieval)
             similarity = rank_by_descriptor(
@@ -445,13 +451,13 @@ class MapIndex:
             if sensor_xy is None:
                 sensor_xy = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
             tiling = self.tiling(number)
-            query = query_place_descriptor(query_points, sensor_xy, self.config.places)
-            similarity = self.places.submap_scores(query, tiling.centers, tiling.half_size,
-                                                   self.config.places)
+            query_place = query_place_descriptor(query_points, sensor_xy, self.config.places)
+            similarity = self.places.submap_scores(query_place, tiling.centers,
+                                                   tiling.half_size, self.config.places)
         order = np.argsort(-similarity, kind="stable").astype(np.int64)
         return Retrieval(half_size=self.half_sizes[number], tiling=number,
                          retrieved=order[:topn], similarities=similarity[order[:topn]],
-                         query_half_size=own, scores=similarity)
+                         query_half_size=own, scores=similarity, query_place=query_place)
 
     def local_map(self, retrieval: Retrieval) -> LocalMap:
         """The map cut to the retrieved submaps' super points (``LocalMap``)."""

@@ -387,8 +387,11 @@ class Registrar:
                     else map_index.config.places
                 map_places = map_cache.places(place_config) if map_index is None \
                     else map_index.places
-                query_place = query_place_descriptor(
-                    query_cloud.points, _sensor_xy(query_frame, query_cloud.points), place_config)
+                query_place = retrieval.query_place if retrieval is not None else None
+                if query_place is None:              # no index, or retrieval by features
+                    query_place = query_place_descriptor(
+                        query_cloud.points, _sensor_xy(query_frame, query_cloud.points),
+                        place_config)
                 if map_index is None and self.places is not None and use_submaps:
                     submaps = tile_for_query(map_cache.cloud, query_cloud, config.matching)
                     ranked = place_ranks(map_places, query_place, submaps.centers,

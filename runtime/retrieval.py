@@ -16,7 +16,7 @@ and L2-normalised; submaps are ranked by cosine similarity. ``pooling``:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -307,6 +307,32 @@ def submap_coverage(footprint_xy: np.ndarray, yaws: np.ndarray, sensors_xy: np.n
     return coverage
 
 
+@dataclass(frozen=True, eq=False)
+class PaddedRaster:
+    """A structure raster grown by ``pad`` cells of no structure on every side, flattened, so
+    that ``align_places`` looks cells up without a bounds test: flat (H' W',) bool, stride W',
+    origin (2,) float64 the padded raster's corner, limit (2,) the largest row and column."""
+
+    flat: np.ndarray
+    stride: int
+    origin: np.ndarray
+    limit: np.ndarray
+
+    @classmethod
+    def of(cls, structure: np.ndarray, low: np.ndarray,
+           config: PlaceConfig = PlaceConfig()) -> "PaddedRaster":
+        """Pad (H, W) ``structure`` (corner ``low``) by the query's reach (``config.radius``:
+        no query cell lies farther from its sensor) plus the alignment's shifts."""
+        pad = int(np.ceil(config.radius / config.cell)) + \
+            int(np.floor(config.align_reach / config.cell + 1e-9)) + 2
+        height, width = structure.shape
+        padded = np.zeros((height + 2 * pad, width + 2 * pad), dtype=bool)
+        padded[pad:pad + height, pad:pad + width] = np.asarray(structure, dtype=bool)
+        return cls(flat=padded.ravel(), stride=padded.shape[1],
+                   origin=np.asarray(low, dtype=np.float64) - pad * config.cell,
+                   limit=np.array([padded.shape[0] - 1, padded.shape[1] - 1]))
+
+
 def align_places(structure: np.ndarray, low: np.ndarray, places_xy: np.ndarray,
                  yaws: np.ndarray, query: QueryPlace, config: PlaceConfig = PlaceConfig()
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -319,6 +345,12 @@ def align_places(structure: np.ndarray, low: np.ndarray, places_xy: np.ndarray,
     that do (the polar score's two terms, cell by cell). Returns the best score (M,) float32 and
     its yaw (M,) float64 and sensor x-y (M, 2) float64 in the map's frame.
     """
+    return align_on(PaddedRaster.of(structure, low, config), places_xy, yaws, query, config)
+
+
+def align_on(raster: PaddedRaster, places_xy: np.ndarray, yaws: np.ndarray, query: QueryPlace,
+             config: PlaceConfig = PlaceConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``align_places`` on a raster padded once (``PaddedRaster.of``; ``MapPlaces`` keeps it)."""
     places_xy = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
     yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
     count = places_xy.shape[0]
@@ -327,34 +359,24 @@ def align_places(structure: np.ndarray, low: np.ndarray, places_xy: np.ndarray,
     if count == 0 or query.structure_xy.shape[0] == 0:
         return best, best_yaw, best_xy
     offsets, shifts = config.yaw_offsets(), config.shift_cells()
-    # pad the raster so that every cell a candidate's query can reach lies inside it: the
-    # lookups need no bounds test (the padding holds no structure)
-    reach = max(float(np.max(np.abs(query.structure_xy))),
-                float(np.max(np.abs(query.free_xy))) if query.free_xy.size else 0.0)
-    pad = int(np.ceil(reach / config.cell)) + int(np.abs(shifts).max()) + 2
-    height, width = structure.shape
-    padded = np.zeros((height + 2 * pad, width + 2 * pad), dtype=bool)
-    padded[pad:pad + height, pad:pad + width] = np.asarray(structure, dtype=bool)
-    flat, stride = padded.ravel(), padded.shape[1]
+    flat, stride = raster.flat, raster.stride
     shift_flat = (shifts[:, 0] * stride + shifts[:, 1]).astype(np.int64)     # (T,)
-    origin = np.asarray(low, dtype=np.float64) - pad * config.cell
     terms = [(query.structure_xy, 1.0 / query.structure_xy.shape[0])]
     if query.free_xy.shape[0] and config.free_weight:
         terms.append((query.free_xy, -config.free_weight / query.free_xy.shape[0]))
-    limit = np.array([height + 2 * pad - 1, width + 2 * pad - 1])
     for m in range(count):
         angles = yaws[m] + offsets                                          # (Y,)
         cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
-        corner = (places_xy[m] - origin) / config.cell
+        corner = (places_xy[m] - raster.origin) / config.cell
         score = np.zeros((angles.size, shifts.shape[0]), dtype=np.float64)  # (Y, T)
         for cells_xy, weight in terms:
             u, v = cells_xy[None, :, 0] / config.cell, cells_xy[None, :, 1] / config.cell
             i = np.floor(cos * u - sin * v + corner[0]).astype(np.int64)    # (Y, K)
             j = np.floor(sin * u + cos * v + corner[1]).astype(np.int64)
-            # a candidate near the raster's edge may still reach past the padding: clip those
-            # cells onto its outermost ring, which holds no structure
-            np.clip(i, 0, limit[0], out=i)
-            np.clip(j, 0, limit[1], out=j)
+            # a candidate outside the raster (a pose far off the map) may reach past the
+            # padding: clip those cells onto its outermost ring, which holds no structure
+            np.clip(i, 0, raster.limit[0], out=i)
+            np.clip(j, 0, raster.limit[1], out=j)
             base = i * stride + j
             hits = flat[np.clip(base[:, None, :] + shift_flat[None, :, None], 0,
                                 flat.size - 1)]                             # (Y, T, K)
@@ -410,11 +432,23 @@ class MapPlaces:
     descriptors: np.ndarray
     structure: np.ndarray
     low: np.ndarray
+    _padded: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def build(cls, points: np.ndarray, config: PlaceConfig = PlaceConfig()) -> "MapPlaces":
         """From the map's level-0 points (N, 3) in its levelled frame."""
         return cls(*map_places(points, config))
+
+    def align(self, places_xy: np.ndarray, yaws: np.ndarray, query: QueryPlace,
+              config: PlaceConfig = PlaceConfig(), raster_config: PlaceConfig | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``align_places`` on this map's raster, padded once per ``raster_config`` (None:
+        ``config``) and kept."""
+        raster_config = config if raster_config is None else raster_config
+        if raster_config not in self._padded:
+            self._padded[raster_config] = PaddedRaster.of(np.asarray(self.structure), self.low,
+                                                          raster_config)
+        return align_on(self._padded[raster_config], places_xy, yaws, query, config)
 
     def submap_scores(self, query: QueryPlace, centers: np.ndarray, half_size: float,
                       config: PlaceConfig = PlaceConfig()) -> np.ndarray:
@@ -436,8 +470,7 @@ class MapPlaces:
             return similarity
         chosen = np.argpartition(-scores, count - 1)[:count]
         yaws = shifts[chosen] * (2.0 * np.pi / config.sectors)
-        aligned, aligned_yaws, aligned_xy = align_places(
-            np.asarray(self.structure), self.low, self.xy[chosen], yaws, query, config)
+        aligned, aligned_yaws, aligned_xy = self.align(self.xy[chosen], yaws, query, config)
         coverage = submap_coverage(query.footprint_xy, aligned_yaws, aligned_xy, centers,
                                    half_size)                                  # (M, S)
         covered = coverage.max(axis=0) > 0
@@ -470,7 +503,6 @@ def pose_place_score(places: MapPlaces, query: QueryPlace, transformation: np.nd
     sensor = transformation[:2, :2] @ query.sensor_xy + transformation[:2, 3]
     yaw = math.atan2(transformation[1, 0], transformation[0, 0])
     exact = replace(config, align_reach=0.0, align_yaw_reach_deg=0.0)
-    score, _, _ = align_places(np.asarray(places.structure), places.low, sensor[None],
-                               np.array([yaw]), query, exact)
+    score, _, _ = places.align(sensor[None], np.array([yaw]), query, exact, config)
     # a scan without structure cells has nothing to place: the lowest score a pose can get
     return float(score[0]) if np.isfinite(score[0]) else -float(config.free_weight)
