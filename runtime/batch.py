@@ -68,6 +68,7 @@ def result_summary(outcome, transform: np.ndarray, scale: float, map_path: Path,
         "refinement": None if outcome.refinement is None else outcome.refinement.to_dict(),
         "map_cache": None if map_cache is None else str(map_cache),
         "submaps_tried": outcome.submaps_tried,
+        "pose_source": getattr(outcome, "source", "matching"),
     })
     retrieval = getattr(outcome, "retrieval", None)
     if retrieval is not None:

@@ -38,7 +38,8 @@ from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_po
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import PairRegistration, register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.retrieval import (PlaceConfig, place_ranks, pose_place_score,
+from uppnet_runtime.place_pose import place_pose, supported_candidate
+from uppnet_runtime.retrieval import (AlignedPlaces, PlaceConfig, place_ranks, pose_place_score,
                                       query_place_descriptor)
 from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
 from uppnet_runtime.subsample import count_voxels
@@ -62,7 +63,9 @@ class SearchRound:
 
     tried: submaps matched so far. transformation: (4, 4) float64 query -> map in the caller's
     frames (refined when the ICP ran). registered / confidence / reason / evidence: as in
-    RegistrationResult. refinement: the ICP's numbers (None: not run).
+    RegistrationResult. refinement: the ICP's numbers (None: not run). source: where the
+    pose came from: "matching" (RANSAC on the learned correspondences) or "places" (an aligned
+    place's pose, ``uppnet_runtime.place_pose``, tried when no learned round registered).
     """
 
     tried: int
@@ -74,6 +77,7 @@ class SearchRound:
     refinement: IcpReport | None = None
     coarse_transformation: np.ndarray | None = None
     local_transformation: np.ndarray | None = None
+    source: str = "matching"
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +91,7 @@ class RegistrationOutcome:
         in the fixed mode); the last is the answer.
     retrieval: with a map index, the submaps its retrieval kept (``result.submap_index`` is
         then a submap of the index's tiling ``retrieval.tiling``); None without an index.
+    source: the answering round's ``SearchRound.source`` ("matching" or "places").
     """
 
     result: RegistrationResult
@@ -94,6 +99,7 @@ class RegistrationOutcome:
     refinement: IcpReport | None
     rounds: tuple[SearchRound, ...] = ()
     retrieval: Retrieval | None = None
+    source: str = "matching"
 
     @property
     def submaps_tried(self) -> int:
@@ -315,7 +321,9 @@ class Registrar:
         ranked submaps are searched adaptively (``search``, None: the Registrar's): each round's
         winner is refined and verified, and the search stops at the first registered answer whose
         confidence reaches ``search.stop_confidence``; the answer is the registered round of
-        highest confidence (``SearchCriteria.answer``).
+        highest confidence (``SearchCriteria.answer``). When no round registers, the place
+        ranking's best aligned places (``PlaceConfig.pose_hypotheses``) are tried as poses
+        (``_place_round``: rounds of source "places").
 
         ``map_index`` (uppnet_runtime.map_index; then map_points and map_cache stay None): the
         query's descriptor retrieves ``retrieval_topn`` submaps of the index (None: the index's
@@ -380,7 +388,7 @@ class Registrar:
             map_cache, submaps = local.cache, local.submaps
             if self.places is not None:
                 ranked = -np.asarray(retrieval.similarities, dtype=np.float64)
-        place_score = None
+        place_score, aligned = None, None
         if self._measures_places:
             with stopwatch.stage("places"):
                 place_config = (self.places or PlaceConfig()) if map_index is None \
@@ -394,8 +402,9 @@ class Registrar:
                         place_config)
                 if map_index is None and self.places is not None and use_submaps:
                     submaps = tile_for_query(map_cache.cloud, query_cloud, config.matching)
+                    aligned = map_places.best_aligned(query_place, place_config)
                     ranked = place_ranks(map_places, query_place, submaps.centers,
-                                         submaps.half_size, place_config)
+                                         submaps.half_size, place_config, aligned)
 
             def place_score(transformation: np.ndarray) -> float:
                 return pose_place_score(map_places, query_place, transformation, place_config)
@@ -417,7 +426,23 @@ class Registrar:
                               search=search, settled=settle, submaps=submaps, ranked=ranked)
         if not rounds or rounds[-1].tried != len(pair.candidates):
             settle(pair)
-        best = search.answer([(r.registered, r.confidence) for r in rounds])
+        if self.places is not None and place_config.pose_hypotheses and topk is None \
+                and use_submaps and refine and not any(r.registered for r in rounds):
+            with stopwatch.stage("places"):
+                if aligned is None:
+                    aligned = map_places.best_aligned(query_place, place_config)
+            for rank in range(min(place_config.pose_hypotheses, aligned.scores.size)):
+                place_round, place_pair = self._place_round(
+                    map_cache, query_cloud, pair, aligned, rank, query_place, place_config,
+                    frames, min_confidence, stopwatch, rays, place_score)
+                rounds.append(place_round)
+                decided.append(place_pair)
+                if search.stops(place_round.registered, place_round.confidence):
+                    break
+        # a refused place pose never answers: the user sees the learned search's last word
+        answerable = [i for i, r in enumerate(rounds) if r.registered or r.source == "matching"]
+        best = answerable[search.answer([(rounds[i].registered, rounds[i].confidence)
+                                         for i in answerable])]
         answer, pair = rounds[best], decided[best]
         result = pair.result(stopwatch.finish(), transformation=answer.local_transformation)
         result = replace(result, registered=answer.registered, reason=answer.reason,
@@ -427,7 +452,7 @@ class Registrar:
         return RegistrationOutcome(result=to_caller_frames(result, *frames),
                                    coarse_transformation=answer.coarse_transformation,
                                    refinement=answer.refinement, rounds=tuple(rounds),
-                                   retrieval=retrieval)
+                                   retrieval=retrieval, source=answer.source)
 
     def place_ranking(self, map_cache: MapCache, query_points: np.ndarray, query_frame,
                       submaps) -> np.ndarray | None:
@@ -476,12 +501,45 @@ class Registrar:
                            coarse_transformation=between_frames(coarse, *frames),
                            local_transformation=transformation)
 
-    def _refine(self, map_cache: MapCache, query_cloud, coarse: np.ndarray) -> IcpReport:
+    def _place_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
+                     aligned: AlignedPlaces, rank: int, query_place, place_config: PlaceConfig,
+                     frames: tuple, min_confidence: float | None, stopwatch: Stopwatch,
+                     rays: ScanRays | None, place_score) -> tuple[SearchRound, PairRegistration]:
+        """The aligned place ``rank``'s pose (``uppnet_runtime.place_pose``) refined by a wide
+        ICP, then the final one, and verified like a learned round: its inlier count is the
+        learned correspondences it explains. Returns the round and its PairRegistration (the
+        tried candidates and the place's, which is chosen)."""
+        with stopwatch.stage("refine"):
+            coarse = place_pose(aligned, rank, query_place, map_cache.cloud.points,
+                                query_cloud.points, place_config.pose_height_radius)
+            wide = self._refine(map_cache, query_cloud, coarse,
+                                replace(self.icp, distance_voxels=place_config.pose_reach_voxels))
+            report = self._refine(map_cache, query_cloud, wide.transformation)
+        transformation = report.transformation
+        candidate = supported_candidate(pair.candidates, transformation,
+                                        self.config.pose.ransac_threshold)
+        place_pair = replace(pair, chosen=candidate, candidates=pair.candidates + (candidate,))
+        with stopwatch.stage("verify"):
+            registered, confidence, reason, evidence = verify_pair(
+                map_cache.verifier, query_cloud.points, place_pair, transformation,
+                self.manifest.calibration, self.config.pose, min_confidence, rays, place_score)
+        reason = f"{reason}; pose from the top-down place match (rank {rank + 1})"
+        place_pair = replace(place_pair, registered=registered, reason=reason)
+        return SearchRound(tried=len(pair.candidates),
+                           transformation=between_frames(transformation, *frames),
+                           registered=registered, confidence=confidence, reason=reason,
+                           evidence=evidence, refinement=report,
+                           coarse_transformation=between_frames(coarse, *frames),
+                           local_transformation=transformation, source="places"), place_pair
+
+    def _refine(self, map_cache: MapCache, query_cloud, coarse: np.ndarray,
+                icp: IcpCriteria | None = None) -> IcpReport:
+        icp = self.icp if icp is None else icp
         map_cloud = map_cache.cloud
         normals = map_cache.normals if map_cache.normals.shape[0] == map_cloud.points.shape[0] \
             else map_normals(map_cloud.points, self.config, self.icp)
         return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
-                                     self.config, self.icp)
+                                     self.config, icp)
 
 
 def _sensor_xy(frame, local_points: np.ndarray) -> np.ndarray:

@@ -111,6 +111,12 @@ class PlaceConfig:
     ``align_reach`` (m; half the place stride reaches every point between places). A submap
     then scores the best, over the aligned places, of the place's score times the share of the
     query (``footprint_points`` of its points) that the place's pose puts in the submap.
+
+    An aligned place is also a coarse pose (``uppnet_runtime.place_pose``): when the learned
+    rounds register nothing, the Registrar refines the ``pose_hypotheses`` best (0: none) by
+    ICP, first out to ``pose_reach_voxels`` voxels (the alignment is good to about a cell and a
+    yaw step: 0.3-0.5 m and 0.3-0.8 deg on the 3 simulated grid pairs whose matching failed),
+    with the height from the ground within ``pose_height_radius`` (m) of both sensors.
     """
 
     cell: float = 2.0
@@ -125,6 +131,9 @@ class PlaceConfig:
     align_yaw_reach_deg: float = 4.0
     align_yaw_step_deg: float = 2.0
     footprint_points: int = 2000
+    pose_hypotheses: int = 1
+    pose_reach_voxels: float = 3.0
+    pose_height_radius: float = 20.0
 
     def __post_init__(self) -> None:
         if self.aligned_places < 0:
@@ -132,6 +141,10 @@ class PlaceConfig:
         if self.align_reach < 0 or self.align_yaw_reach_deg < 0 or self.align_yaw_step_deg <= 0:
             raise UppnetError("align_reach and align_yaw_reach_deg must be >= 0 and "
                               "align_yaw_step_deg > 0")
+        if self.pose_hypotheses < 0 or self.pose_reach_voxels <= 0 \
+                or self.pose_height_radius <= 0:
+            raise UppnetError("pose_hypotheses must be >= 0, pose_reach_voxels and "
+                              "pose_height_radius > 0")
 
     def yaw_offsets(self) -> np.ndarray:
         """(Y,) float64 yaw offsets (rad) tried about each place's polar yaw."""
@@ -450,41 +463,68 @@ class MapPlaces:
                                                           raster_config)
         return align_on(self._padded[raster_config], places_xy, yaws, query, config)
 
+    def best_aligned(self, query: QueryPlace, config: PlaceConfig = PlaceConfig()
+                     ) -> "AlignedPlaces":
+        """The ``config.aligned_places`` places of best polar score (``place_scores``) for the
+        query, re-scored on the raster (``align_places``), best aligned score first."""
+        scores, shifts = place_scores(self.descriptors, query.seen, query.free,
+                                      config.free_weight)
+        count = min(config.aligned_places, scores.size)
+        if count == 0:
+            return AlignedPlaces(scores, np.zeros(0, np.float32), np.zeros(0), np.zeros((0, 2)))
+        chosen = np.argpartition(-scores, count - 1)[:count]
+        yaws = shifts[chosen] * (2.0 * np.pi / config.sectors)
+        aligned, aligned_yaws, aligned_xy = self.align(self.xy[chosen], yaws, query, config)
+        order = np.argsort(-aligned, kind="stable")
+        return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])
+
     def submap_scores(self, query: QueryPlace, centers: np.ndarray, half_size: float,
-                      config: PlaceConfig = PlaceConfig()) -> np.ndarray:
+                      config: PlaceConfig = PlaceConfig(),
+                      aligned: "AlignedPlaces | None" = None) -> np.ndarray:
         """(S,) float32 score of each submap (centres (S, 2), half-size v) for the query
         (``query_place_descriptor`` with the same ``config``); higher is better.
 
         Every place gets its polar score (``place_scores``) and a submap the best score of the
         places in its core (``submap_scores``). The ``aligned_places`` best places are then
-        re-scored on the raster (``align_places``); a submap that an aligned place's pose puts
-        part of the query in scores 2 + free_weight + the best, over those places, of the
-        aligned score times that share (``submap_coverage``): > 1, above every polar-only
-        submap (polar scores are <= 1).
+        re-scored on the raster (``best_aligned``; pass ``aligned`` when already computed); a
+        submap that an aligned place's pose puts part of the query in scores
+        2 + free_weight + the best, over those places, of the aligned score times that share
+        (``submap_coverage``): > 1, above every polar-only submap (polar scores are <= 1).
         """
-        scores, shifts = place_scores(self.descriptors, query.seen, query.free,
-                                      config.free_weight)
-        similarity = submap_scores(self.xy, scores, centers, half_size)
-        count = min(config.aligned_places, scores.size)
-        if count == 0:
+        aligned = self.best_aligned(query, config) if aligned is None else aligned
+        similarity = submap_scores(self.xy, aligned.polar_scores, centers, half_size)
+        if aligned.scores.size == 0:
             return similarity
-        chosen = np.argpartition(-scores, count - 1)[:count]
-        yaws = shifts[chosen] * (2.0 * np.pi / config.sectors)
-        aligned, aligned_yaws, aligned_xy = self.align(self.xy[chosen], yaws, query, config)
-        coverage = submap_coverage(query.footprint_xy, aligned_yaws, aligned_xy, centers,
-                                   half_size)                                  # (M, S)
+        coverage = submap_coverage(query.footprint_xy, aligned.yaws, aligned.sensors_xy,
+                                   centers, half_size)                         # (M, S)
         covered = coverage.max(axis=0) > 0
-        verified = np.max(np.maximum(aligned, 0.0)[:, None] * coverage, axis=0)
+        verified = np.max(np.maximum(aligned.scores, 0.0)[:, None] * coverage, axis=0)
         offset = 2.0 + config.free_weight
         return np.where(covered, offset + verified, similarity).astype(np.float32)
 
 
+@dataclass(frozen=True, eq=False)
+class AlignedPlaces:
+    """A query's candidate places on a map after ``align_places`` (``MapPlaces.best_aligned``).
+
+    polar_scores: (P,) float32 every place's polar score. scores: (M,) float32 the aligned
+    places' scores, best first; yaws: (M,) float64 the query's yaw there (rad, query -> map,
+    both levelled); sensors_xy: (M, 2) float64 where the query's sensor lands on the map.
+    """
+
+    polar_scores: np.ndarray
+    scores: np.ndarray
+    yaws: np.ndarray
+    sensors_xy: np.ndarray
+
+
 def place_ranks(places: MapPlaces, query: QueryPlace, centers: np.ndarray, half_size: float,
-                config: PlaceConfig = PlaceConfig()) -> np.ndarray | None:
+                config: PlaceConfig = PlaceConfig(),
+                aligned: AlignedPlaces | None = None) -> np.ndarray | None:
     """(S,) float64 ranks of submaps (smaller first: the negated ``MapPlaces.submap_scores``;
     a submap without any place last), or None when no submap has a place (no open ground in
     the map: nothing to rank by)."""
-    scores = places.submap_scores(query, centers, half_size, config)
+    scores = places.submap_scores(query, centers, half_size, config, aligned)
     if not np.isfinite(scores).any():
         return None
     return -np.where(np.isfinite(scores), scores, -1e9).astype(np.float64)

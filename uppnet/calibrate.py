@@ -129,7 +129,7 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
     except UppnetError as exc:
         return {"key": key, "negative": record.negative, "right": False, "evidence": None,
                 "error": str(exc), "rounds": []}
-    rounds = [{"tried": r.tried,
+    rounds = [{"tried": r.tried, "source": r.source,
                "right": bool((not record.negative) and pose_is_right(r.transformation, record.T)),
                "evidence": r.evidence.get("winner"),
                "transformation": np.asarray(r.transformation).round(6).tolist()}
@@ -138,31 +138,35 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
             "evidence": rounds[-1]["evidence"], "rounds": rounds}
 
 
-def record_rounds(row: dict) -> list[tuple[Evidence, bool]]:
-    """(evidence, right) of every decided round of an evidence row, in order (rows written
-    before rounds were recorded: their one answer)."""
+def record_rounds(row: dict) -> list[tuple[Evidence, bool, bool]]:
+    """(evidence, right, fallback) of every decided round of an evidence row, in order (rows
+    written before rounds were recorded: their one answer). fallback: a round the runtime only
+    tries when no earlier round registered (source "places", the aligned place's pose)."""
     rounds = row.get("rounds") or [{"evidence": row["evidence"], "right": row["right"]}]
-    return [(Evidence(**r["evidence"]), bool(r["right"])) for r in rounds
-            if r["evidence"] is not None]
+    return [(Evidence(**r["evidence"]), bool(r["right"]), r.get("source") == "places")
+            for r in rounds if r["evidence"] is not None]
 
 
-def replay_search(rounds: list[tuple[float, bool]], threshold: float,
+def replay_search(rounds: list[tuple], threshold: float,
                   stop_confidence: float | None = None) -> tuple[bool, bool]:
     """(accepted, right) of the adaptive search on one pair's (confidence, right) rounds, by the
     runtime's rule (``SearchCriteria.stops`` / ``answer``): a round clearing ``threshold`` is
     registered; the search ends at the first registered round with at least
     ``stop_confidence`` (None: the first registered one) and answers with the registered round
-    of highest confidence."""
+    of highest confidence. A round may carry a third item, fallback: it is only reached when
+    no earlier round registered (the runtime's place-pose rounds)."""
     accepted, right, _ = replay_rounds(rounds, threshold, stop_confidence)
     return accepted, right
 
 
-def replay_rounds(rounds: list[tuple[float, bool]], threshold: float,
+def replay_rounds(rounds: list[tuple], threshold: float,
                   stop_confidence: float | None = None) -> tuple[bool, bool, int]:
     """``replay_search`` and the number of rounds the search decided (0 for no rounds)."""
     search = SearchCriteria(stop_confidence=stop_confidence)
     decisions = []
-    for confidence, _ in rounds:
+    for confidence, _, *fallback in rounds:
+        if fallback and fallback[0] and any(registered for registered, _ in decisions):
+            break
         decisions.append((confidence >= threshold, confidence))
         if search.stops(*decisions[-1]):
             break
@@ -179,9 +183,9 @@ def search_threshold(records: list[list[tuple[float, bool]]], max_false_accept: 
     """The least threshold (>= ``floor``) at which the replayed search accepts a wrong pose on at
     most ``max_false_accept`` of the pairs that can end wrong; returns (threshold, false
     accepts, pairs that can end wrong)."""
-    can_end_wrong = sum(1 for rounds in records if any(not right for _, right in rounds))
+    can_end_wrong = sum(1 for rounds in records if any(not item[1] for item in rounds))
     allowed = int(math.floor(max_false_accept * can_end_wrong))
-    values = sorted({c for rounds in records for c, _ in rounds if c >= floor})
+    values = sorted({item[0] for rounds in records for item in rounds if item[0] >= floor})
     for threshold in [floor] + [float(np.nextafter(c, 2.0)) for c in values]:
         false_accepts = sum(1 for rounds in records
                             if replay_search(rounds, threshold, stop_confidence) == (True, False))
@@ -211,8 +215,8 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     usable = [row for row in rows if row["evidence"] is not None]
     per_record = [record_rounds(row) for row in usable]
     examples = [example for rounds in per_record for example in rounds]
-    evidence = [e for e, _ in examples]
-    labels = np.array([right for _, right in examples], dtype=bool)
+    evidence = [e for e, _, _ in examples]
+    labels = np.array([right for _, right, _ in examples], dtype=bool)
     # the free-space and place features only when every round has them (older evidence files
     # do not)
     names = FEATURE_NAMES if all(e.free_space_violations is not None for e in evidence) \
@@ -225,8 +229,8 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
     draft = Calibration(tuple(float(w) for w in weights), bias, 0.5, feature_names=names,
                         feature_ranges=ranges)
     confidences = np.array([draft.confidence(e) for e in evidence])
-    replayed = [[(draft.confidence(e) if e.inlier_count >= min_inliers else 0.0, right)
-                 for e, right in rounds] for rounds in per_record]
+    replayed = [[(draft.confidence(e) if e.inlier_count >= min_inliers else 0.0, right,
+                  fallback) for e, right, fallback in rounds] for rounds in per_record]
     threshold, false_accepts, can_end_wrong = search_threshold(
         replayed, max_false_accept, stop_confidence=stop_confidence)
     replays = [replay_rounds(rounds, threshold, stop_confidence) for rounds in replayed]
@@ -243,13 +247,13 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                      negative_pairs=int(sum(row["negative"] for row in usable)),
                      positive_pairs=int(sum(not row["negative"] for row in usable)),
                      wrong_poses=int(sum((not right) for row, rounds in zip(usable, per_record)
-                                         if not row["negative"] for _, right in rounds)),
+                                         if not row["negative"] for _, right, _ in rounds)),
                      unusable=len(rows) - len(usable), max_false_accept=max_false_accept,
                      pairs_that_can_end_wrong=can_end_wrong, false_accepts=false_accepts,
                      stop_confidence=stop_confidence,
                      accepted_positives=int(sum(o == (True, True) for o in outcomes)),
                      positive_pairs_with_a_right_round=int(sum(
-                         any(right for _, right in rounds) for rounds in per_record)),
+                         any(right for _, right, _ in rounds) for rounds in per_record)),
                      median_submaps_at_acceptance=(float(np.median([t for t in stops if t]))
                                                    if any(stops) else None),
                      roc_auc=auc, roc_auc_confidence=roc_auc(confidences, labels),

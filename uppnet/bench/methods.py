@@ -222,6 +222,7 @@ class OnnxRuntimeMethod:
         converted = _from_registration_result(outcome.result,
                                               {"total_call": time.perf_counter() - start})
         converted.extra["submaps_tried"] = outcome.submaps_tried
+        converted.extra["pose_source"] = outcome.source
         if self.proposal_recall:
             from uppnet.bench.proposal import rank_proposal
 

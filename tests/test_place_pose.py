@@ -1,0 +1,145 @@
+"""The aligned place's pose as a registration hypothesis (uppnet_runtime.place_pose): it
+recovers a known scanner pose on a synthetic town (after the staged ICP, to the ICP's
+accuracy), counts the learned correspondences it explains, and the Registrar tries it only
+when no learned round registered; the calibration's replay follows the same rule."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_retrieval import _scan, _town
+from uppnet.calibrate import replay_search
+from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.metrics import rotation_error_deg, translation_error
+from uppnet_runtime.place_pose import place_pose, supported_candidate
+from uppnet_runtime.pose import Candidate
+from uppnet_runtime.ransac import RansacResult
+from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
+from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, query_place_descriptor
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _turn(yaw: float, xyz) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0, xyz[0]], [s, c, 0, xyz[1]], [0, 0, 1, xyz[2]], [0, 0, 0, 1.0]])
+
+
+@pytest.mark.parametrize("seed,yaw_deg", [(0, 37.0), (2, 170.0)])
+def test_place_pose_and_staged_icp_recover_the_scanner_pose(seed, yaw_deg):
+    config = PlaceConfig(radius=80.0)
+    town = _town(seed)
+    sensor, yaw, height = np.array([163.0, 151.0]), np.deg2rad(yaw_deg), 1.7
+    scan = _scan(town, sensor, yaw, 80.0) - [0.0, 0.0, height]   # the scanner 1.7 m up
+    truth = _turn(yaw, [sensor[0], sensor[1], height])           # scan -> town
+    query = query_place_descriptor(scan, np.zeros(2), config)
+    places = MapPlaces.build(town, config)
+    aligned = places.best_aligned(query, config)
+    assert aligned.scores.size == config.aligned_places
+    assert np.all(np.diff(aligned.scores) <= 0)                  # best first
+
+    coarse = place_pose(aligned, 0, query, town, scan, config.pose_height_radius)
+    # the alignment is good to a cell and a yaw step; the height to the ground's median
+    assert rotation_error_deg(coarse[:3, :3], truth[:3, :3]) <= config.align_yaw_step_deg
+    assert np.linalg.norm(coarse[:2, 3] - truth[:2, 3]) <= 1.5 * config.cell
+    assert abs(coarse[2, 3] - height) < 0.2
+
+    model = ModelConfig()
+    icp = IcpCriteria()
+    normals = map_normals(town, model, icp)
+    wide = refine_point_to_plane(scan, town, normals, coarse, model,
+                                 replace(icp, distance_voxels=config.pose_reach_voxels))
+    fine = refine_point_to_plane(scan, town, normals, wide.transformation, model, icp)
+    assert rotation_error_deg(fine.transformation[:3, :3], truth[:3, :3]) < 0.2
+    assert translation_error(fine.transformation[:3, 3], truth[:3, 3]) < 0.1
+
+
+def test_place_pose_without_ground_near_either_sensor_keeps_height_zero():
+    config = PlaceConfig(radius=80.0)
+    town = _town(0)
+    scan = _scan(town, np.array([163.0, 151.0]), 0.3, 80.0)
+    query = query_place_descriptor(scan, np.zeros(2), config)
+    aligned = MapPlaces.build(town, config).best_aligned(query, config)
+    far_map = town + [1000.0, 0.0, 5.0]                            # nothing near the place
+    assert place_pose(aligned, 0, query, far_map, scan, 20.0)[2, 3] == 0.0
+
+
+def _candidate(submap: int, src: np.ndarray, dst: np.ndarray) -> Candidate:
+    ransac = RansacResult(np.eye(4), 0, 0.0, 1, np.zeros(src.shape[0], dtype=bool))
+    return Candidate(submap_index=submap, ransac=ransac, src=src, dst=dst)
+
+
+def test_supported_candidate_counts_the_correspondences_the_pose_explains():
+    rng = np.random.default_rng(0)
+    pose = _turn(0.4, [5.0, -2.0, 0.5])
+    src = rng.uniform(-30, 30, size=(50, 3))
+    right = src @ pose[:3, :3].T + pose[:3, 3]
+    wrong = rng.uniform(-30, 30, size=(50, 3))
+    first = _candidate(3, src, np.where(np.arange(50)[:, None] < 12, right, wrong))
+    second = _candidate(7, src, np.where(np.arange(50)[:, None] < 20, right, wrong))
+    chosen = supported_candidate([first, second], pose, threshold=0.6)
+    assert chosen.submap_index == 7 and chosen.ransac.inlier_count == 20
+    assert chosen.ransac.inlier_ratio == pytest.approx(20 / 50)
+    assert np.array_equal(np.flatnonzero(chosen.ransac.inliers), np.arange(20))
+    assert np.array_equal(chosen.ransac.transformation, pose)
+    with pytest.raises(ValueError):
+        supported_candidate([], pose, threshold=0.6)
+
+
+def test_replay_reaches_a_place_round_only_when_no_earlier_round_registered():
+    # a learned round registered (0.7 >= 0.6) but below the stop confidence: the runtime
+    # answers with it and never tries the place pose
+    assert replay_search([(0.7, True), (0.99, False, True)], 0.6, 0.95) == (True, True)
+    # nothing registered: the place round decides
+    assert replay_search([(0.3, False), (0.99, True, True)], 0.6, 0.95) == (True, True)
+    assert replay_search([(0.3, False), (0.99, False, True)], 0.6, 0.95) == (True, False)
+    # a learned round of the same (confidence, right) is always reached
+    assert replay_search([(0.7, True), (0.99, False)], 0.6, 0.95) == (True, False)
+
+
+def test_registrar_tries_the_place_pose_when_no_learned_round_registers():
+    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.pipeline import Registrar
+
+    model = REPO / "models" / "uppnet-default"
+    if not (model / "manifest.json").is_file():
+        pytest.skip("shipped model missing")
+    map_points = read_point_cloud(REPO / "examples" / "map.ply", dtype=np.float64)
+    scan = read_point_cloud(REPO / "examples" / "scan.bin", dtype=np.float64)
+    truth = np.asarray(json.loads((REPO / "examples" / "scan_gt.json").read_text())["T"])
+    registrar = Registrar(model, threads=1)
+    cache = registrar.index_map(map_points)
+    # no confidence clears 1.5: every learned round is refused, then the place pose is tried
+    outcome = registrar.register_detailed(None, scan, map_cache=cache, min_confidence=1.5)
+    sources = [r.source for r in outcome.rounds]
+    assert sources[-1] == "places" and set(sources[:-1]) == {"matching"}
+    assert not outcome.result.registered
+    place = outcome.rounds[-1]
+    # refused, the place round does not answer: the learned search's last round does
+    last = outcome.rounds[-2]
+    assert np.array_equal(outcome.result.transformation, last.transformation)
+    assert outcome.result.reason == last.reason
+    assert "top-down place match" in place.reason
+    assert rotation_error_deg(place.transformation[:3, :3], truth[:3, :3]) < 1.0
+    assert translation_error(place.transformation[:3, 3], truth[:3, 3]) < 0.3
+    assert place.evidence["winner"]["inlier_count"] >= 10      # the learned matches agree
+
+    # the default threshold registers a learned round: no place round; and 0 hypotheses: none
+    assert all(r.source == "matching"
+               for r in registrar.register_detailed(None, scan, map_cache=cache).rounds)
+    off = Registrar(model, threads=1, places=PlaceConfig(pose_hypotheses=0))
+    refused = off.register_detailed(None, scan, map_cache=cache, min_confidence=1.5)
+    assert [r.source for r in refused.rounds] == sources[:-1]
+
+
+def test_place_config_refuses_bad_pose_settings():
+    from uppnet_runtime.errors import UppnetError
+    for bad in ({"pose_hypotheses": -1}, {"pose_reach_voxels": 0.0},
+                {"pose_height_radius": -1.0}):
+        with pytest.raises(UppnetError):
+            PlaceConfig(**bad)
