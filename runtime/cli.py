@@ -116,10 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--topk", type=_positive_int, default=None,
                         help="match exactly the K best-ranked submaps (the fixed mode, for "
                              "ablations; default: the adaptive search)")
+    parser.add_argument("--first-submaps", type=_positive_int, default=SearchCriteria().first,
+                        help="submaps the adaptive search matches in its first round (default "
+                             "%(default)s), before the next ones in rounds of "
+                             f"{SearchCriteria().step} while the answer is not registered")
     parser.add_argument("--max-submaps", type=_positive_int, default=SearchCriteria().max_submaps,
-                        help="the adaptive search's budget: it matches the model's submap_topk "
-                             "best-ranked submaps, then the next ones in rounds while the answer "
-                             "is not registered, at most this many (default %(default)s)")
+                        help="the adaptive search's budget: at most this many submaps "
+                             "(default %(default)s)")
     parser.add_argument("--stop-confidence", type=_unit_interval,
                         default=SearchCriteria().stop_confidence,
                         help="the adaptive search ends at a registered answer with at least this "
@@ -248,7 +251,8 @@ def _run(args: argparse.Namespace) -> int:
     _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads,
-                          search=SearchCriteria(max_submaps=args.max_submaps,
+                          search=SearchCriteria(first=args.first_submaps,
+                                                max_submaps=args.max_submaps,
                                                 stop_confidence=args.stop_confidence),
                           places=PlaceConfig() if args.proposal == "places" else None)
     if len(args.scans) > 1:

@@ -39,8 +39,12 @@ class SearchCriteria:
     and while the answer is not registered match the next ``step`` until ``max_submaps`` were
     tried. The winner is always chosen among every submap tried so far.
 
-    first: submaps in the first round (None: the model's ``submap_topk``). step: submaps per
-    later round. max_submaps: the budget (at most this many submaps per query).
+    first: submaps in the first round (None: the model's ``submap_topk``, 3). The default 1
+    suits the place ranking (``uppnet_runtime.retrieval``), whose first submap holds at least
+    half the best overlap for 96-100% of the held-out and val queries: on 12 simulated
+    range-300 test pairs (map cached, 2 threads, the calibration of the 3-submap rounds) every
+    pose was right either way and the median query took 0.62 s instead of 1.05 s. step:
+    submaps per later round. max_submaps: the budget (at most this many submaps per query).
     stop_when_registered: False tries the whole budget and only reports each round's decision
     (calibration needs every round's evidence).
     stop_confidence: a registered round ends the search only with at least this confidence; one
@@ -51,7 +55,7 @@ class SearchCriteria:
     registered round. A decision without a confidence (uncalibrated) stops when registered.
     """
 
-    first: int | None = None
+    first: int | None = 1
     step: int = 3
     max_submaps: int = 9
     stop_when_registered: bool = True

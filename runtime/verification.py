@@ -126,9 +126,11 @@ def _voxel_keys(points: np.ndarray, size: float) -> np.ndarray:
 def margin_to_far_alternative(winner: int, transformations: list, inlier_counts: list,
                               criteria: VerificationCriteria, voxel: float) -> float:
     """(winner count - best far candidate's count) / winner count, in [0, 1]; 1.0 when no
-    candidate is far from the winner (or the winner has no inliers: 0.0)."""
+    other candidate is far from the winner; 0.0 when the winner has no inliers or is the only
+    candidate (one submap tried says nothing about a look-alike elsewhere: with the search's
+    first round of one submap a scan of another place scored a margin of 1.0 and passed)."""
     best = inlier_counts[winner]
-    if best <= 0:
+    if best <= 0 or len(inlier_counts) < 2:
         return 0.0
     rivals = [count for index, (pose, count) in enumerate(zip(transformations, inlier_counts))
               if index != winner and _far(pose, transformations[winner], criteria, voxel)]

@@ -103,15 +103,15 @@ def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
     assert calibration is not None and 0.5 <= calibration.threshold <= 1.0
     fitted = calibration.fitted_on
     assert fitted["positive_pairs"] == 2 and fitted["negative_pairs"] == 2
-    # the example map tiles into 4 submaps at the scan's extent: rounds after 3 and 4 submaps;
-    # the clutter scans are wider (more submaps): rounds of 3 up to the budget of 9, then,
+    # the example map tiles into 4 submaps at the scan's extent: rounds after 1 and 4 submaps;
+    # the clutter scans are wider (more submaps): 1, then 3 more up to the budget of 9, then,
     # as none registered, the aligned place's pose (source "places", the same submaps tried)
     sources = [[r["source"] for r in row["rounds"]] for row in rows]
     assert sources[:2] == [["matching", "matching"]] * 2
     assert all(s[-1] == "places" and set(s[:-1]) == {"matching"} for s in sources[2:])
     tried = [[r["tried"] for r in row["rounds"] if r["source"] == "matching"] for row in rows]
-    assert tried[:2] == [[3, 4], [3, 4]]
-    assert all(t[0] == 3 and t[-1] <= 9 and all(0 < b - a <= 3 for a, b in zip(t, t[1:]))
+    assert tried[:2] == [[1, 4], [1, 4]]
+    assert all(t[0] == 1 and t[-1] <= 9 and all(0 < b - a <= 3 for a, b in zip(t, t[1:]))
                for t in tried)
     assert all(row["rounds"][-1]["tried"] == t[-1] for row, t in zip(rows[2:], tried[2:]))
     assert fitted["rounds"] == sum(map(len, sources)) and fitted["positives"] == 4

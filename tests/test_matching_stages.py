@@ -246,9 +246,11 @@ class ReversedProposalBlocks(FrameBlocks):
 
 
 def test_search_rounds_plan():
-    assert SearchCriteria().rounds(available=20, default_first=3) == [3, 6, 9]
+    assert SearchCriteria().rounds(available=20, default_first=3) == [1, 4, 7, 9]
+    assert SearchCriteria(first=None).rounds(available=20, default_first=3) == [3, 6, 9]
     assert SearchCriteria(first=2, step=4, max_submaps=9).rounds(20, 3) == [2, 6, 9]
-    assert SearchCriteria(max_submaps=12).rounds(available=4, default_first=3) == [3, 4]
+    assert SearchCriteria(first=None, max_submaps=12).rounds(available=4,
+                                                             default_first=3) == [3, 4]
     assert SearchCriteria(first=5).rounds(available=2, default_first=3) == [2]
 
 

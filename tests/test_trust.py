@@ -17,6 +17,7 @@ from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.manifest import load_model_dir
 from uppnet_runtime.pipeline import Registrar
+from uppnet_runtime.submap_proposal import SearchCriteria
 from uppnet_runtime.verification import (Calibration, Evidence, acceptance_threshold, decide,
                                          evidence_features, fit_logistic, translation_constraint)
 
@@ -45,14 +46,24 @@ def example_result(registrar, example):
     return registrar.register(map_points, scan)
 
 
-def test_example_registered_with_its_evidence(example_result, example):
+def test_example_registered_with_its_evidence(example_result, example, registrar_wide):
     truth = example[2]
     assert example_result.registered, example_result.reason
     assert metrics.rotation_error_deg(example_result.transformation[:3, :3], truth[:3, :3]) < 0.5
     assert metrics.translation_error(example_result.transformation[:3, 3], truth[:3, 3]) < 0.2
     winner = example_result.evidence["winner"]
     assert winner["fitness"] > 0.9 and winner["occupancy"] > 0.9
-    assert example_result.evidence["runner_up"] is not None
+    # the runner-up is the best other submap tried: none when the first round's one submap
+    # answered
+    assert example_result.evidence["runner_up"] is None
+    both = registrar_wide.register(example[0], example[1])
+    assert both.registered and both.evidence["runner_up"] is not None
+
+
+@pytest.fixture(scope="module")
+def registrar_wide() -> Registrar:
+    """A Registrar whose first round matches 3 submaps."""
+    return Registrar(MODEL, threads=1, search=SearchCriteria(first=3))
 
 
 def test_survey_coordinates_give_the_unshifted_answer(registrar, example, example_result):
@@ -218,3 +229,14 @@ def test_search_rule_stops_and_answers():
     assert SearchCriteria.answer([(False, 0.2), (False, 0.3)]) == 1
     with pytest.raises(UppnetError):
         SearchCriteria(stop_confidence=1.5)
+
+
+def test_margin_of_a_lone_candidate_is_zero():
+    from uppnet_runtime.verification import VerificationCriteria, margin_to_far_alternative
+    criteria, eye = VerificationCriteria(), np.eye(4)
+    far = np.eye(4)
+    far[:3, 3] = [50.0, 0.0, 0.0]
+    assert margin_to_far_alternative(0, [eye], [80], criteria, 1.0) == 0.0
+    assert margin_to_far_alternative(0, [eye, eye.copy()], [80, 60], criteria, 1.0) == 1.0
+    assert margin_to_far_alternative(0, [eye, far], [80, 60], criteria, 1.0) == pytest.approx(0.25)
+    assert margin_to_far_alternative(1, [eye, far], [80, 60], criteria, 1.0) == 0.0
