@@ -112,6 +112,17 @@ class PlaceConfig:
     then scores the best, over the aligned places, of the place's score times the share of the
     query (``footprint_points`` of its points) that the place's pose puts in the submap.
 
+    On a large map the polar score's best places may all be look-alikes: on a map of more than
+    ``coarse_places`` places (0: never), that many polar-best places are first aligned coarsely,
+    on every ``coarse_cell_stride``-th query cell, yaw steps of ``coarse_yaw_step_deg`` and
+    shifts of ``coarse_shift_cells`` cells, and the ``aligned_places`` best of those get the
+    full alignment. Measured on the 40 queries of the 7 x 7 block city (1.07 km^2, 7,663
+    places; ``uppnet-bench city``): recall@3 of the best submap 90% with 64 aligned places
+    (0.12 s), 97.5% with 1,024 coarse then 64 (0.29 s; cell stride 4: 95%, 0.24 s; 4,096
+    coarse: 92.5%) and 97.5% with 1,024 fully aligned (0.89 s), under load. On maps of a few
+    hundred places it changed nothing for the better (held-out industrial best@3 80% -> 77.5%,
+    val equal), hence the size rule.
+
     An aligned place is also a coarse pose (``uppnet_runtime.place_pose``): when the learned
     rounds register nothing, the Registrar refines the ``pose_hypotheses`` best (0: none) by
     ICP, first out to ``pose_reach_voxels`` voxels (the alignment is good to about a cell and a
@@ -131,6 +142,10 @@ class PlaceConfig:
     align_yaw_reach_deg: float = 4.0
     align_yaw_step_deg: float = 2.0
     footprint_points: int = 2000
+    coarse_places: int = 1024
+    coarse_cell_stride: int = 2
+    coarse_yaw_step_deg: float = 4.0
+    coarse_shift_cells: int = 2
     pose_hypotheses: int = 1
     pose_reach_voxels: float = 3.0
     pose_height_radius: float = 20.0
@@ -141,6 +156,10 @@ class PlaceConfig:
         if self.align_reach < 0 or self.align_yaw_reach_deg < 0 or self.align_yaw_step_deg <= 0:
             raise UppnetError("align_reach and align_yaw_reach_deg must be >= 0 and "
                               "align_yaw_step_deg > 0")
+        if self.coarse_places < 0 or self.coarse_cell_stride < 1 \
+                or self.coarse_yaw_step_deg <= 0 or self.coarse_shift_cells < 1:
+            raise UppnetError("coarse_places must be >= 0, coarse_cell_stride and "
+                              "coarse_shift_cells >= 1, coarse_yaw_step_deg > 0")
         if self.pose_hypotheses < 0 or self.pose_reach_voxels <= 0 \
                 or self.pose_height_radius <= 0:
             raise UppnetError("pose_hypotheses must be >= 0, pose_reach_voxels and "
@@ -151,10 +170,12 @@ class PlaceConfig:
         steps = int(np.floor(self.align_yaw_reach_deg / self.align_yaw_step_deg + 1e-9))
         return np.deg2rad(np.arange(-steps, steps + 1) * self.align_yaw_step_deg)
 
-    def shift_cells(self) -> np.ndarray:
-        """(T, 2) int64 raster offsets tried about each place (within ``align_reach``)."""
+    def shift_cells(self, step: int = 1) -> np.ndarray:
+        """(T, 2) int64 raster offsets tried about each place (within ``align_reach``, every
+        ``step``-th cell, always 0)."""
         reach = int(np.floor(self.align_reach / self.cell + 1e-9))
-        steps = np.arange(-reach, reach + 1)
+        steps = np.concatenate([-np.arange(step, reach + 1, step)[::-1],
+                                np.arange(0, reach + 1, step)])
         di, dj = np.meshgrid(steps, steps, indexing="ij")
         return np.stack([di.ravel(), dj.ravel()], axis=1)
 
@@ -362,8 +383,10 @@ def align_places(structure: np.ndarray, low: np.ndarray, places_xy: np.ndarray,
 
 
 def align_on(raster: PaddedRaster, places_xy: np.ndarray, yaws: np.ndarray, query: QueryPlace,
-             config: PlaceConfig = PlaceConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``align_places`` on a raster padded once (``PaddedRaster.of``; ``MapPlaces`` keeps it)."""
+             config: PlaceConfig = PlaceConfig(), shift_step: int = 1
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``align_places`` on a raster padded once (``PaddedRaster.of``; ``MapPlaces`` keeps it),
+    with shifts every ``shift_step``-th cell."""
     places_xy = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
     yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
     count = places_xy.shape[0]
@@ -371,7 +394,7 @@ def align_on(raster: PaddedRaster, places_xy: np.ndarray, yaws: np.ndarray, quer
     best_yaw, best_xy = yaws.copy(), places_xy.copy()
     if count == 0 or query.structure_xy.shape[0] == 0:
         return best, best_yaw, best_xy
-    offsets, shifts = config.yaw_offsets(), config.shift_cells()
+    offsets, shifts = config.yaw_offsets(), config.shift_cells(shift_step)
     flat, stride = raster.flat, raster.stride
     shift_flat = (shifts[:, 0] * stride + shifts[:, 1]).astype(np.int64)     # (T,)
     terms = [(query.structure_xy, 1.0 / query.structure_xy.shape[0])]
@@ -453,15 +476,16 @@ class MapPlaces:
         return cls(*map_places(points, config))
 
     def align(self, places_xy: np.ndarray, yaws: np.ndarray, query: QueryPlace,
-              config: PlaceConfig = PlaceConfig(), raster_config: PlaceConfig | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              config: PlaceConfig = PlaceConfig(), raster_config: PlaceConfig | None = None,
+              shift_step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``align_places`` on this map's raster, padded once per ``raster_config`` (None:
-        ``config``) and kept."""
+        ``config``) and kept; shifts every ``shift_step``-th cell."""
         raster_config = config if raster_config is None else raster_config
         if raster_config not in self._padded:
             self._padded[raster_config] = PaddedRaster.of(np.asarray(self.structure), self.low,
                                                           raster_config)
-        return align_on(self._padded[raster_config], places_xy, yaws, query, config)
+        return align_on(self._padded[raster_config], places_xy, yaws, query, config,
+                        shift_step)
 
     def best_aligned(self, query: QueryPlace, config: PlaceConfig = PlaceConfig()
                      ) -> "AlignedPlaces":
@@ -472,8 +496,19 @@ class MapPlaces:
         count = min(config.aligned_places, scores.size)
         if count == 0:
             return AlignedPlaces(scores, np.zeros(0, np.float32), np.zeros(0), np.zeros((0, 2)))
-        chosen = np.argpartition(-scores, count - 1)[:count]
+        # the coarse stage only where it cuts: on maps of more places than coarse_places
+        wide = config.coarse_places if scores.size > config.coarse_places else 0
+        chosen = np.argpartition(-scores, max(count, wide) - 1)[:max(count, wide)]
         yaws = shifts[chosen] * (2.0 * np.pi / config.sectors)
+        if wide > count:                                  # the coarse stage keeps ``count``
+            stride = config.coarse_cell_stride
+            sparse = replace(query, structure_xy=query.structure_xy[::stride],
+                             free_xy=query.free_xy[::stride])
+            coarse = replace(config, align_yaw_step_deg=config.coarse_yaw_step_deg)
+            rough = self.align(self.xy[chosen], yaws, sparse, coarse, config,
+                               shift_step=config.coarse_shift_cells)[0]
+            kept = np.argsort(-rough, kind="stable")[:count]
+            chosen, yaws = chosen[kept], yaws[kept]
         aligned, aligned_yaws, aligned_xy = self.align(self.xy[chosen], yaws, query, config)
         order = np.argsort(-aligned, kind="stable")
         return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])

@@ -177,3 +177,23 @@ def test_polar_descriptors_equal_a_cell_by_cell_count():
                 expected[p, ring, sector] = True
     np.testing.assert_array_equal(got, expected)
     assert got.any() and not got.all()
+
+
+def test_coarse_stage_keeps_the_true_place_on_a_map_of_many_places():
+    town = _town(1)
+    sensor, yaw = np.array([163.0, 151.0]), np.deg2rad(-121.0)
+    fine = PlaceConfig(radius=80.0, coarse_places=0, aligned_places=8)
+    coarse = PlaceConfig(radius=80.0, coarse_places=300, aligned_places=8)
+    query = query_place_descriptor(_scan(town, sensor, yaw, 80.0), np.zeros(2), fine)
+    places = MapPlaces.build(town, fine)
+    assert places.xy.shape[0] > 300                     # the coarse stage runs
+    for config in (fine, coarse):
+        aligned = places.best_aligned(query, config)
+        assert aligned.scores.size == 8 and np.all(np.diff(aligned.scores) <= 0)
+        assert np.linalg.norm(aligned.sensors_xy[0] - sensor) <= 1.5 * config.cell
+        assert abs(np.rad2deg(np.angle(np.exp(1j * (aligned.yaws[0] - yaw))))) <= 2.0 + 1e-6
+    # coarse shifts: every other cell within the reach, 0 included
+    assert sorted(map(tuple, PlaceConfig().shift_cells(2).tolist())) == [
+        (i, j) for i in (-2, 0, 2) for j in (-2, 0, 2)]
+    with pytest.raises(UppnetError):
+        PlaceConfig(coarse_cell_stride=0)
