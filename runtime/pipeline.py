@@ -426,8 +426,11 @@ class Registrar:
                               search=search, settled=settle, submaps=submaps, ranked=ranked)
         if not rounds or rounds[-1].tried != len(pair.candidates):
             settle(pair)
+        # the place poses when no learned round registered; always when the search reports
+        # every round (calibration: the replay decides which rounds the runtime would reach)
         if self.places is not None and place_config.pose_hypotheses and topk is None \
-                and use_submaps and refine and not any(r.registered for r in rounds):
+                and use_submaps and refine and (not any(r.registered for r in rounds)
+                                                or not search.stop_when_registered):
             with stopwatch.stage("places"):
                 if aligned is None:
                     aligned = map_places.best_aligned(query_place, place_config)

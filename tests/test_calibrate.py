@@ -104,18 +104,21 @@ def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
     fitted = calibration.fitted_on
     assert fitted["positive_pairs"] == 2 and fitted["negative_pairs"] == 2
     # the example map tiles into 4 submaps at the scan's extent: rounds after 1 and 4 submaps;
-    # the clutter scans are wider (more submaps): 1, then 3 more up to the budget of 9, then,
-    # as none registered, the aligned place's pose (source "places", the same submaps tried)
+    # the clutter scans are wider (more submaps): 1, then 3 more up to the budget of 9; then
+    # the aligned place's pose (source "places", the same submaps tried), which calibration
+    # always records (the replay reaches it only when no earlier round registered)
     sources = [[r["source"] for r in row["rounds"]] for row in rows]
-    assert sources[:2] == [["matching", "matching"]] * 2
+    assert sources[:2] == [["matching", "matching", "places"]] * 2
     assert all(s[-1] == "places" and set(s[:-1]) == {"matching"} for s in sources[2:])
     tried = [[r["tried"] for r in row["rounds"] if r["source"] == "matching"] for row in rows]
     assert tried[:2] == [[1, 4], [1, 4]]
     assert all(t[0] == 1 and t[-1] <= 9 and all(0 < b - a <= 3 for a, b in zip(t, t[1:]))
                for t in tried)
-    assert all(row["rounds"][-1]["tried"] == t[-1] for row, t in zip(rows[2:], tried[2:]))
-    assert fitted["rounds"] == sum(map(len, sources)) and fitted["positives"] == 4
-    assert fitted["negatives"] == fitted["rounds"] - 4
+    assert all(row["rounds"][-1]["tried"] == t[-1] for row, t in zip(rows, tried))
+    right_rounds = sum(r["right"] for row in rows for r in row["rounds"])
+    assert fitted["rounds"] == sum(map(len, sources)) and fitted["positives"] == right_rounds
+    assert right_rounds >= 4 and all(r["right"] for row in rows[:2] for r in row["rounds"][:2])
+    assert fitted["negatives"] == fitted["rounds"] - right_rounds
     assert fitted["false_accepts"] == 0 and fitted["accepted_positives"] == 2
     assert calibration.fitted_on["roc_auc"]["fitness"] == 1.0
     # the place ranking is on: every round's evidence has the pose's place score, and the fit
