@@ -238,8 +238,8 @@ def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
     ``register_sides`` with a profile stopwatch, the submaps ranked as the Registrar ranks
     them (its place ranking, timed as "places", or the learned proposal): {"runs": [{stage: s}],
     "medians": {stage: s}, "work": per tried submap {submap, super_matches, point_matches,
-    hypotheses, inliers}}. The fixed mode (the first ``submap_topk`` submaps), without the
-    adaptive search's verification."""
+    hypotheses, inliers}}. The fixed mode of the adaptive search's first round (its
+    ``SearchCriteria.first`` submaps, what most queries match), without its verification."""
     from uppnet_runtime.registration import register_sides
     from uppnet_runtime.submap_proposal import tile_for_query
     from uppnet_runtime.super_point_matching import match_super_points
@@ -256,7 +256,8 @@ def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
                 ranked = registrar.place_ranking(cache, query_cloud.points, frame, submaps)
         pair = register_sides(registrar.blocks, cache.cloud, query_cloud, registrar.config,
                               seed=seed, stopwatch=stopwatch, profile=profile,
-                              criteria=registrar.criteria, submaps=submaps, ranked=ranked)
+                              criteria=registrar.criteria, submaps=submaps, ranked=ranked,
+                              topk=registrar.search.first)
         runs.append({**stopwatch.timings, **profile.timings})
     work = []
     for candidate in pair.candidates:
