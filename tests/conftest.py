@@ -32,3 +32,22 @@ def torch_free_env(tmp_path: Path) -> dict:
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(blocker.parent), env.get("PYTHONPATH")]))
     env.pop("UPPNET_MODEL_DIR", None)
     return env
+
+
+@pytest.fixture
+def shipped_example():
+    """(model folder, map (N, 3), scan (Q, 3), ground truth (4, 4)) of the shipped model and
+    the example pair, float64; skips when the shipped model is missing."""
+    import json
+
+    import numpy as np
+
+    from uppnet_runtime.io import read_point_cloud
+
+    model = REPO / "models" / "uppnet-default"
+    if not (model / "manifest.json").is_file():
+        pytest.skip("shipped model missing")
+    examples = REPO / "examples"
+    return (model, read_point_cloud(examples / "map.ply", dtype=np.float64),
+            read_point_cloud(examples / "scan.bin", dtype=np.float64),
+            np.asarray(json.loads((examples / "scan_gt.json").read_text())["T"]))

@@ -5,9 +5,7 @@ when no learned round registered; the calibration's replay follows the same rule
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,8 +19,6 @@ from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
 from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
 from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, query_place_descriptor
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _turn(yaw: float, xyz) -> np.ndarray:
@@ -102,16 +98,10 @@ def test_replay_reaches_a_place_round_only_when_no_earlier_round_registered():
     assert replay_search([(0.7, True), (0.99, False)], 0.6, 0.95) == (True, False)
 
 
-def test_registrar_tries_the_place_pose_when_no_learned_round_registers():
-    from uppnet_runtime.io import read_point_cloud
+def test_registrar_tries_the_place_pose_when_no_learned_round_registers(shipped_example):
     from uppnet_runtime.pipeline import Registrar
 
-    model = REPO / "models" / "uppnet-default"
-    if not (model / "manifest.json").is_file():
-        pytest.skip("shipped model missing")
-    map_points = read_point_cloud(REPO / "examples" / "map.ply", dtype=np.float64)
-    scan = read_point_cloud(REPO / "examples" / "scan.bin", dtype=np.float64)
-    truth = np.asarray(json.loads((REPO / "examples" / "scan_gt.json").read_text())["T"])
+    model, map_points, scan, truth = shipped_example
     registrar = Registrar(model, threads=1)
     cache = registrar.index_map(map_points)
     # no confidence clears 1.5: every learned round is refused, then the place pose is tried

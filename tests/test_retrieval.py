@@ -114,24 +114,14 @@ def test_submap_coverage_counts_the_footprint_under_each_pose():
     np.testing.assert_allclose(coverage, [[0.0, 0.75, 0.0], [0.0, 0.0, 1.0]], atol=1e-6)
 
 
-def test_registrar_searches_the_example_pair_in_place_order():
-    import json
-    from pathlib import Path
-
-    from uppnet_runtime.io import read_point_cloud
+def test_registrar_searches_the_example_pair_in_place_order(shipped_example):
     from uppnet_runtime.local_frame import make_frame
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
     from uppnet_runtime.pipeline import Registrar
     from uppnet_runtime.prepared_cloud import prepare_cloud
     from uppnet_runtime.submap_proposal import tile_for_query
 
-    repo = Path(__file__).resolve().parents[1]
-    model = repo / "models" / "uppnet-default"
-    if not (model / "manifest.json").is_file():
-        pytest.skip("shipped model missing")
-    map_points = read_point_cloud(repo / "examples" / "map.ply", dtype=np.float64)
-    scan = read_point_cloud(repo / "examples" / "scan.bin", dtype=np.float64)
-    truth = np.asarray(json.loads((repo / "examples" / "scan_gt.json").read_text())["T"])
+    model, map_points, scan, truth = shipped_example
     registrar = Registrar(model, threads=1)
     cache = registrar.index_map(map_points)
     outcome = registrar.register_detailed(None, scan, map_cache=cache)
