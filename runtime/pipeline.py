@@ -38,7 +38,8 @@ from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_po
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import PairRegistration, register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.place_pose import place_pose, supported_candidate
+from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
+                                       turn_about_z, turned_candidate)
 from uppnet_runtime.retrieval import (AlignedPlaces, PlaceConfig, place_ranks, pose_place_score,
                                       query_place_descriptor)
 from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
@@ -436,8 +437,8 @@ class Registrar:
                     aligned = map_places.best_aligned(query_place, place_config)
             for rank in range(min(place_config.pose_hypotheses, aligned.scores.size)):
                 place_round, place_pair = self._place_round(
-                    map_cache, query_cloud, pair, aligned, rank, query_place, place_config,
-                    frames, min_confidence, stopwatch, rays, place_score)
+                    map_cache, query_cloud, query_local, pair, aligned, rank, query_place,
+                    place_config, frames, min_confidence, stopwatch, rays, place_score, seed)
                 rounds.append(place_round)
                 decided.append(place_pair)
                 if search.stops(place_round.registered, place_round.confidence):
@@ -504,28 +505,55 @@ class Registrar:
                            coarse_transformation=between_frames(coarse, *frames),
                            local_transformation=transformation)
 
-    def _place_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
-                     aligned: AlignedPlaces, rank: int, query_place, place_config: PlaceConfig,
-                     frames: tuple, min_confidence: float | None, stopwatch: Stopwatch,
-                     rays: ScanRays | None, place_score) -> tuple[SearchRound, PairRegistration]:
-        """The aligned place ``rank``'s pose (``uppnet_runtime.place_pose``) refined by a wide
-        ICP, then the final one, and verified like a learned round: its inlier count is the
-        learned correspondences it explains. Returns the round and its PairRegistration (the
-        tried candidates and the place's, which is chosen)."""
+    def _place_round(self, map_cache: MapCache, query_cloud, query_local: np.ndarray,
+                     pair: PairRegistration, aligned: AlignedPlaces, rank: int, query_place,
+                     place_config: PlaceConfig, frames: tuple, min_confidence: float | None,
+                     stopwatch: Stopwatch, rays: ScanRays | None, place_score, seed: int
+                     ) -> tuple[SearchRound, PairRegistration]:
+        """The aligned place ``rank`` as one more round (``uppnet_runtime.place_pose``).
+
+        The ``pose_submaps`` submaps under the place's pose are matched again with the query
+        (its local points (Q, 3), ``query_local``) turned to the place's yaw. Two kinds of
+        hypotheses are refined: the place's own pose (a wide ICP, then the final one) and each
+        turned match's RANSAC pose (the final ICP); each counts the learned correspondences, of
+        every submap tried either way, that it explains, and the best supported is verified like
+        a learned round. Returns the round and its PairRegistration (chosen: that hypothesis).
+        """
+        config, threshold = self.config, self.config.pose.ransac_threshold
+        candidates = list(pair.candidates)
+        if place_config.pose_submaps:
+            turn = turn_about_z(float(aligned.yaws[rank]))
+            with stopwatch.stage("backbone"):
+                turned = prepare_cloud((query_local @ turn[:3, :3].T).astype(np.float32), config,
+                                       self.blocks.backbone, workers=self.threads)
+            ranks = place_submap_ranks(aligned, rank, query_place, pair.submaps.centers,
+                                       pair.submaps.half_size)
+            rematched = register_sides(self.blocks, map_cache.cloud, turned, config, seed=seed,
+                                       topk=min(place_config.pose_submaps,
+                                                pair.submaps.num_submaps),
+                                       stopwatch=stopwatch, criteria=self.criteria,
+                                       submaps=pair.submaps, ranked=ranks)
+            candidates += [turned_candidate(c, turn) for c in rematched.candidates]
         with stopwatch.stage("refine"):
             coarse = place_pose(aligned, rank, query_place, map_cache.cloud.points,
                                 query_cloud.points, place_config.pose_height_radius)
             wide = self._refine(map_cache, query_cloud, coarse,
                                 replace(self.icp, distance_voxels=place_config.pose_reach_voxels))
-            report = self._refine(map_cache, query_cloud, wide.transformation)
+            hypotheses = [(coarse, self._refine(map_cache, query_cloud, wide.transformation))]
+            for candidate in candidates[len(pair.candidates):]:
+                if candidate.ransac.inlier_count >= 3:
+                    start = np.asarray(candidate.ransac.transformation, dtype=np.float64)
+                    hypotheses.append((start, self._refine(map_cache, query_cloud, start)))
+        supported = [supported_candidate(candidates, report.transformation, threshold)
+                     for _, report in hypotheses]
+        best = max(range(len(hypotheses)), key=lambda i: (supported[i].ransac.inlier_count, -i))
+        (coarse, report), candidate = hypotheses[best], supported[best]
         transformation = report.transformation
-        candidate = supported_candidate(pair.candidates, transformation,
-                                        self.config.pose.ransac_threshold)
-        place_pair = replace(pair, chosen=candidate, candidates=pair.candidates + (candidate,))
+        place_pair = replace(pair, chosen=candidate, candidates=tuple(candidates) + (candidate,))
         with stopwatch.stage("verify"):
             registered, confidence, reason, evidence = verify_pair(
                 map_cache.verifier, query_cloud.points, place_pair, transformation,
-                self.manifest.calibration, self.config.pose, min_confidence, rays, place_score)
+                self.manifest.calibration, config.pose, min_confidence, rays, place_score)
         reason = f"{reason}; pose from the top-down place match (rank {rank + 1})"
         place_pair = replace(place_pair, registered=registered, reason=reason)
         return SearchRound(tried=len(pair.candidates),

@@ -9,6 +9,13 @@ Registrar refines the best aligned places' poses by ICP and verifies each like a
 round, on the same evidence: its inlier count is the number of learned correspondences that
 the pose explains (``supported_candidate``), so a pose that no learned match supports needs
 strong geometric and place evidence to pass the calibration.
+
+The learned features are not fully invariant to the query's yaw: on a simulated grid pair whose
+matching failed at its relative yaw (RE 84 deg), the same query turned by the truth's yaw
+registered (0.22 deg, confidence 0.97), as it did turned 20 deg or -90 deg off it, but not 45 deg
+off. So the place round also matches the submaps under the place's pose again with the query
+turned to the place's yaw (``turn_about_z``, ``turned_candidate``), and those correspondences
+join the ones the pose may explain.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ import numpy as np
 
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
-from uppnet_runtime.retrieval import AlignedPlaces, QueryPlace
+from uppnet_runtime.retrieval import AlignedPlaces, QueryPlace, submap_coverage
 
 
 def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points: np.ndarray,
@@ -38,6 +45,37 @@ def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points:
     if map_near.size and query_near.size:
         pose[2, 3] = float(np.median(map_near) - np.median(query_near))
     return pose
+
+
+def turn_about_z(yaw: float) -> np.ndarray:
+    """(4, 4) float64 rotation by ``yaw`` (rad) about the z axis through the origin."""
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    turn = np.eye(4)
+    turn[:2, :2] = [[cos, -sin], [sin, cos]]
+    return turn
+
+
+def place_submap_ranks(aligned: AlignedPlaces, rank: int, query: QueryPlace,
+                       centers: np.ndarray, half_size: float) -> np.ndarray:
+    """(S,) float64 ranks (smaller first) of the submaps (centres (S, 2), half-size v) by the
+    share of the query that the aligned place ``rank``'s pose puts in each."""
+    coverage = submap_coverage(query.footprint_xy, aligned.yaws[rank:rank + 1],
+                               aligned.sensors_xy[rank:rank + 1], centers, half_size)
+    return -coverage[0].astype(np.float64)
+
+
+def turned_candidate(candidate: Candidate, turn: np.ndarray) -> Candidate:
+    """A Candidate found for the query turned by ``turn`` (4, 4, a rotation: turned = turn @
+    query), expressed for the query itself: its pose composed with the turn, its query points
+    turned back."""
+    turn = np.asarray(turn, dtype=np.float64)
+    ransac = candidate.ransac
+    moved = RansacResult(transformation=np.asarray(ransac.transformation) @ turn,
+                         inlier_count=ransac.inlier_count, inlier_ratio=ransac.inlier_ratio,
+                         iterations=ransac.iterations, inliers=ransac.inliers)
+    return Candidate(submap_index=candidate.submap_index, ransac=moved,
+                     src=np.asarray(candidate.src, dtype=np.float64) @ turn[:3, :3],
+                     dst=candidate.dst)
 
 
 def _heights_near(points: np.ndarray, xy: np.ndarray, radius: float) -> np.ndarray:

@@ -127,7 +127,9 @@ class PlaceConfig:
     rounds register nothing, the Registrar refines the ``pose_hypotheses`` best (0: none) by
     ICP, first out to ``pose_reach_voxels`` voxels (the alignment is good to about a cell and a
     yaw step: 0.3-0.5 m and 0.3-0.8 deg on the 3 simulated grid pairs whose matching failed),
-    with the height from the ground within ``pose_height_radius`` (m) of both sensors.
+    with the height from the ground within ``pose_height_radius`` (m) of both sensors, and
+    matches the ``pose_submaps`` submaps under that pose again with the query turned to the
+    place's yaw (0: not).
     """
 
     cell: float = 2.0
@@ -147,6 +149,7 @@ class PlaceConfig:
     coarse_yaw_step_deg: float = 4.0
     coarse_shift_cells: int = 2
     pose_hypotheses: int = 1
+    pose_submaps: int = 1
     pose_reach_voxels: float = 3.0
     pose_height_radius: float = 20.0
 
@@ -160,10 +163,10 @@ class PlaceConfig:
                 or self.coarse_yaw_step_deg <= 0 or self.coarse_shift_cells < 1:
             raise UppnetError("coarse_places must be >= 0, coarse_cell_stride and "
                               "coarse_shift_cells >= 1, coarse_yaw_step_deg > 0")
-        if self.pose_hypotheses < 0 or self.pose_reach_voxels <= 0 \
+        if self.pose_hypotheses < 0 or self.pose_submaps < 0 or self.pose_reach_voxels <= 0 \
                 or self.pose_height_radius <= 0:
-            raise UppnetError("pose_hypotheses must be >= 0, pose_reach_voxels and "
-                              "pose_height_radius > 0")
+            raise UppnetError("pose_hypotheses and pose_submaps must be >= 0, "
+                              "pose_reach_voxels and pose_height_radius > 0")
 
     def yaw_offsets(self) -> np.ndarray:
         """(Y,) float64 yaw offsets (rad) tried about each place's polar yaw."""

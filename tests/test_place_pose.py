@@ -14,7 +14,8 @@ from test_retrieval import _scan, _town
 from uppnet.calibrate import replay_search
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
-from uppnet_runtime.place_pose import place_pose, supported_candidate
+from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
+                                       turn_about_z, turned_candidate)
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
 from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
@@ -87,6 +88,36 @@ def test_supported_candidate_counts_the_correspondences_the_pose_explains():
         supported_candidate([], pose, threshold=0.6)
 
 
+def test_turned_candidate_is_the_same_correspondence_for_the_unturned_query():
+    rng = np.random.default_rng(1)
+    truth = _turn(0.7, [3.0, 1.0, -0.5])                      # query -> map
+    query = rng.uniform(-20, 20, size=(30, 3))
+    dst = query @ truth[:3, :3].T + truth[:3, 3]
+    turn = turn_about_z(0.65)
+    assert np.allclose(turn[:3, :3] @ turn[:3, :3].T, np.eye(3)) and turn[2, 2] == 1.0
+    turned_query = query @ turn[:3, :3].T
+    found = truth @ np.linalg.inv(turn)                      # the turned query's pose
+    turned = _candidate(4, turned_query, dst)
+    turned = Candidate(4, RansacResult(found, 30, 1.0, 5, np.ones(30, bool)), turned.src, dst)
+    back = turned_candidate(turned, turn)
+    assert np.allclose(back.ransac.transformation, truth)
+    assert np.allclose(back.src, query) and back.submap_index == 4
+    assert back.ransac.inlier_count == 30 and back.ransac.iterations == 5
+
+
+def test_place_submap_ranks_put_the_submaps_under_the_pose_first():
+    from uppnet_runtime.retrieval import AlignedPlaces, QueryPlace
+    footprint = np.random.default_rng(2).uniform(-10, 10, size=(400, 2))
+    query = QueryPlace(np.zeros((1, 1), bool), np.zeros((1, 1), bool), np.zeros((0, 2)),
+                       np.zeros((0, 2)), footprint, np.zeros(2))
+    aligned = AlignedPlaces(np.zeros(1, np.float32), np.array([0.9, 0.5], np.float32),
+                            np.array([0.0, 1.0]), np.array([[100.0, 0.0], [0.0, 0.0]]))
+    centers = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]])
+    ranks = place_submap_ranks(aligned, 0, query, centers, 15.0)
+    assert np.argmin(ranks) == 1 and ranks[0] == 0.0 == ranks[2] and ranks[1] < 0
+    assert np.argmin(place_submap_ranks(aligned, 1, query, centers, 15.0)) == 0
+
+
 def test_replay_reaches_a_place_round_only_when_no_earlier_round_registered():
     # a learned round registered (0.7 >= 0.6) but below the stop confidence: the runtime
     # answers with it and never tries the place pose
@@ -129,7 +160,7 @@ def test_registrar_tries_the_place_pose_when_no_learned_round_registers(shipped_
 
 def test_place_config_refuses_bad_pose_settings():
     from uppnet_runtime.errors import UppnetError
-    for bad in ({"pose_hypotheses": -1}, {"pose_reach_voxels": 0.0},
+    for bad in ({"pose_hypotheses": -1}, {"pose_submaps": -1}, {"pose_reach_voxels": 0.0},
                 {"pose_height_radius": -1.0}):
         with pytest.raises(UppnetError):
             PlaceConfig(**bad)
