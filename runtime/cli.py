@@ -289,7 +289,7 @@ def _run(args: argparse.Namespace) -> int:
     print(result.reason)
     print(f"inliers {result.inlier_count} of {result.num_correspondences} correspondences "
           f"(ratio {result.inlier_ratio:.3f}), submap {result.submap_index} "
-          f"({outcome.submaps_tried} submaps matched)")
+          f"({outcome.submaps_tried} submap{'' if outcome.submaps_tried == 1 else 's'} matched)")
     if outcome.refinement is not None:
         refinement = outcome.refinement
         print(f"refine (point-to-plane ICP): fitness {refinement.fitness_before:.3f} -> "
