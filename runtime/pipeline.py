@@ -39,9 +39,10 @@ from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import PairRegistration, register_sides
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
-                                       turn_about_z, turned_candidate)
+                                       turned_candidate)
 from uppnet_runtime.retrieval import (AlignedPlaces, PlaceConfig, place_ranks, pose_place_score,
                                       query_place_descriptor)
+from uppnet_runtime.se3 import make_transform, rotation_about_z
 from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
 from uppnet_runtime.subsample import count_voxels
 from uppnet_runtime.timing import Stopwatch
@@ -522,7 +523,7 @@ class Registrar:
         config, threshold = self.config, self.config.pose.ransac_threshold
         candidates = list(pair.candidates)
         if place_config.pose_submaps:
-            turn = turn_about_z(float(aligned.yaws[rank]))
+            turn = make_transform(rotation_about_z(float(aligned.yaws[rank])), np.zeros(3))
             with stopwatch.stage("backbone"):
                 turned = prepare_cloud((query_local @ turn[:3, :3].T).astype(np.float32), config,
                                        self.blocks.backbone, workers=self.threads)
@@ -570,7 +571,7 @@ class Registrar:
         normals = map_cache.normals if map_cache.normals.shape[0] == map_cloud.points.shape[0] \
             else map_normals(map_cloud.points, self.config, self.icp)
         return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
-                                     self.config, icp)
+                                     self.config, icp, map_cache.verifier.tree)
 
 
 def _sensor_xy(frame, local_points: np.ndarray) -> np.ndarray:

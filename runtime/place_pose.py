@@ -14,7 +14,7 @@ The learned features are not fully invariant to the query's yaw: on a simulated 
 matching failed at its relative yaw (RE 84 deg), the same query turned by the truth's yaw
 registered (0.22 deg, confidence 0.97), as it did turned 20 deg or -90 deg off it, but not 45 deg
 off. So the place round also matches the submaps under the place's pose again with the query
-turned to the place's yaw (``turn_about_z``, ``turned_candidate``), and those correspondences
+turned to the place's yaw (``turned_candidate``), and those correspondences
 join the ones the pose may explain.
 """
 
@@ -25,6 +25,7 @@ import numpy as np
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
 from uppnet_runtime.retrieval import AlignedPlaces, QueryPlace, submap_coverage
+from uppnet_runtime.se3 import make_transform, rotation_about_z
 
 
 def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points: np.ndarray,
@@ -34,10 +35,7 @@ def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points:
     place's sensor x-y, and the median height of the map's points within ``height_radius``
     (m, horizontally) of that place minus the query's around its sensor (0 when either has
     no point there). map_points (N, 3), query_points (Q, 3): level-0 points."""
-    yaw = float(aligned.yaws[rank])
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    pose = np.eye(4)
-    pose[:2, :2] = [[cos, -sin], [sin, cos]]
+    pose = make_transform(rotation_about_z(float(aligned.yaws[rank])), np.zeros(3))
     target_xy = np.asarray(aligned.sensors_xy[rank], dtype=np.float64)
     pose[:2, 3] = target_xy - pose[:2, :2] @ query.sensor_xy
     map_near = _heights_near(map_points, target_xy, height_radius)
@@ -45,14 +43,6 @@ def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points:
     if map_near.size and query_near.size:
         pose[2, 3] = float(np.median(map_near) - np.median(query_near))
     return pose
-
-
-def turn_about_z(yaw: float) -> np.ndarray:
-    """(4, 4) float64 rotation by ``yaw`` (rad) about the z axis through the origin."""
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    turn = np.eye(4)
-    turn[:2, :2] = [[cos, -sin], [sin, cos]]
-    return turn
 
 
 def place_submap_ranks(aligned: AlignedPlaces, rank: int, query: QueryPlace,

@@ -197,7 +197,8 @@ def _point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndar
 
 def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray,
                           initial: np.ndarray, config: ModelConfig,
-                          criteria: IcpCriteria = IcpCriteria()) -> IcpReport:
+                          criteria: IcpCriteria = IcpCriteria(),
+                          target_tree: cKDTree | None = None) -> IcpReport:
     """Point-to-plane ICP of ``source`` onto ``target``.
 
     Args:
@@ -206,6 +207,8 @@ def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals
         initial: (4, 4) coarse transform (source -> target).
         config: the model config (its voxel scales the ICP distance).
         criteria: the ICP settings.
+        target_tree: a cKDTree of exactly ``target`` (e.g. the map cache's verifier's), so
+            repeated refinements on one map do not rebuild it; None: built here.
 
     Returns:
         IcpReport; its transformation is the refined (4, 4) float64 transform when the fitness did
@@ -220,7 +223,10 @@ def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals
         raise UppnetError(f"refine: target normals {normals.shape} do not match the target "
                           f"points {target.shape}")
     distance = criteria.distance_voxels * config.geometry.voxel
-    tree = cKDTree(target)
+    tree = cKDTree(target) if target_tree is None else target_tree
+    if tree.n != target.shape[0]:
+        raise UppnetError(f"refine: the target tree holds {tree.n} points, the target "
+                          f"{target.shape[0]}")
     before = _evaluate(tree, source, initial, distance, criteria.workers)
     current, transform = before, initial.copy()
     for _ in range(criteria.max_iterations):

@@ -15,16 +15,16 @@ from uppnet.calibrate import replay_search
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
 from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
-                                       turn_about_z, turned_candidate)
+                                       turned_candidate)
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
 from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
 from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, query_place_descriptor
+from uppnet_runtime.se3 import make_transform, rotation_about_z
 
 
 def _turn(yaw: float, xyz) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0, xyz[0]], [s, c, 0, xyz[1]], [0, 0, 1, xyz[2]], [0, 0, 0, 1.0]])
+    return make_transform(rotation_about_z(yaw), np.asarray(xyz, dtype=np.float64))
 
 
 @pytest.mark.parametrize("seed,yaw_deg", [(0, 37.0), (2, 170.0)])
@@ -93,8 +93,7 @@ def test_turned_candidate_is_the_same_correspondence_for_the_unturned_query():
     truth = _turn(0.7, [3.0, 1.0, -0.5])                      # query -> map
     query = rng.uniform(-20, 20, size=(30, 3))
     dst = query @ truth[:3, :3].T + truth[:3, 3]
-    turn = turn_about_z(0.65)
-    assert np.allclose(turn[:3, :3] @ turn[:3, :3].T, np.eye(3)) and turn[2, 2] == 1.0
+    turn = make_transform(rotation_about_z(0.65), np.zeros(3))
     turned_query = query @ turn[:3, :3].T
     found = truth @ np.linalg.inv(turn)                      # the turned query's pose
     turned = _candidate(4, turned_query, dst)

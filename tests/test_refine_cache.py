@@ -155,3 +155,22 @@ def test_icp_without_correspondences_keeps_the_start_and_isolated_normals_defaul
     np.testing.assert_array_equal(report.transformation, start)
     with pytest.raises(UppnetError, match="normal_max_neighbors"):
         IcpCriteria(normal_max_neighbors=2)
+
+
+def test_icp_with_a_given_target_tree_equals_its_own_and_refuses_another():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(3)
+    config = ModelConfig()
+    scene = corner_scene(rng)
+    truth = make_transform(rotation_about_z(np.deg2rad(10.0)), np.array([1.0, 0.5, 0.0]))
+    query = transform_points(np.linalg.inv(truth), scene[rng.choice(len(scene), 4000)])
+    coarse = make_transform(rotation_about_z(np.deg2rad(11.0)), np.array([1.2, 0.4, 0.05]))
+    normals = map_normals(scene, config)
+    own = refine_point_to_plane(query, scene, normals, coarse, config)
+    given = refine_point_to_plane(query, scene, normals, coarse, config,
+                                  target_tree=cKDTree(np.asarray(scene, np.float64)))
+    assert np.array_equal(own.transformation, given.transformation)
+    with pytest.raises(UppnetError, match="target tree holds"):
+        refine_point_to_plane(query, scene, normals, coarse, config,
+                              target_tree=cKDTree(scene[:100]))
