@@ -452,8 +452,9 @@ class MapIndex:
                 sensor_xy = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
             tiling = self.tiling(number)
             query_place = query_place_descriptor(query_points, sensor_xy, self.config.places)
-            similarity = self.places.submap_scores(query_place, tiling.centers,
-                                                   tiling.half_size, self.config.places)
+            similarity = self.places.submap_scores(query_place, tiling,
+                                                   self.array("super_points"),
+                                                   self.config.places)
         order = np.argsort(-similarity, kind="stable").astype(np.int64)
         return Retrieval(half_size=self.half_sizes[number], tiling=number,
                          retrieved=order[:topn], similarities=similarity[order[:topn]],

@@ -405,8 +405,8 @@ class Registrar:
                 if map_index is None and self.places is not None and use_submaps:
                     submaps = tile_for_query(map_cache.cloud, query_cloud, config.matching)
                     aligned = map_places.best_aligned(query_place, place_config)
-                    ranked = place_ranks(map_places, query_place, submaps.centers,
-                                         submaps.half_size, place_config, aligned)
+                    ranked = place_ranks(map_places, query_place, submaps,
+                                         map_cache.cloud.super_points, place_config, aligned)
 
             def place_score(transformation: np.ndarray) -> float:
                 return pose_place_score(map_places, query_place, transformation, place_config)
@@ -469,8 +469,8 @@ class Registrar:
             return None
         query = query_place_descriptor(query_points, _sensor_xy(query_frame, query_points),
                                        self.places)
-        return place_ranks(map_cache.places(self.places), query, submaps.centers,
-                           submaps.half_size, self.places)
+        return place_ranks(map_cache.places(self.places), query, submaps,
+                           map_cache.cloud.super_points, self.places)
 
     @property
     def _measures_places(self) -> bool:
@@ -527,8 +527,8 @@ class Registrar:
             with stopwatch.stage("backbone"):
                 turned = prepare_cloud((query_local @ turn[:3, :3].T).astype(np.float32), config,
                                        self.blocks.backbone, workers=self.threads)
-            ranks = place_submap_ranks(aligned, rank, query_place, pair.submaps.centers,
-                                       pair.submaps.half_size)
+            ranks = place_submap_ranks(aligned, rank, query_place, pair.submaps,
+                                       map_cache.cloud.super_points, place_config)
             rematched = register_sides(self.blocks, map_cache.cloud, turned, config, seed=seed,
                                        topk=min(place_config.pose_submaps,
                                                 pair.submaps.num_submaps),

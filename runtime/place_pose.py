@@ -24,8 +24,9 @@ import numpy as np
 
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
-from uppnet_runtime.retrieval import AlignedPlaces, QueryPlace, submap_coverage
+from uppnet_runtime.retrieval import AlignedPlaces, PlaceConfig, QueryPlace, submap_overlap
 from uppnet_runtime.se3 import make_transform, rotation_about_z
+from uppnet_runtime.submaps import Submaps
 
 
 def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points: np.ndarray,
@@ -46,12 +47,15 @@ def place_pose(aligned: AlignedPlaces, rank: int, query: QueryPlace, map_points:
 
 
 def place_submap_ranks(aligned: AlignedPlaces, rank: int, query: QueryPlace,
-                       centers: np.ndarray, half_size: float) -> np.ndarray:
-    """(S,) float64 ranks (smaller first) of the submaps (centres (S, 2), half-size v) by the
-    share of the query that the aligned place ``rank``'s pose puts in each."""
-    coverage = submap_coverage(query.footprint_xy, aligned.yaws[rank:rank + 1],
-                               aligned.sensors_xy[rank:rank + 1], centers, half_size)
-    return -coverage[0].astype(np.float64)
+                       submaps: Submaps, super_points: np.ndarray,
+                       config: PlaceConfig = PlaceConfig()) -> np.ndarray:
+    """(S,) float64 ranks (smaller first) of the submaps (members indexing the map's
+    ``super_points`` (P, 3)) by the top-down overlap (``submap_overlap``) that the aligned
+    place ``rank``'s pose gives each."""
+    overlap = submap_overlap(query.footprint_xy, aligned.yaws[rank:rank + 1],
+                             aligned.sensors_xy[rank:rank + 1], submaps, super_points,
+                             config.overlap_reach)
+    return -overlap[0].astype(np.float64)
 
 
 def turned_candidate(candidate: Candidate, turn: np.ndarray) -> Candidate:

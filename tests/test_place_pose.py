@@ -14,6 +14,7 @@ from test_retrieval import _scan, _town
 from uppnet.calibrate import replay_search
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
+from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
                                        turned_candidate)
 from uppnet_runtime.pose import Candidate
@@ -112,9 +113,16 @@ def test_place_submap_ranks_put_the_submaps_under_the_pose_first():
     aligned = AlignedPlaces(np.zeros(1, np.float32), np.array([0.9, 0.5], np.float32),
                             np.array([0.0, 1.0]), np.array([[100.0, 0.0], [0.0, 0.0]]))
     centers = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]])
-    ranks = place_submap_ranks(aligned, 0, query, centers, 15.0)
+    # each submap holds a 5 x 5 grid of super points 5 m apart about its centre
+    offsets = np.stack(np.meshgrid(np.arange(-10.0, 11.0, 5.0), np.arange(-10.0, 11.0, 5.0)),
+                       axis=-1).reshape(-1, 2)
+    super_points = np.concatenate([np.c_[c + offsets, np.zeros(25)] for c in centers])
+    members = np.arange(75).reshape(3, 25)
+    submaps = Submaps(centers=centers, half_size=15.0, members=members,
+                      mask=np.ones((3, 25), bool))
+    ranks = place_submap_ranks(aligned, 0, query, submaps, super_points)
     assert np.argmin(ranks) == 1 and ranks[0] == 0.0 == ranks[2] and ranks[1] < 0
-    assert np.argmin(place_submap_ranks(aligned, 1, query, centers, 15.0)) == 0
+    assert np.argmin(place_submap_ranks(aligned, 1, query, submaps, super_points)) == 0
 
 
 def test_replay_reaches_a_place_round_only_when_no_earlier_round_registered():

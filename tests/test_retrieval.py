@@ -10,7 +10,8 @@ import pytest
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, align_places, map_places,
                                       place_scores, pose_place_score, query_place_descriptor,
-                                      submap_coverage)
+                                      best_weighted_overlap, submap_coverage,
+                                      submap_overlap)
 
 
 def _town(seed: int) -> np.ndarray:
@@ -112,6 +113,63 @@ def test_submap_coverage_counts_the_footprint_under_each_pose():
                                np.array([[10.0, 24.0], [96.0, 100.0]]), centers, 3.0)
     # (10, 25) lies outside [27, 33]; unturned from (96, 100) all four lie in [97, 103]
     np.testing.assert_allclose(coverage, [[0.0, 0.75, 0.0], [0.0, 0.0, 1.0]], atol=1e-6)
+
+
+def test_submap_overlap_prefers_the_submap_the_scan_covers():
+    from uppnet_runtime.submaps import Submaps
+
+    # an 8 m x 8 m scan footprint (a 1 m grid) about its sensor at (0, 0)
+    grid = np.arange(-4.0, 4.5, 1.0)
+    footprint = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
+    # map super points on a 2 m grid; submaps of half-size 10 about (0, 0), (6, 0), (40, 0),
+    # each holding the super points strictly inside its square (9 x 9 = 81)
+    xs = np.arange(-10.0, 52.0, 2.0)
+    super_points = np.stack(np.meshgrid(xs, np.arange(-10.0, 11.0, 2.0)), axis=-1).reshape(-1, 2)
+    super_points = np.c_[super_points, np.zeros(len(super_points))]
+    centers = np.array([[0.0, 0.0], [6.0, 0.0], [40.0, 0.0]])
+    members = np.stack([np.flatnonzero(np.all(np.abs(super_points[:, :2] - c) < 10.0, axis=1))
+                        for c in centers])
+    assert members.shape == (3, 81)
+    submaps = Submaps(centers=centers, half_size=10.0, members=members,
+                      mask=np.ones(members.shape, bool))
+    yaws, sensors = np.array([0.0]), np.array([[0.0, 0.0]])
+    coverage = submap_coverage(footprint, yaws, sensors, centers, 10.0)
+    np.testing.assert_allclose(coverage, [[1.0, 1.0, 0.0]])       # both hold the whole scan
+    overlap = submap_overlap(footprint, yaws, sensors, submaps, super_points, reach=2.5)
+    # near the footprint (within 2.5 m): |x|, |y| <= 6 but the corners (+-6, +-6): 45 points
+    # of the centred submap, 33 of the one 6 m off (x from -2 to 6), none of the far one
+    np.testing.assert_allclose(overlap, [[45 / 81, 33 / 81, 0.0]], atol=1e-6)
+    moved = submap_overlap(footprint, np.array([np.pi / 2]), np.array([[40.0, 0.0]]), submaps,
+                           super_points, reach=2.5)
+    np.testing.assert_allclose(moved, [[0.0, 0.0, 45 / 81]], atol=1e-6)
+
+
+def test_best_weighted_overlap_equals_the_full_maximum():
+    from uppnet_runtime.submaps import Submaps
+
+    rng = np.random.default_rng(5)
+    footprint = rng.uniform(-15.0, 15.0, size=(300, 2))
+    super_points = np.c_[rng.uniform(-60.0, 60.0, size=(900, 2)), np.zeros(900)]
+    centers = np.stack(np.meshgrid(np.arange(-40.0, 41.0, 20.0), np.arange(-40.0, 41.0, 20.0)),
+                       axis=-1).reshape(-1, 2)
+    inside = np.abs(super_points[None, :, :2] - centers[:, None]) < 20.0
+    members = np.full((len(centers), 900), 900)
+    mask = np.all(inside, axis=-1)
+    for s, row in enumerate(mask):
+        members[s, :row.sum()] = np.flatnonzero(row)
+    mask = np.arange(900)[None] < mask.sum(axis=1)[:, None]
+    submaps = Submaps(centers=centers, half_size=20.0, members=members, mask=mask)
+    yaws = rng.uniform(-np.pi, np.pi, size=12)
+    sensors = rng.uniform(-40.0, 40.0, size=(12, 2))
+    weights = rng.uniform(-0.2, 1.0, size=12)
+    full = submap_overlap(footprint, yaws, sensors, submaps, super_points, reach=3.0)
+    best, covered = best_weighted_overlap(footprint, yaws, sensors, weights, submaps,
+                                          super_points, reach=3.0)
+    np.testing.assert_allclose(best, np.max(np.maximum(weights, 0)[:, None] * full, axis=0),
+                               atol=1e-6)
+    coverage = submap_coverage(footprint, yaws, sensors, centers, 20.0)
+    np.testing.assert_array_equal(covered, coverage.max(axis=0) > 0)
+    assert (full <= coverage + 1e-6).all() and full.max() > 0.1
 
 
 def test_registrar_searches_the_example_pair_in_place_order(shipped_example):

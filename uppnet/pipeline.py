@@ -140,7 +140,7 @@ def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.n
             query = query_place_descriptor(query_cloud.points,
                                            _sensor_xy(query_frame, query_cloud.points), places)
             ranked = place_ranks(MapPlaces.build(map_cloud.points, places), query,
-                                 submaps.centers, submaps.half_size, places)
+                                 submaps, map_cloud.super_points, places)
     pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
                           use_submaps=use_submaps, use_structured=use_structured,
                           stopwatch=stopwatch, caller="register_reference", search=search,
