@@ -216,6 +216,30 @@ def test_retrieval_keeps_the_true_submap_of_the_example_pair(registrar, whole_in
     assert outcome.result.submap_index in outcome.retrieval.retrieved
 
 
+def test_true_submap_overlaps_equal_the_whole_map_computation(whole_index, example_points):
+    from uppnet.bench.city import true_submap_overlaps
+    from uppnet.bench.proposal import overlaps_of_members
+    from uppnet_runtime.subsample import voxel_subsample
+
+    _, scan, truth = example_points
+    crop = scan[np.linalg.norm(scan[:, :2], axis=1) < 50.0]
+    world = crop @ truth[:3, :3].T + truth[:3, 3]
+    tiling = whole_index.choose_tiling(35.0)
+    overlap, counts = true_submap_overlaps(whole_index, tiling, world, 1.0)
+    # the same overlaps from every map point and every submap at once, without the cut
+    cloud = whole_index.whole_cache().cloud
+    submaps = whole_index.tiling(tiling)
+    moved = voxel_subsample(whole_index.frame.to_local(world).astype(np.float32), 1.0)
+    whole = overlaps_of_members(np.asarray(moved, np.float64),
+                                np.asarray(cloud.points, np.float64), cloud.grouping.assignment,
+                                submaps.member_matrix(cloud.super_points.shape[0]), 1.0)
+    np.testing.assert_allclose(overlap, whole, atol=1e-12)
+    assert ((overlap > 0) <= (counts > 0)).all() and 0.05 < overlap.max() <= 1.0
+    # a submap holding many of the scan's points is not always the one of largest overlap,
+    # but the best by overlap holds some of the scan
+    assert counts[int(np.argmax(overlap))] > 0
+
+
 def test_index_cli_and_infer_with_index_match_infer_without(torch_free_env, tmp_path):
     index_path = tmp_path / "map.uppidx"
     built = subprocess.run([sys.executable, "-m", "uppnet_runtime.index_cli", str(MAP_FILE),

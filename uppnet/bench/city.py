@@ -6,10 +6,13 @@ disk and peak resident memory), and the queries run with ``--index`` in another 
 (one model load, one index open; per query the wall time, RE / TE against the ground truth, the
 retrieval's rank of the true submap; the child's peak resident memory covers all its queries).
 
-The true submap of a query is the submap of the tiling the query used that holds the most of the
-query's voxelised points under the ground truth (ties: the first). Retrieval recall@N = share of
-queries whose true submap is among the N retrieved; "recall_half@N" counts a submap holding at
-least half as many points as the true one.
+The true submap of a query is the submap of the tiling the query used with the largest overlap
+with the query's voxelised points under the ground truth, min(r_map, r_query) within one voxel
+(``true_submap_overlaps``: the definition of the training's submap labels and of the proposal
+recall of ``uppnet-bench run``; ties: the first). Retrieval recall@N = share of queries whose
+true submap is among the N retrieved; "recall_half@N" counts a submap of at least half the true
+one's overlap. Each row also keeps ``count_rank``, the rank of the submap holding the most of the
+query's points (the definition before, which ties every submap that holds the whole scan).
 
 Writes ``OUT/city.json`` (machine, commit, settings, one row per map) and ``OUT/city.png``.
 """
@@ -91,6 +94,37 @@ def true_submap_counts(index, tiling: int, world_points: np.ndarray, voxel: floa
                                             return_length=True), dtype=np.int64)
 
 
+def true_submap_overlaps(index, tiling: int, world_points: np.ndarray, voxel: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """((S,) float64 overlap, (S,) int64 count) per submap of ``tiling``: min(r_map, r_query)
+    within one ``voxel`` of the query's voxelised points (world coordinates, (Q, 3)) against the
+    index's level-0 points of the submap (``uppnet.bench.proposal.overlaps_of_members``), and
+    ``true_submap_counts``; the overlap is 0 where the count is."""
+    from uppnet.bench.proposal import overlaps_of_members
+    from uppnet_runtime.subsample import voxel_subsample
+
+    counts = true_submap_counts(index, tiling, world_points, voxel)
+    overlap = np.zeros(counts.shape[0], dtype=np.float64)
+    touched = np.flatnonzero(counts > 0)
+    if touched.size == 0:
+        return overlap, counts
+    local = voxel_subsample(index.frame.to_local(world_points).astype(np.float32), voxel)
+    submaps = index.tiling(tiling)
+    members, mask = submaps.members[touched], submaps.mask[touched]
+    super_ids = np.unique(members[mask])
+    offsets, order = index.array("assigned_offsets"), index.array("assigned_order")
+    starts, ends = np.asarray(offsets[super_ids]), np.asarray(offsets[super_ids + 1])
+    point_ids = np.sort(np.concatenate([np.asarray(order[a:b]) for a, b in zip(starts, ends)]))
+    points = np.asarray(index.array("points")[point_ids], dtype=np.float64)
+    assignment = np.searchsorted(super_ids, np.asarray(index.array("assignment")[point_ids]))
+    matrix = np.zeros((touched.size, super_ids.size), dtype=bool)
+    rows = np.repeat(np.arange(touched.size), mask.sum(axis=1))
+    matrix[rows, np.searchsorted(super_ids, members[mask])] = True
+    overlap[touched] = overlaps_of_members(np.asarray(local, dtype=np.float64), points,
+                                           assignment, matrix, float(voxel))
+    return overlap, counts
+
+
 def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, limit: int,
                 topn: int | None, poolings: list[str], topk: int | None = None) -> dict:
     """Run the city's queries against the index (child process): per-query rows and peak RSS."""
@@ -118,17 +152,20 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
         re = rotation_error_deg(transform[:3, :3], truth[:3, :3])
         te = translation_error(transform[:3, 3], truth[:3, 3])
         world = scan @ truth[:3, :3].T + truth[:3, 3]
-        counts = true_submap_counts(index, retrieval.tiling, world, registrar.config.geometry.voxel)
-        best = int(np.argmax(counts))
+        overlap, counts = true_submap_overlaps(index, retrieval.tiling, world,
+                                               registrar.config.geometry.voxel)
+        best = int(np.argmax(overlap))
         scores = retrieval.scores
         rank = int(np.sum(scores > scores[best]))
         half_rank = int(min(np.sum(scores > scores[s]) for s in np.flatnonzero(
-            counts >= 0.5 * counts[best])))
+            overlap >= 0.5 * overlap[best])))
+        count_rank = int(np.sum(scores > scores[int(np.argmax(counts))]))
         row = {"query": query["file"], "seconds": seconds, "re_deg": re, "te_m": te,
                "right": bool(re < 5.0 and te < 2.0), "registered": bool(result.registered),
                "submaps": int(scores.size), "half_size": retrieval.half_size,
                "query_half_size": retrieval.query_half_size, "true_rank": rank,
-               "half_rank": half_rank, "chosen_submap": int(result.submap_index),
+               "half_rank": half_rank, "count_rank": count_rank,
+               "true_overlap": float(overlap[best]), "chosen_submap": int(result.submap_index),
                "true_submap": best, "timings": result.timings}
         if poolings:
             from uppnet_runtime.local_frame import make_frame

@@ -115,10 +115,17 @@ def submap_overlaps(ranking: ProposalRanking, T: np.ndarray, radius: float) -> n
     to_map_local = (ranking.map_frame.caller_to_local() @ np.asarray(T, dtype=np.float64)
                     @ ranking.query_frame.local_to_caller())
     moved = transform_points(to_map_local, np.asarray(ranking.query_points, dtype=np.float64))
-    map_points = np.asarray(ranking.map_points, dtype=np.float64)
-    submaps = ranking.submaps
-    members = submaps.member_matrix(ranking.num_super_points)          # (S, M)
-    point_in = members[:, ranking.map_assignment]                      # (S, N)
+    members = ranking.submaps.member_matrix(ranking.num_super_points)   # (S, M)
+    return overlaps_of_members(moved, np.asarray(ranking.map_points, dtype=np.float64),
+                               ranking.map_assignment, members, radius)
+
+
+def overlaps_of_members(moved: np.ndarray, map_points: np.ndarray, map_assignment: np.ndarray,
+                        members: np.ndarray, radius: float) -> np.ndarray:
+    """(S,) float64 min(r_map, r_query) (module docstring) of the submaps of the (S, M) bool
+    ``members`` matrix (super points of each submap), for the query's points already moved
+    into the map's frame (Q, 3), the map's points (N, 3) and their super points (N,)."""
+    point_in = members[:, map_assignment]                              # (S, N)
     near_query, _ = cKDTree(moved).query(map_points, distance_upper_bound=radius)
     covered = np.isfinite(near_query)                                  # (N,)
     sizes = point_in.sum(axis=1)
@@ -128,9 +135,9 @@ def submap_overlaps(ranking: ProposalRanking, T: np.ndarray, radius: float) -> n
     query_index = np.repeat(np.arange(moved.shape[0]), lengths)
     map_index = (np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if n])
                  if lengths.sum() else np.zeros(0, dtype=np.int64))
-    pairs = np.unique(np.stack([query_index, ranking.map_assignment[map_index]], axis=1), axis=0)
-    hits = members[:, pairs[:, 1]] if pairs.size else np.zeros((submaps.num_submaps, 0), bool)
-    ratio_query = np.array([np.unique(pairs[hits[s], 0]).size for s in range(submaps.num_submaps)],
+    pairs = np.unique(np.stack([query_index, map_assignment[map_index]], axis=1), axis=0)
+    hits = members[:, pairs[:, 1]] if pairs.size else np.zeros((members.shape[0], 0), bool)
+    ratio_query = np.array([np.unique(pairs[hits[s], 0]).size for s in range(members.shape[0])],
                            dtype=np.float64) / max(moved.shape[0], 1)
     return np.minimum(ratio_map, ratio_query)
 
