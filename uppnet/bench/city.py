@@ -50,6 +50,15 @@ class CityParams:
 
 
 def _peak_rss_mib() -> float:
+    """This process's peak resident memory (MiB): the kernel's VmHWM, which belongs to the
+    process's own address space. ``ru_maxrss`` is the fallback only: Linux carries it across
+    exec, so a child forked from a parent that had just simulated a city reported the parent's
+    peak (3,378 MiB for the 4.30 km^2 queries)."""
+    from uppnet.bench.evaluate import proc_status_kb
+
+    high_water = proc_status_kb("VmHWM")
+    if high_water is not None:
+        return high_water / 1024.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

@@ -157,7 +157,8 @@ _STATUS = Path("/proc/self/status")
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
 
-def _status_kb(key: str) -> float | None:
+def proc_status_kb(key: str) -> float | None:
+    """A ``kB`` field of /proc/self/status (VmHWM, VmRSS, ...); None where there is none."""
     try:
         for line in _STATUS.read_text().splitlines():
             if line.startswith(key + ":"):
@@ -172,7 +173,7 @@ def _hwm_resettable() -> bool:
         _CLEAR_REFS.write_text("5")
     except OSError:
         return False
-    return _status_kb("VmHWM") is not None
+    return proc_status_kb("VmHWM") is not None
 
 
 class PeakMemory:
@@ -218,7 +219,7 @@ class PeakMemory:
 
     def __exit__(self, *exc_info) -> None:
         if self.source == "vmhwm":
-            self.peak_mb = (_status_kb("VmHWM") or math.nan) / 1024.0
+            self.peak_mb = (proc_status_kb("VmHWM") or math.nan) / 1024.0
         elif self.source == "psutil":
             self._stop.set()
             self._thread.join()
@@ -230,7 +231,7 @@ class PeakMemory:
 
 def current_rss_mb() -> float:
     """Resident memory of this process now (MiB)."""
-    value = _status_kb("VmRSS")
+    value = proc_status_kb("VmRSS")
     if value is not None:
         return value / 1024.0
     try:
