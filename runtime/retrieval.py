@@ -113,13 +113,15 @@ class PlaceConfig:
     then scores the best, over the aligned places, of the place's score times the overlap that
     the place's pose gives the submap: the smaller of the share of the query
     (``footprint_points`` of its points) it puts in the submap's square and the share of the
-    submap's super points within ``overlap_reach`` (m) of those points, the benchmark's
+    submap's super points within ``overlap_reach`` (m; <= 0: the query's share alone) of those
+    points, the benchmark's
     min(r_map, r_query) seen from above (``submap_overlap``). The query's share alone ties
-    every submap that holds the whole scan; with the map's share too, the submap of largest
-    true overlap ranked in the first 3 for 100 of 100 held-out industrial pairs and 39 of 40
-    val pairs (first: 79 and 32), against 87 and 34 (38 and 19) by the query's share
-    (``overlap_reach`` 1.5 / 2 / 3 / 4 m: 99 / 100 / 97 / 93 industrial pairs in the first 3;
-    chosen on these pairs).
+    every submap that holds the whole scan. With the map's share too, the submap of largest
+    true overlap ranked first for 74 of the 100 held-out industrial pairs of ``uppnet-bench
+    run`` and in the first 3 for 95, against 38 and 84 by the query's share (the shipped
+    model's search registered 93 either way). ``overlap_reach`` was chosen on the rankings of
+    the first 100 industrial pairs and 40 val pairs (``benchmarks/place_overlap_reach.py``),
+    so the industrial style is not a held-out check of it.
 
     On a large map the polar score's best places may all be look-alikes: on a map of more than
     ``coarse_places`` places (0: never), that many polar-best places are first aligned coarsely,
@@ -359,7 +361,8 @@ def submap_overlap(footprint_xy: np.ndarray, yaws: np.ndarray, sensors_xy: np.nd
     """(M, S) float32 top-down overlap of each submap under each pose (``submap_coverage``'s
     poses): min(share of the query's footprint in the submap square, share of the submap's
     super points (P, >= 2, the map's levelled frame; ``submaps.members`` index them) whose x-y
-    lies within ``reach`` of the placed footprint)."""
+    lies within ``reach`` of the placed footprint); ``reach`` <= 0: the footprint's share
+    alone."""
     share = _SubmapShare(footprint_xy, yaws, sensors_xy, submaps, super_points, reach)
     overlap = np.zeros_like(share.coverage)
     for m in range(overlap.shape[0]):
@@ -407,6 +410,8 @@ class _SubmapShare:
 
     def overlap(self, pose: int, touched: np.ndarray) -> np.ndarray:
         """(T,) float32 the overlap of the ``touched`` submaps (T,) under ``pose``."""
+        if self.reach <= 0:                    # the footprint's share alone
+            return self.coverage[pose, touched].astype(np.float32)
         if self.tree is None or touched.size == 0:
             return np.zeros(touched.size, dtype=np.float32)
         mask = self.mask[touched]
