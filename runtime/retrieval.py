@@ -391,8 +391,10 @@ def best_weighted_overlap(footprint_xy: np.ndarray, yaws: np.ndarray, sensors_xy
 
 class _SubmapShare:
     """The two shares of ``submap_overlap`` for a set of poses: the footprint's share per
-    (pose, submap) at once (``coverage``), the map's on demand (``overlap``), against one
-    KD-tree of the footprint with the super points moved into the query's frame."""
+    (pose, submap) at once (``coverage``), the map's on demand (``overlap``). The super points
+    of every submap some pose touches are read once (``super_points`` may be memory-mapped);
+    a pose moves those of its submaps within its footprint's reach into the query's frame and
+    looks them up in one KD-tree of the footprint."""
 
     def __init__(self, footprint_xy: np.ndarray, yaws: np.ndarray, sensors_xy: np.ndarray,
                  submaps: Submaps, super_points: np.ndarray, reach: float) -> None:
@@ -403,30 +405,41 @@ class _SubmapShare:
         self.sensors = np.asarray(sensors_xy, dtype=np.float64).reshape(-1, 2)
         self.coverage = submap_coverage(self.footprint, self.yaws, self.sensors,
                                         submaps.centers, submaps.half_size)
-        self.members, self.mask = np.asarray(submaps.members), np.asarray(submaps.mask)
-        self.counts = np.maximum(self.mask.sum(axis=1), 1)
-        self.super_points, self.reach = super_points, float(reach)
+        self.reach = float(reach)
         self.tree = cKDTree(self.footprint) if self.footprint.shape[0] else None
+        touched = np.flatnonzero(self.coverage.max(axis=0, initial=0.0) > 0)
+        self.row_of = np.full(self.coverage.shape[1], -1, dtype=np.int64)
+        self.row_of[touched] = np.arange(touched.size)
+        self.mask = np.asarray(submaps.mask)[touched]
+        members = np.where(self.mask, np.asarray(submaps.members)[touched], 0)
+        self.counts = np.maximum(self.mask.sum(axis=1), 1)
+        used = np.unique(members[self.mask])                 # every super point in play
+        self.positions = np.searchsorted(used, members)      # (T, W) into ``used``
+        self.xy = np.asarray(super_points[used], dtype=np.float64)[:, :2] if used.size \
+            else np.zeros((0, 2))
+        self.footprint_radius = float(np.sqrt((self.footprint ** 2).sum(axis=1).max(initial=0.0)))
 
     def overlap(self, pose: int, touched: np.ndarray) -> np.ndarray:
         """(T,) float32 the overlap of the ``touched`` submaps (T,) under ``pose``."""
         if self.reach <= 0:                    # the footprint's share alone
             return self.coverage[pose, touched].astype(np.float32)
-        if self.tree is None or touched.size == 0:
+        if self.tree is None or touched.size == 0 or self.xy.shape[0] == 0:
             return np.zeros(touched.size, dtype=np.float32)
-        mask = self.mask[touched]
-        ids = np.where(mask, self.members[touched], 0)
-        used = np.unique(ids[mask])
-        if used.size == 0:
-            return np.zeros(touched.size, dtype=np.float32)
+        rows = self.row_of[touched]
+        positions, mask = self.positions[rows], self.mask[rows]
+        candidate = np.zeros(self.xy.shape[0], dtype=bool)
+        candidate[positions[mask]] = True
+        ids = np.flatnonzero(candidate)
+        offsets = self.xy[ids] - self.sensors[pose]
+        within = (offsets ** 2).sum(axis=1) <= (self.footprint_radius + self.reach) ** 2
+        ids, offsets = ids[within], offsets[within]
         c, s = math.cos(self.yaws[pose]), math.sin(self.yaws[pose])
-        offsets = np.asarray(self.super_points[used], dtype=np.float64)[:, :2] - self.sensors[pose]
         in_query = np.stack([c * offsets[:, 0] + s * offsets[:, 1],
                              -s * offsets[:, 0] + c * offsets[:, 1]], axis=1)
-        gaps = self.tree.query(in_query, distance_upper_bound=self.reach)[0]
-        near = np.zeros(int(used[-1]) + 1, dtype=bool)
-        near[used] = np.isfinite(gaps)
-        share = (near[ids] & mask).sum(axis=1) / self.counts[touched]
+        near = np.zeros(self.xy.shape[0], dtype=bool)
+        if ids.size:
+            near[ids] = np.isfinite(self.tree.query(in_query, distance_upper_bound=self.reach)[0])
+        share = (near[positions] & mask).sum(axis=1) / self.counts[rows]
         return np.minimum(self.coverage[pose, touched], share).astype(np.float32)
 
 

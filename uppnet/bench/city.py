@@ -4,7 +4,10 @@ For every world size (street blocks; ``uppnet.bench.city_world``) the survey map
 scans are made (or reused), the map index is built in a child process (its seconds, size on
 disk and peak resident memory), and the queries run with ``--index`` in another child process
 (one model load, one index open; per query the wall time, RE / TE against the ground truth, the
-retrieval's rank of the true submap; the child's peak resident memory covers all its queries).
+retrieval's rank of the true submap; the query peak resident memory is the largest of the
+queries' own peaks, each from the kernel's high-water mark reset before the call, so the
+benchmark's ground-truth work after each query is not in it; the child's whole high-water
+mark is kept beside it).
 
 The true submap of a query is the submap of the tiling the query used with the largest overlap
 with the query's voxelised points under the ground truth, min(r_map, r_query) within one voxel
@@ -137,6 +140,7 @@ def true_submap_overlaps(index, tiling: int, world_points: np.ndarray, voxel: fl
 def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, limit: int,
                 topn: int | None, poolings: list[str], topk: int | None = None) -> dict:
     """Run the city's queries against the index (child process): per-query rows and peak RSS."""
+    from uppnet.bench.evaluate import PeakMemory
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
     from uppnet_runtime.pipeline import Registrar
     from uppnet_runtime.retrieval import RetrievalConfig, descriptor_of, rank_by_descriptor
@@ -152,10 +156,11 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
     for query in city["queries"][:limit]:
         scan = np.load(Path(city_dir) / query["file"]).astype(np.float64)
         truth = np.asarray(query["T"], dtype=np.float64)
-        started = time.perf_counter()
-        outcome = registrar.register_detailed(None, scan, map_index=index, retrieval_topn=topn,
-                                              topk=topk)
-        seconds = time.perf_counter() - started
+        with PeakMemory() as memory:
+            started = time.perf_counter()
+            outcome = registrar.register_detailed(None, scan, map_index=index,
+                                                  retrieval_topn=topn, topk=topk)
+            seconds = time.perf_counter() - started
         result, retrieval = outcome.result, outcome.retrieval
         transform = np.asarray(result.transformation)
         re = rotation_error_deg(transform[:3, :3], truth[:3, :3])
@@ -175,7 +180,8 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
                "query_half_size": retrieval.query_half_size, "true_rank": rank,
                "half_rank": half_rank, "count_rank": count_rank,
                "true_overlap": float(overlap[best]), "chosen_submap": int(result.submap_index),
-               "true_submap": best, "timings": result.timings}
+               "true_submap": best, "timings": result.timings,
+               "peak_rss_mib": memory.peak_mb, "memory_source": memory.source}
         if poolings:
             from uppnet_runtime.local_frame import make_frame
             from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -199,7 +205,11 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
                                                    descriptor_of(supers, setting))
                 row["pooling_ranks"][pooling] = int(np.sum(similarity > similarity[best]))
         rows.append(row)
-    return {"rows": rows, "peak_rss_mib": _peak_rss_mib(), "rss_after_open_mib": rss_after_open,
+    # the largest peak of one registration (the ground truth and the pooling checks after each
+    # query are the benchmark's own work), and the whole child's high-water mark beside it
+    peaks = [row["peak_rss_mib"] for row in rows if np.isfinite(row["peak_rss_mib"])]
+    return {"rows": rows, "peak_rss_mib": max(peaks) if peaks else _peak_rss_mib(),
+            "process_peak_rss_mib": _peak_rss_mib(), "rss_after_open_mib": rss_after_open,
             "open_seconds": open_seconds}
 
 
@@ -269,6 +279,7 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                      "survey_scans": city["survey_scans"], "city_seconds": city_seconds,
                      "city_build_seconds": city["build_seconds"], "index": built,
                      "query_peak_rss_mib": queried["peak_rss_mib"],
+                     "query_process_peak_rss_mib": queried.get("process_peak_rss_mib"),
                      "rss_after_index_open_mib": queried["rss_after_open_mib"],
                      "index_open_seconds": queried["open_seconds"],
                      "summary": summarise(queried["rows"], topn), "rows": queried["rows"]})
