@@ -120,8 +120,11 @@ class PlaceConfig:
     true overlap ranked first for 74 of the 100 held-out industrial pairs of ``uppnet-bench
     run`` and in the first 3 for 95, against 38 and 84 by the query's share (the shipped
     model's search registered 93 either way). ``overlap_reach`` was chosen on the rankings of
-    the first 100 industrial pairs and 40 val pairs (``benchmarks/place_overlap_reach.py``),
-    so the industrial style is not a held-out check of it.
+    the first 100 industrial pairs and 40 val pairs, so the industrial style is not a held-out
+    check of it; ``benchmarks/place_overlap_reach.py`` (``results/place_overlap_reach.json``)
+    reruns the sweep on the benchmark's pairs: best submap first / in the first 3 at 0 (the
+    query's share alone), 1.5, 2, 3, 4 m: industrial 38/84, 75/94, 74/95, 68/92, 58/90%; all 88
+    val pairs 45/86, 75/99, 80/99, 78/99, 78/97%.
 
     On a large map the polar score's best places may all be look-alikes: on a map of more than
     ``coarse_places`` places (0: never), that many polar-best places are first aligned coarsely,

@@ -6,8 +6,7 @@ disk and peak resident memory), and the queries run with ``--index`` in another 
 (one model load, one index open; per query the wall time, RE / TE against the ground truth, the
 retrieval's rank of the true submap; the query peak resident memory is the largest of the
 queries' own peaks, each from the kernel's high-water mark reset before the call, so the
-benchmark's ground-truth work after each query is not in it; the child's whole high-water
-mark is kept beside it).
+benchmark's ground-truth work after each query is not in it).
 
 The true submap of a query is the submap of the tiling the query used with the largest overlap
 with the query's voxelised points under the ground truth, min(r_map, r_query) within one voxel
@@ -206,11 +205,10 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
                 row["pooling_ranks"][pooling] = int(np.sum(similarity > similarity[best]))
         rows.append(row)
     # the largest peak of one registration (the ground truth and the pooling checks after each
-    # query are the benchmark's own work), and the whole child's high-water mark beside it
+    # query are the benchmark's own work)
     peaks = [row["peak_rss_mib"] for row in rows if np.isfinite(row["peak_rss_mib"])]
     return {"rows": rows, "peak_rss_mib": max(peaks) if peaks else _peak_rss_mib(),
-            "process_peak_rss_mib": _peak_rss_mib(), "rss_after_open_mib": rss_after_open,
-            "open_seconds": open_seconds}
+            "rss_after_open_mib": rss_after_open, "open_seconds": open_seconds}
 
 
 def summarise(rows: list[dict], topn: int) -> dict:
@@ -279,7 +277,6 @@ def run_city(params: CityParams, data_root: Path, out: Path, model_dir: Path,
                      "survey_scans": city["survey_scans"], "city_seconds": city_seconds,
                      "city_build_seconds": city["build_seconds"], "index": built,
                      "query_peak_rss_mib": queried["peak_rss_mib"],
-                     "query_process_peak_rss_mib": queried.get("process_peak_rss_mib"),
                      "rss_after_index_open_mib": queried["rss_after_open_mib"],
                      "index_open_seconds": queried["open_seconds"],
                      "summary": summarise(queried["rows"], topn), "rows": queried["rows"]})
