@@ -114,9 +114,8 @@ class PlaceConfig:
     the place's pose gives the submap: the smaller of the share of the query
     (``footprint_points`` of its points) it puts in the submap's square and the share of the
     submap's super points within ``overlap_reach`` (m; <= 0: the query's share alone) of those
-    points, the benchmark's
-    min(r_map, r_query) seen from above (``submap_overlap``). The query's share alone ties
-    every submap that holds the whole scan. With the map's share too, the submap of largest
+    points, the benchmark's min(r_map, r_query) seen from above (``submap_overlap``). The
+    query's share alone ties every submap that holds the whole scan. With the map's share too, the submap of largest
     true overlap ranked first for 74 of the 100 held-out industrial pairs of ``uppnet-bench
     run`` and in the first 3 for 95, against 38 and 84 by the query's share (the shipped
     model's search registered 93 either way). ``overlap_reach`` was chosen on the rankings of
