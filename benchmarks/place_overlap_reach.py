@@ -25,13 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 KS = (1, 3, 5)
 
 
-def evenly_spaced(items: list, limit: int) -> list:
-    if limit <= 0 or len(items) <= limit:
-        return items
-    return [items[i] for i in np.linspace(0, len(items) - 1, limit).round().astype(int)]
-
-
 def main() -> int:
+    from uppnet.bench.evaluate import evenly_spaced
     from uppnet.bench.proposal import ProposalParams, proposal_ranks, rank_proposal, \
         recall_at, submap_overlaps
     from uppnet.data.pairs import load_pairs
@@ -67,6 +62,8 @@ def main() -> int:
                 registrar.places = replace(base, overlap_reach=reach)
                 distances = registrar.place_ranking(cache, ranking.query_points,
                                                     ranking.query_frame, ranking.submaps)
+                if distances is None:          # no place in any submap: the learned proposal
+                    distances = ranking.distances
                 ranks[reach].append(proposal_ranks(distances, overlap, params.overlap_fraction))
             registrar.places = base
         rows = {}

@@ -460,16 +460,22 @@ class MapIndex:
                          retrieved=order[:topn], similarities=similarity[order[:topn]],
                          query_half_size=own, scores=similarity, query_place=query_place)
 
+    def points_of(self, super_ids: np.ndarray) -> np.ndarray:
+        """(N',) int64 ascending ids of the level-0 points assigned to the super points
+        ``super_ids`` (ascending, unique)."""
+        offsets, order = self.array("assigned_offsets"), self.array("assigned_order")
+        starts, ends = np.asarray(offsets[super_ids]), np.asarray(offsets[super_ids + 1])
+        if starts.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        return np.sort(np.concatenate([np.asarray(order[s:e]) for s, e in zip(starts, ends)]))
+
     def local_map(self, retrieval: Retrieval) -> LocalMap:
         """The map cut to the retrieved submaps' super points (``LocalMap``)."""
         num_super, num_points = int(self.meta["num_super_points"]), int(self.meta["num_points"])
         tiling = self.tiling(retrieval.tiling)
         chosen_members = tiling.members[retrieval.retrieved]
         super_ids = np.unique(chosen_members[chosen_members < num_super])
-        offsets = self.array("assigned_offsets")
-        order = self.array("assigned_order")
-        starts, ends = np.asarray(offsets[super_ids]), np.asarray(offsets[super_ids + 1])
-        point_ids = np.sort(np.concatenate([np.asarray(order[s:e]) for s, e in zip(starts, ends)]))
+        point_ids = self.points_of(super_ids)
         patches = np.asarray(self.array("patches")[super_ids])
         patch_mask = np.asarray(self.array("patch_mask")[super_ids])
         local_patches = np.searchsorted(point_ids, np.minimum(patches, num_points - 1))

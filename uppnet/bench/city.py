@@ -90,19 +90,27 @@ def index_child(map_file: str, index_path: str, model_dir: str, threads: int,
             "tilings": index.meta["tilings"]}
 
 
+def _query_in_index(index, world_points: np.ndarray, voxel: float) -> np.ndarray:
+    """(Q', 3) float64 the query's points (world coordinates, (Q, 3)) voxelised in the index's
+    local frame."""
+    from uppnet_runtime.subsample import voxel_subsample
+
+    local = voxel_subsample(index.frame.to_local(world_points).astype(np.float32), voxel)
+    return np.asarray(local, dtype=np.float64)
+
+
+def _counts_in(submaps, local: np.ndarray) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(local[:, :2])
+    return np.asarray(tree.query_ball_point(submaps.centers, r=submaps.half_size, p=np.inf,
+                                            return_length=True), dtype=np.int64)
+
+
 def true_submap_counts(index, tiling: int, world_points: np.ndarray, voxel: float) -> np.ndarray:
     """(S,) int64: per submap of ``tiling`` the query's voxelised points (world coordinates,
     (Q, 3)) inside its x-y square, in the index's local frame."""
-    from uppnet_runtime.subsample import voxel_subsample
-
-    local = index.frame.to_local(world_points).astype(np.float32)
-    local = voxel_subsample(local, voxel)
-    from scipy.spatial import cKDTree
-
-    submaps = index.tiling(tiling)
-    tree = cKDTree(local[:, :2].astype(np.float64))
-    return np.asarray(tree.query_ball_point(submaps.centers, r=submaps.half_size, p=np.inf,
-                                            return_length=True), dtype=np.int64)
+    return _counts_in(index.tiling(tiling), _query_in_index(index, world_points, voxel))
 
 
 def true_submap_overlaps(index, tiling: int, world_points: np.ndarray, voxel: float
@@ -112,27 +120,23 @@ def true_submap_overlaps(index, tiling: int, world_points: np.ndarray, voxel: fl
     index's level-0 points of the submap (``uppnet.bench.proposal.overlaps_of_members``), and
     ``true_submap_counts``; the overlap is 0 where the count is."""
     from uppnet.bench.proposal import overlaps_of_members
-    from uppnet_runtime.subsample import voxel_subsample
 
-    counts = true_submap_counts(index, tiling, world_points, voxel)
+    local = _query_in_index(index, world_points, voxel)
+    submaps = index.tiling(tiling)
+    counts = _counts_in(submaps, local)
     overlap = np.zeros(counts.shape[0], dtype=np.float64)
     touched = np.flatnonzero(counts > 0)
     if touched.size == 0:
         return overlap, counts
-    local = voxel_subsample(index.frame.to_local(world_points).astype(np.float32), voxel)
-    submaps = index.tiling(tiling)
     members, mask = submaps.members[touched], submaps.mask[touched]
     super_ids = np.unique(members[mask])
-    offsets, order = index.array("assigned_offsets"), index.array("assigned_order")
-    starts, ends = np.asarray(offsets[super_ids]), np.asarray(offsets[super_ids + 1])
-    point_ids = np.sort(np.concatenate([np.asarray(order[a:b]) for a, b in zip(starts, ends)]))
+    point_ids = index.points_of(super_ids)
     points = np.asarray(index.array("points")[point_ids], dtype=np.float64)
     assignment = np.searchsorted(super_ids, np.asarray(index.array("assignment")[point_ids]))
     matrix = np.zeros((touched.size, super_ids.size), dtype=bool)
     rows = np.repeat(np.arange(touched.size), mask.sum(axis=1))
     matrix[rows, np.searchsorted(super_ids, members[mask])] = True
-    overlap[touched] = overlaps_of_members(np.asarray(local, dtype=np.float64), points,
-                                           assignment, matrix, float(voxel))
+    overlap[touched] = overlaps_of_members(local, points, assignment, matrix, float(voxel))
     return overlap, counts
 
 
