@@ -31,10 +31,9 @@ import numpy as np
 import onnxruntime
 
 from uppnet_runtime.io import portable_path, read_point_cloud
-from uppnet_runtime.local_frame import make_frame
 from uppnet_runtime.onnx_blocks import session_options
 from uppnet_runtime.pipeline import Registrar
-from uppnet_runtime.prepared_cloud import gather_padded, prepare_cloud
+from uppnet_runtime.prepared_cloud import gather_padded
 from uppnet_runtime.provenance import git_commit, machine_info
 from uppnet_runtime.submap_proposal import tile_for_query
 
@@ -56,10 +55,7 @@ def attention_inputs(registrar: Registrar, map_points: np.ndarray, scan: np.ndar
     """The attended query (Q', C), the map's super point features (M, C) and the tiling."""
     config = registrar.config
     cache = registrar.index_map(np.asarray(map_points, np.float64), with_normals=False)
-    query = np.asarray(scan, np.float64)
-    local = make_frame(query, config.geometry.voxel, True).to_local(query).astype(np.float32)
-    query_cloud = prepare_cloud(local, config, workers=registrar.threads).with_features(
-        registrar.blocks.backbone)
+    query_cloud = registrar.prepare_query(scan).cloud
     submaps = tile_for_query(cache.cloud, query_cloud, config.matching)
     attended = registrar.blocks.query_attention(query_cloud.computed.super_features)
     return attended, cache.cloud.computed.super_features, submaps

@@ -220,17 +220,8 @@ def prepared_query(registrar, scan):
     """The query's PreparedCloud with features and its LocalFrame, the local frame
     ``Registrar.register`` uses (float32 around the bounding-box centre, levelled by the
     dominant plane)."""
-    import numpy as np
-
-    from uppnet_runtime.local_frame import make_frame
-    from uppnet_runtime.prepared_cloud import prepare_cloud
-
-    query = np.asarray(scan, dtype=np.float64)
-    frame = make_frame(query, registrar.config.geometry.voxel, True)
-    local = frame.to_local(query).astype(np.float32)
-    cloud = prepare_cloud(local, registrar.config, workers=registrar.threads).with_features(
-        registrar.blocks.backbone)
-    return cloud, frame
+    query = registrar.prepare_query(scan)
+    return query.cloud, query.frame
 
 
 def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
@@ -239,13 +230,15 @@ def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
     them (its place ranking, timed as "places", or the learned proposal): {"runs": [{stage: s}],
     "medians": {stage: s}, "work": per tried submap {submap, super_matches, point_matches,
     hypotheses, inliers}}. The fixed mode of the adaptive search's first round (its
-    ``SearchCriteria.first`` submaps, what most queries match), without its verification."""
+    ``SearchPolicy.first`` submaps, what most queries match), without its verification."""
     from uppnet_runtime.registration import register_sides
+    from uppnet_runtime.search import SearchPolicy
     from uppnet_runtime.submap_proposal import tile_for_query
     from uppnet_runtime.super_point_matching import match_super_points
     from uppnet_runtime.timing import Stopwatch
 
-    query_cloud, frame = prepared_query(registrar, scan)
+    query = registrar.prepare_query(scan)
+    query_cloud = query.cloud
     runs, pair = [], None
     for _ in range(repeats):
         stopwatch, profile = Stopwatch(), Stopwatch()
@@ -253,11 +246,11 @@ def stage_profile(registrar, cache, scan, seed: int, repeats: int) -> dict:
         if registrar.places is not None:
             with stopwatch.stage("places"):
                 submaps = tile_for_query(cache.cloud, query_cloud, registrar.config.matching)
-                ranked = registrar.place_ranking(cache, query_cloud.points, frame, submaps)
+                ranked = registrar.place_ranking(cache, query, submaps)
         pair = register_sides(registrar.blocks, cache.cloud, query_cloud, registrar.config,
-                              seed=seed, stopwatch=stopwatch, profile=profile,
-                              criteria=registrar.criteria, submaps=submaps, ranked=ranked,
-                              topk=registrar.search.first)
+                              SearchPolicy(seed=seed, topk=registrar.search.first),
+                              stopwatch=stopwatch, profile=profile, criteria=registrar.criteria,
+                              submaps=submaps, ranked=ranked)
         runs.append({**stopwatch.timings, **profile.timings})
     work = []
     for candidate in pair.candidates:

@@ -148,8 +148,11 @@ def worker(args: argparse.Namespace) -> dict:
         profile = None
         if profiled:
             stopwatch, parts = Stopwatch(), Stopwatch()
+            from uppnet_runtime.search import SearchPolicy
+
             register_sides(registrar.blocks, cache.cloud, prepared_query(registrar, query)[0],
-                           registrar.config, seed=args.seed, stopwatch=stopwatch, profile=parts)
+                           registrar.config, SearchPolicy(seed=args.seed), stopwatch=stopwatch,
+                           profile=parts)
             profile = {**stopwatch.timings, **parts.timings}
         answers[pair["name"]] = {
             "runs": runs, "medians": median_timings(runs), "profile": profile,

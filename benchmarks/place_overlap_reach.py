@@ -60,8 +60,7 @@ def main() -> int:
             overlap = submap_overlaps(ranking, pair.T, params.overlap_radius * ranking.voxel)
             for reach in reaches:
                 registrar.places = replace(base, overlap_reach=reach)
-                distances = registrar.place_ranking(cache, ranking.query_points,
-                                                    ranking.query_frame, ranking.submaps)
+                distances = registrar.place_ranking(cache, ranking.query, ranking.submaps)
                 if distances is None:          # no place in any submap: the learned proposal
                     distances = ranking.distances
                 ranks[reach].append(proposal_ranks(distances, overlap, params.overlap_fraction))

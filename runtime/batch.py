@@ -27,6 +27,7 @@ import argparse
 import json
 import sys
 from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -92,30 +93,60 @@ def scaled_sensor_origin(args: argparse.Namespace, scale: float) -> np.ndarray |
     return None if origin is None else np.asarray(origin, np.float64) * scale
 
 
+@dataclass(frozen=True, eq=False)
+class MapSide:
+    """The map the scans are registered against: a map index, a map cache, or (one scan, no
+    cache) the map's points, scaled (``points``, prepared inside the registration) and as read
+    (``raw_points``)."""
+
+    index: object | None = None
+    cache: object | None = None
+    points: np.ndarray | None = None
+    raw_points: np.ndarray | None = None
+
+
+def open_map_side(registrar, args: argparse.Namespace, scale: float, scans: int) -> MapSide:
+    """The MapSide of ``args.map`` (``--index``, ``--map-cache``, or the file itself; prepared
+    once here when several ``scans`` will use it)."""
+    from uppnet_runtime.io import read_point_cloud
+
+    level = not args.assume_upright
+    if getattr(args, "index", None) is not None:
+        return MapSide(index=registrar.open_index(args.map, args.index, scale=scale, level=level))
+    if args.map_cache is not None:
+        return MapSide(cache=registrar.cached_map_index(args.map, args.map_cache, scale=scale,
+                                                        level=level))
+    with naming_the_file({"map": args.map}):
+        raw = read_point_cloud(args.map, dtype=np.float64)
+        if scans == 1:
+            return MapSide(points=raw * scale, raw_points=raw)
+        return MapSide(cache=registrar.index_map(raw * scale, with_normals=not args.no_refine,
+                                                 level=level))
+
+
+def register_scan(registrar, map_side: MapSide, scan: np.ndarray, args: argparse.Namespace,
+                  scale: float):
+    """The RegistrationOutcome of one scan (caller units, (Q, 3)) against ``map_side``, with the
+    options of ``args``."""
+    return registrar.register_detailed(
+        map_side.points, scan * scale, map_cache=map_side.cache, map_index=map_side.index,
+        seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
+        use_structured=not args.no_structured, refine=not args.no_refine,
+        min_confidence=args.min_confidence, level=not args.assume_upright,
+        gravity=args.gravity, retrieval_topn=getattr(args, "retrieval_topn", None),
+        sensor_origin=scaled_sensor_origin(args, scale))
+
+
 def run_batch(args: argparse.Namespace, registrar) -> int:
     """Register every scan of ``args.scans`` against ``args.map`` (see the module docstring).
 
-    ``args`` carries the parsed ``uppnet-infer`` options (map, scans, poses, json, map_cache,
-    voxel, seed, topk, no_submap, no_structured, no_refine); ``registrar`` is the loaded
+    ``args`` carries the parsed ``uppnet-infer`` options; ``registrar`` is the loaded
     Registrar. Returns the batch exit status.
     """
     from uppnet_runtime.io import read_point_cloud
-    from uppnet_runtime.pipeline import scale_transform
 
-    config = registrar.config
-    scale = 1.0 if args.voxel is None else config.geometry.voxel / args.voxel
-    map_index = cache = None
-    if getattr(args, "index", None) is not None:
-        map_index = registrar.open_index(args.map, args.index, scale=scale,
-                                         level=not args.assume_upright)
-    elif args.map_cache is not None:
-        cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale,
-                                           level=not args.assume_upright)
-    else:
-        with naming_the_file({"map": args.map}):
-            cache = registrar.index_map(read_point_cloud(args.map, dtype=np.float64) * scale,
-                                        with_normals=not args.no_refine,
-                                        level=not args.assume_upright)
+    scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
+    map_side = open_map_side(registrar, args, scale, scans=len(args.scans))
     bad_scans = not_registered = 0
     with ExitStack() as outputs:
         poses = outputs.enter_context(atomic_write(args.poses, "w")) if args.poses else None
@@ -125,37 +156,14 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
             try:
                 scan = read_point_cloud(scan_path, dtype=np.float64)
                 with naming_the_file({"query": scan_path}):
-                    outcome = registrar.register_detailed(
-                        None, scan * scale, seed=args.seed, topk=args.topk,
-                        use_submaps=not args.no_submap, use_structured=not args.no_structured,
-                        refine=not args.no_refine, map_cache=cache,
-                        min_confidence=args.min_confidence, level=not args.assume_upright,
-                        gravity=args.gravity, map_index=map_index,
-                        retrieval_topn=getattr(args, "retrieval_topn", None),
-                        sensor_origin=scaled_sensor_origin(args, scale))
+                    outcome = register_scan(registrar, map_side, scan, args, scale)
             except UppnetError as exc:
                 bad_scans += 1
-                progress.write(f"error: {exc}", file=sys.stderr)
-                if poses is not None:
-                    poses.write(pose_line(None))
-                if lines is not None:
-                    lines.write(json.dumps({"index": index, "scan": str(scan_path),
-                                            "registered": False, "transformation": None,
-                                            "error": str(exc)}) + "\n")
+                _write_unreadable(progress, poses, lines, index, scan_path, exc)
                 continue
-            result = outcome.result
-            transform = scale_transform(result.transformation, 1.0 / scale)
-            not_registered += not result.registered
-            progress.write(f"{scan_path}: {'registered' if result.registered else 'NOT registered'}"
-                           f" ({result.reason}); inliers {result.inlier_count}, "
-                           f"t = {np.array2string(transform[:3, 3], precision=3)}")
-            if poses is not None:
-                poses.write(pose_line(transform if result.registered else None))
-            if lines is not None:
-                summary = result_summary(outcome, transform, scale, args.map, scan_path,
-                                         registrar.model_dir, args.map_cache)
-                summary["index"] = index
-                lines.write(json.dumps(summary) + "\n")
+            not_registered += not outcome.result.registered
+            _write_answer(progress, poses, lines, index, scan_path, outcome, scale, args,
+                          registrar)
         progress.close()
     total = len(args.scans)
     print(f"{total - bad_scans - not_registered} of {total} scans registered, {not_registered} "
@@ -163,3 +171,30 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
     if bad_scans:
         return EXIT_BAD_INPUT
     return EXIT_NOT_REGISTERED if not_registered else EXIT_REGISTERED
+
+
+def _write_unreadable(progress, poses, lines, index: int, scan_path: Path, exc: Exception) -> None:
+    progress.write(f"error: {exc}", file=sys.stderr)
+    if poses is not None:
+        poses.write(pose_line(None))
+    if lines is not None:
+        lines.write(json.dumps({"index": index, "scan": str(scan_path), "registered": False,
+                                "transformation": None, "error": str(exc)}) + "\n")
+
+
+def _write_answer(progress, poses, lines, index: int, scan_path: Path, outcome, scale: float,
+                  args: argparse.Namespace, registrar) -> None:
+    from uppnet_runtime.pipeline import scale_transform
+
+    result = outcome.result
+    transform = scale_transform(result.transformation, 1.0 / scale)
+    progress.write(f"{scan_path}: {'registered' if result.registered else 'NOT registered'}"
+                   f" ({result.reason}); inliers {result.inlier_count}, "
+                   f"t = {np.array2string(transform[:3, 3], precision=3)}")
+    if poses is not None:
+        poses.write(pose_line(transform if result.registered else None))
+    if lines is not None:
+        summary = result_summary(outcome, transform, scale, args.map, scan_path,
+                                 registrar.model_dir, args.map_cache)
+        summary["index"] = index
+        lines.write(json.dumps(summary) + "\n")

@@ -36,7 +36,7 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --topk K / --max-submaps N: by default the ranked submaps are searched adaptively (the model's
     ``submap_topk`` first, then 3 more per round until an answer is registered with at least
     the stop confidence, at most N; the answer is the registered round of highest confidence);
-    ``--topk K`` matches exactly the K best (uppnet_runtime.submap_proposal.SearchCriteria).
+    ``--topk K`` matches exactly the K best (uppnet_runtime.search.SearchPolicy).
 --stop-confidence S: the confidence that ends the adaptive search (default 0.95; 0 ends it at
     the first registered answer).
 --min-confidence C: register when the calibrated confidence reaches C (default: the threshold
@@ -59,40 +59,20 @@ from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.arguments import (CommandParser, gravity_vector, positive_float, positive_int,
+                                      sensor_origin, unit_interval)
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
-from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError, naming_the_file, run_command
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
                                            default_model_dir)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports errors as one ``error:`` line and exit status 2."""
-
-    def error(self, message: str):
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(EXIT_BAD_INPUT)
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not np.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
+from uppnet_runtime.search import SearchPolicy
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="uppnet-infer",
-                     description="Register a small scan against a large map (UPPNet, ONNX "
-                                 "runtime). Exit 0 registered, 1 not registered, 2 bad input.")
+    parser = CommandParser(prog="uppnet-infer",
+                           description="Register a small scan against a large map (UPPNet, ONNX "
+                                       "runtime). Exit 0 registered, 1 not registered, 2 bad input.")
     parser.add_argument("map", type=Path, help="map point cloud (.ply .pcd .xyz .bin .npy)")
     parser.add_argument("scans", type=Path, nargs="+", metavar="SCAN",
                         help="query scan(s) (.ply .pcd .xyz .las .laz .bin .npy); several: a "
@@ -100,6 +80,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model", type=Path, default=None,
                         help="model folder (default: $UPPNET_MODEL_DIR or the shipped "
                              "models/uppnet-default)")
+    _output_options(parser)
+    _search_options(parser)
+    _scan_options(parser)
+    _map_options(parser)
+    return parser
+
+
+def _output_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None,
                         help="write the result as JSON here (JSON lines, one per scan, for "
                              "several scans)")
@@ -110,21 +98,21 @@ def build_parser() -> argparse.ArgumentParser:
                         help="write a top-down check picture (.png; one scan; needs matplotlib)")
     parser.add_argument("--save-aligned", type=Path, default=None,
                         help="write the scan moved into map coordinates (.ply or .npy)")
-    parser.add_argument("--voxel", type=_positive_float, default=None,
-                        help="voxel size of the clouds' units matching the model's voxel "
-                             "(default: the model's)")
-    parser.add_argument("--topk", type=_positive_int, default=None,
+
+
+def _search_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--topk", type=positive_int, default=None,
                         help="match exactly the K best-ranked submaps (the fixed mode, for "
                              "ablations; default: the adaptive search)")
-    parser.add_argument("--first-submaps", type=_positive_int, default=SearchCriteria().first,
+    parser.add_argument("--first-submaps", type=positive_int, default=SearchPolicy().first,
                         help="submaps the adaptive search matches in its first round (default "
                              "%(default)s), before the next ones in rounds of "
-                             f"{SearchCriteria().step} while the answer is not registered")
-    parser.add_argument("--max-submaps", type=_positive_int, default=SearchCriteria().max_submaps,
+                             f"{SearchPolicy().step} while the answer is not registered")
+    parser.add_argument("--max-submaps", type=positive_int, default=SearchPolicy().max_submaps,
                         help="the adaptive search's budget: at most this many submaps "
                              "(default %(default)s)")
-    parser.add_argument("--stop-confidence", type=_unit_interval,
-                        default=SearchCriteria().stop_confidence,
+    parser.add_argument("--stop-confidence", type=unit_interval,
+                        default=SearchPolicy().stop_confidence,
                         help="the adaptive search ends at a registered answer with at least this "
                              "confidence, else goes on and keeps the most confident one "
                              "(default %(default)s; 0: the first registered answer)")
@@ -139,28 +127,36 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-refine", action="store_true",
                         help="skip the final point-to-plane ICP")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
-    parser.add_argument("--gravity", type=_gravity, default=None, metavar="GX,GY,GZ",
+    parser.add_argument("--min-confidence", type=unit_interval, default=None,
+                        help="register when the calibrated confidence reaches this (default: "
+                             "the model's threshold; needs a calibrated model)")
+
+
+def _scan_options(parser: CommandParser) -> None:
+    parser.add_argument("--voxel", type=positive_float, default=None,
+                        help="voxel size of the clouds' units matching the model's voxel "
+                             "(default: the model's)")
+    parser.add_vector_argument("--gravity", type=gravity_vector, default=None, metavar="GX,GY,GZ",
                         help="gravity in scan coordinates (pointing down, e.g. from an IMU); "
                              "levels the scan instead of its dominant plane")
-    parser.add_argument("--sensor-origin", type=_sensor_origin, default=(0.0, 0.0, 0.0),
+    parser.add_vector_argument("--sensor-origin", type=sensor_origin, default=(0.0, 0.0, 0.0),
                         metavar="X,Y,Z|none",
                         help="where the scanner stood, in scan coordinates, for the "
                              "verification's free-space check (default: the origin, as in a "
                              "LiDAR scan; 'none' for a cloud merged from several scans)")
     parser.add_argument("--assume-upright", action="store_true",
                         help="do not level the clouds (their z axes already point up)")
-    parser.add_argument("--min-confidence", type=_unit_interval, default=None,
-                        help="register when the calibrated confidence reaches this (default: "
-                             "the model's threshold; needs a calibrated model)")
-    parser.add_argument("--threads", type=_positive_int, default=None,
+    parser.add_argument("--threads", type=positive_int, default=None,
                         help="threads (default: all cores)")
+
+
+def _map_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-cache", type=Path, default=None,
                         help="map cache file to reuse or create")
     parser.add_argument("--index", type=Path, default=None,
                         help="prepared map index (uppnet-index MAP --out FILE) to query")
-    parser.add_argument("--retrieval-topn", type=_positive_int, default=None,
+    parser.add_argument("--retrieval-topn", type=positive_int, default=None,
                         help="with --index: submaps the retrieval keeps (default: the index's)")
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -212,38 +208,10 @@ def _check_inputs(args: argparse.Namespace) -> None:
             raise UppnetError(f"{what} file not found", path)
 
 
-def _gravity(text: str) -> np.ndarray:
-    try:
-        values = np.array([float(part) for part in text.split(",")])
-    except ValueError:
-        values = np.zeros(0)
-    if values.shape != (3,) or not np.all(np.isfinite(values)) or not np.any(values):
-        raise argparse.ArgumentTypeError(f"must be three numbers gx,gy,gz, not all zero; got {text!r}")
-    return values
-
-
-def _sensor_origin(text: str) -> tuple[float, float, float] | None:
-    if text.strip().lower() == "none":
-        return None
-    try:
-        values = tuple(float(part) for part in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(np.isfinite(values)):
-        raise argparse.ArgumentTypeError(f"must be three numbers x,y,z or 'none'; got {text!r}")
-    return values
-
-
-def _unit_interval(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
-
-
 def _run(args: argparse.Namespace) -> int:
-    from uppnet_runtime.batch import pose_line, result_summary, run_batch, scaled_sensor_origin
-    from uppnet_runtime.io import read_point_cloud, write_point_cloud
+    """One scan: a batch of one (``uppnet_runtime.batch``), with the one-scan outputs."""
+    from uppnet_runtime.batch import open_map_side, register_scan, run_batch
+    from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
     from uppnet_runtime.retrieval import PlaceConfig
 
@@ -251,38 +219,25 @@ def _run(args: argparse.Namespace) -> int:
     _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads,
-                          search=SearchCriteria(first=args.first_submaps,
-                                                max_submaps=args.max_submaps,
-                                                stop_confidence=args.stop_confidence),
+                          search=SearchPolicy(first=args.first_submaps,
+                                              max_submaps=args.max_submaps,
+                                              stop_confidence=args.stop_confidence),
                           places=PlaceConfig() if args.proposal == "places" else None)
     if len(args.scans) > 1:
         return run_batch(args, registrar)
-    config = registrar.config
-    scale = 1.0 if args.voxel is None else config.geometry.voxel / args.voxel
-
+    scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
     scan = read_point_cloud(args.scan, dtype=np.float64)
-    cache = None
-    map_points = None
-    map_index = None
     with naming_the_file({"map": args.map, "query": args.scan}):
-        if args.index is not None:
-            map_index = registrar.open_index(args.map, args.index, scale=scale,
-                                             level=not args.assume_upright)
-        elif args.map_cache is not None:
-            cache = registrar.cached_map_index(args.map, args.map_cache, scale=scale,
-                                               level=not args.assume_upright)
-        else:
-            map_points = read_point_cloud(args.map, dtype=np.float64)
-        outcome = registrar.register_detailed(
-            None if map_points is None else map_points * scale, scan * scale,
-            seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
-            use_structured=not args.no_structured, refine=not args.no_refine, map_cache=cache,
-            min_confidence=args.min_confidence, level=not args.assume_upright,
-            gravity=args.gravity, map_index=map_index, retrieval_topn=args.retrieval_topn,
-            sensor_origin=scaled_sensor_origin(args, scale))
-    result = outcome.result
-    transform = scale_transform(result.transformation, 1.0 / scale)
+        map_side = open_map_side(registrar, args, scale, scans=1)
+        outcome = register_scan(registrar, map_side, scan, args, scale)
+    transform = scale_transform(outcome.result.transformation, 1.0 / scale)
+    _print_answer(outcome, transform)
+    _write_one_scan_outputs(args, registrar, outcome, transform, scale, scan, map_side)
+    return EXIT_REGISTERED if outcome.result.registered else EXIT_NOT_REGISTERED
 
+
+def _print_answer(outcome, transform: np.ndarray) -> None:
+    result = outcome.result
     print("transform (query -> map):")
     for row in transform:
         print("  " + " ".join(f"{value: .6f}" for value in row))
@@ -300,6 +255,13 @@ def _run(args: argparse.Namespace) -> int:
     print(f"time {total:.2f} s (" + ", ".join(f"{name} {seconds:.2f}"
                                              for name, seconds in stages.items()) + ")")
 
+
+def _write_one_scan_outputs(args: argparse.Namespace, registrar, outcome, transform: np.ndarray,
+                            scale: float, scan: np.ndarray, map_side) -> None:
+    from uppnet_runtime.batch import pose_line, result_summary
+    from uppnet_runtime.io import read_point_cloud, write_point_cloud
+
+    result = outcome.result
     if args.json is not None:
         summary = result_summary(outcome, transform, scale, args.map, args.scan,
                                  registrar.model_dir, args.map_cache)
@@ -312,10 +274,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from uppnet_runtime.plot import render_check_plot
 
-        render_check_plot(args.plot, read_point_cloud(args.map) if map_points is None
-                          else map_points, scan, transform, result, outcome.refinement,
+        map_points = read_point_cloud(args.map) if map_side.raw_points is None \
+            else map_side.raw_points
+        render_check_plot(args.plot, map_points, scan, transform, result, outcome.refinement,
                           scan_name=args.scan.name)
-    return EXIT_REGISTERED if result.registered else EXIT_NOT_REGISTERED
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from uppnet_runtime.cli import _Parser, _positive_float, _positive_int
+from uppnet_runtime.arguments import CommandParser, positive_float, positive_int
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import default_model_dir
 
@@ -39,23 +39,23 @@ def build_parser() -> argparse.ArgumentParser:
     from uppnet_runtime.map_index import IndexConfig
 
     defaults = IndexConfig()
-    parser = _Parser(prog="uppnet-index",
+    parser = CommandParser(prog="uppnet-index",
                      description="Build a prepared map index for uppnet-infer --index.")
     parser.add_argument("map", type=Path, help="map point cloud (.ply .pcd .xyz .las .bin .npy)")
     parser.add_argument("--out", type=Path, required=True, help="index to write (a folder, "
                         "conventionally MAP.uppidx)")
     parser.add_argument("--model", type=Path, default=None, help="model folder (default: "
                         "$UPPNET_MODEL_DIR or the shipped models/uppnet-default)")
-    parser.add_argument("--voxel", type=_positive_float, default=None,
+    parser.add_argument("--voxel", type=positive_float, default=None,
                         help="voxel of the map's units matching the model's (as uppnet-infer)")
     parser.add_argument("--assume-upright", action="store_true",
                         help="do not level the map (its z axis points up)")
-    parser.add_argument("--tile-size", type=_positive_float, default=defaults.tile_size,
+    parser.add_argument("--tile-size", type=positive_float, default=defaults.tile_size,
                         help=f"tile edge in model units (default {defaults.tile_size:g})")
     parser.add_argument("--half-sizes", type=_half_sizes, default=defaults.half_sizes,
                         help="submap half-sizes to store (default "
                              f"{','.join(f'{v:g}' for v in defaults.half_sizes)})")
-    parser.add_argument("--threads", type=_positive_int, default=None,
+    parser.add_argument("--threads", type=positive_int, default=None,
                         help="threads (default: all cores)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser

@@ -56,6 +56,7 @@ from uppnet_runtime.grouping import Grouping, group_points
 from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.map_cache import MapCache, points_sha256
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
+from uppnet_runtime.query import check_usable
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
 from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, QueryPlace, RetrievalConfig,
                                       descriptor_of, map_places, query_place_descriptor,
@@ -225,7 +226,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     model = registrar.config
     geometry = model.geometry
     map_points = np.asarray(map_points, dtype=np.float64)
-    registrar._usable(map_points, "map")
+    check_usable(map_points, registrar.config, "map")
     frame = make_frame(map_points, geometry.voxel, level)
     map_sha = points_sha256(map_points)
     levels = subsample_levels(frame.to_local(map_points).astype(np.float32), geometry.level_voxels)
@@ -305,7 +306,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
         tilings.append({"half_size": float(half_size), "submaps": submaps.num_submaps,
                         "max_members": submaps.max_members})
     meta = {"format": INDEX_FORMAT, "version": INDEX_VERSION,
-            "model_fingerprint": registrar.manifest.fingerprint(),
+            "model_fingerprint": registrar.fingerprint,
             "source_sha256": source_sha256, "points_sha256": map_sha, "scale": float(scale),
             "levelled": bool(level), "voxel": geometry.voxel,
             "origin": np.asarray(frame.origin, dtype=np.float64).tolist(),

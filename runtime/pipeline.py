@@ -1,52 +1,49 @@
-"""The torch-free inference pipeline: an exported UPPNet run with onnxruntime and NumPy.
+"""The inference pipeline: ``Registrar`` runs the method's steps with the learned blocks of an
+exported model (onnxruntime, ``uppnet_runtime.onnx_blocks``) or with any other ``LearnedBlocks``
+(the torch reference, ``uppnet.pipeline``, passes torch's through ``Registrar.from_blocks``):
 
-``Registrar(model_dir).register(map_points, query_points)`` runs the orchestration the torch
-reference (``uppnet.pipeline.register_reference``) runs too, ``uppnet_runtime.registration.
-register_sides``, with ``OnnxSteps``: the learned blocks evaluated by onnxruntime
-(``uppnet_runtime.onnx_blocks.OnnxBlocks``) instead of torch:
+    prepare the query (frame, levelling, pyramid, free-space rays, features)  uppnet_runtime.query
+    rank the submaps (places, an index's retrieval, or the learned proposal)  uppnet_runtime.ranking
+    search the ranked submaps in rounds under one policy                      uppnet_runtime.search
+    each round: match -> pose -> verify -> decide                             uppnet_runtime.rounds
+    the answer: the round the policy picks, in the caller's frames
 
-    pyramid + grouping -> backbone (ONNX) -> submap tiling -> attention (ONNX, every submap,
-    one call each) -> proposal (ONNX) -> per proposed submap: super point scores (ONNX) -> Sinkhorn ->
-    super point matches -> point scores (ONNX) -> Sinkhorn -> point matches -> RANSAC
-    -> the winner and the "registered" decision -> optional point-to-plane ICP (open3d)
-
-The map's PreparedCloud (pyramid, groups, backbone outputs) and its ICP normals do not depend on
-the query: ``index_map`` computes them once as a ``MapCache`` that many queries reuse
-(``register(..., map_cache=cache)``), and that can be saved to a file.
+The map side does not depend on the query: ``index_map`` prepares it once as a ``MapCache``
+(pyramid, groups, backbone outputs, ICP normals, places) that many queries reuse and that can be
+saved; ``build_index`` prepares a city as a map index (``uppnet_runtime.map_index``).
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.errors import UnusableCloud, UppnetError
-from uppnet_runtime.free_space import FreeSpaceCriteria, ScanRays
-from uppnet_runtime.io import UppnetWarning
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.free_space import FreeSpaceCriteria
+from uppnet_runtime.learned_blocks import LearnedBlocks
+from uppnet_runtime.local_frame import LocalFrame, between_frames, make_frame, to_caller_frames
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
-from uppnet_runtime.local_frame import between_frames, make_frame, to_caller_frames
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
 from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval, build_index,
                                       check_writable, load_index)
 from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
-from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.prepared_cloud import prepare_cloud
-from uppnet_runtime.registration import PairRegistration, register_sides
+from uppnet_runtime.query import PreparedQuery, check_usable, prepare_query
+from uppnet_runtime.ranking import SubmapRanking, query_places
+from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals
+from uppnet_runtime.registration import submap_matcher
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
-                                       turned_candidate)
-from uppnet_runtime.retrieval import (AlignedPlaces, PlaceConfig, place_ranks, pose_place_score,
-                                      query_place_descriptor)
-from uppnet_runtime.se3 import make_transform, rotation_about_z
-from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
-from uppnet_runtime.subsample import count_voxels
+from uppnet_runtime.retrieval import PlaceConfig
+from uppnet_runtime.rounds import LearnedRounds, Refiner, RoundInputs, SearchRound, place_rounds
+from uppnet_runtime.search import SearchPolicy, run_search
+from uppnet_runtime.submap_proposal import tile_for_query
+from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.timing import Stopwatch
-from uppnet_runtime.verification import translation_constraint, verify_pair
+from uppnet_runtime.verification import Calibration, translation_constraint
 
 __all__ = ["RegistrationOutcome", "Registrar", "SearchRound", "scale_transform"]
 
@@ -56,30 +53,6 @@ def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
     scaled = np.array(transform, dtype=np.float64)
     scaled[:3, 3] *= factor
     return scaled
-
-
-@dataclass(frozen=True, eq=False)
-class SearchRound:
-    """One round of the adaptive search, decided: the winner among the first ``tried`` ranked
-    submaps after its ICP, and the verification's decision on it.
-
-    tried: submaps matched so far. transformation: (4, 4) float64 query -> map in the caller's
-    frames (refined when the ICP ran). registered / confidence / reason / evidence: as in
-    RegistrationResult. refinement: the ICP's numbers (None: not run). source: where the
-    pose came from: "matching" (RANSAC on the learned correspondences) or "places" (an aligned
-    place's pose, ``uppnet_runtime.place_pose``, tried when no learned round registered).
-    """
-
-    tried: int
-    transformation: np.ndarray
-    registered: bool
-    confidence: float | None
-    reason: str
-    evidence: dict
-    refinement: IcpReport | None = None
-    coarse_transformation: np.ndarray | None = None
-    local_transformation: np.ndarray | None = None
-    source: str = "matching"
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,28 +111,52 @@ class Registrar:
     """
 
     def __init__(self, model_dir: str | Path, threads: int | None = None,
-                 icp: IcpCriteria = IcpCriteria(), search: SearchCriteria = SearchCriteria(),
+                 icp: IcpCriteria = IcpCriteria(), search: SearchPolicy = SearchPolicy(),
                  criteria: MatchingCriteria = MatchingCriteria(),
                  matching: dict | None = None,
                  free_space: FreeSpaceCriteria | None = FreeSpaceCriteria(),
                  places: PlaceConfig | None = PlaceConfig()):
-        self.manifest: Manifest = load_model_dir(model_dir)
-        self.threads = default_threads() if threads is None else threads
-        self.blocks = OnnxBlocks(self.manifest, threads=self.threads)
-        self.icp = icp
-        self.search = search
-        self.criteria = criteria.with_workers(self.threads)
-        self.free_space = free_space
-        self.places = places
-        self._config = self.manifest.config
+        self.manifest: Manifest | None = load_model_dir(model_dir)
+        threads = default_threads() if threads is None else threads
+        self._configure(self.manifest.config, OnnxBlocks(self.manifest, threads=threads),
+                        self.manifest.calibration, self.manifest.fingerprint(), threads, icp,
+                        search, criteria, matching, free_space, places)
+
+    @classmethod
+    def from_blocks(cls, config: ModelConfig, blocks: LearnedBlocks,
+                    calibration: Calibration | None = None, fingerprint: str = "",
+                    threads: int = 1, **settings) -> "Registrar":
+        """A Registrar whose learned blocks are ``blocks`` (e.g. torch's) under ``config``, with
+        no model folder; ``settings``: the constructor's icp, search, criteria, matching,
+        free_space and places."""
+        registrar = cls.__new__(cls)
+        registrar.manifest = None
+        defaults = {"icp": IcpCriteria(), "search": SearchPolicy(), "criteria": MatchingCriteria(),
+                    "matching": None, "free_space": FreeSpaceCriteria(), "places": PlaceConfig()}
+        unknown = sorted(set(settings) - set(defaults))
+        if unknown:
+            raise UppnetError(f"Registrar.from_blocks: unknown settings {unknown}")
+        defaults.update(settings)
+        registrar._configure(config, blocks, calibration, fingerprint, threads, **defaults)
+        return registrar
+
+    def _configure(self, config: ModelConfig, blocks: LearnedBlocks,
+                   calibration: Calibration | None, fingerprint: str, threads: int,
+                   icp: IcpCriteria, search: SearchPolicy, criteria: MatchingCriteria,
+                   matching: dict | None, free_space: FreeSpaceCriteria | None,
+                   places: PlaceConfig | None) -> None:
+        self.blocks, self.calibration, self.fingerprint = blocks, calibration, fingerprint
+        self.threads, self.icp, self.search = threads, icp, search
+        self.criteria = criteria.with_workers(threads)
+        self.free_space, self.places = free_space, places
+        self._config = config
         if matching:
-            known = set(self._config.matching.__dataclass_fields__)
+            known = set(config.matching.__dataclass_fields__)
             unknown = sorted(set(matching) - known)
             if unknown:
                 raise UppnetError(f"Registrar: unknown matching fields {unknown} (known: "
                                   f"{', '.join(sorted(known))})")
-            self._config = self._config.replace(**matching)
-        self._fingerprint = self.manifest.fingerprint()
+            self._config = config.replace(**matching)
 
     @property
     def config(self) -> ModelConfig:
@@ -167,8 +164,9 @@ class Registrar:
         return self._config
 
     @property
-    def model_dir(self) -> Path:
-        return self.manifest.model_dir
+    def model_dir(self) -> Path | None:
+        """The model folder (None for a Registrar made ``from_blocks``)."""
+        return None if self.manifest is None else self.manifest.model_dir
 
     # the map side ----------------------------------------------------------------------------
     def index_map(self, map_points: np.ndarray, with_normals: bool = True,
@@ -181,26 +179,18 @@ class Registrar:
         a file builds them on its first query.
         """
         map_points = np.asarray(map_points, dtype=np.float64)
-        self._usable(map_points, "map")
+        check_usable(map_points, self.config, "map")
         frame = make_frame(map_points, self.config.geometry.voxel, level)
         local = frame.to_local(map_points).astype(np.float32)
         cloud = prepare_cloud(local, self.config, self.blocks.backbone, workers=self.threads)
         normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
             else np.zeros((0, 3), dtype=np.float32)
-        cache = MapCache(cloud=cloud, normals=normals, model_fingerprint=self._fingerprint,
+        cache = MapCache(cloud=cloud, normals=normals, model_fingerprint=self.fingerprint,
                          points_sha256=points_sha256(map_points), frame=frame, levelled=level,
                          voxel=self.config.geometry.voxel)
         if self._measures_places:
             cache.places(self.places or PlaceConfig())   # query-independent: the map's side
         return cache
-
-    def _usable(self, points: np.ndarray, which: str) -> None:
-        """UnusableCloud when the voxel grid leaves fewer than ``pose.min_points`` of (N, 3)."""
-        geometry, least = self.config.geometry, self.config.pose.min_points
-        occupied = count_voxels(points, geometry.voxel)
-        if occupied < least:
-            raise UnusableCloud(f"{which}: {occupied} points after the {geometry.voxel:g} voxel "
-                                f"grid (at least {least} needed)", which)
 
     def cached_map_index(self, map_file: str | Path, cache_file: str | Path,
                          scale: float = 1.0, level: bool = True) -> MapCache:
@@ -222,7 +212,7 @@ class Registrar:
                 detail = str(exc).removeprefix(f"{cache_file}: ")
                 raise UppnetError(f"exists and is not a usable map cache ({detail}); not "
                                   "overwriting it", cache_file) from None
-            if cache.model_fingerprint == self._fingerprint and \
+            if cache.model_fingerprint == self.fingerprint and \
                     cache.source_sha256 == source_sha256 and cache.scale == float(scale) and \
                     cache.levelled == bool(level):
                 return cache
@@ -255,334 +245,197 @@ class Registrar:
         given, from that file's bytes) with this scale and levelling; one line naming the
         index otherwise."""
         index = load_index(index_path)
-        index.check_matches(self._fingerprint,
+        index.check_matches(self.fingerprint,
                             None if map_file is None else sha256_file(Path(map_file)),
                             scale, level)
         return index
 
     def _map_side(self, map_points: np.ndarray | None, map_cache: MapCache | None,
-                  need_normals: bool, level: bool) -> MapCache:
+                  map_index: MapIndex | None, need_normals: bool, level: bool,
+                  policy: SearchPolicy) -> tuple[MapCache | None, LocalFrame]:
+        """(the map cache, None with an index; the map's local frame), checked against this
+        model and, when both are given, against ``map_points``."""
+        if map_index is not None:
+            if map_index.model_fingerprint != self.fingerprint:
+                raise UppnetError("map index was built by another model", map_index.path)
+            if not policy.use_submaps:
+                raise UppnetError("register: a map index always proposes submaps "
+                                  "(use_submaps=False needs the map itself)")
+            return None, map_index.frame
         if map_cache is None:
             if map_points is None:
-                raise UppnetError("register: give map_points or a map_cache")
-            return self.index_map(map_points, with_normals=need_normals, level=level)
-        if map_cache.model_fingerprint != self._fingerprint:
+                raise UppnetError("register: give map_points, a map_cache or a map_index")
+            map_cache = self.index_map(map_points, with_normals=need_normals, level=level)
+        elif map_cache.model_fingerprint != self.fingerprint:
             raise UppnetError("register: the map cache was computed by another model")
-        if map_points is not None and map_cache.points_sha256 != points_sha256(map_points):
+        elif map_points is not None and map_cache.points_sha256 != points_sha256(map_points):
             raise UppnetError("register: the map cache was built from other map points")
-        return map_cache
+        return map_cache, map_cache.frame
 
     # registration -------------------------------------------------------------------------------
-    def register(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
-                 seed: int = 0, topk: int | None = None, use_submaps: bool = True,
-                 use_structured: bool = True, refine: bool = True,
-                 map_cache: MapCache | None = None, min_confidence: float | None = None,
-                 level: bool = True, gravity: np.ndarray | None = None,
-                 search: SearchCriteria | None = None, map_index: MapIndex | None = None,
-                 retrieval_topn: int | None = None,
-                 sensor_origin=(0.0, 0.0, 0.0)) -> RegistrationResult:
-        """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) (or a MapCache).
-
-        Args as ``uppnet.pipeline.register_reference``, plus ``refine`` (the final ICP, applied
-        when the pair is registered) and ``map_cache`` (the map's precomputed side; then
-        map_points may be None, and when given must be the points the cache was built from);
-        ``map_index`` / ``retrieval_topn`` / ``sensor_origin`` as ``register_detailed``.
-
-        Returns:
-            RegistrationResult (transformation maps query -> map). Timings (s) per stage:
-            "map_index" (the map's pyramid, grouping, backbone and normals; ~0 with a cache),
-            then the reference's stages for the query side ("pyramid", "backbone", "submaps",
-            "attention", "proposal", "super_matching", "point_matching", "ransac"), "refine"
-            when the ICP ran, and "total".
-        """
-        return self.register_detailed(map_points, query_points, seed=seed, topk=topk,
-                                      use_submaps=use_submaps, use_structured=use_structured,
-                                      refine=refine, map_cache=map_cache,
-                                      min_confidence=min_confidence, level=level,
-                                      gravity=gravity, search=search, map_index=map_index,
-                                      retrieval_topn=retrieval_topn,
-                                      sensor_origin=sensor_origin).result
+    def register(self, map_points: np.ndarray | None, query_points: np.ndarray,
+                 **options) -> RegistrationResult:
+        """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3), a ``map_cache`` or a
+        ``map_index``; the options are ``register_detailed``'s. Returns the RegistrationResult
+        (transformation maps query -> map; timings per stage, "map_index" ~0 with a cache)."""
+        return self.register_detailed(map_points, query_points, **options).result
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
-                          seed: int = 0, topk: int | None = None, use_submaps: bool = True,
-                          use_structured: bool = True, refine: bool = True,
-                          map_cache: MapCache | None = None,
+                          map_cache: MapCache | None = None, map_index: MapIndex | None = None,
+                          search: SearchPolicy | None = None, refine: bool = True,
                           min_confidence: float | None = None, level: bool = True,
-                          gravity: np.ndarray | None = None,
-                          search: SearchCriteria | None = None, map_index: MapIndex | None = None,
-                          retrieval_topn: int | None = None,
-                          sensor_origin=(0.0, 0.0, 0.0)) -> RegistrationOutcome:
-        """``register`` that also returns the coarse transform and the ICP's numbers.
+                          gravity: np.ndarray | None = None, sensor_origin=(0.0, 0.0, 0.0),
+                          retrieval_topn: int | None = None, **search_changes
+                          ) -> RegistrationOutcome:
+        """The method's steps: prepare the query -> rank the submaps -> the search's rounds
+        (match -> pose -> verify -> decide) -> the answer (docs/architecture.md).
 
-        Both clouds run in float32 local frames (``uppnet_runtime.local_frame``) around float64
-        origins, levelled by their dominant plane (``level``; the query by ``gravity``, a (3,)
-        vector pointing down in query coordinates, when given); the answer is in the caller's
-        frames. ``sensor_origin``: where the scanner stood, (3,) in query coordinates (a LiDAR
-        scan's origin; None: unknown, e.g. a cloud merged from several scans), for the
-        verification's free-space evidence. ``min_confidence`` overrides the calibration's threshold. Without ``topk`` the
-        ranked submaps are searched adaptively (``search``, None: the Registrar's): each round's
-        winner is refined and verified, and the search stops at the first registered answer whose
-        confidence reaches ``search.stop_confidence``; the answer is the registered round of
-        highest confidence (``SearchCriteria.answer``). When no round registers, the place
-        ranking's best aligned places (``PlaceConfig.pose_hypotheses``) are tried as poses
-        (``_place_round``: rounds of source "places").
-
-        ``map_index`` (uppnet_runtime.map_index; then map_points and map_cache stay None): the
-        query's descriptor retrieves ``retrieval_topn`` submaps of the index (None: the index's
-        setting), the map is cut to them, and the proposal and everything after run on the cut
-        (stage "retrieval" in the timings).
+        The map side: ``map_points`` (prepared here), ``map_cache`` (prepared once, see
+        ``index_map``; map_points, when given, must be its points) or ``map_index`` (its
+        retrieval keeps ``retrieval_topn`` submaps, None: the index's setting). The query:
+        levelled by its dominant plane (``level``) or by ``gravity`` ((3,), pointing down in
+        query coordinates); ``sensor_origin`` (3,) where the scanner stood (None: unknown).
+        ``search``: the SearchPolicy (None: the Registrar's), changed by ``search_changes``
+        (``seed``, ``topk``, ``use_submaps``, ``use_structured``, ...). ``refine``: the final
+        ICP. ``min_confidence`` overrides the calibration's threshold.
 
         Raises:
             UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
-            UppnetError: an index of another model, or an index with ``use_submaps=False``.
+            UppnetError: a map cache or index of another model, an index without submaps.
         """
-        config, stopwatch = self.config, Stopwatch()
+        stopwatch = Stopwatch()
+        policy = (self.search if search is None else search).replace(**search_changes)
         with stopwatch.stage("map_index"):
-            if map_index is None:
-                map_cache = self._map_side(map_points, map_cache, need_normals=refine,
-                                           level=level)
-                map_frame = map_cache.frame
-            else:
-                if map_index.model_fingerprint != self._fingerprint:
-                    raise UppnetError("map index was built by another model", map_index.path)
-                if not use_submaps:
-                    raise UppnetError("register: a map index always proposes submaps "
-                                      "(use_submaps=False needs the map itself)")
-                map_frame = map_index.frame
-        query64 = np.asarray(query_points, dtype=np.float64)
-        self._usable(query64, "query")
-        with stopwatch.stage("level"):
-            query_frame = make_frame(query64, config.geometry.voxel, level, gravity)
-        with stopwatch.stage("pyramid"):
-            query_local = query_frame.to_local(query64)
-            query_cloud = prepare_cloud(query_local.astype(np.float32), config,
-                                        workers=self.threads)
-        rays = None
-        if sensor_origin is not None and self.free_space is not None:
-            with stopwatch.stage("verify"):
-                rays = ScanRays.build(query_local, query_frame.to_local(
-                    np.asarray(sensor_origin, np.float64).reshape(1, 3))[0],
-                    config.geometry.voxel, self.free_space)
-            if rays is None:
-                warnings.warn(f"sensor origin {np.round(sensor_origin, 3).tolist()} lies outside "
-                              "the scan's x-y extent: the free-space check is skipped "
-                              "(--sensor-origin)", UppnetWarning, stacklevel=2)
-        frames = (map_frame, query_frame)
-        with stopwatch.stage("verify"):          # the geometry check before any matching
-            constraint, weakest = translation_constraint(
-                map_normals(query_cloud.points, config, self.icp))
-        if constraint < config.pose.min_constraint:
-            reason = (f"not registered: the scan's geometry cannot fix the pose (translation along "
-                      f"{np.round(weakest, 2).tolist()} unconstrained: {constraint:.3f} < "
-                      f"min_constraint {config.pose.min_constraint})")
-            return _unregistered(reason, frames, stopwatch)
+            map_cache, map_frame = self._map_side(map_points, map_cache, map_index, refine,
+                                                  level, policy)
+        query = prepare_query(query_points, self.config, level=level, gravity=gravity,
+                              sensor_origin=sensor_origin, free_space=self.free_space,
+                              workers=self.threads, stopwatch=stopwatch)
+        frames = (map_frame, query.frame)
+        refusal = self._degenerate(query, stopwatch)
+        if refusal is not None:
+            return _unregistered(refusal, frames, stopwatch)
         with stopwatch.stage("backbone"):
-            query_cloud = query_cloud.with_features(self.blocks.backbone)
-        retrieval, submaps, ranked = None, None, None
+            query = query.with_features(self.blocks.backbone)
+        ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch)
+        inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
+                                    stopwatch)
+        matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
+                                       self.config, policy, submaps=ranking.submaps,
+                                       ranked=ranking.ranked, criteria=self.criteria,
+                                       stopwatch=stopwatch)
+        learned = LearnedRounds(inputs, matcher, ends)
+        places = place_rounds(inputs, learned, ranking.places) \
+            if self._has_place_rounds(ranking, refine) else ()
+        rounds, best = run_search(policy, learned, places)
+        return _outcome(rounds, best, ranking.retrieval, frames, stopwatch)
+
+    def prepare_query(self, query_points: np.ndarray, *, level: bool = True,
+                      gravity: np.ndarray | None = None, sensor_origin=(0.0, 0.0, 0.0),
+                      stopwatch: Stopwatch | None = None) -> PreparedQuery:
+        """The PreparedQuery of (Q, 3) ``query_points`` with its features, as ``register``
+        prepares it (``uppnet_runtime.query.prepare_query``)."""
+        query = prepare_query(query_points, self.config, level=level, gravity=gravity,
+                              sensor_origin=sensor_origin, free_space=self.free_space,
+                              workers=self.threads, stopwatch=stopwatch)
+        return query.with_features(self.blocks.backbone)
+
+    def _degenerate(self, query: PreparedQuery, stopwatch: Stopwatch) -> str | None:
+        """The refusal when the scan's geometry cannot fix the pose (the translation along its
+        weakest direction is unconstrained), else None; checked before any matching."""
+        config = self.config
+        with stopwatch.stage("verify"):
+            constraint, weakest = translation_constraint(
+                map_normals(query.points, config, self.icp))
+        if constraint >= config.pose.min_constraint:
+            return None
+        return (f"not registered: the scan's geometry cannot fix the pose (translation along "
+                f"{np.round(weakest, 2).tolist()} unconstrained: {constraint:.3f} < "
+                f"min_constraint {config.pose.min_constraint})")
+
+    def rank(self, map_cache: MapCache | None, map_index: MapIndex | None,
+             query: PreparedQuery, policy: SearchPolicy = SearchPolicy(),
+             retrieval_topn: int | None = None,
+             stopwatch: Stopwatch | None = None) -> SubmapRanking:
+        """The submaps the query is matched against and their order: with an index, the
+        retrieved ones (stage "retrieval") in the retrieval's order; else the map cache's
+        tiling at the query's extent, by the place ranking (``places``; stage "places"), or
+        left to the learned proposal (``places`` None, or no submaps)."""
+        stopwatch = Stopwatch() if stopwatch is None else stopwatch
+        retrieval = submaps = ranked = None
         if map_index is not None:
             with stopwatch.stage("retrieval"):
-                retrieval = map_index.retrieve(query_cloud.computed.super_features,
-                                               query_cloud.points,
-                                               config.matching.submap_extent_quantile,
-                                               retrieval_topn, sensor_xy=_sensor_xy(
-                                                   query_frame, query_cloud.points))
+                retrieval = map_index.retrieve(query.cloud.computed.super_features, query.points,
+                                               self.config.matching.submap_extent_quantile,
+                                               retrieval_topn, sensor_xy=query.sensor_xy)
                 local = map_index.local_map(retrieval)
             map_cache, submaps = local.cache, local.submaps
             if self.places is not None:
                 ranked = -np.asarray(retrieval.similarities, dtype=np.float64)
-        place_score, aligned = None, None
+        places = None
         if self._measures_places:
             with stopwatch.stage("places"):
-                place_config = (self.places or PlaceConfig()) if map_index is None \
+                config = (self.places or PlaceConfig()) if map_index is None \
                     else map_index.config.places
-                map_places = map_cache.places(place_config) if map_index is None \
-                    else map_index.places
-                query_place = retrieval.query_place if retrieval is not None else None
-                if query_place is None:              # no index, or retrieval by features
-                    query_place = query_place_descriptor(
-                        query_cloud.points, _sensor_xy(query_frame, query_cloud.points),
-                        place_config)
-                if map_index is None and self.places is not None and use_submaps:
-                    submaps = tile_for_query(map_cache.cloud, query_cloud, config.matching)
-                    aligned = map_places.best_aligned(query_place, place_config)
-                    ranked = place_ranks(map_places, query_place, submaps,
-                                         map_cache.cloud.super_points, place_config, aligned)
+                places = query_places(
+                    map_cache.places(config) if map_index is None else map_index.places,
+                    query.points, query.sensor_xy, config,
+                    None if retrieval is None else retrieval.query_place)
+                if map_index is None and self.places is not None and policy.use_submaps:
+                    submaps = tile_for_query(map_cache.cloud, query.cloud, self.config.matching)
+                    places, ranked = places.rank(submaps, map_cache.cloud.super_points)
+        return SubmapRanking(map_cache=map_cache, submaps=submaps, ranked=ranked,
+                             retrieval=retrieval, places=places)
 
-            def place_score(transformation: np.ndarray) -> float:
-                return pose_place_score(map_places, query_place, transformation, place_config)
-        search = self.search if search is None else search
-        rounds: list[SearchRound] = []
-        decided: list[PairRegistration] = []
-        refined: dict[int, IcpReport] = {}
-
-        def settle(pair: PairRegistration) -> bool:
-            rounds.append(self._decide_round(map_cache, query_cloud, pair, frames, refine,
-                                             refined, min_confidence, stopwatch, rays,
-                                             place_score))
-            decided.append(pair)
-            return search.stops(rounds[-1].registered, rounds[-1].confidence)
-
-        pair = register_sides(self.blocks, map_cache.cloud, query_cloud, config, seed=seed,
-                              topk=topk, use_submaps=use_submaps, use_structured=use_structured,
-                              stopwatch=stopwatch, caller="register", criteria=self.criteria,
-                              search=search, settled=settle, submaps=submaps, ranked=ranked)
-        if not rounds or rounds[-1].tried != len(pair.candidates):
-            settle(pair)
-        # the place poses when no learned round registered; always when the search reports
-        # every round (calibration: the replay decides which rounds the runtime would reach)
-        if self.places is not None and place_config.pose_hypotheses and topk is None \
-                and use_submaps and refine and (not any(r.registered for r in rounds)
-                                                or not search.stop_when_registered):
-            with stopwatch.stage("places"):
-                if aligned is None:
-                    aligned = map_places.best_aligned(query_place, place_config)
-            for rank in range(min(place_config.pose_hypotheses, aligned.scores.size)):
-                place_round, place_pair = self._place_round(
-                    map_cache, query_cloud, query_local, pair, aligned, rank, query_place,
-                    place_config, frames, min_confidence, stopwatch, rays, place_score, seed)
-                rounds.append(place_round)
-                decided.append(place_pair)
-                if search.stops(place_round.registered, place_round.confidence):
-                    break
-        # a refused place pose never answers: the user sees the learned search's last word
-        answerable = [i for i, r in enumerate(rounds) if r.registered or r.source == "matching"]
-        best = answerable[search.answer([(rounds[i].registered, rounds[i].confidence)
-                                         for i in answerable])]
-        answer, pair = rounds[best], decided[best]
-        result = pair.result(stopwatch.finish(), transformation=answer.local_transformation)
-        result = replace(result, registered=answer.registered, reason=answer.reason,
-                         confidence=answer.confidence, evidence=answer.evidence)
-        if retrieval is not None:
-            result = replace(result, submap_index=int(retrieval.retrieved[result.submap_index]))
-        return RegistrationOutcome(result=to_caller_frames(result, *frames),
-                                   coarse_transformation=answer.coarse_transformation,
-                                   refinement=answer.refinement, rounds=tuple(rounds),
-                                   retrieval=retrieval, source=answer.source)
-
-    def place_ranking(self, map_cache: MapCache, query_points: np.ndarray, query_frame,
-                      submaps) -> np.ndarray | None:
-        """(S,) float64 ranks of the submaps (smaller first) by their place match with the
-        query (level-0 points (Q, 3) of its levelled ``query_frame``), or None when the place
-        ranking is off or finds no place in any submap (no open ground in the map: the learned
-        proposal ranks them instead)."""
+    def place_ranking(self, map_cache: MapCache, query: PreparedQuery,
+                      submaps: Submaps) -> np.ndarray | None:
+        """(S,) float64 ranks of ``submaps`` (smaller first) by their place match with the
+        query, as ``rank`` orders them; None when the place ranking is off."""
         if self.places is None:
             return None
-        query = query_place_descriptor(query_points, _sensor_xy(query_frame, query_points),
-                                       self.places)
-        return place_ranks(map_cache.places(self.places), query, submaps,
-                           map_cache.cloud.super_points, self.places)
+        places = query_places(map_cache.places(self.places), query.points, query.sensor_xy,
+                              self.places)
+        return places.rank(submaps, map_cache.cloud.super_points)[1]
+
+    def _round_inputs(self, ranking: SubmapRanking, query: PreparedQuery, frames: tuple,
+                      policy: SearchPolicy, refine: bool, min_confidence: float | None,
+                      stopwatch: Stopwatch) -> RoundInputs:
+        map_cache = ranking.map_cache
+        refiner = Refiner(map_cache, query.points, self.config, self.icp) if refine else None
+        return RoundInputs(blocks=self.blocks, config=self.config, criteria=self.criteria,
+                           map_cache=map_cache, query=query, frames=frames, refiner=refiner,
+                           calibration=self.calibration, min_confidence=min_confidence,
+                           places=ranking.places, policy=policy, stopwatch=stopwatch,
+                           threads=self.threads)
+
+    def _has_place_rounds(self, ranking: SubmapRanking, refine: bool) -> bool:
+        """Whether this search may end in place rounds (the policy decides whether they run):
+        the place ranking is on, its config asks for pose hypotheses, and the ICP is on."""
+        return self.places is not None and ranking.places is not None and refine \
+            and ranking.places.config.pose_hypotheses > 0
 
     @property
     def _measures_places(self) -> bool:
         """Whether a query measures the places: for the ranking, or for the pose's place score
         when the calibration weighs it (the evidence records it whenever the ranking is on)."""
-        calibration = self.manifest.calibration
+        calibration = self.calibration
         return self.places is not None or (calibration is not None
                                            and calibration.uses_place_score)
 
-    def _decide_round(self, map_cache: MapCache, query_cloud, pair: PairRegistration,
-                      frames: tuple, refine: bool, refined: dict, min_confidence: float | None,
-                      stopwatch: Stopwatch, rays: ScanRays | None = None,
-                      place_score=None) -> SearchRound:
-        """The winner of ``pair`` refined (once per winning submap, kept in ``refined``) and
-        verified: one SearchRound."""
-        chosen = pair.chosen
-        coarse = np.asarray(chosen.ransac.transformation, dtype=np.float64)
-        transformation, report = coarse, None
-        if refine and chosen.ransac.inlier_count >= 3:
-            if chosen.submap_index not in refined:
-                with stopwatch.stage("refine"):
-                    refined[chosen.submap_index] = self._refine(map_cache, query_cloud, coarse)
-            report = refined[chosen.submap_index]
-            transformation = report.transformation
-        with stopwatch.stage("verify"):
-            registered, confidence, reason, evidence = verify_pair(
-                map_cache.verifier, query_cloud.points, pair, transformation,
-                self.manifest.calibration, self.config.pose, min_confidence, rays, place_score)
-        return SearchRound(tried=len(pair.candidates),
-                           transformation=between_frames(transformation, *frames),
-                           registered=registered, confidence=confidence, reason=reason,
-                           evidence=evidence, refinement=report,
-                           coarse_transformation=between_frames(coarse, *frames),
-                           local_transformation=transformation)
 
-    def _place_round(self, map_cache: MapCache, query_cloud, query_local: np.ndarray,
-                     pair: PairRegistration, aligned: AlignedPlaces, rank: int, query_place,
-                     place_config: PlaceConfig, frames: tuple, min_confidence: float | None,
-                     stopwatch: Stopwatch, rays: ScanRays | None, place_score, seed: int
-                     ) -> tuple[SearchRound, PairRegistration]:
-        """The aligned place ``rank`` as one more round (``uppnet_runtime.place_pose``).
-
-        The ``pose_submaps`` submaps under the place's pose are matched again with the query
-        (its local points (Q, 3), ``query_local``) turned to the place's yaw. Two kinds of
-        hypotheses are refined: the place's own pose (a wide ICP, then the final one) and each
-        turned match's RANSAC pose (the final ICP); each counts the learned correspondences, of
-        every submap tried either way, that it explains, and the best supported is verified like
-        a learned round. Returns the round and its PairRegistration (chosen: that hypothesis).
-        """
-        config, threshold = self.config, self.config.pose.ransac_threshold
-        candidates = list(pair.candidates)
-        if place_config.pose_submaps:
-            turn = make_transform(rotation_about_z(float(aligned.yaws[rank])), np.zeros(3))
-            with stopwatch.stage("backbone"):
-                turned = prepare_cloud((query_local @ turn[:3, :3].T).astype(np.float32), config,
-                                       self.blocks.backbone, workers=self.threads)
-            ranks = place_submap_ranks(aligned, rank, query_place, pair.submaps,
-                                       map_cache.cloud.super_points, place_config)
-            rematched = register_sides(self.blocks, map_cache.cloud, turned, config, seed=seed,
-                                       topk=min(place_config.pose_submaps,
-                                                pair.submaps.num_submaps),
-                                       stopwatch=stopwatch, criteria=self.criteria,
-                                       submaps=pair.submaps, ranked=ranks)
-            candidates += [turned_candidate(c, turn) for c in rematched.candidates]
-        with stopwatch.stage("refine"):
-            coarse = place_pose(aligned, rank, query_place, map_cache.cloud.points,
-                                query_cloud.points, place_config.pose_height_radius)
-            wide = self._refine(map_cache, query_cloud, coarse,
-                                replace(self.icp, distance_voxels=place_config.pose_reach_voxels))
-            hypotheses = [(coarse, self._refine(map_cache, query_cloud, wide.transformation))]
-            for candidate in candidates[len(pair.candidates):]:
-                if candidate.ransac.inlier_count >= 3:
-                    start = np.asarray(candidate.ransac.transformation, dtype=np.float64)
-                    hypotheses.append((start, self._refine(map_cache, query_cloud, start)))
-        supported = [supported_candidate(candidates, report.transformation, threshold)
-                     for _, report in hypotheses]
-        best = max(range(len(hypotheses)), key=lambda i: (supported[i].ransac.inlier_count, -i))
-        (coarse, report), candidate = hypotheses[best], supported[best]
-        transformation = report.transformation
-        place_pair = replace(pair, chosen=candidate, candidates=tuple(candidates) + (candidate,))
-        with stopwatch.stage("verify"):
-            registered, confidence, reason, evidence = verify_pair(
-                map_cache.verifier, query_cloud.points, place_pair, transformation,
-                self.manifest.calibration, config.pose, min_confidence, rays, place_score)
-        reason = f"{reason}; pose from the top-down place match (rank {rank + 1})"
-        place_pair = replace(place_pair, registered=registered, reason=reason)
-        return SearchRound(tried=len(pair.candidates),
-                           transformation=between_frames(transformation, *frames),
-                           registered=registered, confidence=confidence, reason=reason,
-                           evidence=evidence, refinement=report,
-                           coarse_transformation=between_frames(coarse, *frames),
-                           local_transformation=transformation, source="places"), place_pair
-
-    def _refine(self, map_cache: MapCache, query_cloud, coarse: np.ndarray,
-                icp: IcpCriteria | None = None) -> IcpReport:
-        icp = self.icp if icp is None else icp
-        map_cloud = map_cache.cloud
-        normals = map_cache.normals if map_cache.normals.shape[0] == map_cloud.points.shape[0] \
-            else map_normals(map_cloud.points, self.config, self.icp)
-        return refine_point_to_plane(query_cloud.points, map_cloud.points, normals, coarse,
-                                     self.config, icp, map_cache.verifier.tree)
-
-
-def _sensor_xy(frame, local_points: np.ndarray) -> np.ndarray:
-    """Where the scanner stood, in the query's local frame: the caller's origin (a LiDAR scan's
-    sensor) when it lies inside the points' x-y bounding box, else that box's centre (2,)."""
-    origin = frame.to_local(np.zeros((1, 3)))[0, :2]
-    xy = np.asarray(local_points[:, :2], dtype=np.float64)
-    low, high = xy.min(axis=0), xy.max(axis=0)
-    if np.all(origin >= low) and np.all(origin <= high):
-        return origin
-    return 0.5 * (low + high)
+def _outcome(rounds: list[SearchRound], best: int, retrieval: Retrieval | None, frames: tuple,
+             stopwatch: Stopwatch) -> RegistrationOutcome:
+    """The RegistrationOutcome of the decided ``rounds`` answered by round ``best``."""
+    answer = rounds[best]
+    result = answer.pair.result(stopwatch.finish(), transformation=answer.local_transformation)
+    result = replace(result, registered=answer.registered, reason=answer.reason,
+                     confidence=answer.confidence, evidence=answer.evidence)
+    if retrieval is not None:
+        result = replace(result, submap_index=int(retrieval.retrieved[result.submap_index]))
+    return RegistrationOutcome(result=to_caller_frames(result, *frames),
+                               coarse_transformation=answer.coarse_transformation,
+                               refinement=answer.refinement, rounds=tuple(rounds),
+                               retrieval=retrieval, source=answer.source)
 
 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:

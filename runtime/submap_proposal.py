@@ -1,7 +1,7 @@
-"""Submap proposal (paper Sec. 3.3; docs/design.md stage 4-6): tile the map around super points
-at the query's extent, attend the query with every submap, rank the submaps by descriptor
-distance and keep the best ``topk`` (fixed mode) or a ranked budget that the adaptive search
-(``SearchCriteria``) tries in rounds until the answer is registered.
+"""Submap proposal (paper Sec. 3.3; docs/design.md stages 4-6): tile the map around super points
+at the query's extent, attend the query with the submaps, and rank the submaps by descriptor
+distance (the learned proposal) or by a ranking made outside the network (``ranked_proposal``);
+the search (``uppnet_runtime.search``) decides how many of the ranked submaps are matched.
 """
 
 from __future__ import annotations
@@ -31,85 +31,6 @@ class Proposal:
     submap_tokens: np.ndarray
     distances: np.ndarray
     proposed: np.ndarray
-
-
-@dataclass(frozen=True)
-class SearchCriteria:
-    """The adaptive search over the ranked submaps (issue 11): match the ``first`` best, decide,
-    and while the answer is not registered match the next ``step`` until ``max_submaps`` were
-    tried. The winner is always chosen among every submap tried so far.
-
-    first: submaps in the first round (None: the model's ``submap_topk``, 3). The default 1
-    suits the place ranking (``uppnet_runtime.retrieval``), whose first submap holds at least
-    half the best overlap for 96-100% of the held-out and val queries: on 12 simulated
-    range-300 test pairs (map cached, 2 threads, the calibration of the 3-submap rounds) every
-    pose was right either way and the median query took 0.62 s instead of 1.05 s. step:
-    submaps per later round. max_submaps: the budget (at most this many submaps per query).
-    stop_when_registered: False tries the whole budget and only reports each round's decision
-    (calibration needs every round's evidence).
-    stop_confidence: a registered round ends the search only with at least this confidence; one
-    registered below it is kept while the search goes on, and the answer is the registered round
-    of highest confidence (``answer``). In a world of repeated blocks the first submaps can hold
-    a look-alike place that clears the acceptance threshold (0.75 and 0.92 on two grid pairs
-    whose right place, found in later submaps, scored 1.00 and 0.95). None: stop at the first
-    registered round. A decision without a confidence (uncalibrated) stops when registered.
-    """
-
-    first: int | None = 1
-    step: int = 3
-    max_submaps: int = 9
-    stop_when_registered: bool = True
-    stop_confidence: float | None = 0.95
-
-    def __post_init__(self) -> None:
-        for name in ("step", "max_submaps") + (("first",) if self.first is not None else ()):
-            if int(getattr(self, name)) < 1:
-                raise UppnetError(f"SearchCriteria: {name} must be >= 1, got "
-                                  f"{getattr(self, name)}")
-        if self.stop_confidence is not None and not 0.0 <= float(self.stop_confidence) <= 1.0:
-            raise UppnetError(f"SearchCriteria: stop_confidence must lie in [0, 1], got "
-                              f"{self.stop_confidence}")
-
-    def stops(self, registered: bool, confidence: float | None) -> bool:
-        """Whether a round decided (registered, confidence) ends the search."""
-        if not registered:
-            return False
-        return confidence is None or self.stop_confidence is None \
-            or confidence >= self.stop_confidence
-
-    @staticmethod
-    def answer(decisions: list[tuple[bool, float | None]]) -> int:
-        """The index of the round that answers among the (registered, confidence) decisions so
-        far: the registered one of highest confidence (the earliest among equals; a missing
-        confidence counts as 0), else the last."""
-        registered = [i for i, (ok, _) in enumerate(decisions) if ok]
-        if not registered:
-            return len(decisions) - 1
-        return max(registered, key=lambda i: (decisions[i][1] or 0.0, -i))
-
-    def rounds(self, available: int, default_first: int) -> list[int]:
-        """The cumulative number of submaps tried after each round, e.g. [3, 6, 9] for
-        first 3, step 3, budget 9 (never more than ``available``)."""
-        budget = min(int(self.max_submaps), int(available))
-        first = min(int(default_first if self.first is None else self.first), budget)
-        ends = [first]
-        while ends[-1] < budget:
-            ends.append(min(ends[-1] + int(self.step), budget))
-        return ends
-
-
-def proposal_count(num_submaps: int, matching: MatchingConfig, topk: int | None,
-                   use_submaps: bool, caller: str) -> int:
-    """How many proposed submaps to try: every one without proposal, else min(topk, S).
-
-    Raises:
-        UppnetError: topk < 1.
-    """
-    if topk is not None and int(topk) < 1:
-        raise UppnetError(f"{caller}: topk must be >= 1, got {topk}")
-    if not use_submaps:
-        return num_submaps
-    return min(int(matching.submap_topk if topk is None else topk), num_submaps)
 
 
 class SubmapAttention:

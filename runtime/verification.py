@@ -366,13 +366,13 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
                 calibration: Calibration | None, pose,
                 min_confidence: float | None = None,
                 rays: ScanRays | None = None,
-                place_score=None) -> tuple[bool, float | None, str, dict]:
+                places=None) -> tuple[bool, float | None, str, dict]:
     """The decision on a ``PairRegistration``'s winner under ``transformation`` (its refined
     pose, (4, 4), local frames) from its evidence; the runner-up (the candidate with the most
     inliers after the winner) gets its evidence too. query_points: (Q, 3) level-0 query points.
     rays: the scan's free space in the query's local frame (None: sensor unknown, no
-    free-space evidence). place_score: (4, 4) pose -> the pose's top-down place score (None:
-    not measured).
+    free-space evidence). places: the query's place match (``uppnet_runtime.ranking.QueryPlaces``),
+    whose ``score`` of a (4, 4) pose is the place evidence (None: not measured).
     Returns (registered, confidence or None, reason, {"winner": ..., "runner_up": ... or None})."""
     candidates = list(pair.candidates)
     poses = [np.asarray(c.ransac.transformation) for c in candidates]
@@ -387,7 +387,7 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
                         *verifier.fit(query_points, pose_matrix),
                         margin_to_far_alternative(index, poses, counts, verifier.criteria,
                                                   verifier.voxel), *free_space,
-                        None if place_score is None else float(place_score(pose_matrix)))
+                        None if places is None else float(places.score(pose_matrix)))
 
     evidence = evidence_of(winner, transformation)
     others = [i for i in range(len(candidates)) if i != winner]

@@ -7,8 +7,9 @@ import pytest
 from uppnet.bench.cli import _apply_params
 from uppnet.bench.method_types import replace_param
 from uppnet.bench.methods import OnnxRuntimeMethod
+from uppnet_runtime.config import MatchingConfig
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.search import SearchPolicy
 
 MODEL = Path(__file__).resolve().parents[1] / "models" / "uppnet-default"
 
@@ -19,7 +20,7 @@ def test_search_fields_of_the_onnx_row_are_parameters():
                            "uppnet_onnx.max_submaps=7", "bev.yaw_step_deg=2"])
     search = method.registrar.search
     assert (search.first, search.step, search.max_submaps) == (1, 2, 7)
-    assert isinstance(search.first, int) and search.rounds(16, 3) == [1, 3, 5, 7]
+    assert isinstance(search.first, int) and search.round_ends(16, MatchingConfig(submap_topk=3)) == [1, 3, 5, 7]
     assert method.params["search"]["first"] == 1 and method.params["max_submaps"] == 7
     with pytest.raises(UppnetError, match="no parameter 'nonsense'"):
         _apply_params(method, ["uppnet_onnx.nonsense=1"])
@@ -28,5 +29,5 @@ def test_search_fields_of_the_onnx_row_are_parameters():
 
 
 def test_an_optional_number_is_an_int_when_written_as_one():
-    assert replace_param(SearchCriteria(), "first", "2").first == 2
-    assert replace_param(SearchCriteria(), "stop_confidence", "0.9").stop_confidence == 0.9
+    assert replace_param(SearchPolicy(), "first", "2").first == 2
+    assert replace_param(SearchPolicy(), "stop_confidence", "0.9").stop_confidence == 0.9

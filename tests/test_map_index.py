@@ -189,7 +189,7 @@ def _true_submap(index, tiling: int, world_points: np.ndarray) -> tuple[int, np.
 def test_retrieval_keeps_the_true_submap_of_the_example_pair(registrar, whole_index,
                                                              example_points):
     from uppnet_runtime.local_frame import make_frame
-    from uppnet_runtime.pipeline import _sensor_xy
+    from uppnet_runtime.query import sensor_xy
     from uppnet_runtime.prepared_cloud import prepare_cloud
 
     _, scan, truth = example_points
@@ -198,7 +198,7 @@ def test_retrieval_keeps_the_true_submap_of_the_example_pair(registrar, whole_in
     frame = make_frame(crop, 1.0, True)
     cloud = prepare_cloud(frame.to_local(crop).astype(np.float32), registrar.config,
                           registrar.blocks.backbone)
-    sensor = _sensor_xy(frame, cloud.points)
+    sensor = sensor_xy(frame, cloud.points)
     places = whole_index.retrieve(cloud.computed.super_features, cloud.points, 0.9, topn=3,
                                   sensor_xy=sensor)
     assert places.half_size == 35.0 and places.scores.shape == (48,)

@@ -7,13 +7,17 @@ from __future__ import annotations
 import numpy as np
 
 from uppnet_runtime import metrics
-from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.config import MatchingConfig, ModelConfig
+from uppnet_runtime.local_frame import LocalFrame
+from uppnet_runtime.map_cache import MapCache
 from uppnet_runtime.matches import Matches, MatchingCriteria, cap_matches
 from uppnet_runtime.point_matching import point_matches
 from uppnet_runtime.pose import choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import prepare_cloud
-from uppnet_runtime.registration import register_sides
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.query import PreparedQuery
+from uppnet_runtime.registration import register_sides, submap_matcher
+from uppnet_runtime.rounds import LearnedRounds, RoundInputs
+from uppnet_runtime.search import SearchPolicy, run_search
 from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
 from uppnet_runtime.super_point_matching import super_point_matches
 from uppnet_runtime.timing import Stopwatch
@@ -208,13 +212,13 @@ def _known_place(blocks_class):
 def test_register_sides_recovers_a_known_transform_with_stand_in_blocks():
     config, blocks, map_cloud, query_cloud, T_true = _known_place(FrameBlocks)
     stopwatch = Stopwatch()
-    pair = register_sides(blocks, map_cloud, query_cloud, config, seed=0, stopwatch=stopwatch)
+    pair = register_sides(blocks, map_cloud, query_cloud, config, stopwatch=stopwatch)
 
     assert pair.proposal.submaps.num_submaps > 4
     assert blocks.attention_calls == pair.proposal.submaps.num_submaps
     assert blocks.query_attention_calls == 1          # the query's half once per query
     assert pair.proposed.shape == (2,) and len(pair.candidates) == 2
-    assert pair.registered, pair.reason
+    assert pair.meets_minimums, pair.minimums_reason
     assert pair.chosen.ransac.inlier_count >= 100
     estimate = pair.chosen.ransac.transformation
     assert metrics.rotation_error_deg(estimate[:3, :3], T_true[:3, :3]) < 0.5
@@ -234,7 +238,7 @@ def test_register_sides_refuses_topk_zero_before_any_attention():
 
     from uppnet_runtime.errors import UppnetError
     with pytest.raises(UppnetError, match="topk must be >= 1"):
-        register_sides(blocks, cloud, cloud, config, topk=0)
+        register_sides(blocks, cloud, cloud, config, SearchPolicy(topk=0))
     assert blocks.attention_calls == 0
 
 
@@ -246,44 +250,53 @@ class ReversedProposalBlocks(FrameBlocks):
 
 
 def test_search_rounds_plan():
-    assert SearchCriteria().rounds(available=20, default_first=3) == [1, 4, 7, 9]
-    assert SearchCriteria(first=None).rounds(available=20, default_first=3) == [3, 6, 9]
-    assert SearchCriteria(first=2, step=4, max_submaps=9).rounds(20, 3) == [2, 6, 9]
-    assert SearchCriteria(first=None, max_submaps=12).rounds(available=4,
-                                                             default_first=3) == [3, 4]
-    assert SearchCriteria(first=5).rounds(available=2, default_first=3) == [2]
+    three = MatchingConfig(submap_topk=3)
+    assert SearchPolicy().round_ends(20, three) == [1, 4, 7, 9]
+    assert SearchPolicy(first=None).round_ends(20, three) == [3, 6, 9]
+    assert SearchPolicy(first=2, step=4, max_submaps=9).round_ends(20, three) == [2, 6, 9]
+    assert SearchPolicy(first=None, max_submaps=12).round_ends(4, three) == [3, 4]
+    assert SearchPolicy(first=5).round_ends(2, three) == [2]
+    assert SearchPolicy(topk=2).round_ends(20, three) == [2]             # the fixed mode
+    assert SearchPolicy(use_submaps=False).round_ends(1, three) == [1]   # the whole map
+
+
+def _learned_rounds(blocks, map_cloud, query_cloud, config, policy):
+    """The runtime's learned rounds (uncalibrated decision, no ICP) over stand-in blocks."""
+    map_cache = MapCache(cloud=map_cloud, normals=np.zeros((0, 3), np.float32),
+                         model_fingerprint="", points_sha256="", voxel=config.geometry.voxel)
+    query = PreparedQuery(frame=LocalFrame(), local=query_cloud.points.astype(np.float64),
+                          cloud=query_cloud, rays=None, sensor_xy=np.zeros(2))
+    inputs = RoundInputs(blocks=blocks, config=config, criteria=MatchingCriteria(),
+                         map_cache=map_cache, query=query, frames=(LocalFrame(), LocalFrame()),
+                         refiner=None, calibration=None, min_confidence=None, places=None,
+                         policy=policy, stopwatch=Stopwatch())
+    matcher, ends = submap_matcher(blocks, map_cloud, query_cloud, config, policy)
+    return LearnedRounds(inputs, matcher, ends), ends
 
 
 def test_adaptive_search_goes_on_until_the_answer_is_registered():
     config, blocks, map_cloud, query_cloud, T_true = _known_place(ReversedProposalBlocks)
 
-    def right(pair) -> bool:
-        """The right place (a partial submap's RANSAC pose: 2 deg / 1 m, not the 0.5 deg / 0.4 m
-        of the whole place above)."""
-        estimate = pair.chosen.ransac.transformation
-        return metrics.rotation_error_deg(estimate[:3, :3], T_true[:3, :3]) < 2.0 and \
-            metrics.translation_error(estimate[:3, 3], T_true[:3, 3]) < 1.0
+    def right(transformation) -> bool:
+        """The right place by the KITTI bounds (RE < 5 deg, TE < 2 m): the first registered
+        round's winner holds a part of the place only."""
+        return metrics.rotation_error_deg(transformation[:3, :3], T_true[:3, :3]) < 5.0 and \
+            metrics.translation_error(transformation[:3, 3], T_true[:3, 3]) < 2.0
 
-    fixed = register_sides(blocks, map_cloud, query_cloud, config, seed=0)
-    assert len(fixed.candidates) == 2 and not right(fixed)       # the worst two places
+    fixed = register_sides(blocks, map_cloud, query_cloud, config)
+    assert len(fixed.candidates) == 2 and not right(fixed.chosen.ransac.transformation)
 
-    seen: list[int] = []
-
-    def settled(pair) -> bool:
-        seen.append(len(pair.candidates))
-        return pair.registered and pair.chosen.ransac.inlier_count >= 50
-
-    search = SearchCriteria(step=2, max_submaps=64)
-    found = register_sides(blocks, map_cloud, query_cloud, config, seed=0, search=search,
-                           settled=settled)
-    count = found.proposal.submaps.num_submaps
-    plan = search.rounds(count, 2)
-    assert right(found) and found.registered
-    assert seen == plan[:len(seen)] and len(found.candidates) == seen[-1] < count
-    assert found.proposed.shape == (seen[-1],) and len(seen) > 2
+    policy = SearchPolicy(step=2, max_submaps=64)
+    learned, plan = _learned_rounds(blocks, map_cloud, query_cloud, config, policy)
+    rounds, best = run_search(policy, learned, ())
+    count = rounds[-1].pair.submaps.num_submaps
+    assert [r.tried for r in rounds] == plan[:len(rounds)] and len(rounds) > 2
+    assert best == len(rounds) - 1 and rounds[best].registered, rounds[best].reason
+    assert right(rounds[best].transformation) and rounds[best].tried < count
+    assert not any(r.registered for r in rounds[:-1])
     # exhaustive: every round decided, the whole budget matched, the same winner
-    seen.clear()
-    exhaustive = register_sides(blocks, map_cloud, query_cloud, config, seed=0, settled=settled,
-                                search=SearchCriteria(step=2, max_submaps=64,
-                                                      stop_when_registered=False))
-    assert seen == plan and len(exhaustive.candidates) == count and right(exhaustive)
+    exhaustive = policy.replace(stop_when_registered=False)
+    learned, plan = _learned_rounds(blocks, map_cloud, query_cloud, config, exhaustive)
+    rounds, best = run_search(exhaustive, learned, ())
+    assert [r.tried for r in rounds] == plan and plan[-1] == count
+    assert right(rounds[best].transformation)

@@ -173,10 +173,8 @@ def test_best_weighted_overlap_equals_the_full_maximum():
 
 
 def test_registrar_searches_the_example_pair_in_place_order(shipped_example):
-    from uppnet_runtime.local_frame import make_frame
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
     from uppnet_runtime.pipeline import Registrar
-    from uppnet_runtime.prepared_cloud import prepare_cloud
     from uppnet_runtime.submap_proposal import tile_for_query
 
     model, map_points, scan, truth = shipped_example
@@ -188,16 +186,15 @@ def test_registrar_searches_the_example_pair_in_place_order(shipped_example):
     assert rotation_error_deg(result.transformation[:3, :3], truth[:3, :3]) < 1.0
     assert translation_error(result.transformation[:3, 3], truth[:3, 3]) < 0.3
 
-    frame = make_frame(scan, registrar.config.geometry.voxel, True)
-    query = prepare_cloud(frame.to_local(scan).astype(np.float32), registrar.config)
-    submaps = tile_for_query(cache.cloud, query, registrar.config.matching)
-    ranks = registrar.place_ranking(cache, query.points, frame, submaps)
+    query = registrar.prepare_query(scan)
+    submaps = tile_for_query(cache.cloud, query.cloud, registrar.config.matching)
+    ranks = registrar.place_ranking(cache, query, submaps)
     assert ranks is not None and ranks.shape == (submaps.num_submaps,)
     first_round = np.argsort(ranks, kind="stable")[:outcome.rounds[0].tried]
     assert result.submap_index in first_round and len(outcome.rounds) == 1
 
     learned = Registrar(model, threads=1, places=None)
-    assert learned.place_ranking(cache, query.points, frame, submaps) is None
+    assert learned.place_ranking(cache, query, submaps) is None
     other = learned.register(None, scan, map_cache=cache)
     # the learned proposal ranks, but the calibration weighs the pose's place score: measured
     assert learned.manifest.calibration.uses_place_score

@@ -17,7 +17,7 @@ from uppnet_runtime.errors import UnusableCloud, UppnetError
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.manifest import load_model_dir
 from uppnet_runtime.pipeline import Registrar
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.search import SearchPolicy
 from uppnet_runtime.verification import (Calibration, Evidence, acceptance_threshold, decide,
                                          evidence_features, fit_logistic, translation_constraint)
 
@@ -63,7 +63,7 @@ def test_example_registered_with_its_evidence(example_result, example, registrar
 @pytest.fixture(scope="module")
 def registrar_wide() -> Registrar:
     """A Registrar whose first round matches 3 submaps."""
-    return Registrar(MODEL, threads=1, search=SearchCriteria(first=3))
+    return Registrar(MODEL, threads=1, search=SearchPolicy(first=3))
 
 
 def test_survey_coordinates_give_the_unshifted_answer(registrar, example, example_result):
@@ -197,18 +197,20 @@ def test_search_goes_on_below_the_stop_confidence_and_answers_with_the_best_roun
         registrar, example, monkeypatch, stop_confidence, tried, confidence):
     from dataclasses import replace
 
-    from uppnet_runtime.submap_proposal import SearchCriteria
+    from uppnet_runtime.search import SearchPolicy
+
+    from uppnet_runtime import rounds
 
     scripted = iter([0.7, 0.9, 0.3])
-    decide_round = registrar._decide_round
+    decide_round = rounds.decide_round
 
     def decided(*args, **kwargs):
         real = decide_round(*args, **kwargs)
         value = next(scripted)
         return replace(real, registered=value >= 0.5, confidence=value)
 
-    monkeypatch.setattr(registrar, "_decide_round", decided)
-    search = SearchCriteria(first=1, step=1, max_submaps=3, stop_confidence=stop_confidence)
+    monkeypatch.setattr(rounds, "decide_round", decided)
+    search = SearchPolicy(first=1, step=1, max_submaps=3, stop_confidence=stop_confidence)
     outcome = registrar.register_detailed(example[0], example[1], search=search)
     assert outcome.submaps_tried == tried == len(outcome.rounds)
     best = max(range(len(outcome.rounds)), key=lambda i: outcome.rounds[i].confidence)
@@ -218,17 +220,33 @@ def test_search_goes_on_below_the_stop_confidence_and_answers_with_the_best_roun
 
 
 def test_search_rule_stops_and_answers():
-    from uppnet_runtime.submap_proposal import SearchCriteria
+    from uppnet_runtime.search import SearchPolicy
 
-    search = SearchCriteria(stop_confidence=0.95)
-    assert search.stops(True, 0.95) and search.stops(True, None)
-    assert not search.stops(True, 0.94) and not search.stops(False, 0.99)
-    assert SearchCriteria(stop_confidence=None).stops(True, 0.51)
-    assert SearchCriteria.answer([(False, 0.1), (True, 0.8), (True, 0.8), (False, 0.99)]) == 1
-    assert SearchCriteria.answer([(True, 0.6), (True, 0.9), (True, 0.7)]) == 1
-    assert SearchCriteria.answer([(False, 0.2), (False, 0.3)]) == 1
+    from collections import namedtuple
+
+    from uppnet_runtime.search import run_search
+
+    Round = namedtuple("Round", "registered confidence source", defaults=("matching",))
+    search = SearchPolicy(stop_confidence=0.95)
+    assert search.stops(Round(True, 0.95)) and search.stops(Round(True, None))
+    assert not search.stops(Round(True, 0.94)) and not search.stops(Round(False, 0.99))
+    assert SearchPolicy(stop_confidence=None).stops(Round(True, 0.51))
+    assert not search.replace(stop_when_registered=False).stops(Round(True, 1.0))
+    answer = SearchPolicy.answer
+    assert answer([Round(False, 0.1), Round(True, 0.8), Round(True, 0.8), Round(False, 0.99)]) == 1
+    assert answer([Round(True, 0.6), Round(True, 0.9), Round(True, 0.7)]) == 1
+    assert answer([Round(False, 0.2), Round(False, 0.3)]) == 1
+    # a refused place round never answers: the last learned round does
+    assert answer([Round(False, 0.2), Round(False, 0.3), Round(False, 0.4, "places")]) == 1
+    # the place rounds run only when no learned round registered, and stop at a stopping one
+    places = [Round(True, 0.99, "places"), Round(True, 1.0, "places")]
+    decided, best = run_search(search, [Round(False, 0.3), Round(True, 0.6)], places)
+    assert len(decided) == 2 and best == 1
+    decided, best = run_search(search, [Round(False, 0.3), Round(False, 0.4)], places)
+    assert len(decided) == 3 and best == 2
+    assert not SearchPolicy(topk=3).tries_places([Round(False, 0.1)])
     with pytest.raises(UppnetError):
-        SearchCriteria(stop_confidence=1.5)
+        SearchPolicy(stop_confidence=1.5)
 
 
 def test_margin_of_a_lone_candidate_is_zero():

@@ -12,7 +12,7 @@ preparation per map file) over the adaptive search's whole budget, and the evide
 example when the pair is a positive pair and the pose is right (RE < 5 deg, TE < 2 m); negative
 pairs and wrong poses are negative examples. A logistic regression on every round's evidence gives
 the confidence. The threshold is the least one (>= 0.5) at which the adaptive search, replayed on
-the recorded rounds by the runtime's rule (``SearchCriteria``: it stops at the first registered
+the recorded rounds by the runtime's rule (``SearchPolicy``: it stops at the first registered
 round whose confidence reaches ``stop_confidence`` and answers with the registered round of
 highest confidence), accepts
 a wrong pose on at most ``--max-false-accept`` of the pairs that can end wrong (negative pairs and
@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,7 @@ from uppnet_runtime import metrics
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
-from uppnet_runtime.submap_proposal import SearchCriteria
+from uppnet_runtime.search import SearchPolicy, run_search
 from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_PLACES, FEATURE_NAMES_V1,
                                          WORSE_WHEN_HIGHER, Calibration, Evidence,
                                          evidence_features, fit_logistic)
@@ -150,7 +150,7 @@ def record_rounds(row: dict) -> list[tuple[Evidence, bool, bool]]:
 def replay_search(rounds: list[tuple], threshold: float,
                   stop_confidence: float | None = None) -> tuple[bool, bool]:
     """(accepted, right) of the adaptive search on one pair's (confidence, right) rounds, by the
-    runtime's rule (``SearchCriteria.stops`` / ``answer``): a round clearing ``threshold`` is
+    runtime's rule (``SearchPolicy.stops`` / ``answer``): a round clearing ``threshold`` is
     registered; the search ends at the first registered round with at least
     ``stop_confidence`` (None: the first registered one) and answers with the registered round
     of highest confidence. A round may carry a third item, fallback: it is only reached when
@@ -159,26 +159,35 @@ def replay_search(rounds: list[tuple], threshold: float,
     return accepted, right
 
 
+@dataclass(frozen=True)
+class ReplayedRound:
+    """A recorded round as the search's policy reads it (``uppnet_runtime.search.Decision``)."""
+
+    registered: bool
+    confidence: float
+    source: str
+    right: bool
+
+
 def replay_rounds(rounds: list[tuple], threshold: float,
                   stop_confidence: float | None = None) -> tuple[bool, bool, int]:
-    """``replay_search`` and the number of rounds the search decided (0 for no rounds)."""
-    search = SearchCriteria(stop_confidence=stop_confidence)
-    decisions = []
-    for confidence, _, *fallback in rounds:
-        if fallback and fallback[0] and any(registered for registered, _ in decisions):
-            break
-        decisions.append((confidence >= threshold, confidence))
-        if search.stops(*decisions[-1]):
-            break
-    if not decisions:
+    """``replay_search`` and the number of rounds the search decided (0 for no rounds): the
+    recorded rounds go through the runtime's own ``run_search`` under its ``SearchPolicy``."""
+    replayed = [ReplayedRound(confidence >= threshold, confidence,
+                              "places" if fallback and fallback[0] else "matching", right)
+                for confidence, right, *fallback in rounds]
+    if not replayed:
         return False, False, 0
-    best = SearchCriteria.answer(decisions)
-    return decisions[best][0], decisions[best][0] and rounds[best][1], len(decisions)
+    decided, best = run_search(SearchPolicy(stop_confidence=stop_confidence),
+                               [r for r in replayed if r.source == "matching"],
+                               [r for r in replayed if r.source == "places"])
+    answer = decided[best]
+    return answer.registered, answer.registered and answer.right, len(decided)
 
 
 def search_threshold(records: list[list[tuple[float, bool]]], max_false_accept: float,
                      floor: float = 0.5,
-                     stop_confidence: float | None = SearchCriteria().stop_confidence
+                     stop_confidence: float | None = SearchPolicy().stop_confidence
                      ) -> tuple[float, int, int]:
     """The least threshold (>= ``floor``) at which the replayed search accepts a wrong pose on at
     most ``max_false_accept`` of the pairs that can end wrong; returns (threshold, false
@@ -207,11 +216,11 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
                     l2: float = 1.0, min_inliers: int = 0,
-                    stop_confidence: float | None = SearchCriteria().stop_confidence
+                    stop_confidence: float | None = SearchPolicy().stop_confidence
                     ) -> Calibration:
     """The Calibration of evidence rows (module docstring); ``min_inliers``: the runtime's
     precondition (``PoseConfig.min_inliers``): a round with fewer inliers is never accepted;
-    ``stop_confidence``: the adaptive search's (``SearchCriteria``), for the replay."""
+    ``stop_confidence``: the adaptive search's (``SearchPolicy``), for the replay."""
     usable = [row for row in rows if row["evidence"] is not None]
     per_record = [record_rounds(row) for row in usable]
     examples = [example for rounds in per_record for example in rounds]

@@ -31,6 +31,7 @@ from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.metrics import evaluate_registration
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.registration import PairRegistration, register_sides
+from uppnet_runtime.search import SearchPolicy
 from uppnet_runtime.se3 import transform_points
 from uppnet_runtime.timing import Stopwatch
 
@@ -150,8 +151,8 @@ def register_with_proposal(model, map_points: np.ndarray, query_points: np.ndarr
     with stopwatch.stage("backbone"):
         map_cloud = map_cloud.with_features(blocks.backbone)
         query_cloud = query_cloud.with_features(blocks.backbone)
-    pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed,
-                          stopwatch=stopwatch, caller="evaluate")
+    pair = register_sides(blocks, map_cloud, query_cloud, config, SearchPolicy(seed=seed),
+                          stopwatch=stopwatch)
     return pair, {"map": map_cloud, "query": query_cloud, "timings": stopwatch.finish()}
 
 

@@ -1,33 +1,27 @@
-"""The torch reference inference pipeline of UPPNet: the runtime's orchestration, torch blocks.
+"""The torch reference inference pipeline of UPPNet: the runtime's steps, torch's blocks.
 
-tiling -> attention -> proposal -> super point matching -> point matching -> structured matching
--> RANSAC. The orchestration and every non-learned step are the runtime's NumPy code
-(``uppnet_runtime.registration.register_sides``), the same code the ONNX pipeline runs; this
-module only supplies ``TorchBlocks``, the learned blocks evaluated in torch (eval mode, no grad), so
-the two pipelines differ only in who evaluates the learned blocks. Nothing here sees a
-ground-truth transform.
+``register_reference`` runs the runtime's ``Registrar`` (``uppnet_runtime.pipeline``: the
+query's preparation, the submap ranking, the search's rounds with their ICP, verification and
+place rounds) with ``TorchBlocks``, the learned blocks evaluated in torch (eval mode, no grad),
+so the ONNX and torch pipelines differ only in who evaluates the learned blocks, and the parity
+tests cover what ships. Nothing here sees a ground-truth transform.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
 
 import numpy as np
 import torch
 
 from uppnet.model import UPPNet
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.local_frame import make_frame, to_caller_frames
+from uppnet_runtime.free_space import FreeSpaceCriteria
 from uppnet_runtime.matches import MatchingCriteria
-from uppnet_runtime.pipeline import _sensor_xy
-from uppnet_runtime.prepared_cloud import prepare_cloud
+from uppnet_runtime.pipeline import Registrar
 from uppnet_runtime.pyramid import Pyramid
-from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, place_ranks, query_place_descriptor
-from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
-from uppnet_runtime.timing import Stopwatch
-from uppnet_runtime.verification import MapVerifier, verify_pair
+from uppnet_runtime.retrieval import PlaceConfig
+from uppnet_runtime.search import SearchPolicy
 
 
 def _tensors(arrays) -> tuple[torch.Tensor, ...]:
@@ -80,74 +74,35 @@ class TorchBlocks:
                                                     query_patch_features))).numpy()
 
 
+def reference_registrar(model: UPPNet, config: ModelConfig, threads: int = 1,
+                        search: SearchPolicy = SearchPolicy(),
+                        criteria: MatchingCriteria = MatchingCriteria(),
+                        places: PlaceConfig | None = PlaceConfig(),
+                        free_space: FreeSpaceCriteria | None = FreeSpaceCriteria()) -> Registrar:
+    """The runtime's Registrar with ``model``'s blocks in torch (switched to eval mode), no
+    calibration (the decision on the RANSAC minimums and the geometric evidence)."""
+    model.eval()
+    return Registrar.from_blocks(config, TorchBlocks(model), threads=threads, search=search,
+                                 criteria=criteria, places=places, free_space=free_space)
+
+
 def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.ndarray,
                        config: ModelConfig, seed: int = 0, topk: int | None = None,
                        use_submaps: bool = True, use_structured: bool = True,
-                       level: bool = True,
-                       search: SearchCriteria = SearchCriteria(),
+                       level: bool = True, refine: bool = True,
+                       search: SearchPolicy = SearchPolicy(),
                        criteria: MatchingCriteria = MatchingCriteria(),
                        places: PlaceConfig | None = PlaceConfig()) -> RegistrationResult:
-    """Register ``query_points`` against ``map_points`` with the torch model.
+    """Register ``query_points`` (Q, 3) against ``map_points`` (N, 3) with the torch model,
+    exactly as ``Registrar.register`` does with the exported graphs (``reference_registrar``).
 
-    Args:
-        model: a UPPNet (switched to eval mode here).
-        map_points: (N, 3) float map cloud. query_points: (Q, 3) float query cloud.
-        config: the model config.
-        seed: RANSAC seed.
-        topk: submaps to try (None: the config's submap_topk).
-        use_submaps: False = the whole map is one submap (the ablation without proposal).
-        use_structured: False = no structured matching (the ablation).
-        level: level both clouds by their dominant plane, as the runtime does (local frames
-            around float64 origins, ``uppnet_runtime.local_frame``; the answer is in the
-            caller's frames). The decision is the runtime's uncalibrated one
-            (``uppnet_runtime.verification.verify_pair``).
-        search: the runtime's adaptive search (used when ``topk`` is None), stopping at the
-            first round whose coarse winner that decision registers (the runtime's with
-            ``refine=False``).
-        criteria: the matching stages' runtime settings, as the runtime's Registrar takes them
-            (its structured matching threads included).
-        places: the place ranking of the submaps, as the Registrar's ``places`` (the same NumPy
-            code, ``uppnet_runtime.retrieval.place_ranks``); None: the learned proposal.
-
-    Returns:
-        RegistrationResult (transformation maps query -> map). Timings (s): "pyramid" (both
-        clouds, with their groups), "backbone" (both clouds), then ``register_sides``'s stages
-        and "total".
+    seed / topk / use_submaps / use_structured change ``search`` (the runtime's SearchPolicy);
+    level: level both clouds by their dominant plane; refine: the final ICP; criteria: the
+    matching stages' runtime settings; places: the place ranking (None: the learned proposal).
+    Returns the RegistrationResult (transformation maps query -> map, the caller's frames).
     """
-    stopwatch = Stopwatch()
-    model.eval()
-    blocks = TorchBlocks(model)
-    voxel = config.geometry.voxel
-    with stopwatch.stage("pyramid"):
-        map_frame = make_frame(map_points, voxel, level)
-        query_frame = make_frame(query_points, voxel, level)
-        map_cloud = prepare_cloud(map_frame.to_local(map_points).astype(np.float32), config)
-        query_cloud = prepare_cloud(query_frame.to_local(query_points).astype(np.float32), config)
-    with stopwatch.stage("backbone"):
-        map_cloud = map_cloud.with_features(blocks.backbone)
-        query_cloud = query_cloud.with_features(blocks.backbone)
-    verifier = MapVerifier.build(map_cloud.points, voxel)
-
-    def decision(pair):
-        return verify_pair(verifier, query_cloud.points, pair,
-                           np.asarray(pair.chosen.ransac.transformation, dtype=np.float64),
-                           None, config.pose)
-
-    submaps, ranked = None, None
-    if places is not None and use_submaps:
-        with stopwatch.stage("places"):
-            submaps = tile_for_query(map_cloud, query_cloud, config.matching)
-            query = query_place_descriptor(query_cloud.points,
-                                           _sensor_xy(query_frame, query_cloud.points), places)
-            ranked = place_ranks(MapPlaces.build(map_cloud.points, places), query,
-                                 submaps, map_cloud.super_points, places)
-    pair = register_sides(blocks, map_cloud, query_cloud, config, seed=seed, topk=topk,
-                          use_submaps=use_submaps, use_structured=use_structured,
-                          stopwatch=stopwatch, caller="register_reference", search=search,
-                          criteria=criteria,
-                          settled=lambda pair: search.stops(*decision(pair)[:2]),
-                          submaps=submaps, ranked=ranked)
-    registered, confidence, reason, evidence = decision(pair)
-    result = replace(pair.result(stopwatch.finish()), registered=registered, reason=reason,
-                     confidence=confidence, evidence=evidence)
-    return to_caller_frames(result, map_frame, query_frame)
+    registrar = reference_registrar(model, config, search=search, criteria=criteria,
+                                    places=places)
+    return registrar.register(map_points, query_points, seed=seed, topk=topk,
+                              use_submaps=use_submaps, use_structured=use_structured,
+                              level=level, refine=refine)

@@ -186,13 +186,7 @@ def query_child(city_dir: str, index_path: str, model_dir: str, threads: int, li
                "true_submap": best, "timings": result.timings,
                "peak_rss_mib": memory.peak_mb, "memory_source": memory.source}
         if poolings:
-            from uppnet_runtime.local_frame import make_frame
-            from uppnet_runtime.prepared_cloud import prepare_cloud
-
-            config = registrar.config
-            frame = make_frame(scan, config.geometry.voxel, True)
-            cloud = prepare_cloud(frame.to_local(scan).astype(np.float32), config,
-                                  registrar.blocks.backbone)
+            cloud = registrar.prepare_query(scan).cloud
             supers = cloud.computed.super_features
             row["pooling_ranks"] = {}
             for pooling in poolings:

@@ -185,7 +185,7 @@ class OnnxRuntimeMethod:
 
     @property
     def search(self):
-        """The Registrar's adaptive search (``SearchCriteria``): ``--param uppnet_onnx.first=1``
+        """The Registrar's adaptive search (``SearchPolicy``): ``--param uppnet_onnx.first=1``
         and the like set its fields."""
         return self.registrar.search
 
@@ -196,7 +196,7 @@ class OnnxRuntimeMethod:
         self.params["search"] = dataclasses.asdict(value)
 
     def parameter_sets(self) -> dict[str, str]:
-        return {"SearchCriteria": "search"}
+        return {"SearchPolicy": "search"}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
                  sensor_origin: tuple | None = ORIGIN) -> MethodResult:

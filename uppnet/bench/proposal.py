@@ -1,10 +1,10 @@
 """Proposal recall of the ONNX rows: does the submap proposal rank the right submap high?
 
 The runtime's ``RegistrationOutcome`` does not carry the proposal, so ``rank_proposal`` recomputes
-it with the runtime's own public steps, exactly as ``Registrar.register_detailed`` does (same
-query frame ``make_frame(query, voxel, level)``, same ``prepare_cloud`` + backbone, same tiling
-``tile_for_query`` against the map cache's super points, ``attention_per_submap`` and
-``rank_submaps``), but ranks every submap, not only the ``submap_topk`` the pipeline tries. It
+it with the runtime's own public steps, as ``Registrar.register_detailed`` does (the same
+``Registrar.prepare_query``, the same tiling ``tile_for_query`` against the map cache's super
+points, the same ``Registrar.place_ranking`` or ``attention_per_submap`` + ``rank_submaps``),
+but ranks every submap, not only the ``submap_topk`` the pipeline tries. It
 runs after the timed registration, so latencies are unaffected; the ranking is checked against
 the pipeline's answer (its chosen submap must be among the proposal's first ``submap_topk``).
 
@@ -55,6 +55,7 @@ class ProposalRanking:
     map_points: (N, 3) float32 map level-0 points (map local frame); map_assignment: (N,) int64
     their super points; num_super_points: M. query_points: (Q, 3) float32 query level-0 points
     (query local frame). map_frame / query_frame: the LocalFrames. voxel: the model's voxel.
+    query: the PreparedQuery.
     """
 
     distances: np.ndarray
@@ -67,6 +68,7 @@ class ProposalRanking:
     map_frame: LocalFrame
     query_frame: LocalFrame
     voxel: float
+    query: Any = None
 
     @property
     def num_submaps(self) -> int:
@@ -78,24 +80,17 @@ def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, leve
     """The proposal of ``Registrar.register_detailed`` for (Q, 3) ``query_points`` against
     ``map_cache`` (a MapCache of the same registrar), with every submap ranked: the place
     ranking when the Registrar has one (``Registrar.places``), else the learned proposal."""
-    from uppnet_runtime.local_frame import make_frame
-    from uppnet_runtime.prepared_cloud import prepare_cloud
-    from uppnet_runtime.submap_proposal import (attention_per_submap, proposal_count,
-                                                rank_submaps, tile_for_query)
+    from uppnet_runtime.submap_proposal import (attention_per_submap, rank_submaps,
+                                                ranked_proposal, tile_for_query)
 
     config = registrar.config
-    query64 = np.asarray(query_points, dtype=np.float64)
-    query_frame = make_frame(query64, config.geometry.voxel, level, gravity)
-    query_cloud = prepare_cloud(query_frame.to_local(query64).astype(np.float32), config,
-                                registrar.blocks.backbone, workers=registrar.threads)
+    query = registrar.prepare_query(query_points, level=level, gravity=gravity)
+    query_cloud, query_frame = query.cloud, query.frame
     map_cloud = map_cache.cloud
     submaps = tile_for_query(map_cloud, query_cloud, config.matching, use_submaps=True)
-    first = proposal_count(submaps.num_submaps, config.matching, None, True, "bench proposal")
-    tried = registrar.search.rounds(submaps.num_submaps, first)[-1]    # the adaptive budget
-    places = registrar.place_ranking(map_cache, query_cloud.points, query_frame, submaps)
+    tried = registrar.search.round_ends(submaps.num_submaps, config.matching)[-1]   # the budget
+    places = registrar.place_ranking(map_cache, query, submaps)
     if places is not None:                 # the place ranking the Registrar searches by
-        from uppnet_runtime.submap_proposal import ranked_proposal
-
         ranked = ranked_proposal(submaps, places, submaps.num_submaps)
     else:
         tokens = attention_per_submap(registrar.blocks, query_cloud.computed.super_features,
@@ -106,7 +101,8 @@ def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, leve
         proposed=np.asarray(ranked.proposed[:tried], dtype=np.int64),
         map_points=map_cloud.points, map_assignment=map_cloud.grouping.assignment,
         num_super_points=int(map_cloud.super_points.shape[0]), query_points=query_cloud.points,
-        map_frame=map_cache.frame, query_frame=query_frame, voxel=float(config.geometry.voxel))
+        map_frame=map_cache.frame, query_frame=query_frame, voxel=float(config.geometry.voxel),
+        query=query)
 
 
 def submap_overlaps(ranking: ProposalRanking, T: np.ndarray, radius: float) -> np.ndarray:

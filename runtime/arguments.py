@@ -1,0 +1,91 @@
+"""Command-line pieces shared by ``uppnet-infer`` and ``uppnet-index``: a parser that reports
+errors as one line, the value types of their options, and vector options whose value may begin
+with a minus sign (``--gravity -0.1,0.2,-9.8``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from uppnet_runtime.errors import EXIT_BAD_INPUT
+
+__all__ = ["CommandParser", "gravity_vector", "positive_float", "positive_int", "sensor_origin",
+           "unit_interval"]
+
+
+class CommandParser(argparse.ArgumentParser):
+    """argparse that reports errors as one ``error:`` line and exit status 2, and reads the
+    value of a vector option (``add_vector_argument``) even when it begins with a minus sign."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._vector_flags: set[str] = set()
+
+    def add_vector_argument(self, flag: str, **kwargs) -> argparse.Action:
+        """An option whose one value is a comma-separated vector (e.g. ``-3.2,18.6,0``)."""
+        self._vector_flags.add(flag)
+        return self.add_argument(flag, **kwargs)
+
+    def parse_known_args(self, args=None, namespace=None):
+        tokens = list(sys.argv[1:] if args is None else args)
+        joined, index = [], 0
+        while index < len(tokens):
+            token = tokens[index]
+            if token in self._vector_flags and index + 1 < len(tokens):
+                joined.append(f"{token}={tokens[index + 1]}")     # "-3.2,..." is not a flag
+                index += 2
+                continue
+            joined.append(token)
+            index += 1
+        return super().parse_known_args(joined, namespace)
+
+    def error(self, message: str):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not np.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def unit_interval(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+def gravity_vector(text: str) -> np.ndarray:
+    """Three numbers gx,gy,gz, not all zero."""
+    try:
+        values = np.array([float(part) for part in text.split(",")])
+    except ValueError:
+        values = np.zeros(0)
+    if values.shape != (3,) or not np.all(np.isfinite(values)) or not np.any(values):
+        raise argparse.ArgumentTypeError(f"must be three numbers gx,gy,gz, not all zero; got {text!r}")
+    return values
+
+
+def sensor_origin(text: str) -> tuple[float, float, float] | None:
+    """Three numbers x,y,z, or 'none' (None)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(np.isfinite(values)):
+        raise argparse.ArgumentTypeError(f"must be three numbers x,y,z or 'none'; got {text!r}")
+    return values
