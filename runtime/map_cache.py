@@ -33,9 +33,11 @@ import numpy as np
 from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping
-from uppnet_runtime.local_frame import LocalFrame
+from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
+from uppnet_runtime.query import check_usable
 from uppnet_runtime.retrieval import MapPlaces, PlaceConfig
 from uppnet_runtime.verification import MapVerifier
 
@@ -50,6 +52,34 @@ def points_sha256(points: np.ndarray) -> str:
     digest = hashlib.sha256(str(array.shape).encode())
     digest.update(array.tobytes())
     return digest.hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class MapPoints:
+    """A map's points made ready for either map side (a MapCache or a map index).
+
+    frame: the map's LocalFrame. local: (N, 3) float32 points in it. points_sha256: the hash
+    of the (scaled) input points. levelled: whether the frame levels the dominant plane.
+    """
+
+    frame: LocalFrame
+    local: np.ndarray
+    points_sha256: str
+    levelled: bool
+
+
+def prepare_map_points(map_points: np.ndarray, config: ModelConfig, level: bool) -> MapPoints:
+    """The MapPoints of (N, 3) map points in model units: checked usable, in their local frame
+    (levelled by the dominant plane when ``level``).
+
+    Raises:
+        UnusableCloud: fewer than ``pose.min_points`` points after the voxel grid.
+    """
+    map_points = np.asarray(map_points, dtype=np.float64)
+    check_usable(map_points, config, "map")
+    frame = make_frame(map_points, config.geometry.voxel, level)
+    return MapPoints(frame=frame, local=frame.to_local(map_points).astype(np.float32),
+                     points_sha256=points_sha256(map_points), levelled=bool(level))
 
 
 @dataclass(frozen=True, eq=False)

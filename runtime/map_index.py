@@ -53,10 +53,9 @@ import numpy as np
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping, group_points
-from uppnet_runtime.local_frame import LocalFrame, make_frame
-from uppnet_runtime.map_cache import MapCache, points_sha256
+from uppnet_runtime.local_frame import LocalFrame
+from uppnet_runtime.map_cache import MapCache, prepare_map_points
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
-from uppnet_runtime.query import check_usable
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
 from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, QueryPlace, RetrievalConfig,
                                       descriptor_of, map_places, query_place_descriptor,
@@ -216,45 +215,66 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     Raises:
         UppnetError: ``path`` exists and is not an index; the map is unusable.
     """
-    from tqdm import tqdm
-
-    from uppnet_runtime.refine import map_normals
-
     path = Path(path)
     check_writable(path)
     started = time.perf_counter()
     model = registrar.config
-    geometry = model.geometry
-    map_points = np.asarray(map_points, dtype=np.float64)
-    check_usable(map_points, registrar.config, "map")
-    frame = make_frame(map_points, geometry.voxel, level)
-    map_sha = points_sha256(map_points)
-    levels = subsample_levels(frame.to_local(map_points).astype(np.float32), geometry.level_voxels)
+    prepared = prepare_map_points(map_points, model, level)
     del map_points
-    grouping = group_points(levels[0], levels[-1], geometry.patch_size, workers=registrar.threads)
+    levels = subsample_levels(prepared.local, model.geometry.level_voxels)
     writer = _Writer(path)
-    num_points, num_super = levels[0].shape[0], levels[-1].shape[0]
-    network = model.network
+    _write_geometry(writer, levels, model, registrar.threads)
+    margin = config.margin_factor * receptive_field(model)
+    built = _write_tile_features(writer, levels, registrar, config.tile_size, margin, progress)
+    _write_neighbor_features(writer, levels, model, config.feature_chunk)
+    structure_low = _write_places(writer, levels[0], config.places)
+    tilings = _write_tilings(writer, levels[-1], model, config)
+    frame = prepared.frame
+    meta = {"format": INDEX_FORMAT, "version": INDEX_VERSION,
+            "model_fingerprint": registrar.fingerprint,
+            "source_sha256": source_sha256, "points_sha256": prepared.points_sha256,
+            "scale": float(scale), "levelled": bool(level), "voxel": model.geometry.voxel,
+            "origin": np.asarray(frame.origin, dtype=np.float64).tolist(),
+            "rotation": np.asarray(frame.rotation, dtype=np.float64).tolist(),
+            "config": config.to_dict(), "num_points": int(levels[0].shape[0]),
+            "num_super_points": int(levels[-1].shape[0]), "tiles": built, "margin": margin,
+            "num_places": int(writer.open("place_xy").shape[0]),
+            "place_structure_low": np.asarray(structure_low, dtype=np.float64).tolist(),
+            "tilings": tilings, "build_seconds": time.perf_counter() - started}
+    writer.finish(meta)
+    return load_index(path)
+
+
+def _write_geometry(writer: _Writer, levels: list, model: ModelConfig, threads: int) -> None:
+    """The level-0 points, the super points, their groups and the points of each group."""
+    grouping = group_points(levels[0], levels[-1], model.geometry.patch_size, workers=threads)
     writer.save("points", levels[0])
     writer.save("super_points", levels[-1])
     writer.save("patches", grouping.patches)
     writer.save("patch_mask", grouping.mask)
     writer.save("assignment", grouping.assignment)
-    order = np.argsort(grouping.assignment, kind="stable")
-    writer.save("assigned_order", order)
-    sizes = np.bincount(grouping.assignment, minlength=num_super)
+    writer.save("assigned_order", np.argsort(grouping.assignment, kind="stable"))
+    sizes = np.bincount(grouping.assignment, minlength=levels[-1].shape[0])
     writer.save("assigned_offsets", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
-    del order, grouping
 
+
+def _write_tile_features(writer: _Writer, levels: list, registrar, tile_size: float,
+                         margin: float, progress: bool) -> int:
+    """The backbone's features and the ICP normals, tile by tile (module docstring); returns
+    the number of tiles built."""
+    from tqdm import tqdm
+
+    from uppnet_runtime.refine import map_normals
+
+    model, network = registrar.config, registrar.config.network
+    num_points, num_super = levels[0].shape[0], levels[-1].shape[0]
     point_features = writer.memmap("point_features", (num_points, network.point_dim), np.float32)
     super_features = writer.memmap("super_features", (num_super, network.super_dim), np.float32)
     normals = writer.memmap("normals", (num_points, 3), np.float32)
-    margin = config.margin_factor * receptive_field(model)
-    tiles = make_tiles(levels[0][:, :2], config.tile_size, margin)
     level_xy = [level[:, :2] for level in levels]
     built = 0
-    for tile in tqdm(tiles, desc="uppnet-index", unit="tile", disable=not progress,
-                     dynamic_ncols=True):
+    for tile in tqdm(make_tiles(level_xy[0], tile_size, margin), desc="uppnet-index",
+                     unit="tile", disable=not progress, dynamic_ncols=True):
         owned_points = tile.owns(level_xy[0])
         if not owned_points.any():
             continue
@@ -272,13 +292,18 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
         built += 1
         del pyramid, tile_points, tile_super
     point_features.flush(), super_features.flush(), normals.flush()
-    del point_features, super_features, normals
+    return built
 
-    point_features, super_features = writer.open("point_features"), writer.open("super_features")
+
+def _write_neighbor_features(writer: _Writer, levels: list, model: ModelConfig,
+                             chunk: int) -> None:
+    """The point features max-pooled over each super point's group, ``chunk`` groups at a time."""
+    num_points, num_super = levels[0].shape[0], levels[-1].shape[0]
+    point_features = writer.open("point_features")
     patches, patch_mask = writer.open("patches"), writer.open("patch_mask")
-    pooled = writer.memmap("neighbor_features", (num_super, network.point_dim), np.float32)
-    for start in range(0, num_super, config.feature_chunk):
-        rows = slice(start, start + config.feature_chunk)
+    pooled = writer.memmap("neighbor_features", (num_super, model.network.point_dim), np.float32)
+    for start in range(0, num_super, chunk):
+        rows = slice(start, start + chunk)
         block_patches = np.asarray(patches[rows])
         used = np.unique(block_patches[block_patches < num_points])
         local = np.searchsorted(used, np.minimum(block_patches, num_points))
@@ -286,15 +311,23 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
         pooled[rows] = neighbor_features(np.asarray(point_features[used]), local,
                                          np.asarray(patch_mask[rows]))
     pooled.flush()
-    del pooled
 
-    place_xy, place_descriptors, place_structure, structure_low = map_places(levels[0],
-                                                                              config.places)
+
+def _write_places(writer: _Writer, points: np.ndarray, places: PlaceConfig) -> np.ndarray:
+    """The map's places (``map_places``); returns the structure raster's low corner."""
+    place_xy, place_descriptors, place_structure, structure_low = map_places(points, places)
     writer.save("place_xy", place_xy)
     writer.save("place_descriptors", place_descriptors)
     writer.save("place_structure", place_structure)
+    return structure_low
+
+
+def _write_tilings(writer: _Writer, super_points: np.ndarray, model: ModelConfig,
+                   config: IndexConfig) -> list[dict]:
+    """The stored tilings (one per half-size) and their submap descriptors."""
+    num_super = super_points.shape[0]
+    super_features = writer.open("super_features")
     tilings = []
-    super_points = levels[-1]
     for number, half_size in enumerate(config.half_sizes):
         submaps = tile_at_half_size(super_points, half_size, model.matching.submap_overlap)
         descriptors = np.stack([
@@ -305,19 +338,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
         writer.save(f"tiling_{number}_descriptors", descriptors.astype(np.float32))
         tilings.append({"half_size": float(half_size), "submaps": submaps.num_submaps,
                         "max_members": submaps.max_members})
-    meta = {"format": INDEX_FORMAT, "version": INDEX_VERSION,
-            "model_fingerprint": registrar.fingerprint,
-            "source_sha256": source_sha256, "points_sha256": map_sha, "scale": float(scale),
-            "levelled": bool(level), "voxel": geometry.voxel,
-            "origin": np.asarray(frame.origin, dtype=np.float64).tolist(),
-            "rotation": np.asarray(frame.rotation, dtype=np.float64).tolist(),
-            "config": config.to_dict(), "num_points": int(num_points),
-            "num_super_points": int(num_super), "tiles": built, "margin": margin,
-            "num_places": int(place_xy.shape[0]),
-            "place_structure_low": np.asarray(structure_low, dtype=np.float64).tolist(),
-            "tilings": tilings, "build_seconds": time.perf_counter() - started}
-    writer.finish(meta)
-    return load_index(path)
+    return tilings
 
 
 # --- reading and querying -----------------------------------------------------------------------
@@ -482,23 +503,8 @@ class MapIndex:
         local_patches = np.searchsorted(point_ids, np.minimum(patches, num_points - 1))
         local_patches = np.where(patch_mask, local_patches, point_ids.size).astype(np.int64)
         assignment = np.searchsorted(super_ids, np.asarray(self.array("assignment")[point_ids]))
-        points = np.asarray(self.array("points")[point_ids])
-        super_points = np.asarray(self.array("super_points")[super_ids])
-        features = CloudFeatures(
-            point_features=np.asarray(self.array("point_features")[point_ids]),
-            super_features=np.asarray(self.array("super_features")[super_ids]),
-            neighbor_features=np.asarray(self.array("neighbor_features")[super_ids]))
-        pyramid = _points_only_pyramid(points, super_points)
-        cloud = PreparedCloud(pyramid=pyramid,
-                              grouping=Grouping(assignment=assignment.astype(np.int64),
-                                                patches=local_patches, mask=patch_mask),
-                              features=features)
-        cache = MapCache(cloud=cloud, normals=np.asarray(self.array("normals")[point_ids]),
-                         model_fingerprint=self.model_fingerprint,
-                         points_sha256=str(self.meta["points_sha256"]),
-                         source_sha256=self.source_sha256, scale=float(self.meta["scale"]),
-                         frame=self.frame, levelled=bool(self.meta["levelled"]),
-                         voxel=float(self.meta["voxel"]))
+        cache = self._cache_of(point_ids, super_ids, assignment.astype(np.int64),
+                               local_patches, patch_mask)
         members = np.searchsorted(super_ids, np.minimum(chosen_members, num_super - 1))
         mask = chosen_members < num_super
         members = np.where(mask, members, super_ids.size).astype(np.int64)
@@ -511,17 +517,25 @@ class MapIndex:
     def whole_cache(self) -> MapCache:
         """The whole map as a MapCache (features only, no KPConv neighbours; for tests and for
         comparing with the untiled pipeline: reads every array)."""
-        points = np.asarray(self.array("points"))
-        super_points = np.asarray(self.array("super_points"))
+        return self._cache_of(slice(None), slice(None), np.asarray(self.array("assignment")),
+                              np.asarray(self.array("patches")),
+                              np.asarray(self.array("patch_mask")))
+
+    def _cache_of(self, point_ids, super_ids, assignment: np.ndarray, patches: np.ndarray,
+                  patch_mask: np.ndarray) -> MapCache:
+        """The MapCache of the stored points ``point_ids`` and super points ``super_ids``
+        (index arrays or slices) with their groups (``patches`` indexing the chosen points)."""
+        def rows(name, ids):
+            return np.asarray(self.array(name)[ids])
+
+        points, super_points = rows("points", point_ids), rows("super_points", super_ids)
         cloud = PreparedCloud(
             pyramid=_points_only_pyramid(points, super_points),
-            grouping=Grouping(assignment=np.asarray(self.array("assignment")),
-                              patches=np.asarray(self.array("patches")),
-                              mask=np.asarray(self.array("patch_mask"))),
-            features=CloudFeatures(point_features=np.asarray(self.array("point_features")),
-                                   super_features=np.asarray(self.array("super_features")),
-                                   neighbor_features=np.asarray(self.array("neighbor_features"))))
-        return MapCache(cloud=cloud, normals=np.asarray(self.array("normals")),
+            grouping=Grouping(assignment=assignment, patches=patches, mask=patch_mask),
+            features=CloudFeatures(point_features=rows("point_features", point_ids),
+                                   super_features=rows("super_features", super_ids),
+                                   neighbor_features=rows("neighbor_features", super_ids)))
+        return MapCache(cloud=cloud, normals=rows("normals", point_ids),
                         model_fingerprint=self.model_fingerprint,
                         points_sha256=str(self.meta["points_sha256"]),
                         source_sha256=self.source_sha256, scale=float(self.meta["scale"]),

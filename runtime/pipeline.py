@@ -24,15 +24,15 @@ from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.free_space import FreeSpaceCriteria
 from uppnet_runtime.learned_blocks import LearnedBlocks
-from uppnet_runtime.local_frame import LocalFrame, between_frames, make_frame, to_caller_frames
+from uppnet_runtime.local_frame import LocalFrame, between_frames, to_caller_frames
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
-from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256
+from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256, prepare_map_points
 from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval, build_index,
                                       check_writable, load_index)
 from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
 from uppnet_runtime.prepared_cloud import prepare_cloud
-from uppnet_runtime.query import PreparedQuery, check_usable, prepare_query
+from uppnet_runtime.query import PreparedQuery, prepare_query
 from uppnet_runtime.ranking import SubmapRanking, query_places
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals
 from uppnet_runtime.registration import submap_matcher
@@ -178,16 +178,14 @@ class Registrar:
         here too when the Registrar ranks by places or weighs the place score; a cache read from
         a file builds them on its first query.
         """
-        map_points = np.asarray(map_points, dtype=np.float64)
-        check_usable(map_points, self.config, "map")
-        frame = make_frame(map_points, self.config.geometry.voxel, level)
-        local = frame.to_local(map_points).astype(np.float32)
-        cloud = prepare_cloud(local, self.config, self.blocks.backbone, workers=self.threads)
+        prepared = prepare_map_points(map_points, self.config, level)
+        cloud = prepare_cloud(prepared.local, self.config, self.blocks.backbone,
+                              workers=self.threads)
         normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
             else np.zeros((0, 3), dtype=np.float32)
         cache = MapCache(cloud=cloud, normals=normals, model_fingerprint=self.fingerprint,
-                         points_sha256=points_sha256(map_points), frame=frame, levelled=level,
-                         voxel=self.config.geometry.voxel)
+                         points_sha256=prepared.points_sha256, frame=prepared.frame,
+                         levelled=prepared.levelled, voxel=self.config.geometry.voxel)
         if self._measures_places:
             cache.places(self.places or PlaceConfig())   # query-independent: the map's side
         return cache
@@ -287,22 +285,13 @@ class Registrar:
                           gravity: np.ndarray | None = None, sensor_origin=(0.0, 0.0, 0.0),
                           retrieval_topn: int | None = None, **search_changes
                           ) -> RegistrationOutcome:
-        """The method's steps: prepare the query -> rank the submaps -> the search's rounds
-        (match -> pose -> verify -> decide) -> the answer (docs/architecture.md).
-
-        The map side: ``map_points`` (prepared here), ``map_cache`` (prepared once, see
-        ``index_map``; map_points, when given, must be its points) or ``map_index`` (its
-        retrieval keeps ``retrieval_topn`` submaps, None: the index's setting). The query:
-        levelled by its dominant plane (``level``) or by ``gravity`` ((3,), pointing down in
-        query coordinates); ``sensor_origin`` (3,) where the scanner stood (None: unknown).
-        ``search``: the SearchPolicy (None: the Registrar's), changed by ``search_changes``
-        (``seed``, ``topk``, ``use_submaps``, ``use_structured``, ...). ``refine``: the final
-        ICP. ``min_confidence`` overrides the calibration's threshold.
-
-        Raises:
-            UnusableCloud: a cloud with fewer than ``pose.min_points`` points after the voxel grid.
-            UppnetError: a map cache or index of another model, an index without submaps.
-        """
+        """The method's steps (docs/architecture.md). The map: ``map_points``, a ``map_cache``
+        (``index_map``; map_points, when given, must be its points) or a ``map_index`` (keeping
+        ``retrieval_topn`` submaps). The query is levelled (``level``, or by ``gravity`` (3,)
+        pointing down); ``sensor_origin`` (3,): where the scanner stood (None: unknown).
+        ``search`` (None: the Registrar's) changed by ``search_changes`` (``seed``, ``topk``,
+        ``use_submaps``, ...); ``refine``: the final ICP; ``min_confidence`` overrides the
+        calibration's threshold. Raises UnusableCloud or UppnetError (module errors)."""
         stopwatch = Stopwatch()
         policy = (self.search if search is None else search).replace(**search_changes)
         with stopwatch.stage("map_index"):
