@@ -273,12 +273,13 @@ def main(argv: list[str] | None = None) -> int:
                 rounds[label].append(run_worker(roots[label], args, pairs_file))
                 print(f"round {round_index + 1}/{args.rounds}: {label} done", file=sys.stderr)
     summary = summarise(rounds, pairs, settings)
+    from uppnet_runtime.io import portable_path
     from uppnet_runtime.provenance import git_commit, machine_info
 
     report = {"benchmark": "bench_speed", "machine": machine_info(),
               "commits": {"baseline": git_commit(args.baseline), "current": git_commit()},
               "settings": {"threads": args.threads, "rounds": args.rounds,
-                           "repeats": args.repeats, "seed": args.seed, "model": str(args.model),
+                           "repeats": args.repeats, "seed": args.seed, "model": portable_path(args.model),
                            "pairs": [p["name"] for p in pairs], **asdict(settings)},
               "load_average": os.getloadavg(), "summary": summary, "rounds": rounds}
     output = args.output or REPO / "results" / f"bench_speed-{socket.gethostname()}.json"

@@ -30,6 +30,7 @@ def main() -> int:
     from uppnet.bench.proposal import ProposalParams, proposal_ranks, rank_proposal, \
         recall_at, submap_overlaps
     from uppnet.data.pairs import load_pairs
+    from uppnet_runtime.io import portable_path
     from uppnet_runtime.pipeline import Registrar
     from uppnet_runtime.provenance import git_commit, machine_info
     from uppnet_runtime.retrieval import PlaceConfig
@@ -47,7 +48,7 @@ def main() -> int:
     base = registrar.places or PlaceConfig()
     params = ProposalParams()
     document = {"machine": machine_info(), "git_commit": git_commit(),
-                "model_dir": args.model_dir, "limit": args.limit, "indexes": {}}
+                "model_dir": portable_path(args.model_dir), "limit": args.limit, "indexes": {}}
     for index in args.index:
         pairs = evenly_spaced(load_pairs(index), args.limit)
         ranks: dict[float, list[tuple[int, int]]] = {reach: [] for reach in reaches}
@@ -75,7 +76,7 @@ def main() -> int:
                   + " / ".join(f"{100 * best[k]:.0f}" for k in KS) + "%, half@1/3/5 "
                   + " / ".join(f"{100 * half[k]:.0f}" for k in KS) + f"% ({len(pairs)} pairs)",
                   flush=True)
-        document["indexes"][index] = {"pairs": len(pairs), "reaches": rows}
+        document["indexes"][portable_path(index)] = {"pairs": len(pairs), "reaches": rows}
     output = Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(document, indent=1) + "\n")

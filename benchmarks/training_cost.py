@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from uppnet.train import read_metrics
+from uppnet_runtime.io import portable_path
 from uppnet_runtime.provenance import git_commit, machine_info
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {metrics}: no metrics log", file=sys.stderr)
         return 2
     summary = summarise(read_metrics(metrics))
-    document = {"benchmark": "training_cost", "created_unix": time.time(), "run_dir": str(args.run_dir),
+    document = {"benchmark": "training_cost", "created_unix": time.time(), "run_dir": portable_path(args.run_dir),
                 "git_commit": git_commit(), "machine": machine_info(), **summary}
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(document, indent=2) + "\n")

@@ -185,6 +185,26 @@ def test_evenly_spaced_subset():
     assert evenly_spaced(list(range(4)), 10) == [0, 1, 2, 3]
 
 
+def test_pairs_name_their_index_relative_to_the_current_folder(tmp_path, monkeypatch):
+    """The index a row records (and resumes by) is no machine path: relative to the folder the
+    bench runs in, ``../`` for an index beside it, whatever form the argument had."""
+    from uppnet.bench.evaluate import pairs_from_index
+
+    index = tmp_path / "data" / "set" / "pairs.jsonl"
+    index.parent.mkdir(parents=True)
+    line = {"map": "maps/m.npy", "query": "queries/q.bin", "T": np.eye(4).tolist(), "rho_s": 1.0,
+            "rho_p": 2.0, "overlap": 0.9, "sequence": "08", "query_frame": 5, "map_frames": [0, 1],
+            "range": 300, "hop": 10}
+    index.write_text(json.dumps(line) + "\n")
+    (tmp_path / "repo").mkdir()
+    monkeypatch.chdir(tmp_path / "repo")
+    for given in (index, "../data/set/pairs.jsonl", tmp_path / "repo" / ".." / "data" / "set" / "pairs.jsonl"):
+        (pair,) = pairs_from_index(given)
+        assert pair.index == "../data/set/pairs.jsonl"
+    monkeypatch.chdir(tmp_path)
+    assert pairs_from_index(index)[0].index == "data/set/pairs.jsonl"
+
+
 # --------------------------------------------------------------------------------------------
 # resume
 # --------------------------------------------------------------------------------------------

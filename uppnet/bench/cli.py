@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.io import portable_path
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = Path("results/bench")
@@ -286,7 +287,7 @@ def _run(args) -> int:
     pairs = []
     for path in index_paths:
         pairs.extend(pairs_from_index(path, args.limit, args.range_, args.hop))
-    indexes = [str(p.resolve()) for p in index_paths]
+    indexes = [portable_path(p) for p in index_paths]
     if not args.no_real:
         from uppnet.bench.real import excerpt_available, real_pairs
         root = args.real if args.real is not None else DEFAULT_REAL_EXCERPT
@@ -366,7 +367,7 @@ def _scaling(args) -> int:
     params = ScalingParams(tiles=tuple(sorted(set(tiles))), repeats=max(1, args.repeats))
     scaling = run_scaling(methods, pairs, params, seed=args.seed, progress=not args.no_progress)
     document = {"machine": report.machine_info(), "git_commit": report.git_commit(),
-                "settings": _settings(args, methods, [str(index_paths[0].resolve())]),
+                "settings": _settings(args, methods, [portable_path(index_paths[0])]),
                 "skipped_methods": skipped, "scaling": scaling}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "scaling.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
@@ -377,7 +378,7 @@ def _scaling(args) -> int:
 
 
 def _grid(args) -> int:
-    from uppnet.bench.grid import _relative, run_grid
+    from uppnet.bench.grid import run_grid
     from uppnet.data.grid import parse_cells
     from uppnet_runtime.provenance import git_commit
 
@@ -389,14 +390,7 @@ def _grid(args) -> int:
     methods, skipped = _build_methods(args, DEFAULT_GRID_METHODS)
     if not methods:
         raise UppnetError("no method can run (see the messages above)")
-    params = {}
-    for method in methods:
-        values = dict(method.params)
-        if "model_dir" in values:
-            values["model_dir"] = _relative(values["model_dir"])
-        if "checkpoint" in values:
-            values["checkpoint"] = _relative(values["checkpoint"])
-        params[method.name] = values
+    params = {method.name: dict(method.params) for method in methods}  # paths already relative
     settings = {"threads": args.threads, "methods": params, "skipped_methods": skipped,
                 "proposal_recall": bool(args.proposal_recall)}
     rows = run_grid(args.grid, args.out, cells, methods, args.limit, seed=args.seed,
@@ -477,7 +471,7 @@ def _tilt(args) -> int:
     wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
     rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
     tilt = summarize_tilt(rows, [m.name for m in methods])
-    settings = {"command": "tilt", "real": str(Path(root).resolve()), "seed": args.seed,
+    settings = {"command": "tilt", "real": portable_path(root), "seed": args.seed,
                 "threads": args.threads, "angles_deg": list(params.angles_deg),
                 "repeats": params.repeats, "real_pairs": dataclasses.asdict(RealPairParams()),
                 "methods": {m.name: m.params for m in methods}}

@@ -42,6 +42,7 @@ from uppnet.bench.methods import Method, supports_map_cache
 from uppnet.bench.proposal import ProposalParams, proposal_row, summarize_proposals
 from uppnet.bench.scores import ScoreParams, score_summary
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.io import portable_path
 from uppnet_runtime.metrics import evaluate_registration, registration_recall
 
 RESULTS_FILE = "pairs.jsonl"
@@ -108,7 +109,7 @@ def pairs_from_index(index_path: str | Path, limit: int | None = None,
     if hop is not None:
         named = [(n, r) for n, r in named if int(r.hop) == int(hop)]
     named = evenly_spaced(named, limit)
-    name = str(index_path.resolve())
+    name = portable_path(index_path)  # as recorded: relative, no machine path
     pairs = []
     for pair_id, record in named:
         negative = bool(record.negative)

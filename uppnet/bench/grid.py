@@ -36,6 +36,7 @@ from uppnet.bench.proposal import ProposalParams
 from uppnet.bench.report import save_figure, splice_between
 from uppnet.data.grid import PLAN_FILE, GridCell, paper_cells
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.io import portable_path
 
 RUNS_FILE = "runs.jsonl"
 CELLS_FILE = "cells.json"
@@ -109,11 +110,6 @@ def cell_label(cell: GridCell) -> str:
     return f"{cell.name}/test-yaw"
 
 
-def _relative(path: Path | str) -> str:
-    """A path as the outputs record it: relative to the current folder (no machine paths)."""
-    return Path(os.path.relpath(Path(path).resolve(), Path.cwd())).as_posix()
-
-
 def grid_pairs(grid: Path, cell: GridCell, limit: int | None) -> tuple[list, int]:
     """(the first ``limit`` pairs of the cell's turned split in spread order, the split's size)."""
     index = cell.yaw_index(grid)
@@ -143,7 +139,7 @@ def _write_cells(grid: Path, out: Path, cells: Sequence[GridCell]) -> dict:
             lines = [line for line in index.read_text().splitlines() if line.strip()]
             known.setdefault(cell.name, {}).update(range=cell.range_, hop=cell.hop,
                                                    built_pairs=len(lines),
-                                                   index=_relative(index))
+                                                   index=portable_path(index))
     out.mkdir(parents=True, exist_ok=True)
     temp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     temp.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
@@ -176,7 +172,7 @@ def run_grid(grid: Path, out: Path, cells: Sequence[GridCell], methods: Sequence
     record = {"started": started, "seconds": time.perf_counter() - wall,
               "load_average_start": load_before, "load_average_end": _load_average(),
               "git_commit": commit if commit is not None else git_commit(),
-              "machine": machine_info(), "grid": _relative(grid), "limit": limit, "seed": seed,
+              "machine": machine_info(), "grid": portable_path(grid), "limit": limit, "seed": seed,
               "cells": [c.name for c in cells], "new_rows": len(new_rows),
               "new_rows_run_s": float(sum(r.get("run_s") or 0.0 for r in new_rows)),
               "new_rows_run_cpu_s": float(sum(r.get("run_cpu_s") or 0.0 for r in new_rows)),

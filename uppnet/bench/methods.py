@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.io import portable_path
 
 from uppnet.bench import classical
 from uppnet.bench.bev import BevCorrelativeSearch
@@ -96,7 +97,7 @@ class TorchReferenceMethod:
         self.model, self.config = _load_torch_model(checkpoint, name)
         self.name = name
         self.use_submaps, self.use_structured = use_submaps, use_structured
-        self.params = {"checkpoint": str(checkpoint), "use_submaps": use_submaps,
+        self.params = {"checkpoint": portable_path(checkpoint), "use_submaps": use_submaps,
                        "use_structured": use_structured, "config": self.config.to_dict()}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
@@ -174,7 +175,7 @@ class OnnxRuntimeMethod:
         self.topk = topk
         self.proposal_recall = proposal_recall and use_submaps
         config = self.registrar.config.matching
-        self.params = {"model_dir": str(model_dir), "use_submaps": use_submaps,
+        self.params = {"model_dir": portable_path(model_dir), "use_submaps": use_submaps,
                        "use_structured": use_structured, "level": level, "refine": True,
                        "topk": topk, "max_submaps": self.registrar.search.max_submaps,
                        "structured_mode": structured_mode, "super_topk": config.super_topk,
