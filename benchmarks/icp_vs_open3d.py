@@ -1,9 +1,10 @@
 """Accuracy and speed of the runtime's NumPy/SciPy point-to-plane ICP against open3d's.
 
 Pairs: the example pair (examples/map.ply, examples/scan.bin, ground truth examples/scan_gt.json)
-and, when the KITTI excerpt is in ../shared/data/, its real pairs (uppnet.bench.real). Both clouds
-are voxel-subsampled at the model voxel (the level-0 points the pipeline refines on). Each pair is
-started from ``--perturbations`` seeded initial poses: the ground truth moved by a rotation of up to
+and, when the KITTI excerpt is there ($UPPNET_KITTI_EXCERPT, else ../shared/data/ beside the
+checkout), its real pairs (uppnet.bench.real). Both clouds are voxel-subsampled at the model
+voxel (the level-0 points the pipeline refines on). Each pair is started from
+``--perturbations`` seeded initial poses: the ground truth moved by a rotation of up to
 ``--max-rotation-deg`` about a random axis through the sensor and a translation of up to
 ``--max-translation`` m. Both keep the start when the ICP lowered the fitness (the runtime's rule).
 Both ICPs get the same points, start, distance, iteration limit and convergence thresholds
@@ -99,13 +100,14 @@ def load_pairs(include_real: bool):
     """[(name, map (N, 3), query (Q, 3), T (4, 4))] of the example pair and the excerpt's pairs."""
     import numpy as np
 
+    from uppnet.bench.locations import kitti_excerpt
     from uppnet_runtime.io import read_point_cloud
 
     examples = REPO / "examples"
     truth = np.asarray(json.loads((examples / "scan_gt.json").read_text())["T"], dtype=np.float64)
     pairs = [("example", read_point_cloud(examples / "map.ply"),
               read_point_cloud(examples / "scan.bin"), truth)]
-    excerpt = REPO.parent / "shared" / "data" / "kitti-odometry-00-excerpt"
+    excerpt = kitti_excerpt()  # $UPPNET_KITTI_EXCERPT, else ../shared/data/ beside the checkout
     if include_real:
         from uppnet.bench.real import excerpt_available, real_pairs
 

@@ -9,15 +9,20 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
+from uppnet.bench.locations import EXCERPT_VARIABLE  # noqa: E402
+from uppnet.bench.locations import kitti_excerpt as _kitti_excerpt_location  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
-KITTI_EXCERPT = REPO.parent / "shared" / "data" / "kitti-odometry-00-excerpt"
+# $UPPNET_KITTI_EXCERPT, else ../shared/data/kitti-odometry-00-excerpt beside the checkout
+KITTI_EXCERPT = _kitti_excerpt_location()
 
 
 @pytest.fixture
 def kitti_excerpt() -> Path:
-    """The real KITTI excerpt beside the checkout; tests that need it skip when it is absent."""
+    """The real KITTI excerpt (``$UPPNET_KITTI_EXCERPT``, else beside the checkout); tests that
+    need it skip when it is absent."""
     if not (KITTI_EXCERPT / "sequences" / "00" / "velodyne").is_dir():
-        pytest.skip(f"real KITTI excerpt not found at {KITTI_EXCERPT}")
+        pytest.skip(f"real KITTI excerpt not found at {KITTI_EXCERPT} (set ${EXCERPT_VARIABLE})")
     return KITTI_EXCERPT
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -317,6 +318,39 @@ def test_real_pairs_have_consistent_ground_truth(kitti_excerpt):
     sensor_in_map = transform_points(pair.T, np.asarray(pair.sensor_origin)[None])[0]
     sensor_pose = KittiSequence(kitti_excerpt, "00").velodyne_poses[pair.query_frame]
     np.testing.assert_allclose(sensor_in_map, sensor_pose[:3, 3], atol=1e-6)
+
+
+def test_data_locations_read_the_environment_first(tmp_path, monkeypatch):
+    from uppnet.bench import locations
+
+    split = Path("kitti-upp") / "test" / "pairs.jsonl"
+    monkeypatch.delenv("UPPNET_DATA", raising=False)
+    monkeypatch.delenv("UPPNET_KITTI_EXCERPT", raising=False)
+    # unset: the checkout's data/, then the folders beside the checkout (the layout before)
+    assert locations.test_split_candidates() == (locations.REPO / "data" / split,
+                                                 locations.REPO.parent / "data" / split)
+    assert locations.kitti_excerpt() == locations.REPO.parent / "shared" / "data" / \
+        "kitti-odometry-00-excerpt"
+    monkeypatch.setenv("UPPNET_DATA", str(tmp_path / "data"))
+    monkeypatch.setenv("UPPNET_KITTI_EXCERPT", str(tmp_path / "excerpt"))
+    assert locations.test_split_candidates() == (tmp_path / "data" / split,
+                                                 locations.REPO / "data" / split,
+                                                 locations.REPO.parent / "data" / split)
+    assert locations.kitti_excerpt() == tmp_path / "excerpt"
+    monkeypatch.setenv("UPPNET_KITTI_EXCERPT", "  ")  # blank counts as unset
+    assert locations.kitti_excerpt() == locations.SIBLING_EXCERPT
+
+
+def test_run_takes_the_first_existing_default_index(tmp_path, monkeypatch):
+    from uppnet.bench import cli
+
+    first, second = tmp_path / "a" / "pairs.jsonl", tmp_path / "b" / "pairs.jsonl"
+    second.parent.mkdir()
+    second.write_text("")
+    monkeypatch.setattr(cli, "DEFAULT_INDEX_CANDIDATES", (first, second))
+    assert cli._index_paths(None) == [second]
+    second.unlink()
+    assert cli._index_paths(None) == []
 
 
 def test_cli_missing_index_is_a_one_line_error(tmp_path, capsys):

@@ -29,16 +29,18 @@ from pathlib import Path
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
 
+from uppnet.bench.locations import EXCERPT_VARIABLE, kitti_excerpt, test_split_candidates
+
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = Path("results/bench")
 DEFAULT_TILT_OUT = DEFAULT_OUT / "tilt"
 DEFAULT_GRID_OUT = Path("results/grid")
 DEFAULT_GRID_METHODS = "uppnet_onnx,fpfh_ransac,fpfh_ransac_icp,fgr,fgr_icp,bev"
 DEFAULT_GRID_LIMIT = 50  # the pairs per cell
-# The test split at range 300 / hop 10, where the data tools write it.
-DEFAULT_INDEX_CANDIDATES = (REPO / "data" / "kitti-upp" / "test" / "pairs.jsonl",
-                            REPO.parent / "data" / "kitti-upp" / "test" / "pairs.jsonl")
-DEFAULT_REAL_EXCERPT = REPO.parent / "shared" / "data" / "kitti-odometry-00-excerpt"
+# The test split at range 300 / hop 10 and the real excerpt: $UPPNET_DATA / $UPPNET_KITTI_EXCERPT
+# first, then the folders beside the checkout (uppnet.bench.locations).
+DEFAULT_INDEX_CANDIDATES = test_split_candidates()
+DEFAULT_REAL_EXCERPT = kitti_excerpt()
 DEFAULT_MODEL_DIR = REPO / "models" / "uppnet-default"   # the shipped, exported model
 DEFAULT_CHECKPOINT = REPO / "models" / "uppnet-default.pt"  # the checkpoint it was exported from
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -298,10 +300,11 @@ def _run(args) -> int:
         elif args.real is not None:
             raise UppnetError("real KITTI excerpt not found", root)
         else:
-            print(f"real-data row skipped: no excerpt at {root}", file=sys.stderr)
+            print(f"real-data row skipped: no excerpt at {root} (--real or ${EXCERPT_VARIABLE})",
+                  file=sys.stderr)
     if not pairs:
         raise UppnetError("no pairs: give --index PAIRS.jsonl (no default test split found at "
-                          f"{DEFAULT_INDEX_CANDIDATES[0]} or {DEFAULT_INDEX_CANDIDATES[1]})")
+                          f"{' or '.join(str(c) for c in DEFAULT_INDEX_CANDIDATES)})")
     results_path = args.out / RESULTS_FILE
     if args.fresh and results_path.exists():
         results_path.unlink()
@@ -446,7 +449,8 @@ def _tilt(args) -> int:
     if not excerpt_available(root):
         if args.real is not None:
             raise UppnetError("real KITTI excerpt not found", root)
-        print(f"tilt skipped: no real KITTI excerpt at {root}", file=sys.stderr)
+        print(f"tilt skipped: no real KITTI excerpt at {root} (--real or ${EXCERPT_VARIABLE})",
+              file=sys.stderr)
         return 0
     params = TiltParams()
     if args.angles is not None:
