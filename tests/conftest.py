@@ -26,17 +26,35 @@ def kitti_excerpt() -> Path:
     return KITTI_EXCERPT
 
 
-@pytest.fixture
-def torch_free_env(tmp_path: Path) -> dict:
-    """Environment for a subprocess in which ``import torch`` fails: PYTHONPATH puts first a
-    ``torch`` package that raises ImportError; one thread; no model folder override."""
-    blocker = tmp_path / "no_torch" / "torch"
-    blocker.mkdir(parents=True, exist_ok=True)
-    (blocker / "__init__.py").write_text("raise ImportError('torch is blocked in this test')\n")
+def blocked_imports_env(folder: Path, modules: tuple[str, ...] = ("torch",)) -> dict:
+    """Environment for a child interpreter in which importing any of ``modules`` (or anything
+    under them, ``torch.nn``) fails as it would where they are not installed: PYTHONPATH puts
+    ``folder`` first, holding for each name a package whose ``__init__`` raises
+    ImportError("<name> is blocked in this test"). One thread; no model folder override.
+
+    The one torch blocker of the suite: the ``torch_free_env`` fixture is this for torch, and
+    ``test_torch_free.py`` checks that it blocks."""
+    for name in modules:
+        package = folder / name
+        package.mkdir(parents=True, exist_ok=True)
+        (package / "__init__.py").write_text(f"raise ImportError('{name} is blocked in this test')\n")
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(blocker.parent), env.get("PYTHONPATH")]))
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(folder), env.get("PYTHONPATH")]))
     env.pop("UPPNET_MODEL_DIR", None)
     return env
+
+
+@pytest.fixture
+def torch_free_env(tmp_path: Path) -> dict:
+    """Environment for a subprocess in which ``import torch`` fails (``blocked_imports_env``)."""
+    return blocked_imports_env(tmp_path / "no_torch")
+
+
+@pytest.fixture
+def blocked_env(tmp_path: Path):
+    """``blocked_env(*modules)``: the environment of ``blocked_imports_env`` for torch and the
+    given modules (``blocked_env("matplotlib")`` also blocks matplotlib)."""
+    return lambda *modules: blocked_imports_env(tmp_path / "no_torch", ("torch", *modules))
 
 
 @pytest.fixture

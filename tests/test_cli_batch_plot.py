@@ -10,7 +10,7 @@ import zlib
 import numpy as np
 import pytest
 from test_cli_infer import (GROUND_TRUTH_FILE, MAP_FILE, SCAN_FILE, _ground_truth, _infer,
-                            _require_shipped_files, _torch_free_env)
+                            _require_shipped_files)
 
 from uppnet_runtime.batch import pose_line
 from uppnet_runtime.io import read_kitti_bin, write_kitti_bin
@@ -48,9 +48,9 @@ def test_pose_line_format():
 
 
 @pytest.mark.slow
-def test_single_scan_plot_and_poses_then_a_batch_with_one_bad_scan(tmp_path):
+def test_single_scan_plot_and_poses_then_a_batch_with_one_bad_scan(tmp_path, torch_free_env):
     _require_shipped_files()
-    env = _torch_free_env(tmp_path)
+    env = torch_free_env
     # single scan: --poses (one line), --json (one object), --plot (a PNG)
     single_poses, single_json, plot = tmp_path / "one.txt", tmp_path / "one.json", tmp_path / "c.png"
     with_plot = importlib.util.find_spec("matplotlib") is not None  # the `plot` extra
@@ -104,8 +104,8 @@ def _one_error_line(result, *fragments) -> str:
     return lines[0]
 
 
-def test_bad_input_is_one_line_naming_the_file_and_exit_2(tmp_path):
-    env = _torch_free_env(tmp_path)
+def test_bad_input_is_one_line_naming_the_file_and_exit_2(tmp_path, torch_free_env):
+    env = torch_free_env
     scan = tmp_path / "scan.npy"
     np.save(scan, np.zeros((10, 3), np.float32))
     missing = tmp_path / "absent.bin"
@@ -127,11 +127,8 @@ def test_bad_input_is_one_line_naming_the_file_and_exit_2(tmp_path):
                         str(bad_ply), "truncated PLY")
 
 
-def test_plot_without_matplotlib_is_a_one_line_error(tmp_path):
-    env = _torch_free_env(tmp_path)
-    blocker = tmp_path / "no_torch" / "matplotlib"
-    blocker.mkdir(parents=True)
-    (blocker / "__init__.py").write_text("raise ImportError('matplotlib is blocked')\n")
+def test_plot_without_matplotlib_is_a_one_line_error(tmp_path, blocked_env):
+    env = blocked_env("matplotlib")
     scan = tmp_path / "scan.npy"
     np.save(scan, np.zeros((10, 3), np.float32))
     _one_error_line(_infer([str(MAP_FILE), str(scan), "--plot", str(tmp_path / "c.png")], env),

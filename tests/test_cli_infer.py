@@ -7,7 +7,6 @@ examples/scan.bin, examples/scan_gt.json); each test skips with the reason when 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -42,32 +41,20 @@ def _ground_truth() -> np.ndarray:
     return np.asarray(json.loads(GROUND_TRUTH_FILE.read_text())["T"], dtype=np.float64)
 
 
-def _torch_free_env(tmp_path: Path) -> dict:
-    blocker = tmp_path / "no_torch" / "torch"
-    blocker.mkdir(parents=True)
-    (blocker / "__init__.py").write_text("raise ImportError('torch is blocked in this test')\n")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(blocker.parent),
-                                                      env.get("PYTHONPATH")]))
-    env["OMP_NUM_THREADS"] = "1"
-    env.pop("UPPNET_MODEL_DIR", None)
-    return env
-
-
 def _infer(args: list[str], env: dict) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", *args], env=env,
                           capture_output=True, text=True, timeout=300, cwd=REPO)
 
 
-def test_torch_is_blocked_in_the_subprocess(tmp_path: Path):
-    result = subprocess.run([sys.executable, "-c", "import torch"], env=_torch_free_env(tmp_path),
+def test_torch_is_blocked_in_the_subprocess(torch_free_env: dict):
+    result = subprocess.run([sys.executable, "-c", "import torch"], env=torch_free_env,
                             capture_output=True, text=True, timeout=60)
     assert result.returncode != 0 and "torch is blocked" in result.stderr
 
 
-def test_infer_registers_the_example_pair_with_the_shipped_model(tmp_path: Path):
+def test_infer_registers_the_example_pair_with_the_shipped_model(tmp_path: Path, torch_free_env: dict):
     _require_shipped_files()
-    env = _torch_free_env(tmp_path)
+    env = torch_free_env
     out_json = tmp_path / "result.json"
     aligned = tmp_path / "aligned.ply"
     cache = tmp_path / "map.cache.npz"
@@ -92,12 +79,12 @@ def test_infer_registers_the_example_pair_with_the_shipped_model(tmp_path: Path)
     np.testing.assert_allclose(again, transform, atol=1e-6)
 
 
-def test_infer_refuses_to_overwrite_its_inputs(tmp_path: Path):
+def test_infer_refuses_to_overwrite_its_inputs(tmp_path: Path, torch_free_env: dict):
     map_file, scan_file = tmp_path / "map.npy", tmp_path / "scan.npy"
     np.save(map_file, np.zeros((10, 3), np.float32))
     np.save(scan_file, np.zeros((10, 3), np.float32))
     before = scan_file.read_bytes()
-    env = _torch_free_env(tmp_path)
+    env = torch_free_env
     for flag in ("--json", "--save-aligned", "--map-cache"):
         result = _infer([str(map_file), str(scan_file), flag, str(scan_file)], env)
         assert result.returncode == 2
@@ -106,12 +93,12 @@ def test_infer_refuses_to_overwrite_its_inputs(tmp_path: Path):
     assert scan_file.read_bytes() == before
 
 
-def test_infer_reports_the_free_space_check_and_can_skip_it(tmp_path: Path):
+def test_infer_reports_the_free_space_check_and_can_skip_it(tmp_path: Path, torch_free_env: dict):
     """The example scan is a LiDAR scan (sensor at its origin): under the right pose almost no
     map point stands in its free space; `--sensor-origin none` switches the check off, an origin
     outside the scan skips it with a warning, and a malformed one is refused."""
     _require_shipped_files()
-    env = _torch_free_env(tmp_path)
+    env = torch_free_env
     out_json = tmp_path / "result.json"
     base = [str(MAP_FILE), str(SCAN_FILE), "--json", str(out_json), "--threads", "1"]
     checked = _infer(base, env)

@@ -10,28 +10,11 @@ from pathlib import Path
 
 RUNTIME_DIR = Path(__file__).resolve().parents[1] / "runtime"
 
-# Installed first in the child interpreter: any import of torch or torch.* fails, as it would where
-# torch is not installed.
-BLOCK_TORCH = textwrap.dedent(
-    """
-    import sys
-
-    class _NoTorch:
-        def find_spec(self, name, path=None, target=None):
-            if name == "torch" or name.startswith("torch."):
-                raise ImportError(f"torch is blocked in this test ({name})")
-            return None
-
-    sys.meta_path.insert(0, _NoTorch())
-    for _loaded in [n for n in sys.modules if n == "torch" or n.startswith("torch.")]:
-        del sys.modules[_loaded]
-    """
-)
-
 IMPORT_EVERY_RUNTIME_MODULE = textwrap.dedent(
     """
     import importlib
     import pkgutil
+    import sys
 
     try:
         import torch  # noqa: F401
@@ -61,25 +44,28 @@ IMPORT_EVERY_RUNTIME_MODULE = textwrap.dedent(
 )
 
 
-def _run_without_torch(code: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-c", BLOCK_TORCH + code],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+def _run_without_torch(code: str, env: dict) -> subprocess.CompletedProcess:
+    """``code`` in a child interpreter under conftest's torch blocker (``torch_free_env``)."""
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=300)
 
 
-def test_blocker_really_blocks_torch():
-    result = _run_without_torch("import torch\n")
+def test_blocker_really_blocks_torch(torch_free_env):
+    result = _run_without_torch("import torch\n", torch_free_env)
     assert result.returncode != 0
     assert "torch is blocked in this test" in result.stderr
-    result = _run_without_torch("import torch.nn\n")
+    result = _run_without_torch("import torch.nn\n", torch_free_env)
     assert result.returncode != 0
+    assert "torch is blocked in this test" in result.stderr
+    # torch is installed here, so the block is what fails the import, and nothing of it loads
+    probe = "import sys\ntry:\n    import torch.nn.functional\nexcept ImportError:\n    pass\n" \
+            "print(sorted(n for n in sys.modules if n.split('.')[0] == 'torch'))\n"
+    result = _run_without_torch(probe, torch_free_env)
+    assert result.returncode == 0 and result.stdout.strip() == "[]", result.stdout + result.stderr
 
 
-def test_every_runtime_module_imports_without_torch():
-    result = _run_without_torch(IMPORT_EVERY_RUNTIME_MODULE)
+def test_every_runtime_module_imports_without_torch(torch_free_env):
+    result = _run_without_torch(IMPORT_EVERY_RUNTIME_MODULE, torch_free_env)
     report = result.stdout + result.stderr
     assert "TORCH_BLOCKED" in result.stdout, report
     modules_line = next(line for line in result.stdout.splitlines() if line.startswith("MODULES "))
