@@ -405,6 +405,21 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
                          cells_info: dict, params: GridParams, runs: Sequence[dict],
                          figures: Sequence[str] = ()) -> str:
     """The grid section of the README (module docstring)."""
+    out = ["### Results on the range x hop grid", "",
+           _run_paragraph(table, cells_info, params, runs)]
+    out += _range_hop_section(table, cells_info)
+    out += _ablation_section(table, rows, params)
+    out += _overlap_section(rows, params)
+    out += _cost_section(table, cells_info, params)
+    out += _targets_section(table, rows, params)
+    if figures:
+        out += [""] + [f"![{Path(f).stem}]({f})" for f in figures]
+    return "\n".join(out) + "\n"
+
+
+def _run_paragraph(table: Sequence[dict], cells_info: dict, params: GridParams,
+                   runs: Sequence[dict]) -> str:
+    """Complete or partial, how many cells and pairs; the runs' limits, threads, commits, load."""
     limits = sorted({r.get("limit") for r in runs if r.get("limit") is not None})
     threads = sorted({r.get("threads") for r in runs if r.get("threads") is not None})
     loads = [v for r in runs for key in ("load_average_start", "load_average_end")
@@ -413,85 +428,109 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
     sizes = [e["num_pairs"] for e in table]
     complete = all(e["num_pairs"] >= min(params.full_limit, int(_size(cells_info, e["cell"])))
                    for e in table if _size(cells_info, e["cell"]) != "-")
-    out = ["### Results on the range x hop grid", ""]
     status = "complete" if complete and len({e["cell"] for e in table}) == len(paper_cells()) \
         else "partial"
-    out.append(f"**{status.capitalize()} run**: {len({e['cell'] for e in table})} of "
-               f"{len(paper_cells())} cells, {min(sizes)}-{max(sizes)} pairs per cell and method "
-               f"(the first pairs of each cell's turned test split in spread order"
-               + (f"; `--limit {', '.join(str(x) for x in limits)}`" if limits else "") + "), "
-               f"{sum(sizes)} rows in all"
-               + (f"; {', '.join(str(t) for t in threads)} thread(s)" if threads else "")
-               + (f"; commit {', '.join('`' + c[:12] + '`' for c in commits)}" if commits else "")
-               + (f"; 1-minute load average {min(loads):.1f}-{max(loads):.1f} on "
-                  f"{runs[-1].get('machine', {}).get('usable_cores', '?')} cores at the starts and "
-                  "ends of the runs" if loads else "")
-               + ". Queries turned by a random yaw about the map's vertical (`uppnet-data grid`). "
-               "RR: RE < 5 deg and TE < 2 m over all pairs; TE and RE: means over the registered "
-               "pairs; IR: correspondences within 0.6 m under the ground truth; s/pair: what a "
-               "row cost the run (`run_s`).")
-    out += ["", "#### Range x hop", ""]
-    out += _table(("cell", "method", "pairs", "of", "rho_s", "rho_p", "RR (%)", "TE (m)",
-                   "RE (deg)", "IR (%)", "s/pair", "CPU s/pair"),
-                  [[e["cell"], e["method"], str(e["num_positives"]), _size(cells_info, e["cell"]),
-                    *_metric_cells(e), _fmt(e["run_s_mean"], 2), _fmt(e.get("run_cpu_s_mean"), 2)]
-                   for e in table], text_columns=2)
+    return (f"**{status.capitalize()} run**: {len({e['cell'] for e in table})} of "
+            f"{len(paper_cells())} cells, {min(sizes)}-{max(sizes)} pairs per cell and method "
+            f"(the first pairs of each cell's turned test split in spread order"
+            + (f"; `--limit {', '.join(str(x) for x in limits)}`" if limits else "") + "), "
+            f"{sum(sizes)} rows in all"
+            + (f"; {', '.join(str(t) for t in threads)} thread(s)" if threads else "")
+            + (f"; commit {', '.join('`' + c[:12] + '`' for c in commits)}" if commits else "")
+            + (f"; 1-minute load average {min(loads):.1f}-{max(loads):.1f} on "
+               f"{runs[-1].get('machine', {}).get('usable_cores', '?')} cores at the starts and "
+               "ends of the runs" if loads else "")
+            + ". Queries turned by a random yaw about the map's vertical (`uppnet-data grid`). "
+            "RR: RE < 5 deg and TE < 2 m over all pairs; TE and RE: means over the registered "
+            "pairs; IR: correspondences within 0.6 m under the ground truth; s/pair: what a "
+            "row cost the run (`run_s`).")
 
+
+def _range_hop_section(table: Sequence[dict], cells_info: dict) -> list[str]:
+    """One row per cell and method."""
+    return ["", "#### Range x hop", ""] + _table(
+        ("cell", "method", "pairs", "of", "rho_s", "rho_p", "RR (%)", "TE (m)",
+         "RE (deg)", "IR (%)", "s/pair", "CPU s/pair"),
+        [[e["cell"], e["method"], str(e["num_positives"]), _size(cells_info, e["cell"]),
+          *_metric_cells(e), _fmt(e["run_s_mean"], 2), _fmt(e.get("run_cpu_s_mean"), 2)]
+         for e in table], text_columns=2)
+
+
+def _ablation_section(table: Sequence[dict], rows: dict[tuple[str, str], list[dict]],
+                      params: GridParams) -> list[str]:
+    """The ablation rows at the ablation cell, then its runtime per stage; empty without them."""
     ablation = ablation_table(rows, params.ablation_cell)
-    if ablation:
-        out += ["", f"#### Ablations at range {params.ablation_cell.range_} / hop "
-                    f"{params.ablation_cell.hop}", "",
-                f"On the {ablation[0]['num_pairs']} pairs every row below has run (paper RR: the "
-                "paper's rows on real KITTI-UPP, for reference; its structured-matching rows "
-                "switch both levels together here).", ""]
-        out += _table(("method", "what changes", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
-                       "s/pair", "CPU s/pair", "paper RR (%)"),
-                      [[e["method"], ABLATION_ROWS[e["method"]], str(e["num_positives"]),
-                        _fmt(e["rr"], 1, 100.0), _fmt(e["te_m"]), _fmt(e["re_deg"]),
-                        _fmt(e["ir"], 1, 100.0), _fmt(e["run_s_mean"], 2),
-                        _fmt(e.get("run_cpu_s_mean"), 2),
-                        _fmt(PAPER_ABLATION_RR.get(e["method"]), 1)] for e in ablation],
-                      text_columns=2)
-        onnx = [e for e in ablation if e["method"] in (MAIN_ROW, "uppnet_onnx_k4")]
-        stages = {e["method"]: stage_medians(rows[(e["cell"], e["method"])]) for e in onnx}
-        names = [s for s in RUNTIME_STAGES if any(s in v for v in stages.values())]
-        if names:
-            out += ["", f"Runtime at range {params.ablation_cell.range_} / hop "
-                        f"{params.ablation_cell.hop} (median wall-clock seconds per stage, on the "
-                        "machine and load stated above; `map_index` once per map, the rest per "
-                        "query):", ""]
-            lines = [[stage] + [_fmt(stages[m].get(stage), 3) for m in stages] for stage in names]
-            lines.append(["query total (cached map)"] + [
-                _fmt(next(e for e in onnx if e["method"] == m)["latency_cached_median_s"], 2)
-                for m in stages])
-            classical = [e for e in table if e["cell"] == params.ablation_cell.name
-                         and e["method"] in CLASSICAL_ROWS]
-            out += _table(("stage",) + tuple(stages), lines)
-            out += ["", "(The paper's runtime table, on a GPU: 1.03 s per pair with k = 4, 2.28 s "
-                        "with k = 16.)"]
-            if classical:
-                out += ["", "Classical rows there, median cold seconds per pair: " + ", ".join(
-                    f"{e['method']} {_fmt(e['latency_cold_median_s'], 2)}" for e in classical) + "."]
+    if not ablation:
+        return []
+    out = ["", f"#### Ablations at range {params.ablation_cell.range_} / hop "
+               f"{params.ablation_cell.hop}", "",
+           f"On the {ablation[0]['num_pairs']} pairs every row below has run (paper RR: the "
+           "paper's rows on real KITTI-UPP, for reference; its structured-matching rows "
+           "switch both levels together here).", ""]
+    out += _table(("method", "what changes", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)",
+                   "s/pair", "CPU s/pair", "paper RR (%)"),
+                  [[e["method"], ABLATION_ROWS[e["method"]], str(e["num_positives"]),
+                    _fmt(e["rr"], 1, 100.0), _fmt(e["te_m"]), _fmt(e["re_deg"]),
+                    _fmt(e["ir"], 1, 100.0), _fmt(e["run_s_mean"], 2),
+                    _fmt(e.get("run_cpu_s_mean"), 2),
+                    _fmt(PAPER_ABLATION_RR.get(e["method"]), 1)] for e in ablation],
+                  text_columns=2)
+    return out + _runtime_section(table, rows, params, ablation)
 
+
+def _runtime_section(table: Sequence[dict], rows: dict[tuple[str, str], list[dict]],
+                     params: GridParams, ablation: Sequence[dict]) -> list[str]:
+    """Median seconds per runtime stage of the ONNX rows (k 16 and 4) at the ablation cell, and
+    the classical rows' cold seconds there; empty when no row recorded a stage."""
+    onnx = [e for e in ablation if e["method"] in (MAIN_ROW, "uppnet_onnx_k4")]
+    stages = {e["method"]: stage_medians(rows[(e["cell"], e["method"])]) for e in onnx}
+    names = [s for s in RUNTIME_STAGES if any(s in v for v in stages.values())]
+    if not names:
+        return []
+    out = ["", f"Runtime at range {params.ablation_cell.range_} / hop "
+               f"{params.ablation_cell.hop} (median wall-clock seconds per stage, on the "
+               "machine and load stated above; `map_index` once per map, the rest per "
+               "query):", ""]
+    lines = [[stage] + [_fmt(stages[m].get(stage), 3) for m in stages] for stage in names]
+    lines.append(["query total (cached map)"] + [
+        _fmt(next(e for e in onnx if e["method"] == m)["latency_cached_median_s"], 2)
+        for m in stages])
+    classical = [e for e in table if e["cell"] == params.ablation_cell.name
+                 and e["method"] in CLASSICAL_ROWS]
+    out += _table(("stage",) + tuple(stages), lines)
+    out += ["", "(The paper's runtime table, on a GPU: 1.03 s per pair with k = 4, 2.28 s "
+                "with k = 16.)"]
+    if classical:
+        out += ["", "Classical rows there, median cold seconds per pair: " + ", ".join(
+            f"{e['method']} {_fmt(e['latency_cold_median_s'], 2)}" for e in classical) + "."]
+    return out
+
+
+def _overlap_section(rows: dict[tuple[str, str], list[dict]], params: GridParams) -> list[str]:
+    """Every method at the overlap cell, split into the paper's overlap groups."""
     overlap_rows = {m: r for (c, m), r in rows.items() if c == params.overlap_cell.name}
-    if overlap_rows:
-        out += ["", f"#### Overlap groups at range {params.overlap_cell.range_} / hop "
-                    f"{params.overlap_cell.hop}", ""]
-        lines = []
-        for method in sorted(overlap_rows, key=_method_order):
-            for label, group in overlap_groups(overlap_rows[method], params.overlap_bounds):
-                if not group:
-                    lines.append([method, label, "0", "-", "-", "-", "-"])
-                    continue
-                entry = summarize_rows(group)
-                lines.append([method, label, str(entry["num_positives"]),
-                              _fmt(entry["rr"], 1, 100.0), _fmt(entry["te_m"]),
-                              _fmt(entry["re_deg"]), _fmt(entry["ir"], 1, 100.0)])
-        out += _table(("method", "overlap", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)"),
-                      lines, text_columns=2)
+    if not overlap_rows:
+        return []
+    out = ["", f"#### Overlap groups at range {params.overlap_cell.range_} / hop "
+               f"{params.overlap_cell.hop}", ""]
+    lines = []
+    for method in sorted(overlap_rows, key=_method_order):
+        for label, group in overlap_groups(overlap_rows[method], params.overlap_bounds):
+            if not group:
+                lines.append([method, label, "0", "-", "-", "-", "-"])
+                continue
+            entry = summarize_rows(group)
+            lines.append([method, label, str(entry["num_positives"]),
+                          _fmt(entry["rr"], 1, 100.0), _fmt(entry["te_m"]),
+                          _fmt(entry["re_deg"]), _fmt(entry["ir"], 1, 100.0)])
+    return out + _table(("method", "overlap", "pairs", "RR (%)", "TE (m)", "RE (deg)", "IR (%)"),
+                        lines, text_columns=2)
 
+
+def _cost_section(table: Sequence[dict], cells_info: dict, params: GridParams) -> list[str]:
+    """What each method cost, and what the full run would cost at those rates."""
     cost = cost_estimate(table, cells_info, params)
-    out += ["", "#### Compute cost", ""]
+    out = ["", "#### Compute cost", ""]
     out += _table(("method", "rows", "wall s", "wall s/pair", "CPU s", "CPU s/pair"),
                   [[m, str(v["rows"]), _fmt(v["seconds"], 0), _fmt(v["mean_s"], 2),
                     _fmt(v["cpu_seconds"] if v["cpu_rows"] else None, 0), _fmt(v["mean_cpu_s"], 2)]
@@ -509,23 +548,22 @@ def format_grid_markdown(table: Sequence[dict], rows: dict[tuple[str, str], list
               "would share: an upper bound)"
             + (f"; not measured, so not counted: {', '.join(cost['methods_without_measurement'])}"
                if cost["methods_without_measurement"] else "") + "."]
+    return out
 
+
+def _targets_section(table: Sequence[dict], rows: dict[tuple[str, str], list[dict]],
+                     params: GridParams) -> list[str]:
+    """The issue's targets, judged from the table; empty when none can be judged."""
     checks = targets_check(table, params, rows)
-    if checks:
-        out += ["", "#### Targets", ""]
-        out += _table(("target", "pairs", "value (%)", "reference (%)", "met"),
-                      [[c["what"], "-" if c["pairs"] is None else str(c["pairs"]),
-                        _fmt(c["value"], 1, 100.0), _fmt(c.get("reference"), 1, 100.0),
-                        "-" if c["met"] is None else ("yes" if c["met"] else "no")]
-                       for c in checks])
-    if figures:
-        out += [""] + [f"![{Path(f).stem}]({f})" for f in figures]
-    return "\n".join(out) + "\n"
+    if not checks:
+        return []
+    return ["", "#### Targets", ""] + _table(
+        ("target", "pairs", "value (%)", "reference (%)", "met"),
+        [[c["what"], "-" if c["pairs"] is None else str(c["pairs"]),
+          _fmt(c["value"], 1, 100.0), _fmt(c.get("reference"), 1, 100.0),
+          "-" if c["met"] is None else ("yes" if c["met"] else "no")]
+         for c in checks])
 
-
-# ---------------------------------------------------------------------------------------------
-# figures
-# ---------------------------------------------------------------------------------------------
 
 def plot_rr_against(table: Sequence[dict], key: str, fixed: str, value: int, path: Path,
                     title: str) -> Path:
