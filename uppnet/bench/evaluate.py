@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from uppnet.bench.method_types import ALWAYS_ACCEPTED, ORIGIN
+from uppnet.bench.method_types import ALWAYS_ACCEPTED, ORIGIN, MethodResult
 from uppnet.bench.methods import Method, supports_map_cache
 from uppnet.bench.proposal import ProposalParams, proposal_row, summarize_proposals
 from uppnet.bench.scores import ScoreParams, score_summary
@@ -348,38 +348,10 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
     }
     try:
         if cache is not None and supports_map_cache(method):
-            entry = cache.get(pair.map_key)
-            row["map_cached"] = entry is not None
-            if entry is None:
-                cache.clear()
-                with PeakMemory() as memory:
-                    start = time.perf_counter()
-                    prepared = method.prepare_map(map_points)
-                    wall = time.perf_counter() - start
-                entry = _PreparedMap(pair.map_key, prepared, wall, memory.peak_mb,
-                                     dict(getattr(prepared, "timings", {}) or {"map_prepare": wall}))
-                cache[pair.map_key] = entry
-            with PeakMemory() as memory:
-                start = time.perf_counter()
-                result = method.register_prepared(entry.prepared, query_points, seed,
-                                                  sensor_origin=pair.sensor_origin)
-                query_wall = time.perf_counter() - start + result.reused_s
-            row["latency_cold_s"] = entry.wall_s + query_wall
-            row["latency_cached_s"] = query_wall
-            row["map_prepare_s"] = entry.wall_s
-            row["timings"] = {**entry.timings, **result.timings}
-            row["peak_rss_mb"] = max(memory.peak_mb, entry.peak_mb)
+            result, memory = _register_cached(method, pair, map_points, query_points, seed, cache,
+                                              row)
         else:
-            with PeakMemory() as memory:
-                start = time.perf_counter()
-                result = method.register(map_points, query_points, seed,
-                                         sensor_origin=pair.sensor_origin)
-                wall = time.perf_counter() - start + result.reused_s
-            row["map_cached"] = False
-            row["latency_cold_s"] = wall
-            row["latency_cached_s"] = None
-            row["timings"] = dict(result.timings)
-            row["peak_rss_mb"] = memory.peak_mb
+            result, memory = _register_cold(method, pair, map_points, query_points, seed, row)
         row["rss_before_mb"] = memory.before_mb
         row["memory_source"] = memory.source
     except (KeyboardInterrupt, MemoryError):
@@ -389,6 +361,59 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
                    accepted=False, score=None, re_deg=None, te_m=None, inlier_ratio=None,
                    num_correspondences=None)
         return row
+    return _score_result(row, result, pair, proposal)
+
+
+def _register_cached(method: Method, pair: BenchPair, map_points: np.ndarray,
+                     query_points: np.ndarray, seed: int, cache: dict[str, _PreparedMap],
+                     row: dict) -> tuple[MethodResult, PeakMemory]:
+    """``register_prepared`` on the cached map (prepared first when the cache holds another);
+    records the latencies, stage timings and peak memory in ``row``; (result, the query's
+    memory record)."""
+    entry = cache.get(pair.map_key)
+    row["map_cached"] = entry is not None
+    if entry is None:
+        cache.clear()
+        with PeakMemory() as memory:
+            start = time.perf_counter()
+            prepared = method.prepare_map(map_points)
+            wall = time.perf_counter() - start
+        entry = _PreparedMap(pair.map_key, prepared, wall, memory.peak_mb,
+                             dict(getattr(prepared, "timings", {}) or {"map_prepare": wall}))
+        cache[pair.map_key] = entry
+    with PeakMemory() as memory:
+        start = time.perf_counter()
+        result = method.register_prepared(entry.prepared, query_points, seed,
+                                          sensor_origin=pair.sensor_origin)
+        query_wall = time.perf_counter() - start + result.reused_s
+    row["latency_cold_s"] = entry.wall_s + query_wall
+    row["latency_cached_s"] = query_wall
+    row["map_prepare_s"] = entry.wall_s
+    row["timings"] = {**entry.timings, **result.timings}
+    row["peak_rss_mb"] = max(memory.peak_mb, entry.peak_mb)
+    return result, memory
+
+
+def _register_cold(method: Method, pair: BenchPair, map_points: np.ndarray,
+                   query_points: np.ndarray, seed: int,
+                   row: dict) -> tuple[MethodResult, PeakMemory]:
+    """``register`` from scratch; records its latency, stage timings and peak memory in ``row``."""
+    with PeakMemory() as memory:
+        start = time.perf_counter()
+        result = method.register(map_points, query_points, seed, sensor_origin=pair.sensor_origin)
+        wall = time.perf_counter() - start + result.reused_s
+    row["map_cached"] = False
+    row["latency_cold_s"] = wall
+    row["latency_cached_s"] = None
+    row["timings"] = dict(result.timings)
+    row["peak_rss_mb"] = memory.peak_mb
+    return result, memory
+
+
+def _score_result(row: dict, result: MethodResult, pair: BenchPair,
+                  proposal: ProposalParams) -> dict:
+    """``row`` completed with the method's answer and, for a positive pair, the paper's metrics
+    and the proposal recall of its submap ranking."""
     correspondences = result.correspondences
     src, dst = (correspondences if correspondences is not None else (None, None))
     row.update(accepted=True if result.accepted is None else bool(result.accepted),
