@@ -50,133 +50,159 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="uppnet-bench", description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
 
-    def common(sub: argparse.ArgumentParser) -> None:
-        sub.add_argument("--index", action="append", default=None, metavar="PAIRS_JSONL",
-                         help="pair index (repeatable, globs allowed; default: the test split "
-                              "data/kitti-upp/test/pairs.jsonl when it exists)")
-        sub.add_argument("--methods", default=None,
-                         help="comma-separated method names (see `uppnet-bench methods`)")
-        sub.add_argument("--limit", type=int, default=None,
-                         help="at most N pairs per index, evenly spaced over it")
-        sub.add_argument("--range", dest="range_", type=int, default=None,
-                         help="keep only pairs of this range")
-        sub.add_argument("--hop", type=int, default=None, help="keep only pairs of this hop")
-        sub.add_argument("--checkpoint", type=Path, default=None,
-                         help="training checkpoint for the torch reference rows (default: "
-                              "models/uppnet-default.pt when it exists)")
-        sub.add_argument("--model-dir", type=Path, default=None,
-                         help=f"exported model folder for the ONNX row (default {DEFAULT_MODEL_DIR} "
-                              "when it holds a manifest.json)")
-        sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE",
-                         help="override a method parameter, e.g. fpfh_ransac.max_iteration=4000000")
-        sub.add_argument("--seed", type=int, default=0)
-        sub.add_argument("--threads", type=int, default=1,
-                         help="threads for open3d / scipy (default 1)")
-        sub.add_argument("--out", type=Path, default=DEFAULT_OUT)
-        sub.add_argument("--no-progress", action="store_true")
-
     run = commands.add_parser("run", help="accuracy and latency tables")
-    common(run)
-    run.add_argument("--real", type=Path, default=None, metavar="KITTI_ROOT",
+    _common_arguments(run)
+    _run_arguments(run)
+    tilt = commands.add_parser("tilt", help="RR against the query's tilt on the real excerpt")
+    _tilt_arguments(tilt)
+    scaling = commands.add_parser("scaling", help="time and memory against map size")
+    _common_arguments(scaling)
+    _scaling_arguments(scaling)
+    city = commands.add_parser("city", help="city-scale maps of one simulated world: RR, "
+                               "retrieval recall, query time and memory against area")
+    _city_arguments(city)
+    grid = commands.add_parser("grid", help="the methods on the range x hop grid of "
+                                            "`uppnet-data grid` (resumable rows per cell and method)")
+    _grid_arguments(grid)
+    report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl "
+                                                "(or, with --grid, the grid's)")
+    _report_arguments(report)
+    commands.add_parser("methods", help="list the methods and whether they can run here")
+    return parser
+
+
+def _common_arguments(sub: argparse.ArgumentParser) -> None:
+    """The pair selection, methods and outputs ``run`` and ``scaling`` share."""
+    sub.add_argument("--index", action="append", default=None, metavar="PAIRS_JSONL",
+                     help="pair index (repeatable, globs allowed; default: the test split "
+                          "data/kitti-upp/test/pairs.jsonl when it exists)")
+    sub.add_argument("--methods", default=None,
+                     help="comma-separated method names (see `uppnet-bench methods`)")
+    sub.add_argument("--limit", type=int, default=None,
+                     help="at most N pairs per index, evenly spaced over it")
+    sub.add_argument("--range", dest="range_", type=int, default=None,
+                     help="keep only pairs of this range")
+    sub.add_argument("--hop", type=int, default=None, help="keep only pairs of this hop")
+    sub.add_argument("--checkpoint", type=Path, default=None,
+                     help="training checkpoint for the torch reference rows (default: "
+                          "models/uppnet-default.pt when it exists)")
+    sub.add_argument("--model-dir", type=Path, default=None,
+                     help=f"exported model folder for the ONNX row (default {DEFAULT_MODEL_DIR} "
+                          "when it holds a manifest.json)")
+    sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE",
+                     help="override a method parameter, e.g. fpfh_ransac.max_iteration=4000000")
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--threads", type=int, default=1,
+                     help="threads for open3d / scipy (default 1)")
+    sub.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    sub.add_argument("--no-progress", action="store_true")
+
+
+def _run_arguments(sub: argparse.ArgumentParser) -> None:
+    """``run``'s own arguments (after the common ones)."""
+    sub.add_argument("--real", type=Path, default=None, metavar="KITTI_ROOT",
                      help=f"real KITTI excerpt for the real-data row (default {DEFAULT_REAL_EXCERPT})")
-    run.add_argument("--no-real", action="store_true", help="skip the real-data row")
-    run.add_argument("--no-cache", action="store_true",
+    sub.add_argument("--no-real", action="store_true", help="skip the real-data row")
+    sub.add_argument("--no-cache", action="store_true",
                      help="never reuse a method's map work (latency cold only)")
-    run.add_argument("--fresh", action="store_true",
+    sub.add_argument("--fresh", action="store_true",
                      help="discard earlier results in --out instead of resuming")
-    run.add_argument("--no-proposal-recall", action="store_true",
+    sub.add_argument("--no-proposal-recall", action="store_true",
                      help="skip the ONNX rows' submap ranking (proposal recall; it reruns the "
                           "query's backbone and attention after each timed call)")
 
-    tilt = commands.add_parser("tilt", help="RR against the query's tilt on the real excerpt")
-    tilt.add_argument("--real", type=Path, default=None, metavar="KITTI_ROOT",
-                      help=f"real KITTI excerpt (default {DEFAULT_REAL_EXCERPT}; skipped when "
-                           "the default is absent)")
-    tilt.add_argument("--angles", default=None,
-                      help="tilt angles in degrees (default 0,10,20,30,45,60,90)")
-    tilt.add_argument("--repeats", type=int, default=None,
-                      help="random (yaw, axis, offset) draws per frame (default 1)")
-    tilt.add_argument("--methods", default=None,
-                      help="comma-separated method names (default uppnet_onnx,uppnet_onnx_no_level)")
-    tilt.add_argument("--model-dir", type=Path, default=None,
-                      help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
-    tilt.add_argument("--checkpoint", type=Path, default=None,
-                      help="training checkpoint, for torch rows named in --methods")
-    tilt.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
-    tilt.add_argument("--seed", type=int, default=0)
-    tilt.add_argument("--threads", type=int, default=1)
-    tilt.add_argument("--out", type=Path, default=DEFAULT_TILT_OUT)
-    tilt.add_argument("--fresh", action="store_true",
-                      help="discard earlier results in --out instead of resuming")
-    tilt.add_argument("--no-progress", action="store_true")
 
-    scaling = commands.add_parser("scaling", help="time and memory against map size")
-    common(scaling)
-    scaling.add_argument("--tiles", default="1,2,4", help="map tiles per step (default 1,2,4)")
-    scaling.add_argument("--repeats", type=int, default=1)
+def _tilt_arguments(sub: argparse.ArgumentParser) -> None:
+    """``tilt``: the real excerpt tipped by each angle."""
+    sub.add_argument("--real", type=Path, default=None, metavar="KITTI_ROOT",
+                     help=f"real KITTI excerpt (default {DEFAULT_REAL_EXCERPT}; skipped when "
+                          "the default is absent)")
+    sub.add_argument("--angles", default=None,
+                     help="tilt angles in degrees (default 0,10,20,30,45,60,90)")
+    sub.add_argument("--repeats", type=int, default=None,
+                     help="random (yaw, axis, offset) draws per frame (default 1)")
+    sub.add_argument("--methods", default=None,
+                     help="comma-separated method names (default uppnet_onnx,uppnet_onnx_no_level)")
+    sub.add_argument("--model-dir", type=Path, default=None,
+                     help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
+    sub.add_argument("--checkpoint", type=Path, default=None,
+                     help="training checkpoint, for torch rows named in --methods")
+    sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--threads", type=int, default=1)
+    sub.add_argument("--out", type=Path, default=DEFAULT_TILT_OUT)
+    sub.add_argument("--fresh", action="store_true",
+                     help="discard earlier results in --out instead of resuming")
+    sub.add_argument("--no-progress", action="store_true")
 
-    city = commands.add_parser("city", help="city-scale maps of one simulated world: RR, "
-                               "retrieval recall, query time and memory against area")
-    city.add_argument("--blocks", default="3,7", help="world sizes in 130 m street blocks "
-                      "(NX = NY; 3 ~ 0.26 km^2, 7 ~ 1.1 km^2, 15 ~ 4.3 km^2 of map; default 3,7)")
-    city.add_argument("--queries", type=int, default=12, help="query scans per map (default 12)")
-    city.add_argument("--topn", type=int, default=None,
-                      help="retrieved submaps per query (default: RetrievalConfig's)")
-    city.add_argument("--topk", type=int, default=None,
-                      help="submaps matched per query (default: the model's submap_topk)")
-    city.add_argument("--tile-size", type=float, default=256.0, help="index tile edge (m)")
-    city.add_argument("--poolings", default="",
-                      help="also measure the retrieval recall of these descriptor poolings "
-                           "(comma-separated: mean,gem,max,mean_max)")
-    city.add_argument("--data", type=Path, default=Path("data/city"),
-                      help="where the simulated cities and their indexes are kept (reused)")
-    city.add_argument("--model-dir", type=Path, default=None)
-    city.add_argument("--seed", type=int, default=0)
-    city.add_argument("--threads", type=int, default=1)
-    city.add_argument("--out", type=Path, default=DEFAULT_OUT / "city")
-    city.add_argument("--no-progress", action="store_true")
-    city.add_argument("--fresh", action="store_true",
-                      help="rerun every size (default: reuse the rows of --out/city.json made "
-                           "with the same settings)")
 
-    grid = commands.add_parser("grid", help="the methods on the range x hop grid of "
-                                            "`uppnet-data grid` (resumable rows per cell and method)")
-    grid.add_argument("--grid", type=Path, required=True, metavar="GRID",
-                      help="the folder `uppnet-data grid --out` wrote")
-    grid.add_argument("--cells", default="all",
-                      help="comma list RANGExHOP (e.g. 300x10,500x25) or 'all' (every cell of the "
-                           "paper's tables; default)")
-    grid.add_argument("--methods", default=DEFAULT_GRID_METHODS,
-                      help=f"comma-separated method names (default {DEFAULT_GRID_METHODS}; the "
-                           "ablations: uppnet_onnx_no_submap, uppnet_onnx_no_structured, "
-                           "uppnet_onnx_count, uppnet_onnx_k1, _k4, _k32)")
-    grid.add_argument("--limit", type=int, default=DEFAULT_GRID_LIMIT,
-                      help=f"pairs per cell, the first in spread order (default {DEFAULT_GRID_LIMIT})")
-    grid.add_argument("--model-dir", type=Path, default=None,
-                      help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
-    grid.add_argument("--checkpoint", type=Path, default=None,
-                      help="training checkpoint, for torch rows named in --methods")
-    grid.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
-    grid.add_argument("--proposal-recall", action="store_true",
-                      help="also rank every submap after each ONNX call (costs a second "
-                           "backbone and attention pass; off by default here)")
-    grid.add_argument("--seed", type=int, default=0)
-    grid.add_argument("--threads", type=int, default=1)
-    grid.add_argument("--out", type=Path, default=DEFAULT_GRID_OUT)
-    grid.add_argument("--no-progress", action="store_true")
+def _scaling_arguments(sub: argparse.ArgumentParser) -> None:
+    """``scaling``'s own arguments (after the common ones)."""
+    sub.add_argument("--tiles", default="1,2,4", help="map tiles per step (default 1,2,4)")
+    sub.add_argument("--repeats", type=int, default=1)
 
-    report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl "
-                                                "(or, with --grid, the grid's)")
-    report.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    report.add_argument("--grid", type=Path, default=None, metavar="GRID_OUT",
-                        help="report the grid runs in this folder (`uppnet-bench grid --out`) "
-                             "instead: grid.md, grid.json, rr_vs_rho_p.png, rr_vs_rho_s.png, and "
-                             "the README section between the grid markers")
-    report.add_argument("--readme", type=Path, default=None,
-                        help="also splice the Markdown into this README between its markers")
 
-    commands.add_parser("methods", help="list the methods and whether they can run here")
-    return parser
+def _city_arguments(sub: argparse.ArgumentParser) -> None:
+    """``city``: simulated cities, their indexes and queries."""
+    sub.add_argument("--blocks", default="3,7", help="world sizes in 130 m street blocks "
+                     "(NX = NY; 3 ~ 0.26 km^2, 7 ~ 1.1 km^2, 15 ~ 4.3 km^2 of map; default 3,7)")
+    sub.add_argument("--queries", type=int, default=12, help="query scans per map (default 12)")
+    sub.add_argument("--topn", type=int, default=None,
+                     help="retrieved submaps per query (default: RetrievalConfig's)")
+    sub.add_argument("--topk", type=int, default=None,
+                     help="submaps matched per query (default: the model's submap_topk)")
+    sub.add_argument("--tile-size", type=float, default=256.0, help="index tile edge (m)")
+    sub.add_argument("--poolings", default="",
+                     help="also measure the retrieval recall of these descriptor poolings "
+                          "(comma-separated: mean,gem,max,mean_max)")
+    sub.add_argument("--data", type=Path, default=Path("data/city"),
+                     help="where the simulated cities and their indexes are kept (reused)")
+    sub.add_argument("--model-dir", type=Path, default=None)
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--threads", type=int, default=1)
+    sub.add_argument("--out", type=Path, default=DEFAULT_OUT / "city")
+    sub.add_argument("--no-progress", action="store_true")
+    sub.add_argument("--fresh", action="store_true",
+                     help="rerun every size (default: reuse the rows of --out/city.json made "
+                          "with the same settings)")
+
+
+def _grid_arguments(sub: argparse.ArgumentParser) -> None:
+    """``grid``: the methods on the cells of ``uppnet-data grid``."""
+    sub.add_argument("--grid", type=Path, required=True, metavar="GRID",
+                     help="the folder `uppnet-data grid --out` wrote")
+    sub.add_argument("--cells", default="all",
+                     help="comma list RANGExHOP (e.g. 300x10,500x25) or 'all' (every cell of the "
+                          "paper's tables; default)")
+    sub.add_argument("--methods", default=DEFAULT_GRID_METHODS,
+                     help=f"comma-separated method names (default {DEFAULT_GRID_METHODS}; the "
+                          "ablations: uppnet_onnx_no_submap, uppnet_onnx_no_structured, "
+                          "uppnet_onnx_count, uppnet_onnx_k1, _k4, _k32)")
+    sub.add_argument("--limit", type=int, default=DEFAULT_GRID_LIMIT,
+                     help=f"pairs per cell, the first in spread order (default {DEFAULT_GRID_LIMIT})")
+    sub.add_argument("--model-dir", type=Path, default=None,
+                     help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
+    sub.add_argument("--checkpoint", type=Path, default=None,
+                     help="training checkpoint, for torch rows named in --methods")
+    sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
+    sub.add_argument("--proposal-recall", action="store_true",
+                     help="also rank every submap after each ONNX call (costs a second "
+                          "backbone and attention pass; off by default here)")
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--threads", type=int, default=1)
+    sub.add_argument("--out", type=Path, default=DEFAULT_GRID_OUT)
+    sub.add_argument("--no-progress", action="store_true")
+
+
+def _report_arguments(sub: argparse.ArgumentParser) -> None:
+    """``report``: the tables and plots again, of a run or of the grid."""
+    sub.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    sub.add_argument("--grid", type=Path, default=None, metavar="GRID_OUT",
+                     help="report the grid runs in this folder (`uppnet-bench grid --out`) "
+                          "instead: grid.md, grid.json, rr_vs_rho_p.png, rr_vs_rho_s.png, and "
+                          "the README section between the grid markers")
+    sub.add_argument("--readme", type=Path, default=None,
+                     help="also splice the Markdown into this README between its markers")
 
 
 def _set_threads(threads: int) -> None:
