@@ -32,7 +32,7 @@ def main() -> int:
     from uppnet.data.pairs import load_pairs
     from uppnet_runtime.pipeline import Registrar
     from uppnet_runtime.provenance import git_commit, machine_info
-    from uppnet_runtime.retrieval import PlaceConfig
+    from uppnet_runtime.places import PlaceConfig
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--index", action="append", required=True)

@@ -245,7 +245,7 @@ def _run(args: argparse.Namespace) -> int:
     from uppnet_runtime.batch import pose_line, result_summary, run_batch, scaled_sensor_origin
     from uppnet_runtime.io import read_point_cloud, write_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
-    from uppnet_runtime.retrieval import PlaceConfig
+    from uppnet_runtime.places import PlaceConfig
 
     _check_outputs(args)
     _check_inputs(args)

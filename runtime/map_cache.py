@@ -34,9 +34,10 @@ from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping
 from uppnet_runtime.local_frame import LocalFrame
+from uppnet_runtime.place_ranking import MapPlaces
+from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
-from uppnet_runtime.retrieval import MapPlaces, PlaceConfig
 from uppnet_runtime.verification import MapVerifier
 
 CACHE_FORMAT = "uppnet-map-cache"

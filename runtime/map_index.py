@@ -57,9 +57,9 @@ from uppnet_runtime.local_frame import LocalFrame, make_frame
 from uppnet_runtime.map_cache import MapCache, points_sha256
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
 from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
-from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, QueryPlace, RetrievalConfig,
-                                      descriptor_of, map_places, query_place_descriptor,
-                                      rank_by_descriptor)
+from uppnet_runtime.place_ranking import MapPlaces
+from uppnet_runtime.places import PlaceConfig, QueryPlace, map_places, query_place_descriptor
+from uppnet_runtime.retrieval import RetrievalConfig, descriptor_of, rank_by_descriptor
 from uppnet_runtime.subsample import subsample_levels
 from uppnet_runtime.submaps import Submaps, query_half_size, tile_at_half_size
 

@@ -40,8 +40,8 @@ from uppnet_runtime.registration import PairRegistration, register_sides
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported_candidate,
                                        turned_candidate)
-from uppnet_runtime.retrieval import (AlignedPlaces, PlaceConfig, place_ranks, pose_place_score,
-                                      query_place_descriptor)
+from uppnet_runtime.place_ranking import AlignedPlaces, place_ranks, pose_place_score
+from uppnet_runtime.places import PlaceConfig, query_place_descriptor
 from uppnet_runtime.se3 import make_transform, rotation_about_z
 from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
 from uppnet_runtime.subsample import count_voxels

@@ -1,6 +1,6 @@
 """The pose that a top-down place match implies, as one more registration hypothesis.
 
-The place ranking (``uppnet_runtime.retrieval``) aligns the query's top-down structure cells
+The place ranking (``uppnet_runtime.place_ranking``) aligns the query's top-down structure cells
 on the map's raster to a cell (2 m) and a yaw step (2 deg). That alignment is a coarse pose of
 the levelled query: a yaw about the vertical and the sensor's x-y on the map; the height
 comes from the ground around both sensors. When no learned round registers (the scan's
@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from uppnet_runtime.place_overlap import submap_overlap
+from uppnet_runtime.place_ranking import AlignedPlaces
+from uppnet_runtime.places import PlaceConfig, QueryPlace
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
-from uppnet_runtime.retrieval import AlignedPlaces, PlaceConfig, QueryPlace, submap_overlap
 from uppnet_runtime.se3 import make_transform, rotation_about_z
 from uppnet_runtime.submaps import Submaps
 

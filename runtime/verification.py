@@ -52,7 +52,7 @@ class VerificationCriteria:
 class Evidence:
     """What speaks for (and against) one pose; every field is a plain number (JSON).
     place_score: the scan seen from above at the pose against the map's structure raster
-    (``uppnet_runtime.retrieval.pose_place_score``); None: not measured."""
+    (``uppnet_runtime.place_ranking.pose_place_score``); None: not measured."""
 
     inlier_count: int
     inlier_ratio: float

@@ -20,7 +20,8 @@ from uppnet_runtime.place_pose import (place_pose, place_submap_ranks, supported
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
 from uppnet_runtime.refine import IcpCriteria, map_normals, refine_point_to_plane
-from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, query_place_descriptor
+from uppnet_runtime.place_ranking import MapPlaces
+from uppnet_runtime.places import PlaceConfig, query_place_descriptor
 from uppnet_runtime.se3 import make_transform, rotation_about_z
 
 
@@ -106,7 +107,8 @@ def test_turned_candidate_is_the_same_correspondence_for_the_unturned_query():
 
 
 def test_place_submap_ranks_put_the_submaps_under_the_pose_first():
-    from uppnet_runtime.retrieval import AlignedPlaces, QueryPlace
+    from uppnet_runtime.place_ranking import AlignedPlaces
+    from uppnet_runtime.places import QueryPlace
     footprint = np.random.default_rng(2).uniform(-10, 10, size=(400, 2))
     query = QueryPlace(np.zeros((1, 1), bool), np.zeros((1, 1), bool), np.zeros((0, 2)),
                        np.zeros((0, 2)), footprint, np.zeros(2))

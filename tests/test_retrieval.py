@@ -1,6 +1,6 @@
-"""Place retrieval (uppnet_runtime.retrieval): the polar place descriptor's yaw and the
-re-scoring of candidate places on the map's top-down structure raster recover a known scanner
-pose, and a far place scores lower."""
+"""Place retrieval (uppnet_runtime.places, place_overlap, place_ranking): the polar place
+descriptor's yaw and the re-scoring of candidate places on the map's top-down structure raster
+recover a known scanner pose, and a far place scores lower."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.retrieval import (MapPlaces, PlaceConfig, align_places, map_places,
-                                      place_scores, pose_place_score, query_place_descriptor,
-                                      best_weighted_overlap, submap_coverage,
-                                      submap_overlap)
+from uppnet_runtime.place_overlap import best_weighted_overlap, submap_coverage, submap_overlap
+from uppnet_runtime.place_ranking import MapPlaces, pose_place_score
+from uppnet_runtime.places import (PlaceConfig, align_places, map_places, place_scores,
+                                   query_place_descriptor)
 
 
 def _town(seed: int) -> np.ndarray:
@@ -206,7 +206,7 @@ def test_registrar_searches_the_example_pair_in_place_order(shipped_example):
 
 
 def test_polar_descriptors_equal_a_cell_by_cell_count():
-    from uppnet_runtime.retrieval import polar_descriptors
+    from uppnet_runtime.places import polar_descriptors
 
     config = PlaceConfig(radius=20.0, rings=4, sectors=12)
     rng = np.random.default_rng(5)

@@ -268,7 +268,7 @@ def calibrate_command(argv: list[str]) -> int:
     from uppnet_runtime.pipeline import Registrar
 
     args = _parser().parse_args(argv)
-    from uppnet_runtime.retrieval import PlaceConfig
+    from uppnet_runtime.places import PlaceConfig
 
     registrar = Registrar(args.model, threads=args.threads,
                           places=PlaceConfig() if args.proposal == "places" else None)

@@ -24,7 +24,8 @@ from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.registration import register_sides
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.retrieval import MapPlaces, PlaceConfig, place_ranks, query_place_descriptor
+from uppnet_runtime.place_ranking import MapPlaces, place_ranks
+from uppnet_runtime.places import PlaceConfig, query_place_descriptor
 from uppnet_runtime.submap_proposal import SearchCriteria, tile_for_query
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import MapVerifier, verify_pair

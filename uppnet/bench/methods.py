@@ -158,7 +158,7 @@ class OnnxRuntimeMethod:
         except ImportError as exc:
             raise MethodUnavailable(f"{name}: uppnet_runtime.pipeline not importable ({exc})") from None
         from uppnet_runtime.matches import MatchingCriteria
-        from uppnet_runtime.retrieval import PlaceConfig
+        from uppnet_runtime.places import PlaceConfig
 
         matching = (None if candidates_k is None
                     else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
