@@ -121,7 +121,6 @@ class PlaceConfig:
         return np.stack([di.ravel(), dj.ravel()], axis=1)
 
 
-
 def structure_raster(points: np.ndarray, cell: float, extent: float,
                      low: np.ndarray | None = None, shape: tuple[int, int] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -255,8 +254,6 @@ def query_place_descriptor(points: np.ndarray, sensor_xy: np.ndarray,
                       sensor_xy=np.asarray(sensor_xy, dtype=np.float64).copy())
 
 
-
-
 @dataclass(frozen=True, eq=False)
 class PaddedRaster:
     """A structure raster grown by ``pad`` cells of no structure on every side, flattened, so
@@ -353,5 +350,3 @@ def map_places(points: np.ndarray, config: PlaceConfig = PlaceConfig()
     cells = cells[ground[cells[:, 0], cells[:, 1]]]
     return (low + (cells + 0.5) * config.cell, polar_descriptors(structure, cells, config),
             structure, low)
-
-
