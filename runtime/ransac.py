@@ -11,10 +11,10 @@ distinct inliers of the best hypothesis so far (w^3 for uniform draws, w = its i
 The winner is refined by least squares on its inliers, re-scored, and refined again while its
 inlier count grows.
 
-Measured on the example pair and six simulated pairs (model uppnet-default, about 1,200-1,900
-correspondences, 10-15% inliers): the bound is reached after 256-3,800 draws instead of
-2,000-20,000, the rigidity check leaves 3-12% of uniformly drawn sets to solve and score, and on
-pairs of different places (negatives) the inlier ratios stay as low as before (0.011-0.023).
+The rigidity check never skips a set of three inliers of any transform, so it loses no
+hypothesis the bound counts on, while it spares most drawn sets the solve and the scoring.
+Sampling by score reaches the bound after fewer draws where high scores are more often inliers;
+on pairs of different places neither makes the inlier ratios higher.
 
 Scoring uses the expansion |R p + t - q|^2 = |p|^2 + |q|^2 + g(R, t) . f(p, q) with a 16-vector per
 hypothesis (g) and per correspondence (f), so a whole batch is one (B, 16) @ (16, K) product. The
@@ -56,8 +56,7 @@ class RansacCriteria:
         proportional to score ** sample_power (0 = uniform). The stopping bound then uses the
         probability that such a draw is three distinct inliers of the best hypothesis
         (``_all_inlier_probability``): the same confidence with fewer draws when high scores are
-        more often inliers (2: 3-10x fewer than uniform on the example and simulated pairs,
-        1: 1.5-3x).
+        more often inliers, the more so the higher the power.
     rigidity_check: skip (without solving or scoring) a minimal set whose three pairwise lengths
         in src and dst differ by 2 x threshold or more. Such a set cannot be all inliers of any
         transform (two inliers' residuals below the threshold change their distance by less
@@ -308,10 +307,31 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
     if count < MINIMAL_SET_SIZE:
         return empty
     weights = _sampling_weights(scores, count, criteria.sample_power)
-    cumulative = None if weights is None else np.cumsum(weights)
 
     src_mean, dst_mean = src.mean(axis=0), dst.mean(axis=0)
     src_c, dst_c = src - src_mean, dst - dst_mean
+    best, drawn = _search(src_c, dst_c, weights, criteria, profile)
+    if best is None:
+        return RansacResult(np.eye(4), 0, 0.0, drawn, np.zeros(count, dtype=bool))
+
+    with profile.stage("ransac.refine"):
+        rotation, translation, inliers = _refined(best[0], best[1], src_c, dst_c, criteria)
+
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = dst_mean + translation - rotation @ src_mean
+    inlier_count = int(np.count_nonzero(inliers))
+    return RansacResult(transform, inlier_count, inlier_count / count, drawn, inliers)
+
+
+def _search(src_c: np.ndarray, dst_c: np.ndarray, weights: np.ndarray | None,
+            criteria: RansacCriteria, profile: Stopwatch
+            ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray] | None, int]:
+    """The hypothesis loop on centred src_c, dst_c (K, 3): batches of minimal sets until
+    ``max_iterations`` draws or the stopping bound. Returns (the best (rotation, translation,
+    inliers (K,) bool), None when no usable set was drawn; the number of draws)."""
+    count = len(src_c)
+    cumulative = None if weights is None else np.cumsum(weights)
     scorer = _ResidualScorer(src_c, dst_c, criteria.threshold, criteria.score_chunk)
     rng = np.random.default_rng(criteria.seed)
 
@@ -325,44 +345,51 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
                 _weighted_triples(rng, cumulative, size)
             drawn += size
             src_sets, dst_sets = src_c[triples], dst_c[triples]              # (B, 3, 3)
-            usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
-                _non_degenerate(dst_sets, criteria.collinearity_tolerance)
-            if criteria.rigidity_check:
-                usable &= _rigid_consistent(src_sets, dst_sets,
-                                            RIGIDITY_TOLERANCE * criteria.threshold)
+            usable = _usable(src_sets, dst_sets, criteria)
         if np.any(usable):
             with profile.stage("ransac.hypotheses"):
-                src_sets, dst_sets = src_sets[usable], dst_sets[usable]
-                src_centroids, dst_centroids = src_sets.mean(axis=1), dst_sets.mean(axis=1)
-                rotations = _batched_rotations(src_sets - src_centroids[:, None],
-                                               dst_sets - dst_centroids[:, None],
-                                               np.ones(src_sets.shape[:2]))
-                translations = dst_centroids - np.einsum("bij,bj->bi", rotations, src_centroids)
+                rotations, translations = _solved_sets(src_sets[usable], dst_sets[usable])
             with profile.stage("ransac.scoring"):
                 counts = scorer.inlier_counts(rotations, translations)
             winner = int(np.argmax(counts))
             if counts[winner] > best_count:
                 with profile.stage("ransac.refine"):
-                    candidate = _refined(rotations[winner], translations[winner], src_c, dst_c,
-                                         criteria) if criteria.local_optimisation else \
-                        (rotations[winner], translations[winner],
-                         _inlier_mask(rotations[winner], translations[winner], src_c, dst_c,
-                                      criteria.threshold))
+                    candidate = _candidate(rotations[winner], translations[winner], src_c, dst_c,
+                                           criteria)
                     candidate_count = int(np.count_nonzero(candidate[2]))
                 if candidate_count > best_count:
                     best_count, best = candidate_count, candidate
                     success = _all_inlier_probability(best[2], weights)
         if drawn >= _required_iterations(success, criteria.confidence):
             break
+    return best, drawn
 
-    if best is None:
-        return RansacResult(np.eye(4), 0, 0.0, drawn, np.zeros(count, dtype=bool))
 
-    with profile.stage("ransac.refine"):
-        rotation, translation, inliers = _refined(best[0], best[1], src_c, dst_c, criteria)
+def _usable(src_sets: np.ndarray, dst_sets: np.ndarray, criteria: RansacCriteria) -> np.ndarray:
+    """(B,) bool for minimal sets (B, 3, 3) in src and dst: neither triangle degenerate and,
+    with ``criteria.rigidity_check``, the side lengths rigidly consistent."""
+    usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
+        _non_degenerate(dst_sets, criteria.collinearity_tolerance)
+    if criteria.rigidity_check:
+        usable &= _rigid_consistent(src_sets, dst_sets, RIGIDITY_TOLERANCE * criteria.threshold)
+    return usable
 
-    transform = np.eye(4)
-    transform[:3, :3] = rotation
-    transform[:3, 3] = dst_mean + translation - rotation @ src_mean
-    inlier_count = int(np.count_nonzero(inliers))
-    return RansacResult(transform, inlier_count, inlier_count / count, drawn, inliers)
+
+def _solved_sets(src_sets: np.ndarray, dst_sets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 3, 3) src and dst minimal sets -> their rigid transforms: rotations (B, 3, 3) and
+    translations (B, 3) (Kabsch per set, equal weights)."""
+    src_centroids, dst_centroids = src_sets.mean(axis=1), dst_sets.mean(axis=1)
+    rotations = _batched_rotations(src_sets - src_centroids[:, None],
+                                   dst_sets - dst_centroids[:, None],
+                                   np.ones(src_sets.shape[:2]))
+    translations = dst_centroids - np.einsum("bij,bj->bi", rotations, src_centroids)
+    return rotations, translations
+
+
+def _candidate(rotation: np.ndarray, translation: np.ndarray, src: np.ndarray, dst: np.ndarray,
+               criteria: RansacCriteria) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A batch's winner as (rotation, translation, inliers (K,) bool): refined on its inliers
+    with ``criteria.local_optimisation`` (``_refined``), else as drawn."""
+    if criteria.local_optimisation:
+        return _refined(rotation, translation, src, dst, criteria)
+    return rotation, translation, _inlier_mask(rotation, translation, src, dst, criteria.threshold)

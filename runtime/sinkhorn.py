@@ -33,11 +33,10 @@ In the exp domain the batch is iterated in groups cropped to how far their valid
 reach (``SinkhornCriteria.crop_step``; padded patches are mostly padding), which changes no value.
 With ``SinkhornCriteria.tolerance`` > 0 the iterations stop once every valid row's marginal is
 within that relative error (``iterations`` is then the most); the columns are exact after every
-iteration either way. Measured on the example pair's 1,740 point patches (33 x 33, 15 x 10 valid
-on average): cropping 2x, tolerance 1e-5 another 3x (about 30 instead of 100 iterations), with
-probabilities within 1.1e-5 of the fixed 100 iterations. A float32 kernel was no faster there
-(the cropped products are small) and moved super point probabilities by 1.3e-4, so the kernel
-stays float64.
+iteration either way. Both save work where patches are mostly padding and converge early; with
+a tolerance the probabilities differ from the fixed iteration count by about that tolerance.
+The kernel stays float64: the cropped products are small, so float32 would gain little speed
+and would move the probabilities by more than the tolerance does.
 """
 
 from __future__ import annotations
@@ -234,6 +233,29 @@ def log_sinkhorn(
     Returns (B, M+1, N+1) of the input dtype: log assignment, normalisation removed (see the module
     docstring); -inf for every entry of a masked row or column.
     """
+    scores = _validated_scores(scores, slack, iterations)
+    dtype = scores.dtype
+    batch, rows, cols = scores.shape
+    row_mask = _validated_mask(row_mask, (batch, rows), "row_mask")
+    col_mask = _validated_mask(col_mask, (batch, cols), "col_mask")
+    couplings, entry_valid = _augmented_couplings(scores, slack, row_mask, col_mask)
+    log_mu, log_nu, log_norm = _log_marginals(row_mask, col_mask, dtype)
+
+    span = _coupling_range(couplings, entry_valid) if couplings.size else np.inf
+    if span < criteria.exp_domain_max_range:
+        u, v = _cropped_potentials(couplings, log_mu, log_nu, row_mask, col_mask, iterations,
+                                   criteria)
+        log_assignment = (couplings.astype(np.float64) + u[:, :, None] + v[:, None, :]
+                          - log_norm[:, None, None])
+        return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
+
+    u, v = _log_domain_potentials(couplings, log_mu, log_nu, iterations, criteria.tolerance)
+    log_assignment = couplings + u[:, :, None] + v[:, None, :] - log_norm.astype(dtype)[:, None, None]
+    return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
+
+
+def _validated_scores(scores: np.ndarray, slack: float, iterations: int) -> np.ndarray:
+    """``scores`` as an array, after checking the arguments of ``log_sinkhorn``."""
     scores = np.asarray(scores)
     if scores.ndim != 3:
         raise UppnetError(f"log_sinkhorn: scores must be (B, M, N), got shape {scores.shape}")
@@ -243,11 +265,15 @@ def log_sinkhorn(
         raise UppnetError(f"log_sinkhorn: iterations must be a non-negative integer, got {iterations}")
     if not np.isfinite(slack):
         raise UppnetError(f"log_sinkhorn: slack score must be finite, got {slack}")
+    return scores
+
+
+def _augmented_couplings(scores: np.ndarray, slack: float, row_mask: np.ndarray,
+                         col_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scores (B, M, N) with the slack row and column appended: couplings (B, M+1, N+1) of
+    the scores' dtype, -inf outside the valid entries, and that validity (B, M+1, N+1) bool."""
     dtype = scores.dtype
     batch, rows, cols = scores.shape
-    row_mask = _validated_mask(row_mask, (batch, rows), "row_mask")
-    col_mask = _validated_mask(col_mask, (batch, cols), "col_mask")
-
     # Augmented validity: the slack row and column always take part (their mass may still be 0).
     row_valid = np.concatenate([row_mask, np.ones((batch, 1), dtype=bool)], axis=1)  # (B, M+1)
     col_valid = np.concatenate([col_mask, np.ones((batch, 1), dtype=bool)], axis=1)  # (B, N+1)
@@ -258,7 +284,13 @@ def log_sinkhorn(
     couplings = np.where(entry_valid, couplings, -np.inf).astype(dtype, copy=False)
     if not np.all(np.isfinite(couplings[entry_valid])):
         raise UppnetError("log_sinkhorn: scores hold NaN or inf in the valid (unmasked) block")
+    return couplings, entry_valid
 
+
+def _log_marginals(row_mask: np.ndarray, col_mask: np.ndarray,
+                   dtype: np.dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The log marginals of the augmented problem (module docstring): log_mu (B, M+1) and
+    log_nu (B, N+1) of ``dtype`` (-inf = zero mass), and log_norm (B,) float64, log 1/(m+n)."""
     valid_rows = row_mask.sum(axis=1).astype(np.float64)  # (B,) m
     valid_cols = col_mask.sum(axis=1).astype(np.float64)  # (B,) n
     total = valid_rows + valid_cols
@@ -268,19 +300,17 @@ def log_sinkhorn(
         log_mu = np.concatenate([log_mu, (np.log(valid_cols) + log_norm)[:, None]], axis=1)
         log_nu = np.where(col_mask, log_norm[:, None], -np.inf)            # (B, N)
         log_nu = np.concatenate([log_nu, (np.log(valid_rows) + log_norm)[:, None]], axis=1)
-    log_mu = log_mu.astype(dtype)  # (B, M+1); -inf = zero mass
-    log_nu = log_nu.astype(dtype)  # (B, N+1)
+    return log_mu.astype(dtype), log_nu.astype(dtype), log_norm
+
+
+def _log_domain_potentials(couplings: np.ndarray, log_mu: np.ndarray, log_nu: np.ndarray,
+                           iterations: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The potentials (u (B, M+1), v (B, N+1), of the couplings' dtype) after at most
+    ``iterations`` row/column updates (fewer once the row marginals are within ``tolerance``),
+    by the plain stable log-domain loop (``_logsumexp_of_sum``)."""
+    dtype = couplings.dtype
     row_has_mass = np.isfinite(log_mu)
     col_has_mass = np.isfinite(log_nu)
-
-    span = _coupling_range(couplings, entry_valid) if couplings.size else np.inf
-    if span < criteria.exp_domain_max_range:
-        u, v = _cropped_potentials(couplings, log_mu, log_nu, row_mask, col_mask, iterations,
-                                   criteria)
-        log_assignment = (couplings.astype(np.float64) + u[:, :, None] + v[:, None, :]
-                          - log_norm[:, None, None])
-        return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
-
     u = np.where(row_has_mass, 0.0, -np.inf).astype(dtype)  # (B, M+1) row potentials
     v = np.where(col_has_mass, 0.0, -np.inf).astype(dtype)  # (B, N+1) column potentials
     buffer = np.empty_like(couplings)
@@ -290,11 +320,9 @@ def log_sinkhorn(
         u = np.where(row_has_mass, log_mu - np.where(row_has_mass, row_lse, 0.0), -np.inf).astype(dtype)
         col_lse = _logsumexp_of_sum(couplings, u[:, :, None], 1, buffer)
         v = np.where(col_has_mass, log_nu - np.where(col_has_mass, col_lse, 0.0), -np.inf).astype(dtype)
-        if done > 0 and _converged(u, previous, row_has_mass, criteria.tolerance):
+        if done > 0 and _converged(u, previous, row_has_mass, tolerance):
             break
-
-    log_assignment = couplings + u[:, :, None] + v[:, None, :] - log_norm.astype(dtype)[:, None, None]
-    return np.where(entry_valid, log_assignment, -np.inf).astype(dtype, copy=False)
+    return u, v
 
 
 def _coupling_range(couplings: np.ndarray, entry_valid: np.ndarray) -> float:
