@@ -208,6 +208,25 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
             or malformed entry, unknown config keys, a missing graph file, a hash mismatch.
     """
     folder = Path(model_dir)
+    manifest_path = folder / MANIFEST_NAME
+    values = _read_manifest(folder)
+    version = _checked_version_and_keys(values, manifest_path)
+    config = _parse_config(values["config"], version, manifest_path)
+    graphs = _parse_graphs(values["graphs"], manifest_path)
+    constants = _parse_constants(values["constants"], manifest_path)
+    opset = _checked_scalars(values, manifest_path)
+    resolved = folder.resolve()
+    _check_graph_files(graphs, resolved, verify_hashes)
+    calibration, calibration_file = _load_calibration(values.get("calibration"), resolved,
+                                                      manifest_path, verify_hashes)
+    return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
+                    opset=opset, torch_version=values["torch_version"], parity=values["parity"],
+                    created=values["created"], checkpoint=values["checkpoint"],
+                    model_dir=resolved, calibration=calibration, calibration_file=calibration_file)
+
+
+def _read_manifest(folder: Path) -> dict:
+    """The JSON object of ``folder``'s manifest (the folder and the file checked first)."""
     if not folder.is_dir():
         raise UppnetError("model folder not found", folder)
     manifest_path = folder / MANIFEST_NAME
@@ -222,7 +241,12 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
                           manifest_path) from None
     if not isinstance(values, dict):
         raise UppnetError("manifest must hold a JSON object", manifest_path)
+    return values
 
+
+def _checked_version_and_keys(values: dict, manifest_path: Path) -> int:
+    """The manifest's format version, after checking that this runtime reads it and that the
+    manifest has every required key and no unknown one."""
     version = values.get("format_version")
     if version != FORMAT_VERSION and version not in CONVERTED_FORMAT_VERSIONS:
         raise UppnetError(f"model manifest format {version} is not supported by this runtime "
@@ -233,17 +257,23 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     unknown = sorted(set(values) - set(_REQUIRED_KEYS) - set(_OPTIONAL_KEYS))
     if unknown:
         raise UppnetError(f"manifest has unknown keys {unknown}", manifest_path)
+    return version
 
-    if not isinstance(values["config"], dict):
+
+def _parse_config(raw: object, version: int, manifest_path: Path) -> ModelConfig:
+    """The manifest's ``config`` (format 1: the flat record, converted)."""
+    if not isinstance(raw, dict):
         raise UppnetError("manifest 'config' must be an object", manifest_path)
     try:
-        config = ModelConfig.from_flat_dict(values["config"], source=manifest_path) \
-            if version == 1 else ModelConfig.from_dict(values["config"], source=manifest_path)
+        return ModelConfig.from_flat_dict(raw, source=manifest_path) \
+            if version == 1 else ModelConfig.from_dict(raw, source=manifest_path)
     except TypeError as exc:
         raise UppnetError(f"manifest 'config' is malformed ({exc})", manifest_path) from None
 
-    graphs = _parse_graphs(values["graphs"], manifest_path)
-    constants = _parse_constants(values["constants"], manifest_path)
+
+def _checked_scalars(values: dict, manifest_path: Path) -> int:
+    """The manifest's opset, after checking the types of opset, torch_version, created,
+    parity and checkpoint."""
     opset = values["opset"]
     if isinstance(opset, bool) or not isinstance(opset, int) or opset < 1:
         raise UppnetError(f"manifest 'opset' must be a positive integer, got {opset!r}",
@@ -254,22 +284,18 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     for key in ("parity", "checkpoint"):
         if not isinstance(values[key], dict):
             raise UppnetError(f"manifest '{key}' must be an object", manifest_path)
+    return opset
 
-    resolved = folder.resolve()
+
+def _check_graph_files(graphs: dict[str, GraphSpec], folder: Path, verify_hashes: bool) -> None:
+    """Every graph's file exists in ``folder`` (and, with ``verify_hashes``, has its sha256)."""
     for name, spec in graphs.items():
-        graph_file = resolved / spec.file
+        graph_file = folder / spec.file
         if not graph_file.is_file():
             raise UppnetError(f"graph '{name}' file is missing", graph_file)
         if verify_hashes and sha256_file(graph_file) != spec.sha256:
             raise UppnetError(f"sha256 of graph '{name}' does not match the manifest "
                               "(file changed or corrupt)", graph_file)
-
-    calibration, calibration_file = _load_calibration(values.get("calibration"), resolved,
-                                                      manifest_path, verify_hashes)
-    return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
-                    opset=opset, torch_version=values["torch_version"], parity=values["parity"],
-                    created=values["created"], checkpoint=values["checkpoint"],
-                    model_dir=resolved, calibration=calibration, calibration_file=calibration_file)
 
 
 def _load_calibration(entry, folder: Path, manifest_path: Path,

@@ -123,41 +123,14 @@ def render_check_plot(path: str | Path, map_points: np.ndarray, scan_points: np.
     path = Path(path)
     transform = np.asarray(transform, dtype=np.float64)
     aligned = np.asarray(scan_points, np.float64) @ transform[:3, :3].T + transform[:3, 3]
-    map_points = np.asarray(map_points, np.float64)
     low = aligned[:, :2].min(axis=0) - settings.margin
     high = aligned[:, :2].max(axis=0) + settings.margin
-    inside = np.all((map_points[:, :2] >= low) & (map_points[:, :2] <= high), axis=1)
-    window = map_points[inside]
-    if window.shape[0]:
-        distances, _ = cKDTree(window).query(aligned, k=1)
-    else:
-        distances = np.full(aligned.shape[0], np.inf)
+    window, distances = _map_window(np.asarray(map_points, np.float64), aligned, low, high)
 
     figure, axes = plt.subplots(figsize=settings.figure_inches, dpi=settings.dpi)
-    bins = np.maximum(np.ceil((high - low) / settings.map_cell).astype(int), 1)
-    density, x_edges, y_edges = np.histogram2d(window[:, 0], window[:, 1], bins=bins,
-                                               range=[[low[0], high[0]], [low[1], high[1]]])
-    axes.imshow(_map_shade(density, settings).T, origin="lower", cmap="Greys", vmin=0.0,
-                vmax=1.0, interpolation="nearest",
-                extent=(x_edges[0], x_edges[-1], y_edges[0], y_edges[-1]))
-    stride = max(1, int(np.ceil(aligned.shape[0] / settings.max_scan_points)))
-    shown = slice(None, None, stride)
-    clipped = np.minimum(distances, settings.distance_clip)
-    order = np.argsort(clipped[shown])  # far (bright) points on top
-    drawn = aligned[shown][order]
-    scatter = axes.scatter(drawn[:, 0], drawn[:, 1], c=clipped[shown][order], s=settings.point_size,
-                           cmap="plasma", vmin=0.0, vmax=settings.distance_clip, linewidths=0,
-                           alpha=settings.point_alpha)
-    colourbar = figure.colorbar(scatter, ax=axes, fraction=0.046, pad=0.02)
-    colourbar.set_label(f"scan point to nearest map point (clipped at {settings.distance_clip:g})")
-    origin = transform[:3, 3]
-    heading = transform[:3, 0] * settings.heading_length
-    axes.annotate("", xy=(origin[0] + heading[0], origin[1] + heading[1]),
-                  xytext=(origin[0], origin[1]),
-                  arrowprops={"arrowstyle": "-|>", "color": "tab:cyan", "lw": 2})
-    axes.plot(origin[0], origin[1], marker="*", color="tab:cyan", markersize=14,
-              markeredgecolor="black", linestyle="none", label="sensor (heading: scan x axis)")
-    axes.legend(loc="upper right", fontsize=8, framealpha=0.8)
+    _draw_map(axes, window, low, high, settings)
+    _draw_scan(figure, axes, aligned, distances, settings)
+    _draw_sensor(axes, transform, settings)
     axes.set_xlim(low[0], high[0])
     axes.set_ylim(low[1], high[1])
     axes.set_aspect("equal")
@@ -170,3 +143,55 @@ def render_check_plot(path: str | Path, map_points: np.ndarray, scan_points: np.
         figure.savefig(handle, format="png")
     plt.close(figure)
     return path
+
+
+def _map_window(map_points: np.ndarray, aligned: np.ndarray, low: np.ndarray,
+                high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The map points (N, 3) whose x-y lies in the view [low, high], and each aligned scan
+    point's (Q, 3) distance to the nearest of them (inf when the view holds none)."""
+    inside = np.all((map_points[:, :2] >= low) & (map_points[:, :2] <= high), axis=1)
+    window = map_points[inside]
+    if window.shape[0]:
+        distances, _ = cKDTree(window).query(aligned, k=1)
+    else:
+        distances = np.full(aligned.shape[0], np.inf)
+    return window, distances
+
+
+def _draw_map(axes, window: np.ndarray, low: np.ndarray, high: np.ndarray,
+              settings: PlotSettings) -> None:
+    """The map points in the view as a grey density image (``_map_shade``)."""
+    bins = np.maximum(np.ceil((high - low) / settings.map_cell).astype(int), 1)
+    density, x_edges, y_edges = np.histogram2d(window[:, 0], window[:, 1], bins=bins,
+                                               range=[[low[0], high[0]], [low[1], high[1]]])
+    axes.imshow(_map_shade(density, settings).T, origin="lower", cmap="Greys", vmin=0.0,
+                vmax=1.0, interpolation="nearest",
+                extent=(x_edges[0], x_edges[-1], y_edges[0], y_edges[-1]))
+
+
+def _draw_scan(figure, axes, aligned: np.ndarray, distances: np.ndarray,
+               settings: PlotSettings) -> None:
+    """At most ``max_scan_points`` aligned scan points, coloured by their distance to the map
+    (far, bright points on top), with the colour bar."""
+    stride = max(1, int(np.ceil(aligned.shape[0] / settings.max_scan_points)))
+    shown = slice(None, None, stride)
+    clipped = np.minimum(distances, settings.distance_clip)
+    order = np.argsort(clipped[shown])  # far (bright) points on top
+    drawn = aligned[shown][order]
+    scatter = axes.scatter(drawn[:, 0], drawn[:, 1], c=clipped[shown][order], s=settings.point_size,
+                           cmap="plasma", vmin=0.0, vmax=settings.distance_clip, linewidths=0,
+                           alpha=settings.point_alpha)
+    colourbar = figure.colorbar(scatter, ax=axes, fraction=0.046, pad=0.02)
+    colourbar.set_label(f"scan point to nearest map point (clipped at {settings.distance_clip:g})")
+
+
+def _draw_sensor(axes, transform: np.ndarray, settings: PlotSettings) -> None:
+    """The sensor's position and heading (the scan's x axis) in the map, and the legend."""
+    origin = transform[:3, 3]
+    heading = transform[:3, 0] * settings.heading_length
+    axes.annotate("", xy=(origin[0] + heading[0], origin[1] + heading[1]),
+                  xytext=(origin[0], origin[1]),
+                  arrowprops={"arrowstyle": "-|>", "color": "tab:cyan", "lw": 2})
+    axes.plot(origin[0], origin[1], marker="*", color="tab:cyan", markersize=14,
+              markeredgecolor="black", linestyle="none", label="sensor (heading: scan x axis)")
+    axes.legend(loc="upper right", fontsize=8, framealpha=0.8)
