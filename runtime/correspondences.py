@@ -16,10 +16,10 @@ Memory and speed: the (K, K) compatibility matrix is stored as bool (K = 5,000: 
 in row blocks (``CompatibilityCriteria``), so the float temporaries stay at ``block x K``. Each
 block's squared distances come from one matrix product of augmented float32 coordinates, centred
 on their mean: [-2p, |p|^2, 1] . [q, 1, |q|^2] = |p - q|^2, cheaper than two float64 ``cdist``
-calls (``benchmarks/bench_core.py``'s structured-filter rows time both). Its rounding error is largest for short distances between
-points far from the centre (measured: at most 0.03 m for points within 50 m of it, 0.18 m within
-300 m) and flips about 4 in 10^6 entries of C at tau = 1 m (40 of 9 x 10^6 at +-300 m), where
-the length change lies that close to tau. Only the blocks on and right of the diagonal are
+calls (``benchmarks/bench_core.py``'s structured-filter rows time both). Its rounding error is
+largest for short distances between points far from the centre and grows with that distance; it
+flips only the rare entries of C whose length change lies that close to tau (docs/design.md,
+"Measurements behind runtime defaults"). Only the blocks on and right of the diagonal are
 computed and the rest is their transpose (inside a diagonal block, its upper triangle's), so C is
 exactly symmetric and the same for every block size. Blocks run on ``workers`` threads (NumPy
 releases the GIL; BLAS is held to one thread meanwhile through threadpoolctl, a process-wide

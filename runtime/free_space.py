@@ -6,9 +6,10 @@ under a wrong pose on a look-alike place (an identical shed elsewhere on the sit
 geometry fits, but the map's own surroundings (the next shed, a wall, a tree) stand inside the
 scan's free space. The evidence is the share of the map points in directions the scan saw that
 stand in its free space (violations / checked). A count alone does not carry across worlds: map
-foliage (a tree canopy aggregated from many scans) puts 50-260 map points into the free space of a
-right pose in a suburban validation world and 0-20 in an urban one, while the share stays under
-0.6% and 1.5% for right poses there and is 1-40% for wrong ones. Classical LiDAR map localisers
+foliage (a tree canopy aggregated from many scans) puts many map points into the free space of a
+right pose in a suburban world and few in an urban one, while the share stays small for right
+poses in both and is larger for wrong ones (docs/design.md, "Measurements behind runtime
+defaults"). Classical LiDAR map localisers
 use the same visibility argument (free-space / ray-casting consistency); here it is one more
 number for the calibrated confidence (``uppnet_runtime.verification``).
 

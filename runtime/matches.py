@@ -21,38 +21,34 @@ class MatchingCriteria:
     hold: they trade work for no measurable change of the registration.
 
     sinkhorn: both stages' Sinkhorn settings; ``MatchingConfig.sinkhorn_iters`` is the most
-        iterations, ``tolerance`` stops earlier (probabilities within about 1e-5 of the fixed
-        count on the example pair).
+        iterations, ``tolerance`` stops earlier (probabilities within about the tolerance of
+        the fixed count).
     candidate_cap: the most point candidates (highest probability first) that go on to
         structured matching and from there to RANSAC; 0 (the default) = the model's
         ``MatchingConfig.max_correspondences`` (4,000), a smaller value wins over it. The
         coherence score costs K^2 (``compatibility`` below), six calls per query (two levels,
         three submaps).
     super_candidate_cap: the same cap for the super point candidates before their structured
-        matching (same rule against ``max_correspondences``; default 0).
-        Both caps were 2,000 for one session (chosen for speed on one range-300 pair and five
-        hard validation pairs) and are back at 0: on the two validation positives that lost
-        their right round with them (v1/000505 VLP-16, v0/000385 VLS-128), on v1/000185 and on
-        a test query the grid lost in two cells (10/000687), the uncapped matching found the
-        right pose in all 9 runs (RANSAC seeds 0-2), the caps (2,000 / 2,000 or 4,000 / 2,000)
-        in 8 of 16 (seeds 0-1): a cap by probability cuts the less confident members of the
-        right cluster before structured matching can find it.
+        matching (same rule against ``max_correspondences``; default 0). Both caps default to
+        no cap because a cap by probability cuts the less confident members of the right
+        cluster before structured matching can find it: on hard pairs the capped matching
+        lost right poses that the uncapped one found (docs/design.md, "Correspondences and
+        pose").
     super_cap: the most super point correspondences (highest probability first) that go on to
         point matching, applied after structured matching; 0 = no further cap. Every
         point-matching sub-stage scales with it (one patch pair per super point correspondence;
-        about 1,900 survive structured matching without it). 512 (GeoTransformer keeps 256,
-        which lost 2 of the five hard validation pairs); the runs above that were right used it.
-        The calibration is fitted with the shipped criteria, since they change the evidence a
+        many survive structured matching without it). 512, twice GeoTransformer's 256, which
+        lost hard pairs that 512 registers (docs/design.md, "Correspondences and pose"). The
+        calibration is fitted with the shipped criteria, since they change the evidence a
         decision sees.
     structured_mode: the score of structured matching at both levels: "coherence" (the paper's
         rule, how many correspondences are compatible with both) or "count" (how many are
         compatible with the correspondence: the paper's compatibility-score ablation,
         appendix table "compatibility matrix of score and similarity").
     compatibility: row blocks and threads of structured matching's (K, K) compatibility matrix
-        (``CompatibilityCriteria``; the Registrar gives it its own thread count). At K = 4,000
-        0.043 s on one thread and 0.038 s on two, against 0.095 s for the float64 ``cdist``
-        blocks it replaced (medians of ``benchmarks/bench_core.py --threads 2``,
-        ``results/bench_core-structured.json``).
+        (``CompatibilityCriteria``; the Registrar gives it its own thread count); faster than
+        the float64 ``cdist`` blocks it replaced (``benchmarks/bench_core.py --threads 2``
+        times both, ``results/bench_core-structured.json``).
     """
 
     sinkhorn: SinkhornCriteria = field(default_factory=lambda: SinkhornCriteria(tolerance=1e-5))

@@ -28,8 +28,8 @@ def default_threads() -> int:
 def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
     """Options of every session: ``threads`` intra-op threads (None = all cores), one inter-op
     thread, all graph optimisations, sequential execution, and no CPU memory arena (the arena
-    keeps its power-of-two growth of the largest attention batch: measured peak RSS on the
-    example pair 2.4 GB with it, 1.2 GB without, at the same speed)."""
+    keeps its power-of-two growth of the largest attention batch, which about doubles the peak
+    memory at no gain in speed)."""
     if threads is None:
         threads = default_threads()
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:

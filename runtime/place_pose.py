@@ -10,10 +10,9 @@ round, on the same evidence: its inlier count is the number of learned correspon
 the pose explains (``supported_candidate``), so a pose that no learned match supports needs
 strong geometric and place evidence to pass the calibration.
 
-The learned features are not fully invariant to the query's yaw: on a simulated grid pair whose
-matching failed at its relative yaw (RE 84 deg), the same query turned by the truth's yaw
-registered (0.22 deg, confidence 0.97), as it did turned 20 deg or -90 deg off it, but not 45 deg
-off. So the place round also matches the submaps under the place's pose again with the query
+The learned features are not fully invariant to the query's yaw: a query whose matching fails
+at its relative yaw can register once turned near the right yaw (docs/design.md, "Ranking
+submaps by places, before attention"). So the place round also matches the submaps under the place's pose again with the query
 turned to the place's yaw (``turned_candidate``), and those correspondences
 join the ones the pose may explain.
 """

@@ -24,8 +24,8 @@ from uppnet_runtime.timing import Stopwatch
 def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
                       scores: np.ndarray) -> Matches:
     """One entry per (map, query) pair, the highest score kept, ordered by map then query index;
-    (K,) arrays -> Matches. One sort of the pair keys and a maximum per run of equal keys (half
-    the time of a two-key lexsort on the example pair's ~100k candidates, same values)."""
+    (K,) arrays -> Matches. One sort of the pair keys and a maximum per run of equal keys
+    (cheaper than a two-key lexsort, same values)."""
     base = int(query_index.max()) + 1
     pair_key = map_index.astype(np.int64) * base + query_index          # (map, query) order
     order = np.argsort(pair_key, kind="stable")

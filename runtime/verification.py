@@ -186,8 +186,8 @@ class Calibration:
     fitted_on: what it was fitted on (indexes, counts, the false-accept rate, the command).
     feature_ranges: (F,) (least, most) of each feature over the evidence the fit saw; features are
         clipped into it before the regression, so evidence outside what the calibration saw is
-        not extrapolated (a clutter scan with 6 of 11 correspondences as inliers has an inlier
-        ratio of 0.55, twice the largest seen: unclipped, its ratio weight alone made it
+        not extrapolated (a clutter scan with a handful of correspondences can have an inlier
+        ratio far above any the fit saw: unclipped, its ratio weight alone made it
         "confident"). None (calibrations written before): no clipping.
     """
 
