@@ -65,8 +65,8 @@ class PlaceConfig:
     sensors, and matches the ``pose_submaps`` submaps under that pose again with the query
     turned to the place's yaw (0: not).
 
-    The measurements behind the defaults are in docs/design.md ("Place retrieval: the measured
-    choices").
+    The measurements behind the defaults are in docs/design.md ("Measurements behind runtime
+    defaults").
     """
 
     cell: float = 2.0
