@@ -213,7 +213,7 @@ def _run(args: argparse.Namespace) -> int:
     from uppnet_runtime.batch import open_map_side, register_scan, run_batch
     from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
-    from uppnet_runtime.retrieval import PlaceConfig
+    from uppnet_runtime.places import PlaceConfig
 
     _check_outputs(args)
     _check_inputs(args)

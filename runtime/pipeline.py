@@ -37,7 +37,7 @@ from uppnet_runtime.ranking import SubmapRanking, query_places
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals
 from uppnet_runtime.registration import submap_matcher
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.retrieval import PlaceConfig
+from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.rounds import LearnedRounds, Refiner, RoundInputs, SearchRound, place_rounds
 from uppnet_runtime.search import SearchPolicy, run_search
 from uppnet_runtime.submap_proposal import tile_for_query
@@ -96,7 +96,7 @@ class Registrar:
         free_space: the free-space check of the verification (uppnet_runtime.free_space); None
             switches it off (no free-space evidence, whatever the sensor).
         places: rank a map's submaps by their top-down place match with the query
-            (``uppnet_runtime.retrieval.MapPlaces.submap_scores``) instead of the paper's learned
+            (``uppnet_runtime.ranking``) instead of the paper's learned
             cross-attention proposal, and attend only the submaps the search tries; None: the
             learned proposal over every submap. With a map index the retrieved submaps keep the
             retrieval's order.

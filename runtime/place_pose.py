@@ -1,6 +1,6 @@
 """The pose that a top-down place match implies, as one more registration hypothesis.
 
-The place ranking (``uppnet_runtime.retrieval``) aligns the query's top-down structure cells
+The place ranking (``uppnet_runtime.place_ranking``) aligns the query's top-down structure cells
 on the map's raster to a cell (2 m) and a yaw step (2 deg). That alignment is a coarse pose of
 the levelled query: a yaw about the vertical and the sensor's x-y on the map; the height
 comes from the ground around both sensors. When no learned round registers (the scan's
@@ -10,10 +10,9 @@ round, on the same evidence: its inlier count is the number of learned correspon
 the pose explains (``supported_candidate``), so a pose that no learned match supports needs
 strong geometric and place evidence to pass the calibration.
 
-The learned features are not fully invariant to the query's yaw: on a simulated grid pair whose
-matching failed at its relative yaw (RE 84 deg), the same query turned by the truth's yaw
-registered (0.22 deg, confidence 0.97), as it did turned 20 deg or -90 deg off it, but not 45 deg
-off. So the place round also matches the submaps under the place's pose again with the query
+The learned features are not fully invariant to the query's yaw: a query whose matching fails
+at its relative yaw can register once turned near the right yaw (docs/design.md, "Ranking
+submaps by places, before attention"). So the place round also matches the submaps under the place's pose again with the query
 turned to the place's yaw (``turned_candidate``), and those correspondences
 join the ones the pose may explain.
 """
@@ -22,9 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from uppnet_runtime.place_overlap import submap_overlap
+from uppnet_runtime.place_ranking import AlignedPlaces
+from uppnet_runtime.places import PlaceConfig, QueryPlace
 from uppnet_runtime.pose import Candidate
 from uppnet_runtime.ransac import RansacResult
-from uppnet_runtime.retrieval import AlignedPlaces, PlaceConfig, QueryPlace, submap_overlap
 from uppnet_runtime.se3 import make_transform, rotation_about_z
 from uppnet_runtime.submaps import Submaps
 

@@ -1,5 +1,5 @@
 """Ranking a map's submaps for a query (docs/architecture.md, step 2): by the top-down place
-match (``uppnet_runtime.retrieval``; the default), by a map index's retrieval, or, when neither
+match (``uppnet_runtime.places``; the default), by a map index's retrieval, or, when neither
 applies, by the paper's learned proposal inside the matcher.
 
 ``QueryPlaces`` is the query's place match against one map: it ranks the submaps, gives the
@@ -13,8 +13,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from uppnet_runtime.map_cache import MapCache
-from uppnet_runtime.retrieval import (AlignedPlaces, MapPlaces, PlaceConfig, QueryPlace,
-                                      place_ranks, pose_place_score, query_place_descriptor)
+from uppnet_runtime.place_ranking import AlignedPlaces, MapPlaces, place_ranks, pose_place_score
+from uppnet_runtime.places import PlaceConfig, QueryPlace, query_place_descriptor
 from uppnet_runtime.submaps import Submaps
 
 __all__ = ["QueryPlaces", "SubmapRanking", "query_places"]
@@ -43,7 +43,7 @@ class QueryPlaces:
     def rank(self, submaps: Submaps, super_points: np.ndarray) -> tuple["QueryPlaces", np.ndarray]:
         """(this with its aligned places, (S,) float64 ranks of the submaps, smaller first): a
         submap scores the best aligned place's score times the top-down overlap that place's
-        pose gives it (``uppnet_runtime.retrieval.place_ranks``; members index the map's
+        pose gives it (``uppnet_runtime.place_ranking.place_ranks``; members index the map's
         ``super_points`` (P, 3))."""
         placed = replace(self, aligned=self.aligned_places())
         return placed, place_ranks(self.map_places, self.query, submaps, super_points,

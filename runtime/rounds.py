@@ -32,7 +32,8 @@ from uppnet_runtime.query import PreparedQuery
 from uppnet_runtime.refine import IcpCriteria, IcpReport, map_normals, refine_point_to_plane
 from uppnet_runtime.registration import PairRegistration, SubmapMatcher, decided_pair, register_sides
 from uppnet_runtime.ranking import QueryPlaces
-from uppnet_runtime.retrieval import AlignedPlaces, PlaceConfig, QueryPlace
+from uppnet_runtime.place_ranking import AlignedPlaces
+from uppnet_runtime.places import PlaceConfig, QueryPlace
 from uppnet_runtime.search import SearchPolicy
 from uppnet_runtime.se3 import make_transform, rotation_about_z
 from uppnet_runtime.timing import Stopwatch

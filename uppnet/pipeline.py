@@ -20,7 +20,7 @@ from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.pipeline import Registrar
 from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.result import RegistrationResult
-from uppnet_runtime.retrieval import PlaceConfig
+from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.search import SearchPolicy
 
 
