@@ -110,7 +110,7 @@ def open_map_side(registrar, args: argparse.Namespace, scale: float, scans: int)
     once here when several ``scans`` will use it)."""
     from uppnet_runtime.io import read_point_cloud
 
-    level = not args.assume_upright
+    level = registrar.settings.geometry.level
     if getattr(args, "index", None) is not None:
         return MapSide(index=registrar.open_index(args.map, args.index, scale=scale, level=level))
     if args.map_cache is not None:
@@ -120,19 +120,16 @@ def open_map_side(registrar, args: argparse.Namespace, scale: float, scans: int)
         raw = read_point_cloud(args.map, dtype=np.float64)
         if scans == 1:
             return MapSide(points=raw * scale, raw_points=raw)
-        return MapSide(cache=registrar.index_map(raw * scale, with_normals=not args.no_refine,
-                                                 level=level))
+        return MapSide(cache=registrar.index_map(
+            raw * scale, with_normals=registrar.settings.refinement.enabled, level=level))
 
 
 def register_scan(registrar, map_side: MapSide, scan: np.ndarray, args: argparse.Namespace,
                   scale: float):
-    """The RegistrationOutcome of one scan (caller units, (Q, 3)) against ``map_side``, with the
-    options of ``args``."""
+    """The RegistrationOutcome of one scan (caller units, (Q, 3)) against ``map_side``, under
+    the Registrar's settings and the scan's own options of ``args`` (gravity, sensor origin)."""
     return registrar.register_detailed(
         map_side.points, scan * scale, map_cache=map_side.cache, map_index=map_side.index,
-        seed=args.seed, topk=args.topk, use_submaps=not args.no_submap,
-        use_structured=not args.no_structured, refine=not args.no_refine,
-        min_confidence=args.min_confidence, level=not args.assume_upright,
         gravity=args.gravity, retrieval_topn=getattr(args, "retrieval_topn", None),
         sensor_origin=scaled_sensor_origin(args, scale))
 

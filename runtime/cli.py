@@ -159,6 +159,22 @@ def _map_options(parser: argparse.ArgumentParser) -> None:
                         help="with --index: submaps the retrieval keeps (default: the index's)")
 
 
+def runtime_config(args: argparse.Namespace):
+    """The RuntimeConfig of the parsed options (one field per option)."""
+    from uppnet_runtime.places import PlaceConfig
+    from uppnet_runtime.settings import (GeometrySettings, RefinementSettings, RuntimeConfig,
+                                         VerificationSettings)
+
+    search = SearchPolicy(first=args.first_submaps, max_submaps=args.max_submaps,
+                          stop_confidence=args.stop_confidence, topk=args.topk,
+                          use_submaps=not args.no_submap, use_structured=not args.no_structured,
+                          seed=args.seed)
+    return RuntimeConfig(geometry=GeometrySettings(level=not args.assume_upright), search=search,
+                         places=PlaceConfig() if args.proposal == "places" else None,
+                         verification=VerificationSettings(min_confidence=args.min_confidence),
+                         refinement=RefinementSettings(enabled=not args.no_refine))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.scan = args.scans[0]
@@ -213,16 +229,11 @@ def _run(args: argparse.Namespace) -> int:
     from uppnet_runtime.batch import open_map_side, register_scan, run_batch
     from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.pipeline import Registrar, scale_transform
-    from uppnet_runtime.places import PlaceConfig
 
     _check_outputs(args)
     _check_inputs(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
-                          threads=args.threads,
-                          search=SearchPolicy(first=args.first_submaps,
-                                              max_submaps=args.max_submaps,
-                                              stop_confidence=args.stop_confidence),
-                          places=PlaceConfig() if args.proposal == "places" else None)
+                          runtime_config(args), threads=args.threads)
     if len(args.scans) > 1:
         return run_batch(args, registrar)
     scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel

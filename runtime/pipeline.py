@@ -22,7 +22,6 @@ import numpy as np
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.free_space import FreeSpaceCriteria
 from uppnet_runtime.learned_blocks import LearnedBlocks
 from uppnet_runtime.local_frame import LocalFrame, between_frames, to_caller_frames
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
@@ -40,6 +39,7 @@ from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.rounds import LearnedRounds, Refiner, RoundInputs, SearchRound, place_rounds
 from uppnet_runtime.search import SearchPolicy, run_search
+from uppnet_runtime.settings import RuntimeConfig
 from uppnet_runtime.submap_proposal import tile_for_query
 from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.timing import Stopwatch
@@ -87,19 +87,10 @@ class Registrar:
 
     Args:
         model_dir: a model folder (uppnet_runtime.manifest): manifest.json + ONNX graphs.
+        settings: the runtime's settings by section (``uppnet_runtime.settings.RuntimeConfig``:
+            geometry, search, places, matching, verification, refinement).
         threads: onnxruntime intra-op threads, tree-query workers and structured matching's
-            threads (``criteria.compatibility.workers`` is set to it); None = all cores.
-        icp: settings of the final ICP. search: the adaptive search over the ranked submaps
-            (used unless a call gives ``topk``, the fixed mode).
-        criteria: the matching stages' runtime settings (Sinkhorn tolerance, super point cap,
-            structured matching score).
-        free_space: the free-space check of the verification (uppnet_runtime.free_space); None
-            switches it off (no free-space evidence, whatever the sensor).
-        places: rank a map's submaps by their top-down place match with the query
-            (``uppnet_runtime.ranking``) instead of the paper's learned
-            cross-attention proposal, and attend only the submaps the search tries; None: the
-            learned proposal over every submap. With a map index the retrieved submaps keep the
-            retrieval's order.
+            threads (``settings.matching.compatibility.workers`` is set to it); None = all cores.
         matching: fields of the model config's matching section to change for this Registrar,
             e.g. ``{"super_topk": 4, "point_topk": 4}`` (the candidates per query element, the
             paper's KNN ablation); only values the runtime applies after the learned blocks
@@ -110,45 +101,33 @@ class Registrar:
             know.
     """
 
-    def __init__(self, model_dir: str | Path, threads: int | None = None,
-                 icp: IcpCriteria = IcpCriteria(), search: SearchPolicy = SearchPolicy(),
-                 criteria: MatchingCriteria = MatchingCriteria(),
-                 matching: dict | None = None,
-                 free_space: FreeSpaceCriteria | None = FreeSpaceCriteria(),
-                 places: PlaceConfig | None = PlaceConfig()):
+    def __init__(self, model_dir: str | Path, settings: RuntimeConfig = RuntimeConfig(),
+                 threads: int | None = None, matching: dict | None = None):
         self.manifest: Manifest | None = load_model_dir(model_dir)
         threads = default_threads() if threads is None else threads
         self._configure(self.manifest.config, OnnxBlocks(self.manifest, threads=threads),
-                        self.manifest.calibration, self.manifest.fingerprint(), threads, icp,
-                        search, criteria, matching, free_space, places)
+                        self.manifest.calibration, self.manifest.fingerprint(), threads,
+                        settings, matching)
 
     @classmethod
     def from_blocks(cls, config: ModelConfig, blocks: LearnedBlocks,
+                    settings: RuntimeConfig = RuntimeConfig(), threads: int = 1,
                     calibration: Calibration | None = None, fingerprint: str = "",
-                    threads: int = 1, **settings) -> "Registrar":
-        """A Registrar whose learned blocks are ``blocks`` (e.g. torch's) under ``config``, with
-        no model folder; ``settings``: the constructor's icp, search, criteria, matching,
-        free_space and places."""
+                    matching: dict | None = None) -> "Registrar":
+        """A Registrar whose learned blocks are ``blocks`` (e.g. torch's) under the model config
+        ``config``, with no model folder (``calibration``: None, the uncalibrated decision)."""
         registrar = cls.__new__(cls)
         registrar.manifest = None
-        defaults = {"icp": IcpCriteria(), "search": SearchPolicy(), "criteria": MatchingCriteria(),
-                    "matching": None, "free_space": FreeSpaceCriteria(), "places": PlaceConfig()}
-        unknown = sorted(set(settings) - set(defaults))
-        if unknown:
-            raise UppnetError(f"Registrar.from_blocks: unknown settings {unknown}")
-        defaults.update(settings)
-        registrar._configure(config, blocks, calibration, fingerprint, threads, **defaults)
+        registrar._configure(config, blocks, calibration, fingerprint, threads, settings,
+                             matching)
         return registrar
 
     def _configure(self, config: ModelConfig, blocks: LearnedBlocks,
                    calibration: Calibration | None, fingerprint: str, threads: int,
-                   icp: IcpCriteria, search: SearchPolicy, criteria: MatchingCriteria,
-                   matching: dict | None, free_space: FreeSpaceCriteria | None,
-                   places: PlaceConfig | None) -> None:
+                   settings: RuntimeConfig, matching: dict | None) -> None:
         self.blocks, self.calibration, self.fingerprint = blocks, calibration, fingerprint
-        self.threads, self.icp, self.search = threads, icp, search
-        self.criteria = criteria.with_workers(threads)
-        self.free_space, self.places = free_space, places
+        self.threads = threads
+        self.settings = settings.replace(matching=settings.matching.with_workers(threads))
         self._config = config
         if matching:
             known = set(config.matching.__dataclass_fields__)
@@ -157,6 +136,34 @@ class Registrar:
                 raise UppnetError(f"Registrar: unknown matching fields {unknown} (known: "
                                   f"{', '.join(sorted(known))})")
             self._config = config.replace(**matching)
+
+    @property
+    def search(self) -> SearchPolicy:
+        return self.settings.search
+
+    @search.setter
+    def search(self, policy: SearchPolicy) -> None:
+        self.settings = self.settings.replace(search=policy)
+
+    @property
+    def places(self) -> PlaceConfig | None:
+        return self.settings.places
+
+    @places.setter
+    def places(self, places: PlaceConfig | None) -> None:
+        self.settings = self.settings.replace(places=places)
+
+    @property
+    def icp(self) -> IcpCriteria:
+        return self.settings.refinement.icp
+
+    @property
+    def criteria(self) -> MatchingCriteria:
+        return self.settings.matching
+
+    @property
+    def free_space(self):
+        return self.settings.verification.free_space
 
     @property
     def config(self) -> ModelConfig:
@@ -280,20 +287,20 @@ class Registrar:
 
     def register_detailed(self, map_points: np.ndarray | None, query_points: np.ndarray, *,
                           map_cache: MapCache | None = None, map_index: MapIndex | None = None,
-                          search: SearchPolicy | None = None, refine: bool = True,
-                          min_confidence: float | None = None, level: bool = True,
+                          search: SearchPolicy | None = None, refine: bool | None = None,
+                          min_confidence: float | None = None, level: bool | None = None,
                           gravity: np.ndarray | None = None, sensor_origin=(0.0, 0.0, 0.0),
                           retrieval_topn: int | None = None, **search_changes
                           ) -> RegistrationOutcome:
         """The method's steps (docs/architecture.md). The map: ``map_points``, a ``map_cache``
-        (``index_map``; map_points, when given, must be its points) or a ``map_index`` (keeping
-        ``retrieval_topn`` submaps). The query is levelled (``level``, or by ``gravity`` (3,)
-        pointing down); ``sensor_origin`` (3,): where the scanner stood (None: unknown).
-        ``search`` (None: the Registrar's) changed by ``search_changes`` (``seed``, ``topk``,
-        ``use_submaps``, ...); ``refine``: the final ICP; ``min_confidence`` overrides the
-        calibration's threshold. Raises UnusableCloud or UppnetError (module errors)."""
+        (``index_map``; map_points, when given, its points) or a ``map_index`` (keeping
+        ``retrieval_topn`` submaps). ``gravity`` (3,) points down in the query; ``sensor_origin``
+        (3,): where the scanner stood (None: unknown). ``search_changes`` (``seed``, ``topk``,
+        ``use_submaps``, ...) change ``search``; a None option takes the settings'. Raises
+        UnusableCloud or UppnetError."""
         stopwatch = Stopwatch()
-        policy = (self.search if search is None else search).replace(**search_changes)
+        policy, refine, level, min_confidence = self._call_settings(search, search_changes,
+                                                                    refine, level, min_confidence)
         with stopwatch.stage("map_index"):
             map_cache, map_frame = self._map_side(map_points, map_cache, map_index, refine,
                                                   level, policy)
@@ -318,6 +325,18 @@ class Registrar:
             if self._has_place_rounds(ranking, refine) else ()
         rounds, best = run_search(policy, learned, places)
         return _outcome(rounds, best, ranking.retrieval, frames, stopwatch)
+
+    def _call_settings(self, search: SearchPolicy | None, search_changes: dict,
+                       refine: bool | None, level: bool | None,
+                       min_confidence: float | None) -> tuple:
+        """One call's (policy, refine, level, min_confidence): what the call gives, else the
+        settings'."""
+        settings = self.settings
+        policy = (settings.search if search is None else search).replace(**search_changes)
+        return (policy, settings.refinement.enabled if refine is None else refine,
+                settings.geometry.level if level is None else level,
+                settings.verification.min_confidence if min_confidence is None
+                else min_confidence)
 
     def prepare_query(self, query_points: np.ndarray, *, level: bool = True,
                       gravity: np.ndarray | None = None, sensor_origin=(0.0, 0.0, 0.0),

@@ -17,6 +17,7 @@ from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.matches import Matches, MatchingCriteria, structured_matches
 from uppnet_runtime.pipeline import Registrar
+from uppnet_runtime.settings import RuntimeConfig
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "uppnet-default"
@@ -65,8 +66,8 @@ def test_switches_reach_the_matching_stages(monkeypatch):
     monkeypatch.setattr(matches_module, "structured_filter", recording_filter)
     monkeypatch.setattr(super_module, "topk_candidates", recording_topk(super_module.topk_candidates))
     monkeypatch.setattr(point_module, "topk_candidates", recording_topk(point_module.topk_candidates))
-    registrar = Registrar(MODEL, threads=2, criteria=MatchingCriteria(structured_mode="count"),
-                          matching={"super_topk": 4, "point_topk": 4})
+    registrar = Registrar(MODEL, RuntimeConfig(matching=MatchingCriteria(structured_mode="count")),
+                          threads=2, matching={"super_topk": 4, "point_topk": 4})
     result = registrar.register(read_point_cloud(EXAMPLES / "map.ply"),
                                 read_point_cloud(EXAMPLES / "scan.bin"), seed=0)
     assert modes and set(modes) == {"count"}

@@ -140,6 +140,7 @@ def test_replay_reaches_a_place_round_only_when_no_earlier_round_registered():
 
 def test_registrar_tries_the_place_pose_when_no_learned_round_registers(shipped_example):
     from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.settings import RuntimeConfig
 
     model, map_points, scan, truth = shipped_example
     registrar = Registrar(model, threads=1)
@@ -162,7 +163,7 @@ def test_registrar_tries_the_place_pose_when_no_learned_round_registers(shipped_
     # the default threshold registers a learned round: no place round; and 0 hypotheses: none
     assert all(r.source == "matching"
                for r in registrar.register_detailed(None, scan, map_cache=cache).rounds)
-    off = Registrar(model, threads=1, places=PlaceConfig(pose_hypotheses=0))
+    off = Registrar(model, RuntimeConfig(places=PlaceConfig(pose_hypotheses=0)), threads=1)
     refused = off.register_detailed(None, scan, map_cache=cache, min_confidence=1.5)
     assert [r.source for r in refused.rounds] == sources[:-1]
 

@@ -175,6 +175,7 @@ def test_best_weighted_overlap_equals_the_full_maximum():
 def test_registrar_searches_the_example_pair_in_place_order(shipped_example):
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
     from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.settings import RuntimeConfig
     from uppnet_runtime.submap_proposal import tile_for_query
 
     model, map_points, scan, truth = shipped_example
@@ -193,7 +194,7 @@ def test_registrar_searches_the_example_pair_in_place_order(shipped_example):
     first_round = np.argsort(ranks, kind="stable")[:outcome.rounds[0].tried]
     assert result.submap_index in first_round and len(outcome.rounds) == 1
 
-    learned = Registrar(model, threads=1, places=None)
+    learned = Registrar(model, RuntimeConfig(places=None), threads=1)
     assert learned.place_ranking(cache, query, submaps) is None
     other = learned.register(None, scan, map_cache=cache)
     # the learned proposal ranks, but the calibration weighs the pose's place score: measured

@@ -18,6 +18,7 @@ from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.manifest import load_model_dir
 from uppnet_runtime.pipeline import Registrar
 from uppnet_runtime.search import SearchPolicy
+from uppnet_runtime.settings import RuntimeConfig
 from uppnet_runtime.verification import (Calibration, Evidence, acceptance_threshold, decide,
                                          evidence_features, fit_logistic, translation_constraint)
 
@@ -63,7 +64,7 @@ def test_example_registered_with_its_evidence(example_result, example, registrar
 @pytest.fixture(scope="module")
 def registrar_wide() -> Registrar:
     """A Registrar whose first round matches 3 submaps."""
-    return Registrar(MODEL, threads=1, search=SearchPolicy(first=3))
+    return Registrar(MODEL, RuntimeConfig(search=SearchPolicy(first=3)), threads=1)
 
 
 def test_survey_coordinates_give_the_unshifted_answer(registrar, example, example_result):

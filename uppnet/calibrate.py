@@ -279,9 +279,12 @@ def calibrate_command(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     from uppnet_runtime.places import PlaceConfig
 
-    registrar = Registrar(args.model, threads=args.threads,
-                          places=PlaceConfig() if args.proposal == "places" else None)
+    from uppnet_runtime.settings import RuntimeConfig
+
+    registrar = Registrar(args.model, RuntimeConfig(
+        places=PlaceConfig() if args.proposal == "places" else None), threads=args.threads)
     registrar.manifest = _without_calibration(registrar.manifest)
+    registrar.calibration = None
     positives = spread([r for r in load_pairs(args.positives) if not r.negative],
                        args.limit_positives)
     negatives = spread([r for r in load_pairs(args.negatives) if r.negative], args.limit_negatives)

@@ -22,6 +22,7 @@ from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.search import SearchPolicy
+from uppnet_runtime.settings import RuntimeConfig, VerificationSettings
 
 
 def _tensors(arrays) -> tuple[torch.Tensor, ...]:
@@ -82,8 +83,9 @@ def reference_registrar(model: UPPNet, config: ModelConfig, threads: int = 1,
     """The runtime's Registrar with ``model``'s blocks in torch (switched to eval mode), no
     calibration (the decision on the RANSAC minimums and the geometric evidence)."""
     model.eval()
-    return Registrar.from_blocks(config, TorchBlocks(model), threads=threads, search=search,
-                                 criteria=criteria, places=places, free_space=free_space)
+    settings = RuntimeConfig(search=search, matching=criteria, places=places,
+                             verification=VerificationSettings(free_space=free_space))
+    return Registrar.from_blocks(config, TorchBlocks(model), settings, threads=threads)
 
 
 def register_reference(model: UPPNet, map_points: np.ndarray, query_points: np.ndarray,

@@ -160,14 +160,14 @@ class OnnxRuntimeMethod:
             raise MethodUnavailable(f"{name}: uppnet_runtime.pipeline not importable ({exc})") from None
         from uppnet_runtime.matches import MatchingCriteria
         from uppnet_runtime.places import PlaceConfig
+        from uppnet_runtime.settings import RuntimeConfig
 
         matching = (None if candidates_k is None
                     else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
         try:
-            self.registrar = Registrar(model_dir,
-                                       criteria=MatchingCriteria(structured_mode=structured_mode),
-                                       matching=matching,
-                                       places=PlaceConfig() if place_ranking else None)
+            settings = RuntimeConfig(matching=MatchingCriteria(structured_mode=structured_mode),
+                                     places=PlaceConfig() if place_ranking else None)
+            self.registrar = Registrar(model_dir, settings, matching=matching)
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
@@ -180,7 +180,7 @@ class OnnxRuntimeMethod:
                        "topk": topk, "max_submaps": self.registrar.search.max_submaps,
                        "structured_mode": structured_mode, "super_topk": config.super_topk,
                        "point_topk": config.point_topk,
-                       "calibrated": self.registrar.manifest.calibration is not None,
+                       "calibrated": self.registrar.calibration is not None,
                        "place_ranking": place_ranking,
                        "search": dataclasses.asdict(self.registrar.search)}
 

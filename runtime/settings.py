@@ -1,0 +1,80 @@
+"""What a user of the runtime can change, as sections of one ``RuntimeConfig``; the model's own
+config (``uppnet_runtime.config.ModelConfig``, the voxel, the network, the k's the model was
+trained with) comes with the model and is separate.
+
+    geometry      how the clouds are framed: levelled by their dominant plane or not
+    search        SearchPolicy: which submaps each round matches, when the search stops
+    places        PlaceConfig: the top-down place ranking (None: the paper's learned proposal)
+    matching      MatchingCriteria: Sinkhorn tolerance, caps, structured matching's score
+    verification  the free-space check (None: off) and the acceptance threshold
+    refinement    the final point-to-plane ICP (on or off, its criteria)
+
+Lengths inside the criteria are in units of the model's voxel, as the model sees the clouds
+(``--voxel`` scales a cloud in other units to it); the ``uppnet-infer`` options map onto these
+fields one to one (``uppnet_runtime.cli.runtime_config``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.free_space import FreeSpaceCriteria
+from uppnet_runtime.matches import MatchingCriteria
+from uppnet_runtime.places import PlaceConfig
+from uppnet_runtime.refine import IcpCriteria
+from uppnet_runtime.search import SearchPolicy
+
+__all__ = ["GeometrySettings", "RefinementSettings", "RuntimeConfig", "VerificationSettings"]
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    """level: level both clouds by their dominant plane before tiling (False: their z axes
+    already point up; a query's gravity vector, when given per scan, wins over both)."""
+
+    level: bool = True
+
+
+@dataclass(frozen=True)
+class VerificationSettings:
+    """free_space: the free-space check's criteria (None: off, whatever the sensor).
+    min_confidence: register when the calibrated confidence reaches this (None: the threshold
+    the model's calibration chose)."""
+
+    free_space: FreeSpaceCriteria | None = field(default_factory=FreeSpaceCriteria)
+    min_confidence: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.min_confidence is not None and not 0.0 <= float(self.min_confidence) <= 1.0:
+            raise UppnetError(f"verification: min_confidence must lie in [0, 1], got "
+                              f"{self.min_confidence}")
+
+
+@dataclass(frozen=True)
+class RefinementSettings:
+    """enabled: run the final point-to-plane ICP (and the place rounds, which need it).
+    icp: its criteria."""
+
+    enabled: bool = True
+    icp: IcpCriteria = field(default_factory=IcpCriteria)
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """The runtime's settings by section (module docstring)."""
+
+    geometry: GeometrySettings = field(default_factory=GeometrySettings)
+    search: SearchPolicy = field(default_factory=SearchPolicy)
+    places: PlaceConfig | None = field(default_factory=PlaceConfig)
+    matching: MatchingCriteria = field(default_factory=MatchingCriteria)
+    verification: VerificationSettings = field(default_factory=VerificationSettings)
+    refinement: RefinementSettings = field(default_factory=RefinementSettings)
+
+    def replace(self, **sections) -> "RuntimeConfig":
+        """A copy with whole sections replaced (``search=SearchPolicy(first=3)``)."""
+        unknown = sorted(set(sections) - set(self.__dataclass_fields__))
+        if unknown:
+            raise UppnetError(f"RuntimeConfig: unknown sections {unknown} (known: "
+                              f"{', '.join(self.__dataclass_fields__)})")
+        return replace(self, **sections)
