@@ -336,8 +336,8 @@ def test_onnx_row_carries_decision_and_proposal_on_the_example_pair():
     proposal = row["proposal"]
     assert proposal["chosen_in_proposed"]                       # the recomputed ranking agrees
     # the submaps the adaptive search may try: its budget, at most every submap (4 here)
-    first = min(method.registrar.config.matching.submap_topk, proposal["num_submaps"])
-    assert len(proposal["proposed"]) == method.registrar.search.rounds(
-        proposal["num_submaps"], first)[-1] == min(9, proposal["num_submaps"])
+    assert len(proposal["proposed"]) == method.registrar.search.round_ends(
+        proposal["num_submaps"], method.registrar.config.matching)[-1] \
+        == min(9, proposal["num_submaps"])
     assert 1 <= proposal["half_rank"] <= proposal["best_rank"] <= proposal["num_submaps"]
     assert 0.0 < proposal["best_overlap"] <= 1.0
