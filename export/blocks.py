@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from uppnet.kpconv import gather_rows, pad_shadow_row
-from uppnet.matching import neighbor_features, patch_features
+from uppnet.patches import neighbor_features, patch_features
 from uppnet_export.onnx_export import BlockExample
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.onnx_blocks import block_names, decoder_name, encoder_name

@@ -28,7 +28,7 @@ def gather_padded(values: np.ndarray, indices: np.ndarray) -> np.ndarray:
 def neighbor_features(point_features: np.ndarray, patches: np.ndarray,
                       patch_mask: np.ndarray) -> np.ndarray:
     """Max-pooled point features (N, c) over each patch (M, P) (mask (M, P) bool) -> (M, c)
-    float32; a patch without points gives zeros (the NumPy twin of uppnet.matching's)."""
+    float32; a patch without points gives zeros (the NumPy twin of uppnet.patches')."""
     features = gather_padded(point_features, patches)                          # (M, P, c)
     lowest = np.finfo(features.dtype).min
     masked = np.where(patch_mask[:, :, None], features, lowest)

@@ -2,10 +2,13 @@
 
 Blocks (each a module with plain-tensor forwards, exported one graph each):
     backbone        ``uppnet.backbone.Backbone``: encoder stages, decoder stages, super point head
-    attention       ``uppnet.attention.ContextAttention``: self / cross / self, batched over submaps
-    proposal        ``uppnet.proposal.SubmapProposal``: lift + GeM, descriptor attention, distances
-    super_matching  ``uppnet.matching.SuperPointMatching``: similarity + neighbour similarity, slack
-    point_matching  ``uppnet.matching.PointMatching``: patch similarity, slack
+    attention       ``uppnet.submap_proposal.ContextAttention``: self / cross / self, batched
+                    over submaps
+    proposal        ``uppnet.submap_proposal.SubmapProposal``: lift + GeM, descriptor attention,
+                    distances
+    super_matching  ``uppnet.super_point_matching.SuperPointMatching``: similarity + neighbour
+                    similarity, slack
+    point_matching  ``uppnet.point_matching.PointMatching``: patch similarity, slack
 
 Training (``training_losses``) runs the backbone on both clouds, the attention and proposal on the
 step's submaps (``PairSample.submap_members``), super point matching on the ground-truth best
@@ -18,13 +21,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from uppnet.attention import ContextAttention
 from uppnet.backbone import Backbone
 from uppnet.kpconv import gather_rows, pad_shadow_row
 from uppnet.losses import LossTerms, soft_label_nll
-from uppnet.matching import PointMatching, SuperPointMatching, neighbor_features, patch_features
-from uppnet.proposal import SubmapProposal
+from uppnet.patches import neighbor_features, patch_features
+from uppnet.point_matching import PointMatching
 from uppnet.sinkhorn import log_sinkhorn
+from uppnet.submap_proposal import ContextAttention, SubmapProposal
+from uppnet.super_point_matching import SuperPointMatching
 from uppnet.train_config import SupervisionConfig
 from uppnet_runtime.config import ModelConfig
 
