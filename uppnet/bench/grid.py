@@ -35,6 +35,7 @@ from uppnet.bench.evaluate import ResultStore, _jsonable, pairs_from_index, run_
 from uppnet.bench.proposal import ProposalParams
 from uppnet.bench.report import save_figure, splice_between
 from uppnet.data.grid import PLAN_FILE, GridCell, paper_cells
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 
 RUNS_FILE = "runs.jsonl"
@@ -145,9 +146,8 @@ def _write_cells(grid: Path, out: Path, cells: Sequence[GridCell]) -> dict:
                                                    built_pairs=len(lines),
                                                    index=_relative(index))
     out.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    temp.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
-    os.replace(temp, path)  # runs in parallel never read a half-written file
+    # runs in parallel never read a half-written file (the partial name is per process)
+    write_text_atomic(path, json.dumps(known, indent=1, sort_keys=True) + "\n")
     return known
 
 

@@ -31,16 +31,16 @@ other settings in an existing folder are refused (``build.json``).
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from uppnet.data.kitti import KittiSequence, atomic_write_text, list_sequences
+from uppnet.data.kitti import KittiSequence, list_sequences
 from uppnet.data.kitti_upp import SPLITS, UppCriteria, build_split, select_queries
 from uppnet.data.pairs import PairRecord, load_pairs, relative_path
+from uppnet_runtime.atomic import write_bytes_atomic, write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.metrics import spatial_imbalance
@@ -139,10 +139,7 @@ def _write_turned_scan(source: Path, destination: Path, A: np.ndarray) -> np.nda
                           f"{KITTI_BIN_COLUMNS}", source)
     scan = raw.reshape(-1, KITTI_BIN_COLUMNS).astype(np.float64)
     scan[:, :3] = scan[:, :3] @ A[:3, :3].T + A[:3, 3]
-    destination.parent.mkdir(parents=True, exist_ok=True)
-    temp = destination.with_name(f".{destination.stem}.partial{destination.suffix}")
-    scan.astype(np.float32).tofile(temp)
-    os.replace(temp, destination)
+    write_bytes_atomic(destination, scan.astype(np.float32).tobytes())
     return scan[:, :3]
 
 
@@ -163,7 +160,7 @@ def build_yawed_split(source_index: Path, folder: Path, yaw_seed: int = DEFAULT_
         if index.is_file():
             return index
     else:
-        atomic_write_text(settings_path, json.dumps(settings, indent=1) + "\n")
+        write_text_atomic(settings_path, json.dumps(settings, indent=1) + "\n")
     records = load_pairs(source_index, include_negatives=False)
     by_map: dict[Path, list[PairRecord]] = {}
     for record in records:
@@ -191,7 +188,7 @@ def build_yawed_split(source_index: Path, folder: Path, yaw_seed: int = DEFAULT_
                               map_frames=record.map_frames, range=record.range, hop=record.hop,
                               extra=extra).to_json(folder)
             turned[id(record)] = line
-    atomic_write_text(index, "".join(json.dumps(turned[id(r)]) + "\n" for r in records))
+    write_text_atomic(index, "".join(json.dumps(turned[id(r)]) + "\n" for r in records))
     load_pairs(index)
     return index
 
@@ -218,7 +215,7 @@ def plan_grid(root: Path, out: Path, cells: list[GridCell],
     text = json.dumps({"sequences": present, "cells": planned}, indent=1) + "\n"
     if not path.is_file() or path.read_text() != text:  # a finished grid is left as it is
         path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(path, text)
+        write_text_atomic(path, text)
     return path
 
 

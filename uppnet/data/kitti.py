@@ -12,13 +12,13 @@ The Velodyne pose of frame i in the frame-0 Velodyne frame is Tr^-1 P_i Tr (4x4 
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_kitti_bin, write_kitti_bin
 
@@ -36,14 +36,6 @@ def pad_to_4x4(matrix_3x4: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, :] = np.asarray(matrix_3x4, dtype=np.float64)[:3, :4]
     return out
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a hidden temp file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.partial")
-    temp.write_text(text)
-    os.replace(temp, path)
 
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
@@ -153,18 +145,15 @@ def list_sequences(root: Path) -> list[str]:
 
 
 def write_scan(path: Path, points_xyzr: np.ndarray) -> None:
-    """Write one .bin scan atomically (temp file + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.stem}.partial.bin")
-    write_kitti_bin(temp, points_xyzr)
-    os.replace(temp, path)
+    """Write one .bin scan atomically (``write_kitti_bin`` writes through a partial file)."""
+    write_kitti_bin(path, points_xyzr)
 
 
 def write_sequence_metadata(root: Path, name: str, velodyne_poses: np.ndarray,
                             tr: np.ndarray = KITTI_TR) -> None:
     """calib.txt (``Tr:`` only), times.txt and poses/XX.txt for Velodyne poses (N,4,4) in frame 0."""
     folder = root / "sequences" / name
-    atomic_write_text(folder / "calib.txt", "Tr: " + " ".join(f"{v:.12e}" for v in tr[:3, :4].ravel()) + "\n")
+    write_text_atomic(folder / "calib.txt", "Tr: " + " ".join(f"{v:.12e}" for v in tr[:3, :4].ravel()) + "\n")
     times = np.arange(len(velodyne_poses)) * FRAME_PERIOD_S
-    atomic_write_text(folder / "times.txt", "".join(f"{t:.6e}\n" for t in times))
-    atomic_write_text(root / "poses" / f"{name}.txt", format_poses(velodyne_to_cam_poses(velodyne_poses, tr)))
+    write_text_atomic(folder / "times.txt", "".join(f"{t:.6e}\n" for t in times))
+    write_text_atomic(root / "poses" / f"{name}.txt", format_poses(velodyne_to_cam_poses(velodyne_poses, tr)))

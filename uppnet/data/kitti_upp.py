@@ -27,7 +27,6 @@ For one sequence with N frames and criteria (range R, hop H):
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -38,8 +37,9 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from uppnet.data.aggregate import aggregate_scans
-from uppnet.data.kitti import KittiSequence, atomic_write_text, list_sequences
+from uppnet.data.kitti import KittiSequence, list_sequences
 from uppnet.data.pairs import PairRecord, load_pairs
+from uppnet_runtime.atomic import atomic_path, write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud, write_point_cloud
 from uppnet_runtime.metrics import point_imbalance, spatial_imbalance
@@ -167,20 +167,18 @@ def check_same_drive(query_sequence: KittiSequence, map_sequence: KittiSequence,
 
 
 def _write_map(path: Path, sequence: KittiSequence, window: MapWindow, voxel: float) -> None:
-    """Aggregate a window's frames in the Velodyne frame of its first frame; atomic write."""
+    """Aggregate a window's frames in the Velodyne frame of its first frame; atomic write
+    (``write_point_cloud`` writes through a partial file)."""
     world_to_map = np.linalg.inv(sequence.velodyne_poses[window.start])
     scans = (sequence.load_scan(f) for f in window.frames)
     poses = [world_to_map @ sequence.velodyne_poses[f] for f in window.frames]
     points, reflectance = aggregate_scans(scans, poses, voxel)
-    temp = path.with_name(f".{path.stem}.partial{path.suffix}")
-    write_point_cloud(temp, points, reflectance)
-    os.replace(temp, path)
+    write_point_cloud(path, points, reflectance)
 
 
 def _copy_atomic(source: Path, destination: Path) -> None:
-    temp = destination.with_name(f".{destination.stem}.partial{destination.suffix}")
-    shutil.copyfile(source, temp)
-    os.replace(temp, destination)
+    with atomic_path(destination) as temporary:
+        shutil.copyfile(source, temporary)
 
 
 def build_sequence_pairs(sequence: KittiSequence, out: Path, criteria: UppCriteria,
@@ -240,7 +238,7 @@ def _build_part(root: Path, name: str, folder: Path, criteria: UppCriteria, prog
     map_sequence = None if map_root is None else KittiSequence(Path(map_root), name)
     records = build_sequence_pairs(KittiSequence(root, name), folder, criteria, progress, map_sequence)
     part = folder / "parts" / f"{name}.jsonl"
-    atomic_write_text(part, "".join(json.dumps(r.to_json(folder)) + "\n" for r in records))
+    write_text_atomic(part, "".join(json.dumps(r.to_json(folder)) + "\n" for r in records))
     return part
 
 
@@ -275,7 +273,7 @@ def build_split(root: Path, out: Path, split: str, criteria: UppCriteria,
         if index.is_file():
             return index
     else:
-        atomic_write_text(settings_path, json.dumps(settings, indent=1) + "\n")
+        write_text_atomic(settings_path, json.dumps(settings, indent=1) + "\n")
     for name in sorted(set(wanted) - set(present)):
         tqdm.write(f"kitti-upp: sequence {name} not in {root}, skipped")
     todo = [name for name in present if not (folder / "parts" / f"{name}.jsonl").is_file()]
@@ -289,6 +287,6 @@ def build_split(root: Path, out: Path, split: str, criteria: UppCriteria,
         for name in todo:
             _build_part(root, name, folder, criteria, progress, map_root)
     lines = [(folder / "parts" / f"{name}.jsonl").read_text() for name in present]
-    atomic_write_text(index, "".join(lines))
+    write_text_atomic(index, "".join(lines))
     load_pairs(index)
     return index

@@ -30,8 +30,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from uppnet.data.kitti import KittiSequence, atomic_write_text, write_scan
+from uppnet.data.kitti import KittiSequence, write_scan
 from uppnet.data.pairs import PairRecord, load_pairs
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.metrics import point_imbalance, spatial_imbalance
@@ -307,7 +308,7 @@ def build_negatives(index: str | Path, out: str | Path, config: NegativeConfig =
         if target.is_file():
             return target
     else:
-        atomic_write_text(settings_path, json.dumps(settings, indent=1) + "\n")
+        write_text_atomic(settings_path, json.dumps(settings, indent=1) + "\n")
     rng = np.random.default_rng([config.seed, NEGATIVE_STREAM])
     maps = _unique_maps(records)
     cache = _MapCache()
@@ -321,6 +322,6 @@ def build_negatives(index: str | Path, out: str | Path, config: NegativeConfig =
         if got < quota:
             tqdm.write(f"negatives: only {got} of {quota} {kind} candidates in {index}; the other kinds fill in")
     negatives += _clutter(rng, maps, short, 0, out, config, cache, progress)
-    atomic_write_text(target, "".join(json.dumps(r.to_json(out)) + "\n" for r in negatives))
+    write_text_atomic(target, "".join(json.dumps(r.to_json(out)) + "\n" for r in negatives))
     load_pairs(target)
     return target

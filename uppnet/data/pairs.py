@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud
 
@@ -175,7 +176,5 @@ def merge_indexes(indexes: list[str | Path], out: str | Path) -> Path:
     lines = [json.dumps(record.to_json(out.parent)) for source in sources for record in load_pairs(source)]
     out.parent.mkdir(parents=True, exist_ok=True)
     for path, text in ((info_path, json.dumps(info, indent=1) + "\n"), (out, "".join(f"{line}\n" for line in lines))):
-        temp = path.with_name(f".{path.name}.partial")
-        temp.write_text(text)
-        os.replace(temp, path)
+        write_text_atomic(path, text)
     return out

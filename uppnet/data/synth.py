@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from uppnet.data.kitti import KittiSequence, atomic_write_text, write_scan, write_sequence_metadata
+from uppnet.data.kitti import KittiSequence, write_scan, write_sequence_metadata
 from uppnet.data.lidar import get_realism, get_sensor, simulate_scan
 from uppnet.data.trajectory import drive
 from uppnet.data.world import WorldConfig, build_world
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 
 PROVENANCE_FILE = "synth.json"
@@ -100,7 +101,7 @@ def synthesize_sequence(root: Path, name: str, frames: int, sensor: str = "hdl64
     world_poses = drive(world.roads, world.terrain, frames, seed=config.seed)
     if not started:
         write_sequence_metadata(sequence.root, name, np.linalg.inv(world_poses[0]) @ world_poses)
-        atomic_write_text(sequence.folder / PROVENANCE_FILE,
+        write_text_atomic(sequence.folder / PROVENANCE_FILE,
                           json.dumps({**info, "world_counts": world.counts}, indent=1) + "\n")
     for frame in tqdm(todo, desc=f"synth {name}", unit="scan", disable=not progress):
         rng = np.random.default_rng([seed, zlib.crc32(name.encode()), frame])
