@@ -20,7 +20,8 @@ from uppnet.data.kitti_upp import (UppCriteria, pair_queries, pair_statistics, p
 from uppnet.data.lidar import SENSORS, simulate_scan
 from uppnet.data.pairs import load_pairs
 from uppnet.data.trajectory import drive
-from uppnet.data.world import WorldConfig, build_world
+from uppnet.data.world import build_world
+from uppnet.data.world_parts import WorldConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
 

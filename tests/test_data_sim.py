@@ -22,7 +22,8 @@ from uppnet.data.scan_stats import scan_statistics
 from uppnet.data.styles import STYLES, world_config
 from uppnet.data.synth import synthesize_sequence
 from uppnet.data.trajectory import drive
-from uppnet.data.world import WorldConfig, build_world
+from uppnet.data.world import build_world
+from uppnet.data.world_parts import WorldConfig
 from uppnet_runtime.errors import UppnetError
 
 SEED = 11

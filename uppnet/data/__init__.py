@@ -21,7 +21,8 @@ def synthetic_pair(seed: int = 0, range_: int = 60, hop: int = 10, sensor: str =
     from uppnet.data.aggregate import aggregate_scans
     from uppnet.data.lidar import get_sensor, simulate_scan
     from uppnet.data.trajectory import drive
-    from uppnet.data.world import WorldConfig, build_world
+    from uppnet.data.world import build_world
+    from uppnet.data.world_parts import WorldConfig
 
     if range_ < 2 or hop < 1 or hop >= range_:
         raise UppnetError(f"synthetic_pair: need range_ >= 2 and 1 <= hop < range_, got {range_}, {hop}")

@@ -16,7 +16,7 @@ from uppnet.data.materials import Material
 from uppnet.data.meshes import (MeshBuilder, boxes, cylinders, sample_in_boxes, sample_in_ellipsoids,
                                 scattered_triangles)
 from uppnet.data.roads import RoadNetwork
-from uppnet.data.world import Footprint, Terrain, WorldConfig, _edge_frame, tree_crown
+from uppnet.data.world_parts import Footprint, Terrain, WorldConfig, edge_frame, tree_crown
 
 # Object shapes (metres): not style parameters, just what the things are.
 BIN_RADIUS, BIN_HEIGHT = 0.3, 1.0
@@ -220,7 +220,7 @@ def place_clutter(builder: MeshBuilder, rng: np.random.Generator, roads: RoadNet
         counts[kind] = counts.get(kind, 0) + int(n)
 
     for edge in roads.edges:
-        start, direction, left, length = _edge_frame(roads, edge)
+        start, direction, left, length = edge_frame(roads, edge)
         yaw = float(np.arctan2(direction[1], direction[0]))
         for normal in (left, -left):
             xy = placer.along(start, direction, normal, length, clutter.yard_tree_spacing, yard,

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from uppnet.data.world import ClutterConfig, WorldConfig
+from uppnet.data.world_parts import ClutterConfig, WorldConfig
 from uppnet_runtime.errors import UppnetError
 
 MODEST_CLUTTER = ClutterConfig(scattered_crowns=True, bush_spacing=40.0, hedge_probability=0.15,

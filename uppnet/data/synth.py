@@ -21,7 +21,8 @@ from tqdm import tqdm
 from uppnet.data.kitti import KittiSequence, write_scan, write_sequence_metadata
 from uppnet.data.lidar import get_realism, get_sensor, simulate_scan
 from uppnet.data.trajectory import drive
-from uppnet.data.world import WorldConfig, build_world
+from uppnet.data.world import build_world
+from uppnet.data.world_parts import WorldConfig
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from uppnet.data.roads import RoadNetwork
-from uppnet.data.world import Terrain
+from uppnet.data.world_parts import Terrain
 
 
 @dataclass(frozen=True)
