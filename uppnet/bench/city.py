@@ -349,9 +349,9 @@ def format_map_row(entry: dict) -> str:
 
 def plot_city(maps: list[dict], path: Path) -> None:
     """RR and recall against area, time, memory and the index's cost against area (PNG)."""
-    from uppnet.bench.report import _pyplot, save_figure
+    from uppnet.bench.report import agg_pyplot, save_figure
 
-    plt = _pyplot()
+    plt = agg_pyplot()
     area = [entry["area_km2"] for entry in maps]
     figure, axes = plt.subplots(1, 4, figsize=(16, 3.6))
     axes[0].plot(area, [100 * e["summary"]["rr"] for e in maps], "o-", label="RR")

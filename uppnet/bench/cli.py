@@ -343,7 +343,7 @@ def _write_outputs(out: Path, rows: list[dict], settings: dict, skipped: dict | 
 
 def _scaling(args) -> int:
     from uppnet.bench import report
-    from uppnet.bench.evaluate import _jsonable, pairs_from_index
+    from uppnet.bench.evaluate import jsonable, pairs_from_index
     from uppnet.bench.scaling import ScalingParams, format_scaling, run_scaling
 
     methods, skipped = _build_methods(args, "bev,fpfh_ransac")
@@ -369,7 +369,7 @@ def _scaling(args) -> int:
                 "settings": _settings(args, methods, [str(index_paths[0].resolve())]),
                 "skipped_methods": skipped, "scaling": scaling}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "scaling.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
+    (args.out / "scaling.json").write_text(json.dumps(jsonable(document), indent=2) + "\n")
     report.plot_scaling(scaling, args.out / "time_vs_map_size.png")
     print(format_scaling(scaling))
     print(f"wrote {args.out / 'scaling.json'}, {args.out / 'time_vs_map_size.png'}")
@@ -377,7 +377,8 @@ def _scaling(args) -> int:
 
 
 def _grid(args) -> int:
-    from uppnet.bench.grid import _relative, run_grid
+    from uppnet.bench.grid import run_grid
+    from uppnet_runtime.io import portable_path
     from uppnet.data.grid import parse_cells
     from uppnet_runtime.provenance import git_commit
 
@@ -393,9 +394,9 @@ def _grid(args) -> int:
     for method in methods:
         values = dict(method.params)
         if "model_dir" in values:
-            values["model_dir"] = _relative(values["model_dir"])
+            values["model_dir"] = portable_path(values["model_dir"])
         if "checkpoint" in values:
-            values["checkpoint"] = _relative(values["checkpoint"])
+            values["checkpoint"] = portable_path(values["checkpoint"])
         params[method.name] = values
     settings = {"threads": args.threads, "methods": params, "skipped_methods": skipped,
                 "proposal_recall": bool(args.proposal_recall)}
@@ -444,7 +445,7 @@ def _tilt(args) -> int:
     import dataclasses
 
     from uppnet.bench import report
-    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, _jsonable, run_benchmark
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, jsonable, run_benchmark
     from uppnet.bench.real import RealPairParams, excerpt_available, tilted_pairs
     from uppnet.bench.tilt import DEFAULT_METHODS, TiltParams, format_tilt, summarize_tilt
 
@@ -484,7 +485,7 @@ def _tilt(args) -> int:
     document = {"machine": report.machine_info(), "git_commit": commit,
                 "settings": settings, "skipped_methods": skipped, "tilt": tilt}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "tilt.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
+    (args.out / "tilt.json").write_text(json.dumps(jsonable(document), indent=2) + "\n")
     report.plot_tilt(tilt, args.out / "rr_vs_tilt.png")
     print(format_tilt(tilt))
     print(f"wrote {args.out / 'tilt.json'}, {args.out / 'rr_vs_tilt.png'}")

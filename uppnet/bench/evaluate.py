@@ -289,7 +289,7 @@ class ResultStore:
 
     def append(self, row: dict) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(_jsonable(row), allow_nan=False)
+        text = json.dumps(jsonable(row), allow_nan=False)
         with self.path.open("a") as handle:
             handle.write(text + "\n")
             handle.flush()
@@ -297,14 +297,14 @@ class ResultStore:
         self._add(json.loads(text))
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """JSON-safe copy: arrays -> lists, NaN/inf -> None, numpy scalars -> Python."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
     if isinstance(value, (np.integer, int)):

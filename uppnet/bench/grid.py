@@ -31,12 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from uppnet.bench.evaluate import ResultStore, _jsonable, pairs_from_index, run_benchmark, summarize_rows
+from uppnet.bench.evaluate import ResultStore, jsonable, pairs_from_index, run_benchmark, summarize_rows
 from uppnet.bench.proposal import ProposalParams
 from uppnet.bench.report import save_figure, splice_between
 from uppnet.data.grid import PLAN_FILE, GridCell, paper_cells
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.io import portable_path
 
 RUNS_FILE = "runs.jsonl"
 CELLS_FILE = "cells.json"
@@ -110,11 +111,6 @@ def cell_label(cell: GridCell) -> str:
     return f"{cell.name}/test-yaw"
 
 
-def _relative(path: Path | str) -> str:
-    """A path as the outputs record it: relative to the current folder (no machine paths)."""
-    return Path(os.path.relpath(Path(path).resolve(), Path.cwd())).as_posix()
-
-
 def grid_pairs(grid: Path, cell: GridCell, limit: int | None) -> tuple[list, int]:
     """(the first ``limit`` pairs of the cell's turned split in spread order, the split's size)."""
     index = cell.yaw_index(grid)
@@ -144,7 +140,7 @@ def _write_cells(grid: Path, out: Path, cells: Sequence[GridCell]) -> dict:
             lines = [line for line in index.read_text().splitlines() if line.strip()]
             known.setdefault(cell.name, {}).update(range=cell.range_, hop=cell.hop,
                                                    built_pairs=len(lines),
-                                                   index=_relative(index))
+                                                   index=portable_path(index))
     out.mkdir(parents=True, exist_ok=True)
     # runs in parallel never read a half-written file (the partial name is per process)
     write_text_atomic(path, json.dumps(known, indent=1, sort_keys=True) + "\n")
@@ -176,13 +172,13 @@ def run_grid(grid: Path, out: Path, cells: Sequence[GridCell], methods: Sequence
     record = {"started": started, "seconds": time.perf_counter() - wall,
               "load_average_start": load_before, "load_average_end": _load_average(),
               "git_commit": commit if commit is not None else git_commit(),
-              "machine": machine_info(), "grid": _relative(grid), "limit": limit, "seed": seed,
+              "machine": machine_info(), "grid": portable_path(grid), "limit": limit, "seed": seed,
               "cells": [c.name for c in cells], "new_rows": len(new_rows),
               "new_rows_run_s": float(sum(r.get("run_s") or 0.0 for r in new_rows)),
               "new_rows_run_cpu_s": float(sum(r.get("run_cpu_s") or 0.0 for r in new_rows)),
               **(settings or {})}
     with (out / RUNS_FILE).open("a") as handle:
-        handle.write(json.dumps(_jsonable(record)) + "\n")
+        handle.write(json.dumps(jsonable(record)) + "\n")
     return new_rows
 
 
@@ -535,9 +531,9 @@ def plot_rr_against(table: Sequence[dict], key: str, fixed: str, value: int, pat
                     title: str) -> Path:
     """RR (%) against the cells' mean ``key`` (rho_p or rho_s), one line per method, over the
     cells whose ``fixed`` (range or hop) equals ``value``."""
-    from uppnet.bench.report import _pyplot
+    from uppnet.bench.report import agg_pyplot
 
-    plt = _pyplot()
+    plt = agg_pyplot()
     figure, axis = plt.subplots(figsize=(5.5, 4.0))
     varied = "hop" if fixed == "range" else "range"
     chosen = [e for e in table if e[fixed] == value and e[key] is not None
@@ -587,7 +583,7 @@ def grid_report(out: Path, readme: Path | None = None, params: GridParams = Grid
                            "overlap_cell": params.overlap_cell.name},
                 "table": table, "cost": cost_estimate(table, cells_info, params),
                 "targets": targets_check(table, params, rows), "cells": cells_info}
-    (out / GRID_SUMMARY).write_text(json.dumps(_jsonable(document), indent=1) + "\n")
+    (out / GRID_SUMMARY).write_text(json.dumps(jsonable(document), indent=1) + "\n")
     if readme is not None:
         splice_between(readme, README_START, README_END, markdown)
     return document

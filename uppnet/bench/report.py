@@ -201,7 +201,7 @@ def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
     """Write ``summary.json`` and ``results.md`` into ``out_dir``; return the JSON document.
     ``curves``: ``score_curves`` (AUC-PR, ECE, the curve and the diagram per scored method).
     ``commit``: the code that produced the rows (taken when the run started; None: now)."""
-    from uppnet.bench.evaluate import _jsonable
+    from uppnet.bench.evaluate import jsonable
 
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = machine_info()
@@ -209,7 +209,7 @@ def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
     document = {"machine": machine, "git_commit": commit, "settings": settings,
                 "skipped_methods": skipped or {}, "results": list(table),
                 "onnx_torch_ratio": list(ratios), "score_curves": curves or {}, **(extra or {})}
-    (out_dir / "summary.json").write_text(json.dumps(_jsonable(document), indent=2) + "\n")
+    (out_dir / "summary.json").write_text(json.dumps(jsonable(document), indent=2) + "\n")
     (out_dir / "results.md").write_text(format_markdown(table, machine, commit, settings, ratios,
                                                         curves))
     return document
@@ -219,7 +219,8 @@ def write_summary(out_dir: Path, table: Sequence[dict], settings: dict,
 # plots
 # ---------------------------------------------------------------------------------------------
 
-def _pyplot():
+def agg_pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (imported on first use)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -247,7 +248,7 @@ def plot_recall_vs_imbalance(table: Sequence[dict], rows: Sequence[dict], path: 
 
     Defaults: the smallest range and the largest hop present (the paper's 100 and 25).
     """
-    plt = _pyplot()
+    plt = agg_pyplot()
     figure, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     ranges = sorted({r["range"] for r in table if r.get("range", -1) not in (-1, None)})
     hops = sorted({r["hop"] for r in table if r.get("hop", -1) not in (-1, None)})
@@ -302,7 +303,7 @@ def _binned_recall(rows: Sequence[dict], key: str, bins: int) -> tuple[list[floa
 def plot_scaling(scaling: dict, path: Path) -> Path:
     """Time and peak memory against map area (log-log), one line per method, with the fitted
     log-log slope in the legend."""
-    plt = _pyplot()
+    plt = agg_pyplot()
     figure, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for method, entry in scaling["methods"].items():
         points = entry["points"]
@@ -327,7 +328,7 @@ def plot_scaling(scaling: dict, path: Path) -> Path:
 def plot_precision_recall(curves: dict, path: Path) -> Path:
     """Precision against recall, one step curve per scored method (``score_curves``), AUC-PR in
     the legend."""
-    plt = _pyplot()
+    plt = agg_pyplot()
     figure, axis = plt.subplots(figsize=(5.5, 4.5))
     for method, curve in curves.items():
         recall, precision = curve["curve"]["recall"], curve["curve"]["precision"]
@@ -347,7 +348,7 @@ def plot_precision_recall(curves: dict, path: Path) -> Path:
 def plot_reliability(curves: dict, path: Path) -> Path:
     """Reliability diagrams, one panel per scored method: share right per score bin (bars, with
     the count above) against the diagonal, the ECE in the title."""
-    plt = _pyplot()
+    plt = agg_pyplot()
     count = max(len(curves), 1)
     columns = min(count, 3)
     rows = int(math.ceil(count / columns))
@@ -375,7 +376,7 @@ def plot_reliability(curves: dict, path: Path) -> Path:
 def plot_tilt(tilt: dict, path: Path) -> Path:
     """RR (solid) and accepted-and-right (dashed) against the query's tilt, one colour per
     method (``uppnet.bench.tilt.summarize_tilt``)."""
-    plt = _pyplot()
+    plt = agg_pyplot()
     figure, axis = plt.subplots(figsize=(6.5, 4.5))
     for number, (method, points) in enumerate(tilt["methods"].items()):
         colour = f"C{number}"
