@@ -31,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uppnet.bench.evaluate import ResultStore, _jsonable, pairs_from_index, run_benchmark, summarize_rows
+from uppnet.bench.evaluate import ResultStore, jsonable, pairs_from_index, run_benchmark, summarize_rows
 from uppnet.bench.proposal import ProposalParams
 from uppnet.bench.report import save_figure, splice_between
 from uppnet.data.grid import PLAN_FILE, GridCell, paper_cells
+from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
 
@@ -141,9 +142,8 @@ def _write_cells(grid: Path, out: Path, cells: Sequence[GridCell]) -> dict:
                                                    built_pairs=len(lines),
                                                    index=portable_path(index))
     out.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    temp.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
-    os.replace(temp, path)  # runs in parallel never read a half-written file
+    # runs in parallel never read a half-written file (the partial name is per process)
+    write_text_atomic(path, json.dumps(known, indent=1, sort_keys=True) + "\n")
     return known
 
 
@@ -178,7 +178,7 @@ def run_grid(grid: Path, out: Path, cells: Sequence[GridCell], methods: Sequence
               "new_rows_run_cpu_s": float(sum(r.get("run_cpu_s") or 0.0 for r in new_rows)),
               **(settings or {})}
     with (out / RUNS_FILE).open("a") as handle:
-        handle.write(json.dumps(_jsonable(record)) + "\n")
+        handle.write(json.dumps(jsonable(record)) + "\n")
     return new_rows
 
 
@@ -569,9 +569,9 @@ def plot_rr_against(table: Sequence[dict], key: str, fixed: str, value: int, pat
                     title: str) -> Path:
     """RR (%) against the cells' mean ``key`` (rho_p or rho_s), one line per method, over the
     cells whose ``fixed`` (range or hop) equals ``value``."""
-    from uppnet.bench.report import _pyplot
+    from uppnet.bench.report import agg_pyplot
 
-    plt = _pyplot()
+    plt = agg_pyplot()
     figure, axis = plt.subplots(figsize=(5.5, 4.0))
     varied = "hop" if fixed == "range" else "range"
     chosen = [e for e in table if e[fixed] == value and e[key] is not None
@@ -621,7 +621,7 @@ def grid_report(out: Path, readme: Path | None = None, params: GridParams = Grid
                            "overlap_cell": params.overlap_cell.name},
                 "table": table, "cost": cost_estimate(table, cells_info, params),
                 "targets": targets_check(table, params, rows), "cells": cells_info}
-    (out / GRID_SUMMARY).write_text(json.dumps(_jsonable(document), indent=1) + "\n")
+    (out / GRID_SUMMARY).write_text(json.dumps(jsonable(document), indent=1) + "\n")
     if readme is not None:
         splice_between(readme, README_START, README_END, markdown)
     return document
