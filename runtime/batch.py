@@ -57,7 +57,7 @@ def result_summary(outcome, transform: np.ndarray, scale: float, map_path: Path,
         scale: the factor the clouds were multiplied by before the network (``--voxel``).
         map_path, scan_path, model_dir, map_cache: recorded as given.
     """
-    from uppnet_runtime.pipeline import scale_transform
+    from uppnet_runtime.se3 import scale_transform
 
     result = outcome.result
     summary = result.to_json_dict()
@@ -181,7 +181,7 @@ def _write_unreadable(progress, poses, lines, index: int, scan_path: Path, exc: 
 
 def _write_answer(progress, poses, lines, index: int, scan_path: Path, outcome, scale: float,
                   args: argparse.Namespace, registrar) -> None:
-    from uppnet_runtime.pipeline import scale_transform
+    from uppnet_runtime.se3 import scale_transform
 
     result = outcome.result
     transform = scale_transform(result.transformation, 1.0 / scale)

@@ -228,7 +228,8 @@ def _run(args: argparse.Namespace) -> int:
     """One scan: a batch of one (``uppnet_runtime.batch``), with the one-scan outputs."""
     from uppnet_runtime.batch import open_map_side, register_scan, run_batch
     from uppnet_runtime.io import read_point_cloud
-    from uppnet_runtime.pipeline import Registrar, scale_transform
+    from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.se3 import scale_transform
 
     _check_outputs(args)
     _check_inputs(args)

@@ -21,7 +21,8 @@ An index is a folder (``map.uppidx``) of ``.npy`` arrays and one ``index.json``:
                       polar descriptors; place_structure (H, W) bool: the top-down structure
                       raster they come from (corner "place_structure_low" in index.json)
 
-Build (``build_index``): the map's voxel levels and groups are computed once for the whole map
+Build (``uppnet_runtime.index_build.build_index``): the map's voxel levels and groups are
+computed once for the whole map
 (voxel subsampling and nearest-super-point grouping are cheap and exact); the backbone and the
 ICP normals, the expensive and memory-hungry part (32 neighbours per point and level, 64-256
 features per point), run tile by tile: a tile is a ``tile_size`` square of the x-y plane plus a
@@ -42,26 +43,22 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-import time
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.grouping import Grouping, group_points
+from uppnet_runtime.grouping import Grouping
 from uppnet_runtime.local_frame import LocalFrame
-from uppnet_runtime.map_cache import MapCache, prepare_map_points
-from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud, neighbor_features
-from uppnet_runtime.pyramid import Pyramid, pyramid_from_levels
+from uppnet_runtime.map_cache import MapCache
+from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
+from uppnet_runtime.pyramid import Pyramid
 from uppnet_runtime.place_ranking import MapPlaces
-from uppnet_runtime.places import PlaceConfig, QueryPlace, map_places, query_place_descriptor
+from uppnet_runtime.places import PlaceConfig, QueryPlace, query_place_descriptor
 from uppnet_runtime.retrieval import RetrievalConfig, descriptor_of, rank_by_descriptor
-from uppnet_runtime.subsample import subsample_levels
-from uppnet_runtime.submaps import Submaps, query_half_size, tile_at_half_size
+from uppnet_runtime.submaps import Submaps, query_half_size
 
 INDEX_FORMAT = "uppnet-map-index"
 INDEX_VERSION = 2
@@ -107,59 +104,6 @@ class IndexConfig:
         return cls(**values)
 
 
-def receptive_field(config: ModelConfig) -> float:
-    """An upper bound (model units) on how far a point's backbone features see.
-
-    Every KPConv at level l reaches ``level_radii[l]``: the first (strided, pooling from level
-    l-1 within ``level_radii[l-1]``) and ``encoder_blocks[l]`` residual ones; the decoder's nearest
-    upsampling reaches at most one coarse voxel diagonal per level.
-    """
-    geometry, network = config.geometry, config.network
-    radii = geometry.level_radii
-    reach = radii[0] * (1 + network.encoder_blocks[0])
-    for level in range(1, geometry.num_levels):
-        reach += radii[level - 1] + radii[level] * (1 + network.encoder_blocks[level])
-    reach += sum(voxel * math.sqrt(3.0) for voxel in geometry.level_voxels[1:])
-    return float(reach)
-
-
-@dataclass(frozen=True)
-class Tile:
-    """One tile: x-y square [low, high) that keeps its features, and its margin in model units."""
-
-    low: tuple[float, float]
-    high: tuple[float, float]
-    margin: float
-
-    def owns(self, xy: np.ndarray) -> np.ndarray:
-        """(N,) bool: points (N, 2) inside the tile's square."""
-        return np.all((xy >= self.low) & (xy < self.high), axis=1)
-
-    def sees(self, xy: np.ndarray) -> np.ndarray:
-        """(N,) bool: points (N, 2) inside the square grown by the margin."""
-        low, high = np.subtract(self.low, self.margin), np.add(self.high, self.margin)
-        return np.all((xy >= low) & (xy < high), axis=1)
-
-
-def make_tiles(xy: np.ndarray, tile_size: float, margin: float) -> list[Tile]:
-    """Tiles of ``tile_size`` covering the x-y bounding box of (N, 2) points (one when inf);
-    empty tiles are kept out by the caller."""
-    low, high = xy.min(axis=0).astype(np.float64), xy.max(axis=0).astype(np.float64)
-    if math.isinf(tile_size):
-        return [Tile((-math.inf, -math.inf), (math.inf, math.inf), 0.0)]
-    counts = np.maximum(1, np.ceil((high - low) / tile_size + 1e-9).astype(int))
-    tiles = []
-    for i in range(counts[0]):
-        for j in range(counts[1]):
-            start = low + tile_size * np.array([i, j])
-            end = start + tile_size
-            end = np.where(np.array([i, j]) == counts - 1, math.inf, end)
-            start = np.where(np.array([i, j]) == 0, -math.inf, start)
-            tiles.append(Tile((float(start[0]), float(start[1])),
-                              (float(end[0]), float(end[1])), margin))
-    return tiles
-
-
 # --- the folder ---------------------------------------------------------------------------------
 def is_index_folder(path: Path) -> bool:
     """True when ``path`` is a folder with an ``index.json`` of this format (any version)."""
@@ -176,169 +120,6 @@ def check_writable(path: Path) -> None:
     """Refuse to write an index over anything that is not an index (one line naming it)."""
     if path.exists() and not is_index_folder(path):
         raise UppnetError("exists and is not a map index; not overwriting it", path)
-
-
-class _Writer:
-    """Arrays of an index being built in a temporary folder beside ``path``."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.temporary = path.with_name(path.name + ".partial")
-        if self.temporary.exists():
-            shutil.rmtree(self.temporary)
-        self.temporary.mkdir(parents=True)
-
-    def save(self, name: str, array: np.ndarray) -> None:
-        np.save(self.temporary / f"{name}.npy", np.ascontiguousarray(array))
-
-    def memmap(self, name: str, shape: tuple, dtype) -> np.ndarray:
-        return np.lib.format.open_memmap(self.temporary / f"{name}.npy", mode="w+", dtype=dtype,
-                                         shape=shape)
-
-    def open(self, name: str) -> np.ndarray:
-        return np.load(self.temporary / f"{name}.npy", mmap_mode="r")
-
-    def finish(self, meta: dict) -> None:
-        (self.temporary / INDEX_FILE).write_text(json.dumps(meta, indent=1) + "\n")
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        self.temporary.rename(self.path)
-
-
-def build_index(registrar, map_points: np.ndarray, path: str | Path,
-                config: IndexConfig = IndexConfig(), source_sha256: str = "",
-                scale: float = 1.0, level: bool = True, progress: bool = False) -> "MapIndex":
-    """Build the index of ``map_points`` (N, 3) float (model units) with ``registrar``'s model
-    and write it to ``path`` (module docstring). ``progress``: a tqdm bar over the tiles (on
-    stderr). Returns the MapIndex read back from ``path``.
-
-    Raises:
-        UppnetError: ``path`` exists and is not an index; the map is unusable.
-    """
-    path = Path(path)
-    check_writable(path)
-    started = time.perf_counter()
-    model = registrar.config
-    prepared = prepare_map_points(map_points, model, level)
-    del map_points
-    levels = subsample_levels(prepared.local, model.geometry.level_voxels)
-    writer = _Writer(path)
-    _write_geometry(writer, levels, model, registrar.threads)
-    margin = config.margin_factor * receptive_field(model)
-    built = _write_tile_features(writer, levels, registrar, config.tile_size, margin, progress)
-    _write_neighbor_features(writer, levels, model, config.feature_chunk)
-    structure_low = _write_places(writer, levels[0], config.places)
-    tilings = _write_tilings(writer, levels[-1], model, config)
-    frame = prepared.frame
-    meta = {"format": INDEX_FORMAT, "version": INDEX_VERSION,
-            "model_fingerprint": registrar.fingerprint,
-            "source_sha256": source_sha256, "points_sha256": prepared.points_sha256,
-            "scale": float(scale), "levelled": bool(level), "voxel": model.geometry.voxel,
-            "origin": np.asarray(frame.origin, dtype=np.float64).tolist(),
-            "rotation": np.asarray(frame.rotation, dtype=np.float64).tolist(),
-            "config": config.to_dict(), "num_points": int(levels[0].shape[0]),
-            "num_super_points": int(levels[-1].shape[0]), "tiles": built, "margin": margin,
-            "num_places": int(writer.open("place_xy").shape[0]),
-            "place_structure_low": np.asarray(structure_low, dtype=np.float64).tolist(),
-            "tilings": tilings, "build_seconds": time.perf_counter() - started}
-    writer.finish(meta)
-    return load_index(path)
-
-
-def _write_geometry(writer: _Writer, levels: list, model: ModelConfig, threads: int) -> None:
-    """The level-0 points, the super points, their groups and the points of each group."""
-    grouping = group_points(levels[0], levels[-1], model.geometry.patch_size, workers=threads)
-    writer.save("points", levels[0])
-    writer.save("super_points", levels[-1])
-    writer.save("patches", grouping.patches)
-    writer.save("patch_mask", grouping.mask)
-    writer.save("assignment", grouping.assignment)
-    writer.save("assigned_order", np.argsort(grouping.assignment, kind="stable"))
-    sizes = np.bincount(grouping.assignment, minlength=levels[-1].shape[0])
-    writer.save("assigned_offsets", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
-
-
-def _write_tile_features(writer: _Writer, levels: list, registrar, tile_size: float,
-                         margin: float, progress: bool) -> int:
-    """The backbone's features and the ICP normals, tile by tile (module docstring); returns
-    the number of tiles built."""
-    from tqdm import tqdm
-
-    from uppnet_runtime.refine import map_normals
-
-    model, network = registrar.config, registrar.config.network
-    num_points, num_super = levels[0].shape[0], levels[-1].shape[0]
-    point_features = writer.memmap("point_features", (num_points, network.point_dim), np.float32)
-    super_features = writer.memmap("super_features", (num_super, network.super_dim), np.float32)
-    normals = writer.memmap("normals", (num_points, 3), np.float32)
-    level_xy = [level[:, :2] for level in levels]
-    built = 0
-    for tile in tqdm(make_tiles(level_xy[0], tile_size, margin), desc="uppnet-index",
-                     unit="tile", disable=not progress, dynamic_ncols=True):
-        owned_points = tile.owns(level_xy[0])
-        if not owned_points.any():
-            continue
-        seen = [np.flatnonzero(tile.sees(xy)) for xy in level_xy]
-        if any(indices.size == 0 for indices in seen):
-            continue
-        pyramid = pyramid_from_levels(tuple(levels[l][seen[l]] for l in range(len(levels))),
-                                      model, workers=registrar.threads)
-        tile_points, tile_super = registrar.blocks.backbone(pyramid)
-        keep0 = owned_points[seen[0]]
-        point_features[seen[0][keep0]] = tile_points[keep0]
-        keep_super = tile.owns(level_xy[-1][seen[-1]])
-        super_features[seen[-1][keep_super]] = tile_super[keep_super]
-        normals[seen[0][keep0]] = map_normals(pyramid.points[0], model, registrar.icp)[keep0]
-        built += 1
-        del pyramid, tile_points, tile_super
-    point_features.flush(), super_features.flush(), normals.flush()
-    return built
-
-
-def _write_neighbor_features(writer: _Writer, levels: list, model: ModelConfig,
-                             chunk: int) -> None:
-    """The point features max-pooled over each super point's group, ``chunk`` groups at a time."""
-    num_points, num_super = levels[0].shape[0], levels[-1].shape[0]
-    point_features = writer.open("point_features")
-    patches, patch_mask = writer.open("patches"), writer.open("patch_mask")
-    pooled = writer.memmap("neighbor_features", (num_super, model.network.point_dim), np.float32)
-    for start in range(0, num_super, chunk):
-        rows = slice(start, start + chunk)
-        block_patches = np.asarray(patches[rows])
-        used = np.unique(block_patches[block_patches < num_points])
-        local = np.searchsorted(used, np.minimum(block_patches, num_points))
-        local = np.where(block_patches < num_points, local, used.size)
-        pooled[rows] = neighbor_features(np.asarray(point_features[used]), local,
-                                         np.asarray(patch_mask[rows]))
-    pooled.flush()
-
-
-def _write_places(writer: _Writer, points: np.ndarray, places: PlaceConfig) -> np.ndarray:
-    """The map's places (``map_places``); returns the structure raster's low corner."""
-    place_xy, place_descriptors, place_structure, structure_low = map_places(points, places)
-    writer.save("place_xy", place_xy)
-    writer.save("place_descriptors", place_descriptors)
-    writer.save("place_structure", place_structure)
-    return structure_low
-
-
-def _write_tilings(writer: _Writer, super_points: np.ndarray, model: ModelConfig,
-                   config: IndexConfig) -> list[dict]:
-    """The stored tilings (one per half-size) and their submap descriptors."""
-    num_super = super_points.shape[0]
-    super_features = writer.open("super_features")
-    tilings = []
-    for number, half_size in enumerate(config.half_sizes):
-        submaps = tile_at_half_size(super_points, half_size, model.matching.submap_overlap)
-        descriptors = np.stack([
-            descriptor_of(np.asarray(super_features[row[row < num_super]]), config.retrieval)
-            for row in submaps.members])
-        writer.save(f"tiling_{number}_centers", submaps.centers)
-        writer.save(f"tiling_{number}_members", submaps.members)
-        writer.save(f"tiling_{number}_descriptors", descriptors.astype(np.float32))
-        tilings.append({"half_size": float(half_size), "submaps": submaps.num_submaps,
-                        "max_members": submaps.max_members})
-    return tilings
 
 
 # --- reading and querying -----------------------------------------------------------------------

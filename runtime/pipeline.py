@@ -26,7 +26,8 @@ from uppnet_runtime.learned_blocks import LearnedBlocks
 from uppnet_runtime.local_frame import LocalFrame, between_frames, to_caller_frames
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256, prepare_map_points
-from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval, build_index,
+from uppnet_runtime.index_build import build_index
+from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval,
                                       check_writable, load_index)
 from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.onnx_blocks import OnnxBlocks, default_threads
@@ -45,14 +46,7 @@ from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.timing import Stopwatch
 from uppnet_runtime.verification import Calibration, translation_constraint
 
-__all__ = ["RegistrationOutcome", "Registrar", "SearchRound", "scale_transform"]
-
-
-def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
-    """(4, 4) rigid transform of clouds scaled by ``factor``: same rotation, translation x factor."""
-    scaled = np.array(transform, dtype=np.float64)
-    scaled[:3, 3] *= factor
-    return scaled
+__all__ = ["RegistrationOutcome", "Registrar", "SearchRound"]
 
 
 @dataclass(frozen=True, eq=False)

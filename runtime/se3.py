@@ -131,3 +131,10 @@ def rotation_angle_deg(rotation: np.ndarray) -> float:
         raise UppnetError(f"rotation must have shape (3, 3), got {rotation.shape}")
     cosine = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.degrees(np.arccos(cosine)))
+
+
+def scale_transform(transform: np.ndarray, factor: float) -> np.ndarray:
+    """(4, 4) rigid transform of clouds scaled by ``factor``: same rotation, translation x factor."""
+    scaled = np.array(transform, dtype=np.float64)
+    scaled[:3, 3] *= factor
+    return scaled

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.map_index import (INDEX_FILE, IndexConfig, check_writable, load_index,
-                                      make_tiles, receptive_field)
+from uppnet_runtime.index_build import make_tiles, receptive_field
+from uppnet_runtime.map_index import INDEX_FILE, IndexConfig, check_writable, load_index
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
 from uppnet_runtime.submaps import tile_at_half_size, tile_submaps
 
