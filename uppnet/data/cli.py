@@ -7,6 +7,8 @@
     uppnet-data check OUT/test/pairs.jsonl
     uppnet-data grid --root DIR --out GRID [--cells all|300x10,500x25] [--yaw-seed 0]
     uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
+    uppnet-data 3dmatch ROOT --out DIR [--benchmark 3DMatch|3DLoMatch] [--gt-root GT]
+    uppnet-data scannet ROOT --out DIR [--scenes scene0000_00 ...] [--frame-step 50]
 
 Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
 exits with code 2.
@@ -99,10 +101,17 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
     check.add_argument("index", type=Path)
     check.add_argument("--max-median", type=float, default=0.2)
+
+    from uppnet.data.reader_commands import add_3dmatch_parser, add_scannet_parser
+
+    add_3dmatch_parser(sub)
+    add_scannet_parser(sub)
     return parser
 
 
 def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "run_reader", None) is not None:  # 3dmatch, scannet (uppnet.data.reader_commands)
+        return args.run_reader(args)
     if args.command == "synth":
         from uppnet.data.styles import DEFAULT_REALISM, world_config
         from uppnet.data.synth import synthesize_sequence
