@@ -147,3 +147,27 @@ def test_evidence_keys_are_relative_and_old_absolute_keys_resume(tmp_path, monke
     assert key == "data/maps/m.npy|data/q.bin|1"
     absolute = f"{tmp_path}/data/maps/m.npy|{tmp_path}/data/q.bin|1"
     assert _portable_key(absolute) == key and _portable_key(key) == key
+
+
+def test_the_shipped_calibration_refits_from_its_recorded_evidence():
+    """The replay (``run_search`` under the runtime's SearchPolicy) on the evidence the shipped
+    calibration was fitted on gives back the same weights, threshold and replayed counts."""
+    import json
+    from pathlib import Path
+
+    from uppnet.calibrate import fit_calibration
+    from uppnet_runtime.config import PoseConfig
+
+    repo = Path(__file__).resolve().parents[1]
+    evidence = repo / "results" / "calibration" / "uppnet-default.evidence.jsonl"
+    shipped = json.loads((repo / "models" / "uppnet-default" / "calibration.json").read_text())
+    rows = [json.loads(line) for line in evidence.read_text().splitlines() if line.strip()]
+    fitted_on = shipped["fitted_on"]
+    refit = fit_calibration(rows, fitted_on["max_false_accept"], {}, l2=fitted_on["l2"],
+                            min_inliers=PoseConfig().min_inliers,
+                            stop_confidence=fitted_on["stop_confidence"]).to_dict()
+    assert refit["weights"] == shipped["weights"] and refit["bias"] == shipped["bias"]
+    assert refit["threshold"] == shipped["threshold"]
+    for name in ("false_accepts", "pairs_that_can_end_wrong", "accepted_positives",
+                 "positive_pairs_with_a_right_round", "median_submaps_at_acceptance"):
+        assert refit["fitted_on"][name] == fitted_on[name], name
