@@ -3,8 +3,10 @@ same decisions? For refactorings that must not change a number.
 
     python benchmarks/compare_runs.py results/bench/before results/bench/after \
         [--methods uppnet_onnx] [--atol 1e-9] [--out results/compare.json]
+        [--before-commit SHA] [--after-commit SHA]
 
-Each folder holds the ``pairs.jsonl`` that ``uppnet-bench run --out`` writes. Pairs are matched
+Each folder holds the ``pairs.jsonl`` that ``uppnet-bench run --out`` writes (or name a rows
+file, such as ``uppnet-bench grid``'s ``<cell>/uppnet_onnx.jsonl``). Pairs are matched
 by (method, pair_id, query_frame, negative); for every pair found in both, it compares the
 transformation (largest absolute difference of the 4 x 4 entries), the decision (``accepted``),
 the confidence (``score``), the number of correspondences and the submaps tried. Prints a
@@ -20,12 +22,20 @@ import math
 import sys
 from pathlib import Path
 
+from uppnet_runtime.provenance import git_commit, machine_info
+
 KEY_FIELDS = ("method", "pair_id", "query_frame", "negative")
+
+
+def rows_file(path: Path) -> Path:
+    """A run's rows: ``path`` itself when it is a file (e.g. a grid cell's ``uppnet_onnx.jsonl``),
+    else its ``pairs.jsonl``."""
+    return path if path.is_file() else path / "pairs.jsonl"
 
 
 def load_rows(folder: Path, methods: set[str] | None) -> dict[tuple, dict]:
     rows = {}
-    for line in (folder / "pairs.jsonl").read_text().splitlines():
+    for line in rows_file(folder).read_text().splitlines():
         if not line.strip():
             continue
         row = json.loads(line)
@@ -71,7 +81,7 @@ def compare(before_dir: Path, after_dir: Path, methods: set[str] | None, atol: f
             differing["|".join(map(str, key))] = problems
     accepted = {side: sum(bool(rows[k].get("accepted")) for k in shared)
                 for side, rows in (("before", before), ("after", after))}
-    return {"before": str(before_dir), "after": str(after_dir), "atol": atol,
+    return {"before": before_dir.name, "after": after_dir.name, "atol": atol,
             "shared_pairs": len(shared), "only_before": len(set(before) - set(after)),
             "only_after": len(set(after) - set(before)), "accepted": accepted,
             "differing": differing}
@@ -84,14 +94,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=None, help="comma-separated (default: all)")
     parser.add_argument("--atol", type=float, default=1e-9)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--before-commit", default=None, help="the commit the first run used")
+    parser.add_argument("--after-commit", default=None, help="the commit the second run used")
     args = parser.parse_args(argv)
     for folder in (args.before, args.after):
-        if not (folder / "pairs.jsonl").is_file():
-            print(f"error: {folder}: no pairs.jsonl (the --out folder of uppnet-bench run)",
-                  file=sys.stderr)
+        if not rows_file(folder).is_file():
+            print(f"error: {folder}: no pairs.jsonl (the --out folder of uppnet-bench run, or "
+                  "a rows file such as a grid cell's uppnet_onnx.jsonl)", file=sys.stderr)
             return 2
     methods = None if args.methods is None else set(args.methods.split(","))
     report = compare(args.before, args.after, methods, args.atol)
+    report.update(before_commit=args.before_commit, after_commit=args.after_commit,
+                  machine=machine_info(), compared_by=git_commit())
     print(f"{report['shared_pairs']} pairs in both, {report['only_before']} only before, "
           f"{report['only_after']} only after; accepted {report['accepted']['before']} -> "
           f"{report['accepted']['after']}; {len(report['differing'])} differ (atol "
