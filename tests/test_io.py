@@ -455,3 +455,36 @@ def test_truncated_or_garbage_las(tmp_path, cloud, suffix):
     garbage = tmp_path / f"garbage{suffix}"
     garbage.write_bytes(b"not a las file at all" * 20)
     _assert_error(garbage, f"could not read {suffix[1:].upper()} file")
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_binary_mesh_ply_vertices_after_a_fixed_element_before_the_faces(tmp_path, order):
+    """The direct binary read skips fixed-size elements before ``vertex`` and ignores the faces
+    after it; the same values as plyfile's parse of every element."""
+    from uppnet_runtime.io_ply import _plyfile_vertices
+
+    rng = np.random.default_rng(3)
+    xyz = rng.normal(size=(7, 3)).astype(np.float32)
+    colours = rng.integers(0, 255, size=(7, 3)).astype(np.uint8)
+    endian = "binary_little_endian" if order == "<" else "binary_big_endian"
+    header = (f"ply\nformat {endian} 1.0\nelement camera 2\nproperty double k\n"
+              "element vertex 7\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              "element face 2\nproperty list uchar int vertex_indices\nend_header\n")
+    vertex = np.zeros(7, dtype=[("x", order + "f4"), ("y", order + "f4"), ("z", order + "f4"),
+                                ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vertex["x"], vertex["y"], vertex["z"] = xyz.T
+    vertex["red"], vertex["green"], vertex["blue"] = colours.T
+    faces = b"".join(np.uint8(3).tobytes() + np.array(f, dtype=order + "i4").tobytes()
+                     for f in ([0, 1, 2], [3, 4, 5]))
+    path = tmp_path / "mesh.ply"
+    path.write_bytes(header.encode() + np.array([1.5, -2.0], dtype=order + "f8").tobytes()
+                     + vertex.tobytes() + faces)
+    points = read_point_cloud(path)
+    np.testing.assert_array_equal(points, xyz)
+    parsed = _plyfile_vertices(path, 7)
+    np.testing.assert_array_equal(np.stack([parsed["x"], parsed["y"], parsed["z"]], axis=1), xyz)
+    path.write_bytes(header.encode() + np.array([1.5, -2.0], dtype=order + "f8").tobytes()
+                     + vertex.tobytes()[:-5])
+    with pytest.raises(UppnetError, match="truncated"):
+        read_point_cloud(path)
