@@ -7,6 +7,7 @@
     uppnet-data check OUT/test/pairs.jsonl
     uppnet-data grid --root DIR --out GRID [--cells all|300x10,500x25] [--yaw-seed 0]
     uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
+    uppnet-data indoor scenes|split|scannet-pairs|fragments ...   (uppnet.data.indoor.cli)
 
 Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
 exits with code 2.
@@ -96,6 +97,10 @@ def _parser() -> argparse.ArgumentParser:
     grid.add_argument("--sequences", nargs="+", default=None,
                       help="override the test sequences (default 08 09 10)")
 
+    from uppnet.data.indoor.cli import add_parser as add_indoor_parser
+
+    add_indoor_parser(sub)
+
     check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
     check.add_argument("index", type=Path)
     check.add_argument("--max-median", type=float, default=0.2)
@@ -103,6 +108,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.command == "indoor":
+        from uppnet.data.indoor.cli import run as run_indoor
+
+        return run_indoor(args)
     if args.command == "synth":
         from uppnet.data.styles import DEFAULT_REALISM, world_config
         from uppnet.data.synth import synthesize_sequence

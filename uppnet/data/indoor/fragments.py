@@ -2,8 +2,9 @@
 
 For each scene of a split, frames [k F, (k+1) F) (F = ``frames_per_fragment``, 50 as in 3DMatch)
 are back-projected (up to ``max_depth``), moved into the camera frame of the fragment's first
-frame and fused as voxel centroids at ``voxel``: ``fragments/SCENE/cloud_bin_K.ply`` (3DMatch's
-names; a last block of fewer than F frames is left out). Every pair of fragments i < j of a scene
+frame and fused as voxel centroids at ``voxel``: ``fragments/SCENE/cloud_bin_K.npy`` (3DMatch's
+names, stored as .npy: the project's PLY reader takes seconds for a cloud this size; a last block
+of fewer than F frames is left out). Every pair of fragments i < j of a scene
 is measured under its ground truth T = P_i^-1 P_j (P: first camera-to-world; ``map ~= T @
 query``, map = fragment i, query = fragment j) with 3DMatch's overlap, as Predator computed it for
 3DLoMatch: both fragments voxelised at ``overlap_voxel`` (2.5 cm), the share of each one's points
@@ -46,7 +47,7 @@ class FragmentCriteria:
     """Settings of the fragments and their pairs (see the module docstring; lengths in metres)."""
 
     frames_per_fragment: int = 50
-    voxel: float = 0.01
+    voxel: float = 0.015
     max_depth: float = 4.0
     overlap_voxel: float = 0.025
     overlap_radius: float = 0.0375
@@ -92,7 +93,7 @@ def write_fragments(scene: IndoorScene, out: Path, criteria: FragmentCriteria) -
     out_list = []
     for k in range(scene.num_frames // f):
         frames = list(range(k * f, (k + 1) * f))
-        path = out / "fragments" / scene.name / f"cloud_bin_{k}.ply"
+        path = out / "fragments" / scene.name / f"cloud_bin_{k}.npy"
         if not path.is_file():
             points = fuse_frames(scene, frames, criteria.voxel, criteria.max_depth, np.linalg.inv(scene.poses[frames[0]]))
             write_point_cloud(path, points if len(points) else np.zeros((0, 3), dtype=np.float32))

@@ -177,7 +177,7 @@ def build_chair(item: Item, rng: np.random.Generator, style: IndoorStyle) -> Non
 
 
 def build_office_chair(item: Item, rng: np.random.Generator, style: IndoorStyle) -> None:
-    item.cyl(0.0, 0.0, 0.3, 0.04, 0.09, M.PLASTIC, 5)
+    item.cyl(0.0, 0.0, 0.3, 0.0, 0.09, M.PLASTIC, 5)
     item.cyl(0.0, 0.0, 0.03, 0.09, 0.44, M.METAL, 6)
     item.box(-0.24, -0.24, 0.24, 0.22, 0.44, 0.52, M.DARK_FABRIC)
     item.box(-0.22, 0.22, 0.22, 0.28, 0.56, _u(rng, 0.95, 1.15), M.DARK_FABRIC)
@@ -203,7 +203,7 @@ def build_sofa(item: Item, rng: np.random.Generator, style: IndoorStyle) -> None
     edges = np.linspace(-w + arm, w - arm, seats + 1)
     for a, b in zip(edges[:-1], edges[1:]):
         item.box(a + 0.01, -d + 0.02, b - 0.01, d - 0.22, 0.40, 0.47, material)
-    for _ in range(int(rng.integers(0, 3))):
+    for _ in range(int(rng.integers(0, 3)) if w - arm - 0.25 > -w + arm + 0.25 else 0):
         x = _u(rng, -w + arm + 0.25, w - arm - 0.25)
         item.box(x - 0.2, d - 0.35, x + 0.2, d - 0.22, 0.47, 0.82, M.FABRIC)
 
@@ -410,9 +410,10 @@ def build_plant(item: Item, rng: np.random.Generator, style: IndoorStyle) -> Non
     r = item.size[0] / 2.0
     pot = _u(rng, 0.25, 0.45)
     item.cyl(0.0, 0.0, r * 0.6, 0.0, pot, M.CERAMIC, 10)
-    crown = _u(rng, 0.25, 0.55)
+    crown, tall = _u(rng, 0.25, 0.55), _u(rng, 0.3, 0.6)
+    crown = max(crown, 0.7 * tall)        # the leaves start above the floor
     item.cyl(0.0, 0.0, 0.02, pot, pot + crown, M.PLANT, 5)
-    item.blob(0.0, 0.0, pot + crown, (r, r, _u(rng, 0.3, 0.6)), M.PLANT)
+    item.blob(0.0, 0.0, pot + crown, (r, r, tall), M.PLANT)
 
 
 def build_floor_lamp(item: Item, rng: np.random.Generator, style: IndoorStyle) -> None:
