@@ -9,6 +9,7 @@
     uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
     uppnet-data 3dmatch ROOT --out DIR [--benchmark 3DMatch|3DLoMatch] [--gt-root GT]
     uppnet-data scannet ROOT --out DIR [--scenes scene0000_00 ...] [--frame-step 50]
+    uppnet-data indoor scenes|split|scannet-pairs|fragments ...   (uppnet.data.indoor.cli)
 
 Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
 exits with code 2.
@@ -98,6 +99,10 @@ def _parser() -> argparse.ArgumentParser:
     grid.add_argument("--sequences", nargs="+", default=None,
                       help="override the test sequences (default 08 09 10)")
 
+    from uppnet.data.indoor.cli import add_parser as add_indoor_parser
+
+    add_indoor_parser(sub)
+
     check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
     check.add_argument("index", type=Path)
     check.add_argument("--max-median", type=float, default=0.2)
@@ -112,6 +117,10 @@ def _parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     if getattr(args, "run_reader", None) is not None:  # 3dmatch, scannet (uppnet.data.reader_commands)
         return args.run_reader(args)
+    if args.command == "indoor":
+        from uppnet.data.indoor.cli import run as run_indoor
+
+        return run_indoor(args)
     if args.command == "synth":
         from uppnet.data.styles import DEFAULT_REALISM, world_config
         from uppnet.data.synth import synthesize_sequence
