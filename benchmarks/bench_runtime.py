@@ -7,8 +7,8 @@ never imports torch), ``--repeats`` times per mode; the JSON holds every run and
   onnx_cold      Registrar.register from the raw map (map pyramid + backbone in the call), ICP off
   onnx_cached    the same with the map cache (Registrar.index_map, built once, timed separately)
   onnx_refined   cached, with the final point-to-plane ICP (its "refine" stage)
-  torch          register_reference (eager, no grad); it has no cache and no ICP (--no-torch:
-                 skipped)
+  torch          register_reference (eager, no grad): the Registrar's steps with torch's blocks,
+                 from the raw map, ICP off like onnx_cold (--no-torch: skipped)
   bev            the benchmark's BEV correlative search + ICP (uppnet.bench.bev), cold (map and
                  query) and cached (the query against its prepared map) (--no-bev: skipped)
 
@@ -294,7 +294,7 @@ def torch_worker(args: argparse.Namespace) -> dict:
             map_points, scan = read_pair(pair)
             for _ in range(args.repeats):
                 answer = register_reference(model, map_points, scan, model.config,
-                                            seed=args.seed, criteria=criteria)
+                                            seed=args.seed, criteria=criteria, refine=False)
                 runs.append(dict(answer.timings))
                 result = answer if result is None else result
     return {"runs": {"torch": runs}, "medians": {"torch": median_timings(runs)},

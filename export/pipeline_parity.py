@@ -1,8 +1,10 @@
 """End-to-end parity: the ONNX runtime pipeline against the torch reference on whole pairs.
 
-Both pipelines register the same pair with the same seed and options, the final ICP off (the
-reference has none), and the results are compared: the chosen submap, the registered flag, and
-the transforms (translation difference in metres, rotation difference in degrees).
+Both pipelines run the runtime's steps (``uppnet_runtime.pipeline.Registrar``; the reference with
+torch's blocks, ``uppnet.pipeline.register_reference``) on the same pair with the same seed and
+options, the final ICP and the place rounds included, and the results are compared: the chosen
+submap, the registered flag, and the transforms (translation difference in metres, rotation
+difference in degrees).
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ def pipeline_parity(model: torch.nn.Module, model_dir: str | Path,
     for case in cases:
         onnx_result = registrar.register(case.map_points, case.query_points, seed=seed,
                                          use_submaps=case.use_submaps,
-                                         use_structured=case.use_structured, refine=False)
+                                         use_structured=case.use_structured)
         with torch.no_grad():
             torch_result = register_reference(model, case.map_points, case.query_points,
                                               model.config, seed=seed,

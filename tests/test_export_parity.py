@@ -187,7 +187,7 @@ def test_onnx_pipeline_matches_reference_on_a_simulated_pair(exported: Exported)
     onnx_result = registrar.register(exported.map_points, query, refine=False, **options)
     with torch.no_grad():
         torch_result = register_reference(exported.model, exported.map_points, query,
-                                          exported.model.config, **options)
+                                          exported.model.config, refine=False, **options)
     # untrained weights, no structured matching, the whole map: 4000 random-weight matches
     _assert_same_registration(onnx_result, torch_result, need_inliers=False)
     assert "refine" not in onnx_result.timings
@@ -219,7 +219,7 @@ def test_onnx_pipeline_matches_reference_on_the_kitti_excerpt(exported: Exported
     onnx_result = registrar.register(map_points, query, refine=False)
     with torch.no_grad():
         torch_result = register_reference(exported.model, map_points, query,
-                                          exported.model.config)
+                                          exported.model.config, refine=False)
     _assert_same_registration(onnx_result, torch_result)
 
 
