@@ -73,3 +73,15 @@ def check_data_present(path: Path, kind: str, declared: str, data_offset: int,
         if size < data_offset + needed_bytes:
             raise UppnetError(f"truncated {kind}: header declares {declared} "
                               f"({data_offset + needed_bytes} bytes), the file has {size} bytes", path)
+
+
+def read_text(path: str | Path) -> str:
+    """The text of a small dataset file; UppnetError naming the file when it is missing or not
+    text."""
+    path = Path(path)
+    if not path.is_file():
+        raise UppnetError("file not found", path)
+    try:
+        return path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UppnetError(f"cannot read the file as text ({type(exc).__name__})", path) from None

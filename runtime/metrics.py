@@ -45,7 +45,8 @@ def _translation_part(value: np.ndarray, name: str) -> np.ndarray:
     return value
 
 
-def _points(values: np.ndarray, name: str) -> np.ndarray:
+def points_array(values: np.ndarray, name: str) -> np.ndarray:
+    """(N, 3) float64 points; UppnetError naming ``name`` for another shape."""
     values = np.asarray(values, dtype=np.float64)
     if values.ndim != 2 or values.shape[1] != 3:
         raise UppnetError(f"{name} must have shape (N, 3), got {values.shape}")
@@ -124,8 +125,8 @@ def inlier_ratio(
     Returns:
         a float in [0, 1]; 0.0 when there are no correspondences.
     """
-    src = _points(src, "src")
-    dst = _points(dst, "dst")
+    src = points_array(src, "src")
+    dst = points_array(dst, "dst")
     if src.shape != dst.shape:
         raise UppnetError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     if src.shape[0] == 0:
@@ -150,7 +151,7 @@ def feature_matching_recall(
 
 def bounding_box_volume(points: np.ndarray) -> float:
     """Volume of the axis-aligned bounding box of ``(N, 3)`` points (cubic metres)."""
-    points = _points(points, "points")
+    points = points_array(points, "points")
     if points.shape[0] == 0:
         raise UppnetError("bounding box of an empty point cloud")
     extent = points.max(axis=0) - points.min(axis=0)
@@ -183,8 +184,8 @@ def point_imbalance(map_points: np.ndarray, query_points: np.ndarray) -> float:
     Args:
         map_points: ``(N, 3)`` map cloud; query_points: ``(M, 3)`` query cloud (M >= 1).
     """
-    map_count = _points(map_points, "map_points").shape[0]
-    query_count = _points(query_points, "query_points").shape[0]
+    map_count = points_array(map_points, "map_points").shape[0]
+    query_count = points_array(query_points, "query_points").shape[0]
     if query_count == 0:
         raise UppnetError("point imbalance undefined: the query cloud has no points")
     return map_count / query_count

@@ -35,7 +35,7 @@ from typing import Sequence
 import numpy as np
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.metrics import feature_matching_recall, inlier_ratio
+from uppnet_runtime.metrics import feature_matching_recall, inlier_ratio, points_array
 from uppnet_runtime.se3 import transform_points
 
 RMSE_THRESHOLD = 0.2  # metres: a pair is registered when its correspondence RMSE is below this
@@ -49,13 +49,6 @@ def _transform(value: np.ndarray, name: str) -> np.ndarray:
     if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
         raise UppnetError(f"{name} must be a finite (4, 4) transform, got shape {matrix.shape}")
     return matrix
-
-
-def _points(values: np.ndarray, name: str) -> np.ndarray:
-    points = np.asarray(values, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise UppnetError(f"{name} must have shape (N, 3), got {points.shape}")
-    return points
 
 
 def rotation_quaternion(rotation: np.ndarray) -> np.ndarray:
@@ -96,7 +89,7 @@ def information_matrix(points: np.ndarray) -> np.ndarray:
 
     Its top-left 3x3 block is K I, so ``Info[0, 0]`` is the number of correspondences.
     """
-    q = _points(points, "points")
+    q = points_array(points, "points")
     if q.shape[0] == 0:
         raise UppnetError("an information matrix needs at least one correspondence point")
     skew_sum = np.array([[0.0, -q[:, 2].sum(), q[:, 1].sum()],
@@ -151,10 +144,10 @@ def correspondence_rmse(transform: np.ndarray, transform_gt: np.ndarray, points:
     """
     estimate = _transform(transform, "transform")
     truth = _transform(transform_gt, "transform_gt")
-    query = _points(points, "points")
+    query = points_array(points, "points")
     if query.shape[0] == 0:
         raise UppnetError("correspondence RMSE needs at least one ground-truth correspondence")
-    residual = transform_points(estimate, query) - transform_points(truth, query)
+    residual = transformpoints_array(estimate, query) - transformpoints_array(truth, query)
     return float(np.sqrt(np.mean(np.sum(residual * residual, axis=1))))
 
 
@@ -167,13 +160,13 @@ def ground_truth_correspondences(map_points: np.ndarray, query_points: np.ndarra
     from scipy.spatial import cKDTree
 
     truth = _transform(transform_gt, "transform_gt")
-    map_cloud = _points(map_points, "map_points")
-    query = _points(query_points, "query_points")
+    map_cloud = points_array(map_points, "map_points")
+    query = points_array(query_points, "query_points")
     if not radius > 0:
         raise UppnetError(f"correspondence radius must be positive, got {radius}")
     if map_cloud.shape[0] == 0 or query.shape[0] == 0:
         return np.zeros((0, 3))
-    distance, _ = cKDTree(map_cloud).query(transform_points(truth, query), distance_upper_bound=radius)
+    distance, _ = cKDTree(map_cloud).query(transformpoints_array(truth, query), distance_upper_bound=radius)
     overlap = query[np.isfinite(distance)]
     if max_count is not None and overlap.shape[0] > max_count:
         keep = np.random.default_rng(seed).choice(overlap.shape[0], size=int(max_count), replace=False)

@@ -226,3 +226,16 @@ class MeshBuilder:
         return (np.vstack(self._vertices).astype(np.float32),
                 np.vstack(self._triangles).astype(np.uint32),
                 np.concatenate(self._materials))
+
+
+def raycasting_scene(vertices: np.ndarray, triangles: np.ndarray):
+    """An open3d RaycastingScene holding a mesh ((V, 3) float32 vertices, (T, 3) int32 triangle
+    indices) as one geometry: a hit's primitive id is its triangle's index."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(vertices)
+    mesh.triangle.indices = o3d.core.Tensor(triangles)
+    scene.add_triangles(mesh)
+    return scene

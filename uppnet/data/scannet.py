@@ -49,7 +49,7 @@ from uppnet.data.pairs import PairRecord, load_pairs, relative_path
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud, write_point_cloud
-from uppnet_runtime.io_common import first_line
+from uppnet_runtime.io_common import first_line, read_text
 from uppnet_runtime.metrics import point_imbalance, spatial_imbalance
 from uppnet_runtime.se3 import transform_points
 from uppnet_runtime.subsample import voxel_subsample
@@ -80,12 +80,7 @@ def read_matrix(path: str | Path, rows: int = 4, cols: int = 4) -> np.ndarray:
     (rows, cols) float64; non-finite entries (``-inf``, ``nan``) are kept. UppnetError naming the
     file for a missing file, a wrong count or a non-number."""
     path = Path(path)
-    if not path.is_file():
-        raise UppnetError("file not found", path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UppnetError(f"cannot read the file as text ({type(exc).__name__})", path) from None
+    text = read_text(path)
     lines = [line.split() for line in text.splitlines() if line.strip()]
     if len(lines) != rows or any(len(line) != cols for line in lines):
         counts = [len(line) for line in lines]

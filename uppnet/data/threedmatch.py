@@ -52,6 +52,7 @@ from tqdm import tqdm
 
 from uppnet.data.pairs import PairRecord, load_pairs
 from uppnet_runtime.atomic import write_text_atomic
+from uppnet_runtime.io_common import read_text
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import read_point_cloud
 from uppnet_runtime.metrics import point_imbalance, spatial_imbalance
@@ -81,12 +82,7 @@ def read_log(path: str | Path, rows: int) -> list[LogEntry]:
     (4 for gt.log, 6 for gt.info). Whitespace (tabs, spaces) separates the numbers; blank lines
     are skipped. UppnetError naming the file and the line on anything else."""
     path = Path(path)
-    if not path.is_file():
-        raise UppnetError("file not found", path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UppnetError(f"cannot read the file as text ({type(exc).__name__})", path) from None
+    text = read_text(path)
     lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), 1) if line.strip()]
     if not lines:
         raise UppnetError("the file holds no pairs", path)

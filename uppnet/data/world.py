@@ -19,7 +19,8 @@ import numpy as np
 
 from uppnet.data.clutter import place_clutter
 from uppnet.data.materials import Material
-from uppnet.data.meshes import MeshBuilder, boxes, cylinder, height_grid, swept_profile
+from uppnet.data.meshes import (MeshBuilder, boxes, cylinder, height_grid, raycasting_scene,
+                                swept_profile)
 from uppnet.data.roads import RoadNetwork, make_road_network
 from uppnet.data.world_parts import Footprint, Terrain, WorldConfig, edge_frame, tree_crown
 
@@ -49,14 +50,7 @@ class World:
     @cached_property
     def scene(self):
         """An open3d RaycastingScene holding the whole mesh as one geometry (primitive id = triangle)."""
-        import open3d as o3d
-
-        scene = o3d.t.geometry.RaycastingScene()
-        mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor(self.vertices)
-        mesh.triangle.indices = o3d.core.Tensor(self.triangles)
-        scene.add_triangles(mesh)
-        return scene
+        return raycasting_scene(self.vertices, self.triangles)
 
 
 def _add_building(builder: MeshBuilder, terrain: Terrain, design: BuildingDesign, center: np.ndarray,

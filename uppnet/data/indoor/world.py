@@ -31,7 +31,7 @@ from uppnet.data.indoor.furniture import Item
 from uppnet.data.indoor.materials import IndoorMaterial as M
 from uppnet.data.indoor.plan import FloorPlan, Opening, Wall, make_plan
 from uppnet.data.indoor.styles import get_layout, get_style
-from uppnet.data.meshes import MeshBuilder, boxes, cylinder
+from uppnet.data.meshes import MeshBuilder, boxes, cylinder, raycasting_scene
 
 FURNITURE_STREAM = 0xF0A1       # second seed word of each room's furniture stream
 GRID = 0.05                     # walkable-floor grid (m)
@@ -62,14 +62,7 @@ class IndoorWorld:
     @cached_property
     def scene(self):
         """An open3d RaycastingScene of the whole mesh (primitive id = triangle index)."""
-        import open3d as o3d
-
-        scene = o3d.t.geometry.RaycastingScene()
-        mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor(self.vertices)
-        mesh.triangle.indices = o3d.core.Tensor(self.triangles)
-        scene.add_triangles(mesh)
-        return scene
+        return raycasting_scene(self.vertices, self.triangles)
 
     def cell(self, xy: np.ndarray) -> np.ndarray:
         """Grid indices (n,2) int64 of world points (n,2) (clipped to the grid)."""
