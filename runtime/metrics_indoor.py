@@ -147,7 +147,7 @@ def correspondence_rmse(transform: np.ndarray, transform_gt: np.ndarray, points:
     query = points_array(points, "points")
     if query.shape[0] == 0:
         raise UppnetError("correspondence RMSE needs at least one ground-truth correspondence")
-    residual = transformpoints_array(estimate, query) - transformpoints_array(truth, query)
+    residual = transform_points(estimate, query) - transform_points(truth, query)
     return float(np.sqrt(np.mean(np.sum(residual * residual, axis=1))))
 
 
@@ -166,7 +166,7 @@ def ground_truth_correspondences(map_points: np.ndarray, query_points: np.ndarra
         raise UppnetError(f"correspondence radius must be positive, got {radius}")
     if map_cloud.shape[0] == 0 or query.shape[0] == 0:
         return np.zeros((0, 3))
-    distance, _ = cKDTree(map_cloud).query(transformpoints_array(truth, query), distance_upper_bound=radius)
+    distance, _ = cKDTree(map_cloud).query(transform_points(truth, query), distance_upper_bound=radius)
     overlap = query[np.isfinite(distance)]
     if max_count is not None and overlap.shape[0] > max_count:
         keep = np.random.default_rng(seed).choice(overlap.shape[0], size=int(max_count), replace=False)
