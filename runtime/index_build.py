@@ -25,7 +25,8 @@ from uppnet_runtime.retrieval import descriptor_of
 from uppnet_runtime.subsample import subsample_levels
 from uppnet_runtime.submaps import tile_at_half_size
 
-__all__ = ["Tile", "build_index", "make_tiles", "receptive_field"]
+__all__ = ["Tile", "TileFeatures", "build_index", "local_tiles", "make_tiles", "receptive_field",
+           "tile_features"]
 
 
 def receptive_field(config: ModelConfig) -> float:
@@ -110,10 +111,13 @@ class _Writer:
 
 def build_index(registrar, map_points: np.ndarray, path: str | Path,
                 config: IndexConfig = IndexConfig(), source_sha256: str = "",
-                scale: float = 1.0, level: bool = True, progress: bool = False) -> "MapIndex":
+                scale: float = 1.0, level: bool = True, progress: bool = False,
+                tile_runner=None) -> "MapIndex":
     """Build the index of ``map_points`` (N, 3) float (model units) with ``registrar``'s model
     and write it to ``path`` (module docstring). ``progress``: a tqdm bar over the tiles (on
-    stderr). Returns the MapIndex read back from ``path``.
+    stderr). ``tile_runner``: who runs the backbone on the tiles (``_write_tile_features``;
+    default this process, ``uppnet_runtime.distributed`` a Ray cluster). Returns the MapIndex
+    read back from ``path``.
 
     Raises:
         UppnetError: ``path`` exists and is not an index; the map is unusable.
@@ -128,7 +132,8 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     writer = _Writer(path)
     _write_geometry(writer, levels, model, registrar.threads)
     margin = config.margin_factor * receptive_field(model)
-    built = _write_tile_features(writer, levels, registrar, config.tile_size, margin, progress)
+    built = _write_tile_features(writer, levels, registrar, config.tile_size, margin, progress,
+                                 tile_runner)
     _write_neighbor_features(writer, levels, model, config.feature_chunk)
     structure_low = _write_places(writer, levels[0], config.places)
     tilings = _write_tilings(writer, levels[-1], model, config)
@@ -161,39 +166,76 @@ def _write_geometry(writer: _Writer, levels: list, model: ModelConfig, threads: 
     writer.save("assigned_offsets", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
 
 
-def _write_tile_features(writer: _Writer, levels: list, registrar, tile_size: float,
-                         margin: float, progress: bool) -> int:
-    """The backbone's features and the ICP normals, tile by tile (module docstring); returns
-    the number of tiles built."""
-    from tqdm import tqdm
+@dataclass(frozen=True, eq=False)
+class TileFeatures:
+    """What one tile gives the index: the rows of the level-0 and super point arrays it owns
+    (int64) and their backbone features and ICP normals (float32), row for row."""
 
+    point_rows: np.ndarray
+    point_features: np.ndarray
+    normals: np.ndarray
+    super_rows: np.ndarray
+    super_features: np.ndarray
+
+
+def tile_features(levels: list, tile: Tile, registrar) -> TileFeatures | None:
+    """The backbone over the points ``tile`` sees (its square and margin, every level of
+    ``levels``) and the ICP normals, kept for the points the tile owns; None for a tile that
+    owns no point or sees an empty level. The same for any caller, in any order: the tiles own
+    disjoint rows."""
     from uppnet_runtime.refine import map_normals
 
-    model, network = registrar.config, registrar.config.network
+    model = registrar.config
+    level_xy = [level[:, :2] for level in levels]
+    owned_points = tile.owns(level_xy[0])
+    if not owned_points.any():
+        return None
+    seen = [np.flatnonzero(tile.sees(xy)) for xy in level_xy]
+    if any(indices.size == 0 for indices in seen):
+        return None
+    pyramid = pyramid_from_levels(tuple(levels[l][seen[l]] for l in range(len(levels))),
+                                  model, workers=registrar.threads)
+    tile_points, tile_super = registrar.blocks.backbone(pyramid)
+    keep0 = owned_points[seen[0]]
+    keep_super = tile.owns(level_xy[-1][seen[-1]])
+    normals = map_normals(pyramid.points[0], model, registrar.icp)[keep0]
+    return TileFeatures(point_rows=seen[0][keep0], point_features=tile_points[keep0],
+                        normals=normals, super_rows=seen[-1][keep_super],
+                        super_features=tile_super[keep_super])
+
+
+def local_tiles(registrar):
+    """The tile runner of one process: ``tile_features`` of each tile in turn, with
+    ``registrar``'s blocks."""
+    def run(levels: list, tiles: list[Tile]):
+        return (tile_features(levels, tile, registrar) for tile in tiles)
+    return run
+
+
+def _write_tile_features(writer: _Writer, levels: list, registrar, tile_size: float,
+                         margin: float, progress: bool, tile_runner=None) -> int:
+    """The backbone's features and the ICP normals, tile by tile (module docstring), by
+    ``tile_runner(levels, tiles)``: an iterable of one TileFeatures (or None) per tile, in any
+    order (default ``local_tiles``); returns the number of tiles built."""
+    from tqdm import tqdm
+
+    network = registrar.config.network
     num_points, num_super = levels[0].shape[0], levels[-1].shape[0]
     point_features = writer.memmap("point_features", (num_points, network.point_dim), np.float32)
     super_features = writer.memmap("super_features", (num_super, network.super_dim), np.float32)
     normals = writer.memmap("normals", (num_points, 3), np.float32)
-    level_xy = [level[:, :2] for level in levels]
+    tiles = make_tiles(levels[0][:, :2], tile_size, margin)
+    runner = local_tiles(registrar) if tile_runner is None else tile_runner
     built = 0
-    for tile in tqdm(make_tiles(level_xy[0], tile_size, margin), desc="uppnet-index",
-                     unit="tile", disable=not progress, dynamic_ncols=True):
-        owned_points = tile.owns(level_xy[0])
-        if not owned_points.any():
+    for features in tqdm(runner(levels, tiles), total=len(tiles), desc="uppnet-index",
+                         unit="tile", disable=not progress, dynamic_ncols=True):
+        if features is None:
             continue
-        seen = [np.flatnonzero(tile.sees(xy)) for xy in level_xy]
-        if any(indices.size == 0 for indices in seen):
-            continue
-        pyramid = pyramid_from_levels(tuple(levels[l][seen[l]] for l in range(len(levels))),
-                                      model, workers=registrar.threads)
-        tile_points, tile_super = registrar.blocks.backbone(pyramid)
-        keep0 = owned_points[seen[0]]
-        point_features[seen[0][keep0]] = tile_points[keep0]
-        keep_super = tile.owns(level_xy[-1][seen[-1]])
-        super_features[seen[-1][keep_super]] = tile_super[keep_super]
-        normals[seen[0][keep0]] = map_normals(pyramid.points[0], model, registrar.icp)[keep0]
+        point_features[features.point_rows] = features.point_features
+        super_features[features.super_rows] = features.super_features
+        normals[features.point_rows] = features.normals
         built += 1
-        del pyramid, tile_points, tile_super
+        del features
     point_features.flush(), super_features.flush(), normals.flush()
     return built
 
