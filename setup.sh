@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One set-up command for uppnet, into the Python environment that is active.
-#   bash setup.sh            # everything: runtime + simulator + training/export + benchmarks + plots + tests
+#   bash setup.sh            # everything: runtime + simulator + training/export + benchmarks + plots + Ray + tests
 #   bash setup.sh runtime    # the lean, torch-free and open3d-free runtime (uppnet-infer) + tests
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -20,8 +20,8 @@ case "${1:-all}" in
             $SUDO apt-get update -qq
             $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
         fi
-        "$PY" -m pip install -q -e ".[train,sim,bench,plot,dev]"
-        "$PY" -c "import uppnet_runtime, open3d, onnxruntime; print('setup: ok, uppnet_runtime', uppnet_runtime.__version__)"
+        "$PY" -m pip install -q -e ".[train,sim,bench,plot,ray,dev]"
+        "$PY" -c "import uppnet_runtime, open3d, onnxruntime, ray; print('setup: ok, uppnet_runtime', uppnet_runtime.__version__)"
         ;;
     *) echo "setup: unknown target '$1' (use: all, runtime)" >&2; exit 2 ;;
 esac

@@ -11,8 +11,8 @@ import numpy as np
 
 from uppnet_runtime.errors import EXIT_BAD_INPUT
 
-__all__ = ["CommandParser", "gravity_vector", "positive_float", "positive_int", "sensor_origin",
-           "unit_interval"]
+__all__ = ["CommandParser", "add_ray_options", "check_ray_options", "gravity_vector",
+           "positive_float", "positive_int", "sensor_origin", "unit_interval"]
 
 
 class CommandParser(argparse.ArgumentParser):
@@ -89,3 +89,34 @@ def sensor_origin(text: str) -> tuple[float, float, float] | None:
     if len(values) != 3 or not all(np.isfinite(values)):
         raise argparse.ArgumentTypeError(f"must be three numbers x,y,z or 'none'; got {text!r}")
     return values
+
+
+def add_ray_options(parser: argparse.ArgumentParser, work: str) -> None:
+    """``--ray [ADDRESS]``, ``--workers N``, ``--worker-threads T`` (uppnet_runtime.distributed);
+    ``work`` names what the workers do, for the help."""
+    group = parser.add_argument_group("Ray cluster (needs the extra uppnet[ray])")
+    group.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                       help=f"{work} on a Ray cluster: ADDRESS of its head (host:6379, 'auto' "
+                            "for the one 'ray start' began on this machine); without ADDRESS a "
+                            "local cluster. Put it after the positional arguments")
+    group.add_argument("--workers", type=positive_int, default=None,
+                       help="with --ray: workers (actors) to start (default: the cluster's CPUs "
+                            "/ --worker-threads)")
+    group.add_argument("--worker-threads", type=positive_int, default=1,
+                       help="with --ray: threads (and CPUs) per worker (default %(default)s)")
+
+
+def check_ray_options(args: argparse.Namespace) -> None:
+    """--workers / --worker-threads need --ray; an ADDRESS that is a file means --ray stood
+    before an input and took it."""
+    from pathlib import Path
+
+    from uppnet_runtime.errors import UppnetError
+
+    if args.ray is None:
+        if args.workers is not None or args.worker_threads != 1:
+            raise UppnetError("--workers and --worker-threads need --ray")
+        return
+    if args.ray and Path(args.ray).is_file():
+        raise UppnetError("--ray took this input as its ADDRESS; put --ray after the inputs or "
+                          "write --ray=ADDRESS", args.ray)

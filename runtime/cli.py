@@ -5,7 +5,7 @@
                  [--max-submaps N]
                  [--no-submap] [--no-structured] [--no-refine] [--seed S] [--threads N]
                  [--map-cache FILE | --index FILE.uppidx] [--gravity GX,GY,GZ] [--assume-upright]
-                 [--min-confidence C]
+                 [--min-confidence C] [--ray [ADDRESS] [--workers N] [--worker-threads T]]
 
 MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_cloud).
 
@@ -42,6 +42,11 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --min-confidence C: register when the calibrated confidence reaches C (default: the threshold
     the model's calibration chose for <= 1% false accepts on its validation negatives).
 
+--ray [ADDRESS]: the batch on a Ray cluster (the extra uppnet[ray]; needs --index or
+    --map-cache on a path every worker reads): one worker per --worker-threads CPUs (or
+    --workers N), the same answers in scan order, a rerun with the same outputs resumes
+    (uppnet_runtime.distributed). Without Ray installed: one error line, exit 2.
+
 One SCAN: prints the 4x4 transform (query -> map) and a summary; --json writes one JSON object.
 Exit status: 0 registered, 1 not registered, 2 bad input or bad model (one ``error:`` line on
 stderr, no traceback). Several SCANs (a batch, uppnet_runtime.batch): one model load and one map
@@ -59,8 +64,9 @@ from pathlib import Path
 
 import numpy as np
 
-from uppnet_runtime.arguments import (CommandParser, gravity_vector, positive_float, positive_int,
-                                      sensor_origin, unit_interval)
+from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
+                                      gravity_vector, positive_float, positive_int, sensor_origin,
+                                      unit_interval)
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
@@ -84,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     _search_options(parser)
     _scan_options(parser)
     _map_options(parser)
+    add_ray_options(parser, "register the scans")
     return parser
 
 
@@ -205,10 +212,12 @@ def _check_outputs(args: argparse.Namespace) -> None:
         raise UppnetError(", ".join(flag for _, flag in OUTPUT_FLAGS) + " must name different files")
     if args.save_aligned is not None and args.save_aligned.suffix.lower() not in (".ply", ".npy"):
         raise UppnetError("--save-aligned must end in .ply or .npy", args.save_aligned)
-    if len(args.scans) > 1:
+    check_ray_options(args)
+    if len(args.scans) > 1 or args.ray is not None:
         for name, flag in (("save_aligned", "--save-aligned"), ("plot", "--plot")):
             if getattr(args, name) is not None:
-                raise UppnetError(f"{flag} takes one SCAN, {len(args.scans)} were given")
+                raise UppnetError(f"{flag} takes one SCAN without --ray" if args.ray is not None
+                                  else f"{flag} takes one SCAN, {len(args.scans)} were given")
     if args.plot is not None:
         from uppnet_runtime.plot import PLOT_SUFFIX, require_matplotlib
 
@@ -233,6 +242,10 @@ def _run(args: argparse.Namespace) -> int:
 
     _check_outputs(args)
     _check_inputs(args)
+    if args.ray is not None:
+        from uppnet_runtime.distributed import run_distributed
+
+        return run_distributed(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           runtime_config(args), threads=args.threads)
     if len(args.scans) > 1:

@@ -2,6 +2,7 @@
 
     uppnet-index MAP --out FILE.uppidx [--model DIR] [--voxel V] [--assume-upright]
                  [--tile-size T] [--half-sizes V1,V2,...] [--threads N] [--no-progress]
+                 [--ray [ADDRESS] [--workers N] [--worker-threads T]]
 
 The index (a folder) holds the map's level-0 points and super points, their backbone features,
 the groups, the ICP normals, and the submap tilings at the stored half-sizes with one
@@ -9,7 +10,10 @@ query-independent descriptor per submap; it records the model's fingerprint and 
 sha256, so ``uppnet-infer MAP SCAN --index FILE`` refuses an index of another model or map. The
 backbone runs tile by tile (``--tile-size`` metres in the model's units, plus a margin of the
 receptive field), with a progress bar. FILE is rebuilt when it is an index; anything else there
-is never overwritten. Exit 0 built, 2 bad input (one ``error:`` line).
+is never overwritten. ``--ray [ADDRESS]`` (the extra uppnet[ray]) prepares the tiles on the
+workers of a Ray cluster (a local one without ADDRESS) and writes the same arrays
+(uppnet_runtime.distributed); ``--threads`` is then this process's share (levels, groups,
+places, tilings). Exit 0 built, 2 bad input (one ``error:`` line).
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-from uppnet_runtime.arguments import CommandParser, positive_float, positive_int
+from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
+                                      positive_float, positive_int)
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import default_model_dir
 
@@ -58,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="threads (default: all cores)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_ray_options(parser, "prepare the backbone tiles")
     return parser
 
 
@@ -76,20 +82,38 @@ def _run(args: argparse.Namespace) -> int:
     if args.out.resolve() == args.map.resolve():
         raise UppnetError("--out would overwrite the MAP input", args.out)
     check_writable(args.out)
+    check_ray_options(args)
+    if args.ray is not None:
+        from uppnet_runtime.distributed import require_ray
+
+        require_ray()
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                           threads=args.threads)
     scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
     config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes)
     started = time.perf_counter()
+    stats: dict = {}
     with naming_the_file({"map": args.map}):
-        index = registrar.build_index(args.map, args.out, config, scale=scale,
-                                      level=not args.assume_upright,
-                                      progress=not args.no_progress)
+        if args.ray is None:
+            index = registrar.build_index(args.map, args.out, config, scale=scale,
+                                          level=not args.assume_upright,
+                                          progress=not args.no_progress)
+        else:
+            from uppnet_runtime.distributed import build_index_on_ray
+
+            index = build_index_on_ray(registrar, args.map, args.out, config, scale,
+                                       level=not args.assume_upright,
+                                       progress=not args.no_progress, address=args.ray,
+                                       workers=args.workers, threads=args.worker_threads,
+                                       model_dir=args.model, stats=stats)
     meta = index.meta
     tilings = ", ".join(f"v {t['half_size']:g}: {t['submaps']}" for t in meta["tilings"])
     print(f"{args.out}: {meta['num_points']} points, {meta['num_super_points']} super points, "
           f"{meta['tiles']} tiles, submaps ({tilings}), {index.size_bytes() / 2**20:.1f} MiB, "
           f"{time.perf_counter() - started:.1f} s")
+    if stats:
+        print(f"ray: {stats['workers']} workers, {stats['lost']} workers lost, "
+              f"{stats['retried']} tiles retried", file=sys.stderr)
     return 0
 
 

@@ -23,6 +23,8 @@ def test_runtime_dependencies_are_lean_and_open3d_is_an_extra():
     assert any("open3d" in dep for dep in extras["sim"])
     assert any("open3d" in dep for dep in extras["bench"])
     assert any("matplotlib" in dep for dep in extras["plot"])
+    assert any(dep.startswith("ray") for dep in extras["ray"])
+    assert "ray" not in required
 
 
 def test_runtime_never_imports_open3d_or_torch():
@@ -33,6 +35,16 @@ def test_runtime_never_imports_open3d_or_torch():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             for name in names:
                 assert name.split(".")[0] not in ("open3d", "torch"), f"{path.name} imports {name}"
+
+
+def test_runtime_imports_ray_only_inside_functions():
+    """Ray is the optional extra ``uppnet[ray]``: no runtime module imports it at import time."""
+    for path in sorted((REPO / "runtime").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        for node in tree.body:
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert "ray" not in [name.split(".")[0] for name in names], f"{path.name} imports ray"
 
 
 def test_model_folder_is_package_data_without_the_checkpoint():

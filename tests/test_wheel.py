@@ -82,7 +82,7 @@ def test_wheel_without_extras_runs_the_example_from_another_folder(tmp_path: Pat
            if key not in ("PYTHONPATH", "UPPNET_MODEL_DIR", "VIRTUAL_ENV")}
     env["OMP_NUM_THREADS"] = "1"
     _run([python, "-m", "pip", "install", "-q", wheels[0]], env=env, timeout=PIP_TIMEOUT_S)
-    for module in ("open3d", "torch"):
+    for module in ("open3d", "torch", "ray"):
         probe = subprocess.run([str(python), "-c", f"import {module}"], capture_output=True,
                                env=env, timeout=INFER_TIMEOUT_S)
         assert probe.returncode != 0, f"{module} must not be installed without extras"
