@@ -14,7 +14,8 @@ builds a missing or stale cache and writes it; the others start when it is there
 The scans go out through a bounded queue (at most ``QUEUE_DEPTH`` calls in flight per worker,
 ``WorkerPool``); each worker reads its scan from the shared path, registers it with the same
 code as the single-process batch (``batch.register_scan``) and returns the JSON summary with
-the scan file's sha256. The answers are the single-process batch's answers.
+the scan file's sha256. The answers are the single-process batch's answers; each JSON line also has ``worker`` (host, pid,
+seconds of the call there).
 
 Nothing lost or doubled:
 
@@ -44,6 +45,7 @@ import hashlib
 import json
 import os
 import sys
+import time
 from collections import Counter, deque
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -78,9 +80,10 @@ def require_ray():
 
 @contextmanager
 def connect(address: str | None, cpus: int | None = None):
-    """Ray, connected to the cluster at ``address`` ("" or None: a local cluster of ``cpus``
-    CPUs started here and stopped at the end; "auto": the cluster started on this machine by
-    ``ray start``). A session already connected (``ray.init`` by the caller) is used as it is."""
+    """Ray, connected to the cluster at ``address`` ("" or None: a new local cluster of ``cpus``
+    CPUs, even when one runs here, stopped at the end; "auto": the cluster ``ray start`` began
+    on this machine; host:port, ray://host:port). A session already connected (``ray.init`` by
+    the caller) is used as it is."""
     import logging
 
     ray = require_ray()
@@ -92,7 +95,7 @@ def connect(address: str | None, cpus: int | None = None):
         if address:
             ray.init(address=address, **options)
         else:
-            ray.init(num_cpus=cpus, include_dashboard=False, **options)
+            ray.init(address="local", num_cpus=cpus, include_dashboard=False, **options)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
         detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -318,10 +321,11 @@ class ScanWorker:
         from uppnet_runtime.manifest import sha256_file
         from uppnet_runtime.se3 import scale_transform
 
-        sha = None
+        sha, started = None, time.perf_counter()
         try:
             try:
                 sha = sha256_file(scan_path)
+                hashed = time.perf_counter() - started
             except OSError as exc:
                 raise UppnetError(f"cannot read the scan ({exc.strerror or exc})",
                                   scan_path) from None
@@ -331,12 +335,21 @@ class ScanWorker:
                                         self.scale)
         except UppnetError as exc:
             return {"index": index, "scan": scan_path, "registered": False,
-                    "transformation": None, "error": str(exc), "scan_sha256": sha}
+                    "transformation": None, "error": str(exc), "scan_sha256": sha,
+                    "worker": self._worker(started)}
         transform = scale_transform(outcome.result.transformation, 1.0 / self.scale)
         summary = result_summary(outcome, transform, self.scale, self.args.map, Path(scan_path),
                                  self.registrar.model_dir, self.args.map_cache)
-        summary.update(index=index, scan_sha256=sha)
+        summary.update(index=index, scan_sha256=sha, worker=self._worker(started, hashed))
         return summary
+
+    @staticmethod
+    def _worker(started: float, hashed: float | None = None) -> dict:
+        """Who answered and how long the call took there (s; the scan's sha256 part apart)."""
+        import socket
+
+        return {"host": socket.gethostname(), "pid": os.getpid(),
+                "seconds": time.perf_counter() - started, "sha256_seconds": hashed}
 
 
 def _map_side_identity(map_side) -> dict:
