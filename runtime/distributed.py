@@ -91,6 +91,8 @@ def connect(address: str | None, cpus: int | None = None):
         yield ray
         return
     options = dict(logging_level=logging.WARNING, log_to_driver=False)
+    if address and address != "auto":
+        _check_reachable(address)
     try:
         if address:
             ray.init(address=address, **options)
@@ -104,6 +106,22 @@ def connect(address: str | None, cpus: int | None = None):
         yield ray
     finally:
         ray.shutdown()
+
+
+def _check_reachable(address: str, seconds: float = 10.0) -> None:
+    """One line when nothing listens at ``address`` ([ray://]host:port): Ray itself retries a
+    missing head for minutes."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise UppnetError(f"--ray ADDRESS must be host:port, ray://host:port or auto; got "
+                          f"{address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=seconds).close()
+    except OSError as exc:
+        raise UppnetError(f"cannot reach the Ray cluster at {address} "
+                          f"({exc.strerror or type(exc).__name__})") from None
 
 
 def worker_count(ray, requested: int | None, threads: int) -> int:

@@ -220,3 +220,13 @@ def test_index_on_ray_equals_the_single_machine_build(cluster, tmp_path):
     for record in meta:
         record.pop("build_seconds")
     assert meta[0] == meta[1] and meta[0]["tiles"] > 4
+
+
+def test_an_unreachable_cluster_is_one_line_and_exit_2(inputs):
+    folder, index, scans = inputs
+    run = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", str(MAP_FILE),
+                          str(scans[0]), "--index", str(index), "--ray", "127.0.0.1:1"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot reach the Ray cluster at 127.0.0.1:1" in lines[0]
