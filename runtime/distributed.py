@@ -15,7 +15,7 @@ The scans go out through a bounded queue (at most ``QUEUE_DEPTH`` calls in fligh
 ``WorkerPool``); each worker reads its scan from the shared path, registers it with the same
 code as the single-process batch (``batch.register_scan``) and returns the JSON summary with
 the scan file's sha256. The answers are the single-process batch's answers; each JSON line also has ``worker`` (host, pid,
-seconds of the call there).
+seconds and CPU seconds of the call there).
 
 Nothing lost or doubled:
 
@@ -339,7 +339,7 @@ class ScanWorker:
         from uppnet_runtime.manifest import sha256_file
         from uppnet_runtime.se3 import scale_transform
 
-        sha, started = None, time.perf_counter()
+        sha, started, cpu = None, time.perf_counter(), time.process_time()
         try:
             try:
                 sha = sha256_file(scan_path)
@@ -354,20 +354,22 @@ class ScanWorker:
         except UppnetError as exc:
             return {"index": index, "scan": scan_path, "registered": False,
                     "transformation": None, "error": str(exc), "scan_sha256": sha,
-                    "worker": self._worker(started)}
+                    "worker": self._worker(started, cpu)}
         transform = scale_transform(outcome.result.transformation, 1.0 / self.scale)
         summary = result_summary(outcome, transform, self.scale, self.args.map, Path(scan_path),
                                  self.registrar.model_dir, self.args.map_cache)
-        summary.update(index=index, scan_sha256=sha, worker=self._worker(started, hashed))
+        summary.update(index=index, scan_sha256=sha, worker=self._worker(started, cpu, hashed))
         return summary
 
     @staticmethod
-    def _worker(started: float, hashed: float | None = None) -> dict:
-        """Who answered and how long the call took there (s; the scan's sha256 part apart)."""
+    def _worker(started: float, cpu: float, hashed: float | None = None) -> dict:
+        """Who answered, how long the call took there (s, wall and the process's CPU; the
+        scan's sha256 part apart)."""
         import socket
 
         return {"host": socket.gethostname(), "pid": os.getpid(),
-                "seconds": time.perf_counter() - started, "sha256_seconds": hashed}
+                "seconds": time.perf_counter() - started,
+                "cpu_seconds": time.process_time() - cpu, "sha256_seconds": hashed}
 
 
 def _map_side_identity(map_side) -> dict:

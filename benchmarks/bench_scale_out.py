@@ -1,0 +1,316 @@
+"""Scale-out benchmark: scans per second of the batch on Ray against a simulated city's index.
+
+On this machine, against one city index (``uppnet.bench.city_world``: a survey map of
+``--blocks`` x ``--blocks`` street blocks and its query scans; built or reused under ``--data``,
+the index built once by ``Registrar.build_index``):
+
+  single     the single-process batch, 1 thread (``batch.open_map_side`` + ``batch.register_scan``
+             per scan, as ``uppnet-infer`` runs it): seconds per scan
+  ray_1x1    ``uppnet-infer --ray`` with 1 worker of 1 thread (``distributed.DistributedBatch``)
+  ray_2x1    the same with 2 workers of 1 thread
+
+Scans per second of a Ray run are its steady rate: the answers after each worker's first (which
+includes its start and model load) over the time they took. Ray's overhead per scan is measured
+two ways: across runs (ray_1x1's seconds per scan minus single's) and within ray_1x1 (the
+driver's seconds per answer minus the worker's own registration time, which leaves the call,
+the result's transport, the scan's sha256 and the journal); a no-op actor call's round trip and
+the driver's ceiling (answers per second it can take: no-op calls through ``WorkerPool`` plus a
+journal line written and synced per answer) bound it. From the measured per-scan cost, the 2
+workers' parallel efficiency and the driver's ceiling, the scans per second of N machines of
+``--cores`` workers each are projected on paper (also with a core per worker: the 2 workers'
+measured efficiency is that of this machine, shared with other jobs; ``cores_received``, the
+workers' CPU seconds per wall second, says how much of the 2 cores they got).
+
+Writes ``--out``/scale_out.json (machine, commit, load averages before and after, settings, every
+run's per-scan times) and prints a summary. Other jobs on the machine change the numbers: the
+load averages are recorded for that reason.
+
+Usage: python benchmarks/bench_scale_out.py [--blocks 3] [--queries 16] [--data data/scale-out]
+       [--out results/scale_out] [--model DIR] [--cores 2]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_name] = "1"        # one thread everywhere, as each worker has
+
+import argparse  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from contextlib import redirect_stdout  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+PROJECTED_MACHINES = (1, 2, 4, 8, 16, 32, 64)
+SCANS_PER_DAY = 100_000        # the issue's fleet
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--blocks", type=int, default=3, help="city size in street blocks")
+    parser.add_argument("--queries", type=int, default=16, help="query scans per run")
+    parser.add_argument("--data", type=Path, default=REPO / "data" / "scale-out")
+    parser.add_argument("--out", type=Path, default=REPO / "results" / "scale_out")
+    parser.add_argument("--model", type=Path, default=REPO / "models" / "uppnet-default")
+    parser.add_argument("--cores", type=int, default=2,
+                        help="workers of 1 thread per machine in the projection")
+    return parser.parse_args(argv)
+
+
+def city_index(data: Path, blocks: int, queries: int, model: Path) -> tuple[Path, Path, list]:
+    """(map file, index folder, query scan files) of the city, built when missing."""
+    from uppnet.bench.city_world import CityConfig, make_city
+    from uppnet_runtime.map_index import is_index_folder
+    from uppnet_runtime.pipeline import Registrar
+
+    folder = data / f"city-{blocks}x{blocks}"
+    city = make_city(folder, CityConfig(blocks=(blocks, blocks), queries=queries),
+                     progress=False)
+    index = folder / "map.uppidx"
+    if not is_index_folder(index):
+        Registrar(model, threads=2).build_index(folder / "map.npy", index)
+    scans = [folder / query["file"] for query in city["queries"][:queries]]
+    return folder / "map.npy", index, scans, city
+
+
+def infer_args(map_file: Path, index: Path, scans: list, out: Path, model: Path, *extra: str):
+    from uppnet_runtime import cli
+
+    args = cli.build_parser().parse_args(
+        [str(map_file), *map(str, scans), "--index", str(index), "--model", str(model),
+         "--threads", "1", "--poses", str(out / "poses.txt"), "--json", str(out / "lines.jsonl"),
+         *extra])
+    args.scan = args.scans[0]
+    return args
+
+
+def single_process(args) -> dict:
+    """The single-process batch, scan by scan: seconds per scan (reading included)."""
+    from uppnet_runtime import cli
+    from uppnet_runtime.batch import open_map_side, pose_line, register_scan
+    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.se3 import scale_transform
+
+    registrar = Registrar(args.model, cli.runtime_config(args), threads=1)
+    map_side = open_map_side(registrar, args, 1.0, scans=len(args.scans))
+    seconds, lines = [], []
+    for scan_path in args.scans:
+        started = time.perf_counter()
+        scan = read_point_cloud(scan_path, dtype=np.float64)
+        outcome = register_scan(registrar, map_side, scan, args, 1.0)
+        seconds.append(time.perf_counter() - started)
+        result = outcome.result
+        lines.append(pose_line(scale_transform(result.transformation, 1.0)
+                               if result.registered else None))
+    return {"seconds": seconds, "poses": lines,
+            "registered": sum(line.split()[0] != "nan" for line in lines)}
+
+
+def ray_run(args) -> dict:
+    """One ``DistributedBatch``: the time of each answer and the workers' own seconds."""
+    from uppnet_runtime.batch import pose_line
+    from uppnet_runtime.distributed import DistributedBatch
+
+    arrivals, worker_seconds, cpu_seconds, sha_seconds = [], [], [], []
+
+    def arrived(batch, index, summary):
+        arrivals.append(time.perf_counter())
+        worker_seconds.append(summary["worker"]["seconds"])
+        cpu_seconds.append(summary["worker"]["cpu_seconds"])
+        sha_seconds.append(summary["worker"]["sha256_seconds"] or 0.0)
+
+    batch = DistributedBatch(args, on_answer=arrived)
+    started = time.perf_counter()
+    with redirect_stdout(io.StringIO()):
+        status = batch.run()
+    wall = time.perf_counter() - started
+    lines = [json.loads(line) for line in Path(args.json).read_text().splitlines()]
+    poses = [pose_line(np.asarray(line["transformation"]) if line["registered"] else None)
+             for line in lines]
+    workers = args.workers
+    steady = arrivals[workers - 1:]
+    span = steady[-1] - steady[0]
+    rate = (len(steady) - 1) / span if len(steady) > 1 else float("nan")
+    # the CPU the workers got over the steady span: their CPU seconds per wall second
+    cores = sum(cpu_seconds[workers:]) / span if len(steady) > 1 else float("nan")
+    return {"workers": workers, "threads": args.worker_threads, "exit": status,
+            "wall_seconds": wall, "answers_after_start_s": [t - started for t in arrivals],
+            "worker_seconds": worker_seconds, "worker_cpu_seconds": cpu_seconds,
+            "sha256_seconds": sha_seconds, "steady_scans_per_second": rate,
+            "cores_received": cores, "poses": poses, "workers_lost": batch.pool.lost}
+
+
+class Echo:
+    """A no-op actor for the dispatch's own cost."""
+
+    def open(self) -> dict:
+        return {"pid": os.getpid()}
+
+    def echo(self, index: int, payload: str) -> dict:
+        return {"index": index, "payload": payload}
+
+
+def dispatch_costs(ray, folder: Path, calls: int = 300) -> dict:
+    """The round trip of one no-op actor call (sequential), the answers per second the
+    driver takes from 2 no-op actors through WorkerPool, and one journal line's write + fsync."""
+    from uppnet_runtime.distributed import WorkerPool
+
+    payload = "x" * 5000        # about one JSON summary
+    remote = ray.remote(Echo).options(num_cpus=1)
+    actor = remote.remote()
+    ray.get(actor.open.remote())
+    trips = []
+    for index in range(calls):
+        started = time.perf_counter()
+        ray.get(actor.echo.remote(index, payload))
+        trips.append(time.perf_counter() - started)
+    ray.kill(actor)
+    pool = WorkerPool(ray, lambda: remote.remote(), 2)
+    pool.start()
+    started = time.perf_counter()
+    count = sum(1 for _ in pool.run([(i, (i, payload)) for i in range(calls)], "echo"))
+    pool_rate = count / (time.perf_counter() - started)
+    pool.close()
+    journal = folder / "journal-probe.jsonl"
+    syncs = []
+    with open(journal, "a", encoding="utf-8") as out:
+        for index in range(100):
+            started = time.perf_counter()
+            out.write(json.dumps({"index": index, "payload": payload}) + "\n")
+            out.flush()
+            os.fsync(out.fileno())
+            syncs.append(time.perf_counter() - started)
+    journal.unlink()
+    fsync = statistics.median(syncs)
+    return {"round_trip_s_median": statistics.median(trips),
+            "pool_answers_per_second": pool_rate, "journal_line_s_median": fsync,
+            "driver_ceiling_scans_per_second": 1.0 / (1.0 / pool_rate + fsync)}
+
+
+def projection(per_scan: float, efficiency: float, cores: int, ceiling: float) -> list[dict]:
+    """Scans per second of N machines of ``cores`` 1-thread workers: N * cores * efficiency /
+    per_scan, at most the driver's ceiling; and scans per day."""
+    rows = []
+    for machines in PROJECTED_MACHINES:
+        ideal = machines * cores * efficiency / per_scan
+        rate = min(ideal, ceiling)
+        rows.append({"machines": machines, "workers": machines * cores,
+                     "scans_per_second": rate, "scans_per_day": rate * 86400,
+                     "driver_bound": ideal > ceiling})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    import ray
+
+    from uppnet_runtime.provenance import git_commit, machine_info
+
+    options = parse_args(argv)
+    load_before = os.getloadavg()
+    map_file, index, scans, city = city_index(options.data, options.blocks, options.queries,
+                                              options.model)
+    print(f"city {options.blocks}x{options.blocks} blocks ({city['map_area_km2']:.2f} km^2), "
+          f"{len(scans)} queries, index {index}", flush=True)
+    with tempfile.TemporaryDirectory(dir=options.data) as scratch:
+        scratch = Path(scratch)
+        folders = {name: scratch / name for name in ("single", "ray1", "ray2")}
+        for folder in folders.values():
+            folder.mkdir()
+        single = single_process(infer_args(map_file, index, scans, folders["single"],
+                                           options.model))
+        print(f"single process: {statistics.median(single['seconds']):.2f} s per scan (median)",
+              flush=True)
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                 logging_level=logging.WARNING)
+        try:
+            runs = {}
+            for name, workers in (("ray_1x1", 1), ("ray_2x1", 2)):
+                folder = folders["ray1" if workers == 1 else "ray2"]
+                runs[name] = ray_run(infer_args(map_file, index, scans, folder, options.model,
+                                                "--ray", "--workers", str(workers),
+                                                "--worker-threads", "1"))
+                print(f"{name}: {runs[name]['steady_scans_per_second']:.3f} scans/s "
+                      f"(wall {runs[name]['wall_seconds']:.1f} s, the workers got "
+                      f"{runs[name]['cores_received']:.2f} cores)", flush=True)
+            dispatch = dispatch_costs(ray, scratch)
+        finally:
+            ray.shutdown()
+    load_after = os.getloadavg()
+
+    steady_single = single["seconds"][1:]          # the first scan warms the index's pages
+    single_per_scan = statistics.mean(steady_single)
+    one, two = runs["ray_1x1"], runs["ray_2x1"]
+    ray_per_scan = 1.0 / one["steady_scans_per_second"]
+    worker_own = statistics.mean(one["worker_seconds"][1:])
+    sha = statistics.mean(one["sha256_seconds"][1:])
+    # what Ray mode adds per scan within the 1-worker run: the driver's time per answer minus
+    # the worker's registration (its call time less the sha256, which Ray mode adds)
+    within = ray_per_scan - (worker_own - sha)
+    across = ray_per_scan - single_per_scan
+    speedup = two["steady_scans_per_second"] / one["steady_scans_per_second"]
+    efficiency = speedup / 2.0
+    same = one["poses"] == single["poses"] == two["poses"]
+    summary = {
+        "single_seconds_per_scan": single_per_scan,
+        "single_scans_per_second": 1.0 / single_per_scan,
+        "ray_1x1_scans_per_second": one["steady_scans_per_second"],
+        "ray_2x1_scans_per_second": two["steady_scans_per_second"],
+        "speedup_2_workers": speedup, "target_speedup": 1.8,
+        "ray_overhead_within_run_s": within,
+        "ray_overhead_within_run_pct": 100.0 * within / single_per_scan,
+        "ray_overhead_across_runs_s": across,
+        "ray_overhead_across_runs_pct": 100.0 * across / single_per_scan,
+        "sha256_seconds_per_scan": sha, "target_overhead_pct": 5.0,
+        "ray_1x1_cores_received": one["cores_received"],
+        "ray_2x1_cores_received": two["cores_received"],
+        "worker_cpu_seconds_per_scan_1x1": statistics.mean(one["worker_cpu_seconds"][1:]),
+        "worker_cpu_seconds_per_scan_2x1": statistics.mean(two["worker_cpu_seconds"][2:]),
+        "same_poses_as_single_process": same,
+        "registered": single["registered"], "queries": len(scans),
+    }
+    document = {
+        "benchmark": "bench_scale_out", "machine": machine_info(), "git_commit": git_commit(),
+        "ray": ray.__version__, "load_average_before": list(load_before),
+        "load_average_after": list(load_after),
+        "settings": {"blocks": options.blocks, "queries": len(scans),
+                     "area_km2": city["map_area_km2"], "map_points": city["map_points"],
+                     "index": str(index.relative_to(REPO)) if index.is_relative_to(REPO)
+                     else str(index), "threads_per_worker": 1, "projection_cores": options.cores},
+        "summary": summary, "dispatch": dispatch,
+        # on paper: N machines of --cores 1-thread workers, each scan costing what it cost one
+        # worker here; at the 2 workers' efficiency measured here, and with a core per worker
+        "projection_measured_efficiency": projection(
+            ray_per_scan, efficiency, options.cores, dispatch["driver_ceiling_scans_per_second"]),
+        "projection_core_per_worker": projection(
+            ray_per_scan, 1.0, options.cores, dispatch["driver_ceiling_scans_per_second"]),
+        "machines_for_scans_per_day": {
+            "scans_per_day": SCANS_PER_DAY,
+            "measured_efficiency": int(np.ceil(SCANS_PER_DAY / 86400 * ray_per_scan
+                                               / (options.cores * efficiency))),
+            "core_per_worker": int(np.ceil(SCANS_PER_DAY / 86400 * ray_per_scan
+                                           / options.cores))},
+        "single": {k: v for k, v in single.items() if k != "poses"},
+        "runs": {name: {k: v for k, v in run.items() if k != "poses"}
+                 for name, run in runs.items()},
+    }
+    options.out.mkdir(parents=True, exist_ok=True)
+    path = options.out / "scale_out.json"
+    path.write_text(json.dumps(document, indent=1) + "\n")
+    print(json.dumps(summary, indent=1))
+    print(f"load average before {load_before[0]:.2f}, after {load_after[0]:.2f} "
+          f"({os.cpu_count()} cores); wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
