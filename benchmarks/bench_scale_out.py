@@ -21,12 +21,16 @@ workers' parallel efficiency and the driver's ceiling, the scans per second of N
 measured efficiency is that of this machine, shared with other jobs; ``cores_received``, the
 workers' CPU seconds per wall second, says how much of the 2 cores they got).
 
+With ``--index-blocks N`` (default 3) it also builds that city's index twice, in one process of
+1 thread and with its tiles on 2 Ray workers of 1 thread (``distributed.ray_tiles``): the
+seconds of the whole build and of its tile stage, and whether every array is equal.
+
 Writes ``--out``/scale_out.json (machine, commit, load averages before and after, settings, every
 run's per-scan times) and prints a summary. Other jobs on the machine change the numbers: the
 load averages are recorded for that reason.
 
 Usage: python benchmarks/bench_scale_out.py [--blocks 3] [--queries 16] [--data data/scale-out]
-       [--out results/scale_out] [--model DIR] [--cores 2]
+       [--out results/scale_out] [--model DIR] [--cores 2] [--index-blocks 3]
 """
 
 from __future__ import annotations
@@ -63,7 +67,57 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--model", type=Path, default=REPO / "models" / "uppnet-default")
     parser.add_argument("--cores", type=int, default=2,
                         help="workers of 1 thread per machine in the projection")
+    parser.add_argument("--index-blocks", type=int, default=3,
+                        help="also build this city's index (--index-tile-size tiles) in one "
+                             "process of 1 thread and on Ray with 2 workers of 1 thread (0: no)")
+    parser.add_argument("--index-tile-size", type=float, default=128.0)
     return parser.parse_args(argv)
+
+
+def _timed(runner, clock: dict):
+    """A tile runner that records the seconds from its start to its last tile in ``clock``."""
+    def run(levels, tiles):
+        started = time.perf_counter()
+        yield from runner(levels, tiles)
+        clock["tile_seconds"] = time.perf_counter() - started
+    return run
+
+
+def index_builds(ray, data: Path, blocks: int, tile_size: float, model: Path,
+                 scratch: Path) -> dict:
+    """The index of a city built in one process of 1 thread and with its tiles on 2 Ray workers
+    of 1 thread: total and tile-stage seconds, and whether every array is equal."""
+    from dataclasses import replace
+
+    from uppnet.bench.city_world import CityConfig, make_city
+    from uppnet_runtime.distributed import ray_tiles
+    from uppnet_runtime.index_build import build_index, local_tiles
+    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.map_index import IndexConfig
+    from uppnet_runtime.pipeline import Registrar
+
+    folder = data / f"city-{blocks}x{blocks}"
+    make_city(folder, CityConfig(blocks=(blocks, blocks), queries=16), progress=False)
+    points = read_point_cloud(folder / "map.npy", dtype=np.float64)
+    config = replace(IndexConfig(), tile_size=tile_size)
+    registrar = Registrar(model, threads=1)
+    builds = {}
+    for name in ("single_1t", "ray_2x1"):
+        clock: dict = {}
+        runner = local_tiles(registrar) if name == "single_1t" else \
+            ray_tiles(ray, registrar, model, 2, 1, {})
+        started = time.perf_counter()
+        index = build_index(registrar, points, scratch / f"{name}.uppidx", config,
+                            tile_runner=_timed(runner, clock))
+        builds[name] = {"seconds": time.perf_counter() - started,
+                        "tile_seconds": clock["tile_seconds"], "tiles": index.meta["tiles"]}
+    arrays = sorted(p.name for p in (scratch / "single_1t.uppidx").glob("*.npy"))
+    equal = all(np.array_equal(np.load(scratch / "single_1t.uppidx" / name),
+                               np.load(scratch / "ray_2x1.uppidx" / name)) for name in arrays)
+    return {"blocks": blocks, "tile_size": tile_size, "builds": builds, "arrays": len(arrays),
+            "arrays_equal": equal,
+            "tile_speedup": builds["single_1t"]["tile_seconds"] / builds["ray_2x1"]["tile_seconds"],
+            "total_speedup": builds["single_1t"]["seconds"] / builds["ray_2x1"]["seconds"]}
 
 
 def city_index(data: Path, blocks: int, queries: int, model: Path) -> tuple[Path, Path, list]:
@@ -243,6 +297,14 @@ def main(argv: list[str] | None = None) -> int:
                       f"(wall {runs[name]['wall_seconds']:.1f} s, the workers got "
                       f"{runs[name]['cores_received']:.2f} cores)", flush=True)
             dispatch = dispatch_costs(ray, scratch)
+            indexes = None
+            if options.index_blocks:
+                indexes = index_builds(ray, options.data, options.index_blocks,
+                                       options.index_tile_size, options.model, scratch)
+                print(f"index of {options.index_blocks}x{options.index_blocks} blocks: tiles "
+                      f"{indexes['tile_speedup']:.2f}x, whole build "
+                      f"{indexes['total_speedup']:.2f}x faster on 2 Ray workers; arrays equal: "
+                      f"{indexes['arrays_equal']}", flush=True)
         finally:
             ray.shutdown()
     load_after = os.getloadavg()
@@ -286,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
                      "area_km2": city["map_area_km2"], "map_points": city["map_points"],
                      "index": str(index.relative_to(REPO)) if index.is_relative_to(REPO)
                      else str(index), "threads_per_worker": 1, "projection_cores": options.cores},
-        "summary": summary, "dispatch": dispatch,
+        "summary": summary, "dispatch": dispatch, "index_build": indexes,
         # on paper: N machines of --cores 1-thread workers, each scan costing what it cost one
         # worker here; at the 2 workers' efficiency measured here, and with a core per worker
         "projection_measured_efficiency": projection(
