@@ -148,8 +148,9 @@ class WorkerPool:
     a dict (``"error"``: a one-line message, when the actor cannot work); ``check_open(info)``
     may raise an UppnetError for an actor that opened but disagrees (another model). An actor
     that dies has its calls in flight queued again at the front, is killed for good and replaced
-    while ``replacements`` last; an item on which ``max_attempts`` actors died comes back as
-    ``WorkerLost``. Counters: ``lost`` actors, ``retried`` calls, ``started`` actors.
+    while ``replacements`` last; the call it was running counts an attempt, and an item on which
+    ``max_attempts`` actors died comes back as ``WorkerLost`` (the calls waiting behind it are
+    not blamed). Counters: ``lost`` actors, ``retried`` calls, ``started`` actors.
     """
 
     def __init__(self, ray, start_actor: Callable, size: int, depth: int = QUEUE_DEPTH,
@@ -218,7 +219,8 @@ class WorkerPool:
         self._ready.add(number)
 
     def _lose(self, number: int) -> list:
-        """Forget a dead actor; returns its calls in flight as (key, args)."""
+        """Forget a dead actor; returns its calls in flight as (key, args) in the order they
+        were sent (the first is the one it was running: an actor runs its calls in order)."""
         lost = []
         for ref, (actor, key, args) in list(self._in_flight.items()):
             if actor == number:
@@ -273,18 +275,23 @@ class WorkerPool:
             if ref in self._opening:
                 self._opened(ref)
                 continue
-            number, key, args = self._in_flight.pop(ref)
+            number, key, _ = self._in_flight[ref]
             try:
                 result = self._ray.get(ref)
             except self._died:
-                for lost_key, lost_args in [(key, args)] + self._lose(number):
-                    attempts[lost_key] += 1
-                    if attempts[lost_key] >= self.max_attempts:
-                        yield lost_key, WorkerLost(attempts[lost_key])
-                    else:
-                        self.retried += 1
-                        queue.appendleft((lost_key, lost_args))
+                # the call it was running is blamed; those waiting behind it go back as they were
+                (running, running_args), *waiting_calls = self._lose(number)
+                for item in reversed(waiting_calls):
+                    queue.appendleft(item)
+                self.retried += len(waiting_calls)
+                attempts[running] += 1
+                if attempts[running] >= self.max_attempts:
+                    yield running, WorkerLost(attempts[running])
+                else:
+                    self.retried += 1
+                    queue.appendleft((running, running_args))
                 continue
+            del self._in_flight[ref]
             self._busy[number] -= 1
             self.last_actor = number
             yield key, result

@@ -230,3 +230,31 @@ def test_an_unreachable_cluster_is_one_line_and_exit_2(inputs):
     assert run.returncode == 2, run.stderr
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the Ray cluster at 127.0.0.1:1" in lines[0]
+
+
+def test_pool_gives_up_an_item_that_kills_its_workers_and_loses_nothing_else(cluster):
+    from uppnet_runtime.distributed import MAX_ATTEMPTS, WorkerLost, WorkerPool
+
+    class Fragile:                 # defined here, so Ray ships it by value
+        def open(self):
+            return {}
+
+        def work(self, item):
+            if item == 3:
+                import os
+                os._exit(1)        # the worker process dies mid-call
+            return item * 10
+
+    remote = ray.remote(Fragile).options(num_cpus=0)
+    pool = WorkerPool(ray, lambda: remote.remote(), size=2)
+    pool.start()
+    try:
+        results = list(pool.run([(item, (item,)) for item in range(8)], "work"))
+    finally:
+        pool.close()
+    keys = [key for key, _ in results]
+    assert sorted(keys) == list(range(8))                      # each item once
+    assert dict(results)[3] == WorkerLost(MAX_ATTEMPTS)
+    assert {key: value for key, value in results if key != 3} == \
+        {item: item * 10 for item in range(8) if item != 3}
+    assert pool.lost == MAX_ATTEMPTS and pool.started == 2 + 2  # 2 replaced, then none left
