@@ -335,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         "sha256_seconds_per_scan": sha, "target_overhead_pct": 5.0,
         "ray_1x1_cores_received": one["cores_received"],
         "ray_2x1_cores_received": two["cores_received"],
+        # the speedup the CPU the workers got explains: 1.0 when the 2 workers did as much per
+        # core they received as the 1 worker did
+        "speedup_per_core_received": speedup * one["cores_received"] / two["cores_received"],
         "worker_cpu_seconds_per_scan_1x1": statistics.mean(one["worker_cpu_seconds"][1:]),
         "worker_cpu_seconds_per_scan_2x1": statistics.mean(two["worker_cpu_seconds"][2:]),
         "same_poses_as_single_process": same,
