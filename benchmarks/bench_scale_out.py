@@ -6,7 +6,7 @@ the index built once by ``Registrar.build_index``):
 
   single     the single-process batch, 1 thread (``batch.open_map_side`` + ``batch.register_scan``
              per scan, as ``uppnet-infer`` runs it): seconds per scan
-  ray_1x1    ``uppnet-infer --ray`` with 1 worker of 1 thread (``distributed.DistributedBatch``)
+  ray_1x1    ``uppnet-infer --ray`` with 1 worker of 1 thread (``ray_batch.DistributedBatch``)
   ray_2x1    the same with 2 workers of 1 thread
 
 Scans per second of a Ray run are its steady rate: the answers after each worker's first (which
@@ -22,7 +22,7 @@ measured efficiency is that of this machine, shared with other jobs; ``cores_rec
 workers' CPU seconds per wall second, says how much of the 2 cores they got).
 
 With ``--index-blocks N`` (default 3) it also builds that city's index twice, in one process of
-1 thread and with its tiles on 2 Ray workers of 1 thread (``distributed.ray_tiles``): the
+1 thread and with its tiles on 2 Ray workers of 1 thread (``ray_index.ray_tiles``): the
 seconds of the whole build and of its tile stage, and whether every array is equal.
 
 Writes ``--out``/scale_out.json (machine, commit, load averages before and after, settings, every
@@ -90,7 +90,7 @@ def index_builds(ray, data: Path, blocks: int, tile_size: float, model: Path,
     from dataclasses import replace
 
     from uppnet.bench.city_world import CityConfig, make_city
-    from uppnet_runtime.distributed import ray_tiles
+    from uppnet_runtime.ray_index import ray_tiles
     from uppnet_runtime.index_build import build_index, local_tiles
     from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.map_index import IndexConfig
@@ -173,7 +173,7 @@ def single_process(args) -> dict:
 def ray_run(args) -> dict:
     """One ``DistributedBatch``: the time of each answer and the workers' own seconds."""
     from uppnet_runtime.batch import pose_line
-    from uppnet_runtime.distributed import DistributedBatch
+    from uppnet_runtime.ray_batch import DistributedBatch
 
     arrivals, worker_seconds, cpu_seconds, sha_seconds = [], [], [], []
 
@@ -217,7 +217,7 @@ class Echo:
 def dispatch_costs(ray, folder: Path, calls: int = 300) -> dict:
     """The round trip of one no-op actor call (sequential), the answers per second the
     driver takes from 2 no-op actors through WorkerPool, and one journal line's write + fsync."""
-    from uppnet_runtime.distributed import WorkerPool
+    from uppnet_runtime.ray_pool import WorkerPool
 
     payload = "x" * 5000        # about one JSON summary
     remote = ray.remote(Echo).options(num_cpus=1)

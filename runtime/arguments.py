@@ -92,7 +92,7 @@ def sensor_origin(text: str) -> tuple[float, float, float] | None:
 
 
 def add_ray_options(parser: argparse.ArgumentParser, work: str) -> None:
-    """``--ray [ADDRESS]``, ``--workers N``, ``--worker-threads T`` (uppnet_runtime.distributed);
+    """``--ray [ADDRESS]``, ``--workers N``, ``--worker-threads T`` (uppnet_runtime.ray_batch, ray_index);
     ``work`` names what the workers do, for the help."""
     group = parser.add_argument_group("Ray cluster (needs the extra uppnet[ray])")
     group.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",

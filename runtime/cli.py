@@ -45,7 +45,7 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --ray [ADDRESS]: the batch on a Ray cluster (the extra uppnet[ray]; needs --index or
     --map-cache on a path every worker reads): one worker per --worker-threads CPUs (or
     --workers N), the same answers in scan order, a rerun with the same outputs resumes
-    (uppnet_runtime.distributed). Without Ray installed: one error line, exit 2.
+    (uppnet_runtime.ray_batch). Without Ray installed: one error line, exit 2.
 
 One SCAN: prints the 4x4 transform (query -> map) and a summary; --json writes one JSON object.
 Exit status: 0 registered, 1 not registered, 2 bad input or bad model (one ``error:`` line on
@@ -243,7 +243,7 @@ def _run(args: argparse.Namespace) -> int:
     _check_outputs(args)
     _check_inputs(args)
     if args.ray is not None:
-        from uppnet_runtime.distributed import run_distributed
+        from uppnet_runtime.ray_batch import run_distributed
 
         return run_distributed(args)
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),

@@ -116,7 +116,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     """Build the index of ``map_points`` (N, 3) float (model units) with ``registrar``'s model
     and write it to ``path`` (module docstring). ``progress``: a tqdm bar over the tiles (on
     stderr). ``tile_runner``: who runs the backbone on the tiles (``_write_tile_features``;
-    default this process, ``uppnet_runtime.distributed`` a Ray cluster). Returns the MapIndex
+    default this process, ``uppnet_runtime.ray_index`` a Ray cluster). Returns the MapIndex
     read back from ``path``.
 
     Raises:

@@ -12,7 +12,7 @@ backbone runs tile by tile (``--tile-size`` metres in the model's units, plus a 
 receptive field), with a progress bar. FILE is rebuilt when it is an index; anything else there
 is never overwritten. ``--ray [ADDRESS]`` (the extra uppnet[ray]) prepares the tiles on the
 workers of a Ray cluster (a local one without ADDRESS) and writes the same arrays
-(uppnet_runtime.distributed); ``--threads`` is then this process's share (levels, groups,
+(uppnet_runtime.ray_index); ``--threads`` is then this process's share (levels, groups,
 places, tilings). Exit 0 built, 2 bad input (one ``error:`` line).
 """
 
@@ -84,7 +84,7 @@ def _run(args: argparse.Namespace) -> int:
     check_writable(args.out)
     check_ray_options(args)
     if args.ray is not None:
-        from uppnet_runtime.distributed import require_ray
+        from uppnet_runtime.ray_pool import require_ray
 
         require_ray()
     registrar = Registrar(args.model if args.model is not None else default_model_dir(),
@@ -99,7 +99,7 @@ def _run(args: argparse.Namespace) -> int:
                                           level=not args.assume_upright,
                                           progress=not args.no_progress)
         else:
-            from uppnet_runtime.distributed import build_index_on_ray
+            from uppnet_runtime.ray_index import build_index_on_ray
 
             index = build_index_on_ray(registrar, args.map, args.out, config, scale,
                                        level=not args.assume_upright,

@@ -21,7 +21,7 @@ ray = pytest.importorskip("ray")
 
 from uppnet_runtime import cli  # noqa: E402
 from uppnet_runtime.batch import run_batch  # noqa: E402
-from uppnet_runtime.distributed import DistributedBatch, journal_path  # noqa: E402
+from uppnet_runtime.ray_batch import DistributedBatch, journal_path  # noqa: E402
 from uppnet_runtime.io import read_kitti_bin, write_kitti_bin  # noqa: E402
 from uppnet_runtime.map_index import INDEX_FILE, IndexConfig  # noqa: E402
 from uppnet_runtime.pipeline import Registrar  # noqa: E402
@@ -233,7 +233,7 @@ def test_an_unreachable_cluster_is_one_line_and_exit_2(inputs):
 
 
 def test_pool_gives_up_an_item_that_kills_its_workers_and_loses_nothing_else(cluster):
-    from uppnet_runtime.distributed import MAX_ATTEMPTS, WorkerLost, WorkerPool
+    from uppnet_runtime.ray_pool import MAX_ATTEMPTS, WorkerLost, WorkerPool
 
     class Fragile:                 # defined here, so Ray ships it by value
         def open(self):

@@ -1,12 +1,5 @@
-"""Scale out on Ray (the optional extra ``uppnet[ray]``): a batch of scans, or a map index's
-backbone tiles, spread over the workers of a Ray cluster.
-
-    uppnet-infer MAP SCAN... --index IDX --ray [ADDRESS] [--workers N] [--worker-threads T]
-    uppnet-infer MAP SCAN... --map-cache FILE --ray [ADDRESS] ...
-    uppnet-index MAP --out IDX --ray [ADDRESS] [--workers N] [--worker-threads T]
-
-Ray is imported only here and only when ``--ray`` is given (``require_ray``); without it the
-runtime imports and runs as before, and ``--ray`` is a one-line error (exit 2).
+"""``uppnet-infer MAP SCAN... --ray``: a batch of scans spread over the workers of a Ray cluster
+(the pool: ``ray_pool``).
 
 **A batch** (``DistributedBatch``): one actor per worker (``ScanWorker``, ``T`` CPUs) loads the
 model and opens the map side once: the memory-mapped index, or the map cache (the first worker
@@ -31,12 +24,6 @@ Nothing lost or doubled:
   side, every option that changes an answer) is this run's; unreadable scans are tried again;
 * an unreadable scan is reported (stderr, a ``nan`` pose, ``error`` in its JSON line) and the
   others go on, as in the single-process batch; the exit status is the batch's (0, 1, 2).
-
-**An index** (``build_index_on_ray``): the driver computes the voxel levels, groups, places and
-tilings as ``index_build.build_index`` does; the backbone tiles go to ``TileWorker`` actors
-(each holds the model and the levels, shared through Ray's object store) and their features
-are written into the same memory-mapped arrays (the tiles own disjoint rows, so the order of
-arrival does not matter): the arrays equal the single-machine build's.
 """
 
 from __future__ import annotations
@@ -46,22 +33,18 @@ import json
 import os
 import sys
 import time
-from collections import Counter, deque
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
 
 from uppnet_runtime.errors import EXIT_BAD_INPUT, UppnetError
+from uppnet_runtime.ray_pool import WorkerLost, WorkerPool, connect, require_ray, worker_count
 
-__all__ = ["DistributedBatch", "ScanWorker", "TileWorker", "WorkerLost", "WorkerPool",
-           "build_index_on_ray", "connect", "require_ray", "run_distributed"]
+__all__ = ["DistributedBatch", "ScanWorker", "earlier_answers", "journal_path", "run_distributed",
+           "run_key"]
 
-RAY_MISSING = "--ray needs Ray, which is not installed (pip install 'uppnet[ray]')"
-QUEUE_DEPTH = 2      # calls in flight per worker: one running, one waiting
-MAX_ATTEMPTS = 3     # workers that may die on one scan or tile before it is given up
 JOURNAL_SUFFIX = ".journal"
 # uppnet-infer options that do not change an answer (everything else goes into the run key)
 NOT_ANSWER_OPTIONS = frozenset({"map", "scans", "scan", "model", "json", "poses", "plot",
@@ -69,246 +52,7 @@ NOT_ANSWER_OPTIONS = frozenset({"map", "scans", "scan", "model", "json", "poses"
                                 "index", "map_cache"})
 
 
-def require_ray():
-    """The ``ray`` module; an UppnetError of one line when it is not installed."""
-    try:
-        import ray
-    except ImportError:
-        raise UppnetError(RAY_MISSING) from None
-    return ray
 
-
-@contextmanager
-def connect(address: str | None, cpus: int | None = None):
-    """Ray, connected to the cluster at ``address`` ("" or None: a new local cluster of ``cpus``
-    CPUs, even when one runs here, stopped at the end; "auto": the cluster ``ray start`` began
-    on this machine; host:port, ray://host:port). A session already connected (``ray.init`` by
-    the caller) is used as it is."""
-    import logging
-
-    ray = require_ray()
-    if ray.is_initialized():
-        yield ray
-        return
-    options = dict(logging_level=logging.WARNING, log_to_driver=False)
-    if address and address != "auto":
-        _check_reachable(address)
-    try:
-        if address:
-            ray.init(address=address, **options)
-        else:
-            ray.init(address="local", num_cpus=cpus, include_dashboard=False, **options)
-    except (ConnectionError, RuntimeError, ValueError) as exc:
-        where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
-        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UppnetError(f"cannot start or reach {where}: {detail}") from None
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
-
-
-def _check_reachable(address: str, seconds: float = 10.0) -> None:
-    """One line when nothing listens at ``address`` ([ray://]host:port): Ray itself retries a
-    missing head for minutes."""
-    import socket
-
-    host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        raise UppnetError(f"--ray ADDRESS must be host:port, ray://host:port or auto; got "
-                          f"{address!r}")
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=seconds).close()
-    except OSError as exc:
-        raise UppnetError(f"cannot reach the Ray cluster at {address} "
-                          f"({exc.strerror or type(exc).__name__})") from None
-
-
-def worker_count(ray, requested: int | None, threads: int) -> int:
-    """``requested`` workers, or as many of ``threads`` CPUs as the cluster has (at least 1)."""
-    if requested is not None:
-        return requested
-    cpus = int(ray.cluster_resources().get("CPU", 1))
-    return max(1, cpus // threads)
-
-
-# --- a pool of actors fed from a queue ----------------------------------------------------------
-@dataclass(frozen=True)
-class WorkerLost:
-    """The result of a work item on which ``attempts`` workers died."""
-
-    attempts: int
-
-
-class WorkerPool:
-    """Actors doing one kind of call on work items from a queue, at most ``depth`` calls in
-    flight per actor.
-
-    ``start_actor()`` makes one actor (a Ray actor handle) with an ``open()`` method that returns
-    a dict (``"error"``: a one-line message, when the actor cannot work); ``check_open(info)``
-    may raise an UppnetError for an actor that opened but disagrees (another model). An actor
-    that dies has its calls in flight queued again at the front, is killed for good and replaced
-    while ``replacements`` last; the call it was running counts an attempt, and an item on which
-    ``max_attempts`` actors died comes back as ``WorkerLost`` (the calls waiting behind it are
-    not blamed). Counters: ``lost`` actors, ``retried`` calls, ``started`` actors.
-    """
-
-    def __init__(self, ray, start_actor: Callable, size: int, depth: int = QUEUE_DEPTH,
-                 replacements: int | None = None, max_attempts: int = MAX_ATTEMPTS,
-                 check_open: Callable[[dict], None] | None = None):
-        from ray.exceptions import RayActorError
-
-        self._ray, self._start_actor, self.size, self.depth = ray, start_actor, size, depth
-        self.replacements = size if replacements is None else replacements
-        self.max_attempts, self._check_open = max_attempts, check_open
-        self._died = (RayActorError,)
-        self.actors: dict[int, object] = {}          # live actors by number
-        self._ready: set[int] = set()
-        self._opening: dict = {}                      # open() reference -> actor number
-        self._in_flight: dict = {}                    # call reference -> (actor, key, args)
-        self._busy: Counter = Counter()
-        self.lost = self.retried = self.started = 0
-        self.first_info: dict | None = None
-        self.last_actor: int | None = None
-
-    # actors -----------------------------------------------------------------------------------
-    def start(self, first_alone: bool = False) -> dict:
-        """Start ``size`` actors; with ``first_alone`` the others only once the first has opened
-        (it may write what they read: a map cache). Returns the first actor's ``open()`` info."""
-        first = self._start_one()
-        if first_alone:
-            self._await_open(first)
-        for _ in range(self.size - 1):
-            self._start_one()
-        while self.first_info is None:
-            if not self._opening:
-                raise UppnetError("no Ray worker could start")
-            [ref], _ = self._ray.wait(list(self._opening), num_returns=1)
-            self._opened(ref)
-        return self.first_info
-
-    def _start_one(self) -> int:
-        number = self.started
-        self.started += 1
-        handle = self._start_actor()
-        self.actors[number] = handle
-        self._opening[handle.open.remote()] = number
-        return number
-
-    def _await_open(self, number: int) -> None:
-        while number in self.actors and number not in self._ready:
-            ref = next((r for r, n in self._opening.items() if n == number), None)
-            if ref is None:
-                return
-            self._ray.wait([ref], num_returns=1)
-            self._opened(ref)
-
-    def _opened(self, ref) -> None:
-        number = self._opening.pop(ref)
-        try:
-            info = self._ray.get(ref)
-        except self._died:
-            self._lose(number)
-            return
-        if info.get("error"):
-            raise UppnetError(info["error"])
-        if self._check_open is not None:
-            self._check_open(info)
-        if self.first_info is None:
-            self.first_info = info
-        self._ready.add(number)
-
-    def _lose(self, number: int) -> list:
-        """Forget a dead actor; returns its calls in flight as (key, args) in the order they
-        were sent (the first is the one it was running: an actor runs its calls in order)."""
-        lost = []
-        for ref, (actor, key, args) in list(self._in_flight.items()):
-            if actor == number:
-                del self._in_flight[ref]
-                lost.append((key, args))
-        handle = self.actors.pop(number, None)
-        self._ready.discard(number)
-        self._busy.pop(number, None)
-        for ref in [r for r, n in self._opening.items() if n == number]:
-            del self._opening[ref]
-        if handle is not None:
-            try:
-                self._ray.kill(handle, no_restart=True)
-            except Exception:  # noqa: BLE001 - it is already gone
-                pass
-        self.lost += 1
-        if self.replacements > 0:
-            self.replacements -= 1
-            self._start_one()
-        return lost
-
-    def in_flight(self) -> dict[int, list]:
-        """Live actor number -> the keys of its calls in flight."""
-        keys: dict[int, list] = {number: [] for number in self.actors}
-        for number, key, _ in self._in_flight.values():
-            keys[number].append(key)
-        return keys
-
-    def close(self) -> None:
-        """Kill every live actor (their answers are in)."""
-        for handle in self.actors.values():
-            try:
-                self._ray.kill(handle, no_restart=True)
-            except Exception:  # noqa: BLE001
-                pass
-        self.actors.clear()
-
-    # work -------------------------------------------------------------------------------------
-    def run(self, items, method: str) -> Iterator[tuple[object, object]]:
-        """Yield (key, result) for every (key, args) of ``items`` as the calls
-        ``actor.<method>(*args)`` return, in the order they finish; a result is ``WorkerLost``
-        for an item given up. Raises UppnetError when no actor is left."""
-        queue = deque(items)
-        attempts: Counter = Counter()
-        while queue or self._in_flight:
-            self._fill(queue, method)
-            waiting = list(self._in_flight) + list(self._opening)
-            if not waiting:
-                raise UppnetError(f"every Ray worker died ({self.lost} lost); {len(queue)} "
-                                  "items were left")
-            [ref], _ = self._ray.wait(waiting, num_returns=1)
-            if ref in self._opening:
-                self._opened(ref)
-                continue
-            number, key, _ = self._in_flight[ref]
-            try:
-                result = self._ray.get(ref)
-            except self._died:
-                # the call it was running is blamed; those waiting behind it go back as they were
-                (running, running_args), *waiting_calls = self._lose(number)
-                for item in reversed(waiting_calls):
-                    queue.appendleft(item)
-                self.retried += len(waiting_calls)
-                attempts[running] += 1
-                if attempts[running] >= self.max_attempts:
-                    yield running, WorkerLost(attempts[running])
-                else:
-                    self.retried += 1
-                    queue.appendleft((running, running_args))
-                continue
-            del self._in_flight[ref]
-            self._busy[number] -= 1
-            self.last_actor = number
-            yield key, result
-
-    def _fill(self, queue: deque, method: str) -> None:
-        while queue:
-            free = [n for n in self._ready if self._busy[n] < self.depth]
-            if not free:
-                return
-            number = min(free, key=lambda n: (self._busy[n], n))
-            key, args = queue.popleft()
-            ref = getattr(self.actors[number], method).remote(*args)
-            self._in_flight[ref] = (number, key, args)
-            self._busy[number] += 1
-
-
-# --- the batch ----------------------------------------------------------------------------------
 class ScanWorker:
     """A Ray actor's state: the Registrar of ``args`` (``uppnet-infer``'s parsed options, paths
     absolute) with ``threads`` threads and the opened map side."""
@@ -623,85 +367,3 @@ def _report(ordered: list[dict], pool: WorkerPool, resumed: int) -> int:
 def run_distributed(args) -> int:
     """``uppnet-infer ... --ray``: the exit status of the batch on Ray."""
     return DistributedBatch(args).run()
-
-
-# --- the index ----------------------------------------------------------------------------------
-class TileWorker:
-    """A Ray actor's state for an index build: the model (``model_dir``; None: the worker's
-    shipped model) with ``threads`` threads and the map's voxel levels."""
-
-    def __init__(self, model_dir, threads: int, levels: list):
-        self.model_dir, self.threads, self.levels = model_dir, threads, levels
-        self.registrar = None
-
-    def open(self) -> dict:
-        from uppnet_runtime.model_location import default_model_dir
-        from uppnet_runtime.pipeline import Registrar
-
-        try:
-            self.registrar = Registrar(self.model_dir if self.model_dir is not None
-                                       else default_model_dir(), threads=self.threads)
-        except UppnetError as exc:
-            return {"error": str(exc)}
-        return {"fingerprint": self.registrar.fingerprint, "pid": os.getpid()}
-
-    def features(self, tile):
-        """``index_build.tile_features`` of one tile."""
-        from uppnet_runtime.index_build import tile_features
-
-        return tile_features(self.levels, tile, self.registrar)
-
-
-def ray_tiles(ray, registrar, model_dir, workers: int | None, threads: int, stats: dict):
-    """A tile runner for ``index_build.build_index``: the tiles on TileWorker actors, their
-    features in the order they finish. ``stats`` receives the pool's counters."""
-    def run(levels: list, tiles: list):
-        levels_ref = ray.put(list(levels))
-        remote = ray.remote(TileWorker).options(num_cpus=threads, max_restarts=0)
-
-        def check(info: dict) -> None:
-            if info["fingerprint"] != registrar.fingerprint:
-                raise UppnetError("a Ray worker's model differs from this one's (install the "
-                                  "same uppnet and model on every machine, or pass --model on "
-                                  "a shared path)")
-
-        pool = WorkerPool(ray, lambda: remote.remote(model_dir, threads, levels_ref),
-                          worker_count(ray, workers, threads), check_open=check)
-        try:
-            pool.start()
-            for number, result in pool.run([(n, (tile,)) for n, tile in enumerate(tiles)],
-                                           "features"):
-                if isinstance(result, WorkerLost):
-                    raise UppnetError(f"Ray workers died {result.attempts} times on tile "
-                                      f"{number}; the index was not written")
-                yield result
-        finally:
-            stats.update(workers=pool.size, lost=pool.lost, retried=pool.retried)
-            pool.close()
-    return run
-
-
-def build_index_on_ray(registrar, map_file: Path, index_path: Path, config, scale: float,
-                       level: bool, progress: bool, address: str | None, workers: int | None,
-                       threads: int, model_dir: Path | None, stats: dict | None = None):
-    """``Registrar.build_index`` with the backbone tiles on a Ray cluster (module docstring);
-    returns the MapIndex. ``model_dir``: the model the workers load (None: their shipped one;
-    either way it must be the driver's)."""
-    from uppnet_runtime.index_build import build_index
-    from uppnet_runtime.io import read_point_cloud
-    from uppnet_runtime.manifest import sha256_file
-    from uppnet_runtime.map_index import check_writable
-
-    stats = {} if stats is None else stats
-    map_file, index_path = Path(map_file), Path(index_path)
-    check_writable(index_path)
-    source_sha256 = sha256_file(map_file)
-    map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
-    model_dir = None if model_dir is None else Path(model_dir).absolute()
-    cpus = None if workers is None else workers * threads
-    with connect(address, cpus) as ray:
-        return build_index(registrar, map_points, index_path, config,
-                           source_sha256=source_sha256, scale=scale, level=level,
-                           progress=progress,
-                           tile_runner=ray_tiles(ray, registrar, model_dir, workers, threads,
-                                                 stats))
