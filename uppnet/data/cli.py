@@ -25,13 +25,31 @@ from uppnet_runtime.errors import run_command
 
 
 def _parser() -> argparse.ArgumentParser:
-    from uppnet.data.kitti_upp import SPLITS, UppCriteria
-    from uppnet.data.lidar import REALISM, SENSORS
-    from uppnet.data.negatives import NegativeConfig
-    from uppnet.data.styles import CLUTTER_LEVELS, STYLES
-
     parser = argparse.ArgumentParser(prog="uppnet-data", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_synth_parser(sub)
+    _add_kitti_upp_parser(sub)
+    _add_pair_parsers(sub)
+    _add_stats_parser(sub)
+    _add_grid_parser(sub)
+
+    from uppnet.data.indoor.cli import add_parser as add_indoor_parser
+
+    add_indoor_parser(sub)
+    _add_check_parser(sub)
+
+    from uppnet.data.reader_commands import add_3dmatch_parser, add_scannet_parser
+
+    add_3dmatch_parser(sub)
+    add_scannet_parser(sub)
+    return parser
+
+
+def _add_synth_parser(sub) -> None:
+    """``uppnet-data synth``: simulate LiDAR sequences."""
+    from uppnet.data.lidar import REALISM, SENSORS
+    from uppnet.data.styles import CLUTTER_LEVELS, STYLES
+
     synth = sub.add_parser("synth", help="simulate LiDAR sequences in KITTI layout")
     synth.add_argument("--root", type=Path, required=True)
     synth.add_argument("--sequences", nargs="+", default=["00"])
@@ -47,6 +65,11 @@ def _parser() -> argparse.ArgumentParser:
     synth.add_argument("--realism", choices=list(REALISM), default=None,
                        help="sensor effects: ego shadow, usable range, far dropout (default: off for urban, "
                             "kitti for the other styles)")
+
+
+def _add_kitti_upp_parser(sub) -> None:
+    """``uppnet-data kitti-upp``: map/query pairs from a KITTI-layout root."""
+    from uppnet.data.kitti_upp import SPLITS, UppCriteria
 
     defaults = UppCriteria()
     upp = sub.add_parser("kitti-upp", help="build KITTI-UPP map/query pairs from a KITTI-layout root")
@@ -66,6 +89,11 @@ def _parser() -> argparse.ArgumentParser:
     upp.add_argument("--negatives", type=int, default=0, metavar="N",
                      help="also write N negative pairs per split into OUT/<split>-negatives/pairs.jsonl")
 
+
+def _add_pair_parsers(sub) -> None:
+    """``uppnet-data negatives`` and ``merge``: more pairs for an index, one index from several."""
+    from uppnet.data.negatives import NegativeConfig
+
     negative_defaults = NegativeConfig()
     neg = sub.add_parser("negatives", help="negative pairs (query of no place in its map) for an index")
     neg.add_argument("--index", type=Path, required=True, help="a positive pairs.jsonl whose maps are used")
@@ -79,11 +107,17 @@ def _parser() -> argparse.ArgumentParser:
     merge.add_argument("--out", type=Path, required=True, help="the merged pairs.jsonl")
     merge.add_argument("indexes", type=Path, nargs="+")
 
+
+def _add_stats_parser(sub) -> None:
+    """``uppnet-data stats``: ground share and scattering of scans."""
     stats = sub.add_parser("stats", help="ground share and scattering of scans (compare sim with real)")
     stats.add_argument("--root", type=Path, required=True)
     stats.add_argument("--sequences", nargs="+", default=["00"])
     stats.add_argument("--frames", type=int, nargs="+", default=[0])
 
+
+def _add_grid_parser(sub) -> None:
+    """``uppnet-data grid``: the range x hop grid of test splits."""
     from uppnet.data.grid import DEFAULT_YAW_SEED
 
     grid = sub.add_parser("grid", help="the paper's range x hop grid of test splits, queries turned "
@@ -99,19 +133,12 @@ def _parser() -> argparse.ArgumentParser:
     grid.add_argument("--sequences", nargs="+", default=None,
                       help="override the test sequences (default 08 09 10)")
 
-    from uppnet.data.indoor.cli import add_parser as add_indoor_parser
 
-    add_indoor_parser(sub)
-
+def _add_check_parser(sub) -> None:
+    """``uppnet-data check``: every pair's ground truth."""
     check = sub.add_parser("check", help="verify every pair's ground truth (query moved by T lies on its map)")
     check.add_argument("index", type=Path)
     check.add_argument("--max-median", type=float, default=0.2)
-
-    from uppnet.data.reader_commands import add_3dmatch_parser, add_scannet_parser
-
-    add_3dmatch_parser(sub)
-    add_scannet_parser(sub)
-    return parser
 
 
 def _run(args: argparse.Namespace) -> int:
