@@ -260,138 +260,9 @@ def _desk_with_chair(f: RoomFurnisher, chair: str = "office_chair") -> Item | No
 def furnish_room(f: RoomFurnisher, ceiling: float) -> None:
     """Put the furniture of ``f.room``'s kind in it (see the module docstring)."""
     kind, area, rng = f.room.kind, f.room.area, f.rng
-    if kind in ("living", "main"):
-        sofa = f.against_wall("sofa") if kind == "living" or f.maybe(0.8) else None
-        if sofa is not None:
-            table = f.in_front(sofa, "coffee_table", draw_size(rng, "coffee_table", f.style), 0.45)
-            if table is not None and f.maybe(0.7):
-                f.rug(table.center, (table.size[0] + 0.8, table.size[1] + 1.0), table.yaw)
-            if f.maybe(0.5):
-                f.beside(sofa, "floor_lamp", 1 if rng.random() < 0.5 else -1)
-            if f.maybe(0.8):
-                opposite = int((sofa.side + 2) % 4)
-                f.against_wall("tv_unit", sides=[opposite]) or f.against_wall("tv_unit")
-        if kind == "main":
-            _kitchen(f, ceiling)
-            bed = f.against_wall("bed")
-            if bed is not None and f.maybe(0.6):
-                f.beside(bed, "nightstand", 1 if rng.random() < 0.5 else -1)
-            if f.maybe(0.7):
-                f.against_wall("wardrobe")
-        if f.maybe(0.6):
-            f.against_wall("armchair")
-        for _ in range(int(rng.integers(1, 3))):
-            if f.maybe(0.6):
-                f.against_wall("bookcase")
-        if f.maybe(0.5):
-            f.against_wall("sideboard")
-        if area > (18.0 if kind == "living" else 14.0) and f.maybe(0.8):
-            _table_group(f, "dining_table")
-        elif kind == "main" and f.maybe(0.7):
-            _table_group(f, "dining_table")
-        if f.style.name == "loft" and kind == "main" and f.maybe(0.6):
-            f.free_standing("island", draw_size(rng, "island", f.style), (0.0, 0.3), wall_gap=0.9)
-        for _ in range(int(rng.integers(1, 4))):
-            if f.maybe(0.6):
-                f.against_wall("plant")
-    elif kind in ("kitchen", "kitchenette"):
-        _kitchen(f, ceiling)
-        if f.style.name == "loft" and area > 14.0 and f.maybe(0.8):
-            f.free_standing("island", draw_size(rng, "island", f.style), (0.0, 0.3), wall_gap=0.9)
-        if area > 7.0 and f.maybe(0.8):
-            _table_group(f, "dining_table")
-        if f.maybe(0.3):
-            f.against_wall("washing_machine")
-        if f.maybe(0.5):
-            f.against_wall("basket")
-    elif kind == "bedroom":
-        bed = f.against_wall("bed")
-        if bed is not None:
-            for end in (-1, 1):
-                if f.maybe(0.75):
-                    f.beside(bed, "nightstand", end)
-            if f.maybe(0.5):
-                f.rug(bed.to_world([0.0, -bed.size[1] / 2.0 - 0.2])[0], (bed.size[0] + 0.6, 0.8), bed.yaw)
-        if f.maybe(0.9):
-            f.against_wall("wardrobe")
-        if f.maybe(0.4):
-            _desk_with_chair(f, "chair")
-        if f.maybe(0.5):
-            f.against_wall("sideboard")
-        if f.maybe(0.4):
-            f.against_wall("bookcase")
-        if f.maybe(0.4):
-            f.against_wall("armchair")
-        if f.maybe(0.5):
-            f.against_wall("plant")
-    elif kind == "study":
-        _desk_with_chair(f)
-        for _ in range(int(rng.integers(1, 3))):
-            f.against_wall("bookcase")
-        if f.maybe(0.5):
-            f.against_wall("filing_cabinet")
-        if f.maybe(0.4):
-            f.against_wall("armchair")
-        if f.maybe(0.5):
-            f.against_wall("plant")
-    elif kind == "bathroom":
-        if max(f.inner[2] - f.inner[0], f.inner[3] - f.inner[1]) > 1.8 and f.maybe(0.7):
-            f.against_wall("bathtub") or f.against_wall("shower")
-        else:
-            f.against_wall("shower")
-        f.against_wall("toilet")
-        f.against_wall("washbasin")
-        if f.maybe(0.4):
-            f.against_wall("washing_machine")
-        if f.maybe(0.5):
-            f.against_wall("basket")
-    elif kind == "office":
-        for _ in range(int(np.clip(area // 6.0, 1, 4))):
-            _desk_with_chair(f)
-        for _ in range(int(rng.integers(1, 3))):
-            if f.maybe(0.7):
-                f.against_wall("filing_cabinet")
-        if f.maybe(0.7):
-            f.against_wall("bookcase")
-        if f.maybe(0.6):
-            f.against_wall("plant")
-        if f.maybe(0.5):
-            f.on_wall("whiteboard", float(rng.uniform(1.0, 1.8)), (0.9, 2.0), M.LAMINATE)
-    elif kind == "open_office":
-        for _ in range(int(np.clip(area // 14.0, 1, 4))):
-            island = f.free_standing("desk_island", (float(rng.uniform(2.4, 3.2)), 1.6), (0.0, 0.75), wall_gap=0.6)
-            if island is None:
-                break
-            _desk_island(f, island)
-        for _ in range(int(rng.integers(2, 5))):
-            if f.maybe(0.7):
-                f.against_wall("filing_cabinet" if rng.random() < 0.5 else "bookcase")
-        for _ in range(int(rng.integers(1, 4))):
-            if f.maybe(0.6):
-                f.against_wall("plant")
-    elif kind == "meeting":
-        _table_group(f, "meeting_table")
-        if f.maybe(0.8):
-            f.on_wall("whiteboard", float(rng.uniform(1.2, 2.0)), (0.9, 2.0), M.LAMINATE)
-        if f.maybe(0.6):
-            f.against_wall("sideboard")
-        if f.maybe(0.6):
-            f.against_wall("plant")
-    elif kind == "corridor":
-        for _ in range(int(rng.integers(0, 3))):
-            if f.maybe(0.5):
-                f.against_wall("plant")
-        if f.maybe(0.4):
-            f.against_wall("filing_cabinet", size=(0.8, 0.4))
-    elif kind == "hall":
-        if f.maybe(0.8):
-            f.against_wall("shoe_cabinet")
-        if f.maybe(0.6):
-            f.against_wall("coat_rack")
-        if f.maybe(0.4):
-            f.against_wall("wardrobe")
-        if f.maybe(0.5):
-            f.on_wall("mirror", 0.5, (1.0, 1.8), M.MIRROR)
+    furnish_kind = ROOM_FURNISHERS.get(kind)
+    if furnish_kind is not None:
+        furnish_kind(f, ceiling)
     for _ in range(int(rng.integers(0, 3))):
         if kind not in ("bathroom", "corridor") and f.maybe(0.6):
             width = float(rng.uniform(0.3, 1.0))
@@ -401,6 +272,192 @@ def furnish_room(f: RoomFurnisher, ceiling: float) -> None:
     for _ in range(rng.poisson(max(0.0, area * f.style.clutter * 0.04))):
         f.against_wall("floor_box" if rng.random() < 0.6 else "basket", attempts=8)
     _strew_small_objects(f)
+
+
+def _furnish_living(f: RoomFurnisher, ceiling: float) -> None:
+    """A living room, or a studio's main room (its kitchen and bed too)."""
+    kind, area, rng = f.room.kind, f.room.area, f.rng
+    sofa = f.against_wall("sofa") if kind == "living" or f.maybe(0.8) else None
+    if sofa is not None:
+        table = f.in_front(sofa, "coffee_table", draw_size(rng, "coffee_table", f.style), 0.45)
+        if table is not None and f.maybe(0.7):
+            f.rug(table.center, (table.size[0] + 0.8, table.size[1] + 1.0), table.yaw)
+        if f.maybe(0.5):
+            f.beside(sofa, "floor_lamp", 1 if rng.random() < 0.5 else -1)
+        if f.maybe(0.8):
+            opposite = int((sofa.side + 2) % 4)
+            f.against_wall("tv_unit", sides=[opposite]) or f.against_wall("tv_unit")
+    if kind == "main":
+        _kitchen(f, ceiling)
+        bed = f.against_wall("bed")
+        if bed is not None and f.maybe(0.6):
+            f.beside(bed, "nightstand", 1 if rng.random() < 0.5 else -1)
+        if f.maybe(0.7):
+            f.against_wall("wardrobe")
+    if f.maybe(0.6):
+        f.against_wall("armchair")
+    for _ in range(int(rng.integers(1, 3))):
+        if f.maybe(0.6):
+            f.against_wall("bookcase")
+    if f.maybe(0.5):
+        f.against_wall("sideboard")
+    if area > (18.0 if kind == "living" else 14.0) and f.maybe(0.8):
+        _table_group(f, "dining_table")
+    elif kind == "main" and f.maybe(0.7):
+        _table_group(f, "dining_table")
+    if f.style.name == "loft" and kind == "main" and f.maybe(0.6):
+        f.free_standing("island", draw_size(rng, "island", f.style), (0.0, 0.3), wall_gap=0.9)
+    for _ in range(int(rng.integers(1, 4))):
+        if f.maybe(0.6):
+            f.against_wall("plant")
+
+
+def _furnish_kitchen(f: RoomFurnisher, ceiling: float) -> None:
+    """A kitchen or kitchenette: the kitchen run, an island, a dining table."""
+    area, rng = f.room.area, f.rng
+    _kitchen(f, ceiling)
+    if f.style.name == "loft" and area > 14.0 and f.maybe(0.8):
+        f.free_standing("island", draw_size(rng, "island", f.style), (0.0, 0.3), wall_gap=0.9)
+    if area > 7.0 and f.maybe(0.8):
+        _table_group(f, "dining_table")
+    if f.maybe(0.3):
+        f.against_wall("washing_machine")
+    if f.maybe(0.5):
+        f.against_wall("basket")
+
+
+def _furnish_bedroom(f: RoomFurnisher, ceiling: float) -> None:
+    """A bedroom: the bed with nightstands, a wardrobe, maybe a desk."""
+    bed = f.against_wall("bed")
+    if bed is not None:
+        for end in (-1, 1):
+            if f.maybe(0.75):
+                f.beside(bed, "nightstand", end)
+        if f.maybe(0.5):
+            f.rug(bed.to_world([0.0, -bed.size[1] / 2.0 - 0.2])[0], (bed.size[0] + 0.6, 0.8), bed.yaw)
+    if f.maybe(0.9):
+        f.against_wall("wardrobe")
+    if f.maybe(0.4):
+        _desk_with_chair(f, "chair")
+    if f.maybe(0.5):
+        f.against_wall("sideboard")
+    if f.maybe(0.4):
+        f.against_wall("bookcase")
+    if f.maybe(0.4):
+        f.against_wall("armchair")
+    if f.maybe(0.5):
+        f.against_wall("plant")
+
+
+def _furnish_study(f: RoomFurnisher, ceiling: float) -> None:
+    """A study: a desk with its chair, bookcases."""
+    rng = f.rng
+    _desk_with_chair(f)
+    for _ in range(int(rng.integers(1, 3))):
+        f.against_wall("bookcase")
+    if f.maybe(0.5):
+        f.against_wall("filing_cabinet")
+    if f.maybe(0.4):
+        f.against_wall("armchair")
+    if f.maybe(0.5):
+        f.against_wall("plant")
+
+
+def _furnish_bathroom(f: RoomFurnisher, ceiling: float) -> None:
+    """A bathroom: a bathtub or shower, the toilet, the washbasin."""
+    if max(f.inner[2] - f.inner[0], f.inner[3] - f.inner[1]) > 1.8 and f.maybe(0.7):
+        f.against_wall("bathtub") or f.against_wall("shower")
+    else:
+        f.against_wall("shower")
+    f.against_wall("toilet")
+    f.against_wall("washbasin")
+    if f.maybe(0.4):
+        f.against_wall("washing_machine")
+    if f.maybe(0.5):
+        f.against_wall("basket")
+
+
+def _furnish_office(f: RoomFurnisher, ceiling: float) -> None:
+    """An office: a desk per 6 m^2 (1 to 4), cabinets, a whiteboard."""
+    area, rng = f.room.area, f.rng
+    for _ in range(int(np.clip(area // 6.0, 1, 4))):
+        _desk_with_chair(f)
+    for _ in range(int(rng.integers(1, 3))):
+        if f.maybe(0.7):
+            f.against_wall("filing_cabinet")
+    if f.maybe(0.7):
+        f.against_wall("bookcase")
+    if f.maybe(0.6):
+        f.against_wall("plant")
+    if f.maybe(0.5):
+        f.on_wall("whiteboard", float(rng.uniform(1.0, 1.8)), (0.9, 2.0), M.LAMINATE)
+
+
+def _furnish_open_office(f: RoomFurnisher, ceiling: float) -> None:
+    """An open office: desk islands, cabinets and bookcases, plants."""
+    area, rng = f.room.area, f.rng
+    for _ in range(int(np.clip(area // 14.0, 1, 4))):
+        island = f.free_standing("desk_island", (float(rng.uniform(2.4, 3.2)), 1.6), (0.0, 0.75), wall_gap=0.6)
+        if island is None:
+            break
+        _desk_island(f, island)
+    for _ in range(int(rng.integers(2, 5))):
+        if f.maybe(0.7):
+            f.against_wall("filing_cabinet" if rng.random() < 0.5 else "bookcase")
+    for _ in range(int(rng.integers(1, 4))):
+        if f.maybe(0.6):
+            f.against_wall("plant")
+
+
+def _furnish_meeting(f: RoomFurnisher, ceiling: float) -> None:
+    """A meeting room: the table with chairs, a whiteboard."""
+    rng = f.rng
+    _table_group(f, "meeting_table")
+    if f.maybe(0.8):
+        f.on_wall("whiteboard", float(rng.uniform(1.2, 2.0)), (0.9, 2.0), M.LAMINATE)
+    if f.maybe(0.6):
+        f.against_wall("sideboard")
+    if f.maybe(0.6):
+        f.against_wall("plant")
+
+
+def _furnish_corridor(f: RoomFurnisher, ceiling: float) -> None:
+    """A corridor: plants, a filing cabinet."""
+    rng = f.rng
+    for _ in range(int(rng.integers(0, 3))):
+        if f.maybe(0.5):
+            f.against_wall("plant")
+    if f.maybe(0.4):
+        f.against_wall("filing_cabinet", size=(0.8, 0.4))
+
+
+def _furnish_hall(f: RoomFurnisher, ceiling: float) -> None:
+    """A hall: a shoe cabinet, a coat rack, a mirror."""
+    if f.maybe(0.8):
+        f.against_wall("shoe_cabinet")
+    if f.maybe(0.6):
+        f.against_wall("coat_rack")
+    if f.maybe(0.4):
+        f.against_wall("wardrobe")
+    if f.maybe(0.5):
+        f.on_wall("mirror", 0.5, (1.0, 1.8), M.MIRROR)
+
+
+# room kind -> what furnishes it (before the pictures, boxes and small objects of furnish_room)
+ROOM_FURNISHERS = {
+    "living": _furnish_living,
+    "main": _furnish_living,
+    "kitchen": _furnish_kitchen,
+    "kitchenette": _furnish_kitchen,
+    "bedroom": _furnish_bedroom,
+    "study": _furnish_study,
+    "bathroom": _furnish_bathroom,
+    "office": _furnish_office,
+    "open_office": _furnish_open_office,
+    "meeting": _furnish_meeting,
+    "corridor": _furnish_corridor,
+    "hall": _furnish_hall,
+}
 
 
 def _desk_island(f: RoomFurnisher, island: Item) -> None:
