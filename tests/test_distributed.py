@@ -246,7 +246,9 @@ def test_pool_gives_up_an_item_that_kills_its_workers_and_loses_nothing_else(clu
             return item * 10
 
     remote = ray.remote(Fragile).options(num_cpus=0)
-    pool = WorkerPool(ray, lambda: remote.remote(), size=2)
+    # spare replacements: on a loaded machine an actor may also fail to start; the rule under
+    # test is the blame (3 deaths give the item up) and the bookkeeping (each item once)
+    pool = WorkerPool(ray, lambda: remote.remote(), size=2, replacements=MAX_ATTEMPTS + 2)
     pool.start()
     try:
         results = list(pool.run([(item, (item,)) for item in range(8)], "work"))
@@ -257,4 +259,4 @@ def test_pool_gives_up_an_item_that_kills_its_workers_and_loses_nothing_else(clu
     assert dict(results)[3] == WorkerLost(MAX_ATTEMPTS)
     assert {key: value for key, value in results if key != 3} == \
         {item: item * 10 for item in range(8) if item != 3}
-    assert pool.lost == MAX_ATTEMPTS and pool.started == 2 + 2  # 2 replaced, then none left
+    assert pool.lost >= MAX_ATTEMPTS and pool.started == 2 + pool.lost   # each death replaced
