@@ -21,6 +21,7 @@ reader never sees a half-written checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 import re
@@ -175,22 +176,47 @@ def load_model_from_checkpoint(path: str | Path):
     return model, config, payload
 
 
+# Buffers of the KPConv layers that hold lengths (kernel point positions scale with each level's
+# radius, hence with the voxel); a warm start at another voxel keeps the new model's own.
+_LENGTH_BUFFERS = ("kernel_points", "kernel_sq_norms")
+
+
+def warm_start_compatible(source: ModelConfig, target: ModelConfig) -> bool:
+    """Whether weights trained under ``source`` can initialise a model of ``target``: the same
+    network and the same pyramid in units of the voxel (every geometry field but ``voxel``
+    equal). The matching and pose sections shape no weight and may differ (thresholds in
+    metres that scale with the voxel)."""
+    geometry = dataclasses.replace(source.geometry, voxel=target.geometry.voxel)
+    return source.network == target.network and geometry == target.geometry
+
+
 def load_initial_weights(model: UPPNet, path: str | Path, config: ModelConfig) -> dict:
     """Warm start: copy the weights of a checkpoint or released weights-only file into ``model``.
 
-    The file's model config must equal ``config`` (the run's [model]); only the weights are
-    taken (no optimiser state, step or RNG state). Returns the payload read.
+    The file's model config must equal ``config`` (the run's [model]), or differ only where no
+    weight depends on it (``warm_start_compatible``: the voxel, the matching and pose values).
+    At another voxel the KPConv kernel point buffers (lengths, a radius times a fixed unit
+    disposition) stay those of ``model``; every learned weight is copied, so the network sees
+    clouds in the same units of voxels as it was trained on. Only the weights are taken (no
+    optimiser state, step or RNG state). Returns the payload read.
 
     Raises:
-        UppnetError: the file is missing or not a checkpoint, its model config differs, or its
-            weights do not fit the model.
+        UppnetError: the file is missing or not a checkpoint, its model config differs in the
+            network or the pyramid, or its weights do not fit the model.
     """
     payload = load_checkpoint(path)
-    if checkpoint_model_config(payload, path) != config:
+    source = checkpoint_model_config(payload, path)
+    if source != config and not warm_start_compatible(source, config):
         raise UppnetError("--init-weights: its model config differs from the [model] of the "
                           "training config", path)
+    state = dict(payload["model"])
+    if source.geometry.voxel != config.geometry.voxel:
+        own = model.state_dict()
+        for name in state:
+            if name.rsplit(".", 1)[-1] in _LENGTH_BUFFERS and name in own:
+                state[name] = own[name]
     try:
-        model.load_state_dict(payload["model"])
+        model.load_state_dict(state)
     except RuntimeError as exc:
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise UppnetError(f"--init-weights: weights do not fit the model ({first_line})", path) from None

@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# A small indoor data set for the first indoor model (issue 29): three styles for training and
+# validation (modern, classic, compact), the held-out style loft for test only.
+#
+#   nice -n 15 bash scripts/make_indoor_data.sh > data/make_indoor.log 2>&1 &
+#
+# Everything goes under ${DATA:-data}:
+#   indoor/scenes/STYLE_LAYOUT_NNN/        ScanNet-layout scenes (depth, pose, intrinsic, mesh.ply)
+#   indoor/splits.json                     train / val by scene (12 : 2), every loft scene test
+#   indoor-scannet/<split>/pairs.jsonl     ScanNet-style pairs: one depth frame vs the scene's fused map
+#   indoor-scannet/<split>-negatives/      a frame of one scene vs the map of another (val, test;
+#                                          only for a split of two scenes or more)
+#   indoor-3dmatch/test/{3dmatch,3dlomatch}/pairs.jsonl   fragment pairs of the held-out style
+#
+# One process at a time (the machine has 2 shared cores). Scenes are resumable (a scene already
+# written with the same settings is kept); re-running from scratch: rm -rf data/indoor*.
+# Knobs: SCENES (per training style), TEST_SCENES (loft), FRAMES (per scene), QUERY_EVERY_TRAIN, FRAGMENTS=0 to skip fragments.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+DATA=${DATA:-data}
+ROOT=$DATA/indoor
+PAIRS=$DATA/indoor-scannet
+FRAGS=$DATA/indoor-3dmatch
+SCENES=${SCENES:-4}
+TEST_SCENES=${TEST_SCENES:-3}
+FRAMES=${FRAMES:-120}
+QUERY_EVERY_TRAIN=${QUERY_EVERY_TRAIN:-10}
+QUERY_EVERY_EVAL=${QUERY_EVERY_EVAL:-20}
+FRAGMENTS=${FRAGMENTS:-1}
+BIN=${BIN:-.venv/bin}
+mkdir -p "$ROOT"
+
+stamp() { echo "[$(date -u +%H:%M:%S)] $*"; }
+start=$(date +%s)
+stamp "start: $ROOT, $SCENES scenes per training style, $TEST_SCENES loft, $FRAMES frames per scene"
+
+# the held-out style last, so that training data is complete first
+for style in modern classic compact loft; do
+    count=$SCENES
+    [ "$style" = loft ] && count=$TEST_SCENES
+    t=$(date +%s)
+    "$BIN/uppnet-data" indoor scenes --out "$ROOT" --style "$style" --scenes "$count" --frames "$FRAMES" --seed 0
+    stamp "scenes $style ($count): $(( $(date +%s) - t )) s"
+done
+
+"$BIN/uppnet-data" indoor split --root "$ROOT" --holdout-style loft
+cat "$ROOT/splits.json"; echo
+
+# pairs SPLIT QUERY_EVERY: ScanNet-style pairs of a split (kept when already written), with
+# NEGATIVES negatives (a frame of another scene) when the split has at least two scenes
+pairs() {
+    local split=$1 every=$2 negatives=$3 extra=()
+    if [ -s "$PAIRS/$split/pairs.jsonl" ]; then
+        stamp "scannet-pairs $split: kept"
+        return
+    fi
+    local scenes
+    scenes=$("$BIN/python" -c "import json, sys; print(len(json.load(open(sys.argv[1]))[sys.argv[2]]))" "$ROOT/splits.json" "$split")
+    if [ "$negatives" -gt 0 ] && [ "$scenes" -ge 2 ]; then extra=(--negatives "$negatives"); fi
+    local t
+    t=$(date +%s)
+    "$BIN/uppnet-data" indoor scannet-pairs --root "$ROOT" --out "$PAIRS" --split "$split" --query-every "$every" "${extra[@]}"
+    stamp "scannet-pairs $split ($scenes scenes): $(( $(date +%s) - t )) s"
+}
+pairs train "$QUERY_EVERY_TRAIN" 0
+pairs val "$QUERY_EVERY_EVAL" 20
+pairs test "$QUERY_EVERY_EVAL" 20
+
+for index in train val test val-negatives test-negatives; do
+    [ -s "$PAIRS/$index/pairs.jsonl" ] || continue
+    # the summary and the first failures only; a failing pair does not stop the script
+    ("$BIN/uppnet-data" check "$PAIRS/$index/pairs.jsonl" 2>/dev/null || true) | head -n 6
+done
+
+if [ "$FRAGMENTS" != 0 ]; then
+    t=$(date +%s)
+    "$BIN/uppnet-data" indoor fragments --root "$ROOT" --out "$FRAGS" --split test --frames-per-fragment 25
+    stamp "fragments test: $(( $(date +%s) - t )) s"
+fi
+
+"$BIN/python" - "$PAIRS" "$FRAGS" <<'EOF'
+import collections, sys
+from pathlib import Path
+from uppnet.data.pairs import load_pairs
+for root, names in ((sys.argv[1], ("train", "val", "test", "val-negatives", "test-negatives")),
+                    (sys.argv[2], ("test/3dmatch", "test/3dlomatch"))):
+    for name in names:
+        path = Path(root) / name / "pairs.jsonl"
+        if not path.exists():
+            continue
+        records = load_pairs(path)
+        kinds = collections.Counter(r.extra.get("kind", "positive") for r in records)
+        print(f"{path}: {len(records)} pairs {dict(kinds)}, scenes {len({r.sequence for r in records})}")
+EOF
+du -sh "$ROOT" "$PAIRS" "$FRAGS" 2>/dev/null || true
+stamp "all done after $(( $(date +%s) - start )) s"
