@@ -1,0 +1,111 @@
+"""Register indoor pairs with a checkpoint (torch reference pipeline, as `uppnet-train evaluate`)
+and score them with the indoor protocol (uppnet_runtime.metrics_indoor): RMSE of the ground-truth
+correspondences under the estimate (registered when < 0.2 m) and IR at 0.1 m, beside RE / TE.
+
+    python scripts/eval_indoor_pairs.py --checkpoint runs/indoor-wip/checkpoint-XXXXXXXX.pt \
+        --index data/indoor-scannet/val/pairs.jsonl --limit 8 --json results/indoor/wip-val8.json
+    python scripts/eval_indoor_pairs.py --outdoor-at-config configs/train_indoor.toml ...
+
+--outdoor-at-config: instead of a checkpoint, the training config's init_weights (the shipped
+outdoor weights) at its [model] (the indoor voxel): the indoor model's step 0, its counterpart.
+Pairs are taken evenly spread over the index's positives (always the same ones for a limit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from uppnet.checkpoint import load_initial_weights, load_model_from_checkpoint
+from uppnet.data.pairs import load_pairs
+from uppnet.evaluate import register_with_proposal
+from uppnet.model import UPPNet
+from uppnet.train import spread_selection
+from uppnet.train_config import load_train_config
+from uppnet_runtime.metrics import rotation_error_deg, translation_error
+from uppnet_runtime.metrics_indoor import (INDOOR_INLIER_THRESHOLD, evaluate_indoor_pair,
+                                           ground_truth_correspondences)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="checkpoint or released weights (.pt)")
+    source.add_argument("--outdoor-at-config", help="training TOML: its init_weights at its [model]")
+    parser.add_argument("--index", required=True)
+    parser.add_argument("--limit", type=int, default=0, help="this many pairs spread over the index (0: all)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    parser.add_argument("--json", help="write the summary and every pair here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    if args.checkpoint:
+        model, config, _ = load_model_from_checkpoint(args.checkpoint)
+        label = args.checkpoint
+    else:
+        train_config = load_train_config(args.outdoor_at_config)
+        config = train_config.model
+        model = UPPNet(config)
+        load_initial_weights(model, train_config.init_weights, config)
+        model.eval()
+        label = f"{train_config.init_weights} at voxel {config.geometry.voxel}"
+
+    records = load_pairs(args.index, include_negatives=False)
+    if args.limit:
+        records = spread_selection(records, args.limit)
+    rows = []
+    for record in records:
+        map_points, query_points = record.load_map(), record.load_query()
+        T_gt = np.asarray(record.T, dtype=np.float64)
+        started = time.perf_counter()
+        with torch.no_grad():
+            pair, sides = register_with_proposal(model, map_points, query_points, config, seed=args.seed)
+        seconds = time.perf_counter() - started
+        result = pair.result(sides["timings"])
+        gt_points = ground_truth_correspondences(map_points, query_points, T_gt, radius=INDOOR_INLIER_THRESHOLD / 2)
+        src, dst = result.correspondences
+        metrics = evaluate_indoor_pair(result.transformation, T_gt, gt_points=gt_points if len(gt_points) else query_points,
+                                       src_corr=np.asarray(src), dst_corr=np.asarray(dst))
+        row = dict(sequence=record.sequence, query_frame=record.query_frame, overlap=record.overlap,
+                   registered=bool(metrics.registered), pipeline_registered=bool(result.registered),
+                   rmse=float(metrics.rmse), inlier_ratio=float(metrics.inlier_ratio or 0.0),
+                   correspondences=int(np.asarray(src).shape[0]),
+                   rotation_error_deg=float(rotation_error_deg(result.transformation, T_gt)),
+                   translation_error=float(translation_error(result.transformation, T_gt)),
+                   num_submaps=int(pair.submaps.num_submaps), seconds=seconds, reason=str(result.reason))
+        rows.append(row)
+        print(f"{record.sequence} {record.query_frame:6d}  RMSE {row['rmse']:8.3f} m  IR {row['inlier_ratio']:.3f}  "
+              f"RE {row['rotation_error_deg']:7.2f} deg  TE {row['translation_error']:6.3f} m  "
+              f"{'ok' if row['registered'] else '--'}  pipeline {'accepted' if row['pipeline_registered'] else 'refused'}  "
+              f"{row['num_submaps']} submaps  {seconds:.1f} s", flush=True)
+
+    summary = dict(model=label, index=str(args.index), pairs=len(rows),
+                   RR=float(np.mean([r["registered"] for r in rows])),
+                   IR=float(np.mean([r["inlier_ratio"] for r in rows])),
+                   FMR=float(np.mean([r["inlier_ratio"] > 0.05 for r in rows])),
+                   accepted=float(np.mean([r["pipeline_registered"] for r in rows])),
+                   accepted_and_right=float(np.mean([r["pipeline_registered"] and r["registered"] for r in rows])),
+                   median_rotation_error_deg=float(np.median([r["rotation_error_deg"] for r in rows])),
+                   median_seconds=float(np.median([r["seconds"] for r in rows])),
+                   protocol=f"RMSE < 0.2 m (ground-truth correspondences within {INDOOR_INLIER_THRESHOLD / 2} m), "
+                            f"IR at {INDOOR_INLIER_THRESHOLD} m, torch reference pipeline, no ICP")
+    print(f"{label}: {len(rows)} pairs  RR {100 * summary['RR']:.1f}%  IR {100 * summary['IR']:.1f}%  "
+          f"FMR {100 * summary['FMR']:.1f}%  accepted {100 * summary['accepted']:.1f}%  "
+          f"median RE {summary['median_rotation_error_deg']:.1f} deg")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(dict(summary=summary, pairs=rows), indent=1,
+                                              default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else v) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
