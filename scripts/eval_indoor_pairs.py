@@ -56,7 +56,12 @@ def main(argv: list[str] | None = None) -> int:
         model = UPPNet(config)
         load_initial_weights(model, train_config.init_weights, config)
         model.eval()
-        label = f"{train_config.init_weights} at voxel {config.geometry.voxel}"
+        weights = Path(train_config.init_weights)
+        try:
+            weights = weights.relative_to(Path.cwd())
+        except ValueError:
+            pass
+        label = f"{weights.as_posix()} at voxel {config.geometry.voxel}"
 
     records = load_pairs(args.index, include_negatives=False)
     if args.limit:
