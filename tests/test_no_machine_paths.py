@@ -61,3 +61,23 @@ def test_helper_reports_file_and_line(tmp_path):
 def test_no_tracked_file_holds_a_machine_path():
     hits = machine_path_hits(_tracked_files())
     assert hits == {}, f"absolute machine paths (file: first lines) {hits}"
+
+
+def test_no_tracked_file_holds_a_merge_conflict_marker():
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    files = subprocess.run(["git", "ls-files"], cwd=repo, capture_output=True, text=True,
+                           check=True).stdout.split()
+    marked = []
+    for name in files:
+        path = repo / name
+        if not path.is_file() or path.suffix in (".pt", ".onnx", ".npy", ".png", ".bin", ".ply"):
+            continue
+        try:
+            lines = path.read_text().splitlines()
+        except (UnicodeDecodeError, OSError):
+            continue
+        if any(line.startswith(("<<<<<<< ", ">>>>>>> ")) for line in lines):
+            marked.append(name)
+    assert not marked, f"merge conflict markers in {marked}"
