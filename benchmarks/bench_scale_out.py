@@ -53,6 +53,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from uppnet_runtime.io import portable_path  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 PROJECTED_MACHINES = (1, 2, 4, 8, 16, 32, 64)
 SCANS_PER_DAY = 100_000        # the issue's fleet
@@ -349,8 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_after": list(load_after),
         "settings": {"blocks": options.blocks, "queries": len(scans),
                      "area_km2": city["map_area_km2"], "map_points": city["map_points"],
-                     "index": str(index.relative_to(REPO)) if index.is_relative_to(REPO)
-                     else str(index), "threads_per_worker": 1, "projection_cores": options.cores},
+                     "index": portable_path(index), "threads_per_worker": 1, "projection_cores": options.cores},
         "summary": summary, "dispatch": dispatch, "index_build": indexes,
         # on paper: N machines of --cores 1-thread workers, each scan costing what it cost one
         # worker here; at the 2 workers' efficiency measured here, and with a core per worker
