@@ -2,7 +2,7 @@
 and score them with the indoor protocol (uppnet_runtime.metrics_indoor): RMSE of the ground-truth
 correspondences under the estimate (registered when < 0.2 m) and IR at 0.1 m, beside RE / TE.
 
-    python scripts/eval_indoor_pairs.py --checkpoint runs/indoor-wip/checkpoint-XXXXXXXX.pt \
+    python scripts/eval_indoor_pairs.py --checkpoint runs/indoor-wip/checkpoint-00000399.pt \
         --index data/indoor-scannet/val/pairs.jsonl --limit 8 --json results/indoor/wip-val8.json
     python scripts/eval_indoor_pairs.py --outdoor-at-config configs/train_indoor.toml ...
 

@@ -1,7 +1,7 @@
 """``uppnet-data 3dmatch`` and ``uppnet-data scannet``: pair indexes of the real indoor datasets.
 
     uppnet-data 3dmatch ROOT --out DIR [--benchmark 3DMatch|3DLoMatch] [--gt-root GT] [--scenes S ...]
-    uppnet-data scannet ROOT --out DIR [--scenes sceneXXXX_XX ...] [--frame-step 50] [--frames-root F]
+    uppnet-data scannet ROOT --out DIR [--scenes SCENE ...] [--frame-step 50] [--frames-root F]
                         [--min-depth 0.3] [--max-depth 5] [--query-voxel 0] [--map vertices|faces]
 
 Each adds its subparser to ``uppnet-data`` (``add_3dmatch_parser`` / ``add_scannet_parser``) with
@@ -56,7 +56,7 @@ def add_scannet_parser(sub) -> argparse.ArgumentParser:
     defaults = ScanNetSettings()
     parser = sub.add_parser("scannet", help="frame-vs-scene pairs of ScanNet scenes (the _vh_clean_2.ply mesh as "
                                             "the map, one exported depth frame as the query)")
-    parser.add_argument("root", type=Path, help="a folder of sceneXXXX_XX folders (or one scene folder)")
+    parser.add_argument("root", type=Path, help="a folder of scene folders such as scene0000_00 (or one scene folder)")
     parser.add_argument("--out", type=Path, required=True,
                         help="folder for pairs.jsonl, build.json, skipped.json and queries/<scene>/<frame>.npy")
     parser.add_argument("--scenes", nargs="+", default=None, help="only these scenes (default: all found)")

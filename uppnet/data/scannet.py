@@ -4,16 +4,16 @@ unbalanced frame-vs-scene pairs (the paper's ScanNet task: one RGB-D frame again
 Layout read (a scene as downloaded, its ``.sens`` exported with ScanNet's ``SensReader/python``
 ``reader.py --export_depth_images --export_poses --export_intrinsics``)::
 
-    ROOT/sceneXXXX_XX/sceneXXXX_XX_vh_clean_2.ply   the scene's reconstructed mesh (world frame)
+    ROOT/SCENE/SCENE_vh_clean_2.ply   the scene's reconstructed mesh (world frame)
     FRAMES/depth/<n>.png                            16-bit depth, millimetres (depth shift 1000),
                                                     0 = no measurement
     FRAMES/pose/<n>.txt                             4x4 camera-to-world pose, row-major; ScanNet
                                                     writes -inf entries where tracking was lost
     FRAMES/intrinsic/intrinsic_depth.txt            4x4 (or 3x3) depth camera matrix: fx, fy, cx, cy
 
-where FRAMES is the first of ``ROOT/sceneXXXX_XX`` itself, ``ROOT/sceneXXXX_XX/exported``,
-``ROOT/sceneXXXX_XX/frames`` or ``FRAMES_ROOT/sceneXXXX_XX`` (``--frames-root``) that holds the
-three folders. ``<n>`` is the frame number (``reader.py`` writes ``0.png, 1.png, ...``; zero-padded
+where FRAMES is the first of ``ROOT/SCENE`` itself, ``ROOT/SCENE/exported``,
+``ROOT/SCENE/frames`` or ``FRAMES_ROOT/SCENE`` (``--frames-root``) that holds the
+three folders. ``SCENE`` is a scene's name, e.g. ``scene0000_00``. ``<n>`` is the frame number (``reader.py`` writes ``0.png, 1.png, ...``; zero-padded
 names are read too).
 
 Conventions (from ``SensReader/python/SensorData.py``): the pose of frame n takes points of the
