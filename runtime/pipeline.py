@@ -222,9 +222,10 @@ class Registrar:
 
     def build_index(self, map_file: str | Path, index_path: str | Path,
                     config: IndexConfig = IndexConfig(), scale: float = 1.0, level: bool = True,
-                    progress: bool = False) -> MapIndex:
+                    progress: bool = False, tile_runner=None) -> MapIndex:
         """Build the map index (uppnet_runtime.map_index) of a map file at ``index_path``,
-        recording the file's sha256.
+        recording the file's sha256 (``tile_runner``: who runs the backbone on the tiles,
+        ``uppnet_runtime.index_build.build_index``; None: this process).
 
         Raises:
             UppnetError: ``index_path`` exists and is not an index (it is never overwritten).
@@ -236,7 +237,7 @@ class Registrar:
         source_sha256 = sha256_file(map_file)
         map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
         return build_index(self, map_points, index_path, config, source_sha256=source_sha256,
-                           scale=scale, level=level, progress=progress)
+                           scale=scale, level=level, progress=progress, tile_runner=tile_runner)
 
     def open_index(self, map_file: str | Path | None, index_path: str | Path,
                    scale: float = 1.0, level: bool = True) -> MapIndex:

@@ -225,7 +225,7 @@ class DistributedBatch:
 
     def run(self) -> int:
         args = self.args
-        ray = require_ray()
+        require_ray()                       # one line when Ray is not installed
         if args.index is None and args.map_cache is None:
             raise UppnetError("--ray needs --index IDX or --map-cache FILE (the map prepared "
                               "once, on a path every worker can read)")

@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.ray_pool import WorkerLost, WorkerPool, connect, worker_count
@@ -82,21 +81,11 @@ def build_index_on_ray(registrar, map_file: Path, index_path: Path, config, scal
     """``Registrar.build_index`` with the backbone tiles on a Ray cluster (module docstring);
     returns the MapIndex. ``model_dir``: the model the workers load (None: their shipped one;
     either way it must be the driver's)."""
-    from uppnet_runtime.index_build import build_index
-    from uppnet_runtime.io import read_point_cloud
-    from uppnet_runtime.manifest import sha256_file
-    from uppnet_runtime.map_index import check_writable
-
     stats = {} if stats is None else stats
-    map_file, index_path = Path(map_file), Path(index_path)
-    check_writable(index_path)
-    source_sha256 = sha256_file(map_file)
-    map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
     model_dir = None if model_dir is None else Path(model_dir).absolute()
     cpus = None if workers is None else workers * threads
     with connect(address, cpus) as ray:
-        return build_index(registrar, map_points, index_path, config,
-                           source_sha256=source_sha256, scale=scale, level=level,
-                           progress=progress,
-                           tile_runner=ray_tiles(ray, registrar, model_dir, workers, threads,
-                                                 stats))
+        return registrar.build_index(map_file, index_path, config, scale=scale, level=level,
+                                     progress=progress,
+                                     tile_runner=ray_tiles(ray, registrar, model_dir, workers,
+                                                           threads, stats))

@@ -12,6 +12,14 @@ import argparse
 from pathlib import Path
 
 
+def _add_scene_selection(parser: argparse.ArgumentParser) -> None:
+    """--root, --out and the scenes a pair builder reads (a split's, or named ones)."""
+    parser.add_argument("--root", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--split", default="all", help="train, val, test (from ROOT/splits.json) or all")
+    parser.add_argument("--scenes", nargs="+", default=None, help="these scenes instead of a split's")
+
+
 def add_parser(sub) -> None:
     from uppnet.data.indoor.camera import DepthCamera
     from uppnet.data.indoor.fragments import FragmentCriteria
@@ -45,10 +53,7 @@ def add_parser(sub) -> None:
 
     s = ScanNetCriteria()
     pairs = commands.add_parser("scannet-pairs", help="one depth frame against its scene's fused reconstruction")
-    pairs.add_argument("--root", type=Path, required=True)
-    pairs.add_argument("--out", type=Path, required=True)
-    pairs.add_argument("--split", default="all", help="train, val, test (from ROOT/splits.json) or all")
-    pairs.add_argument("--scenes", nargs="+", default=None, help="these scenes instead of a split's")
+    _add_scene_selection(pairs)
     pairs.add_argument("--map-voxel", type=float, default=s.map_voxel)
     pairs.add_argument("--map-max-depth", type=float, default=s.map_max_depth)
     pairs.add_argument("--query-every", type=int, default=s.query_every)
@@ -60,10 +65,7 @@ def add_parser(sub) -> None:
 
     f = FragmentCriteria()
     frag = commands.add_parser("fragments", help="3DMatch-style fragments, pairs by overlap (3dmatch / 3dlomatch)")
-    frag.add_argument("--root", type=Path, required=True)
-    frag.add_argument("--out", type=Path, required=True)
-    frag.add_argument("--split", default="all", help="train, val, test (from ROOT/splits.json) or all")
-    frag.add_argument("--scenes", nargs="+", default=None, help="these scenes instead of a split's")
+    _add_scene_selection(frag)
     frag.add_argument("--frames-per-fragment", type=int, default=f.frames_per_fragment)
     frag.add_argument("--voxel", type=float, default=f.voxel, help="fragment resolution (m)")
     frag.add_argument("--max-depth", type=float, default=f.max_depth)
