@@ -152,22 +152,20 @@ def infer_args(map_file: Path, index: Path, scans: list, out: Path, model: Path,
 def single_process(args) -> dict:
     """The single-process batch, scan by scan: seconds per scan (reading included)."""
     from uppnet_runtime import cli
-    from uppnet_runtime.batch import open_map_side, pose_line, register_scan
+    from uppnet_runtime.batch import MapSides, caller_transform, pose_line, register_scan
     from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.pipeline import Registrar
-    from uppnet_runtime.se3 import scale_transform
 
     registrar = Registrar(args.model, cli.runtime_config(args), threads=1)
-    map_side = open_map_side(registrar, args, 1.0, scans=len(args.scans))
+    map_sides = MapSides(registrar, args, scans=len(args.scans))
     seconds, lines = [], []
     for scan_path in args.scans:
         started = time.perf_counter()
         scan = read_point_cloud(scan_path, dtype=np.float64)
-        outcome = register_scan(registrar, map_side, scan, args, 1.0)
+        outcome = register_scan(registrar, map_sides, scan, args)
         seconds.append(time.perf_counter() - started)
         result = outcome.result
-        lines.append(pose_line(scale_transform(result.transformation, 1.0)
-                               if result.registered else None))
+        lines.append(pose_line(caller_transform(outcome) if result.registered else None))
     return {"seconds": seconds, "poses": lines,
             "registered": sum(line.split()[0] != "nan" for line in lines)}
 

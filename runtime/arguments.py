@@ -67,6 +67,19 @@ def unit_interval(text: str) -> float:
     return value
 
 
+def scale_factors(text: str) -> tuple[float, ...]:
+    """Positive numbers f1,f2,... in ascending order (the scale ladder's factors)."""
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(np.isfinite(v) and v > 0 for v in values) or \
+            list(values) != sorted(set(values)):
+        raise argparse.ArgumentTypeError(f"must be positive ascending factors like 1,2,4; got "
+                                         f"{text!r}")
+    return values
+
+
 def gravity_vector(text: str) -> np.ndarray:
     """Three numbers gx,gy,gz, not all zero."""
     try:

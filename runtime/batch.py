@@ -48,26 +48,32 @@ def pose_line(transform: np.ndarray | None) -> str:
     return " ".join(f"{value:.17g}" for value in rows.reshape(-1)) + "\n"
 
 
-def result_summary(outcome, transform: np.ndarray, scale: float, map_path: Path,
-                   scan_path: Path, model_dir: Path, map_cache: Path | None) -> dict:
+def result_summary(outcome, transform: np.ndarray, base: float, map_path: Path,
+                   scan_path: Path, registrar, map_cache: Path | None) -> dict:
     """The JSON summary of one registration (``uppnet-infer --json``).
 
     Args:
-        outcome: the RegistrationOutcome. transform: (4, 4) the answer in the clouds' own units.
-        scale: the factor the clouds were multiplied by before the network (``--voxel``).
-        map_path, scan_path, model_dir, map_cache: recorded as given.
+        outcome: the RegistrationOutcome of ``register_scan`` (``outcome.scale``: the scale the
+            clouds were processed at). transform: (4, 4) the answer in the clouds' own units.
+        base: the factor ``--voxel`` gives (1 without). registrar: the Registrar (its model
+            folder and voxel are recorded). map_path, scan_path, map_cache: recorded as given
+            (the map cache as the file of the scan's scale).
     """
+    from uppnet_runtime.scales import scaled_cache_path
     from uppnet_runtime.se3 import scale_transform
 
-    result = outcome.result
+    result, choice = outcome.result, outcome.scale
     summary = result.to_json_dict()
     summary["transformation"] = np.asarray(transform, dtype=np.float64).tolist()
     summary.update({
-        "map": str(map_path), "scan": str(scan_path), "model": str(model_dir), "scale": scale,
+        "map": str(map_path), "scan": str(scan_path), "model": str(registrar.model_dir),
+        "scale": choice.scale,
+        "scale_choice": choice.summary(registrar.config.geometry.voxel, base),
         "coarse_transformation": scale_transform(outcome.coarse_transformation,
-                                                 1.0 / scale).tolist(),
+                                                 1.0 / choice.scale).tolist(),
         "refinement": None if outcome.refinement is None else outcome.refinement.to_dict(),
-        "map_cache": None if map_cache is None else str(map_cache),
+        "map_cache": None if map_cache is None
+        else str(scaled_cache_path(map_cache, choice.scale / base)),
         "submaps_tried": outcome.submaps_tried,
         "pose_source": getattr(outcome, "source", "matching"),
     })
@@ -93,10 +99,15 @@ def scaled_sensor_origin(args: argparse.Namespace, scale: float) -> np.ndarray |
     return None if origin is None else np.asarray(origin, np.float64) * scale
 
 
+def base_scale(registrar, args: argparse.Namespace) -> float:
+    """The factor that brings the clouds' units to the model's (``--voxel``; 1 without)."""
+    return 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
+
+
 @dataclass(frozen=True, eq=False)
 class MapSide:
-    """The map the scans are registered against: a map index, a map cache, or (one scan, no
-    cache) the map's points, scaled (``points``, prepared inside the registration) and as read
+    """The map at one scale: a map index, a map cache, or (one scan, no cache) the map's
+    points, scaled (``points``, prepared inside the registration) and as read
     (``raw_points``)."""
 
     index: object | None = None
@@ -105,33 +116,78 @@ class MapSide:
     raw_points: np.ndarray | None = None
 
 
-def open_map_side(registrar, args: argparse.Namespace, scale: float, scans: int) -> MapSide:
-    """The MapSide of ``args.map`` (``--index``, ``--map-cache``, or the file itself; prepared
-    once here when several ``scans`` will use it)."""
-    from uppnet_runtime.io import read_point_cloud
+class MapSides:
+    """The map the scans of ``args`` are registered against, opened once per scale they are
+    processed at (``uppnet_runtime.scales``): ``--index`` (its one scale), ``--map-cache``
+    (one cache file per scale, ``scales.scaled_cache_path``), or the file itself (prepared
+    once per scale when several ``scans`` will use it)."""
 
-    level = registrar.settings.geometry.level
-    if getattr(args, "index", None) is not None:
-        return MapSide(index=registrar.open_index(args.map, args.index, scale=scale, level=level))
-    if args.map_cache is not None:
-        return MapSide(cache=registrar.cached_map_index(args.map, args.map_cache, scale=scale,
-                                                        level=level))
-    with naming_the_file({"map": args.map}):
-        raw = read_point_cloud(args.map, dtype=np.float64)
-        if scans == 1:
-            return MapSide(points=raw * scale, raw_points=raw)
-        return MapSide(cache=registrar.index_map(
-            raw * scale, with_normals=registrar.settings.refinement.enabled, level=level))
+    def __init__(self, registrar, args: argparse.Namespace, scans: int):
+        from uppnet_runtime.scales import MapScales
+
+        self.registrar, self.args, self.scans = registrar, args, scans
+        self.base = base_scale(registrar, args)
+        self.sides = MapScales(self._open)
+
+    def choose(self, scan: np.ndarray):
+        """The ScaleChoice of ``scan`` (caller units): the ladder's by its extent, unless
+        ``--voxel``, an index or a settings without a ladder fix it."""
+        from uppnet_runtime.scales import fixed_scale
+
+        ladder = self.registrar.settings.geometry.scales
+        if getattr(self.args, "index", None) is not None:
+            return fixed_scale(scan, self.base, "index")
+        if self.args.voxel is not None or ladder is None:
+            return fixed_scale(scan, self.base, "--voxel" if self.args.voxel is not None
+                               else "fixed")
+        return ladder.choose(scan, self.base)
+
+    def at(self, scale: float) -> MapSide:
+        """The MapSide at ``scale`` (opened now on its first need)."""
+        return self.sides.at(scale)
+
+    def _open(self, scale: float) -> MapSide:
+        from uppnet_runtime.io import read_point_cloud
+        from uppnet_runtime.scales import scaled_cache_path
+
+        registrar, args = self.registrar, self.args
+        level = registrar.settings.geometry.level
+        if getattr(args, "index", None) is not None:
+            return MapSide(index=registrar.open_index(args.map, args.index, scale=scale,
+                                                      level=level))
+        if args.map_cache is not None:
+            path = scaled_cache_path(args.map_cache, scale / self.base)
+            return MapSide(cache=registrar.cached_map_index(args.map, path, scale=scale,
+                                                            level=level))
+        with naming_the_file({"map": args.map}):
+            raw = read_point_cloud(args.map, dtype=np.float64)
+            if self.scans == 1:
+                return MapSide(points=raw * scale, raw_points=raw)
+            return MapSide(cache=registrar.index_map(
+                raw * scale, with_normals=registrar.settings.refinement.enabled, level=level))
 
 
-def register_scan(registrar, map_side: MapSide, scan: np.ndarray, args: argparse.Namespace,
-                  scale: float):
-    """The RegistrationOutcome of one scan (caller units, (Q, 3)) against ``map_side``, under
-    the Registrar's settings and the scan's own options of ``args`` (gravity, sensor origin)."""
-    return registrar.register_detailed(
-        map_side.points, scan * scale, map_cache=map_side.cache, map_index=map_side.index,
+def register_scan(registrar, map_sides: MapSides, scan: np.ndarray, args: argparse.Namespace):
+    """The RegistrationOutcome of one scan (caller units, (Q, 3)) against ``map_sides`` at the
+    scan's scale (``outcome.scale``), under the Registrar's settings and the scan's own options
+    of ``args`` (gravity, sensor origin); its transformations are in the scaled units
+    (``caller_transform`` brings them back)."""
+    from dataclasses import replace
+
+    choice = map_sides.choose(scan)
+    map_side = map_sides.at(choice.scale)
+    outcome = registrar.register_detailed(
+        map_side.points, scan * choice.scale, map_cache=map_side.cache, map_index=map_side.index,
         gravity=args.gravity, retrieval_topn=getattr(args, "retrieval_topn", None),
-        sensor_origin=scaled_sensor_origin(args, scale))
+        sensor_origin=scaled_sensor_origin(args, choice.scale))
+    return replace(outcome, scale=choice)
+
+
+def caller_transform(outcome) -> np.ndarray:
+    """The outcome's (4, 4) query -> map transformation in the caller's units."""
+    from uppnet_runtime.se3 import scale_transform
+
+    return scale_transform(outcome.result.transformation, 1.0 / outcome.scale.scale)
 
 
 def run_batch(args: argparse.Namespace, registrar) -> int:
@@ -142,8 +198,7 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
     """
     from uppnet_runtime.io import read_point_cloud
 
-    scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
-    map_side = open_map_side(registrar, args, scale, scans=len(args.scans))
+    map_sides = MapSides(registrar, args, scans=len(args.scans))
     bad_scans = not_registered = 0
     with ExitStack() as outputs:
         poses = outputs.enter_context(atomic_write(args.poses, "w")) if args.poses else None
@@ -153,14 +208,13 @@ def run_batch(args: argparse.Namespace, registrar) -> int:
             try:
                 scan = read_point_cloud(scan_path, dtype=np.float64)
                 with naming_the_file({"query": scan_path}):
-                    outcome = register_scan(registrar, map_side, scan, args, scale)
+                    outcome = register_scan(registrar, map_sides, scan, args)
             except UppnetError as exc:
                 bad_scans += 1
                 _write_unreadable(progress, poses, lines, index, scan_path, exc)
                 continue
             not_registered += not outcome.result.registered
-            _write_answer(progress, poses, lines, index, scan_path, outcome, scale, args,
-                          registrar)
+            _write_answer(progress, poses, lines, index, scan_path, outcome, args, registrar)
         progress.close()
     total = len(args.scans)
     print(f"{total - bad_scans - not_registered} of {total} scans registered, {not_registered} "
@@ -179,19 +233,17 @@ def _write_unreadable(progress, poses, lines, index: int, scan_path: Path, exc: 
                                 "transformation": None, "error": str(exc)}) + "\n")
 
 
-def _write_answer(progress, poses, lines, index: int, scan_path: Path, outcome, scale: float,
+def _write_answer(progress, poses, lines, index: int, scan_path: Path, outcome,
                   args: argparse.Namespace, registrar) -> None:
-    from uppnet_runtime.se3 import scale_transform
-
     result = outcome.result
-    transform = scale_transform(result.transformation, 1.0 / scale)
+    transform = caller_transform(outcome)
     progress.write(f"{scan_path}: {'registered' if result.registered else 'NOT registered'}"
                    f" ({result.reason}); inliers {result.inlier_count}, "
                    f"t = {np.array2string(transform[:3, 3], precision=3)}")
     if poses is not None:
         poses.write(pose_line(transform if result.registered else None))
     if lines is not None:
-        summary = result_summary(outcome, transform, scale, args.map, scan_path,
-                                 registrar.model_dir, args.map_cache)
+        summary = result_summary(outcome, transform, base_scale(registrar, args), args.map,
+                                 scan_path, registrar, args.map_cache)
         summary["index"] = index
         lines.write(json.dumps(summary) + "\n")

@@ -19,7 +19,13 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
 --voxel V: the voxel size, in the clouds' own units, that matches the model's training voxel
     (manifest config ``voxel``). Both clouds are scaled by ``config.geometry.voxel / V`` before the
     network sees them and the translation is scaled back, so clouds in other units or of another
-    resolution can use the same model. Default: the model's voxel (no scaling).
+    resolution can use the same model; it fixes the scale for every scan. Default: the clouds
+    are in the model's units and each scan's scale is chosen from its extent (``--scales``).
+--scales F1,F2,...: the factors a scan's scale is chosen from (default 1,2,4): a scan that spans
+    fewer than the ladder's ``min_extent`` model voxels is processed at the smallest factor that
+    brings it there (a 10 m scan at twice the model's scale), the map prepared once per factor
+    used (with --map-cache, one cache file per factor beside FILE: ``FILE.x2.npz``); ``1``
+    keeps every scan at the model's scale; the answer names the scale (uppnet_runtime.scales).
 --map-cache FILE: the map's pyramid and backbone features (uppnet_runtime.pipeline.MapCache).
     When FILE exists and was built from these map bytes with this model it is reused; when it is
     a stale cache it is rebuilt and rewritten; a file that is not a map cache is refused.
@@ -65,13 +71,14 @@ from pathlib import Path
 import numpy as np
 
 from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
-                                      gravity_vector, positive_float, positive_int, sensor_origin,
-                                      unit_interval)
+                                      gravity_vector, positive_float, positive_int,
+                                      scale_factors, sensor_origin, unit_interval)
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
                                            default_model_dir)
+from uppnet_runtime.scales import ScaleLadder
 from uppnet_runtime.search import SearchPolicy
 
 
@@ -143,6 +150,10 @@ def _scan_options(parser: CommandParser) -> None:
     parser.add_argument("--voxel", type=positive_float, default=None,
                         help="voxel size of the clouds' units matching the model's voxel "
                              "(default: the model's)")
+    parser.add_argument("--scales", type=scale_factors, default=ScaleLadder().factors,
+                        metavar="F1,F2,...",
+                        help="scale factors a scan's scale is chosen from by its extent (default "
+                             "1,2,4; 1: the model's scale for every scan; --voxel fixes it)")
     parser.add_vector_argument("--gravity", type=gravity_vector, default=None, metavar="GX,GY,GZ",
                         help="gravity in scan coordinates (pointing down, e.g. from an IMU); "
                              "levels the scan instead of its dominant plane")
@@ -176,7 +187,9 @@ def runtime_config(args: argparse.Namespace):
                           stop_confidence=args.stop_confidence, topk=args.topk,
                           use_submaps=not args.no_submap, use_structured=not args.no_structured,
                           seed=args.seed)
-    return RuntimeConfig(geometry=GeometrySettings(level=not args.assume_upright), search=search,
+    geometry = GeometrySettings(level=not args.assume_upright,
+                                scales=ScaleLadder(factors=args.scales))
+    return RuntimeConfig(geometry=geometry, search=search,
                          places=PlaceConfig() if args.proposal == "places" else None,
                          verification=VerificationSettings(min_confidence=args.min_confidence),
                          refinement=RefinementSettings(enabled=not args.no_refine))
@@ -235,10 +248,9 @@ def _check_inputs(args: argparse.Namespace) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     """One scan: a batch of one (``uppnet_runtime.batch``), with the one-scan outputs."""
-    from uppnet_runtime.batch import open_map_side, register_scan, run_batch
+    from uppnet_runtime.batch import MapSides, caller_transform, register_scan, run_batch
     from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.pipeline import Registrar
-    from uppnet_runtime.se3 import scale_transform
 
     _check_outputs(args)
     _check_inputs(args)
@@ -250,14 +262,15 @@ def _run(args: argparse.Namespace) -> int:
                           runtime_config(args), threads=args.threads)
     if len(args.scans) > 1:
         return run_batch(args, registrar)
-    scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
     scan = read_point_cloud(args.scan, dtype=np.float64)
+    map_sides = MapSides(registrar, args, scans=1)
     with naming_the_file({"map": args.map, "query": args.scan}):
-        map_side = open_map_side(registrar, args, scale, scans=1)
-        outcome = register_scan(registrar, map_side, scan, args, scale)
-    transform = scale_transform(outcome.result.transformation, 1.0 / scale)
+        outcome = register_scan(registrar, map_sides, scan, args)
+    transform = caller_transform(outcome)
+    print(outcome.scale.describe(registrar.config.geometry.voxel, map_sides.base))
     _print_answer(outcome, transform)
-    _write_one_scan_outputs(args, registrar, outcome, transform, scale, scan, map_side)
+    _write_one_scan_outputs(args, registrar, outcome, transform, scan,
+                            map_sides.at(outcome.scale.scale), map_sides.base)
     return EXIT_REGISTERED if outcome.result.registered else EXIT_NOT_REGISTERED
 
 
@@ -282,14 +295,14 @@ def _print_answer(outcome, transform: np.ndarray) -> None:
 
 
 def _write_one_scan_outputs(args: argparse.Namespace, registrar, outcome, transform: np.ndarray,
-                            scale: float, scan: np.ndarray, map_side) -> None:
+                            scan: np.ndarray, map_side, base: float) -> None:
     from uppnet_runtime.batch import pose_line, result_summary
     from uppnet_runtime.io import read_point_cloud, write_point_cloud
 
     result = outcome.result
     if args.json is not None:
-        summary = result_summary(outcome, transform, scale, args.map, args.scan,
-                                 registrar.model_dir, args.map_cache)
+        summary = result_summary(outcome, transform, base, args.map, args.scan, registrar,
+                                 args.map_cache)
         write_text_atomic(args.json, json.dumps(summary, indent=2) + "\n")
     if args.poses is not None:
         write_text_atomic(args.poses, pose_line(transform if result.registered else None))

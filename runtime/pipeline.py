@@ -61,6 +61,8 @@ class RegistrationOutcome:
     retrieval: with a map index, the submaps its retrieval kept (``result.submap_index`` is
         then a submap of the index's tiling ``retrieval.tiling``); None without an index.
     source: the answering round's ``SearchRound.source`` ("matching" or "places").
+    scale: the ``uppnet_runtime.scales.ScaleChoice`` the clouds were processed at, when the
+        caller chose one (``batch.register_scan``); None: the clouds came already scaled.
     """
 
     result: RegistrationResult
@@ -69,6 +71,7 @@ class RegistrationOutcome:
     rounds: tuple[SearchRound, ...] = ()
     retrieval: Retrieval | None = None
     source: str = "matching"
+    scale: object | None = None
 
     @property
     def submaps_tried(self) -> int:

@@ -59,12 +59,11 @@ class ScanWorker:
 
     def __init__(self, args, threads: int):
         self.args, self.threads = args, threads
-        self.registrar = self.map_side = None
-        self.scale = 1.0
+        self.registrar = self.map_sides = None
 
     def open(self) -> dict:
         """Load the model and open the map side; {"error": line} when either is bad."""
-        from uppnet_runtime.batch import open_map_side
+        from uppnet_runtime.batch import MapSides
         from uppnet_runtime.cli import runtime_config
         from uppnet_runtime.model_location import default_model_dir
         from uppnet_runtime.pipeline import Registrar
@@ -73,22 +72,21 @@ class ScanWorker:
         try:
             registrar = Registrar(args.model if args.model is not None else default_model_dir(),
                                   runtime_config(args), threads=self.threads)
-            scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
-            map_side = open_map_side(registrar, args, scale, scans=2)  # never the one-scan path
+            map_sides = MapSides(registrar, args, scans=2)  # never the one-scan path
+            map_side = map_sides.at(map_sides.base)  # opened (and checked) up front
         except UppnetError as exc:
             return {"error": str(exc)}
-        self.registrar, self.map_side, self.scale = registrar, map_side, scale
+        self.registrar, self.map_sides = registrar, map_sides
         return {"fingerprint": registrar.fingerprint, "map_side": _map_side_identity(map_side),
                 "pid": os.getpid()}
 
     def register(self, index: int, scan_path: str) -> dict:
         """The JSON summary of scan ``index`` (``batch.result_summary`` plus ``index`` and
         ``scan_sha256``), or its one-line ``error``."""
-        from uppnet_runtime.batch import register_scan, result_summary
+        from uppnet_runtime.batch import caller_transform, register_scan, result_summary
         from uppnet_runtime.errors import naming_the_file
         from uppnet_runtime.io import read_point_cloud
         from uppnet_runtime.manifest import sha256_file
-        from uppnet_runtime.se3 import scale_transform
 
         sha, started, cpu = None, time.perf_counter(), time.process_time()
         try:
@@ -100,15 +98,14 @@ class ScanWorker:
                                   scan_path) from None
             scan = read_point_cloud(scan_path, dtype=np.float64)
             with naming_the_file({"query": scan_path}):
-                outcome = register_scan(self.registrar, self.map_side, scan, self.args,
-                                        self.scale)
+                outcome = register_scan(self.registrar, self.map_sides, scan, self.args)
         except UppnetError as exc:
             return {"index": index, "scan": scan_path, "registered": False,
                     "transformation": None, "error": str(exc), "scan_sha256": sha,
                     "worker": self._worker(started, cpu)}
-        transform = scale_transform(outcome.result.transformation, 1.0 / self.scale)
-        summary = result_summary(outcome, transform, self.scale, self.args.map, Path(scan_path),
-                                 self.registrar.model_dir, self.args.map_cache)
+        summary = result_summary(outcome, caller_transform(outcome), self.map_sides.base,
+                                 self.args.map, Path(scan_path), self.registrar,
+                                 self.args.map_cache)
         summary.update(index=index, scan_sha256=sha, worker=self._worker(started, cpu, hashed))
         return summary
 

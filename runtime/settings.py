@@ -2,7 +2,8 @@
 config (``uppnet_runtime.config.ModelConfig``, the voxel, the network, the k's the model was
 trained with) comes with the model and is separate.
 
-    geometry      how the clouds are framed: levelled by their dominant plane or not
+    geometry      how the clouds are framed: levelled by their dominant plane or not, and the
+                  scale a scan is processed at (``uppnet_runtime.scales``)
     search        SearchPolicy: which submaps each round matches, when the search stops
     places        PlaceConfig: the top-down place ranking (None: the paper's learned proposal)
     matching      MatchingCriteria: Sinkhorn tolerance, caps, structured matching's score
@@ -23,6 +24,7 @@ from uppnet_runtime.free_space import FreeSpaceCriteria
 from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.refine import IcpCriteria
+from uppnet_runtime.scales import ScaleLadder
 from uppnet_runtime.search import SearchPolicy
 
 __all__ = ["GeometrySettings", "RefinementSettings", "RuntimeConfig", "VerificationSettings"]
@@ -31,9 +33,12 @@ __all__ = ["GeometrySettings", "RefinementSettings", "RuntimeConfig", "Verificat
 @dataclass(frozen=True)
 class GeometrySettings:
     """level: level both clouds by their dominant plane before tiling (False: their z axes
-    already point up; a query's gravity vector, when given per scan, wins over both)."""
+    already point up; a query's gravity vector, when given per scan, wins over both).
+    scales: the ladder a scan's scale is chosen from by its extent (None: every scan at the
+    model's own scale, or ``--voxel``'s)."""
 
     level: bool = True
+    scales: ScaleLadder | None = field(default_factory=ScaleLadder)
 
 
 @dataclass(frozen=True)

@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="rewrite tables and plots from --out/pairs.jsonl "
                                                 "(or, with --grid, the grid's)")
     _report_arguments(report)
+    radius = commands.add_parser("radius", help="short-range scans: accuracy by crop radius on "
+                                                "the real excerpt and simulated pairs")
+    _radius_arguments(radius)
     commands.add_parser("methods", help="list the methods and whether they can run here")
     return parser
 
@@ -131,6 +134,31 @@ def _tilt_arguments(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--threads", type=int, default=1)
     sub.add_argument("--out", type=Path, default=DEFAULT_TILT_OUT)
+    sub.add_argument("--fresh", action="store_true",
+                     help="discard earlier results in --out instead of resuming")
+    sub.add_argument("--no-progress", action="store_true")
+
+
+def _radius_arguments(sub: argparse.ArgumentParser) -> None:
+    """``radius``: queries cropped to each radius (uppnet.bench.radius)."""
+    sub.add_argument("--real", type=Path, default=None, metavar="KITTI_ROOT",
+                     help=f"real KITTI excerpt (default {DEFAULT_REAL_EXCERPT} when present)")
+    sub.add_argument("--no-real", action="store_true", help="skip the real rows")
+    sub.add_argument("--index", action="append", default=None, metavar="PAIRS_JSONL",
+                     help="simulated pair index whose queries are cropped (repeatable; its "
+                          "negatives also serve as the real rows' other place)")
+    sub.add_argument("--limit", type=int, default=None, help="at most N pairs per index")
+    sub.add_argument("--radii", default=None, help="crop radii in metres (default 5,10,15,20,30)")
+    sub.add_argument("--methods", default=None,
+                     help="comma-separated method names (default uppnet_onnx,fpfh_ransac_icp,bev)")
+    sub.add_argument("--model-dir", type=Path, default=None,
+                     help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
+    sub.add_argument("--checkpoint", type=Path, default=None,
+                     help="training checkpoint, for torch rows named in --methods")
+    sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--threads", type=int, default=1)
+    sub.add_argument("--out", type=Path, default=DEFAULT_OUT / "radius")
     sub.add_argument("--fresh", action="store_true",
                      help="discard earlier results in --out instead of resuming")
     sub.add_argument("--no-progress", action="store_true")
@@ -515,6 +543,48 @@ def _tilt(args) -> int:
     return 0
 
 
+def _radius(args) -> int:
+    from uppnet.bench import report
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, jsonable, run_benchmark
+    from uppnet.bench.radius import (DEFAULT_METHODS, RadiusParams, format_radius, radius_pairs,
+                                     summarize_radius)
+
+    params = RadiusParams()
+    if args.radii is not None:
+        try:
+            params = RadiusParams(radii=tuple(float(r) for r in args.radii.split(",") if r))
+        except ValueError:
+            raise UppnetError(f"--radii must be numbers like 5,10,20, got {args.radii!r}") from None
+    if args.real is None and not args.no_real:
+        args.real = DEFAULT_REAL_EXCERPT
+    commit = report.git_commit()
+    methods, skipped = _build_methods(args, ",".join(DEFAULT_METHODS))
+    if not methods:
+        raise UppnetError("no method can run (see the messages above)")
+    pairs, sources = radius_pairs(args, params)
+    if not pairs:
+        raise UppnetError("no pairs: no real excerpt found and no --index given")
+    results_path = args.out / RESULTS_FILE
+    if args.fresh and results_path.exists():
+        results_path.unlink()
+    store = ResultStore(results_path)
+    run_benchmark(methods, pairs, store, seed=args.seed, progress=not args.no_progress)
+    wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
+    rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+    table = summarize_radius(rows, [m.name for m in methods])
+    document = {"machine": report.machine_info(), "git_commit": commit,
+                "settings": {"command": "radius", "sources": sources, "seed": args.seed,
+                             "threads": args.threads, "radii": list(params.radii),
+                             "limit": args.limit,
+                             "methods": {m.name: m.params for m in methods}},
+                "skipped_methods": skipped, "radius": table}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "radius.json").write_text(json.dumps(jsonable(document), indent=2) + "\n")
+    print(format_radius(table))
+    print(f"wrote {args.out / 'radius.json'}")
+    return 0
+
+
 def _methods(args) -> int:
     from uppnet.bench.methods import METHODS, MethodSources, MethodUnavailable, build_method
 
@@ -553,7 +623,7 @@ def _city(args) -> int:
 def command_handlers() -> dict:
     """Each subcommand of ``uppnet-bench`` and the function that runs it."""
     return {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report, "city": _city,
-            "grid": _grid, "methods": _methods}
+            "grid": _grid, "methods": _methods, "radius": _radius}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -211,24 +211,47 @@ class OnnxRuntimeMethod:
         return result
 
     def prepare_map(self, map_points: np.ndarray) -> Any:
-        return self.registrar.index_map(map_points, level=self.level)
+        """The map side at each scale a query asks for (``uppnet_runtime.scales.MapScales``:
+        the map cache of a scale is built on that scale's first query, outside the timed
+        query when ``register`` is not cold)."""
+        from uppnet_runtime.scales import MapScales
+
+        points = np.asarray(map_points, dtype=np.float64)
+        return MapScales(lambda scale: self.registrar.index_map(points * scale, level=self.level))
 
     def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int,
                           sensor_origin: tuple | None = ORIGIN) -> MethodResult:
+        from uppnet_runtime.scales import fixed_scale
+        from uppnet_runtime.se3 import scale_transform
+
+        ladder = self.registrar.settings.geometry.scales
+        choice = (fixed_scale(query_points, 1.0, "fixed") if ladder is None
+                  else ladder.choose(query_points))
+        built = choice.scale in prepared_map.scales
+        map_start = time.perf_counter()
+        cache = prepared_map.at(choice.scale)
+        map_seconds = 0.0 if built else time.perf_counter() - map_start
+        query = np.asarray(query_points, dtype=np.float64) * choice.scale
+        origin = None if sensor_origin is None else np.asarray(sensor_origin) * choice.scale
         start = time.perf_counter()
         outcome = self.registrar.register_detailed(
-            None, query_points, seed=seed, map_cache=prepared_map, topk=self.topk,
+            None, query, seed=seed, map_cache=cache, topk=self.topk,
             use_submaps=self.use_submaps, use_structured=self.use_structured, level=self.level,
-            sensor_origin=sensor_origin)
+            sensor_origin=origin)
         converted = _from_registration_result(outcome.result,
                                               {"total_call": time.perf_counter() - start})
-        converted.extra["submaps_tried"] = outcome.submaps_tried
-        converted.extra["pose_source"] = outcome.source
+        converted.transformation = scale_transform(converted.transformation, 1.0 / choice.scale)
+        if converted.correspondences is not None:
+            converted.correspondences = tuple(side / choice.scale
+                                              for side in converted.correspondences)
+        converted.timings["map_scale"] = map_seconds
+        converted.extra.update(submaps_tried=outcome.submaps_tried, pose_source=outcome.source,
+                               scale=choice.scale, scan_extent=choice.extent)
         if self.proposal_recall:
             from uppnet.bench.proposal import rank_proposal
 
-            def ranking(cache=prepared_map, query=query_points):
-                return rank_proposal(self.registrar, cache, query, level=self.level)
+            def ranking(cache=cache, query=query, scale=choice.scale):
+                return rank_proposal(self.registrar, cache, query, level=self.level, scale=scale)
             converted.proposal = ranking
         return converted
 

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.local_frame import LocalFrame
-from uppnet_runtime.se3 import transform_points
+from uppnet_runtime.se3 import scale_transform, transform_points
 from uppnet_runtime.submaps import Submaps
 
 
@@ -55,7 +55,8 @@ class ProposalRanking:
     map_points: (N, 3) float32 map level-0 points (map local frame); map_assignment: (N,) int64
     their super points; num_super_points: M. query_points: (Q, 3) float32 query level-0 points
     (query local frame). map_frame / query_frame: the LocalFrames. voxel: the model's voxel.
-    query: the PreparedQuery.
+    query: the PreparedQuery. scale: the factor both clouds were multiplied by (the scan's
+    scale, ``uppnet_runtime.scales``); a ground truth in the caller's units is scaled by it.
     """
 
     distances: np.ndarray
@@ -69,6 +70,7 @@ class ProposalRanking:
     query_frame: LocalFrame
     voxel: float
     query: Any = None
+    scale: float = 1.0
 
     @property
     def num_submaps(self) -> int:
@@ -76,10 +78,11 @@ class ProposalRanking:
 
 
 def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, level: bool = True,
-                  gravity: np.ndarray | None = None) -> ProposalRanking:
+                  gravity: np.ndarray | None = None, scale: float = 1.0) -> ProposalRanking:
     """The proposal of ``Registrar.register_detailed`` for (Q, 3) ``query_points`` against
-    ``map_cache`` (a MapCache of the same registrar), with every submap ranked: the place
-    ranking when the Registrar has one (``Registrar.places``), else the learned proposal."""
+    ``map_cache`` (a MapCache of the same registrar; both at ``scale``), with every submap
+    ranked: the place ranking when the Registrar has one (``Registrar.places``), else the
+    learned proposal."""
     from uppnet_runtime.submap_proposal import (attention_per_submap, rank_submaps,
                                                 ranked_proposal, tile_for_query)
 
@@ -102,13 +105,14 @@ def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, leve
         map_points=map_cloud.points, map_assignment=map_cloud.grouping.assignment,
         num_super_points=int(map_cloud.super_points.shape[0]), query_points=query_cloud.points,
         map_frame=map_cache.frame, query_frame=query_frame, voxel=float(config.geometry.voxel),
-        query=query)
+        query=query, scale=float(scale))
 
 
 def submap_overlaps(ranking: ProposalRanking, T: np.ndarray, radius: float) -> np.ndarray:
     """(S,) float64 ground-truth overlap of every submap (module docstring) under T (query ->
     map, caller frames); ``radius`` in the frames' units (tau)."""
-    to_map_local = (ranking.map_frame.caller_to_local() @ np.asarray(T, dtype=np.float64)
+    truth = scale_transform(np.asarray(T, dtype=np.float64), ranking.scale)
+    to_map_local = (ranking.map_frame.caller_to_local() @ truth
                     @ ranking.query_frame.local_to_caller())
     moved = transform_points(to_map_local, np.asarray(ranking.query_points, dtype=np.float64))
     members = ranking.submaps.member_matrix(ranking.num_super_points)   # (S, M)
