@@ -179,7 +179,7 @@ def register_scan(registrar, map_sides: MapSides, scan: np.ndarray, args: argpar
     outcome = registrar.register_detailed(
         map_side.points, scan * choice.scale, map_cache=map_side.cache, map_index=map_side.index,
         gravity=args.gravity, retrieval_topn=getattr(args, "retrieval_topn", None),
-        sensor_origin=scaled_sensor_origin(args, choice.scale))
+        sensor_origin=scaled_sensor_origin(args, choice.scale), scale_factor=choice.factor)
     return replace(outcome, scale=choice)
 
 

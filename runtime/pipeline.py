@@ -39,6 +39,7 @@ from uppnet_runtime.registration import submap_matcher
 from uppnet_runtime.result import RegistrationResult
 from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.rounds import LearnedRounds, Refiner, RoundInputs, SearchRound, place_rounds
+from uppnet_runtime.scales import ScaleLadder, scan_extent
 from uppnet_runtime.search import SearchPolicy, run_search
 from uppnet_runtime.settings import RuntimeConfig
 from uppnet_runtime.submap_proposal import tile_for_query
@@ -288,14 +289,16 @@ class Registrar:
                           search: SearchPolicy | None = None, refine: bool | None = None,
                           min_confidence: float | None = None, level: bool | None = None,
                           gravity: np.ndarray | None = None, sensor_origin=(0.0, 0.0, 0.0),
-                          retrieval_topn: int | None = None, **search_changes
-                          ) -> RegistrationOutcome:
+                          retrieval_topn: int | None = None, scale_factor: float = 1.0,
+                          **search_changes) -> RegistrationOutcome:
         """The method's steps (docs/architecture.md). The map: ``map_points``, a ``map_cache``
         (``index_map``; map_points, when given, its points) or a ``map_index`` (keeping
         ``retrieval_topn`` submaps). ``gravity`` (3,) points down in the query; ``sensor_origin``
-        (3,): where the scanner stood (None: unknown). ``search_changes`` (``seed``, ``topk``,
-        ``use_submaps``, ...) change ``search``; a None option takes the settings'. Raises
-        UnusableCloud or UppnetError."""
+        (3,): where the scanner stood (None: unknown). ``scale_factor``: the scale ladder's
+        factor the clouds were scaled by (``uppnet_runtime.scales``; the evidence's extent is
+        the scan's at its own scale). ``search_changes`` (``seed``, ``topk``, ``use_submaps``,
+        ...) change ``search``; a None option takes the settings'. Raises UnusableCloud or
+        UppnetError."""
         stopwatch = Stopwatch()
         policy, refine, level, min_confidence = self._call_settings(search, search_changes,
                                                                     refine, level, min_confidence)
@@ -313,7 +316,7 @@ class Registrar:
             query = query.with_features(self.blocks.backbone)
         ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch)
         inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
-                                    stopwatch)
+                                    stopwatch, scale_factor)
         matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
                                        self.config, policy, submaps=ranking.submaps,
                                        ranked=ranking.ranked, criteria=self.criteria,
@@ -405,14 +408,17 @@ class Registrar:
 
     def _round_inputs(self, ranking: SubmapRanking, query: PreparedQuery, frames: tuple,
                       policy: SearchPolicy, refine: bool, min_confidence: float | None,
-                      stopwatch: Stopwatch) -> RoundInputs:
+                      stopwatch: Stopwatch, scale_factor: float = 1.0) -> RoundInputs:
         map_cache = ranking.map_cache
+        extent = scan_extent(query.points, 1.0 / scale_factor,
+                             self.settings.geometry.scales or ScaleLadder())
         refiner = Refiner(map_cache, query.points, self.config, self.icp) if refine else None
         return RoundInputs(blocks=self.blocks, config=self.config, criteria=self.criteria,
                            map_cache=map_cache, query=query, frames=frames, refiner=refiner,
                            calibration=self.calibration, min_confidence=min_confidence,
                            places=ranking.places, policy=policy, stopwatch=stopwatch,
-                           threads=self.threads)
+                           threads=self.threads,
+                           twin_margin=self.settings.verification.twin_margin, extent=extent)
 
     def _has_place_rounds(self, ranking: SubmapRanking, refine: bool) -> bool:
         """Whether this search may end in place rounds (the policy decides whether they run):

@@ -86,6 +86,14 @@ class Refiner:
                                      self.config, self.icp if icp is None else icp,
                                      map_cache.verifier.tree)
 
+    def refine_twin(self, transformation: np.ndarray) -> IcpReport:
+        """The ICP from the 180-degree twin of ``transformation`` (4, 4, local frames): the
+        query turned by 180 degrees about the vertical axis through its centre first."""
+        centre = self.query_points.mean(axis=0)
+        half_turn = rotation_about_z(np.pi)
+        twin = make_transform(half_turn, centre - half_turn @ centre)
+        return self.refine(np.asarray(transformation, dtype=np.float64) @ twin)
+
     def refine_winner(self, pair: PairRegistration) -> IcpReport:
         """The ICP of the winner's RANSAC pose, computed once per winning submap."""
         chosen = pair.chosen
@@ -105,7 +113,9 @@ class RoundInputs:
     refinement off). calibration / min_confidence: the decision. places: the query's place
     match, whose score of each pose is evidence (None: not measured). policy: the search's.
     stopwatch: receives "refine" and "verify".
-    threads: workers of the place round's turned query.
+    threads: workers of the place round's turned query. twin_margin: the fitness a registered
+    pose must beat its 180-degree twin by (``VerificationSettings.twin_margin``; None: off).
+    extent: the scan's extent, for the evidence (``Evidence.extent``).
     """
 
     blocks: LearnedBlocks
@@ -121,6 +131,8 @@ class RoundInputs:
     policy: SearchPolicy
     stopwatch: Stopwatch
     threads: int = 1
+    twin_margin: float | None = None
+    extent: float | None = None
 
 
 def decide_round(inputs: RoundInputs, pair: PairRegistration, coarse: np.ndarray,
@@ -134,7 +146,9 @@ def decide_round(inputs: RoundInputs, pair: PairRegistration, coarse: np.ndarray
         registered, confidence, reason, evidence = verify_pair(
             inputs.map_cache.verifier, inputs.query.points, pair, transformation,
             inputs.calibration, inputs.config.pose, inputs.min_confidence, inputs.query.rays,
-            inputs.places)
+            inputs.places, inputs.extent)
+    if registered and report is not None and inputs.twin_margin is not None:
+        registered, reason = _beats_twin(inputs, report, evidence, reason)
     return SearchRound(tried=tried,
                        transformation=between_frames(transformation, *inputs.frames),
                        registered=registered, confidence=confidence,
@@ -142,6 +156,22 @@ def decide_round(inputs: RoundInputs, pair: PairRegistration, coarse: np.ndarray
                        refinement=report,
                        coarse_transformation=between_frames(coarse, *inputs.frames),
                        local_transformation=transformation, source=source)
+
+
+def _beats_twin(inputs: RoundInputs, report: IcpReport, evidence: dict,
+                reason: str) -> tuple[bool, str]:
+    """(registered, reason) once the refined pose has met its 180-degree twin: it stays
+    registered when it fits the map better by ``inputs.twin_margin``; the twin's fitness goes
+    into the winner's evidence."""
+    with inputs.stopwatch.stage("refine"):
+        twin = inputs.refiner.refine_twin(report.transformation)
+    evidence["winner"]["twin_fitness"] = float(twin.fitness_after)
+    lead = float(report.fitness_after) - float(twin.fitness_after)
+    if lead >= inputs.twin_margin:
+        return True, reason
+    return False, (f"not registered: its 180-degree twin fits as well (fitness "
+                   f"{report.fitness_after:.3f} vs {twin.fitness_after:.3f}, lead {lead:.3f} < "
+                   f"twin_margin {inputs.twin_margin})")
 
 
 class LearnedRounds:

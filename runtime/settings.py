@@ -45,15 +45,21 @@ class GeometrySettings:
 class VerificationSettings:
     """free_space: the free-space check's criteria (None: off, whatever the sensor).
     min_confidence: register when the calibrated confidence reaches this (None: the threshold
-    the model's calibration chose)."""
+    the model's calibration chose).
+    twin_margin: a registered pose must fit the map better than its 180-degree twin (the scan
+    turned about its vertical axis through its centre, refined by the same ICP) by at least
+    this share of the scan (ICP fitness); else it is refused as ambiguous (a corridor, a
+    symmetric room). None: the twin is not tried."""
 
     free_space: FreeSpaceCriteria | None = field(default_factory=FreeSpaceCriteria)
     min_confidence: float | None = None
+    twin_margin: float | None = 0.05
 
     def __post_init__(self) -> None:
-        if self.min_confidence is not None and not 0.0 <= float(self.min_confidence) <= 1.0:
-            raise UppnetError(f"verification: min_confidence must lie in [0, 1], got "
-                              f"{self.min_confidence}")
+        for name in ("min_confidence", "twin_margin"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 <= float(value) <= 1.0:
+                raise UppnetError(f"verification: {name} must lie in [0, 1], got {value}")
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,10 @@ After RANSAC (and the final ICP) the winner is checked against the whole map:
   the winner's count (1.0 when no far alternative exists);
 * ``free_space_violations`` / ``free_space_checked``: map points that the pose puts where the
   scan saw through, of the map points in directions the scan saw (``uppnet_runtime.free_space``;
-  None when the scan's sensor position is unknown).
+  None when the scan's sensor position is unknown);
+* ``extent``: how much of the world the scan sees (``uppnet_runtime.scales.scan_extent``, in
+  model voxels at the scan's own scale, before the scale ladder's factor): a small scan fits many
+  places of a map, so the calibration weighs its evidence by it.
 
 ``Calibration`` turns the evidence into a confidence in [0, 1] with a logistic regression fitted on
 validation positives and negatives (``uppnet.calibrate``) and stored in the model's manifest; the
@@ -52,7 +55,8 @@ class VerificationCriteria:
 class Evidence:
     """What speaks for (and against) one pose; every field is a plain number (JSON).
     place_score: the scan seen from above at the pose against the map's structure raster
-    (``uppnet_runtime.place_ranking.pose_place_score``); None: not measured."""
+    (``uppnet_runtime.place_ranking.pose_place_score``); None: not measured. extent: the
+    scan's extent (module docstring); None: not measured."""
 
     inlier_count: int
     inlier_ratio: float
@@ -63,6 +67,7 @@ class Evidence:
     free_space_violations: int | None = None
     free_space_checked: int | None = None
     place_score: float | None = None
+    extent: float | None = None
 
     @property
     def free_space_percent(self) -> float | None:
@@ -152,15 +157,18 @@ FEATURE_NAMES = ("log1p_inlier_count", "inlier_ratio", "fitness", "rmse", "occup
 FEATURE_NAMES_V1 = FEATURE_NAMES[:6]
 # ... and with the top-down place score of the pose
 FEATURE_NAMES_PLACES = FEATURE_NAMES + ("place_score",)
-KNOWN_FEATURE_SETS = (FEATURE_NAMES_PLACES, FEATURE_NAMES, FEATURE_NAMES_V1)
+# ... and with the scan's extent (fitted on scans of every size)
+FEATURE_NAMES_EXTENT = FEATURE_NAMES_PLACES + ("log_extent",)
+KNOWN_FEATURE_SETS = (FEATURE_NAMES_EXTENT, FEATURE_NAMES_PLACES, FEATURE_NAMES, FEATURE_NAMES_V1)
 
 
 def evidence_features(evidence: Evidence, names: tuple[str, ...] = FEATURE_NAMES,
-                      missing_percent: float = 0.0, missing_place: float = 0.0) -> np.ndarray:
+                      missing_percent: float = 0.0, missing_place: float = 0.0,
+                      missing_extent: float = 1.0) -> np.ndarray:
     """The logistic model's inputs, (F,) float64 in ``names`` order (one of
     KNOWN_FEATURE_SETS); evidence without the free-space check (sensor unknown) counts
     ``missing_percent`` per cent of violations, evidence without a place score
-    ``missing_place``."""
+    ``missing_place``, evidence without an extent ``missing_extent``."""
     rmse = evidence.rmse if math.isfinite(evidence.rmse) else 1.0
     percent = evidence.free_space_percent
     values = {"log1p_inlier_count": math.log1p(max(evidence.inlier_count, 0)),
@@ -169,7 +177,9 @@ def evidence_features(evidence: Evidence, names: tuple[str, ...] = FEATURE_NAMES
               "log1p_free_space_percent": math.log1p(
                   missing_percent if percent is None else percent),
               "place_score": missing_place if evidence.place_score is None
-              else evidence.place_score}
+              else evidence.place_score,
+              "log_extent": math.log(max(missing_extent if evidence.extent is None
+                                         else evidence.extent, 1.0))}
     return np.array([values[name] for name in names], dtype=np.float64)
 
 
@@ -205,8 +215,9 @@ class Calibration:
                                by_count.get(len(self.weights), FEATURE_NAMES))
         names = tuple(self.feature_names)
         if names not in KNOWN_FEATURE_SETS or len(self.weights) != len(names):
-            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES_PLACES)} (or "
-                              f"the first {len(FEATURE_NAMES)} or {len(FEATURE_NAMES_V1)}), got "
+            raise UppnetError(f"calibration: expects features {list(FEATURE_NAMES_EXTENT)} (or "
+                              f"the first {len(FEATURE_NAMES_PLACES)}, {len(FEATURE_NAMES)} or "
+                              f"{len(FEATURE_NAMES_V1)}), got "
                               f"{list(self.feature_names)} with {len(self.weights)} weights")
         if not 0.0 <= self.threshold <= 1.0:
             raise UppnetError(f"calibration: threshold must be in [0, 1], got {self.threshold}")
@@ -223,7 +234,8 @@ class Calibration:
         place = medians.get("place_score")
         return evidence_features(evidence, tuple(self.feature_names),
                                  0.0 if typical is None else float(typical),
-                                 0.0 if place is None else float(place))
+                                 0.0 if place is None else float(place),
+                                 float(medians.get("extent") or 1.0))
 
     @property
     def uses_place_score(self) -> bool:
@@ -366,13 +378,14 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
                 calibration: Calibration | None, pose,
                 min_confidence: float | None = None,
                 rays: ScanRays | None = None,
-                places=None) -> tuple[bool, float | None, str, dict]:
+                places=None, extent: float | None = None) -> tuple[bool, float | None, str, dict]:
     """The decision on a ``PairRegistration``'s winner under ``transformation`` (its refined
     pose, (4, 4), local frames) from its evidence; the runner-up (the candidate with the most
     inliers after the winner) gets its evidence too. query_points: (Q, 3) level-0 query points.
     rays: the scan's free space in the query's local frame (None: sensor unknown, no
     free-space evidence). places: the query's place match (``uppnet_runtime.ranking.QueryPlaces``),
-    whose ``score`` of a (4, 4) pose is the place evidence (None: not measured).
+    whose ``score`` of a (4, 4) pose is the place evidence (None: not measured). extent: the
+    scan's extent (``Evidence.extent``).
     Returns (registered, confidence or None, reason, {"winner": ..., "runner_up": ... or None})."""
     candidates = list(pair.candidates)
     poses = [np.asarray(c.ransac.transformation) for c in candidates]
@@ -387,7 +400,7 @@ def verify_pair(verifier: MapVerifier, query_points: np.ndarray, pair, transform
                         *verifier.fit(query_points, pose_matrix),
                         margin_to_far_alternative(index, poses, counts, verifier.criteria,
                                                   verifier.voxel), *free_space,
-                        None if places is None else float(places.score(pose_matrix)))
+                        None if places is None else float(places.score(pose_matrix)), extent)
 
     evidence = evidence_of(winner, transformation)
     others = [i for i in range(len(candidates)) if i != winner]

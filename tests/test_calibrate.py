@@ -124,7 +124,7 @@ def test_calibrate_writes_a_checked_calibration_that_the_runtime_uses(tmp_path):
     # the place ranking is on: every round's evidence has the pose's place score, and the fit
     # weighs it (the right poses score far above the clutter's)
     assert fitted["submap_ranking"] == "places"
-    assert calibration.feature_names[-1] == "place_score" and calibration.uses_place_score
+    assert calibration.feature_names[-2:] == ("place_score", "log_extent") and calibration.uses_place_score
     scores = [[r["evidence"]["place_score"] for r in row["rounds"]] for row in rows]
     assert min(s[-1] for s in scores[:2]) > 0.5 > max(max(s) for s in scores[2:])
 

@@ -38,7 +38,8 @@ from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
 from uppnet_runtime.search import SearchPolicy, run_search
-from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_PLACES, FEATURE_NAMES_V1,
+from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_EXTENT, FEATURE_NAMES_PLACES,
+                                         FEATURE_NAMES_V1,
                                          WORSE_WHEN_HIGHER, Calibration, Evidence,
                                          evidence_features, fit_logistic)
 
@@ -66,7 +67,59 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--proposal", choices=("places", "learned"), default="places",
                         help="the submap ranking the evidence is collected with (as "
                              "uppnet-infer --proposal; default places)")
+    parser.add_argument("--crop-radii", default="",
+                        help="also every positive and negative of --limit-crops, its query "
+                             "cropped to each of these radii (m) around its sensor, e.g. 10,15,20 "
+                             "(short-range scans; each is registered at its own scale)")
+    parser.add_argument("--limit-crops", type=int, default=20,
+                        help="positives and negatives cropped per radius (each; default 20)")
     return parser
+
+
+@dataclass(frozen=True, eq=False)
+class CroppedRecord:
+    """A pair whose query is cropped to ``radius`` (ground-plane distance) around its sensor
+    (the origin of the query's frame): a short-range scan of the same place; its evidence key
+    names the radius."""
+
+    record: object
+    radius: float
+
+    @property
+    def map(self):
+        return self.record.map
+
+    @property
+    def query(self) -> str:
+        return f"{portable_path(self.record.query)}#r{self.radius:g}"
+
+    @property
+    def negative(self) -> bool:
+        return self.record.negative
+
+    @property
+    def T(self):
+        return self.record.T
+
+    def load_map(self) -> np.ndarray:
+        return self.record.load_map()
+
+    def load_query(self) -> np.ndarray:
+        points = np.asarray(self.record.load_query())
+        return points[np.linalg.norm(points[:, :2], axis=1) <= self.radius]
+
+
+def cropped_records(positives: list, negatives: list, radii_text: str, limit: int) -> list:
+    """The CroppedRecords of ``--crop-radii`` (``limit`` positives and negatives per radius)."""
+    try:
+        radii = [float(r) for r in radii_text.split(",") if r.strip()]
+    except ValueError:
+        raise UppnetError(f"--crop-radii must be numbers like 10,15,20, got {radii_text!r}") \
+            from None
+    if any(r <= 0 for r in radii):
+        raise UppnetError(f"--crop-radii must be positive, got {radii_text!r}")
+    return [CroppedRecord(record, radius) for radius in radii
+            for record in spread(positives, limit) + spread(negatives, limit)]
 
 
 def spread(records: list, limit: int) -> list:
@@ -119,23 +172,33 @@ def collect_evidence(registrar, records: list, evidence_file: Path) -> list[dict
 
 
 def _evaluate(registrar, record, key: str, caches: dict) -> dict:
+    """One record's row, registered at the scale its query's extent asks for (the map side
+    prepared once per map and scale, ``uppnet_runtime.scales.MapScales``)."""
+    from uppnet_runtime.scales import MapScales, ScaleLadder
+    from uppnet_runtime.se3 import scale_transform
+
     if record.map not in caches:
         caches.clear()                                   # one map in memory at a time
-        caches[record.map] = registrar.index_map(record.load_map())
+        points = np.asarray(record.load_map(), dtype=np.float64)
+        caches[record.map] = MapScales(lambda scale: registrar.index_map(points * scale))
+    query = np.asarray(record.load_query(), dtype=np.float64)
+    choice = (registrar.settings.geometry.scales or ScaleLadder(factors=(1.0,))).choose(query)
     try:
         outcome = registrar.register_detailed(
-            None, record.load_query(), map_cache=caches[record.map],
-            search=replace(registrar.search, stop_when_registered=False))
+            None, query * choice.scale, map_cache=caches[record.map].at(choice.scale),
+            search=replace(registrar.search, stop_when_registered=False),
+            scale_factor=choice.factor)
     except UppnetError as exc:
         return {"key": key, "negative": record.negative, "right": False, "evidence": None,
-                "error": str(exc), "rounds": []}
+                "error": str(exc), "rounds": [], "scale": choice.scale}
     rounds = [{"tried": r.tried, "source": r.source,
-               "right": bool((not record.negative) and pose_is_right(r.transformation, record.T)),
+               "right": bool((not record.negative) and pose_is_right(
+                   scale_transform(r.transformation, 1.0 / choice.scale), record.T)),
                "evidence": r.evidence.get("winner"),
                "transformation": np.asarray(r.transformation).round(6).tolist()}
               for r in outcome.rounds]
     return {"key": key, "negative": bool(record.negative), "right": rounds[-1]["right"],
-            "evidence": rounds[-1]["evidence"], "rounds": rounds}
+            "evidence": rounds[-1]["evidence"], "rounds": rounds, "scale": choice.scale}
 
 
 def record_rounds(row: dict) -> list[tuple[Evidence, bool, bool]]:
@@ -143,7 +206,9 @@ def record_rounds(row: dict) -> list[tuple[Evidence, bool, bool]]:
     written before rounds were recorded: their one answer). fallback: a round the runtime only
     tries when no earlier round registered (source "places", the aligned place's pose)."""
     rounds = row.get("rounds") or [{"evidence": row["evidence"], "right": row["right"]}]
-    return [(Evidence(**r["evidence"]), bool(r["right"]), r.get("source") == "places")
+    fields = Evidence.__dataclass_fields__      # a registered round's twin fitness is not one
+    return [(Evidence(**{k: v for k, v in r["evidence"].items() if k in fields}),
+             bool(r["right"]), r.get("source") == "places")
             for r in rounds if r["evidence"] is not None]
 
 
@@ -232,6 +297,8 @@ def fit_calibration(rows: list[dict], max_false_accept: float, sources: dict,
         else FEATURE_NAMES_V1
     if names == FEATURE_NAMES and all(e.place_score is not None for e in evidence):
         names = FEATURE_NAMES_PLACES
+        if all(e.extent is not None for e in evidence):
+            names = FEATURE_NAMES_EXTENT
     features = np.array([evidence_features(e, names) for e in evidence])
     weights, bias = fit_logistic(features, labels.astype(np.float64), l2=l2)
     ranges = tuple((float(a), float(b)) for a, b in zip(features.min(axis=0), features.max(axis=0)))
@@ -289,7 +356,8 @@ def calibrate_command(argv: list[str]) -> int:
                        args.limit_positives)
     negatives = spread([r for r in load_pairs(args.negatives) if r.negative], args.limit_negatives)
     evidence_file = args.evidence or args.model.parent / f"{args.model.name}.evidence.jsonl"
-    rows = collect_evidence(registrar, positives + negatives, evidence_file)
+    crops = cropped_records(positives, negatives, args.crop_radii, args.limit_crops)
+    rows = collect_evidence(registrar, positives + negatives + crops, evidence_file)
     calibration = fit_calibration(rows, args.max_false_accept, {
         "positives_index": portable_path(args.positives),
         "negatives_index": portable_path(args.negatives),

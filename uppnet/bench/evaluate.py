@@ -381,14 +381,20 @@ def _register_cached(method: Method, pair: BenchPair, map_points: np.ndarray,
         entry = _PreparedMap(pair.map_key, prepared, wall, memory.peak_mb,
                              dict(getattr(prepared, "timings", {}) or {"map_prepare": wall}))
         cache[pair.map_key] = entry
+    map_wall = entry.wall_s
+    prepare_for_query = getattr(method, "prepare_for_query", None)
+    if prepare_for_query is not None:   # map work this query needs first (e.g. its scale's)
+        start = time.perf_counter()
+        prepare_for_query(entry.prepared, query_points)
+        map_wall += time.perf_counter() - start
     with PeakMemory() as memory:
         start = time.perf_counter()
         result = method.register_prepared(entry.prepared, query_points, seed,
                                           sensor_origin=pair.sensor_origin)
         query_wall = time.perf_counter() - start + result.reused_s
-    row["latency_cold_s"] = entry.wall_s + query_wall
+    row["latency_cold_s"] = map_wall + query_wall
     row["latency_cached_s"] = query_wall
-    row["map_prepare_s"] = entry.wall_s
+    row["map_prepare_s"] = map_wall
     row["timings"] = {**entry.timings, **result.timings}
     row["peak_rss_mb"] = max(memory.peak_mb, entry.peak_mb)
     return result, memory

@@ -219,14 +219,23 @@ class OnnxRuntimeMethod:
         points = np.asarray(map_points, dtype=np.float64)
         return MapScales(lambda scale: self.registrar.index_map(points * scale, level=self.level))
 
-    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int,
-                          sensor_origin: tuple | None = ORIGIN) -> MethodResult:
+    def scale_of(self, query_points: np.ndarray):
+        """The ScaleChoice of a query (``uppnet_runtime.scales``)."""
         from uppnet_runtime.scales import fixed_scale
-        from uppnet_runtime.se3 import scale_transform
 
         ladder = self.registrar.settings.geometry.scales
-        choice = (fixed_scale(query_points, 1.0, "fixed") if ladder is None
-                  else ladder.choose(query_points))
+        return (fixed_scale(query_points, 1.0, "fixed") if ladder is None
+                else ladder.choose(query_points))
+
+    def prepare_for_query(self, prepared_map: Any, query_points: np.ndarray) -> None:
+        """Build the map side at the query's scale (map work, outside the timed query)."""
+        prepared_map.at(self.scale_of(query_points).scale)
+
+    def register_prepared(self, prepared_map: Any, query_points: np.ndarray, seed: int,
+                          sensor_origin: tuple | None = ORIGIN) -> MethodResult:
+        from uppnet_runtime.se3 import scale_transform
+
+        choice = self.scale_of(query_points)
         built = choice.scale in prepared_map.scales
         map_start = time.perf_counter()
         cache = prepared_map.at(choice.scale)
@@ -237,7 +246,7 @@ class OnnxRuntimeMethod:
         outcome = self.registrar.register_detailed(
             None, query, seed=seed, map_cache=cache, topk=self.topk,
             use_submaps=self.use_submaps, use_structured=self.use_structured, level=self.level,
-            sensor_origin=origin)
+            sensor_origin=origin, scale_factor=choice.factor)
         converted = _from_registration_result(outcome.result,
                                               {"total_call": time.perf_counter() - start})
         converted.transformation = scale_transform(converted.transformation, 1.0 / choice.scale)

@@ -1,0 +1,162 @@
+"""Short-range scans: the scale ladder, the map side per scale, the 180-degree twin, the extent in
+the evidence, and a real 10 m crop registered at the scale its extent asks for."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.scales import (MapScales, ScaleLadder, fixed_scale, scaled_cache_path,
+                                   scan_extent)
+from uppnet_runtime.verification import (FEATURE_NAMES_EXTENT, Calibration, Evidence,
+                                         evidence_features)
+
+REPO = Path(__file__).resolve().parents[1]
+MODEL_DIR = REPO / "models" / "uppnet-default"
+
+
+def _disc(radius: float, count: int = 20000, seed: int = 0) -> np.ndarray:
+    """Points spread evenly over a flat disc of ``radius`` with a little height."""
+    rng = np.random.default_rng(seed)
+    r = radius * np.sqrt(rng.uniform(size=count))
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=count)
+    return np.stack([r * np.cos(angle), r * np.sin(angle), rng.uniform(0, 2, count)], axis=1)
+
+
+def test_the_ladder_gives_a_small_scan_the_smallest_factor_that_reaches_the_minimum_extent():
+    ladder = ScaleLadder(factors=(1.0, 2.0, 4.0), min_extent=16.0)
+    extents = {radius: scan_extent(_disc(radius), 1.0, ladder) for radius in (40.0, 10.0, 5.0)}
+    # the 90th percentile of the distance from the centre of an even disc is sqrt(0.9) R
+    for radius, extent in extents.items():
+        assert abs(extent - np.sqrt(0.9) * radius) < 0.08 * radius
+    assert ladder.choose(_disc(40.0)).factor == 1.0
+    assert ladder.choose(_disc(10.0)).factor == 2.0
+    assert ladder.choose(_disc(5.0)).factor == 4.0
+    assert ladder.choose(_disc(2.0)).factor == 4.0          # none reaches: the largest
+    # the base scale (--voxel) multiplies in: a cloud in centimetres
+    choice = ladder.choose(_disc(10.0) * 100.0, base=0.01)
+    assert choice.factor == 2.0 and choice.scale == pytest.approx(0.02)
+    assert fixed_scale(_disc(10.0), 1.0, "--voxel").factor == 1.0
+
+
+def test_bad_ladders_are_refused():
+    for factors in ((2.0, 1.0), (), (0.0, 1.0), (1.0, 1.0)):
+        with pytest.raises(UppnetError):
+            ScaleLadder(factors=factors)
+
+
+def test_each_scale_of_the_map_is_made_once_and_its_cache_lives_beside_the_file():
+    made = []
+    sides = MapScales(lambda scale: made.append(scale) or f"map at {scale}")
+    assert sides.at(2.0) == "map at 2.0" and sides.at(2.0) == "map at 2.0"
+    assert sides.at(1.0) == "map at 1.0" and made == [2.0, 1.0] and sides.scales == [1.0, 2.0]
+    assert scaled_cache_path("out/map.cache.npz", 1.0) == Path("out/map.cache.npz")
+    assert scaled_cache_path("out/map.cache.npz", 2.0) == Path("out/map.cache.x2.npz")
+
+
+def test_the_extent_is_a_calibration_feature():
+    evidence = Evidence(100, 0.2, 0.9, 0.4, 0.9, 0.5, 3, 1000, 0.7, extent=20.0)
+    features = evidence_features(evidence, FEATURE_NAMES_EXTENT)
+    assert features[-1] == pytest.approx(np.log(20.0))
+    calibration = Calibration(tuple([0.0] * 8) + (1.0,), 0.0, 0.5,
+                              feature_names=FEATURE_NAMES_EXTENT,
+                              fitted_on={"positive_medians": {"extent": 50.0}})
+    assert Calibration.from_dict(calibration.to_dict()).feature_names == FEATURE_NAMES_EXTENT
+    # a larger scan is more confident under a positive weight; missing: the median's
+    small, large = (Evidence(100, 0.2, 0.9, 0.4, 0.9, 0.5, extent=e) for e in (8.0, 50.0))
+    assert calibration.confidence(small) < calibration.confidence(large)
+    assert calibration.confidence(Evidence(100, 0.2, 0.9, 0.4, 0.9, 0.5)) == \
+        pytest.approx(calibration.confidence(large))
+
+
+def _yard(corners: list, floors: list, rng) -> np.ndarray:
+    """Walls 3 m high along the closed polyline ``corners`` and a floor over the rectangles
+    ``floors`` ((x0, y0, x1, y1) each), 4000 points a wall and a floor rectangle."""
+    parts = []
+    for (x0, y0), (x1, y1) in zip(corners, corners[1:]):
+        t, z = rng.uniform(size=(2, 4000, 1))
+        parts.append(np.concatenate([x0 + t * (x1 - x0), y0 + t * (y1 - y0), 3.0 * z], axis=1))
+    for x0, y0, x1, y1 in floors:
+        u, v = rng.uniform(size=(2, 4000, 1))
+        parts.append(np.concatenate([x0 + u * (x1 - x0), y0 + v * (y1 - y0), 0 * u], axis=1))
+    return np.concatenate(parts)
+
+
+def test_a_pose_whose_180_degree_twin_fits_as_well_is_ambiguous():
+    """A rectangular yard looks the same turned by 180 degrees about its centre; an L-shaped one
+    does not: the twin's ICP fitness matches the pose's in the first and falls short in the
+    second (the rule of ``VerificationSettings.twin_margin``)."""
+    from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.rounds import Refiner
+
+    if not (MODEL_DIR / "manifest.json").is_file():
+        pytest.skip("no shipped model")
+    registrar = Registrar(MODEL_DIR, threads=1)
+    margin = registrar.settings.verification.twin_margin
+    rng = np.random.default_rng(3)
+    rectangle = _yard([(-10, -6), (10, -6), (10, 6), (-10, 6), (-10, -6)],
+                      [(-10, -6, 10, 6)], rng)
+    l_shape = _yard([(-10, -6), (10, -6), (10, 0), (0, 0), (0, 6), (-10, 6), (-10, -6)],
+                    [(-10, -6, 10, 0), (-10, 0, 0, 6)], rng)
+    leads = []
+    for cloud in (rectangle, l_shape):
+        cache = registrar.index_map(cloud)
+        query = registrar.prepare_query(cloud, level=False, sensor_origin=None)
+        refiner = Refiner(cache, query.points, registrar.config, registrar.icp)
+        # local frames: the map's and the query's frames of the same cloud differ only by
+        # their centring, so the true pose is the map frame's view of the query frame
+        truth = cache.frame.caller_to_local() @ query.frame.local_to_caller()
+        right = refiner.refine(truth)
+        twin = refiner.refine_twin(truth)
+        leads.append(right.fitness_after - twin.fitness_after)
+    assert leads[0] < margin, leads
+    assert leads[1] > 2 * margin, leads  # the L turned leaves its floor and walls
+
+
+def test_a_real_10_m_crop_registers_at_twice_the_model_scale(kitti_excerpt: Path):
+    """A KITTI scan cropped to 10 m against the map of the other frames: refused at the model's
+    own scale before this (too few voxels), registered at the factor its extent chooses."""
+    from uppnet.bench.real import RealPairParams, real_pairs
+    from uppnet_runtime.metrics import rotation_error_deg, translation_error
+    from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.se3 import scale_transform
+
+    if not (MODEL_DIR / "manifest.json").is_file():
+        pytest.skip("no shipped model")
+    pair = real_pairs(kitti_excerpt, RealPairParams(crop_radius=10.0))[1]
+    registrar = Registrar(MODEL_DIR, threads=2)
+    query = np.asarray(pair.load_query(), dtype=np.float64)
+    choice = registrar.settings.geometry.scales.choose(query)
+    assert choice.factor == 2.0 and 9.0 < choice.extent < 10.5
+    cache = registrar.index_map(np.asarray(pair.load_map(), np.float64) * choice.scale)
+    outcome = registrar.register_detailed(None, query * choice.scale, map_cache=cache,
+                                          sensor_origin=np.asarray(pair.sensor_origin) *
+                                          choice.scale, scale_factor=choice.factor)
+    estimate = scale_transform(outcome.result.transformation, 1.0 / choice.scale)
+    assert rotation_error_deg(estimate[:3, :3], pair.T[:3, :3]) < 2.0
+    assert translation_error(estimate[:3, 3], pair.T[:3, 3]) < 0.6
+    assert outcome.result.evidence["winner"]["extent"] == pytest.approx(choice.extent, rel=0.1)
+
+
+def test_infer_names_the_scale_and_refuses_a_bad_ladder(tmp_path: Path, torch_free_env: dict):
+    example = REPO / "examples"
+    if not (MODEL_DIR / "manifest.json").is_file() or not (example / "map.ply").is_file():
+        pytest.skip("no shipped model or example")
+    out = tmp_path / "answer.json"
+    done = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", str(example / "map.ply"),
+                           str(example / "scan.bin"), "--json", str(out), "--threads", "1"],
+                          env=torch_free_env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    choice = json.loads(out.read_text())["scale_choice"]
+    assert choice["chosen_by"] == "extent" and choice["factor"] == 1.0
+    assert choice["scan_extent"] > 40.0 and "scale: scan extent" in done.stdout
+    bad = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", str(example / "map.ply"),
+                          str(example / "scan.bin"), "--scales", "2,1"],
+                         env=torch_free_env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--scales" in bad.stderr and "Traceback" not in bad.stderr
