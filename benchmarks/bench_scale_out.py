@@ -4,7 +4,7 @@ On this machine, against one city index (``uppnet.bench.city_world``: a survey m
 ``--blocks`` x ``--blocks`` street blocks and its query scans; built or reused under ``--data``,
 the index built once by ``Registrar.build_index``):
 
-  single     the single-process batch, 1 thread (``batch.open_map_side`` + ``batch.register_scan``
+  single     the single-process batch, 1 thread (``batch.MapSides`` + ``batch.register_scan``
              per scan, as ``uppnet-infer`` runs it): seconds per scan
   ray_1x1    ``uppnet-infer --ray`` with 1 worker of 1 thread (``ray_batch.DistributedBatch``)
   ray_2x1    the same with 2 workers of 1 thread

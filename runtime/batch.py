@@ -1,7 +1,8 @@
 """Batch relocalisation: ``uppnet-infer MAP SCAN [SCAN ...] --poses poses.txt [--json out.jsonl]``.
 
-The model is loaded once and the map prepared once (``Registrar.index_map``, or
-``Registrar.cached_map_index`` with ``--map-cache``); every scan is then registered against that
+The model is loaded once and the map prepared once per scale the scans are processed at
+(``Registrar.index_map``, or ``Registrar.cached_map_index`` with ``--map-cache``; a scan's scale
+comes from its extent, ``uppnet_runtime.scales``); every scan is then registered against that
 MapCache, with a tqdm progress bar on stderr (shown when stderr is a terminal).
 
 Outputs (each written to a hidden partial file while the batch runs and renamed at the end):

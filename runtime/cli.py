@@ -21,7 +21,7 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
     network sees them and the translation is scaled back, so clouds in other units or of another
     resolution can use the same model; it fixes the scale for every scan. Default: the clouds
     are in the model's units and each scan's scale is chosen from its extent (``--scales``).
---scales F1,F2,...: the factors a scan's scale is chosen from (default 1,2,4): a scan that spans
+--scales F1,F2,...: the factors a scan's scale is chosen from (default 1,2): a scan that spans
     fewer than the ladder's ``min_extent`` model voxels is processed at the smallest factor that
     brings it there (a 10 m scan at twice the model's scale), the map prepared once per factor
     used (with --map-cache, one cache file per factor beside FILE: ``FILE.x2.npz``); ``1``
@@ -153,7 +153,7 @@ def _scan_options(parser: CommandParser) -> None:
     parser.add_argument("--scales", type=scale_factors, default=ScaleLadder().factors,
                         metavar="F1,F2,...",
                         help="scale factors a scan's scale is chosen from by its extent (default "
-                             "1,2,4; 1: the model's scale for every scan; --voxel fixes it)")
+                             "1,2; 1: the model's scale for every scan; --voxel fixes it)")
     parser.add_vector_argument("--gravity", type=gravity_vector, default=None, metavar="GX,GY,GZ",
                         help="gravity in scan coordinates (pointing down, e.g. from an IMU); "
                              "levels the scan instead of its dominant plane")

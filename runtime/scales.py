@@ -37,13 +37,15 @@ Side = TypeVar("Side")
 
 @dataclass(frozen=True)
 class ScaleLadder:
-    """factors: the scale factors a scan may get, ascending (1: the model's own voxel).
+    """factors: the scale factors a scan may get, ascending (1: the model's own voxel). The
+    default stops at 2: a map at 4 holds 16 times the points at the model's scale, and 5 m
+    crops of real scans registered at no factor (``results/short_range/``).
     min_extent: the smallest extent (model voxels, after scaling) the model registers at;
     a smaller scan gets the smallest factor that reaches it.
     extent_voxel: the grid the extent is measured on (model voxels).
     extent_quantile: which distance of the occupied cells from their centroid is the extent."""
 
-    factors: tuple[float, ...] = (1.0, 2.0, 4.0)
+    factors: tuple[float, ...] = (1.0, 2.0)
     min_extent: float = 16.0
     extent_voxel: float = 1.0
     extent_quantile: float = 0.9

@@ -34,6 +34,7 @@ import numpy as np
 from uppnet.bench.evaluate import pairs_from_index
 from uppnet.bench.radius import cropped_pairs
 from uppnet.bench.real import RealPairParams, excerpt_available, real_pairs
+from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.metrics import rotation_error_deg
 from uppnet_runtime.pipeline import Registrar
 from uppnet_runtime.provenance import git_commit
@@ -86,9 +87,15 @@ def scan_rows(registrar: Registrar, pairs: list, current: float) -> list[dict]:
     unchecked = replace(registrar.config, pose=replace(registrar.config.pose, min_constraint=0.0))
     for pair in pairs:
         query = np.asarray(pair.load_query(), dtype=np.float64)
-        value, scale = constraint_at_scale(registrar, query)
         row = {"pair": pair.pair_id, "index": pair.index, "radius": pair.labels["crop_radius"],
-               "points": int(query.shape[0]), "scale": scale, "constraint": value}
+               "points": int(query.shape[0])}
+        try:
+            value, scale = constraint_at_scale(registrar, query)
+        except UppnetError as exc:           # too few points: not a scan the rule decides on
+            rows.append(dict(row, unusable=str(exc)))
+            print(json.dumps(rows[-1]), flush=True)
+            continue
+        row.update(scale=scale, constraint=value)
         if value < current:
             key = (pair.map_key, scale)
             if key not in caches:
@@ -139,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = scan_rows(registrar, pairs, current)
     fitted = args.safety * max(degenerate.values())
     candidates = sorted({current, fitted, 0.01, 0.005, 0.002})
-    refused_right = {f"{c:g}": sum(1 for r in rows if r["constraint"] < c and r.get("right"))
-                     for c in candidates}
+    refused_right = {f"{c:g}": sum(1 for r in rows if r.get("constraint", 1.0) < c and
+                                   r.get("right")) for c in candidates}
     document = {"machine": {"node": platform.node(), "python": sys.version.split()[0]},
                 "git_commit": git_commit(), "command": " ".join(["scripts/fit_degeneracy.py"] +
                                                                (argv or sys.argv[1:])),

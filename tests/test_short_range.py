@@ -160,3 +160,56 @@ def test_infer_names_the_scale_and_refuses_a_bad_ladder(tmp_path: Path, torch_fr
                           str(example / "scan.bin"), "--scales", "2,1"],
                          env=torch_free_env, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--scales" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_cropped_pairs_keep_the_ground_truth_and_the_sensor():
+    from uppnet.bench.evaluate import BenchPair
+    from uppnet.bench.radius import cropped_pairs, source_of, summarize_radius
+    from uppnet_runtime.se3 import make_transform, rotation_about_z, transform_points
+
+    rng = np.random.default_rng(0)
+    query = rng.uniform(-30, 30, size=(5000, 3)).astype(np.float32)
+    truth = make_transform(rotation_about_z(0.7), np.array([100.0, -40.0, 2.0]))
+    pair = BenchPair(pair_id="a", index="sim/pairs.jsonl", load_map=lambda: query,
+                     load_query=lambda: query, T=truth, map_key="m")
+    negative = BenchPair(pair_id="n", index="sim-negatives/pairs.jsonl", load_map=lambda: query,
+                         load_query=lambda: query, T=None, map_key="m", negative=True)
+    cropped, cropped_negative = cropped_pairs([pair, negative], 10.0, seed=3)
+    moved = cropped.load_query().astype(np.float64)
+    inside = query[np.linalg.norm(query[:, :2], axis=1) <= 10.0].astype(np.float64)
+    assert moved.shape == inside.shape and cropped.labels["crop_radius"] == 10.0
+    # the cropped query under the new truth lands where the crop lands under the old one
+    np.testing.assert_allclose(transform_points(cropped.T, moved), transform_points(truth, inside),
+                               atol=1e-3)
+    sensor = np.asarray(cropped.sensor_origin)
+    np.testing.assert_allclose(transform_points(cropped.T, sensor[None])[0], truth[:3, 3],
+                               atol=1e-9)
+    assert cropped_negative.negative and cropped_negative.T is None
+    assert cropped.index == "sim/pairs.jsonl:r10" and source_of(cropped.index) == "sim/pairs.jsonl"
+    rows = [{"method": "m", "index": cropped.index, "pair_id": str(i), "crop_radius": 10.0,
+             "negative": False, "registered": right, "accepted": accepted,
+             "latency_cached_s": 1.0, "latency_cold_s": 2.0, "extra": {"scale": 2.0},
+             "re_deg": 0.1, "te_m": 0.1}
+            for i, (right, accepted) in enumerate([(True, True), (False, True), (False, False)])]
+    (row,) = summarize_radius(rows, ["m"])
+    assert (row["num_positives"], row["num_accepted_right"], row["num_wrong_accepted"]) == (3, 1, 1)
+    assert row["scales"] == [2.0]
+
+
+def test_calibration_crops_are_short_range_copies_with_their_own_keys():
+    from uppnet.calibrate import CroppedRecord, cropped_records, evidence_key
+
+    class Record:
+        map, query, negative, T = Path("m.npy"), Path("q.bin"), False, np.eye(4)
+
+        def load_query(self):
+            return np.array([[1.0, 0.0, 0.0], [12.0, 0.0, 5.0], [0.0, -9.0, 1.0]])
+
+    crops = cropped_records([Record()], [], "10,15", 5)
+    assert [c.radius for c in crops] == [10.0, 15.0]
+    assert isinstance(crops[0], CroppedRecord) and crops[0].load_query().shape == (2, 3)
+    assert crops[1].load_query().shape == (3, 3)
+    keys = {evidence_key(c.map, c.query, c.negative) for c in crops}
+    assert len(keys) == 2 and all("#r1" in key for key in keys)
+    with pytest.raises(UppnetError):
+        cropped_records([Record()], [], "10,-1", 5)

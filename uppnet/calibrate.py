@@ -197,6 +197,10 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
                "evidence": r.evidence.get("winner"),
                "transformation": np.asarray(r.transformation).round(6).tolist()}
               for r in outcome.rounds]
+    if not rounds:            # refused before matching (a scan that cannot fix the pose)
+        return {"key": key, "negative": bool(record.negative), "right": False,
+                "evidence": None, "refused": outcome.result.reason, "rounds": [],
+                "scale": choice.scale}
     return {"key": key, "negative": bool(record.negative), "right": rounds[-1]["right"],
             "evidence": rounds[-1]["evidence"], "rounds": rounds, "scale": choice.scale}
 

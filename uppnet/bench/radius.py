@@ -32,11 +32,11 @@ DEFAULT_METHODS = ("uppnet_onnx", "fpfh_ransac_icp", "bev")
 @dataclass(frozen=True)
 class RadiusParams:
     """radii: the crop radii (m). max_offset: largest random horizontal offset of a cropped
-    query (m). min_points: a crop with fewer points is left out (too small to be a scan)."""
+    query (m). A crop too small for the runtime (e.g. a VLP-16 scan within 5 m of its sensor,
+    mostly in its own shadow) is a row with the runtime's error, counted as not registered."""
 
     radii: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0, 30.0)
     max_offset: float = 10.0
-    min_points: int = 100
 
 
 def _crop_loader(pair: BenchPair, radius: float, motion: np.ndarray):
