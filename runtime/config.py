@@ -141,7 +141,10 @@ class PoseConfig:
     min_points: a cloud with fewer level-0 points (after the voxel grid) is unusable input.
     min_constraint: the scan's geometry fixes the translation only when the smallest eigenvalue
         of sum(n n^T) / N over its point normals reaches this (a single plane or a straight
-        featureless corridor leaves a direction unconstrained, eigenvalue ~0).
+        featureless corridor leaves a direction unconstrained, eigenvalue ~0). 0.0042: 1.5 x
+        the largest value of such clouds at the scale they are processed at
+        (``scripts/fit_degeneracy.py``, ``results/short_range/degeneracy.json``); 0.02 before,
+        fitted on full vehicle scans, refused fixable short-range scans.
     """
 
     ransac_threshold: float = 0.6
@@ -150,7 +153,7 @@ class PoseConfig:
     min_inliers: int = 10
     min_inlier_ratio: float = 0.05
     min_points: int = 50
-    min_constraint: float = 0.02
+    min_constraint: float = 0.0042
     min_fitness: float = 0.3
     min_occupancy: float = 0.3
 
