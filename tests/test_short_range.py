@@ -213,3 +213,40 @@ def test_calibration_crops_are_short_range_copies_with_their_own_keys():
     assert len(keys) == 2 and all("#r1" in key for key in keys)
     with pytest.raises(UppnetError):
         cropped_records([Record()], [], "10,-1", 5)
+
+
+def test_infer_keeps_the_small_scan_s_map_cache_beside_the_named_file(kitti_excerpt: Path,
+                                                                      tmp_path: Path,
+                                                                      torch_free_env: dict):
+    """A 10 m crop through uppnet-infer --map-cache: the map at twice the scale is written to
+    FILE.x2.npz on the first run and reused on the second, with the same right answer."""
+    from uppnet.bench.real import RealPairParams, real_pairs
+    from uppnet_runtime.io import write_point_cloud
+    from uppnet_runtime.metrics import rotation_error_deg, translation_error
+
+    if not (MODEL_DIR / "manifest.json").is_file():
+        pytest.skip("no shipped model")
+    pair = real_pairs(kitti_excerpt, RealPairParams(crop_radius=10.0))[1]
+    scan = np.asarray(pair.load_query(), dtype=np.float32)
+    scan_file, map_file = tmp_path / "crop.bin", tmp_path / "map.ply"
+    np.concatenate([scan, np.zeros((len(scan), 1), np.float32)], axis=1).tofile(scan_file)
+    write_point_cloud(map_file, pair.load_map())
+    cache, answer = tmp_path / "map.cache.npz", tmp_path / "answer.json"
+    origin = ",".join(f"{v:.9f}" for v in pair.sensor_origin)
+    answers = []
+    for _ in range(2):
+        done = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", str(map_file),
+                               str(scan_file), "--map-cache", str(cache), "--json", str(answer),
+                               "--sensor-origin", origin, "--threads", "2"],
+                              env=torch_free_env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        answers.append(json.loads(answer.read_text()))
+        if len(answers) == 1:
+            built = (tmp_path / "map.cache.x2.npz").stat().st_mtime_ns
+    assert not cache.exists() and (tmp_path / "map.cache.x2.npz").stat().st_mtime_ns == built
+    first, second = answers
+    assert first["scale_choice"]["factor"] == 2.0 and first["map_cache"].endswith("map.cache.x2.npz")
+    estimate = np.asarray(second["transformation"])
+    np.testing.assert_allclose(estimate, np.asarray(first["transformation"]), atol=1e-6)
+    assert rotation_error_deg(estimate[:3, :3], pair.T[:3, :3]) < 2.0
+    assert translation_error(estimate[:3, 3], pair.T[:3, 3]) < 0.6
