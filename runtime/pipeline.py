@@ -309,14 +309,16 @@ class Registrar:
                               sensor_origin=sensor_origin, free_space=self.free_space,
                               workers=self.threads, stopwatch=stopwatch)
         frames = (map_frame, query.frame)
-        refusal = self._degenerate(query, stopwatch)
+        ladder = self.settings.geometry.scales or ScaleLadder()
+        extent = scan_extent(query.points, 1.0 / scale_factor, ladder)
+        refusal = ladder.too_small(extent) or self._degenerate(query, stopwatch)
         if refusal is not None:
             return _unregistered(refusal, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query = query.with_features(self.blocks.backbone)
         ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch)
         inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
-                                    stopwatch, scale_factor)
+                                    stopwatch, extent)
         matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
                                        self.config, policy, submaps=ranking.submaps,
                                        ranked=ranking.ranked, criteria=self.criteria,
@@ -408,10 +410,8 @@ class Registrar:
 
     def _round_inputs(self, ranking: SubmapRanking, query: PreparedQuery, frames: tuple,
                       policy: SearchPolicy, refine: bool, min_confidence: float | None,
-                      stopwatch: Stopwatch, scale_factor: float = 1.0) -> RoundInputs:
+                      stopwatch: Stopwatch, extent: float | None = None) -> RoundInputs:
         map_cache = ranking.map_cache
-        extent = scan_extent(query.points, 1.0 / scale_factor,
-                             self.settings.geometry.scales or ScaleLadder())
         refiner = Refiner(map_cache, query.points, self.config, self.icp) if refine else None
         return RoundInputs(blocks=self.blocks, config=self.config, criteria=self.criteria,
                            map_cache=map_cache, query=query, frames=frames, refiner=refiner,

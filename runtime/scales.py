@@ -43,12 +43,17 @@ class ScaleLadder:
     min_extent: the smallest extent (model voxels, after scaling) the model registers at;
     a smaller scan gets the smallest factor that reaches it.
     extent_voxel: the grid the extent is measured on (model voxels).
-    extent_quantile: which distance of the occupied cells from their centroid is the extent."""
+    extent_quantile: which distance of the occupied cells from their centroid is the extent.
+    min_registrable_extent: a scan whose extent (model voxels at its own scale) is below this is
+    refused before matching: 5 m crops (extent about 5) registered right on no benchmark row
+    at any factor (real, simulated validation and held-out), and crops of 10 m (about 9.5-10)
+    do; under it the calibrated decision accepted wrong poses of 5 m crops."""
 
     factors: tuple[float, ...] = (1.0, 2.0)
     min_extent: float = 16.0
     extent_voxel: float = 1.0
     extent_quantile: float = 0.9
+    min_registrable_extent: float = 7.0
 
     def __post_init__(self) -> None:
         factors = tuple(float(f) for f in self.factors)
@@ -59,6 +64,14 @@ class ScaleLadder:
             raise UppnetError("scales: min_extent and extent_voxel must be positive and "
                               "extent_quantile in (0, 1]")
         object.__setattr__(self, "factors", factors)
+
+    def too_small(self, extent: float) -> str | None:
+        """The refusal of a scan of ``extent`` (model voxels at its own scale), None when it
+        may be registered."""
+        if extent >= self.min_registrable_extent:
+            return None
+        return (f"not registered: the scan sees too little to fix its place (extent {extent:.1f} "
+                f"< min_registrable_extent {self.min_registrable_extent:g} model voxels)")
 
     def choose(self, points: np.ndarray, base: float = 1.0) -> "ScaleChoice":
         """The ScaleChoice of (N, 3) ``points`` (the caller's units; ``base``: the factor that

@@ -250,3 +250,31 @@ def test_infer_keeps_the_small_scan_s_map_cache_beside_the_named_file(kitti_exce
     np.testing.assert_allclose(estimate, np.asarray(first["transformation"]), atol=1e-6)
     assert rotation_error_deg(estimate[:3, :3], pair.T[:3, :3]) < 2.0
     assert translation_error(estimate[:3, 3], pair.T[:3, 3]) < 0.6
+
+
+def test_a_failed_pair_s_error_holds_no_machine_path():
+    from uppnet.bench.evaluate import error_line
+
+    error = RuntimeError("\x1b[1;31m[Open3D Error] (void f()) /root/Open3D/cpp/open3d/geometry/"
+                         "EstimateNormals.cpp:330: No normals in the PointCloud.\x1b[0;m\nnext")
+    assert error_line(error) == ("RuntimeError: [Open3D Error] (void f()) EstimateNormals.cpp:330: "
+                                 "No normals in the PointCloud.")
+
+
+def test_a_5_m_crop_is_refused_as_too_small(kitti_excerpt: Path):
+    from uppnet.bench.real import RealPairParams, real_pairs
+    from uppnet_runtime.pipeline import Registrar
+
+    if not (MODEL_DIR / "manifest.json").is_file():
+        pytest.skip("no shipped model")
+    registrar = Registrar(MODEL_DIR, threads=1)
+    ladder = registrar.settings.geometry.scales
+    for pair in real_pairs(kitti_excerpt, RealPairParams(crop_radius=5.0))[:2]:
+        query = np.asarray(pair.load_query(), dtype=np.float64)
+        choice = ladder.choose(query)
+        assert choice.factor == 2.0 and choice.extent < ladder.min_registrable_extent
+        cache = registrar.index_map(np.asarray(pair.load_map(), np.float64) * choice.scale)
+        outcome = registrar.register_detailed(None, query * choice.scale, map_cache=cache,
+                                              scale_factor=choice.factor, sensor_origin=None)
+        assert not outcome.result.registered and outcome.submaps_tried == 0
+        assert "sees too little" in outcome.result.reason

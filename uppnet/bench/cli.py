@@ -546,8 +546,8 @@ def _tilt(args) -> int:
 def _radius(args) -> int:
     from uppnet.bench import report
     from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, jsonable, run_benchmark
-    from uppnet.bench.radius import (DEFAULT_METHODS, RadiusParams, format_radius, radius_pairs,
-                                     summarize_radius)
+    from uppnet.bench.radius import (DEFAULT_METHODS, RadiusParams, format_radius,
+                                     markdown_radius, radius_pairs, summarize_radius)
 
     params = RadiusParams()
     if args.radii is not None:
@@ -580,8 +580,9 @@ def _radius(args) -> int:
                 "skipped_methods": skipped, "radius": table}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "radius.json").write_text(json.dumps(jsonable(document), indent=2) + "\n")
+    (args.out / "radius.md").write_text(markdown_radius(table))
     print(format_radius(table))
-    print(f"wrote {args.out / 'radius.json'}")
+    print(f"wrote {args.out / 'radius.json'}, {args.out / 'radius.md'}")
     return 0
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -83,6 +84,18 @@ class BenchPair:
         if self.negative != (self.T is None):
             raise UppnetError(f"pair {self.pair_id}: a negative pair has no T and a positive one "
                               "needs one")
+
+
+_TERMINAL_CODES = re.compile(r"\x1b\[[0-9;]*m")
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.])/(?:[\w.+-]+/)+([\w.+-]+)")
+
+
+def error_line(exc: BaseException) -> str:
+    """A failed pair's one-line error for the rows: the exception's first line without terminal
+    colour codes, an absolute path (a library's source file) cut to its file name, so a results
+    file holds no machine's paths."""
+    text = _TERMINAL_CODES.sub("", f"{type(exc).__name__}: {exc}").splitlines()[0]
+    return _ABSOLUTE_PATH.sub(r"\1", text)
 
 
 def pairs_from_index(index_path: str | Path, limit: int | None = None,
@@ -357,7 +370,7 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
     except (KeyboardInterrupt, MemoryError):
         raise
     except Exception as exc:  # a failing method on one pair is a failed registration, not a crash
-        row.update(error=f"{type(exc).__name__}: {exc}".splitlines()[0], registered=False,
+        row.update(error=error_line(exc), registered=False,
                    accepted=False, score=None, re_deg=None, te_m=None, inlier_ratio=None,
                    num_correspondences=None)
         return row
@@ -440,7 +453,7 @@ def _score_result(row: dict, result: MethodResult, pair: BenchPair,
         except (KeyboardInterrupt, MemoryError):
             raise
         except Exception as exc:  # the pose stands; only the proposal recall lacks this pair
-            row["proposal_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            row["proposal_error"] = error_line(exc)
     return row
 
 

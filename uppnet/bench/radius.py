@@ -169,3 +169,33 @@ def radius_pairs(args, params: RadiusParams) -> tuple[list[BenchPair], list[str]
     if real:
         sources.append(portable_path(args.real))
     return pairs, sources
+
+
+def markdown_radius(table: Sequence[dict]) -> str:
+    """The table as Markdown: one row per source and radius, one column group per method
+    (accepted and right of the positives, wrong poses accepted, negatives accepted)."""
+    methods = list(dict.fromkeys(row["method"] for row in table))
+    cells = {(row["source"], row["crop_radius"], row["method"]): row for row in table}
+    keys = sorted({(row["source"], row["crop_radius"]) for row in table})
+    header = ("| pairs | radius (m) | positives | negatives | " +
+              " | ".join(f"{m}: accepted and right / wrong accepted / negatives accepted"
+                         for m in methods) + " | uppnet cached median (s) |")
+    lines = [header, "|" + "---|" * (5 + len(methods))]
+    for source, radius in keys:
+        rows = [cells.get((source, radius, m)) for m in methods]
+        first = next(r for r in rows if r is not None)
+        parts = []
+        for row in rows:
+            if row is None:
+                parts.append("-")
+                continue
+            right = ("-" if row["num_positives"] == 0
+                     else f"{row['num_accepted_right']} ({100 * row['ar']:.0f}%)")
+            parts.append(f"{right} / {row['num_wrong_accepted']} / "
+                         f"{row['num_false_accepts']} of {row['num_negatives']}")
+        ours = cells.get((source, radius, "uppnet_onnx"))
+        latency = ours["latency_cached_median_s"] if ours else None
+        lines.append(f"| {source} | {radius:g} | {first['num_positives']} | "
+                     f"{first['num_negatives']} | " + " | ".join(parts) +
+                     f" | {'-' if latency is None else f'{latency:.2f}'} |")
+    return "\n".join(lines) + "\n"
