@@ -255,7 +255,7 @@ def test_infer_keeps_the_small_scan_s_map_cache_beside_the_named_file(kitti_exce
 def test_a_failed_pair_s_error_holds_no_machine_path():
     from uppnet.bench.evaluate import error_line
 
-    error = RuntimeError("\x1b[1;31m[Open3D Error] (void f()) /root/Open3D/cpp/open3d/geometry/"
+    error = RuntimeError("\x1b[1;31m[Open3D Error] (void f()) /opt/Open3D/cpp/open3d/geometry/"
                          "EstimateNormals.cpp:330: No normals in the PointCloud.\x1b[0;m\nnext")
     assert error_line(error) == ("RuntimeError: [Open3D Error] (void f()) EstimateNormals.cpp:330: "
                                  "No normals in the PointCloud.")
