@@ -86,7 +86,8 @@ class ScaleLadder:
 class ScaleChoice:
     """scale: what both clouds are multiplied by before the network (base x factor).
     factor: the ladder's factor (1: the model's own voxel). extent: the scan's extent, model
-    voxels at the base scale (``scan_extent``). chosen_by: "extent", "--voxel" or "index"."""
+    voxels at the base scale (``scan_extent``). chosen_by: "extent", "--voxel", "index" or
+    "fixed" (settings without a ladder)."""
 
     scale: float
     factor: float
@@ -104,7 +105,7 @@ class ScaleChoice:
         """One line for the console."""
         summary = self.summary(model_voxel, base)
         how = {"extent": "chosen from the scan's extent", "--voxel": "set by --voxel",
-               "index": "the index's scale"}[self.chosen_by]
+               "index": "the index's scale", "fixed": "no scale ladder"}[self.chosen_by]
         return (f"scale: scan extent {summary['scan_extent']:.1f}, processed at voxel "
                 f"{summary['voxel']:.3g} (x{self.factor:g} the model's; {how})")
 

@@ -278,3 +278,10 @@ def test_a_5_m_crop_is_refused_as_too_small(kitti_excerpt: Path):
                                               scale_factor=choice.factor, sensor_origin=None)
         assert not outcome.result.registered and outcome.submaps_tried == 0
         assert "sees too little" in outcome.result.reason
+
+
+def test_every_way_of_fixing_the_scale_is_described():
+    for how in ("--voxel", "index", "fixed"):
+        line = fixed_scale(_disc(10.0), 1.0, how).describe(1.0, 1.0)
+        assert line.startswith("scale: scan extent ") and "x1 the model's" in line
+    assert "from the scan's extent" in ScaleLadder().choose(_disc(10.0)).describe(1.0, 1.0)
