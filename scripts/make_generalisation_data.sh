@@ -11,6 +11,10 @@
 #   index/test-industrial/pairs.jsonl            the held-out industrial style (never in training)
 #   index/val-negatives/pairs.jsonl, index/test-industrial-negatives/pairs.jsonl   negative pairs
 #
+# VAL_ONLY=1 builds only the validation pairs and negatives (the calibration's data, e.g. on a
+# machine that has the held-out test data but not the validation split); the same sequences,
+# seeds and settings, so the same pairs.
+#
 # Every sequence has its own world (seed 0 + its name) and drive, FRAMES frames, realism "kitti"
 # (ego shadow, usable range, far dropout). "q-on-m" pairs take the queries from sensor q and the
 # maps from the same sequence simulated with sensor m (same world and drive, checked). Two lanes
@@ -86,6 +90,27 @@ lane_b() {
     upp test vlp16 vlp16 i2
 }
 
+val_index() {
+    uppnet-data merge --out "$INDEX/val/pairs.jsonl" \
+        "$UPP/vls128/val/pairs.jsonl" "$UPP/vlp16-on-hdl64/val/pairs.jsonl"
+}
+
+if [ "${VAL_ONLY:-0}" = 1 ]; then
+    synth vls128 suburban v0 &
+    pid_v=$!
+    synth hdl64 urban v1
+    synth vlp16 urban v1
+    wait $pid_v
+    upp val vls128 vls128 v0 &
+    pid_v=$!
+    upp val vlp16 hdl64 v1
+    wait $pid_v
+    val_index
+    uppnet-data negatives --index "$INDEX/val/pairs.jsonl" --count "$VAL_NEGATIVES" --out "$INDEX/val-negatives"
+    stamp "validation split done"
+    exit 0
+fi
+
 start=$(date +%s)
 stamp "start: $OUT, $FRAMES frames per sequence, blocks $BLOCKS"
 lane_a > "$OUT/lane_a.log" 2>&1 &
@@ -114,8 +139,7 @@ stamp "simulation and KITTI-UPP done after $(( $(date +%s) - start )) s"
 uppnet-data merge --out "$INDEX/train/pairs.jsonl" \
     "$UPP/hdl64/train/pairs.jsonl" "$UPP/vlp32-on-hdl64/train/pairs.jsonl" "$UPP/vlp16-on-hdl64/train/pairs.jsonl" \
     "$UPP/vlp32/train/pairs.jsonl" "$UPP/vls128-on-vlp32/train/pairs.jsonl" "$UPP/vlp16-on-vlp32/train/pairs.jsonl"
-uppnet-data merge --out "$INDEX/val/pairs.jsonl" \
-    "$UPP/vls128/val/pairs.jsonl" "$UPP/vlp16-on-hdl64/val/pairs.jsonl"
+val_index
 uppnet-data merge --out "$INDEX/test-industrial/pairs.jsonl" \
     "$UPP/hdl64/test/pairs.jsonl" "$UPP/vlp32-on-hdl64/test/pairs.jsonl" "$UPP/vlp16/test/pairs.jsonl"
 

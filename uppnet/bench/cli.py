@@ -124,19 +124,7 @@ def _tilt_arguments(sub: argparse.ArgumentParser) -> None:
                      help="tilt angles in degrees (default 0,10,20,30,45,60,90)")
     sub.add_argument("--repeats", type=int, default=None,
                      help="random (yaw, axis, offset) draws per frame (default 1)")
-    sub.add_argument("--methods", default=None,
-                     help="comma-separated method names (default uppnet_onnx,uppnet_onnx_no_level)")
-    sub.add_argument("--model-dir", type=Path, default=None,
-                     help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
-    sub.add_argument("--checkpoint", type=Path, default=None,
-                     help="training checkpoint, for torch rows named in --methods")
-    sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
-    sub.add_argument("--seed", type=int, default=0)
-    sub.add_argument("--threads", type=int, default=1)
-    sub.add_argument("--out", type=Path, default=DEFAULT_TILT_OUT)
-    sub.add_argument("--fresh", action="store_true",
-                     help="discard earlier results in --out instead of resuming")
-    sub.add_argument("--no-progress", action="store_true")
+    _experiment_arguments(sub, "uppnet_onnx,uppnet_onnx_no_level", DEFAULT_TILT_OUT)
 
 
 def _radius_arguments(sub: argparse.ArgumentParser) -> None:
@@ -149,8 +137,14 @@ def _radius_arguments(sub: argparse.ArgumentParser) -> None:
                           "negatives also serve as the real rows' other place)")
     sub.add_argument("--limit", type=int, default=None, help="at most N pairs per index")
     sub.add_argument("--radii", default=None, help="crop radii in metres (default 5,10,15,20,30)")
+    _experiment_arguments(sub, "uppnet_onnx,fpfh_ransac_icp,bev", DEFAULT_OUT / "radius")
+
+
+def _experiment_arguments(sub: argparse.ArgumentParser, methods: str, out: Path) -> None:
+    """The methods, model, outputs and resumption that ``tilt`` and ``radius`` share
+    (``methods``: the default method list; ``out``: the default results folder)."""
     sub.add_argument("--methods", default=None,
-                     help="comma-separated method names (default uppnet_onnx,fpfh_ransac_icp,bev)")
+                     help=f"comma-separated method names (default {methods})")
     sub.add_argument("--model-dir", type=Path, default=None,
                      help=f"exported model folder (default {DEFAULT_MODEL_DIR})")
     sub.add_argument("--checkpoint", type=Path, default=None,
@@ -158,7 +152,7 @@ def _radius_arguments(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--threads", type=int, default=1)
-    sub.add_argument("--out", type=Path, default=DEFAULT_OUT / "radius")
+    sub.add_argument("--out", type=Path, default=out)
     sub.add_argument("--fresh", action="store_true",
                      help="discard earlier results in --out instead of resuming")
     sub.add_argument("--no-progress", action="store_true")
@@ -330,8 +324,23 @@ def _settings(args, methods, indexes: list[str]) -> dict:
             "methods": {m.name: m.params for m in methods}}
 
 
+def _benchmark_rows(args, methods, pairs, use_map_cache: bool = True) -> list[dict]:
+    """Every method on every pair, resumed from ``args.out``'s results file (discarded first
+    with ``--fresh``): the rows of these methods and pairs, new and earlier."""
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, run_benchmark
+
+    results_path = args.out / RESULTS_FILE
+    if args.fresh and results_path.exists():
+        results_path.unlink()
+    store = ResultStore(results_path)
+    run_benchmark(methods, pairs, store, seed=args.seed, use_map_cache=use_map_cache,
+                  progress=not args.no_progress)
+    wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
+    return [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+
+
 def _run(args) -> int:
-    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, pairs_from_index, run_benchmark
+    from uppnet.bench.evaluate import pairs_from_index
     from uppnet.bench.methods import METHODS
     from uppnet_runtime.provenance import git_commit
 
@@ -359,14 +368,7 @@ def _run(args) -> int:
     if not pairs:
         raise UppnetError("no pairs: give --index PAIRS.jsonl (no default test split found at "
                           f"{' or '.join(str(c) for c in DEFAULT_INDEX_CANDIDATES)})")
-    results_path = args.out / RESULTS_FILE
-    if args.fresh and results_path.exists():
-        results_path.unlink()
-    store = ResultStore(results_path)
-    run_benchmark(methods, pairs, store, seed=args.seed, use_map_cache=not args.no_cache,
-                  progress=not args.no_progress)
-    wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
-    rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+    rows = _benchmark_rows(args, methods, pairs, use_map_cache=not args.no_cache)
     settings = _settings(args, methods, indexes)
     settings["map_cache"] = not args.no_cache
     settings["proposal_recall"] = not args.no_proposal_recall
@@ -495,7 +497,7 @@ def _tilt(args) -> int:
     import dataclasses
 
     from uppnet.bench import report
-    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, jsonable, run_benchmark
+    from uppnet.bench.evaluate import jsonable
     from uppnet.bench.real import RealPairParams, excerpt_available, tilted_pairs
     from uppnet.bench.tilt import DEFAULT_METHODS, TiltParams, format_tilt, summarize_tilt
 
@@ -521,13 +523,7 @@ def _tilt(args) -> int:
         raise UppnetError("no method can run (see the messages above)")
     pairs = tilted_pairs(root, params.angles_deg, RealPairParams(), seed=args.seed,
                          repeats=params.repeats)
-    results_path = args.out / RESULTS_FILE
-    if args.fresh and results_path.exists():
-        results_path.unlink()
-    store = ResultStore(results_path)
-    run_benchmark(methods, pairs, store, seed=args.seed, progress=not args.no_progress)
-    wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
-    rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+    rows = _benchmark_rows(args, methods, pairs)
     tilt = summarize_tilt(rows, [m.name for m in methods])
     settings = {"command": "tilt", "real": portable_path(root), "seed": args.seed,
                 "threads": args.threads, "angles_deg": list(params.angles_deg),
@@ -545,7 +541,7 @@ def _tilt(args) -> int:
 
 def _radius(args) -> int:
     from uppnet.bench import report
-    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore, jsonable, run_benchmark
+    from uppnet.bench.evaluate import jsonable
     from uppnet.bench.radius import (DEFAULT_METHODS, RadiusParams, format_radius,
                                      markdown_radius, radius_pairs, summarize_radius)
 
@@ -564,13 +560,7 @@ def _radius(args) -> int:
     pairs, sources = radius_pairs(args, params)
     if not pairs:
         raise UppnetError("no pairs: no real excerpt found and no --index given")
-    results_path = args.out / RESULTS_FILE
-    if args.fresh and results_path.exists():
-        results_path.unlink()
-    store = ResultStore(results_path)
-    run_benchmark(methods, pairs, store, seed=args.seed, progress=not args.no_progress)
-    wanted = {(m.name, p.index, p.pair_id) for m in methods for p in pairs}
-    rows = [r for r in store.rows if (r["method"], r["index"], r["pair_id"]) in wanted]
+    rows = _benchmark_rows(args, methods, pairs)
     table = summarize_radius(rows, [m.name for m in methods])
     document = {"machine": report.machine_info(), "git_commit": commit,
                 "settings": {"command": "radius", "sources": sources, "seed": args.seed,
