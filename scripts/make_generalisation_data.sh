@@ -11,6 +11,8 @@
 #   index/test-industrial/pairs.jsonl            the held-out industrial style (never in training)
 #   index/val-negatives/pairs.jsonl, index/test-industrial-negatives/pairs.jsonl   negative pairs
 #
+# TRAIN_SUBSET=1 builds index/train-subset/pairs.jsonl: four of the training sequences (u0 s0 q1
+# on HDL-64E, r0 on VLP-32), same-sensor pairs (the short-range fine-tune's data, issue 30).
 # VAL_ONLY=1 builds only the validation pairs and negatives (the calibration's data, e.g. on a
 # machine that has the held-out test data but not the validation split); the same sequences,
 # seeds and settings, so the same pairs.
@@ -94,6 +96,27 @@ val_index() {
     uppnet-data merge --out "$INDEX/val/pairs.jsonl" \
         "$UPP/vls128/val/pairs.jsonl" "$UPP/vlp16-on-hdl64/val/pairs.jsonl"
 }
+
+if [ "${TRAIN_SUBSET:-0}" = 1 ]; then
+    # four of the eight training sequences (urban, suburban, square on HDL-64E; rural on VLP-32),
+    # same-sensor pairs only: a fine-tune's data in about a quarter of the full build's time
+    synth hdl64 urban u0 &
+    pid_t=$!
+    synth hdl64 suburban s0
+    wait $pid_t
+    synth hdl64 square q1 &
+    pid_t=$!
+    synth vlp32 rural r0
+    wait $pid_t
+    upp train hdl64 hdl64 u0 s0 q1 &
+    pid_t=$!
+    upp train vlp32 vlp32 r0
+    wait $pid_t
+    uppnet-data merge --out "$INDEX/train-subset/pairs.jsonl" \
+        "$UPP/hdl64/train/pairs.jsonl" "$UPP/vlp32/train/pairs.jsonl"
+    stamp "training subset done"
+    exit 0
+fi
 
 if [ "${VAL_ONLY:-0}" = 1 ]; then
     synth vls128 suburban v0 &

@@ -6,6 +6,7 @@ a small network and 1 thread, written to a pairs.jsonl in tmp_path in the docume
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -174,6 +175,48 @@ def test_augmented_query_still_lies_on_the_map():
     # the old T no longer fits the moved query (the flat ground still does, hence the median)
     wrong = tree.query(transform_points(T, augmented.points))[0]
     assert np.median(wrong) > 0.4 and np.mean(wrong < 0.3) < 0.4
+
+
+def test_short_range_crop_and_runtime_scale_keep_the_query_on_its_map():
+    """A short-range draw cuts the query to its radius; scale_like_runtime doubles a small query,
+    its map cut around it and the truth's translation, as the runtime's ladder does, and the
+    scaled query still lies on the scaled map."""
+    from uppnet.augment import scale_like_runtime
+    from uppnet_runtime.scales import ScaleLadder
+
+    map_points, query_points, T = synthetic_pair(seed=1, range_=TINY_RANGE, hop=TINY_HOP)
+    config = AugmentConfig(max_tilt_deg=0.0, jitter_sigma=0.0, crop_probability=0.0,
+                           crop_min_points=50, short_range_probability=1.0,
+                           short_range_radius_min=6.0, short_range_radius_max=6.0,
+                           scale_like_runtime=True, scaled_map_radius=25.0)
+    augmented = augment_query(query_points, T, config, np.random.default_rng(3))
+    assert augmented.crop_radius == 6.0
+    assert augmented.points.shape[0] == int(range_crop_mask(query_points, 6.0).sum())
+    factor = ScaleLadder().choose(augmented.points.astype(np.float64)).factor
+    assert factor == 2.0  # a 6 m query is below the ladder's 16-voxel extent at the model's scale
+
+    scaled = scale_like_runtime(map_points, augmented.points, augmented.T, 1.0, config)
+    assert scaled.factor == 2.0
+    np.testing.assert_allclose(scaled.query_points, augmented.points.astype(np.float64) * 2.0)
+    np.testing.assert_allclose(scaled.T[:3, 3], augmented.T[:3, 3] * 2.0)
+    np.testing.assert_allclose(scaled.T[:3, :3], augmented.T[:3, :3])
+    kept = np.hypot(*(scaled.map_points[:, :2] / 2.0 - augmented.T[:2, 3]).T)
+    assert kept.max() <= 25.0 + 1e-9 and scaled.map_points.shape[0] < map_points.shape[0]
+    distances = cKDTree(scaled.map_points).query(transform_points(scaled.T, scaled.query_points))[0]
+    assert np.median(distances) < 0.4  # twice the unscaled bound: lengths double
+
+    whole = scale_like_runtime(map_points, query_points, T, 1.0, config)
+    assert whole.factor == 1.0 and whole.map_points.shape[0] == map_points.shape[0]
+
+    # no short-range draws at probability 0: the old configs' augmentation is unchanged
+    plain = AugmentConfig(crop_probability=1.0, crop_radius_min=30.0, crop_radius_max=30.0,
+                          crop_min_points=100)
+    rng = np.random.default_rng(9)
+    augment_query(query_points, T, plain, rng)
+    after = rng.uniform()
+    again = np.random.default_rng(9)
+    augment_query(query_points, T, dataclasses.replace(plain, short_range_radius_max=40.0), again)
+    assert again.uniform() == after
 
 
 def test_augmentation_is_deterministic_and_keeps_small_crops_whole():

@@ -83,6 +83,11 @@ def augment_query(query_points: np.ndarray, T: np.ndarray, config: AugmentConfig
 
     crop_draw = rng.uniform()
     radius_draw = rng.uniform(config.crop_radius_min, config.crop_radius_max)
+    if config.short_range_probability > 0.0:
+        short_draw = rng.uniform()
+        short_radius = rng.uniform(config.short_range_radius_min, config.short_range_radius_max)
+        if short_draw < config.short_range_probability:
+            crop_draw, radius_draw = -1.0, short_radius
     crop_radius = None
     if crop_draw < config.crop_probability:
         keep = range_crop_mask(points, radius_draw)
@@ -99,3 +104,41 @@ def augment_query(query_points: np.ndarray, T: np.ndarray, config: AugmentConfig
 
     T_new = T @ np.linalg.inv(A)
     return AugmentedQuery(points=moved.astype(np.float32), T=T_new, A=A, crop_radius=crop_radius)
+
+
+@dataclass(frozen=True)
+class ScaledPair:
+    """A training pair at the runtime's scale for its query.
+
+    map_points: (N', 3) float64, the map (cut around the query when ``factor`` > 1), times factor.
+    query_points: (M, 3) float64, the query times factor.
+    T: (4, 4) float64, ground truth query -> map at that scale (the translation times factor).
+    factor: the ``ScaleLadder`` factor (1: unchanged).
+    """
+
+    map_points: np.ndarray
+    query_points: np.ndarray
+    T: np.ndarray
+    factor: float
+
+
+def scale_like_runtime(map_points: np.ndarray, query_points: np.ndarray, T: np.ndarray,
+                       model_voxel: float, config: AugmentConfig) -> ScaledPair:
+    """Both clouds at the scale the runtime registers this query at (``AugmentConfig``).
+
+    The factor is the default ``ScaleLadder``'s choice from the query's extent (``model_voxel``:
+    the model's voxel in the clouds' units), exactly as ``uppnet-infer`` picks it. Scaling both
+    clouds and T's translation by the same factor keeps ``T @ query`` on the map.
+    """
+    from uppnet_runtime.scales import ScaleLadder
+
+    T = np.asarray(T, dtype=np.float64)
+    query = np.asarray(query_points, dtype=np.float64)
+    factor = ScaleLadder().choose(query, base=1.0 / model_voxel).factor
+    if factor == 1.0:
+        return ScaledPair(np.asarray(map_points, dtype=np.float64), query, T, 1.0)
+    cloud = np.asarray(map_points, dtype=np.float64)
+    near = range_crop_mask(cloud - T[:3, 3], config.scaled_map_radius)
+    scaled_T = T.copy()
+    scaled_T[:3, 3] *= factor
+    return ScaledPair(cloud[near] * factor, query * factor, scaled_T, float(factor))

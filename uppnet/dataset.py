@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uppnet.augment import augment_query
+from uppnet.augment import augment_query, scale_like_runtime
 from uppnet.data.pairs import load_pairs
 from uppnet.sample import make_sample
 from uppnet.train_config import AugmentConfig, SupervisionConfig
@@ -110,6 +110,10 @@ class PairDataset(torch.utils.data.Dataset):
             augment_rng = np.random.default_rng([self.seed, epoch, index, _AUGMENT_STREAM])
             augmented = augment_query(query_points, T, self.augment, augment_rng)
             query_points, T = augmented.points, augmented.T
+            if self.augment.scale_like_runtime:
+                scaled = scale_like_runtime(map_points, query_points, T,
+                                            self.model_config.geometry.voxel, self.augment)
+                map_points, query_points, T = scaled.map_points, scaled.query_points, scaled.T
         sample_rng = np.random.default_rng([self.seed, epoch, index, _SAMPLE_STREAM])
         return make_sample(map_points, query_points, T, self.model_config, self.supervision,
                            rng=sample_rng)

@@ -49,6 +49,14 @@ class AugmentConfig:
     crop_radius_min, crop_radius_max: the crop radius (m, distance in the ground plane) is
                       uniform in this interval.
     crop_min_points:  a crop that would keep fewer query points than this is not applied.
+    short_range_probability: chance that the query is cut to a short range instead (a short-range
+                      or handheld sensor, issue 30): radius uniform in
+                      [short_range_radius_min, short_range_radius_max]; 0: never (and no draws).
+    scale_like_runtime: multiply both clouds (and the ground truth's translation) by the factor
+                      the runtime's ``ScaleLadder`` picks from the augmented query's extent, so a
+                      small query is trained at the finer scale it is registered at; the map is
+                      first cut to ``scaled_map_radius`` (m, x-y) around the query's true position
+                      when the factor is above 1 (a map at twice the scale holds ~4x the points).
     """
 
     random_yaw: bool = True
@@ -61,6 +69,11 @@ class AugmentConfig:
     crop_radius_min: float = 30.0
     crop_radius_max: float = 80.0
     crop_min_points: int = 2000
+    short_range_probability: float = 0.0
+    short_range_radius_min: float = 8.0
+    short_range_radius_max: float = 30.0
+    scale_like_runtime: bool = False
+    scaled_map_radius: float = 80.0
 
     def __post_init__(self) -> None:
         if self.max_tilt_deg < 0 or self.jitter_sigma < 0 or self.jitter_clip < 0:
@@ -78,6 +91,14 @@ class AugmentConfig:
                               f"{self.crop_radius_min}, {self.crop_radius_max}")
         if self.crop_min_points < 1:
             raise UppnetError(f"augment: crop_min_points must be >= 1, got {self.crop_min_points}")
+        if not 0.0 <= self.short_range_probability <= 1.0:
+            raise UppnetError("augment: short_range_probability must be in [0, 1], got "
+                              f"{self.short_range_probability}")
+        if not 0.0 < self.short_range_radius_min <= self.short_range_radius_max:
+            raise UppnetError("augment: need 0 < short_range_radius_min <= short_range_radius_max, "
+                              f"got {self.short_range_radius_min}, {self.short_range_radius_max}")
+        if self.scaled_map_radius <= 0:
+            raise UppnetError(f"augment: scaled_map_radius must be > 0, got {self.scaled_map_radius}")
 
 
 @dataclass(frozen=True)
