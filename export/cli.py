@@ -1,4 +1,8 @@
-"""`uppnet-export CKPT [--out DIR] [--force]`: a training checkpoint -> a model folder.
+"""`uppnet-export CKPT [--out DIR] [--force] [--precision int8|fp16]`: a training checkpoint ->
+a model folder; `uppnet-export MODEL_DIR --precision int8|fp16`: another precision's graphs
+added to an existing model folder (``uppnet_export.precision``: calibrated on a simulated pair
+and any ``--calibration-pair MAP SCAN``, checked on another simulated pair; a block keeps its
+float32 graph unless the converted one is close and faster).
 
 The model folder (default ``models/<checkpoint file stem>`` under the current directory) holds
 ``manifest.json`` and one ONNX graph per learned block. Every block and the whole pipeline are
@@ -28,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="uppnet-export",
         description="Export a trained UPPNet checkpoint to a model folder of ONNX graphs and a "
                     "manifest, after checking onnxruntime against torch.")
-    parser.add_argument("checkpoint", type=Path, help="training checkpoint (.pt)")
+    parser.add_argument("checkpoint", type=Path,
+                        help="training checkpoint (.pt), or a model folder to add --precision to")
     parser.add_argument("--out", type=Path, default=None,
                         help="model folder to write (default: models/<checkpoint stem>)")
     parser.add_argument("--force", action="store_true",
@@ -38,6 +43,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-rel", type=float, default=None,
                         help="largest accepted per-block relative difference (default 1e-4)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the check inputs")
+    parser.add_argument("--precision", choices=("int8", "fp16"), default=None,
+                        help="also make the graphs of this precision (kept per block where "
+                             "measured close and faster than float32)")
+    parser.add_argument("--calibration-pair", nargs=2, action="append", default=[],
+                        metavar=("MAP", "SCAN"), type=Path,
+                        help="a map and a scan (model units) to calibrate --precision on, besides "
+                             "the simulated pair (repeatable)")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="threads of the --precision timings (default 2)")
     return parser
 
 
@@ -46,6 +60,53 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.checkpoint.is_dir():
+        if args.precision is None:
+            raise UppnetError("a model folder is given: pass --precision to add graphs to it "
+                              "(or give a checkpoint file to export)", args.checkpoint)
+        return _add_precision(args.checkpoint, args)
+    code = _export(args)
+    if args.precision is not None:
+        out_dir = args.out if args.out is not None else default_out_dir(args.checkpoint)
+        return _add_precision(out_dir, args)
+    return code
+
+
+def _precision_pairs(args: argparse.Namespace):
+    """(calibration pairs, check pairs) of --precision: the simulated pairs of seeds seed + 1
+    (calibration) and seed + 2 (check), and every --calibration-pair."""
+    from uppnet.data import synthetic_pair
+    from uppnet_export.precision import CloudPair
+    from uppnet_runtime.io import read_point_cloud
+
+    def simulated(seed: int) -> CloudPair:
+        map_points, scan_points, _ = synthetic_pair(seed=seed)
+        return CloudPair(f"synthetic_pair(seed={seed})", map_points, scan_points)
+
+    given = [CloudPair(f"{map_path.name} + {scan_path.name}", read_point_cloud(map_path),
+                       read_point_cloud(scan_path)) for map_path, scan_path in args.calibration_pair]
+    return [simulated(args.seed + 1), *given], [simulated(args.seed + 2)]
+
+
+def _add_precision(model_dir: Path, args: argparse.Namespace) -> int:
+    from uppnet_export.precision import PrecisionCriteria, add_precision, check_can_add
+
+    check_can_add(model_dir, args.precision, args.force)
+    calibration, check = _precision_pairs(args)
+    record = add_precision(model_dir, args.precision, calibration, check,
+                           PrecisionCriteria(threads=args.threads), force=args.force,
+                           progress=print)
+    kept = [name for name, block in record["blocks"].items() if block["kept"]]
+    print(f"{args.precision}: {len(kept)} of {len(record['blocks'])} blocks replaced "
+          f"({', '.join(kept) or 'none'}); written into {model_dir / 'manifest.json'}")
+    for row in record["pipeline"]:
+        print(f"pipeline on {row['pair']}: float32 registered {row['float32_registered']}, "
+              f"{args.precision} registered {row[f'{args.precision}_registered']}, "
+              f"translation {row['translation_m']:.3g} m, rotation {row['rotation_deg']:.3g} deg")
+    return EXIT_OK
+
+
+def _export(args: argparse.Namespace) -> int:
     # torch and the model are imported here so that `--help` and argument errors stay fast.
     import dataclasses
 

@@ -68,6 +68,8 @@ def result_summary(outcome, transform: np.ndarray, base: float, map_path: Path,
     summary["transformation"] = np.asarray(transform, dtype=np.float64).tolist()
     summary.update({
         "map": str(map_path), "scan": str(scan_path), "model": str(registrar.model_dir),
+        "precision": getattr(registrar.blocks, "precision", "float32"),
+        "providers": list(getattr(registrar.blocks, "providers", ())),
         "scale": choice.scale,
         "scale_choice": choice.summary(registrar.config.geometry.voxel, base),
         "coarse_transformation": scale_transform(outcome.coarse_transformation,

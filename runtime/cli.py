@@ -77,7 +77,8 @@ from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
-                                           default_model_dir)
+                                           add_model_options, default_model_dir,
+                                           registrar_from_args)
 from uppnet_runtime.scales import ScaleLadder
 from uppnet_runtime.search import SearchPolicy
 
@@ -90,9 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("scans", type=Path, nargs="+", metavar="SCAN",
                         help="query scan(s) (.ply .pcd .xyz .las .laz .bin .npy); several: a "
                              "batch against one prepared map")
-    parser.add_argument("--model", type=Path, default=None,
-                        help="model folder (default: $UPPNET_MODEL_DIR or the shipped "
-                             "models/uppnet-default)")
+    add_model_options(parser)
     _output_options(parser)
     _search_options(parser)
     _scan_options(parser)
@@ -250,7 +249,6 @@ def _run(args: argparse.Namespace) -> int:
     """One scan: a batch of one (``uppnet_runtime.batch``), with the one-scan outputs."""
     from uppnet_runtime.batch import MapSides, caller_transform, register_scan, run_batch
     from uppnet_runtime.io import read_point_cloud
-    from uppnet_runtime.pipeline import Registrar
 
     _check_outputs(args)
     _check_inputs(args)
@@ -258,8 +256,7 @@ def _run(args: argparse.Namespace) -> int:
         from uppnet_runtime.ray_batch import run_distributed
 
         return run_distributed(args)
-    registrar = Registrar(args.model if args.model is not None else default_model_dir(),
-                          runtime_config(args), threads=args.threads)
+    registrar = registrar_from_args(args, runtime_config(args), threads=args.threads)
     if len(args.scans) > 1:
         return run_batch(args, registrar)
     scan = read_point_cloud(args.scan, dtype=np.float64)

@@ -27,7 +27,7 @@ from pathlib import Path
 from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
                                       positive_float, positive_int)
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
-from uppnet_runtime.model_location import default_model_dir
+from uppnet_runtime.model_location import add_model_options, registrar_from_args
 
 
 def _half_sizes(text: str) -> tuple[float, ...]:
@@ -49,8 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("map", type=Path, help="map point cloud (.ply .pcd .xyz .las .bin .npy)")
     parser.add_argument("--out", type=Path, required=True, help="index to write (a folder, "
                         "conventionally MAP.uppidx)")
-    parser.add_argument("--model", type=Path, default=None, help="model folder (default: "
-                        "$UPPNET_MODEL_DIR or the shipped models/uppnet-default)")
+    add_model_options(parser)
     parser.add_argument("--voxel", type=positive_float, default=None,
                         help="voxel of the map's units matching the model's (as uppnet-infer)")
     parser.add_argument("--assume-upright", action="store_true",
@@ -75,7 +74,6 @@ def _run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from uppnet_runtime.map_index import IndexConfig, check_writable
-    from uppnet_runtime.pipeline import Registrar
 
     if not args.map.is_file():
         raise UppnetError("map file not found", args.map)
@@ -87,8 +85,7 @@ def _run(args: argparse.Namespace) -> int:
         from uppnet_runtime.ray_pool import require_ray
 
         require_ray()
-    registrar = Registrar(args.model if args.model is not None else default_model_dir(),
-                          threads=args.threads)
+    registrar = registrar_from_args(args, threads=args.threads)
     scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
     config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes)
     started = time.perf_counter()

@@ -15,9 +15,15 @@ everything the runtime needs and nothing it must guess:
   "parity": {"<block>": {"max_abs": <float>, "max_rel": <float>}, ...},
   "created": "<ISO 8601 UTC>",
   "checkpoint": {"file": "<name>", "sha256": "<hex>"},
-  "calibration": {"file": "calibration.json", "sha256": "<hex>"}     (optional)
+  "calibration": {"file": "calibration.json", "sha256": "<hex>"},    (optional)
+  "precisions": {"int8": {"graphs": {"<block>": {"file": "<block>.int8.onnx", "sha256": "<hex>"}},
+                          "record": {...how they were made and measured...}}}     (optional)
 }
 ```
+
+``precisions`` holds graphs derived from the float32 ones (``uppnet-export --precision``): a
+precision lists only the blocks it replaces; every other block runs its float32 graph. Their
+files are hash-checked like the float32 graphs.
 
 A shape entry is an int for a fixed size or a string naming a dynamic size. ``load_model_dir``
 refuses a folder it does not understand with one-line UppnetErrors. ``calibration.json``
@@ -51,7 +57,9 @@ HASH_CHUNK_BYTES = 1 << 20
 #: Element types a graph input or output may declare.
 TENSOR_DTYPES = ("float32", "int64", "bool")
 
-_OPTIONAL_KEYS = ("calibration",)
+_OPTIONAL_KEYS = ("calibration", "precisions")
+#: The precisions a model folder may hold graphs of; float32 is the exported graphs themselves.
+PRECISIONS = ("float32", "int8", "fp16")
 CALIBRATION_NAME = "calibration.json"
 _REQUIRED_KEYS = ("format_version", "config", "graphs", "constants", "opset", "torch_version",
                   "parity", "created", "checkpoint")
@@ -131,14 +139,30 @@ class Manifest:
     model_dir: Path | None = field(default=None, compare=False)
     calibration: Calibration | None = None
     calibration_file: dict | None = None
+    precisions: dict = field(default_factory=dict)
 
-    def graph_path(self, name: str) -> Path:
-        """Absolute path of the ONNX file of block ``name``."""
+    def graph_path(self, name: str, precision: str = "float32") -> Path:
+        """Absolute path of the ONNX file of block ``name`` at ``precision`` (the float32 graph
+        where that precision does not replace the block)."""
         if self.model_dir is None:
             raise UppnetError(f"manifest has no model folder to find graph '{name}' in")
         if name not in self.graphs:
             raise UppnetError(f"model has no graph '{name}'", self.model_dir / MANIFEST_NAME)
-        return self.model_dir / self.graphs[name].file
+        replaced = self.precision_graphs(precision)
+        return self.model_dir / (replaced[name]["file"] if name in replaced
+                                 else self.graphs[name].file)
+
+    def precision_graphs(self, precision: str) -> dict:
+        """block -> {"file", "sha256"} of the graphs ``precision`` replaces ({} for float32);
+        UppnetError when the folder has no graphs of that precision."""
+        if precision == "float32":
+            return {}
+        if precision not in PRECISIONS:
+            raise UppnetError(f"unknown precision '{precision}' (known: {', '.join(PRECISIONS)})")
+        if precision not in self.precisions:
+            raise UppnetError(f"model has no {precision} graphs (make them with uppnet-export "
+                              f"--precision {precision} MODEL_DIR)", self._manifest_path())
+        return self.precisions[precision]["graphs"]
 
     def constant(self, name: str) -> float:
         """The learned scalar ``name``; UppnetError when the manifest lacks it."""
@@ -146,11 +170,14 @@ class Manifest:
             raise UppnetError(f"manifest has no constant '{name}'", self._manifest_path())
         return self.constants[name]
 
-    def fingerprint(self) -> str:
-        """sha256 over the graphs' hashes and the constants: identifies the model's numbers."""
+    def fingerprint(self, precision: str = "float32") -> str:
+        """sha256 over the graphs' hashes and the constants: identifies the model's numbers (at
+        ``precision``: its graphs' hashes replace those of the blocks it replaces)."""
         digest = hashlib.sha256()
+        replaced = self.precision_graphs(precision)
         for name in sorted(self.graphs):
-            digest.update(f"{name}={self.graphs[name].sha256};".encode())
+            sha = replaced[name]["sha256"] if name in replaced else self.graphs[name].sha256
+            digest.update(f"{name}={sha};".encode())
         digest.update(json.dumps(self.constants, sort_keys=True).encode())
         digest.update(json.dumps(self.config.to_dict(), sort_keys=True).encode())
         return digest.hexdigest()
@@ -172,7 +199,8 @@ class Manifest:
                 "torch_version": self.torch_version, "parity": self.parity,
                 "created": self.created, "checkpoint": dict(self.checkpoint),
                 **({} if self.calibration_file is None else
-                   {"calibration": dict(self.calibration_file)})}
+                   {"calibration": dict(self.calibration_file)}),
+                **({"precisions": self.precisions} if self.precisions else {})}
 
     def save(self, folder: str | Path) -> Path:
         """Write ``manifest.json`` into ``folder``; returns its path."""
@@ -219,10 +247,42 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     _check_graph_files(graphs, resolved, verify_hashes)
     calibration, calibration_file = _load_calibration(values.get("calibration"), resolved,
                                                       manifest_path, verify_hashes)
+    precisions = _parse_precisions(values.get("precisions", {}), graphs, resolved, manifest_path,
+                                   verify_hashes)
     return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
                     opset=opset, torch_version=values["torch_version"], parity=values["parity"],
                     created=values["created"], checkpoint=values["checkpoint"],
-                    model_dir=resolved, calibration=calibration, calibration_file=calibration_file)
+                    model_dir=resolved, calibration=calibration, calibration_file=calibration_file,
+                    precisions=precisions)
+
+
+def _parse_precisions(raw: object, graphs: dict[str, GraphSpec], folder: Path,
+                      manifest_path: Path, verify_hashes: bool) -> dict:
+    """The manifest's ``precisions`` after checking names, blocks, files and hashes."""
+    if not isinstance(raw, dict):
+        raise UppnetError("manifest 'precisions' must be an object", manifest_path)
+    for precision, entry in raw.items():
+        if precision not in PRECISIONS or precision == "float32":
+            raise UppnetError(f"manifest 'precisions' has unknown precision '{precision}' "
+                              f"(known: {', '.join(PRECISIONS[1:])})", manifest_path)
+        if not isinstance(entry, dict) or not isinstance(entry.get("graphs"), dict) or \
+                not isinstance(entry.get("record", {}), dict):
+            raise UppnetError(f"manifest precision '{precision}' must hold 'graphs' and "
+                              "'record' objects", manifest_path)
+        for name, graph in entry["graphs"].items():
+            if name not in graphs:
+                raise UppnetError(f"manifest precision '{precision}' replaces unknown graph "
+                                  f"'{name}'", manifest_path)
+            if not isinstance(graph, dict) or set(graph) != {"file", "sha256"}:
+                raise UppnetError(f"manifest precision '{precision}' graph '{name}' must be "
+                                  "{'file': ..., 'sha256': ...}", manifest_path)
+            path = folder / graph["file"]
+            if not path.is_file():
+                raise UppnetError(f"{precision} graph '{name}' file is missing", path)
+            if verify_hashes and sha256_file(path) != graph["sha256"]:
+                raise UppnetError(f"sha256 of {precision} graph '{name}' does not match the "
+                                  "manifest (file changed or corrupt)", path)
+    return raw
 
 
 def _read_manifest(folder: Path) -> dict:

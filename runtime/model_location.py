@@ -47,3 +47,27 @@ def default_model_dir() -> Path:
     if override:
         return Path(override)
     return shipped_model_dir()
+
+
+def add_model_options(parser) -> None:
+    """``--model DIR``, ``--precision`` and ``--provider`` of the commands that load a model."""
+    parser.add_argument("--model", type=Path, default=None,
+                        help="model folder (default: $UPPNET_MODEL_DIR or the shipped "
+                             "models/uppnet-default)")
+    parser.add_argument("--precision", choices=("float32", "int8", "fp16"), default="float32",
+                        help="graphs to run: float32 (default) or a precision the model folder "
+                             "holds (uppnet-export --precision); blocks it does not replace "
+                             "run in float32")
+    parser.add_argument("--provider", default=None,
+                        help="onnxruntime execution provider, e.g. openvino or cuda when "
+                             "installed (default: the CPU provider, also every fallback)")
+
+
+def registrar_from_args(args, settings=None, threads: int | None = None):
+    """The Registrar of ``--model``, ``--precision`` and ``--provider`` (``add_model_options``)."""
+    from uppnet_runtime.pipeline import Registrar
+    from uppnet_runtime.settings import RuntimeConfig
+
+    return Registrar(args.model if args.model is not None else default_model_dir(),
+                     RuntimeConfig() if settings is None else settings, threads=threads,
+                     precision=args.precision, provider=args.provider)

@@ -44,6 +44,26 @@ def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
     return options
 
 
+#: onnxruntime's CPU execution provider: the default and every session's fallback.
+CPU_PROVIDER = "CPUExecutionProvider"
+
+
+def session_providers(provider: str | None) -> list[str]:
+    """The providers of every session: ``provider`` (an onnxruntime execution provider name, or
+    its short form such as ``openvino`` or ``cuda``) first and the CPU provider as the fallback;
+    None: the CPU provider alone. UppnetError when onnxruntime does not have it installed."""
+    if provider is None:
+        return [CPU_PROVIDER]
+    available = onnxruntime.get_available_providers()
+    wanted = {name.lower(): name for name in available}
+    wanted.update({name.lower().removesuffix("executionprovider"): name for name in available})
+    name = wanted.get(provider.lower())
+    if name is None:
+        raise UppnetError(f"execution provider '{provider}' is not installed in this onnxruntime "
+                          f"(available: {', '.join(available)})")
+    return [name] if name == CPU_PROVIDER else [name, CPU_PROVIDER]
+
+
 def _first_line(error: Exception) -> str:
     text = " ".join(str(error).split())
     return re.sub(r"^\[ONNXRuntimeError\] : \d+ : ", "", text)
@@ -55,27 +75,40 @@ class OnnxSessions:
     Args:
         manifest: a Manifest loaded from a model folder (``load_model_dir``).
         threads: intra-op threads per session; None = all cores.
+        precision: which of the folder's graphs run ("float32", or a precision of its manifest:
+            its graphs replace the float32 ones they list).
+        provider: onnxruntime execution provider (``session_providers``); None: the CPU one.
 
     Raises:
-        UppnetError: a graph file onnxruntime cannot load (naming the file), or a graph whose
-            inputs/outputs differ from the manifest's.
+        UppnetError: a graph file onnxruntime cannot load (naming the file), a graph whose
+            inputs/outputs differ from the manifest's, a precision or provider not there.
     """
 
-    def __init__(self, manifest: Manifest, threads: int | None = None):
+    def __init__(self, manifest: Manifest, threads: int | None = None,
+                 precision: str = "float32", provider: str | None = None):
         self.manifest = manifest
         self.threads = default_threads() if threads is None else threads
+        self.precision = precision
+        manifest.precision_graphs(precision)  # refuses a precision the folder lacks
         options = session_options(self.threads)
+        providers = session_providers(provider)
         self._sessions: dict[str, onnxruntime.InferenceSession] = {}
         for name, spec in manifest.graphs.items():
-            path = manifest.graph_path(name)
+            path = manifest.graph_path(name, precision)
             try:
                 session = onnxruntime.InferenceSession(str(path), sess_options=options,
-                                                       providers=["CPUExecutionProvider"])
+                                                       providers=providers)
             except Exception as exc:  # onnxruntime raises its own Exception subclasses
                 raise UppnetError(f"onnxruntime cannot load graph '{name}': {_first_line(exc)}",
                                   path) from None
             _check_session_matches(session, spec, name, path)
             self._sessions[name] = session
+
+    @property
+    def providers(self) -> tuple[str, ...]:
+        """The execution providers the sessions run on, first choice first."""
+        first = next(iter(self._sessions.values()))
+        return tuple(first.get_providers())
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -185,8 +218,9 @@ class OnnxBlocks(OnnxSessions):
         UppnetError: as OnnxSessions, or a model folder that lacks one of ``block_names``.
     """
 
-    def __init__(self, manifest: Manifest, threads: int | None = None):
-        super().__init__(manifest, threads)
+    def __init__(self, manifest: Manifest, threads: int | None = None,
+                 precision: str = "float32", provider: str | None = None):
+        super().__init__(manifest, threads, precision, provider)
         self.super_slack = float(manifest.constant("super_slack"))
         self.point_slack = float(manifest.constant("point_slack"))
         expected = block_names(manifest.config.geometry.num_levels)

@@ -89,6 +89,9 @@ class Registrar:
             geometry, search, places, matching, verification, refinement).
         threads: onnxruntime intra-op threads, tree-query workers and structured matching's
             threads (``settings.matching.compatibility.workers`` is set to it); None = all cores.
+        precision: the graphs to run: "float32" or a precision the model folder holds
+            (``uppnet-export --precision``); map caches and indexes record it in the fingerprint.
+        provider: onnxruntime execution provider (``onnx_blocks.session_providers``; None: CPU).
         matching: fields of the model config's matching section to change for this Registrar,
             e.g. ``{"super_topk": 4, "point_topk": 4}`` (the candidates per query element, the
             paper's KNN ablation); only values the runtime applies after the learned blocks
@@ -100,12 +103,14 @@ class Registrar:
     """
 
     def __init__(self, model_dir: str | Path, settings: RuntimeConfig = RuntimeConfig(),
-                 threads: int | None = None, matching: dict | None = None):
+                 threads: int | None = None, matching: dict | None = None,
+                 precision: str = "float32", provider: str | None = None):
         self.manifest: Manifest | None = load_model_dir(model_dir)
         threads = default_threads() if threads is None else threads
-        self._configure(self.manifest.config, OnnxBlocks(self.manifest, threads=threads),
-                        self.manifest.calibration, self.manifest.fingerprint(), threads,
-                        settings, matching)
+        blocks = OnnxBlocks(self.manifest, threads=threads, precision=precision,
+                            provider=provider)
+        self._configure(self.manifest.config, blocks, self.manifest.calibration,
+                        self.manifest.fingerprint(precision), threads, settings, matching)
 
     @classmethod
     def from_blocks(cls, config: ModelConfig, blocks: LearnedBlocks,

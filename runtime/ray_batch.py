@@ -65,13 +65,11 @@ class ScanWorker:
         """Load the model and open the map side; {"error": line} when either is bad."""
         from uppnet_runtime.batch import MapSides
         from uppnet_runtime.cli import runtime_config
-        from uppnet_runtime.model_location import default_model_dir
-        from uppnet_runtime.pipeline import Registrar
+        from uppnet_runtime.model_location import registrar_from_args
 
         args = self.args
         try:
-            registrar = Registrar(args.model if args.model is not None else default_model_dir(),
-                                  runtime_config(args), threads=self.threads)
+            registrar = registrar_from_args(args, runtime_config(args), threads=self.threads)
             map_sides = MapSides(registrar, args, scans=2)  # never the one-scan path
             map_side = map_sides.at(map_sides.base)  # opened (and checked) up front
         except UppnetError as exc:
