@@ -410,6 +410,7 @@ def _register_cached(method: Method, pair: BenchPair, map_points: np.ndarray,
     row["map_prepare_s"] = map_wall
     row["timings"] = {**entry.timings, **result.timings}
     row["peak_rss_mb"] = max(memory.peak_mb, entry.peak_mb)
+    row["peak_rss_cached_mb"] = memory.peak_mb  # the query alone, the prepared map held
     return result, memory
 
 

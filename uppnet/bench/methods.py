@@ -148,7 +148,8 @@ class OnnxRuntimeMethod:
                  use_structured: bool = True, name: str = "uppnet_onnx", level: bool = True,
                  proposal_recall: bool = True, topk: int | None = None,
                  structured_mode: str = "coherence", candidates_k: int | None = None,
-                 place_ranking: bool = True) -> None:
+                 place_ranking: bool = True, precision: str = "float32",
+                 threads: int | None = None) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -167,7 +168,8 @@ class OnnxRuntimeMethod:
         try:
             settings = RuntimeConfig(matching=MatchingCriteria(structured_mode=structured_mode),
                                      places=PlaceConfig() if place_ranking else None)
-            self.registrar = Registrar(model_dir, settings, matching=matching)
+            self.registrar = Registrar(model_dir, settings, matching=matching,
+                                       precision=precision, threads=threads)
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         self.name = name
@@ -181,7 +183,9 @@ class OnnxRuntimeMethod:
                        "structured_mode": structured_mode, "super_topk": config.super_topk,
                        "point_topk": config.point_topk,
                        "calibrated": self.registrar.calibration is not None,
-                       "place_ranking": place_ranking,
+                       "place_ranking": place_ranking, "precision": precision,
+                       "threads": self.registrar.threads,
+                       "providers": list(self.registrar.blocks.providers),
                        "search": dataclasses.asdict(self.registrar.search)}
 
     @property

@@ -1,0 +1,223 @@
+"""Edge benchmark (issue 27): precision x threads, cold and cached, time, peak memory and RR.
+
+For every precision the model folder holds (float32, and those ``uppnet-export --precision``
+added) and every thread count, one child process (so each peak is its own, and threads are
+pinned before NumPy loads) runs the torch-free runtime on the same pairs with ``uppnet-bench``'s
+evaluator: per pair the cold latency (map prepared in the call), the cached latency (the prepared
+map reused), the peak resident memory of the cold path (map preparation included) and of the
+cached query alone, and whether the pose is right and accepted. A second measurement times what
+a user waits for: ``uppnet-infer`` on the example pair with a map cache, from process start to
+the answer (the cache built by a first run, then ``--startup-runs`` timed runs), with the
+child's peak resident memory.
+
+Usage:
+  python benchmarks/bench_edge.py --index data/grid/r300_h10/test-yaw/pairs.jsonl \
+      --index data/generalisation/index/test-industrial/pairs.jsonl --limit 10 \
+      [--model models/uppnet-default] [--precisions float32,int8] [--threads 1,2] \
+      [--out results/edge] [--readme README.md]
+  python benchmarks/bench_edge.py --from-json results/edge/edge.json --readme README.md
+
+Writes ``OUT/edge.json`` (every row, the summaries, the machine and commit) and ``OUT/edge.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+README_START = "<!-- EDGE_START -->"
+README_END = "<!-- EDGE_END -->"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, default=REPO / "models" / "uppnet-default")
+    parser.add_argument("--index", type=Path, action="append", default=[],
+                        help="pairs.jsonl to register (repeatable)")
+    parser.add_argument("--limit", type=int, default=10, help="pairs per index, evenly spaced")
+    parser.add_argument("--precisions", default=None,
+                        help="comma list (default: float32 and every precision of the folder)")
+    parser.add_argument("--threads", default="1,2", help="comma list of thread counts")
+    parser.add_argument("--startup-runs", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=REPO / "results" / "edge")
+    parser.add_argument("--readme", type=Path, default=None)
+    parser.add_argument("--from-json", type=Path, default=None)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-precision", default="float32", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-threads", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-rows", type=Path, default=None, help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+def pin_threads(threads: int) -> None:
+    """Size the BLAS / OpenMP pools before NumPy loads."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[name] = str(threads)
+
+
+def worker(args: argparse.Namespace) -> None:
+    """One (precision, threads) run over every index; rows appended to --worker-rows."""
+    pin_threads(args.worker_threads)
+    from uppnet.bench.evaluate import ResultStore, pairs_from_index, run_benchmark
+    from uppnet.bench.methods import OnnxRuntimeMethod
+
+    method = OnnxRuntimeMethod(args.model, precision=args.worker_precision,
+                               threads=args.worker_threads,
+                               name=f"uppnet_{args.worker_precision}_t{args.worker_threads}")
+    store = ResultStore(args.worker_rows)
+    pairs = [pair for index in args.index for pair in pairs_from_index(index, args.limit)]
+    run_benchmark([method], pairs, store, progress=False)
+
+
+def run_worker(args: argparse.Namespace, precision: str, threads: int, rows: Path) -> list[dict]:
+    command = [sys.executable, str(Path(__file__).resolve()), "--worker", "--model",
+               str(args.model), "--limit", str(args.limit), "--worker-precision", precision,
+               "--worker-threads", str(threads), "--worker-rows", str(rows)]
+    for index in args.index:
+        command += ["--index", str(index)]
+    completed = subprocess.run(command, capture_output=True, text=True, check=False)
+    if completed.returncode != 0:
+        raise SystemExit(f"bench_edge: the {precision} x {threads} worker failed:\n"
+                         f"{completed.stderr[-3000:]}")
+    return [json.loads(line) for line in rows.read_text().splitlines() if line.strip()]
+
+
+def timed_child(command: list[str]) -> tuple[float, float, int]:
+    """(wall seconds from start to exit, the child's peak RSS in MiB, exit code)."""
+    start = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(process.pid, 0)
+    wall = time.perf_counter() - start
+    process.returncode = os.waitstatus_to_exitcode(status)
+    return wall, usage.ru_maxrss / 1024.0, process.returncode
+
+
+def startup(args: argparse.Namespace, precision: str, threads: int) -> dict:
+    """uppnet-infer on the example pair with a map cache: process start to the answer."""
+    example = REPO / "examples"
+    with tempfile.TemporaryDirectory() as scratch:
+        cache = Path(scratch) / "map.cache.npz"
+        command = [sys.executable, "-m", "uppnet_runtime.cli", str(example / "map.ply"),
+                   str(example / "scan.bin"), "--model", str(args.model), "--map-cache",
+                   str(cache), "--precision", precision, "--threads", str(threads)]
+        build_s, build_mb, code = timed_child(command)
+        runs = [timed_child(command) for _ in range(args.startup_runs)]
+    return {"first_run_s": build_s, "first_run_peak_mb": build_mb, "exit_code": code,
+            "cached_runs_s": [run[0] for run in runs],
+            "cached_median_s": statistics.median(run[0] for run in runs),
+            "cached_peak_mb": max(run[1] for run in runs),
+            "registered": all(run[2] == 0 for run in runs) and code == 0}
+
+
+def summarize(rows: list[dict]) -> dict:
+    from uppnet.bench.evaluate import summarize_rows
+
+    by_index = {}
+    for index in dict.fromkeys(row["index"] for row in rows):
+        chosen = [row for row in rows if row["index"] == index]
+        summary = summarize_rows(chosen)
+        cached_peaks = [r["peak_rss_cached_mb"] for r in chosen if r.get("peak_rss_cached_mb")]
+        by_index[index] = {
+            "pairs": summary["num_pairs"], "rr": summary["rr"],
+            "accepted_right": summary["num_accepted_right"],
+            "wrong_accepted": sum(1 for r in chosen if r.get("accepted") and
+                                  not r.get("registered") and not r.get("negative")),
+            "cached_median_s": summary["latency_cached_median_s"],
+            "cold_median_s": summary["latency_cold_median_s"],
+            "peak_cold_mb": summary["peak_rss_max_mb"],
+            "peak_cached_mb": max(cached_peaks) if cached_peaks else None}
+    return by_index
+
+
+def measure(args: argparse.Namespace) -> dict:
+    from uppnet_runtime.manifest import load_model_dir
+    from uppnet_runtime.provenance import git_commit, machine_info
+
+    manifest = load_model_dir(args.model)
+    precisions = (args.precisions.split(",") if args.precisions else
+                  ["float32", *manifest.precisions])
+    threads = [int(t) for t in args.threads.split(",")]
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for precision in precisions:
+        for count in threads:
+            rows_path = args.out / f"rows-{precision}-t{count}.jsonl"
+            rows_path.unlink(missing_ok=True)
+            print(f"bench_edge: {precision}, {count} thread(s) ...", flush=True)
+            rows = run_worker(args, precision, count, rows_path) if args.index else []
+            runs.append({"precision": precision, "threads": count,
+                         "replaced_blocks": sorted(manifest.precision_graphs(precision)),
+                         "pairs": summarize(rows) if rows else {},
+                         "startup": startup(args, precision, count)})
+    return {"benchmark": "edge", "machine": machine_info(), "git_commit": git_commit(REPO),
+            "model": str(args.model.resolve().relative_to(REPO)) if
+            args.model.resolve().is_relative_to(REPO) else args.model.name,
+            "indexes": [str(i) for i in args.index], "limit": args.limit, "runs": runs}
+
+
+def _seconds(value) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def _mb(value) -> str:
+    return "-" if value is None else f"{value:.0f}"
+
+
+def markdown(report: dict) -> str:
+    lines = ["| precision | threads | pairs | accepted and right / wrong accepted | cached median (s)"
+             " | cold median (s) | peak cached (MB) | peak cold (MB) |", "|---|---|---|---|---|---|---|---|"]
+    for run in report["runs"]:
+        for index, row in run["pairs"].items():
+            lines.append(f"| {run['precision']} | {run['threads']} | {index} ({row['pairs']}) | "
+                         f"{row['accepted_right']} / {row['wrong_accepted']} | "
+                         f"{_seconds(row['cached_median_s'])} | {_seconds(row['cold_median_s'])} | "
+                         f"{_mb(row['peak_cached_mb'])} | {_mb(row['peak_cold_mb'])} |")
+    lines += ["", "| precision | threads | blocks replaced | start to answer, example with a map "
+              "cache (s) | its peak (MB) |", "|---|---|---|---|---|"]
+    for run in report["runs"]:
+        start = run["startup"]
+        lines.append(f"| {run['precision']} | {run['threads']} | "
+                     f"{', '.join(run['replaced_blocks']) or '-'} | "
+                     f"{_seconds(start['cached_median_s'])} | {_mb(start['cached_peak_mb'])} |")
+    machine = report["machine"]
+    lines += ["", f"Machine: {machine.get('cpu_model')}, {machine.get('usable_cores')} cores; "
+              f"commit {report['git_commit'][:12]}; model {report['model']}."]
+    return "\n".join(lines) + "\n"
+
+
+def write_readme(readme: Path, section: str) -> None:
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        raise SystemExit(f"bench_edge: {readme} has no {README_START} ... {README_END} markers")
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    readme.write_text(f"{head}{README_START}\n{section}{README_END}{tail}")
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.worker:
+        worker(args)
+        return
+    if args.from_json is not None:
+        report = json.loads(args.from_json.read_text())
+    else:
+        report = measure(args)
+        (args.out / "edge.json").write_text(json.dumps(report, indent=2) + "\n")
+        (args.out / "edge.md").write_text(markdown(report))
+        print(f"wrote {args.out / 'edge.json'} and {args.out / 'edge.md'}")
+    print(markdown(report))
+    if args.readme is not None:
+        write_readme(args.readme, markdown(report))
+
+
+if __name__ == "__main__":
+    main()
