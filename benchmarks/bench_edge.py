@@ -6,9 +6,9 @@ pinned before NumPy loads) runs the torch-free runtime on the same pairs with ``
 evaluator: per pair the cold latency (map prepared in the call), the cached latency (the prepared
 map reused), the peak resident memory of the cold path (map preparation included) and of the
 cached query alone, and whether the pose is right and accepted. A second measurement times what
-a user waits for: ``uppnet-infer`` on the example pair with a map cache, from process start to
-the answer (the cache built by a first run, then ``--startup-runs`` timed runs), with the
-child's peak resident memory.
+a user waits for: ``uppnet-infer`` as a process on the example pair and ``--process-pairs``
+pairs of the first index, from process start to the answer, cold and with a map cache (built by
+a first run that is not counted), with each child's peak resident memory.
 
 Usage:
   python benchmarks/bench_edge.py --index data/grid/r300_h10/test-yaw/pairs.jsonl \
@@ -46,7 +46,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--precisions", default=None,
                         help="comma list (default: float32 and every precision of the folder)")
     parser.add_argument("--threads", default="1,2", help="comma list of thread counts")
-    parser.add_argument("--startup-runs", type=int, default=3)
+    parser.add_argument("--startup-runs", type=int, default=3,
+                        help="uppnet-infer processes timed per pair, cold and cached")
+    parser.add_argument("--process-pairs", type=int, default=2,
+                        help="pairs of the first index also run as uppnet-infer processes, "
+                             "beside the example")
     parser.add_argument("--out", type=Path, default=REPO / "results" / "edge")
     parser.add_argument("--readme", type=Path, default=None)
     parser.add_argument("--from-json", type=Path, default=None)
@@ -100,21 +104,43 @@ def timed_child(command: list[str]) -> tuple[float, float, int]:
     return wall, usage.ru_maxrss / 1024.0, process.returncode
 
 
-def startup(args: argparse.Namespace, precision: str, threads: int) -> dict:
-    """uppnet-infer on the example pair with a map cache: process start to the answer."""
-    example = REPO / "examples"
+def process_runs(args: argparse.Namespace, precision: str, threads: int,
+                 pair: tuple[Path, Path]) -> dict:
+    """What a user waits for: ``uppnet-infer MAP SCAN`` as a process, from its start to the
+    answer, cold (no map cache: the map prepared in the call) and cached (``--map-cache``, built
+    by a first run that is not counted), ``--startup-runs`` times each; the child's peak RSS."""
+    map_path, scan_path = pair
+    command = [sys.executable, "-m", "uppnet_runtime.cli", str(map_path), str(scan_path),
+               "--model", str(args.model), "--precision", precision, "--threads", str(threads)]
     with tempfile.TemporaryDirectory() as scratch:
-        cache = Path(scratch) / "map.cache.npz"
-        command = [sys.executable, "-m", "uppnet_runtime.cli", str(example / "map.ply"),
-                   str(example / "scan.bin"), "--model", str(args.model), "--map-cache",
-                   str(cache), "--precision", precision, "--threads", str(threads)]
-        build_s, build_mb, code = timed_child(command)
-        runs = [timed_child(command) for _ in range(args.startup_runs)]
-    return {"first_run_s": build_s, "first_run_peak_mb": build_mb, "exit_code": code,
-            "cached_runs_s": [run[0] for run in runs],
-            "cached_median_s": statistics.median(run[0] for run in runs),
-            "cached_peak_mb": max(run[1] for run in runs),
-            "registered": all(run[2] == 0 for run in runs) and code == 0}
+        cache = ["--map-cache", str(Path(scratch) / "map.cache.npz")]
+        cold = [timed_child(command) for _ in range(args.startup_runs)]
+        timed_child(command + cache)
+        cached = [timed_child(command + cache) for _ in range(args.startup_runs)]
+    return {"map": portable(map_path), "scan": portable(scan_path),
+            "cold_s": [run[0] for run in cold], "cold_median_s": statistics.median(r[0] for r in cold),
+            "cold_peak_mb": max(run[1] for run in cold),
+            "cached_s": [run[0] for run in cached],
+            "cached_median_s": statistics.median(run[0] for run in cached),
+            "cached_peak_mb": max(run[1] for run in cached),
+            "registered": all(run[2] == 0 for run in cold + cached)}
+
+
+def portable(path: Path) -> str:
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else path.name
+
+
+def process_pairs(args: argparse.Namespace) -> list[tuple[Path, Path]]:
+    """The example pair and the first ``--process-pairs`` pairs of the first index."""
+    from uppnet.bench.evaluate import evenly_spaced
+    from uppnet.data.pairs import load_pairs
+
+    pairs = [(REPO / "examples" / "map.ply", REPO / "examples" / "scan.bin")]
+    if args.index and args.process_pairs:
+        records = load_pairs(args.index[0], include_negatives=False)
+        pairs += [(r.map, r.query) for r in evenly_spaced(records, args.process_pairs)]
+    return pairs
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -146,7 +172,7 @@ def measure(args: argparse.Namespace) -> dict:
                   ["float32", *manifest.precisions])
     threads = [int(t) for t in args.threads.split(",")]
     args.out.mkdir(parents=True, exist_ok=True)
-    runs = []
+    runs, user_pairs = [], process_pairs(args)
     for precision in precisions:
         for count in threads:
             rows_path = args.out / f"rows-{precision}-t{count}.jsonl"
@@ -156,7 +182,8 @@ def measure(args: argparse.Namespace) -> dict:
             runs.append({"precision": precision, "threads": count,
                          "replaced_blocks": sorted(manifest.precision_graphs(precision)),
                          "pairs": summarize(rows) if rows else {},
-                         "startup": startup(args, precision, count)})
+                         "processes": [process_runs(args, precision, count, pair)
+                                       for pair in user_pairs]})
     return {"benchmark": "edge", "machine": machine_info(), "git_commit": git_commit(REPO),
             "model": str(args.model.resolve().relative_to(REPO)) if
             args.model.resolve().is_relative_to(REPO) else args.model.name,
@@ -180,13 +207,16 @@ def markdown(report: dict) -> str:
                          f"{row['accepted_right']} / {row['wrong_accepted']} | "
                          f"{_seconds(row['cached_median_s'])} | {_seconds(row['cold_median_s'])} | "
                          f"{_mb(row['peak_cached_mb'])} | {_mb(row['peak_cold_mb'])} |")
-    lines += ["", "| precision | threads | blocks replaced | start to answer, example with a map "
-              "cache (s) | its peak (MB) |", "|---|---|---|---|---|"]
+    lines += ["", "uppnet-infer as a process, start to answer (median) and peak RSS:", "",
+              "| precision | threads | blocks replaced | map + scan | cached (s) | cached peak (MB) "
+              "| cold (s) | cold peak (MB) | registered |", "|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
-        start = run["startup"]
-        lines.append(f"| {run['precision']} | {run['threads']} | "
-                     f"{', '.join(run['replaced_blocks']) or '-'} | "
-                     f"{_seconds(start['cached_median_s'])} | {_mb(start['cached_peak_mb'])} |")
+        for proc in run["processes"]:
+            lines.append(f"| {run['precision']} | {run['threads']} | "
+                         f"{', '.join(run['replaced_blocks']) or '-'} | {proc['map']} + "
+                         f"{Path(proc['scan']).name} | {_seconds(proc['cached_median_s'])} | "
+                         f"{_mb(proc['cached_peak_mb'])} | {_seconds(proc['cold_median_s'])} | "
+                         f"{_mb(proc['cold_peak_mb'])} | {'yes' if proc['registered'] else 'no'} |")
     machine = report["machine"]
     lines += ["", f"Machine: {machine.get('cpu_model')}, {machine.get('usable_cores')} cores; "
               f"commit {report['git_commit'][:12]}; model {report['model']}."]
