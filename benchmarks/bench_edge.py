@@ -79,6 +79,27 @@ def worker(args: argparse.Namespace) -> None:
     store = ResultStore(args.worker_rows)
     pairs = [pair for index in args.index for pair in pairs_from_index(index, args.limit)]
     run_benchmark([method], pairs, store, progress=False)
+    stage_file = args.worker_rows.with_suffix(".stages.json")
+    stage_file.write_text(json.dumps(stage_memory(method.registrar, pairs[0]), indent=2))
+
+
+def stage_memory(registrar, pair) -> dict:
+    """Peak RSS per stage (``uppnet_runtime.timing.StagePeaks``) of one pair's cold query (the
+    map prepared in the call) and cached query (the prepared map reused), in this process."""
+    import numpy as np
+
+    from uppnet_runtime.timing import StagePeaks
+
+    map_points = np.asarray(pair.load_map(), dtype=np.float32)
+    scan = np.asarray(pair.load_query(), dtype=np.float32)
+    with StagePeaks() as cold:
+        registrar.register(map_points, scan)
+    cache = registrar.index_map(map_points)
+    del map_points
+    with StagePeaks() as cached:
+        registrar.register(None, scan, map_cache=cache)
+    return {"pair": pair.pair_id, "available": cold.available,
+            "cold_mb": cold.peaks_mb, "cached_mb": cached.peaks_mb}
 
 
 def run_worker(args: argparse.Namespace, precision: str, threads: int, rows: Path) -> list[dict]:
@@ -91,7 +112,8 @@ def run_worker(args: argparse.Namespace, precision: str, threads: int, rows: Pat
     if completed.returncode != 0:
         raise SystemExit(f"bench_edge: the {precision} x {threads} worker failed:\n"
                          f"{completed.stderr[-3000:]}")
-    return [json.loads(line) for line in rows.read_text().splitlines() if line.strip()]
+    return [json.loads(line) for line in rows.read_text().splitlines() if line.strip()], \
+        json.loads(rows.with_suffix(".stages.json").read_text())
 
 
 def timed_child(command: list[str]) -> tuple[float, float, int]:
@@ -178,10 +200,11 @@ def measure(args: argparse.Namespace) -> dict:
             rows_path = args.out / f"rows-{precision}-t{count}.jsonl"
             rows_path.unlink(missing_ok=True)
             print(f"bench_edge: {precision}, {count} thread(s) ...", flush=True)
-            rows = run_worker(args, precision, count, rows_path) if args.index else []
+            rows, stages = run_worker(args, precision, count, rows_path) if args.index \
+                else ([], None)
             runs.append({"precision": precision, "threads": count,
                          "replaced_blocks": sorted(manifest.precision_graphs(precision)),
-                         "pairs": summarize(rows) if rows else {},
+                         "pairs": summarize(rows) if rows else {}, "stage_peaks": stages,
                          "processes": [process_runs(args, precision, count, pair)
                                        for pair in user_pairs]})
     return {"benchmark": "edge", "machine": machine_info(), "git_commit": git_commit(REPO),
@@ -217,10 +240,27 @@ def markdown(report: dict) -> str:
                          f"{Path(proc['scan']).name} | {_seconds(proc['cached_median_s'])} | "
                          f"{_mb(proc['cached_peak_mb'])} | {_seconds(proc['cold_median_s'])} | "
                          f"{_mb(proc['cold_peak_mb'])} | {'yes' if proc['registered'] else 'no'} |")
+    lines += _stage_table(report)
     machine = report["machine"]
     lines += ["", f"Machine: {machine.get('cpu_model')}, {machine.get('usable_cores')} cores; "
               f"commit {report['git_commit'][:12]}; model {report['model']}."]
     return "\n".join(lines) + "\n"
+
+
+def _stage_table(report: dict) -> list[str]:
+    """Peak RSS per stage of the first run's stage measurement (cold and cached query)."""
+    stages = next((run["stage_peaks"] for run in report["runs"] if run.get("stage_peaks")), None)
+    if not stages or not stages.get("available"):
+        return []
+    run = next(run for run in report["runs"] if run.get("stage_peaks"))
+    names = [n for n in dict.fromkeys([*stages["cold_mb"], *stages["cached_mb"]]) if n != "total"]
+    lines = ["", f"Peak RSS per stage ({run['precision']}, {run['threads']} thread(s), pair "
+             f"{stages['pair']}, in the benchmark's process, MB):", "",
+             "| stage | cold query | cached query |", "|---|---|---|"]
+    for name in names:
+        lines.append(f"| {name} | {_mb(stages['cold_mb'].get(name))} | "
+                     f"{_mb(stages['cached_mb'].get(name))} |")
+    return lines
 
 
 def write_readme(readme: Path, section: str) -> None:

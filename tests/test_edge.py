@@ -1,0 +1,70 @@
+"""Edge build measurements (issue 27): per-stage peak memory and the bench_edge report."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uppnet_runtime.timing import StagePeaks, Stopwatch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_stage_peaks_see_a_stage_s_allocation_and_pass_it_to_the_enclosing_stage():
+    watch = Stopwatch()
+    with StagePeaks() as peaks:
+        if not peaks.available:
+            pytest.skip("the high-water mark cannot be reset on this machine")
+        with watch.stage("outer"):
+            with watch.stage("inner"):
+                block = np.ones(200 * 2**20 // 8)  # 200 MiB, touched
+                block[::512] = 2.0
+                del block
+            with watch.stage("small"):
+                small = np.ones(2**20 // 8)
+                del small
+    assert peaks.peaks_mb["inner"] - peaks.peaks_mb["small"] > 150.0
+    assert peaks.peaks_mb["outer"] >= peaks.peaks_mb["inner"]
+    assert set(watch.timings) == {"outer", "inner", "small"}
+    # outside a StagePeaks nothing is recorded
+    with watch.stage("later"):
+        pass
+    assert "later" not in peaks.peaks_mb and StagePeaks.active is None
+
+
+def _bench_edge():
+    spec = importlib.util.spec_from_file_location("bench_edge", REPO / "benchmarks" / "bench_edge.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_edge_report_tables_and_readme_section(tmp_path):
+    bench = _bench_edge()
+    report = {
+        "machine": {"cpu_model": "test cpu", "usable_cores": 2}, "git_commit": "0123456789abcdef",
+        "model": "models/uppnet-default",
+        "runs": [{"precision": "int8", "threads": 2, "replaced_blocks": ["attention"],
+                  "pairs": {"grid": {"pairs": 4, "rr": 1.0, "accepted_right": 4,
+                                     "wrong_accepted": 0, "cached_median_s": 0.512,
+                                     "cold_median_s": 1.5, "peak_cached_mb": 350.4,
+                                     "peak_cold_mb": 600.6}},
+                  "stage_peaks": {"available": True, "pair": "p", "cold_mb": {"backbone": 390.0},
+                                  "cached_mb": {"backbone": 380.0}},
+                  "processes": [{"map": "examples/map.ply", "scan": "examples/scan.bin",
+                                 "cached_median_s": 1.25, "cached_peak_mb": 233.0,
+                                 "cold_median_s": 2.5, "cold_peak_mb": 330.0,
+                                 "registered": True}]}]}
+    text = bench.markdown(report)
+    assert "| int8 | 2 | grid (4) | 4 / 0 | 0.51 | 1.50 | 350 | 601 |" in text
+    assert "| int8 | 2 | attention | examples/map.ply + scan.bin | 1.25 | 233 | 2.50 | 330 | yes |" in text
+    assert "| backbone | 390 | 380 |" in text
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{bench.README_START}\nSTALE SECTION\n{bench.README_END}\ntail\n")
+    bench.write_readme(readme, text)
+    written = readme.read_text()
+    assert written.startswith("intro\n") and written.endswith("tail\n") and "STALE SECTION" not in written
+    assert text in written
