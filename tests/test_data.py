@@ -80,6 +80,15 @@ def test_synthetic_pair_ground_truth(pair):
     turned = transform @ make_transform(rotation_about_z(np.deg2rad(10.0)), np.zeros(3))
     for wrong in (shifted, turned):
         assert alignment_medians(map_points, query_points, wrong)[1] > 0.2
+    # the same query in a camera-like frame (z along the old x axis: no gravity in its own
+    # frame) splits ground from structure in the map's frame and gives the same medians
+    camera = make_transform(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+                            np.zeros(3))
+    in_camera = transform_points(camera, query_points.astype(np.float64))
+    medians = alignment_medians(map_points, in_camera, transform @ np.linalg.inv(camera))
+    np.testing.assert_allclose(medians, (all_points, structure), rtol=1e-5, atol=1e-6)
+    assert alignment_medians(map_points, in_camera,
+                             shifted @ np.linalg.inv(camera))[1] > 0.2
 
 
 @pytest.mark.parametrize("range_,hop", [(100, 1), (100, 10), (300, 10), (500, 25), (200, 5), (120, 2)])

@@ -2,7 +2,8 @@
 
 A pair passes when the median nearest-map-point distance of the moved query is below
 ``max_median`` both over all query points and over its structure points (points more than
-``structure_height`` above the lowest 5% of the scan, i.e. off the ground). The second median
+``structure_height`` above the lowest 5% of the moved scan in the map's z-up frame, i.e. off the
+ground; a scan in a camera frame is split the same way). The second median
 catches transforms that slide the scan along the road, which ground points alone would not notice.
 Only the query points the map covers count: those whose 2 m ground-plane column holds map points and
 that lie at most ``coverage_margin`` above the highest of them. A query from another sensor (a
@@ -78,8 +79,10 @@ def alignment_medians(map_points: np.ndarray, query_points: np.ndarray, transfor
     """
     tree = map_tree if map_tree is not None else cKDTree(map_points)
     moved = transform_points(transform, query_points)
-    ground = np.percentile(query_points[:, 2], 5.0)
-    structure = query_points[:, 2] > ground + structure_height
+    # heights in the map's frame (z up), so a query in a camera frame (any orientation) is
+    # split into ground and structure like a levelled LiDAR scan
+    ground = np.percentile(moved[:, 2], 5.0)
+    structure = moved[:, 2] > ground + structure_height
     if coverage is not None:
         covered = covered_by_map(map_points, moved, coverage)
         moved, structure = moved[covered], structure[covered]
