@@ -131,6 +131,8 @@ def process_runs(args: argparse.Namespace, precision: str, threads: int,
     """What a user waits for: ``uppnet-infer MAP SCAN`` as a process, from its start to the
     answer, cold (no map cache: the map prepared in the call) and cached (``--map-cache``, built
     by a first run that is not counted), ``--startup-runs`` times each; the child's peak RSS."""
+    from uppnet_runtime.io import portable_path
+
     map_path, scan_path = pair
     command = [sys.executable, "-m", "uppnet_runtime.cli", str(map_path), str(scan_path),
                "--model", str(args.model), "--precision", precision, "--threads", str(threads)]
@@ -139,18 +141,13 @@ def process_runs(args: argparse.Namespace, precision: str, threads: int,
         cold = [timed_child(command) for _ in range(args.startup_runs)]
         timed_child(command + cache)
         cached = [timed_child(command + cache) for _ in range(args.startup_runs)]
-    return {"map": portable(map_path), "scan": portable(scan_path),
+    return {"map": portable_path(map_path), "scan": portable_path(scan_path),
             "cold_s": [run[0] for run in cold], "cold_median_s": statistics.median(r[0] for r in cold),
             "cold_peak_mb": max(run[1] for run in cold),
             "cached_s": [run[0] for run in cached],
             "cached_median_s": statistics.median(run[0] for run in cached),
             "cached_peak_mb": max(run[1] for run in cached),
             "registered": all(run[2] == 0 for run in cold + cached)}
-
-
-def portable(path: Path) -> str:
-    path = Path(path).resolve()
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else path.name
 
 
 def process_pairs(args: argparse.Namespace) -> list[tuple[Path, Path]]:
@@ -186,6 +183,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def measure(args: argparse.Namespace) -> dict:
+    from uppnet_runtime.io import portable_path
     from uppnet_runtime.manifest import load_model_dir
     from uppnet_runtime.provenance import git_commit, machine_info
 
@@ -208,8 +206,7 @@ def measure(args: argparse.Namespace) -> dict:
                          "processes": [process_runs(args, precision, count, pair)
                                        for pair in user_pairs]})
     return {"benchmark": "edge", "machine": machine_info(), "git_commit": git_commit(REPO),
-            "model": str(args.model.resolve().relative_to(REPO)) if
-            args.model.resolve().is_relative_to(REPO) else args.model.name,
+            "model": portable_path(args.model),
             "indexes": [str(i) for i in args.index], "limit": args.limit, "runs": runs}
 
 

@@ -40,7 +40,7 @@ from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.manifest import MANIFEST_NAME, PRECISIONS, load_model_dir, sha256_file
 from uppnet_runtime.metrics import rotation_error_deg
-from uppnet_runtime.onnx_blocks import OnnxBlocks, session_options
+from uppnet_runtime.onnx_blocks import OnnxBlocks, checked_feeds, session_options
 from uppnet_runtime.pipeline import Registrar
 
 
@@ -77,7 +77,8 @@ class _RecordingBlocks(OnnxBlocks):
         self.feeds: dict[str, list[dict]] = {}
 
     def run(self, name: str, inputs: dict):
-        self.feeds.setdefault(name, []).append({k: np.array(v) for k, v in inputs.items()})
+        feeds = checked_feeds(self.manifest.graphs[name], inputs, name)
+        self.feeds.setdefault(name, []).append({k: np.array(v) for k, v in feeds.items()})
         return super().run(name, inputs)
 
 
@@ -90,13 +91,7 @@ def record_feeds(model_dir: Path, pairs: list[CloudPair], threads: int) -> dict[
                                       calibration=manifest.calibration)
     for pair in pairs:
         registrar.register(None, pair.scan_points, map_cache=registrar.index_map(pair.map_points))
-    return {name: [_typed(feed, manifest.graphs[name]) for feed in feeds]
-            for name, feeds in blocks.feeds.items()}
-
-
-def _typed(feed: dict, spec) -> dict:
-    dtypes = {"float32": np.float32, "int64": np.int64, "bool": np.bool_}
-    return {t.name: np.asarray(feed[t.name], dtype=dtypes[t.dtype]) for t in spec.inputs}
+    return blocks.feeds
 
 
 class _FeedReader(CalibrationDataReader):

@@ -54,7 +54,9 @@ def add_model_options(parser) -> None:
     parser.add_argument("--model", type=Path, default=None,
                         help="model folder (default: $UPPNET_MODEL_DIR or the shipped "
                              "models/uppnet-default)")
-    parser.add_argument("--precision", choices=("float32", "int8", "fp16"), default="float32",
+    from uppnet_runtime.manifest import PRECISIONS
+
+    parser.add_argument("--precision", choices=PRECISIONS, default="float32",
                         help="graphs to run: float32 (default) or a precision the model folder "
                              "holds (uppnet-export --precision); blocks it does not replace "
                              "run in float32")

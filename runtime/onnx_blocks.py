@@ -132,7 +132,7 @@ class OnnxSessions:
         if name not in self._sessions:
             raise UppnetError(f"model has no graph '{name}' (has {list(self._sessions)})")
         spec = self.manifest.graphs[name]
-        feeds = _checked_feeds(spec, inputs, name)
+        feeds = checked_feeds(spec, inputs, name)
         try:
             outputs = self._sessions[name].run([out.name for out in spec.outputs], feeds)
         except Exception as exc:  # onnxruntime raises its own Exception subclasses
@@ -152,7 +152,9 @@ def _check_session_matches(session: onnxruntime.InferenceSession, spec: GraphSpe
                           f"{[s.name for s in spec.outputs]}", path)
 
 
-def _checked_feeds(spec: GraphSpec, inputs: dict[str, np.ndarray], name: str) -> dict:
+def checked_feeds(spec: GraphSpec, inputs: dict[str, np.ndarray], name: str) -> dict:
+    """``inputs`` converted to the dtypes graph ``name`` (``spec``) asks for, after the checks
+    of ``OnnxSessions.run``."""
     expected = [s.name for s in spec.inputs]
     if set(inputs) != set(expected):
         raise UppnetError(f"graph '{name}' takes inputs {expected}, got {sorted(inputs)}")

@@ -30,7 +30,7 @@ class StagePeaks:
     def __init__(self) -> None:
         self.peaks_mb: dict[str, float] = {}
         self._open: list[float] = []
-        self.available = _high_water_mb() is not None and _reset_high_water()
+        self.available = _high_water_mb() is not None and reset_high_water()
 
     def __enter__(self) -> "StagePeaks":
         StagePeaks.active = self if self.available else None
@@ -42,7 +42,7 @@ class StagePeaks:
     def enter(self) -> None:
         if self._open:  # what the enclosing stage reached so far, before the reset
             self._open[-1] = max(self._open[-1], _high_water_mb() or 0.0)
-        _reset_high_water()
+        reset_high_water()
         self._open.append(0.0)
 
     def exit(self, name: str) -> None:
@@ -52,22 +52,29 @@ class StagePeaks:
             self._open[-1] = max(self._open[-1], peak)
 
 
-def _high_water_mb() -> float | None:
+def proc_status_kb(key: str) -> float | None:
+    """A ``kB`` field of /proc/self/status (VmHWM, VmRSS, ...); None where there is none."""
     try:
         for line in _STATUS.read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024.0
+            if line.startswith(key + ":"):
+                return float(line.split()[1])
     except OSError:
         return None
     return None
 
 
-def _reset_high_water() -> bool:
+def reset_high_water() -> bool:
+    """Reset the kernel's peak-RSS mark (VmHWM) to the current RSS; False where it cannot be."""
     try:
         _CLEAR_REFS.write_text("5")
     except OSError:
         return False
     return True
+
+
+def _high_water_mb() -> float | None:
+    high_water = proc_status_kb("VmHWM")
+    return None if high_water is None else high_water / 1024.0
 
 
 class Stopwatch:

@@ -45,6 +45,7 @@ from uppnet.bench.scores import ScoreParams, score_summary
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
 from uppnet_runtime.metrics import evaluate_registration, registration_recall
+from uppnet_runtime.timing import proc_status_kb, reset_high_water
 
 RESULTS_FILE = "pairs.jsonl"
 
@@ -167,27 +168,8 @@ def evenly_spaced(items: Sequence, limit: int | None) -> list:
 # memory
 # ---------------------------------------------------------------------------------------------
 
-_STATUS = Path("/proc/self/status")
-_CLEAR_REFS = Path("/proc/self/clear_refs")
-
-
-def proc_status_kb(key: str) -> float | None:
-    """A ``kB`` field of /proc/self/status (VmHWM, VmRSS, ...); None where there is none."""
-    try:
-        for line in _STATUS.read_text().splitlines():
-            if line.startswith(key + ":"):
-                return float(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
 def _hwm_resettable() -> bool:
-    try:
-        _CLEAR_REFS.write_text("5")
-    except OSError:
-        return False
-    return proc_status_kb("VmHWM") is not None
+    return reset_high_water() and proc_status_kb("VmHWM") is not None
 
 
 class PeakMemory:
@@ -217,7 +199,7 @@ class PeakMemory:
     def __enter__(self) -> "PeakMemory":
         self.before_mb = current_rss_mb()
         if self.source == "vmhwm":
-            _CLEAR_REFS.write_text("5")
+            reset_high_water()
         elif self.source == "psutil":
             import psutil
             process = psutil.Process()
