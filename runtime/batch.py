@@ -139,11 +139,29 @@ class MapSides:
 
         ladder = self.registrar.settings.geometry.scales
         if getattr(self.args, "index", None) is not None:
-            return fixed_scale(scan, self.base, "index")
+            return self._index_choice(scan, ladder)
         if self.args.voxel is not None or ladder is None:
             return fixed_scale(scan, self.base, "--voxel" if self.args.voxel is not None
                                else "fixed")
         return ladder.choose(scan, self.base)
+
+    def _index_choice(self, scan: np.ndarray, ladder):
+        """With ``--index``: the ladder's choice when an index of its factor lies beside the
+        given one (``uppnet-index --scales``), else the index's own scale (noting the factor
+        the scan's extent asked for)."""
+        from dataclasses import replace
+
+        from uppnet_runtime.map_index import is_index_folder
+        from uppnet_runtime.scales import fixed_scale, scaled_cache_path
+
+        fixed = fixed_scale(scan, self.base, "index")
+        if ladder is None:
+            return fixed
+        choice = ladder.choose(scan, self.base)
+        if choice.factor == 1.0 or is_index_folder(scaled_cache_path(self.args.index,
+                                                                      choice.factor)):
+            return choice
+        return replace(fixed, wanted_factor=choice.factor)
 
     def at(self, scale: float) -> MapSide:
         """The MapSide at ``scale`` (opened now on its first need)."""
@@ -156,8 +174,8 @@ class MapSides:
         registrar, args = self.registrar, self.args
         level = registrar.settings.geometry.level
         if getattr(args, "index", None) is not None:
-            return MapSide(index=registrar.open_index(args.map, args.index, scale=scale,
-                                                      level=level))
+            path = scaled_cache_path(args.index, scale / self.base)
+            return MapSide(index=registrar.open_index(args.map, path, scale=scale, level=level))
         if args.map_cache is not None:
             path = scaled_cache_path(args.map_cache, scale / self.base)
             return MapSide(cache=registrar.cached_map_index(args.map, path, scale=scale,

@@ -1,6 +1,6 @@
 """`uppnet-index MAP --out MAP.uppidx`: build the prepared map index (uppnet_runtime.map_index).
 
-    uppnet-index MAP --out FILE.uppidx [--model DIR] [--voxel V] [--assume-upright]
+    uppnet-index MAP --out FILE.uppidx [--model DIR] [--voxel V] [--scales 1,2] [--assume-upright]
                  [--tile-size T] [--half-sizes V1,V2,...] [--threads N] [--no-progress]
                  [--ray [ADDRESS] [--workers N] [--worker-threads T]]
 
@@ -13,7 +13,11 @@ receptive field), with a progress bar. FILE is rebuilt when it is an index; anyt
 is never overwritten. ``--ray [ADDRESS]`` (the extra uppnet[ray]) prepares the tiles on the
 workers of a Ray cluster (a local one without ADDRESS) and writes the same arrays
 (uppnet_runtime.ray_index); ``--threads`` is then this process's share (levels, groups,
-places, tilings). Exit 0 built, 2 bad input (one ``error:`` line).
+places, tilings). ``--scales 1,2`` also builds the map at the other factors of the scale ladder
+(``uppnet_runtime.scales``), each a whole index beside FILE (``FILE.x2.uppidx`` for
+``map.uppidx``), so that ``uppnet-infer --index FILE`` answers a small scan at the scale its
+extent asks for; an index at factor 2 holds 4 times the points and takes about 4 times as long.
+Exit 0 built, 2 bad input (one ``error:`` line).
 """
 
 from __future__ import annotations
@@ -24,8 +28,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
-                                      positive_float, positive_int)
+                                      positive_float, positive_int, scale_factors)
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import add_model_options, registrar_from_args
 
@@ -52,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_options(parser)
     parser.add_argument("--voxel", type=positive_float, default=None,
                         help="voxel of the map's units matching the model's (as uppnet-infer)")
+    parser.add_argument("--scales", type=scale_factors, default=(1.0,), metavar="1,F2,...",
+                        help="scale-ladder factors to build the index at (default 1; 1,2 adds "
+                             "FILE.x2 for scans that see 10-15 m, as uppnet-infer --scales)")
     parser.add_argument("--assume-upright", action="store_true",
                         help="do not level the map (its z axis points up)")
     parser.add_argument("--tile-size", type=positive_float, default=defaults.tile_size,
@@ -74,44 +83,73 @@ def _run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from uppnet_runtime.map_index import IndexConfig, check_writable
+    from uppnet_runtime.scales import scaled_cache_path
 
     if not args.map.is_file():
         raise UppnetError("map file not found", args.map)
-    if args.out.resolve() == args.map.resolve():
-        raise UppnetError("--out would overwrite the MAP input", args.out)
-    check_writable(args.out)
+    if 1.0 not in args.scales:
+        raise UppnetError("--scales must hold 1 (the index at --out itself), got "
+                          + ",".join(f"{f:g}" for f in args.scales), args.out)
+    outputs = {factor: scaled_cache_path(args.out, factor) for factor in args.scales}
+    for out in outputs.values():
+        if out.resolve() == args.map.resolve():
+            raise UppnetError("--out would overwrite the MAP input", out)
+        check_writable(out)
     check_ray_options(args)
     if args.ray is not None:
         from uppnet_runtime.ray_pool import require_ray
 
         require_ray()
     registrar = registrar_from_args(args, threads=args.threads)
-    scale = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
+    base = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
     config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes)
+    for factor, out in outputs.items():
+        _build_one(args, registrar, scaled_index_config(config, factor), out, base * factor)
+    return 0
+
+
+def scaled_index_config(config, factor: float):
+    """The IndexConfig of the index at ladder ``factor``. The scans that reach it are the
+    small ones (their extent asks for ``factor``), so its tilings add half-sizes from the base's
+    smallest divided by ``factor`` up to the base's smallest, in steps of 2^(1/4): a small
+    scan's matching works best on submaps near its own half-size (on the real 10 m crop of
+    ``tests/test_short_range.py`` the 17.5 tiling gave a wrong pose for the query's 19.5, a
+    20 tiling the right one)."""
+    from dataclasses import replace
+
+    if factor == 1.0:
+        return config
+    smallest = min(config.half_sizes)
+    steps = int(np.ceil(4.0 * np.log2(factor) - 1e-9))
+    finer = {round(smallest / factor * 2.0 ** (k / 4.0), 3) for k in range(steps)}
+    return replace(config, half_sizes=tuple(sorted({*config.half_sizes, *finer})))
+
+
+def _build_one(args: argparse.Namespace, registrar, config, out: Path, scale: float) -> None:
+    """Build the index of ``args.map`` at ``scale`` into ``out`` and print its one line."""
     started = time.perf_counter()
     stats: dict = {}
     with naming_the_file({"map": args.map}):
         if args.ray is None:
-            index = registrar.build_index(args.map, args.out, config, scale=scale,
+            index = registrar.build_index(args.map, out, config, scale=scale,
                                           level=not args.assume_upright,
                                           progress=not args.no_progress)
         else:
             from uppnet_runtime.ray_index import build_index_on_ray
 
-            index = build_index_on_ray(registrar, args.map, args.out, config, scale,
+            index = build_index_on_ray(registrar, args.map, out, config, scale,
                                        level=not args.assume_upright,
                                        progress=not args.no_progress, address=args.ray,
                                        workers=args.workers, threads=args.worker_threads,
                                        model_dir=args.model, stats=stats)
     meta = index.meta
     tilings = ", ".join(f"v {t['half_size']:g}: {t['submaps']}" for t in meta["tilings"])
-    print(f"{args.out}: {meta['num_points']} points, {meta['num_super_points']} super points, "
-          f"{meta['tiles']} tiles, submaps ({tilings}), {index.size_bytes() / 2**20:.1f} MiB, "
-          f"{time.perf_counter() - started:.1f} s")
+    print(f"{out}: scale {scale:g}, {meta['num_points']} points, {meta['num_super_points']} "
+          f"super points, {meta['tiles']} tiles, submaps ({tilings}), "
+          f"{index.size_bytes() / 2**20:.1f} MiB, {time.perf_counter() - started:.1f} s")
     if stats:
         print(f"ray: {stats['workers']} workers, {stats['lost']} workers lost, "
               f"{stats['retried']} tiles retried", file=sys.stderr)
-    return 0
 
 
 if __name__ == "__main__":

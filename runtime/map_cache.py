@@ -120,11 +120,11 @@ class MapCache:
         return {}
 
     def places(self, config: PlaceConfig) -> MapPlaces:
-        """The map's places for the place ranking of submaps (built on first use per config,
-        kept with the cache in memory, not saved)."""
-        if config not in self._places:
-            self._places[config] = MapPlaces.build(self.cloud.points, config)
-        return self._places[config]
+        """The map's places for the place ranking of submaps (built on first use per
+        ``config.map_key``, kept with the cache in memory, not saved)."""
+        if config.map_key not in self._places:
+            self._places[config.map_key] = MapPlaces.build(self.cloud.points, config)
+        return self._places[config.map_key]
 
     def with_source(self, source_sha256: str, scale: float) -> "MapCache":
         """A copy that records the map file's hash and the scale applied to it."""

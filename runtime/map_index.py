@@ -232,11 +232,13 @@ class MapIndex:
 
     def retrieve(self, query_super_features: np.ndarray, query_points: np.ndarray,
                  extent_quantile: float, topn: int | None = None,
-                 sensor_xy: np.ndarray | None = None, method: str | None = None) -> Retrieval:
+                 sensor_xy: np.ndarray | None = None, method: str | None = None,
+                 places: PlaceConfig | None = None) -> Retrieval:
         """The ``topn`` stored submaps (None: the config's ``retrieval_topn``) that best match
         the query (super features (Q', C), level-0 points (Q, 3) in its levelled frame, the
         sensor's x-y (2,) there; None: the centre of the points' x-y bounding box).
-        ``method``: "places" or "features" (None: the config's)."""
+        ``method``: "places" or "features" (None: the config's). ``places``: the place
+        settings of this query (None: the index's; they must share its raster)."""
         own = query_half_size(query_points, extent_quantile)
         number = self.choose_tiling(own)
         retrieval = self.config.retrieval
@@ -254,10 +256,10 @@ class MapIndex:
             if sensor_xy is None:
                 sensor_xy = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
             tiling = self.tiling(number)
-            query_place = query_place_descriptor(query_points, sensor_xy, self.config.places)
+            places = self.config.places if places is None else places
+            query_place = query_place_descriptor(query_points, sensor_xy, places)
             similarity = self.places.submap_scores(query_place, tiling,
-                                                   self.array("super_points"),
-                                                   self.config.places)
+                                                   self.array("super_points"), places)
         order = np.argsort(-similarity, kind="stable").astype(np.int64)
         return Retrieval(half_size=self.half_sizes[number], tiling=number,
                          retrieved=order[:topn], similarities=similarity[order[:topn]],
@@ -277,7 +279,10 @@ class MapIndex:
         num_super, num_points = int(self.meta["num_super_points"]), int(self.meta["num_points"])
         tiling = self.tiling(retrieval.tiling)
         chosen_members = tiling.members[retrieval.retrieved]
-        super_ids = np.unique(chosen_members[chosen_members < num_super])
+        super_ids = np.union1d(chosen_members[chosen_members < num_super],
+                               self._covering_super_ids(tiling.centers[retrieval.retrieved],
+                                                        tiling.half_size,
+                                                        retrieval.query_half_size))
         point_ids = self.points_of(super_ids)
         patches = np.asarray(self.array("patches")[super_ids])
         patch_mask = np.asarray(self.array("patch_mask")[super_ids])
@@ -294,6 +299,22 @@ class MapIndex:
                           members=members[:, :width], mask=mask[:, :width])
         return LocalMap(cache=cache, submaps=submaps, retrieval=retrieval, super_ids=super_ids,
                         point_ids=point_ids)
+
+    def _covering_super_ids(self, centers: np.ndarray, half_size: float,
+                            query_half_size: float) -> np.ndarray:
+        """(K,) int64 ids of the super points within the query's own half-size plus half the
+        tiling's (Chebyshev, x-y: a scan centred anywhere in a submap's core) of the retrieved
+        submaps' centres (N, 2), when that reaches past the submap's own square: the cut then
+        holds all the map such a scan can see, for the ICP and the verification (nothing more
+        when the submap itself holds the scan)."""
+        reach = query_half_size + 0.5 * half_size        # a scan centred anywhere in the core
+        if reach <= half_size or centers.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        xy = np.asarray(self.array("super_points")[:, :2], dtype=np.float64)
+        near = np.zeros(xy.shape[0], dtype=bool)
+        for centre in np.asarray(centers, dtype=np.float64):
+            near |= np.max(np.abs(xy - centre), axis=1) <= reach
+        return np.flatnonzero(near).astype(np.int64)
 
     def whole_cache(self) -> MapCache:
         """The whole map as a MapCache (features only, no KPConv neighbours; for tests and for

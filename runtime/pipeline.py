@@ -321,7 +321,8 @@ class Registrar:
             return _unregistered(refusal, frames, stopwatch)
         with stopwatch.stage("backbone"):
             query = query.with_features(self.blocks.backbone)
-        ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch)
+        ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch,
+                            scale_factor)
         inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
                                     stopwatch, extent)
         matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
@@ -372,18 +373,21 @@ class Registrar:
     def rank(self, map_cache: MapCache | None, map_index: MapIndex | None,
              query: PreparedQuery, policy: SearchPolicy = SearchPolicy(),
              retrieval_topn: int | None = None,
-             stopwatch: Stopwatch | None = None) -> SubmapRanking:
+             stopwatch: Stopwatch | None = None, scale_factor: float = 1.0) -> SubmapRanking:
         """The submaps the query is matched against and their order: with an index, the
         retrieved ones (stage "retrieval") in the retrieval's order; else the map cache's
         tiling at the query's extent, by the place ranking (``places``; stage "places"), or
-        left to the learned proposal (``places`` None, or no submaps)."""
+        left to the learned proposal (``places`` None, or no submaps). ``scale_factor``: the
+        scan's scale-ladder factor (``PlaceConfig.for_factor``)."""
         stopwatch = Stopwatch() if stopwatch is None else stopwatch
         retrieval = submaps = ranked = None
         if map_index is not None:
             with stopwatch.stage("retrieval"):
-                retrieval = map_index.retrieve(query.cloud.computed.super_features, query.points,
-                                               self.config.matching.submap_extent_quantile,
-                                               retrieval_topn, sensor_xy=query.sensor_xy)
+                retrieval = map_index.retrieve(
+                    query.cloud.computed.super_features, query.points,
+                    self.config.matching.submap_extent_quantile, retrieval_topn,
+                    sensor_xy=query.sensor_xy,
+                    places=map_index.config.places.for_factor(scale_factor))
                 local = map_index.local_map(retrieval)
             map_cache, submaps = local.cache, local.submaps
             if self.places is not None:
@@ -391,8 +395,8 @@ class Registrar:
         places = None
         if self._measures_places:
             with stopwatch.stage("places"):
-                config = (self.places or PlaceConfig()) if map_index is None \
-                    else map_index.config.places
+                config = ((self.places or PlaceConfig()) if map_index is None
+                          else map_index.config.places).for_factor(scale_factor)
                 places = query_places(
                     map_cache.places(config) if map_index is None else map_index.places,
                     query.points, query.sensor_xy, config,
@@ -404,13 +408,14 @@ class Registrar:
                              retrieval=retrieval, places=places)
 
     def place_ranking(self, map_cache: MapCache, query: PreparedQuery,
-                      submaps: Submaps) -> np.ndarray | None:
+                      submaps: Submaps, scale_factor: float | None = None) -> np.ndarray | None:
         """(S,) float64 ranks of ``submaps`` (smaller first) by their place match with the
-        query, as ``rank`` orders them; None when the place ranking is off."""
+        query, as ``rank`` orders them at ``scale_factor`` (None: ``places`` as they are);
+        None when the place ranking is off."""
         if self.places is None:
             return None
-        places = query_places(map_cache.places(self.places), query.points, query.sensor_xy,
-                              self.places)
+        config = self.places if scale_factor is None else self.places.for_factor(scale_factor)
+        places = query_places(map_cache.places(config), query.points, query.sensor_xy, config)
         return places.rank(submaps, map_cache.cloud.super_points)[1]
 
     def _round_inputs(self, ranking: SubmapRanking, query: PreparedQuery, frames: tuple,

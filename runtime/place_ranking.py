@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from uppnet_runtime.place_overlap import best_weighted_overlap
+from uppnet_runtime.place_search import DenseSearch, dense_candidates, uses_dense_search
 from uppnet_runtime.places import (PaddedRaster, PlaceConfig, QueryPlace, align_on, map_places,
                                    place_scores)
 from uppnet_runtime.submaps import Submaps
@@ -80,6 +81,11 @@ class MapPlaces:
         count = min(config.aligned_places, scores.size)
         if count == 0:
             return AlignedPlaces(scores, np.zeros(0, np.float32), np.zeros(0), np.zeros((0, 2)))
+        if uses_dense_search(query.structure_xy, self.structure.shape, config):
+            xy, yaws = self.dense_places(query, config, count)
+            aligned, aligned_yaws, aligned_xy = self.align(xy, yaws, query, config)
+            order = np.argsort(-aligned, kind="stable")
+            return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])
         # the coarse stage only where it cuts: on maps of more places than coarse_places
         wide = config.coarse_places if scores.size > config.coarse_places else 0
         chosen = np.argpartition(-scores, max(count, wide) - 1)[:max(count, wide)]
@@ -96,6 +102,41 @@ class MapPlaces:
         aligned, aligned_yaws, aligned_xy = self.align(self.xy[chosen], yaws, query, config)
         order = np.argsort(-aligned, kind="stable")
         return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])
+
+    def dense_places(self, query: QueryPlace, config: PlaceConfig, count: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The ``count`` best places of a dense search (``uppnet_runtime.place_search``) for
+        a small query: (M, 2) float64 sensor x-y at cell centres and (M,) float64 yaws (rad)."""
+        key = ("dense", config.cell, config.align_reach, config.dense_query_radius)
+        if key not in self._padded:
+            self._padded[key] = DenseSearch(np.asarray(self.structure),
+                                            self._standing_cells(config),
+                                            int(np.ceil(config.radius / config.cell)) + 2)
+        search = self._padded[key]
+        yaws = np.deg2rad(np.arange(0.0, 360.0, config.dense_yaw_step_deg))
+        terms = [(query.structure_xy, 1.0 / query.structure_xy.shape[0])]
+        if query.free_xy.shape[0] and config.free_weight:
+            terms.append((query.free_xy, -config.free_weight / query.free_xy.shape[0]))
+        best, best_yaw = search.scores(terms, yaws, config.cell)
+        separation = max(1, int(round(config.place_stride / config.cell)))
+        cells = dense_candidates(best, count, separation)
+        return (np.asarray(self.low) + (cells + 0.5) * config.cell,
+                yaws[best_yaw[cells[:, 0], cells[:, 1]]])
+
+    def _standing_cells(self, config: PlaceConfig) -> np.ndarray:
+        """(H, W) bool the raster cells within ``align_reach`` of a place: where the aligned
+        search lets a sensor stand."""
+        from scipy.ndimage import binary_dilation
+
+        shape = np.asarray(self.structure).shape
+        cells = np.floor((np.asarray(self.xy) - np.asarray(self.low)) / config.cell).astype(
+            np.int64)
+        inside = np.all((cells >= 0) & (cells < shape), axis=1)
+        standing = np.zeros(shape, dtype=bool)
+        standing[cells[inside, 0], cells[inside, 1]] = True
+        reach = int(np.floor(config.align_reach / config.cell + 1e-9))
+        return binary_dilation(standing, np.ones((2 * reach + 1,) * 2, dtype=bool)) \
+            if reach else standing
 
     def submap_scores(self, query: QueryPlace, submaps: Submaps, super_points: np.ndarray,
                       config: PlaceConfig = PlaceConfig(),

@@ -17,7 +17,7 @@ parameterised by ``PlaceConfig``. The submaps' overlap under a place's pose is i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -65,6 +65,16 @@ class PlaceConfig:
     sensors, and matches the ``pose_submaps`` submaps under that pose again with the query
     turned to the place's yaw (0: not).
 
+    A small query (90% of its structure cells within ``dense_query_radius``, model units; 0:
+    never) on a map raster of at most ``dense_max_cells`` cells skips the polar prefilter: its
+    alignment score is computed at every cell and every ``dense_yaw_step_deg`` of yaw by FFT
+    (``uppnet_runtime.place_search``), and the best local maxima are aligned instead. Only for
+    scans processed at a scale-ladder factor up to ``dense_max_factor`` (``for_factor``): on
+    20-30 m crops (factor 1) it put the right submap within the search's 9 tries for 85 of 96
+    crops against 77 for the polar prefilter, on 10-15 m crops (factor 2, a raster of half
+    the cell on the ground) for 48 against 54 (``scripts/compare_small_scan_ranking.py``, the
+    validation and held-out industrial pairs, ``results/short_range/dense_ranking-*.json``).
+
     The measurements behind the defaults are in docs/design.md ("Measurements behind runtime
     defaults").
     """
@@ -90,6 +100,10 @@ class PlaceConfig:
     pose_submaps: int = 1
     pose_reach_voxels: float = 3.0
     pose_height_radius: float = 20.0
+    dense_query_radius: float = 40.0
+    dense_yaw_step_deg: float = 3.0
+    dense_max_cells: int = 1_000_000
+    dense_max_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if self.aligned_places < 0:
@@ -101,10 +115,26 @@ class PlaceConfig:
                 or self.coarse_yaw_step_deg <= 0 or self.coarse_shift_cells < 1:
             raise UppnetError("coarse_places must be >= 0, coarse_cell_stride and "
                               "coarse_shift_cells >= 1, coarse_yaw_step_deg > 0")
+        if self.dense_yaw_step_deg <= 0 or self.dense_max_cells < 0:
+            raise UppnetError("dense_yaw_step_deg must be > 0 and dense_max_cells >= 0")
         if self.pose_hypotheses < 0 or self.pose_submaps < 0 or self.pose_reach_voxels <= 0 \
                 or self.pose_height_radius <= 0:
             raise UppnetError("pose_hypotheses and pose_submaps must be >= 0, "
                               "pose_reach_voxels and pose_height_radius > 0")
+
+    @property
+    def map_key(self) -> tuple:
+        """The settings a map's places depend on (``map_places``): configs of equal key share
+        them."""
+        return (self.cell, self.structure_extent, self.rings, self.sectors, self.radius,
+                self.place_stride)
+
+    def for_factor(self, factor: float) -> "PlaceConfig":
+        """These settings for a scan processed at scale-ladder ``factor``
+        (``uppnet_runtime.scales``): the dense search only up to ``dense_max_factor``."""
+        if factor <= self.dense_max_factor or self.dense_query_radius <= 0:
+            return self
+        return replace(self, dense_query_radius=0.0)
 
     def yaw_offsets(self) -> np.ndarray:
         """(Y,) float64 yaw offsets (rad) tried about each place's polar yaw."""

@@ -12,7 +12,8 @@ clouds' units ``model voxel / factor``) picked from a short ladder by the scan's
 The factor is the smallest one of the ladder that brings the extent to ``min_extent`` voxels
 (the largest when none does). The ladder is fixed and short, so the map side is prepared once
 per factor it is queried at (``MapScales``: built on first need and kept); ``--voxel`` fixes the
-scale instead (the user's override), and so does a map index (built at one scale).
+scale instead (the user's override); a map index answers at its own scale, or at the ladder's
+factor when an index of that factor was built beside it (``uppnet-index --scales 1,2``).
 
 Fitted on the real KITTI excerpt (``scripts/fit_scale_ladder.py``: right answers per crop
 radius and factor, ``results/short_range/scale_ladder.json``).
@@ -87,25 +88,30 @@ class ScaleChoice:
     """scale: what both clouds are multiplied by before the network (base x factor).
     factor: the ladder's factor (1: the model's own voxel). extent: the scan's extent, model
     voxels at the base scale (``scan_extent``). chosen_by: "extent", "--voxel", "index" or
-    "fixed" (settings without a ladder)."""
+    "fixed" (settings without a ladder). wanted_factor: the ladder's factor for the scan when
+    it could not be had (an index without that scale beside it), else None."""
 
     scale: float
     factor: float
     extent: float
     chosen_by: str
+    wanted_factor: float | None = None
 
     def summary(self, model_voxel: float, base: float) -> dict:
         """The choice for a JSON summary: the extent and the processing voxel in the caller's
         units."""
         return {"scale": self.scale, "factor": self.factor, "chosen_by": self.chosen_by,
                 "scan_extent": self.extent * model_voxel / base,
-                "voxel": model_voxel / self.scale}
+                "voxel": model_voxel / self.scale, "wanted_factor": self.wanted_factor}
 
     def describe(self, model_voxel: float, base: float) -> str:
         """One line for the console."""
         summary = self.summary(model_voxel, base)
         how = {"extent": "chosen from the scan's extent", "--voxel": "set by --voxel",
                "index": "the index's scale", "fixed": "no scale ladder"}[self.chosen_by]
+        if self.wanted_factor is not None:
+            how += (f"; its extent asks for x{self.wanted_factor:g}, which the index was not "
+                    f"built at (uppnet-index --scales)")
         return (f"scale: scan extent {summary['scan_extent']:.1f}, processed at voxel "
                 f"{summary['voxel']:.3g} (x{self.factor:g} the model's; {how})")
 

@@ -3,9 +3,13 @@
 For cropped queries of a pair index (``uppnet.bench.radius.cropped_pairs``: each query cut to the
 radius around its sensor, turned by a random yaw and moved, the truth following), every submap of
 the query's tiling is ranked at the scale the runtime picks for the scan (``ScaleLadder``) by
-  * ``places``: the shipped place ranking (``PlaceConfig()``),
-  * ``finer_places``: the same with every length halved (cell 1, radius 60, stride 4 model
-    units: at a scan's factor 2, a 0.5 m raster and a place every 2 m),
+  * ``places``: the place ranking with the polar prefilter (``PlaceConfig`` with
+    ``dense_query_radius`` 0: the ranking before the dense search, and the runtime's at
+    factor 2),
+  * ``dense_places``: the dense top-down search of a small scan (``PlaceConfig()``, here at
+    every factor; the runtime keeps it to ``dense_max_factor``),
+  * ``finer_places``: the polar ranking with every length halved (cell 1, radius 60, stride 4
+    model units: at a scan's factor 2, a 0.5 m raster and a place every 2 m),
   * ``learned``: the learned proposal (attention + GeM distances over every submap),
 and the rank of the submap of largest true overlap is recorded (``uppnet.bench.proposal``; 1 is
 best). The search tries ``SearchPolicy``'s budget of submaps (9 by default), so a rank above it
@@ -38,13 +42,14 @@ from uppnet_runtime.scales import ScaleLadder
 REPO = Path(__file__).resolve().parents[1]
 
 
-def rankings() -> dict[str, PlaceConfig | None]:
+def all_rankings() -> dict[str, PlaceConfig | None]:
     base = PlaceConfig()
-    finer = dataclasses.replace(base, cell=base.cell / 2, radius=base.radius / 2,
+    polar = dataclasses.replace(base, dense_query_radius=0.0)
+    finer = dataclasses.replace(polar, cell=base.cell / 2, radius=base.radius / 2,
                                 place_stride=base.place_stride / 2,
                                 align_reach=base.align_reach / 2,
                                 overlap_reach=base.overlap_reach / 2)
-    return {"places": base, "finer_places": finer, "learned": None}
+    return {"places": polar, "dense_places": base, "finer_places": finer, "learned": None}
 
 
 def main() -> None:
@@ -54,9 +59,12 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=24)
     parser.add_argument("--model", type=Path, default=REPO / "models" / "uppnet-default")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rankings", default=",".join(all_rankings()),
+                        help="comma-separated, of: " + ", ".join(all_rankings()))
     parser.add_argument("--out", type=Path,
                         default=REPO / "results" / "short_range" / "small_scan_ranking.json")
     args = parser.parse_args()
+    chosen_rankings = {name: all_rankings()[name] for name in args.rankings.split(",")}
     registrar = Registrar(args.model, threads=args.threads)
     budget = registrar.search.max_submaps
     pairs = [p for p in pairs_from_index(args.index, args.limit) if not p.negative]
@@ -70,7 +78,7 @@ def main() -> None:
                 cache_key = (pair.map_key, choice.scale)
                 cache = registrar.index_map(np.asarray(pair.load_map(), np.float64) * choice.scale)
             row = {"radius": radius, "pair": pair.pair_id, "factor": choice.factor}
-            for name, config in rankings().items():
+            for name, config in chosen_rankings.items():
                 registrar.places = config
                 start = time.perf_counter()
                 ranking = rank_proposal(registrar, cache, query * choice.scale, scale=choice.scale)
@@ -86,7 +94,7 @@ def main() -> None:
                    "pairs": len(chosen),
                    "median_rank": statistics.median(r[name]["best_rank"] for r in chosen),
                    "median_seconds": statistics.median(r[name]["seconds"] for r in chosen)}
-            for name in rankings()}
+            for name in chosen_rankings}
     report = {"script": "scripts/compare_small_scan_ranking.py", "machine": machine_info(),
               "git_commit": git_commit(REPO), "index": portable_path(args.index),
               "model": portable_path(args.model), "limit": args.limit, "budget": budget,

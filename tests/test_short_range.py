@@ -285,3 +285,59 @@ def test_every_way_of_fixing_the_scale_is_described():
         line = fixed_scale(_disc(10.0), 1.0, how).describe(1.0, 1.0)
         assert line.startswith("scale: scan extent ") and "x1 the model's" in line
     assert "from the scan's extent" in ScaleLadder().choose(_disc(10.0)).describe(1.0, 1.0)
+
+
+def test_an_index_built_at_both_scales_answers_a_10_m_crop_at_twice_the_scale(
+        kitti_excerpt: Path, tmp_path: Path, torch_free_env: dict):
+    """``uppnet-index --scales 1,2`` writes FILE and FILE.x2 beside it; ``uppnet-infer --index
+    FILE`` answers a 10 m crop from the x2 index, right; without FILE.x2 it answers at the
+    index's scale and says which factor the scan asked for."""
+    import shutil
+
+    from uppnet.bench.real import RealPairParams, real_pairs
+    from uppnet_runtime.io import write_point_cloud
+    from uppnet_runtime.map_index import load_index
+    from uppnet_runtime.metrics import rotation_error_deg, translation_error
+
+    if not (MODEL_DIR / "manifest.json").is_file():
+        pytest.skip("no shipped model")
+    pair = real_pairs(kitti_excerpt, RealPairParams(crop_radius=10.0))[1]
+    scan = np.asarray(pair.load_query(), dtype=np.float32)
+    scan_file, map_file = tmp_path / "crop.bin", tmp_path / "map.ply"
+    np.concatenate([scan, np.zeros((len(scan), 1), np.float32)], axis=1).tofile(scan_file)
+    write_point_cloud(map_file, pair.load_map())
+    index = tmp_path / "map.uppidx"
+    refused = subprocess.run([sys.executable, "-m", "uppnet_runtime.index_cli", str(map_file),
+                              "--out", str(index), "--scales", "2"], env=torch_free_env,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "--scales must hold 1" in refused.stderr
+    assert "Traceback" not in refused.stderr and not index.exists()
+    built = subprocess.run([sys.executable, "-m", "uppnet_runtime.index_cli", str(map_file),
+                            "--out", str(index), "--scales", "1,2", "--threads", "2",
+                            "--no-progress"], env=torch_free_env, capture_output=True,
+                           text=True, timeout=600)
+    assert built.returncode == 0, built.stderr
+    doubled = tmp_path / "map.x2.uppidx"
+    assert load_index(index).meta["scale"] == 1.0 and load_index(doubled).meta["scale"] == 2.0
+    assert load_index(doubled).meta["num_points"] > 2 * load_index(index).meta["num_points"]
+
+    def infer(codes=(0,)) -> dict:
+        answer = tmp_path / "answer.json"
+        done = subprocess.run([sys.executable, "-m", "uppnet_runtime.cli", str(map_file),
+                               str(scan_file), "--index", str(index), "--json", str(answer),
+                               "--sensor-origin", ",".join(f"{v:.9f}" for v in pair.sensor_origin),
+                               "--threads", "2"], env=torch_free_env, capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode in codes, done.stderr
+        return json.loads(answer.read_text()) | {"stdout": done.stdout}
+
+    first = infer()
+    assert first["scale_choice"]["factor"] == 2.0 and first["scale_choice"]["chosen_by"] == "extent"
+    estimate = np.asarray(first["transformation"])
+    assert rotation_error_deg(estimate[:3, :3], pair.T[:3, :3]) < 2.0
+    assert translation_error(estimate[:3, 3], pair.T[:3, 3]) < 0.6
+    shutil.rmtree(doubled)
+    second = infer(codes=(0, 1))                  # at the model's scale it may be refused
+    assert "asks for x2, which the index was not built at" in second["stdout"]
+    assert second["scale_choice"]["factor"] == 1.0 and second["scale_choice"]["chosen_by"] == "index"
+    assert second["scale_choice"]["wanted_factor"] == 2.0
