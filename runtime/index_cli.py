@@ -28,8 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
                                       positive_float, positive_int, scale_factors)
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
@@ -104,25 +102,8 @@ def _run(args: argparse.Namespace) -> int:
     base = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
     config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes)
     for factor, out in outputs.items():
-        _build_one(args, registrar, scaled_index_config(config, factor), out, base * factor)
+        _build_one(args, registrar, config.at_factor(factor), out, base * factor)
     return 0
-
-
-def scaled_index_config(config, factor: float):
-    """The IndexConfig of the index at ladder ``factor``. The scans that reach it are the
-    small ones (their extent asks for ``factor``), so its tilings add half-sizes from the base's
-    smallest divided by ``factor`` up to the base's smallest, in steps of 2^(1/4): a small
-    scan's matching works best on submaps near its own half-size (on the real 10 m crop of
-    ``tests/test_short_range.py`` the 17.5 tiling gave a wrong pose for the query's 19.5, a
-    20 tiling the right one)."""
-    from dataclasses import replace
-
-    if factor == 1.0:
-        return config
-    smallest = min(config.half_sizes)
-    steps = int(np.ceil(4.0 * np.log2(factor) - 1e-9))
-    finer = {round(smallest / factor * 2.0 ** (k / 4.0), 3) for k in range(steps)}
-    return replace(config, half_sizes=tuple(sorted({*config.half_sizes, *finer})))
 
 
 def _build_one(args: argparse.Namespace, registrar, config, out: Path, scale: float) -> None:

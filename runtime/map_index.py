@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -86,6 +86,20 @@ class IndexConfig:
     feature_chunk: int = 20000
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     places: PlaceConfig = field(default_factory=PlaceConfig)
+
+    def at_factor(self, factor: float) -> "IndexConfig":
+        """The config of the index at scale-ladder ``factor`` (``uppnet-index --scales``). The
+        scans that reach it are the small ones (their extent asks for ``factor``), so its
+        tilings add half-sizes from the smallest divided by ``factor`` up to the smallest, in
+        steps of 2^(1/4): a small scan's matching works best on submaps near its own half-size
+        (on the real 10 m crop of ``tests/test_short_range.py`` a 17.5 tiling gave a wrong pose
+        for the query's 19.5, a 20 tiling the right one)."""
+        if factor == 1.0:
+            return self
+        smallest = min(self.half_sizes)
+        steps = int(math.ceil(4.0 * math.log2(factor) - 1e-9))
+        finer = {round(smallest / factor * 2.0 ** (k / 4.0), 3) for k in range(steps)}
+        return replace(self, half_sizes=tuple(sorted({*self.half_sizes, *finer})))
 
     def to_dict(self) -> dict:
         values = asdict(self)

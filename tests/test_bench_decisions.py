@@ -341,3 +341,35 @@ def test_onnx_row_carries_decision_and_proposal_on_the_example_pair():
         == min(9, proposal["num_submaps"])
     assert 1 <= proposal["half_rank"] <= proposal["best_rank"] <= proposal["num_submaps"]
     assert 0.0 < proposal["best_overlap"] <= 1.0
+
+
+def test_index_row_builds_its_index_and_registers_the_example_pair():
+    """``uppnet_onnx_index``: the map side is a map index built in a temporary folder (removed
+    with the method), and the example pair registers through it within the README's bounds."""
+    import gc
+    from pathlib import Path
+
+    from uppnet.bench.methods import OnnxRuntimeMethod
+    from uppnet_runtime.io import read_point_cloud
+    from uppnet_runtime.metrics import rotation_error_deg, translation_error
+
+    repo = Path(__file__).resolve().parents[1]
+    model_dir, examples = repo / "models" / "uppnet-default", repo / "examples"
+    if not (model_dir / "manifest.json").is_file() or not (examples / "scan_gt.json").is_file():
+        pytest.skip("needs the shipped model and the example pair")
+    map_points = read_point_cloud(examples / "map.ply")
+    query_points = read_point_cloud(examples / "scan.bin")
+    truth = np.asarray(json.loads((examples / "scan_gt.json").read_text())["T"], dtype=np.float64)
+    pair = BenchPair(pair_id="example", index="examples", load_map=lambda: map_points,
+                     load_query=lambda: query_points, T=truth, map_key="example")
+    method = OnnxRuntimeMethod(model_dir, map_index=True)
+    row = evaluate_pair(method, pair, map_points, query_points, seed=0, cache={})
+    assert row["error"] is None and row["registered"] and "proposal" not in row
+    estimate = np.asarray(row["transformation"])
+    assert rotation_error_deg(estimate[:3, :3], truth[:3, :3]) < 1.0
+    assert translation_error(estimate[:3, 3], truth[:3, 3]) < 0.5
+    root = method._index_root
+    assert [p.name for p in root.iterdir()] == ["map0.uppidx"]
+    del method
+    gc.collect()
+    assert not root.exists()

@@ -138,6 +138,11 @@ class OnnxRuntimeMethod:
     model without calibration). With ``proposal_recall`` (and submaps on) every answer also
     carries a callable that computes the proposal's full ranking
     (``uppnet.bench.proposal.rank_proposal``); the evaluator calls it after the timed call.
+
+    ``map_index`` True: the map side is a map index (``uppnet_runtime.index_build``, in a
+    temporary folder) at each scale a query asks for, built as ``uppnet-index --scales``
+    builds it (``IndexConfig.at_factor``), and queried as ``uppnet-infer --index`` queries it
+    (retrieval, the cut, the search on the cut); no proposal recall.
     """
 
     supports_map_cache = True
@@ -149,7 +154,7 @@ class OnnxRuntimeMethod:
                  proposal_recall: bool = True, topk: int | None = None,
                  structured_mode: str = "coherence", candidates_k: int | None = None,
                  place_ranking: bool = True, precision: str = "float32",
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, map_index: bool = False) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -175,7 +180,8 @@ class OnnxRuntimeMethod:
         self.name = name
         self.use_submaps, self.use_structured, self.level = use_submaps, use_structured, level
         self.topk = topk
-        self.proposal_recall = proposal_recall and use_submaps
+        self.map_index = map_index
+        self.proposal_recall = proposal_recall and use_submaps and not map_index
         config = self.registrar.config.matching
         self.params = {"model_dir": portable_path(model_dir), "use_submaps": use_submaps,
                        "use_structured": use_structured, "level": level, "refine": True,
@@ -184,7 +190,7 @@ class OnnxRuntimeMethod:
                        "point_topk": config.point_topk,
                        "calibrated": self.registrar.calibration is not None,
                        "place_ranking": place_ranking, "precision": precision,
-                       "threads": self.registrar.threads,
+                       "threads": self.registrar.threads, "map_index": map_index,
                        "providers": list(self.registrar.blocks.providers),
                        "search": dataclasses.asdict(self.registrar.search)}
 
@@ -221,7 +227,26 @@ class OnnxRuntimeMethod:
         from uppnet_runtime.scales import MapScales
 
         points = np.asarray(map_points, dtype=np.float64)
+        if self.map_index:
+            return MapScales(lambda scale: self._build_index(points, scale))
         return MapScales(lambda scale: self.registrar.index_map(points * scale, level=self.level))
+
+    def _build_index(self, points: np.ndarray, scale: float) -> Any:
+        """The map index of ``points`` at ``scale`` (a ladder factor: the bench's clouds are in
+        the model's units), in a temporary folder removed with this method."""
+        import shutil
+        import tempfile
+        import weakref
+
+        from uppnet_runtime.index_build import build_index
+        from uppnet_runtime.map_index import IndexConfig
+
+        if not hasattr(self, "_index_root"):
+            self._index_root = Path(tempfile.mkdtemp(prefix="uppnet-bench-index-"))
+            weakref.finalize(self, shutil.rmtree, self._index_root, True)
+        path = self._index_root / f"map{len(list(self._index_root.iterdir()))}.uppidx"
+        return build_index(self.registrar, points * scale, path,
+                           IndexConfig().at_factor(scale), scale=scale, level=self.level)
 
     def scale_of(self, query_points: np.ndarray):
         """The ScaleChoice of a query (``uppnet_runtime.scales``)."""
@@ -247,8 +272,9 @@ class OnnxRuntimeMethod:
         query = np.asarray(query_points, dtype=np.float64) * choice.scale
         origin = None if sensor_origin is None else np.asarray(sensor_origin) * choice.scale
         start = time.perf_counter()
+        sides = {"map_index": cache} if self.map_index else {"map_cache": cache}
         outcome = self.registrar.register_detailed(
-            None, query, seed=seed, map_cache=cache, topk=self.topk,
+            None, query, seed=seed, **sides, topk=self.topk,
             use_submaps=self.use_submaps, use_structured=self.use_structured, level=self.level,
             sensor_origin=origin, scale_factor=choice.factor)
         converted = _from_registration_result(outcome.result,
@@ -263,8 +289,9 @@ class OnnxRuntimeMethod:
         if self.proposal_recall:
             from uppnet.bench.proposal import rank_proposal
 
-            def ranking(cache=cache, query=query, scale=choice.scale):
-                return rank_proposal(self.registrar, cache, query, level=self.level, scale=scale)
+            def ranking(cache=cache, query=query, scale=choice.scale, factor=choice.factor):
+                return rank_proposal(self.registrar, cache, query, level=self.level, scale=scale,
+                                     factor=factor)
             converted.proposal = ranking
         return converted
 
@@ -301,13 +328,13 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
 
 def _onnx(use_submaps: bool, use_structured: bool, name: str, level: bool = True,
           topk: int | None = None, structured_mode: str = "coherence",
-          candidates_k: int | None = None,
-          place_ranking: bool = True) -> Callable[[MethodSources], Method]:
+          candidates_k: int | None = None, place_ranking: bool = True,
+          map_index: bool = False) -> Callable[[MethodSources], Method]:
     def build(sources: MethodSources) -> Method:
         return OnnxRuntimeMethod(sources.model_dir, use_submaps, use_structured, name, level=level,
                                  proposal_recall=sources.proposal_recall, topk=topk,
                                  structured_mode=structured_mode, candidates_k=candidates_k,
-                                 place_ranking=place_ranking)
+                                 place_ranking=place_ranking, map_index=map_index)
     return build
 
 
@@ -328,6 +355,9 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
     "uppnet_onnx_learned": (_onnx(True, True, "uppnet_onnx_learned", place_ranking=False),
                             "UPPNet ONNX runtime, the paper's learned proposal over every "
                             "submap instead of the place ranking"),
+    "uppnet_onnx_index": (_onnx(True, True, "uppnet_onnx_index", map_index=True),
+                          "UPPNet ONNX runtime through a map index at each scale a scan asks "
+                          "for (uppnet-index --scales 1,2, uppnet-infer --index)"),
     "uppnet_onnx_top3": (_onnx(True, True, "uppnet_onnx_top3", topk=3),
                          "UPPNet ONNX runtime, fixed mode: the 3 best-ranked submaps only"),
     "uppnet_onnx_no_submap": (_onnx(False, True, "uppnet_onnx_no_submap"),

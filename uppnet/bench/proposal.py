@@ -78,11 +78,13 @@ class ProposalRanking:
 
 
 def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, level: bool = True,
-                  gravity: np.ndarray | None = None, scale: float = 1.0) -> ProposalRanking:
+                  gravity: np.ndarray | None = None, scale: float = 1.0,
+                  factor: float | None = None) -> ProposalRanking:
     """The proposal of ``Registrar.register_detailed`` for (Q, 3) ``query_points`` against
     ``map_cache`` (a MapCache of the same registrar; both at ``scale``), with every submap
-    ranked: the place ranking when the Registrar has one (``Registrar.places``), else the
-    learned proposal."""
+    ranked: the place ranking when the Registrar has one (``Registrar.places``; at the scale
+    ladder's ``factor`` as the runtime ranks, None: the places as they are), else the learned
+    proposal."""
     from uppnet_runtime.submap_proposal import (attention_per_submap, rank_submaps,
                                                 ranked_proposal, tile_for_query)
 
@@ -92,7 +94,7 @@ def rank_proposal(registrar: Any, map_cache: Any, query_points: np.ndarray, leve
     map_cloud = map_cache.cloud
     submaps = tile_for_query(map_cloud, query_cloud, config.matching, use_submaps=True)
     tried = registrar.search.round_ends(submaps.num_submaps, config.matching)[-1]   # the budget
-    places = registrar.place_ranking(map_cache, query, submaps)
+    places = registrar.place_ranking(map_cache, query, submaps, scale_factor=factor)
     if places is not None:                 # the place ranking the Registrar searches by
         ranked = ranked_proposal(submaps, places, submaps.num_submaps)
     else:
