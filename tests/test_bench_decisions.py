@@ -313,10 +313,11 @@ def test_tilt_summary_and_cli_skip(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err.strip().startswith("error: ")
 
 
-def test_onnx_row_carries_decision_and_proposal_on_the_example_pair():
+def _example_bench_pair():
+    """(model folder, BenchPair, map points, query points, truth) of the example pair (skips
+    without the shipped model or the example)."""
     from pathlib import Path
 
-    from uppnet.bench.methods import OnnxRuntimeMethod
     from uppnet_runtime.io import read_point_cloud
 
     repo = Path(__file__).resolve().parents[1]
@@ -328,6 +329,13 @@ def test_onnx_row_carries_decision_and_proposal_on_the_example_pair():
     truth = np.asarray(json.loads((examples / "scan_gt.json").read_text())["T"], dtype=np.float64)
     pair = BenchPair(pair_id="example", index="examples", load_map=lambda: map_points,
                      load_query=lambda: query_points, T=truth, map_key="example")
+    return model_dir, pair, map_points, query_points, truth
+
+
+def test_onnx_row_carries_decision_and_proposal_on_the_example_pair():
+    from uppnet.bench.methods import OnnxRuntimeMethod
+
+    model_dir, pair, map_points, query_points, truth = _example_bench_pair()
     method = OnnxRuntimeMethod(model_dir)
     row = evaluate_pair(method, pair, map_points, query_points, seed=0, cache={})
     assert row["error"] is None and row["registered"]
@@ -347,21 +355,11 @@ def test_index_row_builds_its_index_and_registers_the_example_pair():
     """``uppnet_onnx_index``: the map side is a map index built in a temporary folder (removed
     with the method), and the example pair registers through it within the README's bounds."""
     import gc
-    from pathlib import Path
 
     from uppnet.bench.methods import OnnxRuntimeMethod
-    from uppnet_runtime.io import read_point_cloud
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
 
-    repo = Path(__file__).resolve().parents[1]
-    model_dir, examples = repo / "models" / "uppnet-default", repo / "examples"
-    if not (model_dir / "manifest.json").is_file() or not (examples / "scan_gt.json").is_file():
-        pytest.skip("needs the shipped model and the example pair")
-    map_points = read_point_cloud(examples / "map.ply")
-    query_points = read_point_cloud(examples / "scan.bin")
-    truth = np.asarray(json.loads((examples / "scan_gt.json").read_text())["T"], dtype=np.float64)
-    pair = BenchPair(pair_id="example", index="examples", load_map=lambda: map_points,
-                     load_query=lambda: query_points, T=truth, map_key="example")
+    model_dir, pair, map_points, query_points, truth = _example_bench_pair()
     method = OnnxRuntimeMethod(model_dir, map_index=True)
     row = evaluate_pair(method, pair, map_points, query_points, seed=0, cache={})
     assert row["error"] is None and row["registered"] and "proposal" not in row

@@ -215,14 +215,11 @@ def test_calibration_crops_are_short_range_copies_with_their_own_keys():
         cropped_records([Record()], [], "10,-1", 5)
 
 
-def test_infer_keeps_the_small_scan_s_map_cache_beside_the_named_file(kitti_excerpt: Path,
-                                                                      tmp_path: Path,
-                                                                      torch_free_env: dict):
-    """A 10 m crop through uppnet-infer --map-cache: the map at twice the scale is written to
-    FILE.x2.npz on the first run and reused on the second, with the same right answer."""
+def _real_10_m_crop_files(kitti_excerpt: Path, tmp_path: Path):
+    """(pair, scan .bin, map .ply) of the second real 10 m crop, written under ``tmp_path``
+    (skips without the shipped model)."""
     from uppnet.bench.real import RealPairParams, real_pairs
     from uppnet_runtime.io import write_point_cloud
-    from uppnet_runtime.metrics import rotation_error_deg, translation_error
 
     if not (MODEL_DIR / "manifest.json").is_file():
         pytest.skip("no shipped model")
@@ -231,6 +228,17 @@ def test_infer_keeps_the_small_scan_s_map_cache_beside_the_named_file(kitti_exce
     scan_file, map_file = tmp_path / "crop.bin", tmp_path / "map.ply"
     np.concatenate([scan, np.zeros((len(scan), 1), np.float32)], axis=1).tofile(scan_file)
     write_point_cloud(map_file, pair.load_map())
+    return pair, scan_file, map_file
+
+
+def test_infer_keeps_the_small_scan_s_map_cache_beside_the_named_file(kitti_excerpt: Path,
+                                                                      tmp_path: Path,
+                                                                      torch_free_env: dict):
+    """A 10 m crop through uppnet-infer --map-cache: the map at twice the scale is written to
+    FILE.x2.npz on the first run and reused on the second, with the same right answer."""
+    from uppnet_runtime.metrics import rotation_error_deg, translation_error
+
+    pair, scan_file, map_file = _real_10_m_crop_files(kitti_excerpt, tmp_path)
     cache, answer = tmp_path / "map.cache.npz", tmp_path / "answer.json"
     origin = ",".join(f"{v:.9f}" for v in pair.sensor_origin)
     answers = []
@@ -294,18 +302,10 @@ def test_an_index_built_at_both_scales_answers_a_10_m_crop_at_twice_the_scale(
     index's scale and says which factor the scan asked for."""
     import shutil
 
-    from uppnet.bench.real import RealPairParams, real_pairs
-    from uppnet_runtime.io import write_point_cloud
     from uppnet_runtime.map_index import load_index
     from uppnet_runtime.metrics import rotation_error_deg, translation_error
 
-    if not (MODEL_DIR / "manifest.json").is_file():
-        pytest.skip("no shipped model")
-    pair = real_pairs(kitti_excerpt, RealPairParams(crop_radius=10.0))[1]
-    scan = np.asarray(pair.load_query(), dtype=np.float32)
-    scan_file, map_file = tmp_path / "crop.bin", tmp_path / "map.ply"
-    np.concatenate([scan, np.zeros((len(scan), 1), np.float32)], axis=1).tofile(scan_file)
-    write_point_cloud(map_file, pair.load_map())
+    pair, scan_file, map_file = _real_10_m_crop_files(kitti_excerpt, tmp_path)
     index = tmp_path / "map.uppidx"
     refused = subprocess.run([sys.executable, "-m", "uppnet_runtime.index_cli", str(map_file),
                               "--out", str(index), "--scales", "2"], env=torch_free_env,
