@@ -78,6 +78,12 @@ class IndexConfig:
         paper sizes submaps by the query, so the stored sizes bracket the queries met).
     feature_chunk: super points per chunk when pooling neighbour features.
     retrieval: the descriptor and the top N (uppnet_runtime.retrieval.RetrievalConfig).
+    places: the top-down place settings of the retrieval.
+    small_scan_topn: the top N of an index at a ladder factor above 1 (``at_factor``), which
+        only small scans reach: their right submap ranks lower (10-15 m crops, 24 per row:
+        within the first 3 for 2-17, within 9 for 9-20; results/short_range/dense_ranking-*),
+        so it keeps the search's budget of 9 (the real 10 m crops through such an index: 2 of
+        6 accepted and right with 3, ``results/short_range/radius-index-real-top3``).
     """
 
     tile_size: float = 256.0
@@ -86,6 +92,7 @@ class IndexConfig:
     feature_chunk: int = 20000
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     places: PlaceConfig = field(default_factory=PlaceConfig)
+    small_scan_topn: int = 9
 
     def at_factor(self, factor: float) -> "IndexConfig":
         """The config of the index at scale-ladder ``factor`` (``uppnet-index --scales``). The
@@ -93,13 +100,17 @@ class IndexConfig:
         tilings add half-sizes from the smallest divided by ``factor`` up to the smallest, in
         steps of 2^(1/4): a small scan's matching works best on submaps near its own half-size
         (on the real 10 m crop of ``tests/test_short_range.py`` a 17.5 tiling gave a wrong pose
-        for the query's 19.5, a 20 tiling the right one)."""
+        for the query's 19.5, a 20 tiling the right one), and its retrieval keeps
+        ``small_scan_topn`` submaps."""
         if factor == 1.0:
             return self
         smallest = min(self.half_sizes)
         steps = int(math.ceil(4.0 * math.log2(factor) - 1e-9))
         finer = {round(smallest / factor * 2.0 ** (k / 4.0), 3) for k in range(steps)}
-        return replace(self, half_sizes=tuple(sorted({*self.half_sizes, *finer})))
+        retrieval = replace(self.retrieval, retrieval_topn=max(self.retrieval.retrieval_topn,
+                                                               self.small_scan_topn))
+        return replace(self, half_sizes=tuple(sorted({*self.half_sizes, *finer})),
+                       retrieval=retrieval)
 
     def to_dict(self) -> dict:
         values = asdict(self)
