@@ -1,6 +1,8 @@
 """Register indoor pairs with a checkpoint (torch reference pipeline, as `uppnet-train evaluate`)
 and score them with the indoor protocol (uppnet_runtime.metrics_indoor): RMSE of the ground-truth
 correspondences under the estimate (registered when < 0.2 m) and IR at 0.1 m, beside RE / TE.
+The registration and the scoring are uppnet.bench.indoor's (TorchLearnedProposalMethod,
+indoor_ground_truth, score_indoor), which `uppnet-bench indoor` runs as its uppnet_torch_learned row.
 
     python scripts/eval_indoor_pairs.py --checkpoint runs/indoor-wip/checkpoint-00000399.pt \
         --index data/indoor-scannet/val/pairs.jsonl --limit 8 --json results/indoor/wip-val8.json
@@ -23,15 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from uppnet.bench.indoor import (IndoorProtocol, TorchLearnedProposalMethod, indoor_ground_truth,
+                                 score_indoor)
 from uppnet.checkpoint import load_initial_weights, load_model_from_checkpoint
 from uppnet.data.pairs import load_pairs
-from uppnet.evaluate import register_with_proposal
 from uppnet.model import UPPNet
 from uppnet.train import spread_selection
 from uppnet.train_config import load_train_config
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
-from uppnet_runtime.metrics_indoor import (INDOOR_INLIER_THRESHOLD, evaluate_indoor_pair,
-                                           ground_truth_correspondences)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
             pass
         label = f"{weights.as_posix()} at voxel {config.geometry.voxel}"
 
+    method = TorchLearnedProposalMethod(model, config, {"model": label})
+    protocol = IndoorProtocol()
     records = load_pairs(args.index, include_negatives=False)
     if args.limit:
         records = spread_selection(records, args.limit)
@@ -71,21 +74,19 @@ def main(argv: list[str] | None = None) -> int:
         map_points, query_points = record.load_map(), record.load_query()
         T_gt = np.asarray(record.T, dtype=np.float64)
         started = time.perf_counter()
-        with torch.no_grad():
-            pair, sides = register_with_proposal(model, map_points, query_points, config, seed=args.seed)
+        result = method.register(map_points, query_points, seed=args.seed)
         seconds = time.perf_counter() - started
-        result = pair.result(sides["timings"])
-        gt_points = ground_truth_correspondences(map_points, query_points, T_gt, radius=INDOOR_INLIER_THRESHOLD / 2)
-        src, dst = result.correspondences
-        metrics = evaluate_indoor_pair(result.transformation, T_gt, gt_points=gt_points if len(gt_points) else query_points,
-                                       src_corr=np.asarray(src), dst_corr=np.asarray(dst))
+        gt_points = indoor_ground_truth(map_points, query_points, T_gt, protocol)
+        metrics = score_indoor(result, T_gt, gt_points, params=protocol)
+        correspondences = 0 if result.correspondences is None else int(result.correspondences[0].shape[0])
         row = dict(sequence=record.sequence, query_frame=record.query_frame, overlap=record.overlap,
-                   registered=bool(metrics.registered), pipeline_registered=bool(result.registered),
+                   registered=bool(metrics.registered), pipeline_registered=bool(result.accepted),
                    rmse=float(metrics.rmse), inlier_ratio=float(metrics.inlier_ratio or 0.0),
-                   correspondences=int(np.asarray(src).shape[0]),
+                   correspondences=correspondences,
                    rotation_error_deg=float(rotation_error_deg(result.transformation, T_gt)),
                    translation_error=float(translation_error(result.transformation, T_gt)),
-                   num_submaps=int(pair.submaps.num_submaps), seconds=seconds, reason=str(result.reason))
+                   num_submaps=int(result.extra["num_submaps"]), seconds=seconds,
+                   reason=str(result.extra["reason"]))
         rows.append(row)
         print(f"{record.sequence} {record.query_frame:6d}  RMSE {row['rmse']:8.3f} m  IR {row['inlier_ratio']:.3f}  "
               f"RE {row['rotation_error_deg']:7.2f} deg  TE {row['translation_error']:6.3f} m  "
@@ -100,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
                    accepted_and_right=float(np.mean([r["pipeline_registered"] and r["registered"] for r in rows])),
                    median_rotation_error_deg=float(np.median([r["rotation_error_deg"] for r in rows])),
                    median_seconds=float(np.median([r["seconds"] for r in rows])),
-                   protocol=f"RMSE < 0.2 m (ground-truth correspondences within {INDOOR_INLIER_THRESHOLD / 2} m), "
-                            f"IR at {INDOOR_INLIER_THRESHOLD} m, torch reference pipeline, no ICP")
+                   protocol=f"RMSE < {protocol.rmse_threshold} m (ground-truth correspondences within "
+                            f"{protocol.gt_radius} m), IR at {protocol.inlier_threshold} m, torch reference "
+                            "pipeline, no ICP")
     print(f"{label}: {len(rows)} pairs  RR {100 * summary['RR']:.1f}%  IR {100 * summary['IR']:.1f}%  "
           f"FMR {100 * summary['FMR']:.1f}%  accepted {100 * summary['accepted']:.1f}%  "
           f"median RE {summary['median_rotation_error_deg']:.1f} deg")

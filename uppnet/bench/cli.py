@@ -7,6 +7,7 @@
     uppnet-bench grid     --grid GRID [--cells all|300x10,...] [--methods a,b] [--limit 50] [--out results/grid]
     uppnet-bench report   [--out DIR]        (tables, JSON, Markdown, plots from DIR/pairs.jsonl)
     uppnet-bench report   --grid results/grid [--readme README.md]   (the grid's tables and figures)
+    uppnet-bench indoor   [--index PAIRS.jsonl ...] [--methods a,b] [--voxel V] [--out results/indoor/bench]
     uppnet-bench methods                     (the registry, with availability)
 
 ``run`` appends every finished (method, index, pair) to DIR/pairs.jsonl and skips those already
@@ -43,6 +44,8 @@ DEFAULT_INDEX_CANDIDATES = test_split_candidates()
 DEFAULT_REAL_EXCERPT = kitti_excerpt()
 DEFAULT_MODEL_DIR = REPO / "models" / "uppnet-default"   # the shipped, exported model
 DEFAULT_CHECKPOINT = REPO / "models" / "uppnet-default.pt"  # the checkpoint it was exported from
+DEFAULT_INDOOR_CHECKPOINT = REPO / "models" / "uppnet-indoor-wip.pt"  # the indoor WIP weights
+DEFAULT_INDOOR_OUT = Path("results/indoor/bench")
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -70,6 +73,10 @@ def _parser() -> argparse.ArgumentParser:
     radius = commands.add_parser("radius", help="short-range scans: accuracy by crop radius on "
                                                 "the real excerpt and simulated pairs")
     _radius_arguments(radius)
+    indoor = commands.add_parser("indoor", help="the paper's indoor table: RR, IR, FMR, runtime "
+                                                "and memory on ScanNet-, 3DMatch- and "
+                                                "3DLoMatch-style pairs")
+    _indoor_arguments(indoor)
     commands.add_parser("methods", help="list the methods and whether they can run here")
     return parser
 
@@ -156,6 +163,28 @@ def _experiment_arguments(sub: argparse.ArgumentParser, methods: str, out: Path)
     sub.add_argument("--fresh", action="store_true",
                      help="discard earlier results in --out instead of resuming")
     sub.add_argument("--no-progress", action="store_true")
+
+
+def _indoor_arguments(sub: argparse.ArgumentParser) -> None:
+    """``indoor``: indoor pair sets, the classical rows at an indoor voxel (uppnet.bench.indoor)."""
+    from uppnet.bench.indoor import DEFAULT_METHODS, DEFAULT_SETS, ClassicalIndoorParams
+
+    sub.add_argument("--index", action="append", default=None, metavar="PAIRS_JSONL",
+                     help="indoor pair index, one pair set each (repeatable, globs allowed; "
+                          f"default: {', '.join(p.as_posix() for p in DEFAULT_SETS)} under the "
+                          "data root, those that exist)")
+    sub.add_argument("--limit", type=int, default=None,
+                     help="at most N pairs per index, evenly spaced over it")
+    sub.add_argument("--voxel", type=float, default=ClassicalIndoorParams().voxel,
+                     help="the classical rows' voxel (m); their other lengths scale with it "
+                          f"(default {ClassicalIndoorParams().voxel:g}, chosen on the val pairs)")
+    sub.add_argument("--note", default=None,
+                     help="one line recorded with the results (e.g. that the machine was shared)")
+    sub.add_argument("--no-cache", action="store_true",
+                     help="never reuse a method's map work (latency cold only)")
+    _experiment_arguments(sub, ",".join(DEFAULT_METHODS), DEFAULT_INDOOR_OUT)
+    # after the arguments: a parser default set before an argument's own default loses to it
+    sub.set_defaults(checkpoint=DEFAULT_INDOOR_CHECKPOINT, no_proposal_recall=True)
 
 
 def _scaling_arguments(sub: argparse.ArgumentParser) -> None:
@@ -576,6 +605,73 @@ def _radius(args) -> int:
     return 0
 
 
+def _indoor_methods(args, voxel: float) -> tuple[list, dict[str, str]]:
+    """The methods of ``indoor``, in --methods order: the registry's (classical lengths scaled
+    to ``voxel``, then --param applied) and the indoor command's own rows."""
+    from uppnet.bench.indoor import DEFAULT_METHODS, INDOOR_METHODS, scale_classical_lengths
+    from uppnet.bench.methods import MethodUnavailable
+
+    names = [n.strip() for n in (args.methods or ",".join(DEFAULT_METHODS)).split(",") if n.strip()]
+    registry = [n for n in names if n not in INDOOR_METHODS]
+    built, skipped = ([], {})
+    if registry:
+        registry_args = argparse.Namespace(**{**vars(args), "methods": ",".join(registry)})
+        built, skipped = _build_methods(registry_args, "")
+    for method in built:
+        scale_classical_lengths(method, voxel)
+        _apply_params(method, args.param)
+    by_name = {m.name: m for m in built}
+    for name in names:
+        if name in INDOOR_METHODS:
+            try:
+                by_name[name] = INDOOR_METHODS[name][0](args.checkpoint)
+            except MethodUnavailable as exc:
+                skipped[name] = str(exc)
+                print(f"skipping {name}: {exc}", file=sys.stderr)
+    return [by_name[n] for n in names if n in by_name], skipped
+
+
+def _indoor(args) -> int:
+    import dataclasses
+
+    from uppnet.bench import indoor
+    from uppnet.bench.evaluate import RESULTS_FILE, ResultStore
+    from uppnet.bench.locations import data_candidates
+    from uppnet_runtime.provenance import git_commit, machine_info
+
+    commit = git_commit()  # the code that runs the pairs (the tree may change while it runs)
+    if args.limit is not None and args.limit < 1:
+        raise UppnetError(f"--limit must be >= 1, got {args.limit}")
+    if args.index:
+        paths = _index_paths(args.index)
+    else:
+        found = [next((c for c in data_candidates(s) if c.is_file()), None) for s in indoor.DEFAULT_SETS]
+        paths = [p for p in found if p is not None]
+    if not paths:
+        raise UppnetError("no pairs: give --index PAIRS.jsonl (no indoor test set found under the "
+                          "data root: " + ", ".join(p.as_posix() for p in indoor.DEFAULT_SETS) + ")")
+    methods, skipped = _indoor_methods(args, args.voxel)
+    if not methods:
+        raise UppnetError("no method can run (see the messages above)")
+    pairs = [pair for path in paths for pair in indoor.indoor_pairs(path, args.limit)]
+    protocol = indoor.IndoorProtocol()
+    settings = {"command": "indoor", "indexes": [portable_path(p) for p in paths],
+                "limit": args.limit, "seed": args.seed, "threads": args.threads,
+                "map_cache": not args.no_cache, "note": args.note,
+                "protocol": dataclasses.asdict(protocol),
+                "methods": {m.name: m.params for m in methods}}
+    indoor.check_settings(args.out, settings, args.fresh)
+    rows = indoor.run_indoor(methods, pairs, ResultStore(args.out / RESULTS_FILE), protocol,
+                             seed=args.seed, use_map_cache=not args.no_cache,
+                             progress=not args.no_progress)
+    table = indoor.indoor_table(rows, settings["indexes"], [m.name for m in methods], protocol)
+    written = indoor.write_indoor(args.out, table, {"machine": machine_info(), "git_commit": commit,
+                                                    "settings": settings, "skipped_methods": skipped})
+    print(indoor.markdown_indoor(table), end="")
+    print("wrote " + ", ".join(str(path) for path in written))
+    return 0
+
+
 def _methods(args) -> int:
     from uppnet.bench.methods import METHODS, MethodSources, MethodUnavailable, build_method
 
@@ -614,7 +710,7 @@ def _city(args) -> int:
 def command_handlers() -> dict:
     """Each subcommand of ``uppnet-bench`` and the function that runs it."""
     return {"run": _run, "scaling": _scaling, "tilt": _tilt, "report": _report, "city": _city,
-            "grid": _grid, "methods": _methods, "radius": _radius}
+            "grid": _grid, "methods": _methods, "radius": _radius, "indoor": _indoor}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -323,13 +323,20 @@ class _PreparedMap:
     timings: dict = field(default_factory=dict)
 
 
+# ``score_hook(row, result, pair, map_points, query_points)``: more metrics of a finished call,
+# written into its row (e.g. the indoor protocol, ``uppnet.bench.indoor``)
+ScoreHook = Callable[[dict, MethodResult, BenchPair, np.ndarray, np.ndarray], None]
+
+
 def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query_points: np.ndarray,
                   seed: int, cache: dict[str, _PreparedMap] | None,
-                  proposal: ProposalParams = ProposalParams()) -> dict:
+                  proposal: ProposalParams = ProposalParams(),
+                  score_hook: ScoreHook | None = None) -> dict:
     """Run ``method`` on one pair and return its result row (see the module docstring).
 
     ``cache``: this method's map cache (one entry kept), or None to run ``register`` cold.
     ``proposal``: how a positive pair's submap ranking (when the method gives one) is scored.
+    ``score_hook``: called on the row of a call that did not fail, after the usual metrics.
     """
     row: dict[str, Any] = {
         "method": method.name, "index": pair.index, "pair_id": pair.pair_id,
@@ -356,7 +363,10 @@ def evaluate_pair(method: Method, pair: BenchPair, map_points: np.ndarray, query
                    accepted=False, score=None, re_deg=None, te_m=None, inlier_ratio=None,
                    num_correspondences=None)
         return row
-    return _score_result(row, result, pair, proposal)
+    row = _score_result(row, result, pair, proposal)
+    if score_hook is not None:
+        score_hook(row, result, pair, map_points, query_points)
+    return row
 
 
 def _register_cached(method: Method, pair: BenchPair, map_points: np.ndarray,
@@ -442,11 +452,13 @@ def _score_result(row: dict, result: MethodResult, pair: BenchPair,
 
 def run_benchmark(methods: Sequence[Method], pairs: Sequence[BenchPair], store: ResultStore,
                   seed: int = 0, use_map_cache: bool = True, progress: bool = True,
-                  proposal: ProposalParams = ProposalParams()) -> list[dict]:
+                  proposal: ProposalParams = ProposalParams(),
+                  score_hook: ScoreHook | None = None) -> list[dict]:
     """Run every method on every pair not yet in ``store``; returns the new rows.
 
     Pairs are visited grouped by map (so a map cache is hit); each pair is loaded once for all
-    methods. ``proposal``: how submap rankings are scored (``evaluate_pair``).
+    methods. ``proposal`` / ``score_hook``: how submap rankings are scored and what else is
+    measured on each row (``evaluate_pair``).
     """
     from tqdm import tqdm
 
@@ -471,7 +483,8 @@ def run_benchmark(methods: Sequence[Method], pairs: Sequence[BenchPair], store: 
                 bar.set_postfix_str(f"{method.name} {pair.pair_id}", refresh=False)
                 cache = caches[method.name] if use_map_cache else None
                 start, cpu_start = time.perf_counter(), time.process_time()
-                row = evaluate_pair(method, pair, map_points, query_points, seed, cache, proposal)
+                row = evaluate_pair(method, pair, map_points, query_points, seed, cache, proposal,
+                                    score_hook)
                 # what this row cost the run: the call, the map work when not cached, the
                 # proposal ranking (not the pair's loading, shared by the methods); wall seconds
                 # and this process's CPU seconds (all its threads), which a busy machine does

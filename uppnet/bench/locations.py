@@ -34,6 +34,15 @@ def test_split_candidates() -> tuple[Path, ...]:
     return ((named / split,) if named is not None else ()) + (REPO / "data" / split, SIBLING_DATA / split)
 
 
+def data_candidates(relative: str | Path) -> tuple[Path, ...]:
+    """Where a file ``relative`` to the data root is looked for, first match wins: under
+    ``$UPPNET_DATA`` when it is set, then the checkout's own ``data/``, then ``../data``."""
+    named = _from_environment(DATA_VARIABLE)
+    relative = Path(relative)
+    return ((named / relative,) if named is not None else ()) + (REPO / "data" / relative,
+                                                                 SIBLING_DATA / relative)
+
+
 def kitti_excerpt() -> Path:
     """``$UPPNET_KITTI_EXCERPT``; unset, the excerpt's folder beside the checkout (which may be
     absent: ``uppnet.bench.real.excerpt_available`` tells)."""
