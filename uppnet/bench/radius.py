@@ -173,7 +173,8 @@ def radius_pairs(args, params: RadiusParams) -> tuple[list[BenchPair], list[str]
 
 def markdown_radius(table: Sequence[dict]) -> str:
     """The table as Markdown: one row per source and radius, one column group per method
-    (accepted and right of the positives, wrong poses accepted, negatives accepted)."""
+    (accepted and right of the positives, wrong poses accepted, negatives accepted) and the
+    cached median of the first UPPNet method."""
     methods = list(dict.fromkeys(row["method"] for row in table))
     cells = {(row["source"], row["crop_radius"], row["method"]): row for row in table}
     keys = sorted({(row["source"], row["crop_radius"]) for row in table})
@@ -193,7 +194,8 @@ def markdown_radius(table: Sequence[dict]) -> str:
                      else f"{row['num_accepted_right']} ({100 * row['ar']:.0f}%)")
             parts.append(f"{right} / {row['num_wrong_accepted']} / "
                          f"{row['num_false_accepts']} of {row['num_negatives']}")
-        ours = cells.get((source, radius, "uppnet_onnx"))
+        ours = next((cells[(source, radius, m)] for m in methods
+                     if m.startswith("uppnet") and (source, radius, m) in cells), None)
         latency = ours["latency_cached_median_s"] if ours else None
         lines.append(f"| {source} | {radius:g} | {first['num_positives']} | "
                      f"{first['num_negatives']} | " + " | ".join(parts) +
