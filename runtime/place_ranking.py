@@ -54,6 +54,7 @@ class MapPlaces:
     structure: np.ndarray
     low: np.ndarray
     _padded: dict = field(default_factory=dict, repr=False)
+    _dense: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def build(cls, points: np.ndarray, config: PlaceConfig = PlaceConfig()) -> "MapPlaces":
@@ -107,12 +108,12 @@ class MapPlaces:
                      ) -> tuple[np.ndarray, np.ndarray]:
         """The ``count`` best places of a dense search (``uppnet_runtime.place_search``) for
         a small query: (M, 2) float64 sensor x-y at cell centres and (M,) float64 yaws (rad)."""
-        key = ("dense", config.cell, config.align_reach, config.dense_query_radius)
-        if key not in self._padded:
-            self._padded[key] = DenseSearch(np.asarray(self.structure),
-                                            self._standing_cells(config),
-                                            int(np.ceil(config.radius / config.cell)) + 2)
-        search = self._padded[key]
+        key = (config.cell, config.align_reach, config.radius)
+        if key not in self._dense:                     # the map's FFT, once per raster setting
+            self._dense[key] = DenseSearch(np.asarray(self.structure),
+                                           self._standing_cells(config),
+                                           int(np.ceil(config.radius / config.cell)) + 2)
+        search = self._dense[key]
         yaws = np.deg2rad(np.arange(0.0, 360.0, config.dense_yaw_step_deg))
         terms = [(query.structure_xy, 1.0 / query.structure_xy.shape[0])]
         if query.free_xy.shape[0] and config.free_weight:

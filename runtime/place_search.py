@@ -28,15 +28,16 @@ __all__ = ["DenseSearch", "dense_candidates", "query_kernel_offsets", "uses_dens
 def uses_dense_search(query_structure_xy: np.ndarray, raster_shape: tuple[int, int],
                       config) -> bool:
     """Whether a query of structure cells (K, 2) (offsets from its sensor, model units) is
-    searched densely on a map raster of ``raster_shape``: it is small (its
-    ``extent_quantile``-th structure distance within ``dense_query_radius``) and the map's raster
-    is within ``dense_max_cells`` (the search's cost grows with both)."""
+    searched densely on a map raster of ``raster_shape`` under ``config`` (a PlaceConfig): it
+    is small (the ``dense_radius_quantile`` of its structure cells' distances within
+    ``dense_query_radius``) and the map's raster is within ``dense_max_cells`` (the search's
+    cost grows with both)."""
     if config.dense_query_radius <= 0 or query_structure_xy.shape[0] == 0:
         return False
     if raster_shape[0] * raster_shape[1] > config.dense_max_cells:
         return False
     distance = np.hypot(query_structure_xy[:, 0], query_structure_xy[:, 1])
-    return float(np.quantile(distance, 0.9)) <= config.dense_query_radius
+    return float(np.quantile(distance, config.dense_radius_quantile)) <= config.dense_query_radius
 
 
 def query_kernel_offsets(cells_xy: np.ndarray, yaw: float, cell: float) -> np.ndarray:

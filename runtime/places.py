@@ -65,8 +65,8 @@ class PlaceConfig:
     sensors, and matches the ``pose_submaps`` submaps under that pose again with the query
     turned to the place's yaw (0: not).
 
-    A small query (90% of its structure cells within ``dense_query_radius``, model units; 0:
-    never) on a map raster of at most ``dense_max_cells`` cells skips the polar prefilter: its
+    A small query (the ``dense_radius_quantile`` share of its structure cells within
+    ``dense_query_radius``, model units; 0: never) on a map raster of at most ``dense_max_cells`` cells skips the polar prefilter: its
     alignment score is computed at every cell and every ``dense_yaw_step_deg`` of yaw by FFT
     (``uppnet_runtime.place_search``), and the best local maxima are aligned instead. Only for
     scans processed at a scale-ladder factor up to ``dense_max_factor`` (``for_factor``): on
@@ -101,6 +101,7 @@ class PlaceConfig:
     pose_reach_voxels: float = 3.0
     pose_height_radius: float = 20.0
     dense_query_radius: float = 40.0
+    dense_radius_quantile: float = 0.9
     dense_yaw_step_deg: float = 3.0
     dense_max_cells: int = 1_000_000
     dense_max_factor: float = 1.0
@@ -115,8 +116,10 @@ class PlaceConfig:
                 or self.coarse_yaw_step_deg <= 0 or self.coarse_shift_cells < 1:
             raise UppnetError("coarse_places must be >= 0, coarse_cell_stride and "
                               "coarse_shift_cells >= 1, coarse_yaw_step_deg > 0")
-        if self.dense_yaw_step_deg <= 0 or self.dense_max_cells < 0:
-            raise UppnetError("dense_yaw_step_deg must be > 0 and dense_max_cells >= 0")
+        if self.dense_yaw_step_deg <= 0 or self.dense_max_cells < 0 \
+                or not 0 < self.dense_radius_quantile <= 1:
+            raise UppnetError("dense_yaw_step_deg must be > 0, dense_max_cells >= 0 and "
+                              "dense_radius_quantile in (0, 1]")
         if self.pose_hypotheses < 0 or self.pose_submaps < 0 or self.pose_reach_voxels <= 0 \
                 or self.pose_height_radius <= 0:
             raise UppnetError("pose_hypotheses and pose_submaps must be >= 0, "
