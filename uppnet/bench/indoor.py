@@ -69,7 +69,7 @@ SIMULATED_SET_NAMES = {"scannet": "ScanNet-style", "3dmatch": "3DMatch-style",
 class ClassicalIndoorParams:
     """The classical rows indoors. voxel: their downsampling voxel (m); every other length of
     theirs is scaled with it (``scale_classical_lengths``). Chosen on the 6 val pairs
-    (``data/indoor-scannet/val``, one scene), never on test (results/indoor/bench/val-voxel-*):
+    (``data/indoor-scannet/val``, one scene), never on test (results/indoor/voxel-choice/val-voxel-*):
     RR of FPFH + RANSAC + ICP 16.7 / 33.3 / 83.3 / 33.3 / 16.7 % at 0.025 / 0.05 / 0.1 / 0.15 /
     0.2 m, mean RR of the four classical rows 4.2 / 20.8 / 37.5 / 29.2 / 8.3 %."""
 
