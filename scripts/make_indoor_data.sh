@@ -14,7 +14,10 @@
 #
 # One process at a time (the machine has 2 shared cores). Scenes are resumable (a scene already
 # written with the same settings is kept); re-running from scratch: rm -rf data/indoor*.
-# Knobs: SCENES (per training style), TEST_SCENES (loft), FRAMES (per scene), QUERY_EVERY_TRAIN, FRAGMENTS=0 to skip fragments.
+# Knobs: SCENES (per training style), TEST_SCENES (loft), FRAMES (per scene), QUERY_EVERY_TRAIN,
+# QUERY_EVERY_VAL, QUERY_EVERY_TEST (a query every N frames), FRAGMENTS=0 to skip fragments.
+# The defaults give 132 train, 6 val and 117 test pairs (8 loft scenes, a query every 8 frames:
+# session 15 grew the test set from 3 scenes to these; the first 3 loft scenes are unchanged).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -23,10 +26,11 @@ ROOT=$DATA/indoor
 PAIRS=$DATA/indoor-scannet
 FRAGS=$DATA/indoor-3dmatch
 SCENES=${SCENES:-4}
-TEST_SCENES=${TEST_SCENES:-3}
+TEST_SCENES=${TEST_SCENES:-8}
 FRAMES=${FRAMES:-120}
 QUERY_EVERY_TRAIN=${QUERY_EVERY_TRAIN:-10}
-QUERY_EVERY_EVAL=${QUERY_EVERY_EVAL:-20}
+QUERY_EVERY_VAL=${QUERY_EVERY_VAL:-20}
+QUERY_EVERY_TEST=${QUERY_EVERY_TEST:-8}
 FRAGMENTS=${FRAGMENTS:-1}
 BIN=${BIN:-.venv/bin}
 mkdir -p "$ROOT"
@@ -64,8 +68,8 @@ pairs() {
     stamp "scannet-pairs $split ($scenes scenes): $(( $(date +%s) - t )) s"
 }
 pairs train "$QUERY_EVERY_TRAIN" 0
-pairs val "$QUERY_EVERY_EVAL" 20
-pairs test "$QUERY_EVERY_EVAL" 20
+pairs val "$QUERY_EVERY_VAL" 20
+pairs test "$QUERY_EVERY_TEST" 20
 
 for index in train val test val-negatives test-negatives; do
     [ -s "$PAIRS/$index/pairs.jsonl" ] || continue
