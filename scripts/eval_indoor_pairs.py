@@ -9,7 +9,9 @@ indoor_ground_truth, score_indoor), which `uppnet-bench indoor` runs as its uppn
     python scripts/eval_indoor_pairs.py --outdoor-at-config configs/train_indoor.toml ...
 
 --outdoor-at-config: instead of a checkpoint, the training config's init_weights (the shipped
-outdoor weights) at its [model] (the indoor voxel): the indoor model's step 0, its counterpart.
+outdoor weights) at its [model] (the indoor voxel): the indoor model's step 0, its counterpart
+(uppnet.bench.indoor.outdoor_weights_at_config; `uppnet-bench indoor` runs it as its
+uppnet_torch_learned_outdoor row).
 Pairs are taken evenly spread over the index's positives (always the same ones for a limit).
 """
 
@@ -26,12 +28,11 @@ import numpy as np
 import torch
 
 from uppnet.bench.indoor import (IndoorProtocol, TorchLearnedProposalMethod, indoor_ground_truth,
-                                 score_indoor)
-from uppnet.checkpoint import load_initial_weights, load_model_from_checkpoint
+                                 outdoor_weights_at_config, score_indoor)
+from uppnet.checkpoint import load_model_from_checkpoint
 from uppnet.data.pairs import load_pairs
-from uppnet.model import UPPNet
 from uppnet.train import spread_selection
-from uppnet.train_config import load_train_config
+from uppnet_runtime.io import portable_path
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
 
 
@@ -52,17 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         model, config, _ = load_model_from_checkpoint(args.checkpoint)
         label = args.checkpoint
     else:
-        train_config = load_train_config(args.outdoor_at_config)
-        config = train_config.model
-        model = UPPNet(config)
-        load_initial_weights(model, train_config.init_weights, config)
-        model.eval()
-        weights = Path(train_config.init_weights)
-        try:
-            weights = weights.relative_to(Path.cwd())
-        except ValueError:
-            pass
-        label = f"{weights.as_posix()} at voxel {config.geometry.voxel}"
+        model, config, weights = outdoor_weights_at_config(args.outdoor_at_config)
+        label = f"{portable_path(weights)} at voxel {config.geometry.voxel}"
 
     method = TorchLearnedProposalMethod(model, config, {"model": label})
     protocol = IndoorProtocol()

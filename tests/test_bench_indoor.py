@@ -246,5 +246,75 @@ def test_the_simulated_sets_are_labelled(tmp_path):
     assert {p.labels["set"] for p in scannet} == {"ScanNet-style"}
     assert {p.labels["consecutive"] for p in scannet} == {None}
     assert {p.labels["set"] for p in match} == {"3DMatch-style"}
-    assert {p.labels["consecutive"] for p in lomatch} == {False}
+    assert {p.labels["set"] for p in lomatch} == {"3DLoMatch-style"}
+    # every 3DLoMatch-style pair is a fragment pair; a low-overlap pair may still be consecutive
+    assert None not in {p.labels["consecutive"] for p in lomatch}
+    assert sum(not p.labels["consecutive"] for p in lomatch) > len(lomatch) / 2
     assert all(isinstance(p, BenchPair) and p.information is None for p in match)
+
+
+REPO = Path(__file__).resolve().parents[1]
+INDOOR_CONFIG = REPO / "configs" / "train_indoor.toml"
+OUTDOOR_WEIGHTS = REPO / "models" / "uppnet-default.pt"
+
+
+def test_outdoor_row_is_the_outdoor_weights_at_the_indoor_voxel():
+    """uppnet_torch_learned_outdoor: the indoor config's [model] (voxel 0.05 m), every learned
+    tensor the shipped outdoor checkpoint's, the KPConv kernel lengths those of the indoor voxel."""
+    if not (INDOOR_CONFIG.is_file() and OUTDOOR_WEIGHTS.is_file()):
+        pytest.skip("configs/train_indoor.toml or models/uppnet-default.pt not in this checkout")
+    torch = pytest.importorskip("torch")
+    from uppnet.bench.indoor import DEFAULT_METHODS, INDOOR_METHODS, IndoorSources
+    from uppnet.checkpoint import _LENGTH_BUFFERS, checkpoint_model_config, load_checkpoint
+    from uppnet.model import UPPNet
+    from uppnet.train_config import load_train_config
+
+    assert "uppnet_torch_learned_outdoor" in INDOOR_METHODS
+    assert "uppnet_torch_learned_outdoor" not in DEFAULT_METHODS  # the default table is as it was
+    build = INDOOR_METHODS["uppnet_torch_learned_outdoor"][0]
+    method = build(IndoorSources(checkpoint=None, indoor_config=INDOOR_CONFIG))
+    indoor = load_train_config(INDOOR_CONFIG)
+    payload = load_checkpoint(OUTDOOR_WEIGHTS)
+    outdoor_voxel = checkpoint_model_config(payload, OUTDOOR_WEIGHTS).geometry.voxel
+    assert method.name == "uppnet_torch_learned_outdoor"
+    assert method.config == indoor.model and method.config.geometry.voxel == 0.05 != outdoor_voxel
+    assert not method.model.training
+
+    state, outdoor = method.model.state_dict(), payload["model"]
+    fresh = UPPNet(indoor.model).state_dict()  # this voxel's kernel lengths
+    assert set(state) == set(outdoor)
+    lengths = [n for n in state if n.rsplit(".", 1)[-1] in _LENGTH_BUFFERS]
+    assert lengths and len(lengths) < len(state)
+    for name in state:
+        expected = fresh[name] if name in lengths else outdoor[name]
+        assert torch.equal(state[name], expected), name
+    kernel = lengths[0]
+    assert not torch.allclose(state[kernel], outdoor[kernel])  # outdoors: 20 times as long
+
+    params = method.params
+    assert Path(params["weights"]).resolve() == OUTDOOR_WEIGHTS.resolve()
+    assert Path(params["train_config"]).resolve() == INDOOR_CONFIG.resolve()
+    assert params["voxel"] == 0.05 and params["config"]["geometry"]["voxel"] == 0.05
+    assert "checkpoint" not in params  # not the indoor WIP weights
+
+
+def test_outdoor_row_without_its_config_or_weights_is_unavailable(tmp_path, room_pair, capsys):
+    from uppnet.bench.cli import main
+    from uppnet.bench.indoor import TorchLearnedProposalMethod
+    from uppnet.bench.method_types import MethodUnavailable
+
+    index = _write_index(tmp_path / "rooms", room_pair)
+    code = main(["indoor", "--index", str(index), "--methods", "uppnet_torch_learned_outdoor",
+                 "--indoor-config", str(tmp_path / "none.toml"), "--out", str(tmp_path / "out")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "skipping uppnet_torch_learned_outdoor" in err and "training config not found" in err
+    assert "none.toml" in err and "--indoor-config" in err and "error: no method can run" in err
+    empty = tmp_path / "empty.toml"
+    empty.write_text("steps = 1\n")
+    with pytest.raises(MethodUnavailable, match="names no init_weights"):
+        TorchLearnedProposalMethod.from_outdoor_at_config(empty)
+    missing = tmp_path / "missing.toml"
+    missing.write_text('init_weights = "gone.pt"\n')
+    with pytest.raises(MethodUnavailable, match="gone.pt"):
+        TorchLearnedProposalMethod.from_outdoor_at_config(missing)

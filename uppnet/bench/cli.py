@@ -7,7 +7,8 @@
     uppnet-bench grid     --grid GRID [--cells all|300x10,...] [--methods a,b] [--limit 50] [--out results/grid]
     uppnet-bench report   [--out DIR]        (tables, JSON, Markdown, plots from DIR/pairs.jsonl)
     uppnet-bench report   --grid results/grid [--readme README.md]   (the grid's tables and figures)
-    uppnet-bench indoor   [--index PAIRS.jsonl ...] [--methods a,b] [--voxel V] [--out results/indoor/bench]
+    uppnet-bench indoor   [--index PAIRS.jsonl ...] [--methods a,b] [--voxel V] [--indoor-config TOML]
+                          [--out results/indoor/bench]
     uppnet-bench methods                     (the registry, with availability)
 
 ``run`` appends every finished (method, index, pair) to DIR/pairs.jsonl and skips those already
@@ -45,6 +46,7 @@ DEFAULT_REAL_EXCERPT = kitti_excerpt()
 DEFAULT_MODEL_DIR = REPO / "models" / "uppnet-default"   # the shipped, exported model
 DEFAULT_CHECKPOINT = REPO / "models" / "uppnet-default.pt"  # the checkpoint it was exported from
 DEFAULT_INDOOR_CHECKPOINT = REPO / "models" / "uppnet-indoor-wip.pt"  # the indoor WIP weights
+DEFAULT_INDOOR_CONFIG = REPO / "configs" / "train_indoor.toml"  # the indoor training config
 DEFAULT_INDOOR_OUT = Path("results/indoor/bench")
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -182,6 +184,10 @@ def _indoor_arguments(sub: argparse.ArgumentParser) -> None:
                      help="one line recorded with the results (e.g. that the machine was shared)")
     sub.add_argument("--no-cache", action="store_true",
                      help="never reuse a method's map work (latency cold only)")
+    sub.add_argument("--indoor-config", type=Path, default=DEFAULT_INDOOR_CONFIG,
+                     help="the indoor training config: uppnet_torch_learned_outdoor runs its "
+                          "init_weights (the shipped outdoor weights) at its [model] (default "
+                          "configs/train_indoor.toml of the checkout)")
     _experiment_arguments(sub, ",".join(DEFAULT_METHODS), DEFAULT_INDOOR_OUT)
     # after the arguments: a parser default set before an argument's own default loses to it
     sub.set_defaults(checkpoint=DEFAULT_INDOOR_CHECKPOINT, no_proposal_recall=True)
@@ -608,7 +614,8 @@ def _radius(args) -> int:
 def _indoor_methods(args, voxel: float) -> tuple[list, dict[str, str]]:
     """The methods of ``indoor``, in --methods order: the registry's (classical lengths scaled
     to ``voxel``, then --param applied) and the indoor command's own rows."""
-    from uppnet.bench.indoor import DEFAULT_METHODS, INDOOR_METHODS, scale_classical_lengths
+    from uppnet.bench.indoor import (DEFAULT_METHODS, INDOOR_METHODS, IndoorSources,
+                                     scale_classical_lengths)
     from uppnet.bench.methods import MethodUnavailable
 
     names = [n.strip() for n in (args.methods or ",".join(DEFAULT_METHODS)).split(",") if n.strip()]
@@ -621,10 +628,11 @@ def _indoor_methods(args, voxel: float) -> tuple[list, dict[str, str]]:
         scale_classical_lengths(method, voxel)
         _apply_params(method, args.param)
     by_name = {m.name: m for m in built}
+    sources = IndoorSources(checkpoint=args.checkpoint, indoor_config=args.indoor_config)
     for name in names:
         if name in INDOOR_METHODS:
             try:
-                by_name[name] = INDOOR_METHODS[name][0](args.checkpoint)
+                by_name[name] = INDOOR_METHODS[name][0](sources)
             except MethodUnavailable as exc:
                 skipped[name] = str(exc)
                 print(f"skipping {name}: {exc}", file=sys.stderr)

@@ -27,8 +27,12 @@ The protocol (``uppnet_runtime.metrics_indoor``, the paper's appendix):
 UPPNet's rows: ``uppnet_torch_learned`` (``TorchLearnedProposalMethod``) registers as the
 training evaluation does (``uppnet.evaluate.register_with_proposal``: the learned proposal over
 every submap, no levelling, no final ICP; ``scripts/eval_indoor_pairs.py`` uses the same class),
-and the registry's ``uppnet_torch`` runs the full reference pipeline. The classical rows get every
-length scaled to the indoor voxel (``scale_classical_lengths``).
+and the registry's ``uppnet_torch`` runs the full reference pipeline. ``uppnet_torch_learned_outdoor``
+registers the same way with one model for both domains (project issue 29): the shipped outdoor
+weights (the indoor training config's ``init_weights``) at the config's [model], i.e. the indoor
+voxel, as ``uppnet.checkpoint.load_initial_weights`` warm-starts the indoor model (its step 0;
+``outdoor_weights_at_config``, which ``scripts/eval_indoor_pairs.py --outdoor-at-config`` uses
+too). The classical rows get every length scaled to the indoor voxel (``scale_classical_lengths``).
 """
 
 from __future__ import annotations
@@ -354,6 +358,34 @@ def scale_classical_lengths(method, voxel: float) -> None:
         method.icp_params, distances=tuple(d * factor for d in method.icp_params.distances))
 
 
+def outdoor_weights_at_config(train_config: str | Path):
+    """The indoor model's step 0: a model at the [model] of the training config
+    ``train_config`` (the indoor voxel) holding the config's ``init_weights`` (the shipped
+    outdoor weights), loaded by ``uppnet.checkpoint.load_initial_weights`` as the warm start
+    of ``uppnet-train`` loads them (every learned weight copied, the KPConv kernel length
+    buffers kept at the config's voxel).
+
+    Returns:
+        (model in eval mode, its ModelConfig, the absolute path of the weights).
+
+    Raises:
+        UppnetError: the config is missing or invalid, names no init_weights, or its weights
+            are missing or do not fit its [model].
+    """
+    from uppnet.checkpoint import load_initial_weights
+    from uppnet.model import UPPNet
+    from uppnet.train_config import load_train_config
+
+    settings = load_train_config(train_config)
+    if not settings.init_weights:
+        raise UppnetError("the training config names no init_weights", train_config)
+    config = settings.model
+    model = UPPNet(config)
+    load_initial_weights(model, settings.init_weights, config)
+    model.eval()
+    return model, config, Path(settings.init_weights)
+
+
 class TorchLearnedProposalMethod:
     """UPPNet's torch model as the training evaluation registers (``uppnet.evaluate.
     register_with_proposal``): the learned proposal over every submap, no levelling, no place
@@ -386,6 +418,30 @@ class TorchLearnedProposalMethod:
         model, config = _load_torch_model(Path(checkpoint), name)
         return cls(model, config, {"checkpoint": portable_path(checkpoint)}, name)
 
+    @classmethod
+    def from_outdoor_at_config(cls, train_config: Path | None,
+                               name: str = "uppnet_torch_learned_outdoor"
+                               ) -> "TorchLearnedProposalMethod":
+        """The method of ``outdoor_weights_at_config(train_config)``; ``params`` name the
+        weights, the training config and its voxel. MethodUnavailable when the config or its
+        weights are missing or do not fit, or torch is missing."""
+        if train_config is None or not Path(train_config).is_file():
+            raise MethodUnavailable(f"{name}: indoor training config not found: {train_config} "
+                                    "(--indoor-config PATH)")
+        try:
+            import torch  # noqa: F401
+        except ImportError as exc:
+            raise MethodUnavailable(f"{name}: torch reference pipeline not importable ({exc})") from None
+        try:
+            model, config, weights = outdoor_weights_at_config(train_config)
+        except UppnetError as exc:
+            raise MethodUnavailable(f"{name}: {exc}") from None
+        return cls(model, config, {"weights": portable_path(weights),
+                                   "weights_from": "init_weights of train_config (the shipped "
+                                                   "outdoor weights), at its [model]",
+                                   "train_config": portable_path(train_config),
+                                   "voxel": config.geometry.voxel}, name)
+
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
                  sensor_origin: tuple | None = ORIGIN) -> MethodResult:
         """Register (M, 3) ``query_points`` against (N, 3) ``map_points`` (origin unused)."""
@@ -404,11 +460,33 @@ class TorchLearnedProposalMethod:
         return result
 
 
-# name -> (builder from a checkpoint, one-line description): the indoor command's own rows
+@dataclass(frozen=True)
+class IndoorSources:
+    """Where the indoor command's own rows find their models. checkpoint: the indoor weights
+    (``uppnet_torch_learned``); indoor_config: the indoor training config
+    (``uppnet_torch_learned_outdoor``: its init_weights at its [model])."""
+
+    checkpoint: Path | None = None
+    indoor_config: Path | None = None
+
+
+def _learned_from_checkpoint(sources: IndoorSources) -> TorchLearnedProposalMethod:
+    return TorchLearnedProposalMethod.from_checkpoint(sources.checkpoint)
+
+
+def _learned_outdoor_at_config(sources: IndoorSources) -> TorchLearnedProposalMethod:
+    return TorchLearnedProposalMethod.from_outdoor_at_config(sources.indoor_config)
+
+
+# name -> (builder from IndoorSources, one-line description): the indoor command's own rows
 INDOOR_METHODS = {
-    "uppnet_torch_learned": (TorchLearnedProposalMethod.from_checkpoint,
+    "uppnet_torch_learned": (_learned_from_checkpoint,
                              "UPPNet torch, learned proposal over every submap, no levelling, "
                              "no ICP (the training evaluation's path)"),
+    "uppnet_torch_learned_outdoor": (_learned_outdoor_at_config,
+                                     "as uppnet_torch_learned, with the shipped outdoor weights "
+                                     "at the indoor voxel (the indoor training config's "
+                                     "init_weights at its [model]; one model for both domains)"),
 }
 
 
