@@ -149,19 +149,17 @@ class MapSides:
         """With ``--index``: the ladder's choice when an index of its factor lies beside the
         given one (``uppnet-index --scales``), else the index's own scale (noting the factor
         the scan's extent asked for)."""
-        from dataclasses import replace
-
         from uppnet_runtime.map_index import is_index_folder
-        from uppnet_runtime.scales import fixed_scale, scaled_cache_path
+        from uppnet_runtime.scales import ScaleChoice, fixed_scale, scaled_cache_path
 
-        fixed = fixed_scale(scan, self.base, "index")
         if ladder is None:
-            return fixed
+            return fixed_scale(scan, self.base, "index")
         choice = ladder.choose(scan, self.base)
         if choice.factor == 1.0 or is_index_folder(scaled_cache_path(self.args.index,
                                                                       choice.factor)):
             return choice
-        return replace(fixed, wanted_factor=choice.factor)
+        return ScaleChoice(scale=self.base, factor=1.0, extent=choice.extent, chosen_by="index",
+                           wanted_factor=choice.factor)
 
     def at(self, scale: float) -> MapSide:
         """The MapSide at ``scale`` (opened now on its first need)."""

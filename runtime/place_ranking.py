@@ -75,8 +75,9 @@ class MapPlaces:
 
     def best_aligned(self, query: QueryPlace, config: PlaceConfig = PlaceConfig()
                      ) -> "AlignedPlaces":
-        """The ``config.aligned_places`` places of best polar score (``place_scores``) for the
-        query, re-scored on the raster (``align_places``), best aligned score first."""
+        """The ``config.aligned_places`` candidate places for the query, re-scored on the
+        raster (``align_places``), best aligned score first: those of best polar score
+        (``place_scores``), or for a small query those of the dense search (``dense_places``)."""
         scores, shifts = place_scores(self.descriptors, query.seen, query.free,
                                       config.free_weight)
         count = min(config.aligned_places, scores.size)
@@ -84,9 +85,17 @@ class MapPlaces:
             return AlignedPlaces(scores, np.zeros(0, np.float32), np.zeros(0), np.zeros((0, 2)))
         if uses_dense_search(query.structure_xy, self.structure.shape, config):
             xy, yaws = self.dense_places(query, config, count)
-            aligned, aligned_yaws, aligned_xy = self.align(xy, yaws, query, config)
-            order = np.argsort(-aligned, kind="stable")
-            return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])
+        else:
+            xy, yaws = self._polar_places(scores, shifts, query, config, count)
+        aligned, aligned_yaws, aligned_xy = self.align(xy, yaws, query, config)
+        order = np.argsort(-aligned, kind="stable")
+        return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])
+
+    def _polar_places(self, scores: np.ndarray, shifts: np.ndarray, query: QueryPlace,
+                      config: PlaceConfig, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``count`` places of best polar score (``scores`` (P,), best sector ``shifts``
+        (P,)): (M, 2) float64 x-y and (M,) float64 polar yaws (rad); on a map of more than
+        ``coarse_places`` places, the best of that many after a coarse alignment."""
         # the coarse stage only where it cuts: on maps of more places than coarse_places
         wide = config.coarse_places if scores.size > config.coarse_places else 0
         chosen = np.argpartition(-scores, max(count, wide) - 1)[:max(count, wide)]
@@ -100,9 +109,7 @@ class MapPlaces:
                                shift_step=config.coarse_shift_cells)[0]
             kept = np.argsort(-rough, kind="stable")[:count]
             chosen, yaws = chosen[kept], yaws[kept]
-        aligned, aligned_yaws, aligned_xy = self.align(self.xy[chosen], yaws, query, config)
-        order = np.argsort(-aligned, kind="stable")
-        return AlignedPlaces(scores, aligned[order], aligned_yaws[order], aligned_xy[order])
+        return np.asarray(self.xy)[chosen], yaws
 
     def dense_places(self, query: QueryPlace, config: PlaceConfig, count: int
                      ) -> tuple[np.ndarray, np.ndarray]:

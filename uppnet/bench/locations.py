@@ -29,9 +29,7 @@ def test_split_candidates() -> tuple[Path, ...]:
     """Where ``uppnet-bench run`` / ``scaling`` look for the test split (range 300 / hop 10) when
     no ``--index`` is given, first match wins: under ``$UPPNET_DATA`` when it is set, then the
     checkout's own ``data/``, then ``../data`` beside the checkout."""
-    split = Path("kitti-upp") / "test" / "pairs.jsonl"
-    named = _from_environment(DATA_VARIABLE)
-    return ((named / split,) if named is not None else ()) + (REPO / "data" / split, SIBLING_DATA / split)
+    return data_candidates(Path("kitti-upp") / "test" / "pairs.jsonl")
 
 
 def data_candidates(relative: str | Path) -> tuple[Path, ...]:
