@@ -9,7 +9,7 @@
     uppnet-data stats --root DIR --sequences 00 --frames 0 10 20
     uppnet-data 3dmatch ROOT --out DIR [--benchmark 3DMatch|3DLoMatch] [--gt-root GT]
     uppnet-data scannet ROOT --out DIR [--scenes scene0000_00 ...] [--frame-step 50]
-    uppnet-data indoor scenes|split|scannet-pairs|fragments ...   (uppnet.data.indoor.cli)
+    uppnet-data indoor scenes|split|scannet-pairs|fragments|handheld ...   (uppnet.data.indoor.cli)
 
 Outputs are resumable: a finished file is never rebuilt. Bad input prints ``error: ...`` and
 exits with code 2.
@@ -100,6 +100,10 @@ def _add_pair_parsers(sub) -> None:
     neg.add_argument("--out", type=Path, required=True, help="folder for the negatives' pairs.jsonl")
     neg.add_argument("--count", type=int, default=negative_defaults.count)
     neg.add_argument("--seed", type=int, default=negative_defaults.seed)
+    neg.add_argument("--shares", type=float, nargs=3, default=list(negative_defaults.shares),
+                     metavar=("OTHER", "FAR", "CLUTTER"),
+                     help="shares of other-sequence, far same-sequence and clutter negatives "
+                          "(default %(default)s; 1 0 0: only scans of another sequence)")
     neg.add_argument("--root", type=Path, nargs="+", default=None,
                      help="the KITTI root(s) of the index (default: those in its build.json / merge.json)")
 
@@ -178,7 +182,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "negatives":
         from uppnet.data.negatives import NegativeConfig, build_negatives
 
-        print(build_negatives(args.index, args.out, NegativeConfig(count=args.count, seed=args.seed), root=args.root))
+        print(build_negatives(args.index, args.out, NegativeConfig(count=args.count, seed=args.seed, shares=tuple(args.shares)),
+                              root=args.root))
         return 0
     if args.command == "grid":
         from uppnet.data.grid import build_grid, parse_cells

@@ -1,7 +1,7 @@
 """A spinning multi-beam LiDAR simulated with open3d's RaycastingScene.
 
 ``SensorModel`` holds a sensor's beam elevations, azimuth steps, range limits and noise; ``SENSORS``
-has HDL-64E (KITTI's), VLP-32C, VLP-16 and VLS-128 models. ``simulate_scan`` casts one revolution
+has HDL-64E (KITTI's), VLP-32C, VLP-16 and VLS-128 models, and a handheld 16-beam one. ``simulate_scan`` casts one revolution
 from a world pose and returns KITTI-style points (x, y, z, reflectance) in the sensor frame
 (x forward, y left, z up). Per-point effects: Gaussian range noise, random dropout, weak returns
 lost at long range, reflectance from material albedo, incidence angle and range.
@@ -78,6 +78,10 @@ SENSORS: dict[str, SensorModel] = {
                          usable_range=70.0, range_noise=0.03, dropout=0.03),
     "vls128": SensorModel("vls128", tuple(float(e) for e in np.linspace(15.0, -25.0, 128)), 1800, 245.0,
                           usable_range=150.0, range_noise=0.02, dropout=0.02),
+    # a 16-beam puck carried by hand through a building: VLP-16's beams at 1024 steps a turn,
+    # returns from 0.5 m (the carrier's hands and arm are closer) to 30 m
+    "handheld16": SensorModel("handheld16", tuple(float(e) for e in np.linspace(15.0, -15.0, 16)), 1024, 30.0,
+                              min_range=0.5, range_noise=0.02, dropout=0.02),
 }
 
 
@@ -144,12 +148,14 @@ def get_sensor(name: str) -> SensorModel:
 
 def simulate_scan(scene, materials: np.ndarray, sensor: SensorModel, pose: np.ndarray,
                   rng: np.random.Generator, threads: int = 0,
-                  realism: RealismConfig | None = None) -> np.ndarray:
+                  realism: RealismConfig | None = None, albedo: np.ndarray = ALBEDO) -> np.ndarray:
     """One revolution from world pose ``pose`` (4,4): points (N,4) float32 x, y, z, reflectance.
 
     scene: open3d RaycastingScene whose primitive ids index ``materials`` (F,) int32.
     Points are in the sensor frame, ordered beam by beam; threads: open3d ray threads (0 = all);
-    realism: the effects of ``RealismConfig`` (None: the plain sensor, as the first data set).
+    realism: the effects of ``RealismConfig`` (None: the plain sensor, as the first data set);
+    albedo: the return strength of each material id (the outdoor ``ALBEDO``, or the indoor
+    world's near-infrared table).
     """
     import open3d as o3d
 
@@ -170,10 +176,10 @@ def simulate_scan(scene, materials: np.ndarray, sensor: SensorModel, pose: np.nd
     distance, local, world_dirs = distance[keep], local[keep], world_dirs[keep]
 
     cos_incidence = np.abs((normal * world_dirs).sum(1))
-    albedo = ALBEDO[materials[primitive]]
+    strength = albedo[materials[primitive]]
     falloff = 1.0 / (1.0 + (distance / (0.5 * sensor.max_range)) ** 2)
-    expected = albedo * (0.25 + 0.75 * cos_incidence) * (0.6 + 0.4 * falloff)
-    received = albedo * cos_incidence / np.maximum(distance / sensor.max_range, 0.05) ** 2
+    expected = strength * (0.25 + 0.75 * cos_incidence) * (0.6 + 0.4 * falloff)
+    received = strength * cos_incidence / np.maximum(distance / sensor.max_range, 0.05) ** 2
     dropout, range_noise = sensor.dropout, sensor.range_noise
     if realism is not None:
         dropout = dropout + realism.far_dropout * (distance / realism.range_limit(sensor)) ** 2

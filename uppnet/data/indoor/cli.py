@@ -4,6 +4,7 @@
     uppnet-data indoor split --root ROOT --holdout-style loft [--ratio 12 2 5]
     uppnet-data indoor scannet-pairs --root ROOT --out OUT --split test [--negatives 100]
     uppnet-data indoor fragments --root ROOT --out OUT --split test [--frames-per-fragment 50]
+    uppnet-data indoor handheld --root KITTI_ROOT --sequences 00 01 --style modern --frames 1500 --seed 0
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ def _add_scene_selection(parser: argparse.ArgumentParser) -> None:
 def add_parser(sub) -> None:
     from uppnet.data.indoor.camera import DepthCamera
     from uppnet.data.indoor.fragments import FragmentCriteria
+    from uppnet.data.indoor.handheld_lidar import HandheldLidarConfig
     from uppnet.data.indoor.scenes import DEFAULT_RATIO
     from uppnet.data.indoor.styles import LAYOUTS, STYLES
     from uppnet.data.indoor.unbalanced import ScanNetCriteria
 
-    indoor = sub.add_parser("indoor", help="indoor scenes (flats, offices) seen by a handheld depth camera, "
+    indoor = sub.add_parser("indoor", help="indoor scenes (flats, offices) seen by a handheld depth camera, buildings by a handheld LiDAR, "
                                            "ScanNet-style and 3DMatch-style pairs")
     commands = indoor.add_subparsers(dest="indoor_command", required=True)
     camera = DepthCamera()
@@ -70,6 +72,18 @@ def add_parser(sub) -> None:
     frag.add_argument("--voxel", type=float, default=f.voxel, help="fragment resolution (m)")
     frag.add_argument("--max-depth", type=float, default=f.max_depth)
 
+    h = HandheldLidarConfig()
+    hand = commands.add_parser("handheld", help="a handheld 16-beam LiDAR walked through a building floor, "
+                                                "as KITTI sequences (pairs: uppnet-data kitti-upp)")
+    hand.add_argument("--root", type=Path, required=True, help="KITTI root (ROOT/sequences/NN, ROOT/poses)")
+    hand.add_argument("--sequences", nargs="+", default=["00"], help="sequence names, one building each")
+    hand.add_argument("--style", choices=list(STYLES), default="modern")
+    hand.add_argument("--frames", type=int, default=1500, help="scans per sequence (10 per second)")
+    hand.add_argument("--seed", type=int, default=0)
+    hand.add_argument("--tilt-scale", type=float, default=h.tilt_scale,
+                      help="share of a hand-held camera's pitch the LiDAR takes (0: held level)")
+    hand.add_argument("--threads", type=int, default=1, help="ray-casting threads (0 = all cores)")
+
 
 def run(args: argparse.Namespace) -> int:
     command = args.indoor_command
@@ -109,6 +123,14 @@ def run(args: argparse.Namespace) -> int:
             negatives = build_negatives(index, args.out / f"{args.split}-negatives",
                                         NegativeConfig(count=args.negatives, seed=args.seed, shares=(1.0, 0.0, 0.0)))
             print(f"{args.split} negatives: {negatives}")
+        return 0
+    if command == "handheld":
+        from uppnet.data.indoor.handheld_lidar import HandheldLidarConfig, write_building_walk
+
+        config = HandheldLidarConfig(tilt_scale=args.tilt_scale)
+        for name in args.sequences:
+            sequence = write_building_walk(args.root, name, args.style, args.frames, args.seed, config, args.threads)
+            print(sequence.folder)
         return 0
     from uppnet.data.indoor.fragments import FragmentCriteria, build_fragment_split
 

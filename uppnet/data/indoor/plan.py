@@ -10,6 +10,7 @@ axis-aligned centre lines. ``make_plan(rng, layout, style)`` draws one:
 * ``office``: a corridor along the long axis, a band of rooms on each side (offices, one meeting
   room, one kitchenette, and open-plan offices where a room came out wide); every room opens onto
   the corridor;
+* ``building``: the office plan on a building floor's footprint (``styles.BUILDING_LAYOUT``);
 * ``studio``: a bathroom and an entrance hall side by side along one short wall, the main room
   (bed, sofa, kitchen wall) beyond them; mirrored at random.
 
@@ -326,7 +327,7 @@ def _draw_plan(rng: np.random.Generator, layout: str, style: IndoorStyle) -> Flo
         count = int(rng.integers(style.rooms["flat"][0], style.rooms["flat"][1] + 1))
         rects, splits = _split_rooms(rng, (0.0, 0.0, width, depth), count, style.min_room)
         kinds = _name_flat_rooms(rng, rects)
-    elif layout == "office":
+    elif layout in ("office", "building"):
         rects, kinds, splits = _office_rects(rng, style, width, depth)
     else:
         rects, kinds, splits = _studio_rects(rng, style, width, depth)
@@ -351,7 +352,7 @@ def _connect(rng: np.random.Generator, plan: FloorPlan, style: IndoorStyle) -> N
     taken: dict = {}
     pairs = [(a, b) for a in range(n) for b in range(a + 1, n) if _shared(plan.rooms[a].rect, plan.rooms[b].rect)]
     kinds = [r.kind for r in plan.rooms]
-    if plan.layout == "office":
+    if plan.layout in ("office", "building"):
         # every room opens onto the corridor (room 0), open-plan and offices sometimes onto a neighbour
         for b in range(1, n):
             _add_door(rng, plan, style, 0, b, taken)
@@ -387,7 +388,7 @@ def _connect(rng: np.random.Generator, plan: FloorPlan, style: IndoorStyle) -> N
             if (a, b) not in tree and "bathroom" not in (kinds[a], kinds[b]) \
                     and rng.random() < style.extra_door_probability:
                 _add_door(rng, plan, style, a, b, taken)
-    entry = {"flat": "living", "office": "corridor", "studio": "hall"}[plan.layout]
+    entry = {"flat": "living", "office": "corridor", "building": "corridor", "studio": "hall"}[plan.layout]
     entry_room = next(r for r in plan.rooms if r.kind == entry)
     _add_exterior_opening(rng, plan, style, entry_room, "entrance", taken)
     for room in plan.rooms:

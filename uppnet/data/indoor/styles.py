@@ -24,6 +24,10 @@ from uppnet.data.indoor.materials import IndoorMaterial as M
 from uppnet_runtime.errors import UppnetError
 
 LAYOUTS = ("flat", "office", "studio")
+# A whole building floor for the handheld LiDAR (``handheld_lidar.py``): the office plan (a corridor,
+# bands of offices, meeting rooms, kitchenettes) on a footprint two to three times as long and
+# deeper; not among the depth camera's default LAYOUTS.
+BUILDING_LAYOUT = "building"
 
 
 @dataclass(frozen=True)
@@ -31,8 +35,9 @@ class IndoorStyle:
     """Parameters of one style (see the module docstring). Ranges are (low, high), uniform.
 
     footprint: {layout: ((width range), (depth range))} of the outer walls' centre lines;
-    rooms: {layout: (fewest, most)} rooms made by splitting (the office's corridor rooms are
-    counted by ``office_room_width``); min_room: shortest side of a room; fill: how many of the
+    rooms: {layout: (fewest, most)} rooms made by splitting (the office's and the building's
+    corridor rooms are counted by ``office_room_width``; the building's footprint is
+    ``footprint["building"]``); min_room: shortest side of a room; fill: how many of the
     optional furniture items appear (probability scale); clutter: small objects per m^2 of free top
     surface; legged: tables and chairs on legs (else on solid bases / sledges); floor: {room type:
     material}; sofa / bed_frame / cabinet: furniture materials.
@@ -69,7 +74,7 @@ STYLES: dict[str, IndoorStyle] = {
     "modern": IndoorStyle(
         name="modern",
         footprint={"flat": ((8.5, 11.5), (7.0, 9.0)), "office": ((13.0, 17.0), (9.0, 11.0)),
-                   "studio": ((5.5, 7.0), (4.5, 5.5))},
+                   "studio": ((5.5, 7.0), (4.5, 5.5)), "building": ((30.0, 40.0), (13.0, 16.0))},
         rooms={"flat": (4, 5), "office": (0, 0), "studio": (2, 2)}, min_room=2.3, ceiling=(2.5, 2.7),
         interior_wall=0.1, exterior_wall=0.3, door_width=(0.8, 0.9), door_height=(2.0, 2.1),
         window_width=(1.0, 1.8), window_sill=(0.8, 0.95), window_top=(2.1, 2.25),
@@ -80,7 +85,7 @@ STYLES: dict[str, IndoorStyle] = {
     "classic": IndoorStyle(
         name="classic",
         footprint={"flat": ((10.0, 13.5), (8.0, 10.5)), "office": ((15.0, 19.0), (10.0, 12.0)),
-                   "studio": ((6.0, 7.5), (5.0, 6.0))},
+                   "studio": ((6.0, 7.5), (5.0, 6.0)), "building": ((34.0, 44.0), (14.0, 17.0))},
         rooms={"flat": (5, 6), "office": (0, 0), "studio": (2, 2)}, min_room=2.6, ceiling=(2.8, 3.2),
         interior_wall=0.15, exterior_wall=0.4, door_width=(0.8, 0.95), door_height=(2.05, 2.25),
         window_width=(0.9, 1.3), window_sill=(0.75, 0.9), window_top=(2.2, 2.5),
@@ -92,7 +97,7 @@ STYLES: dict[str, IndoorStyle] = {
     "compact": IndoorStyle(
         name="compact",
         footprint={"flat": ((7.0, 9.0), (6.0, 7.5)), "office": ((11.0, 14.0), (8.0, 9.5)),
-                   "studio": ((4.5, 5.8), (4.0, 5.0))},
+                   "studio": ((4.5, 5.8), (4.0, 5.0)), "building": ((26.0, 34.0), (11.0, 13.0))},
         rooms={"flat": (4, 5), "office": (0, 0), "studio": (2, 2)}, min_room=2.0, ceiling=(2.4, 2.55),
         interior_wall=0.1, exterior_wall=0.25, door_width=(0.8, 0.85), door_height=(2.0, 2.05),
         window_width=(0.8, 1.2), window_sill=(0.85, 1.0), window_top=(2.0, 2.15),
@@ -103,7 +108,7 @@ STYLES: dict[str, IndoorStyle] = {
     "loft": IndoorStyle(
         name="loft",
         footprint={"flat": ((11.0, 14.0), (8.0, 10.0)), "office": ((16.0, 20.0), (10.0, 12.5)),
-                   "studio": ((7.0, 9.0), (5.5, 7.0))},
+                   "studio": ((7.0, 9.0), (5.5, 7.0)), "building": ((36.0, 46.0), (15.0, 18.0))},
         rooms={"flat": (3, 4), "office": (0, 0), "studio": (2, 2)}, min_room=3.0, ceiling=(3.2, 3.8),
         interior_wall=0.12, exterior_wall=0.45, door_width=(0.9, 1.0), door_height=(2.1, 2.3),
         window_width=(1.6, 2.6), window_sill=(0.4, 0.6), window_top=(2.6, 3.0),
@@ -122,7 +127,7 @@ def get_style(name: str) -> IndoorStyle:
 
 
 def get_layout(name: str) -> str:
-    """``name`` when it is one of LAYOUTS; UppnetError otherwise."""
-    if name not in LAYOUTS:
-        raise UppnetError(f"unknown indoor layout '{name}' (choose from {', '.join(LAYOUTS)})")
+    """``name`` when it is one of LAYOUTS or BUILDING_LAYOUT; UppnetError otherwise."""
+    if name not in (*LAYOUTS, BUILDING_LAYOUT):
+        raise UppnetError(f"unknown indoor layout '{name}' (choose from {', '.join((*LAYOUTS, BUILDING_LAYOUT))})")
     return name

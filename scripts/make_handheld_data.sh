@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The handheld building world of issue 30 (short-range scans): six building floors, one per
+# sequence, walked with a handheld 16-beam LiDAR (uppnet-data indoor handheld), and two kinds of
+# pairs in KITTI-UPP's layout, each with negatives made of scans of another building:
+#   OUT/local:    a map of 15 consecutive scans (every 10th frame of 15 s) against a scan between them;
+#   OUT/building: the whole walk's map (every 10th frame) against one scan (cropped to 8 m by
+#                 `uppnet-bench radius --radii 8`).
+# No model was trained on this world: every pair is held out. Usage: bash scripts/make_handheld_data.sh [OUT]
+set -euo pipefail
+OUT=${1:-data/handheld}
+FRAMES=${FRAMES:-2000}
+SPACING=${SPACING:-8}
+uppnet-data indoor handheld --root "$OUT/kitti" --sequences 00 01 --style modern --frames "$FRAMES" --threads 2
+uppnet-data indoor handheld --root "$OUT/kitti" --sequences 02 03 --style classic --frames "$FRAMES" --threads 2
+uppnet-data indoor handheld --root "$OUT/kitti" --sequences 04 --style compact --frames "$FRAMES" --threads 2
+uppnet-data indoor handheld --root "$OUT/kitti" --sequences 05 --style loft --frames "$FRAMES" --threads 2
+for kind in local building; do
+  range=150
+  [ "$kind" = building ] && range="$FRAMES"
+  uppnet-data kitti-upp --root "$OUT/kitti" --sequences 00 01 02 03 04 05 --split test --range "$range" --hop 10 \
+      --map-voxel 0.05 --min-query-distance "$SPACING" --out "$OUT/$kind"
+  uppnet-data negatives --index "$OUT/$kind/test/pairs.jsonl" --out "$OUT/$kind/test-negatives" --count 30 \
+      --shares 1 0 0
+done
