@@ -14,7 +14,6 @@ from uppnet.data.indoor.handheld_lidar import (HandheldLidarConfig, camera_angle
                                               write_building_walk)
 from uppnet.data.indoor.styles import get_style
 from uppnet.data.indoor.world import IndoorConfig, build_indoor_world
-from uppnet.data.kitti import KittiSequence
 from uppnet.data.kitti_upp import UppCriteria, build_sequence_pairs
 from uppnet.data.synth import sequence_seed
 from uppnet_runtime.errors import UppnetError
