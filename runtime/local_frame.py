@@ -30,6 +30,12 @@ class LevellingCriteria:
     iterations: RANSAC hypotheses (scored ``chunk`` at a time). max_points: voxels kept for the
     fit (a random subset of larger clouds). min_plane_share: with fewer plane inliers than this
     share of the voxels the cloud is left as it is (no trustworthy ground). seed: the RANSAC seed.
+    max_tilt_deg: None takes the largest plane at any tilt (a scan tipped by 90 deg levels). A
+    number is a prior for sensors known to stay within that tilt of upright (a handheld puck, a
+    robot's tilted mount): the ground is then the largest plane whose normal, turned to the side
+    where most off-plane points lie, is within this angle of the cloud's own z. Indoors the largest
+    plane is often a corridor's wall or the ceiling (whose normal turns down), which level a scan
+    on its side or upside down (``scripts/handheld_levelling.py``).
     """
 
     plane_voxel: float = 1.0
@@ -39,6 +45,11 @@ class LevellingCriteria:
     max_points: int = 20000
     min_plane_share: float = 0.1
     seed: int = 0
+    max_tilt_deg: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_tilt_deg is not None and not 0.0 < self.max_tilt_deg <= 180.0:
+            raise UppnetError(f"levelling: max_tilt_deg must lie in (0, 180], got {self.max_tilt_deg}")
 
 
 @dataclass(frozen=True)
@@ -105,7 +116,9 @@ def gravity_rotation(gravity: np.ndarray) -> np.ndarray:
 def dominant_plane(points: np.ndarray, voxel: float,
                    criteria: LevellingCriteria = LevellingCriteria()) -> tuple[np.ndarray, float]:
     """(unit normal (3,), inlier share) of the largest plane of (N, 3) points, the normal turned
-    to the side where most off-plane points lie; share 0.0 for fewer than 3 voxels."""
+    to the side where most off-plane points lie; with ``criteria.max_tilt_deg`` the largest of
+    the planes whose turned normal lies within that angle of +z. Share 0.0 for fewer than 3
+    voxels or no plane within the tilt."""
     points = np.asarray(points, np.float64)
     sample = points[first_in_each_voxel(points, criteria.plane_voxel * voxel)]
     if sample.shape[0] < 3:
@@ -122,14 +135,25 @@ def dominant_plane(points: np.ndarray, voxel: float,
         return UP.copy(), 0.0
     normals, a = normals[valid] / lengths[valid, None], a[valid]
     offsets_h = np.sum(normals * a, axis=1)
-    counts = np.concatenate([
-        (np.abs(sample @ normals[i:i + criteria.chunk].T - offsets_h[i:i + criteria.chunk])
-         < criteria.plane_distance * voxel).sum(axis=0)
-        for i in range(0, normals.shape[0], criteria.chunk)])
+    distance = criteria.plane_distance * voxel
+    counts, sides = [], []
+    for i in range(0, normals.shape[0], criteria.chunk):
+        offsets = sample @ normals[i:i + criteria.chunk].T - offsets_h[i:i + criteria.chunk]
+        counts.append((np.abs(offsets) < distance).sum(axis=0))
+        # more off-plane points below the plane than above: the normal turns over
+        sides.append(np.where((offsets <= -distance).sum(axis=0) > (offsets >= distance).sum(axis=0), -1.0, 1.0))
+    counts, sides = np.concatenate(counts), np.concatenate(sides)
+    if criteria.max_tilt_deg is not None:
+        turned = normals * sides[:, None]
+        within = turned @ UP >= np.cos(np.radians(criteria.max_tilt_deg)) - 1e-12
+        if not within.any():
+            return UP.copy(), 0.0
+        best = int(np.flatnonzero(within)[np.argmax(counts[within])])
+        return turned[best], float(counts[best]) / sample.shape[0]
     best = int(np.argmax(counts))
     normal = normals[best]
     offsets = sample @ normal - float(np.dot(normal, a[best]))
-    off_plane = np.abs(offsets) >= criteria.plane_distance * voxel
+    off_plane = np.abs(offsets) >= distance
     if off_plane.any() and np.median(offsets[off_plane]) < 0:
         normal = -normal
     return normal, float(counts[best]) / sample.shape[0]

@@ -394,3 +394,39 @@ def test_calibrate_neighbor_limits_rejects_bad_arguments():
         calibrate_neighbor_limits([np.zeros((3, 3))], config, percentile=0.0)
     with pytest.raises(UppnetError, match="cloud 1"):
         calibrate_neighbor_limits([np.zeros((3, 3)), np.zeros((3, 2))], config)
+
+
+def _tipped_corridor(tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """A corridor 2 m wide and 2.6 m high along x (walls larger than the floor strip), sampled
+    every 5 cm, tipped by ``tilt_deg`` about x; (points (N, 3), true up (3,)) in the tipped frame."""
+    step = 0.05
+    x = np.arange(-10.0, 10.0, step)
+    y = np.arange(-1.0, 1.0 + 1e-9, step)
+    z = np.arange(0.0, 2.6 + 1e-9, step)
+    floor = np.stack(np.meshgrid(x, y, [-1.5]), -1).reshape(-1, 3)
+    ceiling = floor + [0.0, 0.0, 2.6]
+    walls = [np.stack(np.meshgrid(x, [side], z - 1.5), -1).reshape(-1, 3) for side in (-1.0, 1.0)]
+    points = np.vstack([floor, ceiling, *walls])
+    angle = np.radians(tilt_deg)
+    tip = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(angle), -np.sin(angle)], [0.0, np.sin(angle), np.cos(angle)]])
+    return points @ tip.T, tip @ np.array([0.0, 0.0, 1.0])
+
+
+def test_levelling_with_a_tilt_prior_finds_the_floor_of_a_corridor():
+    from uppnet_runtime.local_frame import LevellingCriteria, levelling_rotation
+
+    points, up = _tipped_corridor(20.0)
+    def error(rotation):
+        return float(np.degrees(np.arccos(np.clip((rotation @ up)[2], -1.0, 1.0))))
+    # the largest plane is a wall or the ceiling: on its side or upside down
+    assert error(levelling_rotation(points, 0.3)) > 60.0
+    assert error(levelling_rotation(points, 0.3, LevellingCriteria(max_tilt_deg=40.0))) < 2.0
+    # a plane tipped beyond the prior is no ground: the cloud is left as it is (without the
+    # prior it is levelled)
+    grid = np.stack(np.meshgrid(np.arange(-5.0, 5.0, 0.1), np.arange(-5.0, 5.0, 0.1), [0.0]), -1).reshape(-1, 3)
+    on_its_side = grid[:, [0, 2, 1]] + np.random.default_rng(0).normal(0.0, 0.01, grid.shape)
+    np.testing.assert_array_equal(levelling_rotation(on_its_side, 0.3, LevellingCriteria(max_tilt_deg=40.0)),
+                                  np.eye(3))
+    assert abs(levelling_rotation(on_its_side, 0.3)[2] @ [0.0, 1.0, 0.0]) > 0.99
+    with pytest.raises(UppnetError, match="max_tilt_deg"):
+        LevellingCriteria(max_tilt_deg=0.0)
