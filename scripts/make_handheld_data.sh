@@ -21,4 +21,7 @@ for kind in local building; do
       --map-voxel 0.05 --min-query-distance "$SPACING" --out "$OUT/$kind"
   uppnet-data negatives --index "$OUT/$kind/test/pairs.jsonl" --out "$OUT/$kind/test-negatives" --count 30 \
       --shares 1 0 0
+  # every other pair (the README's bench rows)
+  awk 'NR%2==1' "$OUT/$kind/test/pairs.jsonl" > "$OUT/$kind/test/pairs-half.jsonl"
+  awk 'NR%2==1' "$OUT/$kind/test-negatives/pairs.jsonl" > "$OUT/$kind/test-negatives/pairs-half.jsonl"
 done
