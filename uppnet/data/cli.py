@@ -182,8 +182,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "negatives":
         from uppnet.data.negatives import NegativeConfig, build_negatives
 
-        print(build_negatives(args.index, args.out, NegativeConfig(count=args.count, seed=args.seed, shares=tuple(args.shares)),
-                              root=args.root))
+        config = NegativeConfig(count=args.count, seed=args.seed, shares=tuple(args.shares))
+        print(build_negatives(args.index, args.out, config, root=args.root))
         return 0
     if args.command == "grid":
         from uppnet.data.grid import build_grid, parse_cells

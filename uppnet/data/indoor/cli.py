@@ -29,8 +29,8 @@ def add_parser(sub) -> None:
     from uppnet.data.indoor.styles import LAYOUTS, STYLES
     from uppnet.data.indoor.unbalanced import ScanNetCriteria
 
-    indoor = sub.add_parser("indoor", help="indoor scenes (flats, offices) seen by a handheld depth camera, buildings by a handheld LiDAR, "
-                                           "ScanNet-style and 3DMatch-style pairs")
+    indoor = sub.add_parser("indoor", help="indoor scenes (flats, offices) seen by a handheld depth camera, "
+                                           "buildings by a handheld LiDAR, ScanNet-style and 3DMatch-style pairs")
     commands = indoor.add_subparsers(dest="indoor_command", required=True)
     camera = DepthCamera()
     scenes = commands.add_parser("scenes", help="simulate scenes in ScanNet's exported layout (resumable)")

@@ -127,8 +127,8 @@ def write_building_walk(root: Path, name: str, style: str, frames: int, seed: in
     poses = lidar_walk(world, frames, world_seed, config)
     if not started:
         write_sequence_metadata(sequence.root, name, np.linalg.inv(poses[0]) @ poses)
-        write_text_atomic(provenance, json.dumps({**settings, "world_counts": world.counts,
-                                                  "footprint_m": [world.plan.width, world.plan.depth]}, indent=1) + "\n")
+        info = {**settings, "world_counts": world.counts, "footprint_m": [world.plan.width, world.plan.depth]}
+        write_text_atomic(provenance, json.dumps(info, indent=1) + "\n")
     sensor = get_sensor(config.sensor)
     scene = world.scene
     for frame in tqdm(todo, desc=f"handheld {name}", unit="scan", disable=not progress):
