@@ -11,8 +11,9 @@ import numpy as np
 
 from uppnet_runtime.errors import EXIT_BAD_INPUT
 
-__all__ = ["CommandParser", "add_ray_options", "check_ray_options", "gravity_vector",
-           "positive_float", "positive_int", "sensor_origin", "unit_interval"]
+__all__ = ["CommandParser", "add_levelling_options", "add_ray_options", "check_ray_options",
+           "gravity_vector", "levelling_of", "positive_float", "positive_int", "sensor_origin",
+           "unit_interval"]
 
 
 class CommandParser(argparse.ArgumentParser):
@@ -102,6 +103,31 @@ def sensor_origin(text: str) -> tuple[float, float, float] | None:
     if len(values) != 3 or not all(np.isfinite(values)):
         raise argparse.ArgumentTypeError(f"must be three numbers x,y,z or 'none'; got {text!r}")
     return values
+
+
+def add_levelling_options(parser: argparse.ArgumentParser, clouds: str) -> None:
+    """``--assume-upright`` and ``--max-tilt DEG`` (uppnet_runtime.local_frame); ``clouds``
+    names what is levelled, for the help."""
+    parser.add_argument("--assume-upright", action="store_true",
+                        help=f"do not level {clouds} (z already points up)")
+    parser.add_argument("--max-tilt", type=positive_float, default=None, metavar="DEG",
+                        help=f"level {clouds} by the largest plane within DEG of their z, not the "
+                             "largest at any tilt: for a sensor known to stay within DEG of "
+                             "upright (a handheld puck, a tilted mount), indoors, where the "
+                             "largest plane is often a wall or the ceiling")
+
+
+def levelling_of(args: argparse.Namespace):
+    """The ``level`` argument of the parsed levelling options: False, True or the
+    LevellingCriteria of ``--max-tilt``."""
+    from uppnet_runtime.errors import UppnetError
+    from uppnet_runtime.local_frame import LevellingCriteria
+
+    if args.max_tilt is None:
+        return not args.assume_upright
+    if args.assume_upright:
+        raise UppnetError("--max-tilt levels the clouds and --assume-upright does not: give one")
+    return LevellingCriteria(max_tilt_deg=args.max_tilt)
 
 
 def add_ray_options(parser: argparse.ArgumentParser, work: str) -> None:

@@ -35,7 +35,9 @@ MAP and SCAN: .ply .pcd .xyz .las .laz .bin .npy (uppnet_runtime.io.read_point_c
     another --voxel / --assume-upright is refused with one line naming it; never written.
 --gravity GX,GY,GZ: the scan's gravity (pointing down, scan coordinates), e.g. from an IMU; by
     default both clouds are levelled by their dominant plane (uppnet_runtime.local_frame).
---assume-upright: no levelling (both clouds' z axes point up).
+--assume-upright: no levelling (both clouds' z axes point up). --max-tilt DEG: level by the
+    largest plane within DEG of the clouds' z (a handheld or tilted-mount sensor; indoors the
+    largest plane is often a wall or the ceiling); a map cache or index records it.
 --sensor-origin X,Y,Z|none: where the scanner stood in scan coordinates (default 0,0,0, a LiDAR
     scan's own frame); the verification counts map points the pose puts in the scan's free
     space. 'none' (a cloud merged from several scans) skips that check.
@@ -70,9 +72,10 @@ from pathlib import Path
 
 import numpy as np
 
-from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
-                                      gravity_vector, positive_float, positive_int,
-                                      scale_factors, sensor_origin, unit_interval)
+from uppnet_runtime.arguments import (CommandParser, add_levelling_options, add_ray_options,
+                                      check_ray_options, gravity_vector, levelling_of,
+                                      positive_float, positive_int, scale_factors, sensor_origin,
+                                      unit_interval)
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
@@ -161,8 +164,7 @@ def _scan_options(parser: CommandParser) -> None:
                         help="where the scanner stood, in scan coordinates, for the "
                              "verification's free-space check (default: the origin, as in a "
                              "LiDAR scan; 'none' for a cloud merged from several scans)")
-    parser.add_argument("--assume-upright", action="store_true",
-                        help="do not level the clouds (their z axes already point up)")
+    add_levelling_options(parser, "the clouds")
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="threads (default: all cores)")
 
@@ -186,7 +188,7 @@ def runtime_config(args: argparse.Namespace):
                           stop_confidence=args.stop_confidence, topk=args.topk,
                           use_submaps=not args.no_submap, use_structured=not args.no_structured,
                           seed=args.seed)
-    geometry = GeometrySettings(level=not args.assume_upright,
+    geometry = GeometrySettings(level=levelling_of(args),
                                 scales=ScaleLadder(factors=args.scales))
     return RuntimeConfig(geometry=geometry, search=search,
                          places=PlaceConfig() if args.proposal == "places" else None,

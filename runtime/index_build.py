@@ -15,6 +15,7 @@ import numpy as np
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.grouping import group_points
+from uppnet_runtime.local_frame import levelling_key
 from uppnet_runtime.map_cache import prepare_map_points
 from uppnet_runtime.map_index import (INDEX_FILE, INDEX_FORMAT, INDEX_VERSION, IndexConfig,
                                       MapIndex, check_writable, load_index)
@@ -141,7 +142,7 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     meta = {"format": INDEX_FORMAT, "version": INDEX_VERSION,
             "model_fingerprint": registrar.fingerprint,
             "source_sha256": source_sha256, "points_sha256": prepared.points_sha256,
-            "scale": float(scale), "levelled": bool(level), "voxel": model.geometry.voxel,
+            "scale": float(scale), "levelled": levelling_key(level), "voxel": model.geometry.voxel,
             "origin": np.asarray(frame.origin, dtype=np.float64).tolist(),
             "rotation": np.asarray(frame.rotation, dtype=np.float64).tolist(),
             "config": config.to_dict(), "num_points": int(levels[0].shape[0]),

@@ -28,8 +28,9 @@ import sys
 import time
 from pathlib import Path
 
-from uppnet_runtime.arguments import (CommandParser, add_ray_options, check_ray_options,
-                                      positive_float, positive_int, scale_factors)
+from uppnet_runtime.arguments import (CommandParser, add_levelling_options, add_ray_options,
+                                      check_ray_options, levelling_of, positive_float,
+                                      positive_int, scale_factors)
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
 from uppnet_runtime.model_location import add_model_options, registrar_from_args
 
@@ -59,8 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scales", type=scale_factors, default=(1.0,), metavar="1,F2,...",
                         help="scale-ladder factors to build the index at (default 1; 1,2 adds "
                              "FILE.x2 for scans that see 10-15 m, as uppnet-infer --scales)")
-    parser.add_argument("--assume-upright", action="store_true",
-                        help="do not level the map (its z axis points up)")
+    add_levelling_options(parser, "the map")
     parser.add_argument("--tile-size", type=positive_float, default=defaults.tile_size,
                         help=f"tile edge in model units (default {defaults.tile_size:g})")
     parser.add_argument("--half-sizes", type=_half_sizes, default=defaults.half_sizes,
@@ -113,13 +113,13 @@ def _build_one(args: argparse.Namespace, registrar, config, out: Path, scale: fl
     with naming_the_file({"map": args.map}):
         if args.ray is None:
             index = registrar.build_index(args.map, out, config, scale=scale,
-                                          level=not args.assume_upright,
+                                          level=levelling_of(args),
                                           progress=not args.no_progress)
         else:
             from uppnet_runtime.ray_index import build_index_on_ray
 
             index = build_index_on_ray(registrar, args.map, out, config, scale,
-                                       level=not args.assume_upright,
+                                       level=levelling_of(args),
                                        progress=not args.no_progress, address=args.ray,
                                        workers=args.workers, threads=args.worker_threads,
                                        model_dir=args.model, stats=stats)

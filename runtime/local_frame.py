@@ -169,14 +169,40 @@ def levelling_rotation(points: np.ndarray, voxel: float,
     return rotation_taking(normal, UP)
 
 
-def make_frame(points: np.ndarray, voxel: float, level: bool, gravity: np.ndarray | None = None,
-               criteria: LevellingCriteria = LevellingCriteria()) -> LocalFrame:
+def levelling_criteria(level: bool | LevellingCriteria) -> LevellingCriteria | None:
+    """The criteria a ``level`` argument stands for: False (no levelling: None), True (the
+    default criteria, the largest plane) or a LevellingCriteria itself (e.g. a tilt prior)."""
+    if isinstance(level, LevellingCriteria):
+        return level
+    return LevellingCriteria() if level else None
+
+
+def levelling_key(level) -> str:
+    """What a map side records of its levelling, compared on reuse: "off", "plane" (the
+    default criteria) or "plane, max tilt T deg"; a stored bool (caches and indexes written
+    before the tilt prior) reads as "plane" / "off"."""
+    if isinstance(level, str):
+        return level
+    if isinstance(level, (bool, np.bool_)):
+        return "plane" if level else "off"
+    criteria = levelling_criteria(level)
+    if criteria is None:
+        return "off"
+    if criteria.max_tilt_deg is None:
+        return "plane"
+    return f"plane, max tilt {criteria.max_tilt_deg:g} deg"
+
+
+def make_frame(points: np.ndarray, voxel: float, level: bool | LevellingCriteria,
+               gravity: np.ndarray | None = None) -> LocalFrame:
     """The LocalFrame of (N, 3) caller points: the bounding-box centre as origin, levelled by
-    ``gravity`` when given, else by the dominant plane when ``level``, else not rotated."""
+    ``gravity`` when given, else by the dominant plane under ``level``'s criteria (True: the
+    defaults), else (False) not rotated."""
     origin = bounding_box_centre(points)
     if gravity is not None:
         return LocalFrame(origin, gravity_rotation(gravity))
-    if not level:
+    criteria = levelling_criteria(level)
+    if criteria is None:
         return LocalFrame(origin, np.eye(3))
     return LocalFrame(origin, levelling_rotation(np.asarray(points, np.float64) - origin, voxel,
                                                  criteria))

@@ -10,7 +10,7 @@ computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive 
     source_sha256     sha256 of the map file's bytes ("" when built from an array)
     scale             the factor the map file's coordinates were multiplied by
     origin, rotation  the map's LocalFrame (local = rotation @ (map - origin), float64)
-    levelled          whether the rotation came from levelling the map (False: identity)
+    levelled          how the rotation levels the map (local_frame.levelling_key; "off": identity)
     points_<l>, neighbors_<l>, pools_<l>, upsamples_<l>   the Pyramid
     patches, patch_mask, assignment                       the point-to-super-point groups
     feature_<name>    the CloudFeatures (point_features, super_features, neighbor_features)
@@ -34,7 +34,7 @@ from uppnet_runtime.atomic import atomic_path
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping
 from uppnet_runtime.config import ModelConfig
-from uppnet_runtime.local_frame import LocalFrame, make_frame
+from uppnet_runtime.local_frame import LocalFrame, levelling_key, make_frame
 from uppnet_runtime.place_ranking import MapPlaces
 from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
@@ -60,18 +60,19 @@ class MapPoints:
     """A map's points made ready for either map side (a MapCache or a map index).
 
     frame: the map's LocalFrame. local: (N, 3) float32 points in it. points_sha256: the hash
-    of the (scaled) input points. levelled: whether the frame levels the dominant plane.
+    of the (scaled) input points. levelled: how the frame was levelled
+    (``local_frame.levelling_key``: "off", "plane", "plane, max tilt T deg").
     """
 
     frame: LocalFrame
     local: np.ndarray
     points_sha256: str
-    levelled: bool
+    levelled: str
 
 
-def prepare_map_points(map_points: np.ndarray, config: ModelConfig, level: bool) -> MapPoints:
+def prepare_map_points(map_points: np.ndarray, config: ModelConfig, level) -> MapPoints:
     """The MapPoints of (N, 3) map points in model units: checked usable, in their local frame
-    (levelled by the dominant plane when ``level``).
+    (levelled by the dominant plane under ``level``: True, False or a LevellingCriteria).
 
     Raises:
         UnusableCloud: fewer than ``pose.min_points`` points after the voxel grid.
@@ -80,7 +81,7 @@ def prepare_map_points(map_points: np.ndarray, config: ModelConfig, level: bool)
     check_usable(map_points, config, "map")
     frame = make_frame(map_points, config.geometry.voxel, level)
     return MapPoints(frame=frame, local=frame.to_local(map_points).astype(np.float32),
-                     points_sha256=points_sha256(map_points), levelled=bool(level))
+                     points_sha256=points_sha256(map_points), levelled=levelling_key(level))
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,7 +98,8 @@ class MapCache:
         voxel: the model's voxel (the unit of the verification distances).
         frame: the map's LocalFrame: ``cloud`` holds rotation @ (map - origin) as float32, so
             survey coordinates (UTM: 1e5-1e7 m) keep their resolution and the map is level.
-        levelled: the frame's rotation levels the map's dominant plane (False: not levelled).
+        levelled: how the frame's rotation levels the map (``local_frame.levelling_key``;
+            "off": not levelled).
     """
 
     cloud: PreparedCloud
@@ -107,7 +109,7 @@ class MapCache:
     source_sha256: str = ""
     scale: float = 1.0
     frame: LocalFrame = field(default_factory=LocalFrame)
-    levelled: bool = False
+    levelled: str = "off"
     voxel: float = 1.0
 
     @cached_property
@@ -145,7 +147,7 @@ class MapCache:
                   "scale": np.array(self.scale, dtype=np.float64),
                   "origin": np.asarray(self.frame.origin, dtype=np.float64),
                   "rotation": np.asarray(self.frame.rotation, dtype=np.float64),
-                  "levelled": np.array(bool(self.levelled)),
+                  "levelled": np.array(levelling_key(self.levelled)),
                   "voxel": np.array(self.voxel, dtype=np.float64),
                   "normals": np.asarray(self.normals, dtype=np.float32),
                   "num_levels": np.array(pyramid.num_levels),
@@ -218,7 +220,7 @@ def load_map_cache(path: str | Path) -> MapCache:
                          scale=float(values["scale"]),
                          frame=LocalFrame(np.asarray(values["origin"], dtype=np.float64),
                                           np.asarray(values["rotation"], dtype=np.float64)),
-                         levelled=bool(values["levelled"]),
+                         levelled=levelling_key(values["levelled"].item()),
                          voxel=float(values["voxel"]))
     except KeyError as exc:
         raise UppnetError(f"map cache lacks array {exc.args[0]!r}", path) from None

@@ -51,7 +51,7 @@ import numpy as np
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import Grouping
-from uppnet_runtime.local_frame import LocalFrame
+from uppnet_runtime.local_frame import LocalFrame, levelling_key
 from uppnet_runtime.map_cache import MapCache
 from uppnet_runtime.prepared_cloud import CloudFeatures, PreparedCloud
 from uppnet_runtime.pyramid import Pyramid
@@ -229,10 +229,10 @@ class MapIndex:
             raise UppnetError("map index was built from another map file (sha256 "
                               f"{self.source_sha256[:12]}); rebuild it with uppnet-index",
                               self.path)
-        if float(self.meta["scale"]) != float(scale) or bool(self.meta["levelled"]) != bool(level):
+        built, wanted = levelling_key(self.meta["levelled"]), levelling_key(level)
+        if float(self.meta["scale"]) != float(scale) or built != wanted:
             raise UppnetError(f"map index was built with scale {self.meta['scale']} and "
-                              f"levelling {self.meta['levelled']}, not {scale} and {level}",
-                              self.path)
+                              f"levelling '{built}', not {scale} and '{wanted}'", self.path)
 
     def tiling(self, number: int) -> Submaps:
         """The stored tiling ``number`` (members index the index's super points)."""
@@ -366,7 +366,7 @@ class MapIndex:
                         model_fingerprint=self.model_fingerprint,
                         points_sha256=str(self.meta["points_sha256"]),
                         source_sha256=self.source_sha256, scale=float(self.meta["scale"]),
-                        frame=self.frame, levelled=bool(self.meta["levelled"]),
+                        frame=self.frame, levelled=levelling_key(self.meta["levelled"]),
                         voxel=float(self.meta["voxel"]))
 
     def size_bytes(self) -> int:

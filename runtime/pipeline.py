@@ -23,7 +23,7 @@ import numpy as np
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.learned_blocks import LearnedBlocks
-from uppnet_runtime.local_frame import LocalFrame, between_frames, to_caller_frames
+from uppnet_runtime.local_frame import LocalFrame, between_frames, levelling_key, to_caller_frames
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256, prepare_map_points
 from uppnet_runtime.index_build import build_index
@@ -222,7 +222,7 @@ class Registrar:
                                   "overwriting it", cache_file) from None
             if cache.model_fingerprint == self.fingerprint and \
                     cache.source_sha256 == source_sha256 and cache.scale == float(scale) and \
-                    cache.levelled == bool(level):
+                    cache.levelled == levelling_key(level):
                 return cache
         map_points = read_point_cloud(map_file, dtype=np.float64) * float(scale)
         cache = self.index_map(map_points, level=level).with_source(source_sha256, scale)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.free_space import FreeSpaceCriteria
+from uppnet_runtime.local_frame import LevellingCriteria
 from uppnet_runtime.matches import MatchingCriteria
 from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.refine import IcpCriteria
@@ -33,11 +34,12 @@ __all__ = ["GeometrySettings", "RefinementSettings", "RuntimeConfig", "Verificat
 @dataclass(frozen=True)
 class GeometrySettings:
     """level: level both clouds by their dominant plane before tiling (False: their z axes
-    already point up; a query's gravity vector, when given per scan, wins over both).
+    already point up; a ``local_frame.LevellingCriteria``: under those criteria, e.g. a tilt
+    prior; a query's gravity vector, when given per scan, wins over all).
     scales: the ladder a scan's scale is chosen from by its extent (None: every scan at the
     model's own scale, or ``--voxel``'s)."""
 
-    level: bool = True
+    level: bool | LevellingCriteria = True
     scales: ScaleLadder | None = field(default_factory=ScaleLadder)
 
 

@@ -5,11 +5,24 @@
 #   OUT/local:    a map of 15 consecutive scans (every 10th frame of 15 s) against a scan between them;
 #   OUT/building: the whole walk's map (every 10th frame) against one scan (cropped to 8 m by
 #                 `uppnet-bench radius --radii 8`).
-# No model was trained on this world: every pair is held out. Usage: bash scripts/make_handheld_data.sh [OUT]
+# The test buildings (00-05) are never trained on. TRAIN=1 makes the training buildings instead:
+# 10-16 (three modern, two classic, two compact; no loft) as OUT/local/train (queries every 2 m)
+# and 17 (modern) as OUT/local/val (configs/train_handheld.toml).
+# Usage: [TRAIN=1] bash scripts/make_handheld_data.sh [OUT]
 set -euo pipefail
 OUT=${1:-data/handheld}
 FRAMES=${FRAMES:-2000}
 SPACING=${SPACING:-8}
+if [ "${TRAIN:-0}" = 1 ]; then
+  uppnet-data indoor handheld --root "$OUT/kitti" --sequences 10 11 12 17 --style modern --frames "$FRAMES" --threads 2
+  uppnet-data indoor handheld --root "$OUT/kitti" --sequences 13 14 --style classic --frames "$FRAMES" --threads 2
+  uppnet-data indoor handheld --root "$OUT/kitti" --sequences 15 16 --style compact --frames "$FRAMES" --threads 2
+  uppnet-data kitti-upp --root "$OUT/kitti" --sequences 10 11 12 13 14 15 16 --split train --range 150 --hop 10 \
+      --map-voxel 0.05 --min-query-distance 2 --out "$OUT/local"
+  uppnet-data kitti-upp --root "$OUT/kitti" --sequences 17 --split val --range 150 --hop 10 \
+      --map-voxel 0.05 --min-query-distance 4 --out "$OUT/local"
+  exit 0
+fi
 uppnet-data indoor handheld --root "$OUT/kitti" --sequences 00 01 --style modern --frames "$FRAMES" --threads 2
 uppnet-data indoor handheld --root "$OUT/kitti" --sequences 02 03 --style classic --frames "$FRAMES" --threads 2
 uppnet-data indoor handheld --root "$OUT/kitti" --sequences 04 --style compact --frames "$FRAMES" --threads 2

@@ -42,3 +42,30 @@ def test_the_options_map_onto_the_runtime_config():
     defaults = runtime_config(build_parser().parse_args(["m", "s"]))
     assert defaults.search == SearchPolicy() and defaults.places is not None
     assert defaults.refinement.enabled and defaults.geometry.level
+
+
+def test_max_tilt_is_a_levelling_prior_recorded_by_the_map_side(tmp_path):
+    from uppnet_runtime.errors import UppnetError
+    from uppnet_runtime.local_frame import LevellingCriteria, levelling_key
+    from uppnet_runtime.map_cache import load_map_cache
+
+    settings = runtime_config(build_parser().parse_args(["m", "s", "--max-tilt", "40"]))
+    assert settings.geometry.level == LevellingCriteria(max_tilt_deg=40.0)
+    with pytest.raises(UppnetError, match="--assume-upright"):
+        runtime_config(build_parser().parse_args(["m", "s", "--max-tilt", "40", "--assume-upright"]))
+    assert [levelling_key(v) for v in (True, False, settings.geometry.level, LevellingCriteria())] == \
+        ["plane", "off", "plane, max tilt 40 deg", "plane"]
+    # a map cache keeps the key through save / load; one written as a bool (before the prior) reads
+    # as "plane"
+    from uppnet_runtime.model_location import default_model_dir
+    from uppnet_runtime.pipeline import Registrar
+
+    registrar = Registrar(default_model_dir(), threads=1)
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(-30, 30, (4000, 2)), rng.normal(0, 0.05, 4000)])
+    poles = np.column_stack([rng.uniform(-30, 30, (40, 2)).repeat(50, 0), np.tile(np.linspace(0, 5, 50), 40)])
+    cache = registrar.index_map(np.vstack([ground, poles]), level=settings.geometry.level)
+    assert cache.levelled == "plane, max tilt 40 deg"
+    path = cache.save(tmp_path / "map.npz")
+    assert load_map_cache(path).levelled == "plane, max tilt 40 deg"
+    assert levelling_key(np.array(True).item()) == "plane"

@@ -26,6 +26,7 @@ import numpy as np
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.io import portable_path
+from uppnet_runtime.local_frame import LevellingCriteria, levelling_key
 
 from uppnet.bench import classical
 from uppnet.bench.bev import BevCorrelativeSearch
@@ -184,7 +185,8 @@ class OnnxRuntimeMethod:
         self.proposal_recall = proposal_recall and use_submaps and not map_index
         config = self.registrar.config.matching
         self.params = {"model_dir": portable_path(model_dir), "use_submaps": use_submaps,
-                       "use_structured": use_structured, "level": level, "refine": True,
+                       "use_structured": use_structured,
+                       "level": level if isinstance(level, bool) else levelling_key(level), "refine": True,
                        "topk": topk, "max_submaps": self.registrar.search.max_submaps,
                        "structured_mode": structured_mode, "super_topk": config.super_topk,
                        "point_topk": config.point_topk,
@@ -326,7 +328,7 @@ def _torch(use_submaps: bool, use_structured: bool, name: str) -> Callable[[Meth
     return build
 
 
-def _onnx(use_submaps: bool, use_structured: bool, name: str, level: bool = True,
+def _onnx(use_submaps: bool, use_structured: bool, name: str, level: bool | LevellingCriteria = True,
           topk: int | None = None, structured_mode: str = "coherence",
           candidates_k: int | None = None, place_ranking: bool = True,
           map_index: bool = False) -> Callable[[MethodSources], Method]:
@@ -366,6 +368,10 @@ METHODS: dict[str, tuple[Callable[[MethodSources], Method], str]] = {
                                   "UPPNet ONNX runtime, without structured matching"),
     "uppnet_onnx_no_level": (_onnx(True, True, "uppnet_onnx_no_level", level=False),
                              "UPPNet ONNX runtime, without levelling (level=False)"),
+    "uppnet_onnx_max_tilt40": (_onnx(True, True, "uppnet_onnx_max_tilt40",
+                                     level=LevellingCriteria(max_tilt_deg=40.0)),
+                               "UPPNet ONNX runtime, levelled by the largest plane within 40 deg of z "
+                               "(uppnet-infer --max-tilt 40)"),
     "uppnet_onnx_count": (_onnx(True, True, "uppnet_onnx_count", structured_mode="count"),
                           "UPPNet ONNX runtime, structured matching by compatibility count"),
     **{f"uppnet_onnx_k{k}": (_onnx(True, True, f"uppnet_onnx_k{k}", candidates_k=k),
