@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from uppnet_runtime.errors import UppnetError
+from uppnet_runtime.local_frame import LevellingCriteria
 from uppnet_runtime.index_build import make_tiles, receptive_field
 from uppnet_runtime.map_index import INDEX_FILE, IndexConfig, check_writable, load_index
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
@@ -94,6 +95,9 @@ def test_refuses_another_model_another_map_and_non_index_files(whole_index, regi
         registrar.open_index(other_map, whole_index.path)
     assert str(whole_index.path) in str(raised.value) and "\n" not in str(raised.value)
     registrar.open_index(MAP_FILE, whole_index.path)       # the right file passes
+    # another levelling (the tilt prior of --max-tilt) is refused, naming both
+    with pytest.raises(UppnetError, match="levelling 'plane', not 1.0 and 'plane, max tilt 40 deg'"):
+        registrar.open_index(MAP_FILE, whole_index.path, level=LevellingCriteria(max_tilt_deg=40.0))
 
     forged = tmp_path / "forged.uppidx"
     forged.mkdir()
