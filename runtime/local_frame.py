@@ -136,15 +136,18 @@ def dominant_plane(points: np.ndarray, voxel: float,
     normals, a = normals[valid] / lengths[valid, None], a[valid]
     offsets_h = np.sum(normals * a, axis=1)
     distance = criteria.plane_distance * voxel
+    prior = criteria.max_tilt_deg is not None
     counts, sides = [], []
     for i in range(0, normals.shape[0], criteria.chunk):
         offsets = sample @ normals[i:i + criteria.chunk].T - offsets_h[i:i + criteria.chunk]
         counts.append((np.abs(offsets) < distance).sum(axis=0))
-        # more off-plane points below the plane than above: the normal turns over
-        sides.append(np.where((offsets <= -distance).sum(axis=0) > (offsets >= distance).sum(axis=0), -1.0, 1.0))
-    counts, sides = np.concatenate(counts), np.concatenate(sides)
-    if criteria.max_tilt_deg is not None:
-        turned = normals * sides[:, None]
+        if prior:
+            # more off-plane points below the plane than above: the normal turns over
+            below = (offsets <= -distance).sum(axis=0)
+            sides.append(np.where(below > (offsets >= distance).sum(axis=0), -1.0, 1.0))
+    counts = np.concatenate(counts)
+    if prior:
+        turned = normals * np.concatenate(sides)[:, None]
         within = turned @ UP >= np.cos(np.radians(criteria.max_tilt_deg)) - 1e-12
         if not within.any():
             return UP.copy(), 0.0
