@@ -36,6 +36,18 @@ class LevellingCriteria:
     where most off-plane points lie, is within this angle of the cloud's own z. Indoors the largest
     plane is often a corridor's wall or the ceiling (whose normal turns down), which level a scan
     on its side or upside down (``scripts/handheld_levelling.py``).
+    Without a tilt prior, a cloud enclosed by a plane parallel to its dominant one (a ceiling
+    over a floor, a corridor's far wall) cannot tell from its off-plane points which of the two
+    is the ground. ``enclosure_ratio`` measures it: the inliers of the largest plane parallel to
+    the dominant one (within ``enclosure_parallel_deg``), at least ``enclosure_gap`` beyond it on
+    the side of the off-plane points, as a share of the dominant plane's inliers. At or above
+    ``ceiling_enclosure_ratio``, a dominant plane within ``horizontal_deg`` of the cloud's own z
+    axis (a floor, or a ceiling that would turn the cloud upside down) takes its up side from that
+    axis; at or above ``wall_enclosure_ratio``, a dominant plane further from it (a wall) leaves
+    the cloud as it is. None: never. Measured (``scripts/enclosure_ratios.py``): 0.7-1.0 median on
+    the handheld building world's scans and maps, at most 0.55 on simulated vehicle scans and
+    0.39 on real ones (the top beam's cone and raised ground are their rivals); a vehicle scan's
+    ground normal lies along its own z, so only a cloud the plane would turn over is affected.
     """
 
     plane_voxel: float = 1.0
@@ -46,10 +58,19 @@ class LevellingCriteria:
     min_plane_share: float = 0.1
     seed: int = 0
     max_tilt_deg: float | None = None
+    wall_enclosure_ratio: float | None = 0.6
+    ceiling_enclosure_ratio: float | None = 0.15
+    horizontal_deg: float = 45.0
+    enclosure_gap: float = 1.2
+    enclosure_parallel_deg: float = 10.0
 
     def __post_init__(self) -> None:
         if self.max_tilt_deg is not None and not 0.0 < self.max_tilt_deg <= 180.0:
             raise UppnetError(f"levelling: max_tilt_deg must lie in (0, 180], got {self.max_tilt_deg}")
+        for name in ("wall_enclosure_ratio", "ceiling_enclosure_ratio"):
+            value = getattr(self, name)
+            if value is not None and value <= 0.0:
+                raise UppnetError(f"levelling: {name} must be positive, got {value}")
 
 
 @dataclass(frozen=True)
@@ -113,28 +134,50 @@ def gravity_rotation(gravity: np.ndarray) -> np.ndarray:
     return rotation_taking(-gravity, UP)
 
 
-def dominant_plane(points: np.ndarray, voxel: float,
-                   criteria: LevellingCriteria = LevellingCriteria()) -> tuple[np.ndarray, float]:
-    """(unit normal (3,), inlier share) of the largest plane of (N, 3) points, the normal turned
-    to the side where most off-plane points lie; with ``criteria.max_tilt_deg`` the largest of
-    the planes whose turned normal lies within that angle of +z. Share 0.0 for fewer than 3
-    voxels or no plane within the tilt."""
+def plane_sample(points: np.ndarray, voxel: float,
+                 criteria: LevellingCriteria) -> tuple[np.ndarray, np.random.Generator]:
+    """(M, 3) float64 points the plane fits use (one per ``plane_voxel`` cell, at most
+    ``max_points``) and the seeded generator that drew them, for the fit's hypotheses."""
     points = np.asarray(points, np.float64)
     sample = points[first_in_each_voxel(points, criteria.plane_voxel * voxel)]
-    if sample.shape[0] < 3:
-        return UP.copy(), 0.0
     rng = np.random.default_rng(criteria.seed)
     if sample.shape[0] > criteria.max_points:
         sample = sample[rng.choice(sample.shape[0], criteria.max_points, replace=False)]
-    triples = rng.integers(0, sample.shape[0], size=(criteria.iterations, 3))
-    a, b, c = sample[triples[:, 0]], sample[triples[:, 1]], sample[triples[:, 2]]
+    return sample, rng
+
+
+def plane_hypotheses(points: np.ndarray, count: int,
+                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Planes through ``count`` random triples of (M, 3) points: unit normals (K, 3) and offsets
+    (K,) (plane: x . normal = offset), degenerate triples dropped (K <= count)."""
+    triples = rng.integers(0, points.shape[0], size=(count, 3))
+    a, b, c = points[triples[:, 0]], points[triples[:, 1]], points[triples[:, 2]]
     normals = np.cross(b - a, c - a)
     lengths = np.linalg.norm(normals, axis=1)
     valid = lengths > 1e-9
-    if not valid.any():
-        return UP.copy(), 0.0
-    normals, a = normals[valid] / lengths[valid, None], a[valid]
-    offsets_h = np.sum(normals * a, axis=1)
+    normals = normals[valid] / lengths[valid, None]
+    return normals, np.sum(normals * a[valid], axis=1)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """A fitted plane: unit normal (3,) (x . normal = offset), its inliers' share of the sample."""
+
+    normal: np.ndarray
+    offset: float
+    share: float
+
+
+def largest_plane(sample: np.ndarray, rng: np.random.Generator, voxel: float,
+                  criteria: LevellingCriteria) -> Plane | None:
+    """The largest plane of the (M, 3) ``plane_sample``, its normal turned to the side where most
+    off-plane points lie; with ``criteria.max_tilt_deg`` the largest of the planes whose turned
+    normal lies within that angle of +z. None for fewer than 3 points or no plane within the tilt."""
+    if sample.shape[0] < 3:
+        return None
+    normals, offsets_h = plane_hypotheses(sample, criteria.iterations, rng)
+    if normals.shape[0] == 0:
+        return None
     distance = criteria.plane_distance * voxel
     prior = criteria.max_tilt_deg is not None
     counts, sides = [], []
@@ -147,28 +190,70 @@ def dominant_plane(points: np.ndarray, voxel: float,
             sides.append(np.where(below > (offsets >= distance).sum(axis=0), -1.0, 1.0))
     counts = np.concatenate(counts)
     if prior:
-        turned = normals * np.concatenate(sides)[:, None]
-        within = turned @ UP >= np.cos(np.radians(criteria.max_tilt_deg)) - 1e-12
+        turned = np.concatenate(sides)
+        within = (normals * turned[:, None]) @ UP >= np.cos(np.radians(criteria.max_tilt_deg)) - 1e-12
         if not within.any():
-            return UP.copy(), 0.0
+            return None
         best = int(np.flatnonzero(within)[np.argmax(counts[within])])
-        return turned[best], float(counts[best]) / sample.shape[0]
-    best = int(np.argmax(counts))
-    normal = normals[best]
-    offsets = sample @ normal - float(np.dot(normal, a[best]))
-    off_plane = np.abs(offsets) >= distance
-    if off_plane.any() and np.median(offsets[off_plane]) < 0:
-        normal = -normal
-    return normal, float(counts[best]) / sample.shape[0]
+        sign = turned[best]
+    else:
+        best = int(np.argmax(counts))
+        offsets = sample @ normals[best] - offsets_h[best]
+        off_plane = np.abs(offsets) >= distance
+        sign = -1.0 if off_plane.any() and np.median(offsets[off_plane]) < 0 else 1.0
+    return Plane(normals[best] * sign, float(offsets_h[best] * sign), float(counts[best]) / sample.shape[0])
+
+
+def enclosure_ratio(sample: np.ndarray, rng: np.random.Generator, plane: Plane, voxel: float,
+                    criteria: LevellingCriteria) -> float:
+    """Inliers of the largest plane parallel to ``plane`` (within ``enclosure_parallel_deg``) and
+    at least ``enclosure_gap`` beyond it on its normal's side (a ceiling over a floor), as a share
+    of ``plane``'s inliers; 0.0 when no such plane is found among ``iterations`` hypotheses drawn
+    from the (M, 3) sample's points beyond the gap."""
+    beyond = sample[sample @ plane.normal - plane.offset > criteria.enclosure_gap * voxel]
+    if beyond.shape[0] < 3 or plane.share == 0.0:
+        return 0.0
+    normals, offsets = plane_hypotheses(beyond, criteria.iterations, rng)
+    parallel = np.abs(normals @ plane.normal) >= np.cos(np.radians(criteria.enclosure_parallel_deg))
+    if not parallel.any():
+        return 0.0
+    normals, offsets = normals[parallel], offsets[parallel]
+    distance = criteria.plane_distance * voxel
+    best = 0
+    for i in range(0, normals.shape[0], criteria.chunk):
+        inliers = np.abs(beyond @ normals[i:i + criteria.chunk].T - offsets[i:i + criteria.chunk]) < distance
+        best = max(best, int(inliers.sum(axis=0).max()))
+    return best / (plane.share * sample.shape[0])
+
+
+def dominant_plane(points: np.ndarray, voxel: float,
+                   criteria: LevellingCriteria = LevellingCriteria()) -> tuple[np.ndarray, float]:
+    """(unit normal (3,), inlier share) of the largest plane of (N, 3) points (``largest_plane``
+    on the ``plane_sample``); (+z, 0.0) when there is none."""
+    sample, rng = plane_sample(points, voxel, criteria)
+    plane = largest_plane(sample, rng, voxel, criteria)
+    return (UP.copy(), 0.0) if plane is None else (plane.normal, plane.share)
 
 
 def levelling_rotation(points: np.ndarray, voxel: float,
                        criteria: LevellingCriteria = LevellingCriteria()) -> np.ndarray:
     """(3, 3) rotation that makes the dominant plane of (N, 3) points horizontal (normal up);
-    the identity when that plane holds less than ``min_plane_share`` of the voxels."""
-    normal, share = dominant_plane(points, voxel, criteria)
-    if share < criteria.min_plane_share:
+    the identity when that plane holds less than ``min_plane_share`` of the voxels. Without a
+    tilt prior an enclosed cloud (``LevellingCriteria``) takes a horizontal plane's up side from
+    its own z, and is left as it is when the plane is a wall."""
+    sample, rng = plane_sample(points, voxel, criteria)
+    plane = largest_plane(sample, rng, voxel, criteria)
+    if plane is None or plane.share < criteria.min_plane_share:
         return np.eye(3)
+    normal = plane.normal
+    if criteria.max_tilt_deg is None:
+        horizontal = abs(float(normal @ UP)) >= np.cos(np.radians(criteria.horizontal_deg))
+        threshold = criteria.ceiling_enclosure_ratio if horizontal else criteria.wall_enclosure_ratio
+        needed = threshold is not None and (not horizontal or normal @ UP < 0.0)
+        if needed and enclosure_ratio(sample, rng, plane, voxel, criteria) >= threshold:
+            if not horizontal:
+                return np.eye(3)
+            normal = -normal
     return rotation_taking(normal, UP)
 
 

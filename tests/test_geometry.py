@@ -418,8 +418,10 @@ def test_levelling_with_a_tilt_prior_finds_the_floor_of_a_corridor():
     points, up = _tipped_corridor(20.0)
     def error(rotation):
         return float(np.degrees(np.arccos(np.clip((rotation @ up)[2], -1.0, 1.0))))
-    # the largest plane is a wall or the ceiling: on its side or upside down
-    assert error(levelling_rotation(points, 0.3)) > 60.0
+    # the largest plane is a wall or the ceiling: on its side or upside down, unless the cloud
+    # is seen to be enclosed (the default), when it is left as it is
+    assert error(levelling_rotation(points, 0.3, LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None))) > 60.0
+    np.testing.assert_array_equal(levelling_rotation(points, 0.3), np.eye(3))
     assert error(levelling_rotation(points, 0.3, LevellingCriteria(max_tilt_deg=40.0))) < 2.0
     # a plane tipped beyond the prior is no ground: the cloud is left as it is (without the
     # prior it is levelled)
@@ -430,3 +432,51 @@ def test_levelling_with_a_tilt_prior_finds_the_floor_of_a_corridor():
     assert abs(levelling_rotation(on_its_side, 0.3)[2] @ [0.0, 1.0, 0.0]) > 0.99
     with pytest.raises(UppnetError, match="max_tilt_deg"):
         LevellingCriteria(max_tilt_deg=0.0)
+    with pytest.raises(UppnetError, match="wall_enclosure_ratio"):
+        LevellingCriteria(wall_enclosure_ratio=0.0)
+
+
+def test_an_enclosed_cloud_is_left_as_it_is_and_an_open_one_is_levelled():
+    """A corridor (two walls 2 m apart, a floor and a ceiling) is enclosed; a street (ground,
+    a facade 6 m high, a tree) is not, and is levelled to within 2 deg."""
+    from uppnet_runtime.local_frame import (LevellingCriteria, enclosure_ratio, largest_plane,
+                                            levelling_rotation, plane_sample)
+
+    points, up = _tipped_corridor(20.0)
+    criteria = LevellingCriteria()
+    def ratio(cloud):
+        sample, rng = plane_sample(cloud, 0.3, criteria)
+        return enclosure_ratio(sample, rng, largest_plane(sample, rng, 0.3, criteria), 0.3, criteria)
+    assert ratio(points) > 0.75
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(-15, 15, 20000), rng.uniform(-15, 15, 20000), np.zeros(20000)])
+    facades = np.column_stack([rng.uniform(-15, 15, 6000), np.full(6000, 8.0), rng.uniform(0, 6, 6000)])
+    trees = rng.normal([4.0, -5.0, 4.0], [1.0, 1.0, 1.5], (3000, 3))
+    angle = np.radians(20.0)
+    tip = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(angle), -np.sin(angle)], [0.0, np.sin(angle), np.cos(angle)]])
+    street = np.vstack([ground, facades, trees]) @ tip.T
+    assert ratio(street) < 0.3
+    levelled_up = levelling_rotation(street, 0.3) @ (tip @ [0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip(levelled_up[2], -1.0, 1.0))) < 2.0
+
+
+def test_a_room_whose_largest_plane_is_the_ceiling_is_not_turned_upside_down():
+    """A room 8 x 6 m and 2.7 m high, tipped by 15 deg, seen as a handheld puck sees it: the whole
+    ceiling, a third of the floor. Its largest plane is the ceiling, whose off-plane points lie
+    below it; the off-plane rule alone turns the room over, the enclosure (the floor) keeps the
+    room's own up."""
+    from uppnet_runtime.local_frame import LevellingCriteria, levelling_rotation
+
+    step = 0.1
+    ceiling = np.stack(np.meshgrid(np.arange(-4.0, 4.0, step), np.arange(-3.0, 3.0, step), [1.2]), -1).reshape(-1, 3)
+    floor = np.stack(np.meshgrid(np.arange(-4.0, -1.3, step), np.arange(-3.0, 3.0, step), [-1.5]), -1).reshape(-1, 3)
+    wall = np.stack(np.meshgrid(np.arange(-4.0, 4.0, step), [3.0], np.arange(-1.5, 1.2, step)), -1).reshape(-1, 3)
+    points = np.vstack([ceiling, floor, wall]) + np.random.default_rng(2).normal(0.0, 0.01, (1, 3))
+    angle = np.radians(15.0)
+    tip = np.array([[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]])
+    points, up = points @ tip.T, tip @ np.array([0.0, 0.0, 1.0])
+    def error(rotation):
+        return float(np.degrees(np.arccos(np.clip((rotation @ up)[2], -1.0, 1.0))))
+    assert error(levelling_rotation(points, 0.3, LevellingCriteria(wall_enclosure_ratio=None,
+                                                                   ceiling_enclosure_ratio=None))) > 170.0
+    assert error(levelling_rotation(points, 0.3)) < 2.0
