@@ -282,6 +282,9 @@ def _print_answer(outcome, transform: np.ndarray) -> None:
     print(f"inliers {result.inlier_count} of {result.num_correspondences} correspondences "
           f"(ratio {result.inlier_ratio:.3f}), submap {result.submap_index} "
           f"({outcome.submaps_tried} submap{'' if outcome.submaps_tried == 1 else 's'} matched)")
+    if result.levelling:
+        print(f"levelling: scan turned {result.levelling['query_turned_deg']:.1f} deg, map "
+              f"{result.levelling['map_turned_deg']:.1f} deg (0: left as it is)")
     if outcome.refinement is not None:
         refinement = outcome.refinement
         print(f"refine (point-to-plane ICP): fitness {refinement.fitness_before:.3f} -> "

@@ -296,15 +296,27 @@ def make_frame(points: np.ndarray, voxel: float, level: bool | LevellingCriteria
                                                  criteria))
 
 
+def turned_deg(frame: LocalFrame) -> float:
+    """The angle (deg) of the frame's rotation: how far its levelling turned the cloud."""
+    cosine = (float(np.trace(np.asarray(frame.rotation))) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def levelling_report(map_frame: LocalFrame, query_frame: LocalFrame) -> dict:
+    """{"query_turned_deg", "map_turned_deg"}: how far each cloud was turned to level it."""
+    return {"query_turned_deg": round(turned_deg(query_frame), 2),
+            "map_turned_deg": round(turned_deg(map_frame), 2)}
+
+
 def to_caller_frames(result, map_frame: LocalFrame, query_frame: LocalFrame):
     """A RegistrationResult computed in local frames, with its transform and correspondences in
-    the caller's frames."""
+    the caller's frames and its ``levelling`` report."""
     from dataclasses import replace
 
     from uppnet_runtime.se3 import transform_points
 
     src, dst = result.correspondences
-    return replace(result,
+    return replace(result, levelling=levelling_report(map_frame, query_frame),
                    transformation=between_frames(result.transformation, map_frame, query_frame),
                    correspondences=(
                        transform_points(query_frame.local_to_caller(), np.asarray(src, np.float64)),

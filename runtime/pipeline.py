@@ -23,7 +23,8 @@ import numpy as np
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.learned_blocks import LearnedBlocks
-from uppnet_runtime.local_frame import LocalFrame, between_frames, levelling_key, to_caller_frames
+from uppnet_runtime.local_frame import (LocalFrame, between_frames, levelling_key, levelling_report,
+                                        to_caller_frames)
 from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256, prepare_map_points
 from uppnet_runtime.index_build import build_index
@@ -463,6 +464,7 @@ def _outcome(rounds: list[SearchRound], best: int, retrieval: Retrieval | None, 
 def _unregistered(reason: str, frames: tuple, stopwatch: Stopwatch) -> RegistrationOutcome:
     identity = np.eye(4)
     result = RegistrationResult(transformation=between_frames(identity, *frames),
-                                registered=False, reason=reason, timings=stopwatch.finish())
+                                registered=False, reason=reason, timings=stopwatch.finish(),
+                                levelling=levelling_report(*frames))
     return RegistrationOutcome(result=result, coarse_transformation=result.transformation,
                                refinement=None)

@@ -33,6 +33,8 @@ class RegistrationResult:
         confidence: the calibrated P(pose right) in [0, 1] (None for a model without calibration).
         evidence: {"winner": Evidence.to_dict(), "runner_up": ... or None} (empty when the
             pipeline stopped before matching).
+        levelling: how far each cloud's frame turned it (``local_frame.levelling_report``:
+            "query_turned_deg", "map_turned_deg"; 0.0: left as it is), empty when unknown.
     """
 
     transformation: np.ndarray
@@ -46,6 +48,7 @@ class RegistrationResult:
     correspondences: tuple = field(default_factory=lambda: (_empty_points(), _empty_points()))
     confidence: float | None = None
     evidence: dict = field(default_factory=dict)
+    levelling: dict = field(default_factory=dict)
 
     def to_json_dict(self) -> dict:
         """A JSON-serialisable summary (the correspondences are counted, not listed)."""
@@ -59,5 +62,6 @@ class RegistrationResult:
             "num_correspondences": int(self.num_correspondences),
             "confidence": None if self.confidence is None else float(self.confidence),
             "evidence": self.evidence,
+            "levelling": {str(name): float(value) for name, value in self.levelling.items()},
             "timings": {str(name): float(seconds) for name, seconds in self.timings.items()},
         }

@@ -71,6 +71,10 @@ def test_infer_registers_the_example_pair_with_the_shipped_model(tmp_path: Path,
     assert translation_error(transform[:3, 3], truth[:3, 3]) < MAX_TRANSLATION_ERROR_M
     assert summary["model"] == str(MODEL_DIR.resolve())
     assert cache.is_file() and aligned.is_file()
+    # both example clouds are upright to within 0.3 deg: levelling turns them by no more
+    assert set(summary["levelling"]) == {"query_turned_deg", "map_turned_deg"}
+    assert max(summary["levelling"].values()) < 1.0
+    assert "levelling: scan turned" in first.stdout
 
     # Second run reuses the map cache and gives the same transform.
     second = _infer(args, env)

@@ -480,3 +480,15 @@ def test_a_room_whose_largest_plane_is_the_ceiling_is_not_turned_upside_down():
     assert error(levelling_rotation(points, 0.3, LevellingCriteria(wall_enclosure_ratio=None,
                                                                    ceiling_enclosure_ratio=None))) > 170.0
     assert error(levelling_rotation(points, 0.3)) < 2.0
+
+
+def test_the_levelling_report_gives_how_far_each_frame_turned_its_cloud():
+    from uppnet_runtime.local_frame import LocalFrame, levelling_report, make_frame
+
+    grid = np.stack(np.meshgrid(np.arange(-5.0, 5.0, 0.1), np.arange(-5.0, 5.0, 0.1), [0.0]), -1).reshape(-1, 3)
+    box = np.random.default_rng(3).uniform([-1.0, -1.0, 0.5], [1.0, 1.0, 2.0], (2000, 3))
+    angle = np.radians(20.0)
+    tip = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(angle), -np.sin(angle)], [0.0, np.sin(angle), np.cos(angle)]])
+    report = levelling_report(LocalFrame(), make_frame(np.vstack([grid, box]) @ tip.T, 0.3, True))
+    assert report["map_turned_deg"] == 0.0
+    assert abs(report["query_turned_deg"] - 20.0) < 0.5
