@@ -21,6 +21,19 @@ if [ "${TRAIN:-0}" = 1 ]; then
       --map-voxel 0.05 --min-query-distance 2 --out "$OUT/local"
   uppnet-data kitti-upp --root "$OUT/kitti" --sequences 17 --split val --range 150 --hop 10 \
       --map-voxel 0.05 --min-query-distance 4 --out "$OUT/local"
+  # calibration (models/README-handheld-wip.md): the val building with every other pair of
+  # building 16 (30) beside it, so that negatives are scans of another building; merged with the
+  # outdoor validation pairs and negatives (scripts/make_generalisation_data.sh) when they exist
+  grep '"sequence": "16"' "$OUT/local/train/pairs.jsonl" | awk 'NR%2==1' | head -30 > "$OUT/local/train/pairs-16.jsonl"
+  uppnet-data merge --out "$OUT/local/val-calib/pairs.jsonl" "$OUT/local/val/pairs.jsonl" "$OUT/local/train/pairs-16.jsonl"
+  uppnet-data negatives --index "$OUT/local/val-calib/pairs.jsonl" --out "$OUT/local/val-calib-negatives" --count 60 \
+      --shares 1 0 0
+  OUTDOOR=${OUTDOOR:-data/generalisation/index}
+  if [ -f "$OUTDOOR/val/pairs.jsonl" ] && [ -f "$OUTDOOR/val-negatives/pairs.jsonl" ]; then
+    uppnet-data merge --out "$OUT/calib/positives/pairs.jsonl" "$OUTDOOR/val/pairs.jsonl" "$OUT/local/val-calib/pairs.jsonl"
+    uppnet-data merge --out "$OUT/calib/negatives/pairs.jsonl" "$OUTDOOR/val-negatives/pairs.jsonl" \
+        "$OUT/local/val-calib-negatives/pairs.jsonl"
+  fi
   exit 0
 fi
 uppnet-data indoor handheld --root "$OUT/kitti" --sequences 00 01 --style modern --frames "$FRAMES" --threads 2
