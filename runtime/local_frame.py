@@ -12,7 +12,7 @@ gives (an IMU).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -36,18 +36,25 @@ class LevellingCriteria:
     where most off-plane points lie, is within this angle of the cloud's own z. Indoors the largest
     plane is often a corridor's wall or the ceiling (whose normal turns down), which level a scan
     on its side or upside down (``scripts/handheld_levelling.py``).
-    Without a tilt prior, a cloud enclosed by a plane parallel to its dominant one (a ceiling
-    over a floor, a corridor's far wall) cannot tell from its off-plane points which of the two
-    is the ground. ``enclosure_ratio`` measures it: the inliers of the largest plane parallel to
-    the dominant one (within ``enclosure_parallel_deg``), at least ``enclosure_gap`` beyond it on
-    the side of the off-plane points, as a share of the dominant plane's inliers. At or above
+    Without a tilt prior, two rules keep a wall from levelling an upright cloud. A dominant plane
+    further than ``horizontal_deg`` from the cloud's own z (a wall, or the ground of a cloud
+    tipped beyond it) yields to the largest plane within ``upright_rival_deg`` of that z (its
+    normal turned to the off-plane side) when that plane holds ``upright_rival_share`` of its
+    inliers or more: an upright sparse scan beside a shed wall sees about as much ground as wall
+    (0.8-0.9), a street scan tipped by 60-90 deg sees little upright plane (at most 0.35;
+    ``scripts/enclosure_ratios.py``). And a cloud enclosed by a plane parallel to its dominant one
+    (a ceiling over a floor, a corridor's far wall) cannot tell from its off-plane points which of
+    the two is the ground. ``enclosure_ratio`` measures it: the inliers of the largest plane
+    parallel to the dominant one (within ``enclosure_parallel_deg``), at least ``enclosure_gap``
+    beyond it on the side of the off-plane points, as a share of the dominant plane's. At or above
     ``ceiling_enclosure_ratio``, a dominant plane within ``horizontal_deg`` of the cloud's own z
     axis (a floor, or a ceiling that would turn the cloud upside down) takes its up side from that
-    axis; at or above ``wall_enclosure_ratio``, a dominant plane further from it (a wall) leaves
-    the cloud as it is. None: never. Measured (``scripts/enclosure_ratios.py``): 0.7-1.0 median on
-    the handheld building world's scans and maps, at most 0.55 on simulated vehicle scans and
-    0.39 on real ones (the top beam's cone and raised ground are their rivals); a vehicle scan's
-    ground normal lies along its own z, so only a cloud the plane would turn over is affected.
+    axis; at or above ``wall_enclosure_ratio``, a wall with no upright rival leaves the cloud as
+    it is. None: never. Measured (``scripts/enclosure_ratios.py``): 0.7-1.0 median on the
+    handheld building world's scans and maps, at most 0.59 on simulated vehicle scans and 0.39 on
+    real ones (the top beam's cone and raised ground are their rivals); a vehicle scan's ground
+    normal lies along its own z, so only a cloud the plane would lay on its side or turn over is
+    affected.
     """
 
     plane_voxel: float = 1.0
@@ -61,13 +68,15 @@ class LevellingCriteria:
     wall_enclosure_ratio: float | None = 0.6
     ceiling_enclosure_ratio: float | None = 0.15
     horizontal_deg: float = 45.0
+    upright_rival_share: float | None = 0.6
+    upright_rival_deg: float = 30.0
     enclosure_gap: float = 1.2
     enclosure_parallel_deg: float = 10.0
 
     def __post_init__(self) -> None:
         if self.max_tilt_deg is not None and not 0.0 < self.max_tilt_deg <= 180.0:
             raise UppnetError(f"levelling: max_tilt_deg must lie in (0, 180], got {self.max_tilt_deg}")
-        for name in ("wall_enclosure_ratio", "ceiling_enclosure_ratio"):
+        for name in ("wall_enclosure_ratio", "ceiling_enclosure_ratio", "upright_rival_share"):
             value = getattr(self, name)
             if value is not None and value <= 0.0:
                 raise UppnetError(f"levelling: {name} must be positive, got {value}")
@@ -239,22 +248,39 @@ def levelling_rotation(points: np.ndarray, voxel: float,
                        criteria: LevellingCriteria = LevellingCriteria()) -> np.ndarray:
     """(3, 3) rotation that makes the dominant plane of (N, 3) points horizontal (normal up);
     the identity when that plane holds less than ``min_plane_share`` of the voxels. Without a
-    tilt prior an enclosed cloud (``LevellingCriteria``) takes a horizontal plane's up side from
-    its own z, and is left as it is when the plane is a wall."""
+    tilt prior, a wall yields to an upright rival plane, an enclosed cloud takes a horizontal
+    plane's up side from its own z, and an enclosed cloud whose plane is a wall is left as it is
+    (``LevellingCriteria``)."""
     sample, rng = plane_sample(points, voxel, criteria)
     plane = largest_plane(sample, rng, voxel, criteria)
     if plane is None or plane.share < criteria.min_plane_share:
         return np.eye(3)
-    normal = plane.normal
     if criteria.max_tilt_deg is None:
-        horizontal = abs(float(normal @ UP)) >= np.cos(np.radians(criteria.horizontal_deg))
-        threshold = criteria.ceiling_enclosure_ratio if horizontal else criteria.wall_enclosure_ratio
-        needed = threshold is not None and (not horizontal or normal @ UP < 0.0)
-        if needed and enclosure_ratio(sample, rng, plane, voxel, criteria) >= threshold:
-            if not horizontal:
-                return np.eye(3)
-            normal = -normal
-    return rotation_taking(normal, UP)
+        plane = _unturned_ground(sample, rng, plane, voxel, criteria)
+        if plane is None:
+            return np.eye(3)
+    return rotation_taking(plane.normal, UP)
+
+
+def _unturned_ground(sample: np.ndarray, rng: np.random.Generator, plane: Plane, voxel: float,
+                     criteria: LevellingCriteria) -> Plane | None:
+    """The plane that levels a cloud whose largest plane is ``plane``, under the rules of
+    ``LevellingCriteria`` against walls and ceilings; None: leave the cloud as it is."""
+    horizontal = abs(float(plane.normal @ UP)) >= np.cos(np.radians(criteria.horizontal_deg))
+    if horizontal:
+        if plane.normal @ UP >= 0.0 or criteria.ceiling_enclosure_ratio is None:
+            return plane
+        if enclosure_ratio(sample, rng, plane, voxel, criteria) >= criteria.ceiling_enclosure_ratio:
+            return Plane(-plane.normal, -plane.offset, plane.share)
+        return plane
+    if criteria.upright_rival_share is not None:
+        rival = largest_plane(sample, rng, voxel, replace(criteria, max_tilt_deg=criteria.upright_rival_deg))
+        if rival is not None and rival.share >= criteria.upright_rival_share * plane.share:
+            return rival
+    if (criteria.wall_enclosure_ratio is not None and
+            enclosure_ratio(sample, rng, plane, voxel, criteria) >= criteria.wall_enclosure_ratio):
+        return None
+    return plane
 
 
 def levelling_criteria(level: bool | LevellingCriteria) -> LevellingCriteria | None:

@@ -36,7 +36,8 @@ from uppnet_runtime.local_frame import (LevellingCriteria, bounding_box_centre, 
 
 PERCENTILES = (0, 10, 50, 90, 100)
 REAL_RADII = (None, 30.0, 20.0, 15.0, 10.0)   # None: the whole scan
-OFF_PLANE_RULE = LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None)
+OFF_PLANE_RULE = LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None,
+                                   upright_rival_share=None)
 
 
 def ratio_of(points: np.ndarray, voxel: float, criteria: LevellingCriteria) -> tuple[float, bool]:

@@ -418,10 +418,15 @@ def test_levelling_with_a_tilt_prior_finds_the_floor_of_a_corridor():
     points, up = _tipped_corridor(20.0)
     def error(rotation):
         return float(np.degrees(np.arccos(np.clip((rotation @ up)[2], -1.0, 1.0))))
-    # the largest plane is a wall or the ceiling: on its side or upside down, unless the cloud
-    # is seen to be enclosed (the default), when it is left as it is
-    assert error(levelling_rotation(points, 0.3, LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None))) > 60.0
-    np.testing.assert_array_equal(levelling_rotation(points, 0.3), np.eye(3))
+    # the largest plane is a wall: by the off-plane rule alone the corridor lies on its side;
+    # the default levels it by the floor (an upright rival with 3/4 of the wall's inliers), and
+    # without that rule the enclosure (the far wall) leaves it as it is
+    off_plane_rule = LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None,
+                                       upright_rival_share=None)
+    assert error(levelling_rotation(points, 0.3, off_plane_rule)) > 60.0
+    assert error(levelling_rotation(points, 0.3)) < 2.0
+    np.testing.assert_array_equal(
+        levelling_rotation(points, 0.3, LevellingCriteria(upright_rival_share=None)), np.eye(3))
     assert error(levelling_rotation(points, 0.3, LevellingCriteria(max_tilt_deg=40.0))) < 2.0
     # a plane tipped beyond the prior is no ground: the cloud is left as it is (without the
     # prior it is levelled)
@@ -492,3 +497,27 @@ def test_the_levelling_report_gives_how_far_each_frame_turned_its_cloud():
     report = levelling_report(LocalFrame(), make_frame(np.vstack([grid, box]) @ tip.T, 0.3, True))
     assert report["map_turned_deg"] == 0.0
     assert abs(report["query_turned_deg"] - 20.0) < 0.5
+
+
+def test_a_wall_larger_than_the_ground_yields_to_it_but_a_tipped_street_still_levels():
+    """An upright scan beside a shed wall 8 m high, with a ground strip of 4/5 of the wall's
+    inliers: the off-plane rule lays it on its side, the upright rival keeps it within 5 deg. A street
+    (ground, one facade) tipped by 90 deg has little upright plane and levels by its ground."""
+    from uppnet_runtime.local_frame import LevellingCriteria, levelling_rotation
+
+    rng = np.random.default_rng(4)
+    def grid(u, v, w):
+        return np.stack(np.meshgrid(u, v, w), -1).reshape(-1, 3)
+    wall = grid(np.arange(-15.0, 15.0, 0.3), [6.0], np.arange(-1.7, 6.3, 0.3))
+    ground = grid(np.arange(-15.0, 15.0, 0.3), np.arange(-0.4, 6.0, 0.3), [-1.7])
+    clutter = rng.uniform([-15.0, -6.0, -1.7], [15.0, 5.0, 1.0], (300, 3))
+    shed = np.vstack([wall, ground, clutter]) + rng.normal(0.0, 0.01, (1, 3))
+    off_plane_rule = LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None,
+                                       upright_rival_share=None)
+    assert abs(levelling_rotation(shed, 1.0, off_plane_rule)[2] @ [0.0, 0.0, 1.0]) < 0.1
+    assert levelling_rotation(shed, 1.0)[2] @ [0.0, 0.0, 1.0] > np.cos(np.radians(5.0))
+    street = np.vstack([grid(np.arange(-20.0, 20.0, 0.3), np.arange(-20.0, 20.0, 0.3), [-1.7]),
+                        grid(np.arange(-20.0, 20.0, 0.3), [9.0], np.arange(-1.7, 4.3, 0.3))])
+    tipped = street[:, [0, 2, 1]] * [1.0, -1.0, 1.0]     # z -> y: the ground now stands upright
+    up = np.array([0.0, -1.0, 0.0])
+    assert (levelling_rotation(tipped, 1.0) @ up)[2] > np.cos(np.radians(2.0))
