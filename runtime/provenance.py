@@ -42,3 +42,15 @@ def git_commit(repo: Path | None = None) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return commit + ("+dirty" if dirty else "")
+
+
+def write_measurement(path: str | Path, document: dict) -> Path:
+    """Write ``document`` as JSON to ``path`` (folders made) with this machine (``machine``) and
+    commit (``commit``) added: how the scripts under ``scripts/`` save what they measured."""
+    import json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**document, "machine": machine_info(), "commit": git_commit()},
+                               indent=1) + "\n")
+    return path

@@ -21,9 +21,6 @@ pipeline centres them; ``--real`` adds the frames of the KITTI excerpt, whole an
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +30,7 @@ from uppnet.data.pairs import load_pairs
 from uppnet_runtime.io import read_kitti_bin
 from uppnet_runtime.local_frame import (LevellingCriteria, bounding_box_centre, enclosure_ratio,
                                         largest_plane, levelling_rotation, plane_sample)
+from uppnet_runtime.provenance import write_measurement
 
 PERCENTILES = (0, 10, 50, 90, 100)
 REAL_RADII = (None, 30.0, 20.0, 15.0, 10.0)   # None: the whole scan
@@ -96,12 +94,8 @@ def main() -> int:
     for name, row in rows.items():
         print(f"{name}: levelling changed for {row['changed']} of {row['clouds']}; ratio percentiles "
               + " ".join(f"p{p}={v}" for p, v in row["percentiles"].items()))
-    commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True).stdout.strip()
-    result = {"ceiling_enclosure_ratio": criteria.ceiling_enclosure_ratio,
-              "wall_enclosure_ratio": criteria.wall_enclosure_ratio, "rows": rows,
-              "machine": platform.processor() or platform.machine(), "commit": commit}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    write_measurement(args.out, {"ceiling_enclosure_ratio": criteria.ceiling_enclosure_ratio,
+                                 "wall_enclosure_ratio": criteria.wall_enclosure_ratio, "rows": rows})
     return 0
 
 

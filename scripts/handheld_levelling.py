@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +23,7 @@ from uppnet.data.indoor.handheld_lidar import lidar_walk
 from uppnet.data.indoor.world import IndoorConfig, build_indoor_world
 from uppnet.data.pairs import load_pairs
 from uppnet_runtime.local_frame import UP, LevellingCriteria, levelling_rotation
+from uppnet_runtime.provenance import write_measurement
 
 THRESHOLDS_DEG = (5.0, 150.0)   # right within 5 deg; upside down beyond 150
 
@@ -78,12 +77,10 @@ def main() -> int:
             summary[name][role] = row
             print(f"{name:<26} {role:<6} {row['clouds']:>4} {row['within_5_deg']:>13} {row['upside_down']:>12} "
                   f"{row['median_error_deg']:>11.1f}")
-    commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True).stdout.strip()
-    result = {"indexes": [str(i) for i in args.index], "voxel": args.voxel, "summary": summary,
-              "query_tilt_deg": {"median": float(np.median(tilts)), "max": float(np.max(tilts))},
-              "machine": platform.processor() or platform.machine(), "commit": commit}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    write_measurement(args.out, {"indexes": [str(i) for i in args.index], "voxel": args.voxel,
+                                 "summary": summary,
+                                 "query_tilt_deg": {"median": float(np.median(tilts)),
+                                                    "max": float(np.max(tilts))}})
     return 0
 
 

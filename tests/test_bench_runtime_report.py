@@ -81,3 +81,15 @@ def test_readme_section_names_the_pairs_of_an_index_run():
     text = bench.readme_section(report)
     assert text.startswith("12 pairs of `grid/pairs.jsonl` (evenly spaced)")
     assert "| total (s) | 1.80 | 0.90 | 4.00 | 2.00 | 1.50 |" in text
+
+
+def test_write_measurement_adds_the_machine_and_commit(tmp_path):
+    import json
+
+    from uppnet_runtime.provenance import write_measurement
+
+    path = write_measurement(tmp_path / "deep" / "m.json", {"rows": {"a": 1}, "threshold": 0.6})
+    written = json.loads(path.read_text())
+    assert written["rows"] == {"a": 1} and written["threshold"] == 0.6
+    assert written["machine"]["usable_cores"] >= 1
+    assert set(written) == {"rows", "threshold", "machine", "commit"}
