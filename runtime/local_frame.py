@@ -256,13 +256,13 @@ def levelling_rotation(points: np.ndarray, voxel: float,
     if plane is None or plane.share < criteria.min_plane_share:
         return np.eye(3)
     if criteria.max_tilt_deg is None:
-        plane = _unturned_ground(sample, rng, plane, voxel, criteria)
+        plane = _ground_plane(sample, rng, plane, voxel, criteria)
         if plane is None:
             return np.eye(3)
     return rotation_taking(plane.normal, UP)
 
 
-def _unturned_ground(sample: np.ndarray, rng: np.random.Generator, plane: Plane, voxel: float,
+def _ground_plane(sample: np.ndarray, rng: np.random.Generator, plane: Plane, voxel: float,
                      criteria: LevellingCriteria) -> Plane | None:
     """The plane that levels a cloud whose largest plane is ``plane``, under the rules of
     ``LevellingCriteria`` against walls and ceilings; None: leave the cloud as it is."""
