@@ -168,6 +168,13 @@ def plane_hypotheses(points: np.ndarray, count: int,
     return normals, np.sum(normals * a[valid], axis=1)
 
 
+def signed_distances(points: np.ndarray, normals: np.ndarray, offsets: np.ndarray, chunk: int):
+    """(M, <=chunk) signed distances of (M, 3) points to ``chunk`` of the (K, 3) / (K,) planes at
+    a time (x . normal - offset), the planes in order: the fits' scoring, bounded in memory."""
+    for i in range(0, normals.shape[0], chunk):
+        yield points @ normals[i:i + chunk].T - offsets[i:i + chunk]
+
+
 @dataclass(frozen=True)
 class Plane:
     """A fitted plane: unit normal (3,) (x . normal = offset), its inliers' share of the sample."""
@@ -190,8 +197,7 @@ def largest_plane(sample: np.ndarray, rng: np.random.Generator, voxel: float,
     distance = criteria.plane_distance * voxel
     prior = criteria.max_tilt_deg is not None
     counts, sides = [], []
-    for i in range(0, normals.shape[0], criteria.chunk):
-        offsets = sample @ normals[i:i + criteria.chunk].T - offsets_h[i:i + criteria.chunk]
+    for offsets in signed_distances(sample, normals, offsets_h, criteria.chunk):
         counts.append((np.abs(offsets) < distance).sum(axis=0))
         if prior:
             # more off-plane points below the plane than above: the normal turns over
@@ -226,12 +232,9 @@ def enclosure_ratio(sample: np.ndarray, rng: np.random.Generator, plane: Plane, 
     parallel = np.abs(normals @ plane.normal) >= np.cos(np.radians(criteria.enclosure_parallel_deg))
     if not parallel.any():
         return 0.0
-    normals, offsets = normals[parallel], offsets[parallel]
     distance = criteria.plane_distance * voxel
-    best = 0
-    for i in range(0, normals.shape[0], criteria.chunk):
-        inliers = np.abs(beyond @ normals[i:i + criteria.chunk].T - offsets[i:i + criteria.chunk]) < distance
-        best = max(best, int(inliers.sum(axis=0).max()))
+    best = max(int((np.abs(chunk) < distance).sum(axis=0).max())
+               for chunk in signed_distances(beyond, normals[parallel], offsets[parallel], criteria.chunk))
     return best / (plane.share * sample.shape[0])
 
 
@@ -337,8 +340,6 @@ def levelling_report(map_frame: LocalFrame, query_frame: LocalFrame) -> dict:
 def to_caller_frames(result, map_frame: LocalFrame, query_frame: LocalFrame):
     """A RegistrationResult computed in local frames, with its transform and correspondences in
     the caller's frames and its ``levelling`` report."""
-    from dataclasses import replace
-
     from uppnet_runtime.se3 import transform_points
 
     src, dst = result.correspondences
