@@ -27,9 +27,9 @@ def default_threads() -> int:
 
 def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
     """Options of every session: ``threads`` intra-op threads (None = all cores), one inter-op
-    thread, all graph optimisations, sequential execution, and no CPU memory arena (the arena
-    keeps its power-of-two growth of the largest attention batch, which about doubles the peak
-    memory at no gain in speed)."""
+    thread, all graph optimisations, sequential execution, no spinning of idle threads, and no
+    CPU memory arena (the arena keeps its power-of-two growth of the largest attention batch,
+    which about doubles the peak memory at no gain in speed)."""
     if threads is None:
         threads = default_threads()
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -40,6 +40,10 @@ def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
     options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.enable_cpu_mem_arena = False
+    # the intra-op threads block when a run ends instead of spinning: spinning threads keep a
+    # core busy through the NumPy stages between two graphs, which on 2 cores and 2 threads made
+    # the cached query about a quarter slower (results/edge, issue 27's note)
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.log_severity_level = 3
     return options
 

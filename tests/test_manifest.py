@@ -27,7 +27,7 @@ from uppnet_runtime.manifest import (
     load_model_dir,
     sha256_file,
 )
-from uppnet_runtime.onnx_blocks import OnnxSessions
+from uppnet_runtime.onnx_blocks import OnnxSessions, session_options
 
 REPO = Path(__file__).resolve().parents[1]
 GRAPH_NAME = "gather"
@@ -89,6 +89,15 @@ def test_good_folder_round_trips_and_runs(model_dir: Path):
     index = np.array([3, 0, 3], dtype=np.int32)  # int32 indices are converted to int64
     (gathered,) = sessions.run(GRAPH_NAME, {"points": points, "index": index})
     np.testing.assert_array_equal(gathered, points[[3, 0, 3]])
+
+
+def test_session_options_pin_threads_and_do_not_spin():
+    options = session_options(2)
+    assert (options.intra_op_num_threads, options.inter_op_num_threads) == (2, 1)
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert options.enable_cpu_mem_arena is False
+    with pytest.raises(UppnetError, match="threads must be an integer >= 1"):
+        session_options(0)
 
 
 def test_runner_refuses_bad_inputs(model_dir: Path):
