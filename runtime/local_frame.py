@@ -55,6 +55,18 @@ class LevellingCriteria:
     real ones (the top beam's cone and raised ground are their rivals); a vehicle scan's ground
     normal lies along its own z, so only a cloud the plane would lay on its side or turn over is
     affected.
+    The up axis the plane gives is then checked against the cloud's upright structure
+    (``structure_up``): walls, poles and the sides of things are vertical, so their normals are
+    perpendicular to gravity, while floors, ceilings and table tops are parallel to it. Each
+    sample point's normal (of at most ``structure_max_points``, evenly strided) comes from its
+    ``structure_neighbors`` nearest sample points within ``structure_radius``; points whose neighbourhood is planar (planarity >= ``structure_planarity``)
+    and whose normal lies within ``structure_band_deg`` of horizontal (a wall) or of vertical (a
+    floor) take part. The up axis that fits both best replaces the plane's when it differs from it
+    by ``structure_min_turn_deg`` or more and at most ``structure_max_turn_deg``, and the fit is
+    determined (the gap between its two smallest eigenvalues at least ``structure_min_gap`` of the
+    points taking part; a corridor's walls alone leave the turn about their normal open). A
+    handheld puck sees its walls with every beam and the floor with a few, so the plane fitted to
+    the floor tips with the puck. None: the plane's axis is kept.
     """
 
     plane_voxel: float = 1.0
@@ -72,6 +84,14 @@ class LevellingCriteria:
     upright_rival_deg: float = 30.0
     enclosure_gap: float = 1.2
     enclosure_parallel_deg: float = 10.0
+    structure_band_deg: float | None = 30.0
+    structure_radius: float = 3.0
+    structure_neighbors: int = 12
+    structure_max_points: int = 2000
+    structure_planarity: float = 0.5
+    structure_min_gap: float = 0.05
+    structure_min_turn_deg: float = 2.0
+    structure_max_turn_deg: float = 30.0
 
     def __post_init__(self) -> None:
         if self.max_tilt_deg is not None and not 0.0 < self.max_tilt_deg <= 180.0:
@@ -80,6 +100,12 @@ class LevellingCriteria:
             value = getattr(self, name)
             if value is not None and value <= 0.0:
                 raise UppnetError(f"levelling: {name} must be positive, got {value}")
+        if self.structure_band_deg is not None and not 0.0 < self.structure_band_deg < 90.0:
+            raise UppnetError(f"levelling: structure_band_deg must lie in (0, 90), got "
+                              f"{self.structure_band_deg}")
+        for name in ("structure_neighbors", "structure_max_points"):
+            if int(getattr(self, name)) < 3:
+                raise UppnetError(f"levelling: {name} must be at least 3, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -250,19 +276,74 @@ def dominant_plane(points: np.ndarray, voxel: float,
 def levelling_rotation(points: np.ndarray, voxel: float,
                        criteria: LevellingCriteria = LevellingCriteria()) -> np.ndarray:
     """(3, 3) rotation that makes the dominant plane of (N, 3) points horizontal (normal up);
-    the identity when that plane holds less than ``min_plane_share`` of the voxels. Without a
-    tilt prior, a wall yields to an upright rival plane, an enclosed cloud takes a horizontal
-    plane's up side from its own z, and an enclosed cloud whose plane is a wall is left as it is
-    (``LevellingCriteria``)."""
+    without a trustworthy plane (fewer inliers than ``min_plane_share`` of the voxels, none
+    within the tilt prior) the cloud's own z stands for it. Without a tilt prior, a wall yields
+    to an upright rival plane, an enclosed cloud takes a horizontal plane's up side from its own
+    z, and an enclosed cloud whose plane is a wall keeps its own z. That up axis is then checked
+    against the cloud's upright structure (``structure_up``; ``LevellingCriteria``)."""
     sample, rng = plane_sample(points, voxel, criteria)
     plane = largest_plane(sample, rng, voxel, criteria)
-    if plane is None or plane.share < criteria.min_plane_share:
-        return np.eye(3)
-    if criteria.max_tilt_deg is None:
+    if plane is not None and plane.share < criteria.min_plane_share:
+        plane = None
+    if plane is not None and criteria.max_tilt_deg is None:
         plane = _ground_plane(sample, rng, plane, voxel, criteria)
-        if plane is None:
-            return np.eye(3)
-    return rotation_taking(plane.normal, UP)
+    up = UP if plane is None else plane.normal
+    return rotation_taking(structure_up(sample, up, voxel, criteria), UP)
+
+
+def structure_normals(sample: np.ndarray, voxel: float, criteria: LevellingCriteria) -> np.ndarray:
+    """(P, 3) unit normals of every ``stride``-th point of the (M, 3) sample (at most
+    ``structure_max_points``) whose neighbourhood (its ``structure_neighbors`` nearest sample
+    points within ``structure_radius``) is planar: planarity
+    (l2 - l3) / l1 of the covariance's eigenvalues l1 >= l2 >= l3 at least
+    ``structure_planarity``. The sign of each normal is arbitrary."""
+    from scipy.spatial import cKDTree
+
+    k = min(int(criteria.structure_neighbors), sample.shape[0])
+    if k < 3:
+        return np.empty((0, 3))
+    stride = -(-sample.shape[0] // int(criteria.structure_max_points))
+    distances, indices = cKDTree(sample).query(
+        sample[::stride], k=k, distance_upper_bound=criteria.structure_radius * voxel)
+    valid = np.isfinite(distances)                                   # (M, k); a miss: index M
+    enough = valid.sum(axis=1) >= 3
+    valid, indices = valid[enough], indices[enough]
+    neighbours = sample[np.where(valid, indices, 0)] * valid[..., None]      # (P, k, 3)
+    count = valid.sum(axis=1)[:, None]
+    centred = (neighbours - (neighbours.sum(axis=1) / count)[:, None, :]) * valid[..., None]
+    values, vectors = np.linalg.eigh(np.einsum("pki,pkj->pij", centred, centred))  # ascending
+    planar = (values[:, 1] - values[:, 0]) >= criteria.structure_planarity * np.maximum(values[:, 2], 1e-12)
+    return vectors[planar, :, 0]
+
+
+def structure_up(sample: np.ndarray, up: np.ndarray, voxel: float,
+                 criteria: LevellingCriteria) -> np.ndarray:
+    """The up axis (3,) of the (M, 3) sample, starting from ``up`` (the levelling plane's unit
+    normal): the unit u that makes the planar normals near horizontal (walls) perpendicular to
+    it and those near vertical (floors) parallel, i.e. the eigenvector of the smallest eigenvalue
+    of sum_walls n n^T - sum_floors n n^T, with the bands narrowed at each of three passes
+    (``structure_band_deg``, half, a quarter). ``up`` itself when the criteria turn it off, the
+    fit is not determined or turns it by less than ``structure_min_turn_deg`` or more than
+    ``structure_max_turn_deg`` (``LevellingCriteria``)."""
+    up = np.asarray(up, np.float64)
+    if criteria.structure_band_deg is None:
+        return up
+    normals = structure_normals(sample, voxel, criteria)
+    estimate = up
+    for band in criteria.structure_band_deg / np.array([1.0, 2.0, 4.0]):
+        along = np.abs(normals @ estimate)
+        walls = normals[along <= np.sin(np.radians(band))]
+        floors = normals[along >= np.cos(np.radians(band))]
+        if walls.shape[0] + floors.shape[0] < 3:
+            return up
+        values, vectors = np.linalg.eigh(walls.T @ walls - floors.T @ floors)
+        if values[1] - values[0] < criteria.structure_min_gap * (walls.shape[0] + floors.shape[0]):
+            return up
+        estimate = vectors[:, 0] if vectors[:, 0] @ up >= 0.0 else -vectors[:, 0]
+    turn = float(np.degrees(np.arccos(np.clip(estimate @ up, -1.0, 1.0))))
+    if not criteria.structure_min_turn_deg <= turn <= criteria.structure_max_turn_deg:
+        return up
+    return estimate
 
 
 def _ground_plane(sample: np.ndarray, rng: np.random.Generator, plane: Plane, voxel: float,

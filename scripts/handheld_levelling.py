@@ -4,7 +4,8 @@ For every pair of the given KITTI-UPP indexes built from ``uppnet-data indoor ha
 sequences, the query scan and the map are levelled as the pipeline levels them
 (``uppnet_runtime.local_frame.levelling_rotation`` at the processing voxel of ladder factor 2,
 the one these scans get) with the default criteria (the largest plane) and with tilt priors
-(``LevellingCriteria.max_tilt_deg``); the error is the angle between the levelled up axis and
+(``LevellingCriteria.max_tilt_deg``), and without the upright-structure check
+(``structure_band_deg`` None); the error is the angle between the levelled up axis and
 the true one (from the walk's simulated poses). Prints a table and writes JSON.
 
     python scripts/handheld_levelling.py --index data/handheld/local/test/pairs.jsonl \
@@ -49,7 +50,8 @@ def main() -> int:
     parser.add_argument("--max-tilt", type=float, nargs="*", default=[30.0, 40.0, 60.0])
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    variants = {"largest plane (default)": LevellingCriteria()}
+    variants = {"largest plane (default)": LevellingCriteria(),
+                "largest plane, no structure check": LevellingCriteria(structure_band_deg=None)}
     variants.update({f"max_tilt_deg {t:g}": LevellingCriteria(max_tilt_deg=t) for t in args.max_tilt})
     poses: dict[str, np.ndarray] = {}
     errors: dict[str, dict[str, list[float]]] = {v: {"query": [], "map": []} for v in variants}
@@ -67,7 +69,7 @@ def main() -> int:
                 for name, criteria in variants.items():
                     errors[name][role].append(level_error(cloud, up, args.voxel, criteria))
     summary = {}
-    print(f"{'levelling':<26} {'cloud':<6} {'n':>4} {'within 5 deg':>13} {'upside down':>12} {'median err':>11}")
+    print(f"{'levelling':<34} {'cloud':<6} {'n':>4} {'within 5 deg':>13} {'upside down':>12} {'median err':>11}")
     for name, roles in errors.items():
         summary[name] = {}
         for role, values in roles.items():
@@ -75,7 +77,7 @@ def main() -> int:
             row = {"clouds": int(len(e)), "within_5_deg": int((e < THRESHOLDS_DEG[0]).sum()),
                    "upside_down": int((e > THRESHOLDS_DEG[1]).sum()), "median_error_deg": float(np.median(e))}
             summary[name][role] = row
-            print(f"{name:<26} {role:<6} {row['clouds']:>4} {row['within_5_deg']:>13} {row['upside_down']:>12} "
+            print(f"{name:<34} {role:<6} {row['clouds']:>4} {row['within_5_deg']:>13} {row['upside_down']:>12} "
                   f"{row['median_error_deg']:>11.1f}")
     write_measurement(args.out, {"indexes": [str(i) for i in args.index], "voxel": args.voxel,
                                  "summary": summary,

@@ -420,13 +420,15 @@ def test_levelling_with_a_tilt_prior_finds_the_floor_of_a_corridor():
         return float(np.degrees(np.arccos(np.clip((rotation @ up)[2], -1.0, 1.0))))
     # the largest plane is a wall: by the off-plane rule alone the corridor lies on its side;
     # the default levels it by the floor (an upright rival with 3/4 of the wall's inliers), and
-    # without that rule the enclosure (the far wall) leaves it as it is
+    # without that rule the enclosure (the far wall) keeps the cloud's own z, which the upright
+    # structure (walls, floor, ceiling) then turns to the true up
     off_plane_rule = LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None,
-                                       upright_rival_share=None)
+                                       upright_rival_share=None, structure_band_deg=None)
     assert error(levelling_rotation(points, 0.3, off_plane_rule)) > 60.0
     assert error(levelling_rotation(points, 0.3)) < 2.0
-    np.testing.assert_array_equal(
-        levelling_rotation(points, 0.3, LevellingCriteria(upright_rival_share=None)), np.eye(3))
+    np.testing.assert_array_equal(levelling_rotation(
+        points, 0.3, LevellingCriteria(upright_rival_share=None, structure_band_deg=None)), np.eye(3))
+    assert error(levelling_rotation(points, 0.3, LevellingCriteria(upright_rival_share=None))) < 1.0
     assert error(levelling_rotation(points, 0.3, LevellingCriteria(max_tilt_deg=40.0))) < 2.0
     # a plane tipped beyond the prior is no ground: the cloud is left as it is (without the
     # prior it is levelled)
@@ -521,3 +523,63 @@ def test_a_wall_larger_than_the_ground_yields_to_it_but_a_tipped_street_still_le
     tipped = street[:, [0, 2, 1]] * [1.0, -1.0, 1.0]     # z -> y: the ground now stands upright
     up = np.array([0.0, -1.0, 0.0])
     assert (levelling_rotation(tipped, 1.0) @ up)[2] > np.cos(np.radians(2.0))
+
+
+def _turned(vector: np.ndarray, axis: np.ndarray, deg: float) -> np.ndarray:
+    """``vector`` turned by ``deg`` about unit ``axis`` (Rodrigues)."""
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    angle = np.radians(deg)
+    return (vector * np.cos(angle) + np.cross(axis, vector) * np.sin(angle)
+            + axis * (axis @ vector) * (1.0 - np.cos(angle)))
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+def test_the_upright_structure_corrects_a_tipped_floor_estimate():
+    """A room corner seen from a tipped puck: two walls at right angles, a floor strip and a
+    shelf. Started 8 deg off the true up (a floor plane fitted on a narrow strip), the walls'
+    and the floor's normals bring the up axis back within 1 deg; started within 2 deg it is left
+    as it was; turned beyond ``structure_max_turn_deg`` it is not trusted."""
+    from uppnet_runtime.local_frame import LevellingCriteria, plane_sample, structure_up
+
+    rng = np.random.default_rng(5)
+    def grid(u, v, w):
+        return np.stack(np.meshgrid(u, v, w), -1).reshape(-1, 3)
+    walls = np.vstack([grid(np.arange(-6.0, 6.0, 0.1), [4.0], np.arange(-1.5, 1.2, 0.1)),
+                       grid([6.0], np.arange(-4.0, 4.0, 0.1), np.arange(-1.5, 1.2, 0.1))])
+    floor = grid(np.arange(-6.0, 6.0, 0.1), np.arange(2.5, 4.0, 0.1), [-1.5])
+    shelf = grid(np.arange(0.0, 1.5, 0.1), [-2.0], np.arange(-1.5, 0.5, 0.1))
+    points = np.vstack([walls, floor, shelf]) + rng.normal(0.0, 0.01, (walls.shape[0] + floor.shape[0] + shelf.shape[0], 3))
+    tip_axis = np.array([1.0, 1.0, 0.0])
+    points = np.array([_turned(p, tip_axis, 20.0) for p in points])
+    up = _turned(np.array([0.0, 0.0, 1.0]), tip_axis, 20.0)
+    criteria = LevellingCriteria()
+    sample, _ = plane_sample(points, 0.3, criteria)
+    off = _turned(up, np.cross(up, [1.0, 0.0, 0.0]), 8.0)
+    assert _angle_deg(structure_up(sample, off, 0.3, criteria), up) < 1.0
+    near = _turned(up, np.cross(up, [1.0, 0.0, 0.0]), 1.0)
+    np.testing.assert_array_equal(structure_up(sample, near, 0.3, criteria), near)
+    far = _turned(up, np.cross(up, [1.0, 0.0, 0.0]), 20.0)
+    np.testing.assert_array_equal(structure_up(sample, far, 0.3, LevellingCriteria(structure_max_turn_deg=10.0)), far)
+    np.testing.assert_array_equal(structure_up(sample, off, 0.3, LevellingCriteria(structure_band_deg=None)), off)
+    with pytest.raises(UppnetError, match="structure_band_deg"):
+        LevellingCriteria(structure_band_deg=90.0)
+    with pytest.raises(UppnetError, match="structure_max_points"):
+        LevellingCriteria(structure_max_points=0)
+
+
+def test_a_corridor_without_floor_leaves_the_up_axis_as_the_plane_gave_it():
+    """Two parallel walls alone do not fix the turn about their normal: the fit is not
+    determined and the plane's up axis is kept."""
+    from uppnet_runtime.local_frame import LevellingCriteria, plane_sample, structure_up
+
+    def grid(u, v, w):
+        return np.stack(np.meshgrid(u, v, w), -1).reshape(-1, 3)
+    walls = np.vstack([grid(np.arange(-10.0, 10.0, 0.1), [side], np.arange(0.0, 2.6, 0.1))
+                       for side in (-1.0, 1.0)])
+    criteria = LevellingCriteria()
+    sample, _ = plane_sample(walls, 0.3, criteria)
+    start = _turned(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), 6.0)
+    np.testing.assert_array_equal(structure_up(sample, start, 0.3, criteria), start)
