@@ -20,20 +20,15 @@ pipeline centres them; ``--real`` adds the frames of the KITTI excerpt, whole an
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
 
 import numpy as np
 
-from uppnet.bench.locations import kitti_excerpt
-from uppnet.data.pairs import load_pairs
-from uppnet_runtime.io import read_kitti_bin
+from levelling_clouds import clouds_parser, measured_clouds
 from uppnet_runtime.local_frame import (LevellingCriteria, bounding_box_centre, enclosure_ratio,
                                         largest_plane, levelling_rotation, plane_sample)
 from uppnet_runtime.provenance import write_measurement
 
 PERCENTILES = (0, 10, 50, 90, 100)
-REAL_RADII = (None, 30.0, 20.0, 15.0, 10.0)   # None: the whole scan
 OFF_PLANE_RULE = LevellingCriteria(wall_enclosure_ratio=None, ceiling_enclosure_ratio=None,
                                    upright_rival_share=None)
 
@@ -56,39 +51,13 @@ def summary(found: list[tuple[float, bool]]) -> dict:
             "percentiles": {str(p): round(float(np.percentile(values, p)), 3) for p in PERCENTILES}}
 
 
-def real_ratios(criteria: LevellingCriteria) -> list[tuple[float, bool]]:
-    """The excerpt's frames whole (voxel 1.0) and cropped to each radius about the sensor (voxel
-    0.5 below 20 m, the scale ladder's factor 2)."""
-    values = []
-    for path in sorted((kitti_excerpt() / "sequences").glob("*/velodyne/*.bin")):
-        points = read_kitti_bin(path)[:, :3]
-        for radius in REAL_RADII:
-            crop = points if radius is None else points[np.linalg.norm(points[:, :2], axis=1) < radius]
-            values.append(ratio_of(crop, 1.0 if radius is None or radius >= 20.0 else 0.5, criteria))
-    return values
-
-
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--index", action="append", default=[], metavar="PATH:VOXEL")
-    parser.add_argument("--real", action="store_true", help="also the KITTI excerpt's frames")
-    parser.add_argument("--limit", type=int, default=None, help="at most this many pairs per index")
-    parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args()
+    args = clouds_parser(__doc__.splitlines()[0]).parse_args()
     criteria = LevellingCriteria()
-    rows = {}
-    for spec in args.index:
-        path, voxel = spec.rsplit(":", 1)
-        values = {"query": [], "map": []}
-        for i, pair in enumerate(load_pairs(Path(path))):
-            if args.limit is not None and i >= args.limit:
-                break
-            values["query"].append(ratio_of(pair.load_query(), float(voxel), criteria))
-            values["map"].append(ratio_of(pair.load_map(), float(voxel), criteria))
-        for role, found in values.items():
-            rows[f"{path} ({role}, voxel {voxel})"] = summary(found)
-    if args.real:
-        rows["KITTI excerpt (whole and 10-30 m crops)"] = summary(real_ratios(criteria))
+    found: dict[str, list[tuple[float, bool]]] = {}
+    for name, points, voxel in measured_clouds(args.index, args.real, args.limit):
+        found.setdefault(name, []).append(ratio_of(points, voxel, criteria))
+    rows = {name: summary(values) for name, values in found.items()}
     print(f"ceiling_enclosure_ratio {criteria.ceiling_enclosure_ratio}, wall_enclosure_ratio "
           f"{criteria.wall_enclosure_ratio}")
     for name, row in rows.items():

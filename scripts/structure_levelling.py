@@ -16,18 +16,13 @@ writes JSON; the handheld world's errors against its true up are ``scripts/handh
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
 
 import numpy as np
 
-from uppnet.bench.locations import kitti_excerpt
-from uppnet.data.pairs import load_pairs
-from uppnet_runtime.io import read_kitti_bin
+from levelling_clouds import clouds_parser, measured_clouds
 from uppnet_runtime.local_frame import UP, LevellingCriteria, bounding_box_centre, levelling_rotation
 from uppnet_runtime.provenance import write_measurement
 
-REAL_RADII = (None, 30.0, 20.0, 15.0, 10.0)   # None: the whole scan
 PLANE_ONLY = LevellingCriteria(structure_band_deg=None)
 
 
@@ -51,38 +46,12 @@ def summary(turns: list[float]) -> dict:
             "turn_deg_of_changed": [round(float(v), 2) for v in np.sort(changed)]}
 
 
-def real_turns() -> list[float]:
-    """The excerpt's frames whole (voxel 1.0) and cropped to each radius about the sensor (voxel
-    0.5 below 20 m, the scale ladder's factor 2)."""
-    turns = []
-    for path in sorted((kitti_excerpt() / "sequences").glob("*/velodyne/*.bin")):
-        points = read_kitti_bin(path)[:, :3]
-        for radius in REAL_RADII:
-            crop = points if radius is None else points[np.linalg.norm(points[:, :2], axis=1) < radius]
-            turns.append(turn_of(crop, 1.0 if radius is None or radius >= 20.0 else 0.5))
-    return turns
-
-
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--index", action="append", default=[], metavar="PATH:VOXEL")
-    parser.add_argument("--real", action="store_true", help="also the KITTI excerpt's frames")
-    parser.add_argument("--limit", type=int, default=None, help="at most this many pairs per index")
-    parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args()
-    rows = {}
-    for spec in args.index:
-        path, voxel = spec.rsplit(":", 1)
-        turns = {"query": [], "map": []}
-        for i, pair in enumerate(load_pairs(Path(path))):
-            if args.limit is not None and i >= args.limit:
-                break
-            turns["query"].append(turn_of(pair.load_query(), float(voxel)))
-            turns["map"].append(turn_of(pair.load_map(), float(voxel)))
-        for role, found in turns.items():
-            rows[f"{path} ({role}, voxel {voxel})"] = summary(found)
-    if args.real:
-        rows["KITTI excerpt (whole and 10-30 m crops)"] = summary(real_turns())
+    args = clouds_parser(__doc__.splitlines()[0]).parse_args()
+    turns: dict[str, list[float]] = {}
+    for name, points, voxel in measured_clouds(args.index, args.real, args.limit):
+        turns.setdefault(name, []).append(turn_of(points, voxel))
+    rows = {name: summary(found) for name, found in turns.items()}
     for name, row in rows.items():
         print(f"{name}: levelling changed for {row['changed']} of {row['clouds']}; turns (deg) "
               f"{row['turn_deg_of_changed']}")
