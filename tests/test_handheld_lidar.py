@@ -82,6 +82,29 @@ def test_scans_lie_on_the_world_and_poses_are_kitti_relative(walk):
     assert lean.max() > 3.0 and lean.max() < 30.0
 
 
+def test_the_default_levelling_finds_the_leaning_puck_s_up_axis(walk):
+    """The runtime's levelling (``levelling_rotation``, at voxel 0.5 m: the scale ladder doubles
+    these scans) on the walk's tipped scans: the floor plane alone tips with the puck (it sees
+    little floor), the check against the walls brings the up axis within 5 deg of the truth."""
+    from uppnet_runtime.local_frame import UP, LevellingCriteria, bounding_box_centre, levelling_rotation
+
+    _, sequence, _, world_poses = walk
+    errors = {"default": [], "plane only": []}
+    for frame in range(0, 40, 2):
+        points = sequence.load_scan(frame)[:, :3].astype(np.float64)
+        points -= bounding_box_centre(points)
+        up = world_poses[frame][:3, :3].T @ UP
+        for name, criteria in (("default", LevellingCriteria()),
+                               ("plane only", LevellingCriteria(structure_band_deg=None))):
+            levelled = levelling_rotation(points, 0.5, criteria) @ up
+            errors[name].append(float(np.degrees(np.arccos(np.clip(levelled[2], -1.0, 1.0)))))
+    default, plane_only = np.asarray(errors["default"]), np.asarray(errors["plane only"])
+    # measured: 18 of 20 within 5 deg, median 2.0 deg (one scan is laid on its side by the
+    # plane rules, which the check cannot undo); the plane alone: 3 of 20, median 13 deg
+    assert (default < 5.0).sum() >= 17 and np.median(default) < 3.0
+    assert np.median(plane_only) > 2.0 * np.median(default)
+
+
 def test_resume_is_byte_identical_and_other_settings_are_refused(walk):
     root, sequence, _, _ = walk
     path = sequence.scan_path(21)
