@@ -59,14 +59,15 @@ class LevellingCriteria:
     (``structure_up``): walls, poles and the sides of things are vertical, so their normals are
     perpendicular to gravity, while floors, ceilings and table tops are parallel to it. Each
     sample point's normal (of at most ``structure_max_points``, evenly strided) comes from its
-    ``structure_neighbors`` nearest sample points within ``structure_radius``; points whose neighbourhood is planar (planarity >= ``structure_planarity``)
-    and whose normal lies within ``structure_band_deg`` of horizontal (a wall) or of vertical (a
-    floor) take part. The up axis that fits both best replaces the plane's when it differs from it
-    by ``structure_min_turn_deg`` or more and at most ``structure_max_turn_deg``, and the fit is
-    determined (the gap between its two smallest eigenvalues at least ``structure_min_gap`` of the
-    points taking part; a corridor's walls alone leave the turn about their normal open). A
+    ``structure_neighbors`` nearest sample points within ``structure_radius``; points whose
+    neighbourhood is planar (planarity >= ``structure_planarity``) and whose normal lies within
+    ``structure_band_deg`` of horizontal (a wall) or of vertical (a floor) take part. The up
+    axis that fits both best replaces the plane's when it differs from it by
+    ``structure_min_turn_deg`` or more and at most ``structure_max_turn_deg``, and the fit is
+    determined (the gap between its two smallest eigenvalues at least ``structure_min_gap`` of
+    the points taking part; a corridor's walls alone leave the turn about their normal open). A
     handheld puck sees its walls with every beam and the floor with a few, so the plane fitted to
-    the floor tips with the puck. None: the plane's axis is kept.
+    the floor tips with the puck. ``structure_band_deg`` None: the plane's axis is kept.
     """
 
     plane_voxel: float = 1.0
@@ -305,14 +306,15 @@ def structure_normals(sample: np.ndarray, voxel: float, criteria: LevellingCrite
     stride = -(-sample.shape[0] // int(criteria.structure_max_points))
     distances, indices = cKDTree(sample).query(
         sample[::stride], k=k, distance_upper_bound=criteria.structure_radius * voxel)
-    valid = np.isfinite(distances)                                   # (M, k); a miss: index M
+    valid = np.isfinite(distances)                                   # (P, k); a miss: index M
     enough = valid.sum(axis=1) >= 3
     valid, indices = valid[enough], indices[enough]
     neighbours = sample[np.where(valid, indices, 0)] * valid[..., None]      # (P, k, 3)
     count = valid.sum(axis=1)[:, None]
     centred = (neighbours - (neighbours.sum(axis=1) / count)[:, None, :]) * valid[..., None]
     values, vectors = np.linalg.eigh(np.einsum("pki,pkj->pij", centred, centred))  # ascending
-    planar = (values[:, 1] - values[:, 0]) >= criteria.structure_planarity * np.maximum(values[:, 2], 1e-12)
+    spread = np.maximum(values[:, 2], 1e-12)
+    planar = values[:, 1] - values[:, 0] >= criteria.structure_planarity * spread
     return vectors[planar, :, 0]
 
 
