@@ -29,7 +29,7 @@ class LevellingCriteria:
     plane_voxel: the voxel grid the plane is fitted on. plane_distance: inlier distance.
     iterations: RANSAC hypotheses (scored ``chunk`` at a time). max_points: voxels kept for the
     fit (a random subset of larger clouds). min_plane_share: with fewer plane inliers than this
-    share of the voxels the cloud is left as it is (no trustworthy ground). seed: the RANSAC seed.
+    share of the voxels the cloud keeps its own z (no trustworthy ground). seed: the RANSAC seed.
     max_tilt_deg: None takes the largest plane at any tilt (a scan tipped by 90 deg levels). A
     number is a prior for sensors known to stay within that tilt of upright (a handheld puck, a
     robot's tilted mount): the ground is then the largest plane whose normal, turned to the side
@@ -351,7 +351,7 @@ def structure_up(sample: np.ndarray, up: np.ndarray, voxel: float,
 def _ground_plane(sample: np.ndarray, rng: np.random.Generator, plane: Plane, voxel: float,
                      criteria: LevellingCriteria) -> Plane | None:
     """The plane that levels a cloud whose largest plane is ``plane``, under the rules of
-    ``LevellingCriteria`` against walls and ceilings; None: leave the cloud as it is."""
+    ``LevellingCriteria`` against walls and ceilings; None: keep the cloud's own z."""
     horizontal = abs(float(plane.normal @ UP)) >= np.cos(np.radians(criteria.horizontal_deg))
     if horizontal:
         if plane.normal @ UP >= 0.0 or criteria.ceiling_enclosure_ratio is None:
