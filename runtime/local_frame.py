@@ -265,15 +265,6 @@ def enclosure_ratio(sample: np.ndarray, rng: np.random.Generator, plane: Plane, 
     return best / (plane.share * sample.shape[0])
 
 
-def dominant_plane(points: np.ndarray, voxel: float,
-                   criteria: LevellingCriteria = LevellingCriteria()) -> tuple[np.ndarray, float]:
-    """(unit normal (3,), inlier share) of the largest plane of (N, 3) points (``largest_plane``
-    on the ``plane_sample``); (+z, 0.0) when there is none."""
-    sample, rng = plane_sample(points, voxel, criteria)
-    plane = largest_plane(sample, rng, voxel, criteria)
-    return (UP.copy(), 0.0) if plane is None else (plane.normal, plane.share)
-
-
 def levelling_rotation(points: np.ndarray, voxel: float,
                        criteria: LevellingCriteria = LevellingCriteria()) -> np.ndarray:
     """(3, 3) rotation that makes the dominant plane of (N, 3) points horizontal (normal up);

@@ -259,7 +259,7 @@ def _angle_deg(a, b):
 @pytest.mark.parametrize("angle", [0.0, 10.0, 45.0, 90.0])
 def test_tilt_rotation_tips_the_up_axis_by_the_angle(angle):
     from uppnet.bench.real import tilt_rotation
-    from uppnet_runtime.local_frame import dominant_plane
+    from uppnet_runtime.local_frame import LevellingCriteria, largest_plane, plane_sample
 
     for heading in (0.0, 1.0, 4.0):
         rotation = tilt_rotation(angle, heading)
@@ -270,7 +270,8 @@ def test_tilt_rotation_tips_the_up_axis_by_the_angle(angle):
     poles = np.column_stack([rng.uniform(-20, 20, (200, 2)), rng.uniform(0.5, 5.0, 200)])
     tipped = transform_points(make_transform(tilt_rotation(angle, 2.0) @ rotation_about_z(0.7),
                                              np.zeros(3)), np.vstack([ground, poles]))
-    normal, _ = dominant_plane(tipped, voxel=1.0)
+    sample, rng = plane_sample(tipped, 1.0, LevellingCriteria())
+    normal = largest_plane(sample, rng, 1.0, LevellingCriteria()).normal
     assert _angle_deg(normal, UP) == pytest.approx(angle, abs=0.5)
 
 
