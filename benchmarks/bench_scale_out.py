@@ -8,6 +8,9 @@ the index built once by ``Registrar.build_index``):
              per scan, as ``uppnet-infer`` runs it): seconds per scan
   ray_1x1    ``uppnet-infer --ray`` with 1 worker of 1 thread (``ray_batch.DistributedBatch``)
   ray_2x1    the same with 2 workers of 1 thread
+  plain_2    the machine's own ceiling, no Ray: two single-process batches of 1 thread at once
+             (separate processes, each over every scan); their scans per second together
+             against one alone is what two workers could reach on these cores at best
 
 Scans per second of a Ray run are its steady rate: the answers after each worker's first (which
 includes its start and model load) over the time they took. Ray's overhead per scan is measured
@@ -48,7 +51,7 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
-from contextlib import redirect_stdout  # noqa: E402
+from contextlib import contextmanager, redirect_stdout  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -149,6 +152,34 @@ def infer_args(map_file: Path, index: Path, scans: list, out: Path, model: Path,
     return args
 
 
+def cpu_ticks() -> tuple[int, int]:
+    """(steal, total) ticks of every CPU since boot (/proc/stat; (0, 0) where there is none):
+    the share a run's span lost to the hypervisor's other guests is its steal over its total."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    except OSError:
+        return 0, 0
+    ticks = [int(value) for value in fields[:8]]
+    return (ticks[7] if len(ticks) > 7 else 0), sum(ticks)
+
+
+class StealMeter:
+    """The share of CPU time stolen by the hypervisor over each named span (``span(name)``)."""
+
+    def __init__(self):
+        self.shares: dict[str, float] = {}
+
+    @contextmanager
+    def span(self, name: str):
+        steal, total = cpu_ticks()
+        try:
+            yield
+        finally:
+            steal_after, total_after = cpu_ticks()
+            elapsed = total_after - total
+            self.shares[name] = (steal_after - steal) / elapsed if elapsed > 0 else 0.0
+
+
 def single_process(args) -> dict:
     """The single-process batch, scan by scan: seconds per scan (reading included)."""
     from uppnet_runtime import cli
@@ -168,6 +199,21 @@ def single_process(args) -> dict:
         lines.append(pose_line(caller_transform(outcome) if result.registered else None))
     return {"seconds": seconds, "poses": lines,
             "registered": sum(line.split()[0] != "nan" for line in lines)}
+
+
+def plain_processes(args, processes: int = 2) -> dict:
+    """``processes`` single-process batches at once, in separate processes without Ray: each
+    one's seconds per scan while the others run."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
+        runs = list(pool.map(single_process, [args] * processes))
+    per_scan = [statistics.mean(run["seconds"][1:]) for run in runs]
+    return {"processes": processes, "seconds_per_scan": per_scan,
+            "scans_per_second": sum(1.0 / seconds for seconds in per_scan),
+            "poses": [run["poses"] for run in runs]}
 
 
 def ray_run(args) -> dict:
@@ -280,9 +326,16 @@ def main(argv: list[str] | None = None) -> int:
         folders = {name: scratch / name for name in ("single", "ray1", "ray2")}
         for folder in folders.values():
             folder.mkdir()
-        single = single_process(infer_args(map_file, index, scans, folders["single"],
-                                           options.model))
+        steal = StealMeter()
+        with steal.span("single"):
+            single = single_process(infer_args(map_file, index, scans, folders["single"],
+                                               options.model))
         print(f"single process: {statistics.median(single['seconds']):.2f} s per scan (median)",
+              flush=True)
+        with steal.span("plain_2"):
+            plain = plain_processes(infer_args(map_file, index, scans, folders["single"],
+                                               options.model))
+        print(f"2 plain processes at once: {plain['scans_per_second']:.3f} scans/s together",
               flush=True)
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING)
@@ -290,9 +343,10 @@ def main(argv: list[str] | None = None) -> int:
             runs = {}
             for name, workers in (("ray_1x1", 1), ("ray_2x1", 2)):
                 folder = folders["ray1" if workers == 1 else "ray2"]
-                runs[name] = ray_run(infer_args(map_file, index, scans, folder, options.model,
-                                                "--ray", "--workers", str(workers),
-                                                "--worker-threads", "1"))
+                with steal.span(name):
+                    runs[name] = ray_run(infer_args(map_file, index, scans, folder,
+                                                    options.model, "--ray", "--workers",
+                                                    str(workers), "--worker-threads", "1"))
                 print(f"{name}: {runs[name]['steady_scans_per_second']:.3f} scans/s "
                       f"(wall {runs[name]['wall_seconds']:.1f} s, the workers got "
                       f"{runs[name]['cores_received']:.2f} cores)", flush=True)
@@ -322,12 +376,18 @@ def main(argv: list[str] | None = None) -> int:
     speedup = two["steady_scans_per_second"] / one["steady_scans_per_second"]
     efficiency = speedup / 2.0
     same = one["poses"] == single["poses"] == two["poses"]
+    plain_speedup = plain["scans_per_second"] * single_per_scan
     summary = {
         "single_seconds_per_scan": single_per_scan,
         "single_scans_per_second": 1.0 / single_per_scan,
         "ray_1x1_scans_per_second": one["steady_scans_per_second"],
         "ray_2x1_scans_per_second": two["steady_scans_per_second"],
         "speedup_2_workers": speedup, "target_speedup": 1.8,
+        # the machine's ceiling: two plain processes at once against one alone, and the share
+        # of it the 2 Ray workers reached
+        "plain_2_processes_scans_per_second": plain["scans_per_second"],
+        "plain_2_processes_speedup": plain_speedup,
+        "speedup_share_of_plain_ceiling": speedup / plain_speedup,
         "ray_overhead_within_run_s": within,
         "ray_overhead_within_run_pct": 100.0 * within / single_per_scan,
         "ray_overhead_across_runs_s": across,
@@ -340,7 +400,10 @@ def main(argv: list[str] | None = None) -> int:
         "speedup_per_core_received": speedup * one["cores_received"] / two["cores_received"],
         "worker_cpu_seconds_per_scan_1x1": statistics.mean(one["worker_cpu_seconds"][1:]),
         "worker_cpu_seconds_per_scan_2x1": statistics.mean(two["worker_cpu_seconds"][2:]),
-        "same_poses_as_single_process": same,
+        # the share of the CPU the hypervisor gave other guests during each run (noise)
+        "steal_share": steal.shares,
+        "same_poses_as_single_process": same and all(
+            poses == single["poses"] for poses in plain["poses"]),
         "registered": single["registered"], "queries": len(scans),
     }
     document = {
@@ -364,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
             "core_per_worker": int(np.ceil(SCANS_PER_DAY / 86400 * ray_per_scan
                                            / options.cores))},
         "single": {k: v for k, v in single.items() if k != "poses"},
+        "plain_2": {k: v for k, v in plain.items() if k != "poses"},
         "runs": {name: {k: v for k, v in run.items() if k != "poses"}
                  for name, run in runs.items()},
     }
