@@ -145,11 +145,16 @@ class PoseConfig:
         the largest value of such clouds at the scale they are processed at
         (``scripts/fit_degeneracy.py``, ``results/short_range/degeneracy.json``); 0.02 before,
         fitted on full vehicle scans, refused fixable short-range scans.
+    ransac_guided_candidates: RANSAC's guided search after independent draws that miss their
+        bound (``uppnet_runtime.ransac.RansacCriteria.guided_candidates``; 0: off, the shipped
+        value). It belongs to the model folder because it changes the evidence its calibration
+        was fitted on.
     """
 
     ransac_threshold: float = 0.6
     ransac_max_iterations: int = 20000
     ransac_confidence: float = 0.9999
+    ransac_guided_candidates: int = 0
     min_inliers: int = 10
     min_inlier_ratio: float = 0.05
     min_points: int = 50

@@ -38,7 +38,8 @@ class Candidate:
 def ransac_criteria(pose: PoseConfig, seed: int = 0) -> RansacCriteria:
     """RansacCriteria from the pose section."""
     return RansacCriteria(threshold=pose.ransac_threshold, max_iterations=pose.ransac_max_iterations,
-                          confidence=pose.ransac_confidence, seed=seed)
+                          confidence=pose.ransac_confidence, seed=seed,
+                          guided_candidates=pose.ransac_guided_candidates)
 
 
 def estimate_candidate(submap_index: int, matches: Matches, map_points: np.ndarray,

@@ -11,6 +11,11 @@ distinct inliers of the best hypothesis so far (w^3 for uniform draws, w = its i
 The winner is refined by least squares on its inliers, re-scored, and refined again while its
 inlier count grows.
 
+Where the draws end at ``max_iterations`` short of that bound (an inlier share of a few percent, as
+a small scan's matches have), a second search draws each minimal set guided by rigidity: the
+second and third correspondence among those whose distances to the ones drawn are kept by the
+transform, which every inlier's are (``RansacCriteria.guided_candidates``).
+
 The rigidity check never skips a set of three inliers of any transform, so it loses no
 hypothesis the bound counts on, while it spares most drawn sets the solve and the scoring.
 Sampling by score reaches the bound after fewer draws where high scores are more often inliers;
@@ -64,6 +69,26 @@ class RansacCriteria:
     local_optimisation: each new best hypothesis is refined on its inliers (as the winner is,
         ``refinement_rounds``) before it is compared and before the bound is computed, so the
         bound sees the consensus the hypothesis leads to (LO-RANSAC).
+    guided_candidates: when the independent draws end at ``max_iterations`` short of the
+        stopping bound (a low inlier share) with a usable set drawn, a second search of at most
+        ``guided_max_iterations`` draws, whose minimal sets are drawn guided by rigidity
+        (``_guided_triples``), and the better of the two is kept. Each guided set takes the
+        first correspondence as before, with this many options drawn the same way; the second
+        is the first option rigidly compatible with it (their distance in src and dst differing
+        by less than 2 x threshold), the third the next one compatible with both; 0 (the
+        default) = no second search. Off by default: on the handheld local pairs it finds the
+        right pose of 25 of 37 scans instead of 21, but the decision accepts no more of them,
+        and on 10-15 m crops of street scans it finds no more and doubles the time of a
+        negative, every submap of which runs it (docs/design.md, "Measurements behind runtime
+        defaults"). A model folder turns it on with ``PoseConfig.ransac_guided_candidates``.
+        Every inlier of a transform is compatible with every other, so when the first is an
+        inlier the second and third are inliers with a probability near the inliers' share of
+        its compatible ones instead of their share of all, which matters at the inlier shares
+        of small scans (2-4%, where three independent draws are all inliers once in 10^4-10^5
+        and 20000 draws often miss the best transform). The stopping bound then counts how
+        often the draws so far were all inliers of the best (``_SuccessBound``). Where the
+        independent draws meet their bound, nothing changes.
+    guided_max_iterations: most draws of the guided search.
     """
 
     threshold: float = 0.6
@@ -77,6 +102,8 @@ class RansacCriteria:
     sample_power: float = 2.0
     rigidity_check: bool = True
     local_optimisation: bool = True
+    guided_candidates: int = 0
+    guided_max_iterations: int = 4096
 
     def __post_init__(self) -> None:
         if not self.threshold > 0:
@@ -86,9 +113,10 @@ class RansacCriteria:
         if not 0 < self.confidence < 1:
             raise UppnetError(f"RansacCriteria: confidence must be in (0, 1), got {self.confidence}")
         if self.refinement_rounds < 0 or self.collinearity_tolerance < 0 or \
-                not self.sample_power >= 0:
-            raise UppnetError("RansacCriteria: refinement_rounds, collinearity_tolerance and "
-                              "sample_power must be >= 0")
+                not self.sample_power >= 0 or self.guided_candidates < 0 or \
+                self.guided_max_iterations < 1:
+            raise UppnetError("RansacCriteria: refinement_rounds, collinearity_tolerance, "
+                              "sample_power and guided_candidates must be >= 0, guided_max_iterations >= 1")
 
 
 @dataclass(frozen=True)
@@ -164,12 +192,57 @@ def _weighted_triples(rng: np.random.Generator, cumulative: np.ndarray, size: in
     """(n <= size, 3) int64 triples of distinct indices, each index drawn with probability
     proportional to its weight (cumulative: (K,) running sum of the weights); of ``size`` draws
     of three, those that repeat an index are dropped."""
-    draws = np.searchsorted(cumulative, rng.random((size, MINIMAL_SET_SIZE)) * cumulative[-1],
-                            side="right")
-    draws = np.minimum(draws, len(cumulative) - 1)
+    draws = _drawn_indices(rng, cumulative, len(cumulative), (size, MINIMAL_SET_SIZE))
     distinct = (draws[:, 0] != draws[:, 1]) & (draws[:, 0] != draws[:, 2]) & \
         (draws[:, 1] != draws[:, 2])
     return draws[distinct]
+
+
+def _drawn_indices(rng: np.random.Generator, cumulative: np.ndarray | None, count: int,
+                   shape: tuple[int, ...]) -> np.ndarray:
+    """int64 indices into range(count) of ``shape``: by weight (cumulative: (K,) running sum of
+    the weights) or uniformly (None)."""
+    if cumulative is None:
+        return rng.integers(0, count, shape)
+    draws = np.searchsorted(cumulative, rng.random(shape) * cumulative[-1], side="right")
+    return np.minimum(draws, count - 1)
+
+
+def _compatible(coordinates: tuple[np.ndarray, np.ndarray], anchor: np.ndarray,
+                options: np.ndarray, tolerance: float) -> np.ndarray:
+    """(B, M) bool: option j of row b (``options`` (B, M) indices) is rigidly compatible with
+    ``anchor[b]`` (B,): their distance in src and in dst differ by < tolerance, and it is not
+    the anchor itself. coordinates: src and dst as (3, K) arrays (one row per axis, so that
+    each difference is a contiguous (B, M) array)."""
+    lengths = []
+    for points in coordinates:
+        squared = np.zeros(options.shape)
+        for axis in points:
+            offset = axis[options] - axis[anchor][:, None]
+            squared += offset * offset
+        lengths.append(np.sqrt(squared))
+    return (np.abs(lengths[0] - lengths[1]) < tolerance) & (options != anchor[:, None])
+
+
+def _guided_triples(rng: np.random.Generator, src_c: np.ndarray, dst_c: np.ndarray,
+                    cumulative: np.ndarray | None, size: int,
+                    criteria: RansacCriteria) -> np.ndarray:
+    """(n <= size, 3) int64 minimal sets drawn guided by rigidity
+    (``RansacCriteria.guided_candidates``): ``size`` first indices (by weight or uniform, as
+    the independent draws), each with ``guided_candidates`` options drawn the same way; the
+    second is the first option compatible with the first, the third the next option
+    compatible with both. Rows short of a second or third are dropped."""
+    count, tolerance = len(src_c), RIGIDITY_TOLERANCE * criteria.threshold
+    coordinates = (np.ascontiguousarray(src_c.T), np.ascontiguousarray(dst_c.T))
+    first = _drawn_indices(rng, cumulative, count, (size,))
+    options = _drawn_indices(rng, cumulative, count, (size, criteria.guided_candidates))
+    rows = np.arange(size)
+    with_first = _compatible(coordinates, first, options, tolerance)
+    second = options[rows, np.argmax(with_first, axis=1)]
+    with_both = with_first & _compatible(coordinates, second, options, tolerance)
+    third = options[rows, np.argmax(with_both, axis=1)]
+    keep = with_first.any(axis=1) & with_both.any(axis=1)
+    return np.stack([first[keep], second[keep], third[keep]], axis=1)
 
 
 def _side_lengths(triangles: np.ndarray) -> np.ndarray:
@@ -310,7 +383,15 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
 
     src_mean, dst_mean = src.mean(axis=0), dst.mean(axis=0)
     src_c, dst_c = src - src_mean, dst - dst_mean
-    best, drawn = _search(src_c, dst_c, weights, criteria, profile)
+    independent = _search(src_c, dst_c, weights, criteria, profile, guided=False,
+                          limit=criteria.max_iterations)
+    best, drawn = independent.best, independent.drawn
+    if independent.usable and not independent.bound_met and criteria.guided_candidates:
+        guided = _search(src_c, dst_c, weights, criteria, profile, guided=True,
+                         limit=criteria.guided_max_iterations)
+        drawn += guided.drawn
+        if guided.best_count > independent.best_count:
+            best = guided.best
     if best is None:
         return RansacResult(np.eye(4), 0, 0.0, drawn, np.zeros(count, dtype=bool))
 
@@ -324,29 +405,48 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
     return RansacResult(transform, inlier_count, inlier_count / count, drawn, inliers)
 
 
+@dataclass(frozen=True)
+class _SearchOutcome:
+    """One hypothesis loop's end. best: (rotation, translation, inliers (K,) bool), None when no
+    hypothesis had an inlier; best_count: its inliers. drawn: draws made. bound_met: whether it
+    stopped by the bound (else at its limit). usable: whether any drawn set was usable."""
+
+    best: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    best_count: int
+    drawn: int
+    bound_met: bool
+    usable: bool
+
+
 def _search(src_c: np.ndarray, dst_c: np.ndarray, weights: np.ndarray | None,
-            criteria: RansacCriteria, profile: Stopwatch
-            ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray] | None, int]:
-    """The hypothesis loop on centred src_c, dst_c (K, 3): batches of minimal sets until
-    ``max_iterations`` draws or the stopping bound. Returns (the best (rotation, translation,
-    inliers (K,) bool), None when no usable set was drawn; the number of draws)."""
+            criteria: RansacCriteria, profile: Stopwatch, guided: bool,
+            limit: int) -> _SearchOutcome:
+    """The hypothesis loop on centred src_c, dst_c (K, 3): batches of minimal sets, drawn
+    independently or ``guided`` by rigidity (``_guided_triples``), until ``limit`` draws or the
+    stopping bound."""
     count = len(src_c)
     cumulative = None if weights is None else np.cumsum(weights)
     scorer = _ResidualScorer(src_c, dst_c, criteria.threshold, criteria.score_chunk)
     rng = np.random.default_rng(criteria.seed)
 
     best_count, best = 0, None          # best: (rotation, translation, inliers (K,) bool)
-    success = 0.0                       # probability that a draw is three inliers of the best
-    drawn = 0
-    while drawn < criteria.max_iterations:
-        size = min(criteria.batch_size, criteria.max_iterations - drawn)
+    success = _SuccessBound(weights, guided)
+    drawn, usable_seen = 0, False
+    while drawn < limit:
+        size = min(criteria.batch_size, limit - drawn)
         with profile.stage("ransac.hypotheses"):
-            triples = _distinct_triples(rng, count, size) if cumulative is None else \
-                _weighted_triples(rng, cumulative, size)
+            if guided:
+                triples = _guided_triples(rng, src_c, dst_c, cumulative, size, criteria)
+            elif cumulative is None:
+                triples = _distinct_triples(rng, count, size)
+            else:
+                triples = _weighted_triples(rng, cumulative, size)
             drawn += size
+            success.drew(triples, size)
             src_sets, dst_sets = src_c[triples], dst_c[triples]              # (B, 3, 3)
             usable = _usable(src_sets, dst_sets, criteria)
         if np.any(usable):
+            usable_seen = True
             with profile.stage("ransac.hypotheses"):
                 rotations, translations = _solved_sets(src_sets[usable], dst_sets[usable])
             with profile.stage("ransac.scoring"):
@@ -359,10 +459,44 @@ def _search(src_c: np.ndarray, dst_c: np.ndarray, weights: np.ndarray | None,
                     candidate_count = int(np.count_nonzero(candidate[2]))
                 if candidate_count > best_count:
                     best_count, best = candidate_count, candidate
-                    success = _all_inlier_probability(best[2], weights)
-        if drawn >= _required_iterations(success, criteria.confidence):
-            break
-    return best, drawn
+                    success.new_best(best[2])
+        if drawn >= _required_iterations(success.value, criteria.confidence):
+            return _SearchOutcome(best, best_count, drawn, True, usable_seen)
+    return _SearchOutcome(best, best_count, drawn, False, usable_seen)
+
+
+class _SuccessBound:
+    """``value``: the probability that one draw is three inliers of the best hypothesis so far.
+    For independent draws it follows from the sampling weights (``_all_inlier_probability``);
+    for guided draws (``RansacCriteria.guided_candidates``), whose probability has no closed
+    form, it is counted: the share of every draw so far (those that found no compatible second
+    or third included) whose three are all inliers of the best."""
+
+    def __init__(self, weights: np.ndarray | None, guided: bool):
+        self.weights, self.guided = weights, guided
+        self.sets: list[np.ndarray] = []
+        self.inliers: np.ndarray | None = None
+        self.hits = self.drawn = 0
+        self.value = 0.0
+
+    def drew(self, triples: np.ndarray, size: int) -> None:
+        """``size`` draws made, of which ``triples`` (n, 3) are the minimal sets."""
+        self.drawn += size
+        if self.guided:
+            self.sets.append(triples)
+            if self.inliers is not None:
+                self.hits += int(np.count_nonzero(self.inliers[triples].all(axis=1)))
+                self.value = self.hits / self.drawn
+
+    def new_best(self, inliers: np.ndarray) -> None:
+        """The best hypothesis changed; ``inliers``: its (K,) bool inliers."""
+        if not self.guided:
+            self.value = _all_inlier_probability(inliers, self.weights)
+            return
+        self.inliers = inliers
+        every = np.concatenate(self.sets)
+        self.hits = int(np.count_nonzero(inliers[every].all(axis=1)))
+        self.value = self.hits / self.drawn
 
 
 def _usable(src_sets: np.ndarray, dst_sets: np.ndarray, criteria: RansacCriteria) -> np.ndarray:

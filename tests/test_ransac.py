@@ -5,9 +5,12 @@ import pytest
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.ransac import (RansacCriteria, RansacResult, _all_inlier_probability,
-                                   _rigid_consistent, _weighted_triples, kabsch, ransac_rigid)
+                                   _guided_triples, _rigid_consistent, _weighted_triples, kabsch,
+                                   ransac_rigid)
 
-UNIFORM_PLAIN = dict(sample_power=0.0, rigidity_check=False, local_optimisation=False)
+UNIFORM_PLAIN = dict(sample_power=0.0, rigidity_check=False, local_optimisation=False,
+                     guided_candidates=0)
+INDEPENDENT = dict(guided_candidates=0)       # the three of a minimal set drawn independently
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -57,7 +60,7 @@ def test_noisy_recovery_with_95_percent_outliers():
     src, dst, expected, is_inlier = correspondences(5000, 0.95, noise=0.025, seed=2)
     # the 0.9999 bound for w = 0.05 is ~73,700 hypotheses; 60,000 still find an all-inlier set
     # with probability 1 - exp(-60000 * 0.05^3) > 0.999
-    result = ransac_rigid(src, dst, RansacCriteria(max_iterations=60000, seed=4))
+    result = ransac_rigid(src, dst, RansacCriteria(max_iterations=60000, seed=4, **INDEPENDENT))
     assert rotation_error_deg(result.transformation[:3, :3], expected[:3, :3]) < 1.0
     assert np.linalg.norm(result.transformation[:3, 3] - expected[:3, 3]) < 0.1
     assert result.inliers[is_inlier].mean() >= 0.99
@@ -76,7 +79,7 @@ def informative_scores(is_inlier: np.ndarray, seed: int) -> np.ndarray:
 def test_sampling_by_score_recovers_95_percent_outliers_with_far_fewer_hypotheses():
     src, dst, expected, is_inlier = correspondences(5000, 0.95, noise=0.025, seed=2)
     scores = informative_scores(is_inlier, seed=11)
-    result = ransac_rigid(src, dst, RansacCriteria(seed=4), scores=scores)
+    result = ransac_rigid(src, dst, RansacCriteria(seed=4, **INDEPENDENT), scores=scores)
     assert rotation_error_deg(result.transformation[:3, :3], expected[:3, :3]) < 1.0
     assert np.linalg.norm(result.transformation[:3, 3] - expected[:3, 3]) < 0.1
     assert result.inliers[is_inlier].mean() >= 0.99
@@ -85,6 +88,41 @@ def test_sampling_by_score_recovers_95_percent_outliers_with_far_fewer_hypothese
     assert result.iterations <= 5000
     uniform = ransac_rigid(src, dst, RansacCriteria(seed=4, **UNIFORM_PLAIN), scores=scores)
     assert uniform.iterations == 20000 and result.iterations < uniform.iterations / 4
+
+
+def test_guided_draws_recover_98_percent_outliers_that_independent_draws_miss():
+    """At a 2% inlier share (a small scan's) three independent draws are all inliers once in
+    125,000, so 20,000 draws mostly miss; the guided search after them finds it every time
+    within its own limit."""
+    found = {0: 0, 64: 0}
+    for seed in range(5):
+        src, dst, expected, is_inlier = correspondences(2000, 0.98, noise=0.025, seed=20 + seed)
+        for guided in found:
+            result = ransac_rigid(src, dst, RansacCriteria(seed=seed, guided_candidates=guided))
+            right = rotation_error_deg(result.transformation[:3, :3], expected[:3, :3]) < 1.0 \
+                and np.linalg.norm(result.transformation[:3, 3] - expected[:3, 3]) < 0.1
+            found[guided] += right
+            if guided:
+                assert right and result.inliers[is_inlier].mean() >= 0.95
+                assert 20000 < result.iterations <= 20000 + RansacCriteria().guided_max_iterations
+    assert found[64] == 5 and found[0] <= 2
+
+
+def test_no_guided_search_where_the_independent_draws_meet_their_bound():
+    src, dst, _, _ = correspondences(1000, 0.9, noise=0.0, seed=1)
+    guided = ransac_rigid(src, dst, RansacCriteria(seed=3, guided_candidates=64))
+    independent = ransac_rigid(src, dst, RansacCriteria(seed=3, **INDEPENDENT))
+    assert guided.iterations == independent.iterations < 20000
+    np.testing.assert_array_equal(guided.transformation, independent.transformation)
+
+
+def test_guided_triples_are_distinct_and_pairwise_rigid():
+    src, dst, _, _ = correspondences(2000, 0.9, noise=0.0, seed=5)
+    criteria = RansacCriteria(guided_candidates=64)
+    triples = _guided_triples(np.random.default_rng(0), src, dst, None, 4096, criteria)
+    assert 0 < len(triples) <= 4096
+    np.testing.assert_array_less(0, np.diff(np.sort(triples, axis=1), axis=1))   # distinct
+    assert np.all(_rigid_consistent(src[triples], dst[triples], 2 * criteria.threshold))
 
 
 def test_weighted_sampling_bound_is_the_probability_of_three_distinct_inliers():
@@ -171,3 +209,12 @@ def test_bad_input_raises_uppnet_error():
         kabsch(np.zeros((3, 3)), np.zeros((3, 3)), weights=np.zeros(3))
     with pytest.raises(UppnetError):
         RansacCriteria(confidence=1.0)
+
+
+def test_the_model_folder_turns_the_guided_search_on():
+    from uppnet_runtime.config import PoseConfig
+    from uppnet_runtime.pose import ransac_criteria
+
+    assert ransac_criteria(PoseConfig()).guided_candidates == 0        # the shipped models
+    criteria = ransac_criteria(PoseConfig(ransac_guided_candidates=64), seed=7)
+    assert criteria.guided_candidates == 64 and criteria.seed == 7
