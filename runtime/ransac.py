@@ -75,19 +75,19 @@ class RansacCriteria:
         (``_guided_triples``), and the better of the two is kept. Each guided set takes the
         first correspondence as before, with this many options drawn the same way; the second
         is the first option rigidly compatible with it (their distance in src and dst differing
-        by less than 2 x threshold), the third the next one compatible with both; 0 (the
-        default) = no second search. Off by default: on the handheld local pairs it finds the
-        right pose of 25 of 37 scans instead of 21, but the decision accepts no more of them,
-        and on 10-15 m crops of street scans it finds no more and doubles the time of a
-        negative, every submap of which runs it (docs/design.md, "Measurements behind runtime
-        defaults"). A model folder turns it on with ``PoseConfig.ransac_guided_candidates``.
-        Every inlier of a transform is compatible with every other, so when the first is an
-        inlier the second and third are inliers with a probability near the inliers' share of
-        its compatible ones instead of their share of all, which matters at the inlier shares
-        of small scans (2-4%, where three independent draws are all inliers once in 10^4-10^5
-        and 20000 draws often miss the best transform). The stopping bound then counts how
-        often the draws so far were all inliers of the best (``_SuccessBound``). Where the
-        independent draws meet their bound, nothing changes.
+        by less than 2 x threshold), the third the next one compatible with both. Every inlier
+        of a transform is compatible with every other, so when the first is an inlier the
+        second and third are inliers with a probability near the inliers' share of its
+        compatible ones instead of their share of all, which matters at the inlier shares of
+        small scans (2-4%, where three independent draws are all inliers once in 10^4-10^5 and
+        20000 draws often miss the best transform). The stopping bound then counts how often
+        the draws so far were all inliers of the best (``_SuccessBound``). Where the
+        independent draws meet their bound, nothing changes. 0 (the default): no second
+        search. It is off because on the handheld local pairs it finds the right pose of 25 of
+        37 scans instead of 21 but the decision accepts no more of them, and on 10-15 m crops
+        of street scans it finds no more and slows a negative, every submap of which runs it
+        (docs/design.md, "Measurements behind runtime defaults"). A model folder turns it on
+        with ``PoseConfig.ransac_guided_candidates``.
     guided_max_iterations: most draws of the guided search.
     """
 
@@ -116,7 +116,8 @@ class RansacCriteria:
                 not self.sample_power >= 0 or self.guided_candidates < 0 or \
                 self.guided_max_iterations < 1:
             raise UppnetError("RansacCriteria: refinement_rounds, collinearity_tolerance, "
-                              "sample_power and guided_candidates must be >= 0, guided_max_iterations >= 1")
+                              "sample_power and guided_candidates must be >= 0, "
+                              "guided_max_iterations >= 1")
 
 
 @dataclass(frozen=True)
