@@ -310,6 +310,52 @@ def projection(per_scan: float, efficiency: float, cores: int, ceiling: float) -
     return rows
 
 
+def summarise(single: dict, plain: dict, runs: dict, steal_shares: dict, queries: int) -> dict:
+    """The summary of the runs: rates, speedups, Ray's overhead, the CPU received."""
+    steady_single = single["seconds"][1:]          # the first scan warms the index's pages
+    single_per_scan = statistics.mean(steady_single)
+    one, two = runs["ray_1x1"], runs["ray_2x1"]
+    ray_per_scan = 1.0 / one["steady_scans_per_second"]
+    worker_own = statistics.mean(one["worker_seconds"][1:])
+    sha = statistics.mean(one["sha256_seconds"][1:])
+    # what Ray mode adds per scan within the 1-worker run: the driver's time per answer minus
+    # the worker's registration (its call time less the sha256, which Ray mode adds)
+    within = ray_per_scan - (worker_own - sha)
+    across = ray_per_scan - single_per_scan
+    speedup = two["steady_scans_per_second"] / one["steady_scans_per_second"]
+    same = one["poses"] == single["poses"] == two["poses"]
+    plain_speedup = plain["scans_per_second"] * single_per_scan
+    return {
+        "single_seconds_per_scan": single_per_scan,
+        "single_scans_per_second": 1.0 / single_per_scan,
+        "ray_1x1_scans_per_second": one["steady_scans_per_second"],
+        "ray_2x1_scans_per_second": two["steady_scans_per_second"],
+        "speedup_2_workers": speedup, "target_speedup": 1.8,
+        # the machine's ceiling: two plain processes at once against one alone, and the share
+        # of it the 2 Ray workers reached
+        "plain_2_processes_scans_per_second": plain["scans_per_second"],
+        "plain_2_processes_speedup": plain_speedup,
+        "speedup_share_of_plain_ceiling": speedup / plain_speedup,
+        "ray_overhead_within_run_s": within,
+        "ray_overhead_within_run_pct": 100.0 * within / single_per_scan,
+        "ray_overhead_across_runs_s": across,
+        "ray_overhead_across_runs_pct": 100.0 * across / single_per_scan,
+        "sha256_seconds_per_scan": sha, "target_overhead_pct": 5.0,
+        "ray_1x1_cores_received": one["cores_received"],
+        "ray_2x1_cores_received": two["cores_received"],
+        # the speedup the CPU the workers got explains: 1.0 when the 2 workers did as much per
+        # core they received as the 1 worker did
+        "speedup_per_core_received": speedup * one["cores_received"] / two["cores_received"],
+        "worker_cpu_seconds_per_scan_1x1": statistics.mean(one["worker_cpu_seconds"][1:]),
+        "worker_cpu_seconds_per_scan_2x1": statistics.mean(two["worker_cpu_seconds"][2:]),
+        # the share of the CPU the hypervisor gave other guests during each run (noise)
+        "steal_share": steal_shares,
+        "same_poses_as_single_process": same and all(
+            poses == single["poses"] for poses in plain["poses"]),
+        "registered": single["registered"], "queries": queries,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     import ray
 
@@ -363,49 +409,9 @@ def main(argv: list[str] | None = None) -> int:
             ray.shutdown()
     load_after = os.getloadavg()
 
-    steady_single = single["seconds"][1:]          # the first scan warms the index's pages
-    single_per_scan = statistics.mean(steady_single)
-    one, two = runs["ray_1x1"], runs["ray_2x1"]
-    ray_per_scan = 1.0 / one["steady_scans_per_second"]
-    worker_own = statistics.mean(one["worker_seconds"][1:])
-    sha = statistics.mean(one["sha256_seconds"][1:])
-    # what Ray mode adds per scan within the 1-worker run: the driver's time per answer minus
-    # the worker's registration (its call time less the sha256, which Ray mode adds)
-    within = ray_per_scan - (worker_own - sha)
-    across = ray_per_scan - single_per_scan
-    speedup = two["steady_scans_per_second"] / one["steady_scans_per_second"]
-    efficiency = speedup / 2.0
-    same = one["poses"] == single["poses"] == two["poses"]
-    plain_speedup = plain["scans_per_second"] * single_per_scan
-    summary = {
-        "single_seconds_per_scan": single_per_scan,
-        "single_scans_per_second": 1.0 / single_per_scan,
-        "ray_1x1_scans_per_second": one["steady_scans_per_second"],
-        "ray_2x1_scans_per_second": two["steady_scans_per_second"],
-        "speedup_2_workers": speedup, "target_speedup": 1.8,
-        # the machine's ceiling: two plain processes at once against one alone, and the share
-        # of it the 2 Ray workers reached
-        "plain_2_processes_scans_per_second": plain["scans_per_second"],
-        "plain_2_processes_speedup": plain_speedup,
-        "speedup_share_of_plain_ceiling": speedup / plain_speedup,
-        "ray_overhead_within_run_s": within,
-        "ray_overhead_within_run_pct": 100.0 * within / single_per_scan,
-        "ray_overhead_across_runs_s": across,
-        "ray_overhead_across_runs_pct": 100.0 * across / single_per_scan,
-        "sha256_seconds_per_scan": sha, "target_overhead_pct": 5.0,
-        "ray_1x1_cores_received": one["cores_received"],
-        "ray_2x1_cores_received": two["cores_received"],
-        # the speedup the CPU the workers got explains: 1.0 when the 2 workers did as much per
-        # core they received as the 1 worker did
-        "speedup_per_core_received": speedup * one["cores_received"] / two["cores_received"],
-        "worker_cpu_seconds_per_scan_1x1": statistics.mean(one["worker_cpu_seconds"][1:]),
-        "worker_cpu_seconds_per_scan_2x1": statistics.mean(two["worker_cpu_seconds"][2:]),
-        # the share of the CPU the hypervisor gave other guests during each run (noise)
-        "steal_share": steal.shares,
-        "same_poses_as_single_process": same and all(
-            poses == single["poses"] for poses in plain["poses"]),
-        "registered": single["registered"], "queries": len(scans),
-    }
+    summary = summarise(single, plain, runs, steal.shares, len(scans))
+    ray_per_scan = 1.0 / summary["ray_1x1_scans_per_second"]
+    efficiency = summary["speedup_2_workers"] / 2.0
     document = {
         "benchmark": "bench_scale_out", "machine": machine_info(), "git_commit": git_commit(),
         "ray": ray.__version__, "load_average_before": list(load_before),
