@@ -87,13 +87,15 @@ def main() -> None:
     parser.add_argument("--radius", type=float, default=30.0)
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--guided", type=int, default=64)
+    parser.add_argument("--arms", default="off,guided",
+                        help="which arms to run: off (guided_candidates 0), guided (--guided)")
     parser.add_argument("--model", type=Path, default=REPO / "models" / "uppnet-default")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     switch = GuidedSwitch()
     registrar = Registrar(args.model, threads=args.threads)
-    arms = {"off": 0, "guided": args.guided}
+    arms = {arm: {"off": 0, "guided": args.guided}[arm] for arm in args.arms.split(",")}
     rows, cache_key, cache = [], None, None
     for index in args.index:
         for pair in cropped_pairs(pairs_from_index(index, args.limit), args.radius):
