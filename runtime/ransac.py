@@ -225,16 +225,16 @@ def _compatible(coordinates: tuple[np.ndarray, np.ndarray], anchor: np.ndarray,
     return (np.abs(lengths[0] - lengths[1]) < tolerance) & (options != anchor[:, None])
 
 
-def _guided_triples(rng: np.random.Generator, src_c: np.ndarray, dst_c: np.ndarray,
+def _guided_triples(rng: np.random.Generator, coordinates: tuple[np.ndarray, np.ndarray],
                     cumulative: np.ndarray | None, size: int,
                     criteria: RansacCriteria) -> np.ndarray:
     """(n <= size, 3) int64 minimal sets drawn guided by rigidity
     (``RansacCriteria.guided_candidates``): ``size`` first indices (by weight or uniform, as
     the independent draws), each with ``guided_candidates`` options drawn the same way; the
     second is the first option compatible with the first, the third the next option
-    compatible with both. Rows short of a second or third are dropped."""
-    count, tolerance = len(src_c), RIGIDITY_TOLERANCE * criteria.threshold
-    coordinates = (np.ascontiguousarray(src_c.T), np.ascontiguousarray(dst_c.T))
+    compatible with both. Rows short of a second or third are dropped. coordinates: the
+    centred src and dst as (3, K) arrays (``_compatible``)."""
+    count, tolerance = coordinates[0].shape[1], RIGIDITY_TOLERANCE * criteria.threshold
     first = _drawn_indices(rng, cumulative, count, (size,))
     options = _drawn_indices(rng, cumulative, count, (size, criteria.guided_candidates))
     rows = np.arange(size)
@@ -384,11 +384,12 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, criteria: RansacCriteria = Ra
 
     src_mean, dst_mean = src.mean(axis=0), dst.mean(axis=0)
     src_c, dst_c = src - src_mean, dst - dst_mean
-    independent = _search(src_c, dst_c, weights, criteria, profile, guided=False,
+    scorer = _ResidualScorer(src_c, dst_c, criteria.threshold, criteria.score_chunk)
+    independent = _search(src_c, dst_c, weights, scorer, criteria, profile, guided=False,
                           limit=criteria.max_iterations)
     best, drawn = independent.best, independent.drawn
     if independent.usable and not independent.bound_met and criteria.guided_candidates:
-        guided = _search(src_c, dst_c, weights, criteria, profile, guided=True,
+        guided = _search(src_c, dst_c, weights, scorer, criteria, profile, guided=True,
                          limit=criteria.guided_max_iterations)
         drawn += guided.drawn
         if guided.best_count > independent.best_count:
@@ -420,14 +421,15 @@ class _SearchOutcome:
 
 
 def _search(src_c: np.ndarray, dst_c: np.ndarray, weights: np.ndarray | None,
-            criteria: RansacCriteria, profile: Stopwatch, guided: bool,
-            limit: int) -> _SearchOutcome:
-    """The hypothesis loop on centred src_c, dst_c (K, 3): batches of minimal sets, drawn
-    independently or ``guided`` by rigidity (``_guided_triples``), until ``limit`` draws or the
-    stopping bound."""
+            scorer: _ResidualScorer, criteria: RansacCriteria, profile: Stopwatch,
+            guided: bool, limit: int) -> _SearchOutcome:
+    """The hypothesis loop on centred src_c, dst_c (K, 3) (``scorer``: their inlier counter):
+    batches of minimal sets, drawn independently or ``guided`` by rigidity
+    (``_guided_triples``), until ``limit`` draws or the stopping bound."""
     count = len(src_c)
     cumulative = None if weights is None else np.cumsum(weights)
-    scorer = _ResidualScorer(src_c, dst_c, criteria.threshold, criteria.score_chunk)
+    coordinates = (np.ascontiguousarray(src_c.T), np.ascontiguousarray(dst_c.T)) if guided \
+        else None
     rng = np.random.default_rng(criteria.seed)
 
     best_count, best = 0, None          # best: (rotation, translation, inliers (K,) bool)
@@ -437,7 +439,7 @@ def _search(src_c: np.ndarray, dst_c: np.ndarray, weights: np.ndarray | None,
         size = min(criteria.batch_size, limit - drawn)
         with profile.stage("ransac.hypotheses"):
             if guided:
-                triples = _guided_triples(rng, src_c, dst_c, cumulative, size, criteria)
+                triples = _guided_triples(rng, coordinates, cumulative, size, criteria)
             elif cumulative is None:
                 triples = _distinct_triples(rng, count, size)
             else:

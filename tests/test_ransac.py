@@ -119,7 +119,8 @@ def test_no_guided_search_where_the_independent_draws_meet_their_bound():
 def test_guided_triples_are_distinct_and_pairwise_rigid():
     src, dst, _, _ = correspondences(2000, 0.9, noise=0.0, seed=5)
     criteria = RansacCriteria(guided_candidates=64)
-    triples = _guided_triples(np.random.default_rng(0), src, dst, None, 4096, criteria)
+    triples = _guided_triples(np.random.default_rng(0), (src.T.copy(), dst.T.copy()), None, 4096,
+                              criteria)
     assert 0 < len(triples) <= 4096
     np.testing.assert_array_less(0, np.diff(np.sort(triples, axis=1), axis=1))   # distinct
     assert np.all(_rigid_consistent(src[triples], dst[triples], 2 * criteria.threshold))
