@@ -2,6 +2,7 @@
 
     uppnet-data synth --root DIR --sequences 00 01 --frames 1000 --sensor hdl64 --seed 0 [--style suburban]
     uppnet-data kitti-upp --root DIR --range 300 --hop 10 --split train --out OUT [--map-root DIR2]
+    uppnet-data kitti-pairwise --root DIR --out OUT [--split test] [--min-distance 10] [--refine-gt]
     uppnet-data negatives --index OUT/val/pairs.jsonl --count 120 --out OUT/val-negatives
     uppnet-data merge --out ALL/train.jsonl OUT1/train/pairs.jsonl OUT2/train/pairs.jsonl
     uppnet-data check OUT/test/pairs.jsonl
@@ -29,6 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_synth_parser(sub)
     _add_kitti_upp_parser(sub)
+    _add_kitti_pairwise_parser(sub)
     _add_pair_parsers(sub)
     _add_stats_parser(sub)
     _add_grid_parser(sub)
@@ -88,6 +90,27 @@ def _add_kitti_upp_parser(sub) -> None:
                      help="take the maps from this root (the same sequences simulated with another sensor)")
     upp.add_argument("--negatives", type=int, default=0, metavar="N",
                      help="also write N negative pairs per split into OUT/<split>-negatives/pairs.jsonl")
+
+
+def _add_kitti_pairwise_parser(sub) -> None:
+    """``uppnet-data kitti-pairwise``: the balanced scan-vs-scan pairs of the KITTI odometry protocol."""
+    from uppnet.data.kitti_pairwise import PairwiseCriteria
+    from uppnet.data.kitti_upp import SPLITS
+
+    defaults = PairwiseCriteria()
+    pairwise = sub.add_parser("kitti-pairwise", help="scan-vs-scan pairs at least 10 m apart (the KITTI "
+                                                     "odometry pairwise protocol of FCGF and its successors)")
+    pairwise.add_argument("--root", type=Path, required=True, help="KITTI-layout root (real or simulated)")
+    pairwise.add_argument("--out", type=Path, required=True, help="writes OUT/<split>/pairs.jsonl")
+    pairwise.add_argument("--split", choices=list(SPLITS), default="test",
+                          help="the KITTI split's sequences (default test: 08 09 10)")
+    pairwise.add_argument("--sequences", nargs="+", default=None, help="override the split's sequences")
+    pairwise.add_argument("--min-distance", type=float, default=defaults.min_distance,
+                          help="metres between the two scans' sensor positions (default %(default)s)")
+    pairwise.add_argument("--map-voxel", type=float, default=defaults.map_voxel,
+                          help="voxel (m) of the pair statistics and of --refine-gt (default %(default)s)")
+    pairwise.add_argument("--refine-gt", action="store_true",
+                          help="refine each ground truth by ICP (real KITTI poses; simulated ones are exact)")
 
 
 def _add_pair_parsers(sub) -> None:
@@ -178,6 +201,14 @@ def _run(args: argparse.Namespace) -> int:
 
                 negatives = build_negatives(index, args.out / f"{split}-negatives", NegativeConfig(count=args.negatives))
                 print(f"{split} negatives: {negatives}")
+        return 0
+    if args.command == "kitti-pairwise":
+        from uppnet.data.kitti_pairwise import PairwiseCriteria, build_pairwise_split
+
+        criteria = PairwiseCriteria(min_distance=args.min_distance, map_voxel=args.map_voxel,
+                                    refine_ground_truth=args.refine_gt)
+        index = build_pairwise_split(args.root, args.out, args.split, criteria, sequences=args.sequences)
+        print(f"{index} ({sum(1 for _ in open(index))} pairs)")
         return 0
     if args.command == "negatives":
         from uppnet.data.negatives import NegativeConfig, build_negatives

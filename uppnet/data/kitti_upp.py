@@ -134,7 +134,10 @@ def pair_queries(positions: np.ndarray, queries: list[int], windows: list[MapWin
 
 def pair_statistics(map_points: np.ndarray, map_tree: cKDTree, query_points: np.ndarray,
                     transform: np.ndarray, criteria: UppCriteria) -> dict:
-    """rho_s, rho_p and overlap of one pair (see the module docstring). Inputs (N,3) / (M,3)."""
+    """rho_s, rho_p and overlap of one pair (see the module docstring). Inputs (N,3) / (M,3).
+
+    criteria: its ``map_voxel`` and ``overlap_radius`` (a ``kitti_pairwise.PairwiseCriteria`` has
+    both too)."""
     query = voxel_subsample(query_points, criteria.map_voxel)
     distance, _ = map_tree.query(transform_points(transform, query), distance_upper_bound=criteria.overlap_radius)
     return {"rho_s": float(spatial_imbalance(map_points, query)), "rho_p": float(point_imbalance(map_points, query)),
