@@ -39,6 +39,7 @@ from torch import nn
 from uppnet.kpconv import gather_rows, pad_shadow_row
 from uppnet.patches import neighbor_features, patch_features
 from uppnet_export.onnx_export import BlockExample
+from uppnet_runtime.config import GeometryConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.onnx_blocks import block_names, decoder_name, encoder_name
 from uppnet_runtime.prepared_cloud import prepare_cloud
@@ -231,6 +232,22 @@ def _scene_with_distinct_sizes(model, map_points, query_points, num_pairs: int) 
     raise UppnetError("export examples: could not make the query, submap and member counts differ")
 
 
+def voxel_scale(voxel: float) -> float:
+    """How much smaller than in metres a street pair must be for a model at ``voxel`` to see it as
+    the shipped model (default 1 m voxel) does: voxel / 1 m."""
+    return voxel / GeometryConfig().voxel
+
+
+def scaled_synthetic_pair(voxel: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``uppnet.data.synthetic_pair(seed)``'s map (N, 3) and query (Q, 3) float32, multiplied by
+    ``voxel_scale(voxel)``: the examples and checks of a model at another voxel (an indoor one)."""
+    from uppnet.data import synthetic_pair
+
+    map_points, query_points, _ = synthetic_pair(seed=seed)
+    scale = np.float32(voxel_scale(voxel))
+    return map_points * scale, query_points * scale
+
+
 def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
                    query_points: np.ndarray | None = None,
                    settings: ExampleSettings = ExampleSettings()) -> list[BlockExample]:
@@ -238,21 +255,24 @@ def block_examples(model: nn.Module, map_points: np.ndarray | None = None,
 
     Args:
         model: the UPPNet (eval mode is set here).
-        map_points, query_points: (N, 3) / (Q, 3) float32 pair in metres (query in its sensor
-            frame, origin at the sensor); None = ``uppnet.data.synthetic_pair(settings.pair_seed)``.
-        settings: the crops and batch sizes.
+        map_points, query_points: (N, 3) / (Q, 3) float32 pair in the model's units (query in
+            its sensor frame, origin at the sensor); None = ``uppnet.data.synthetic_pair
+            (settings.pair_seed)``, a street pair in metres, scaled by the model's voxel over the
+            default 1 m so that it spans as many voxels as it does for the shipped model (an
+            indoor model at 0.05 m sees it 20 times smaller).
+        settings: the crops and batch sizes; the crop radii are for the default voxel and scale
+            with the model's the same way.
     """
     model.eval()
     config = model.config
+    scale = voxel_scale(config.geometry.voxel)
     if map_points is None or query_points is None:
-        from uppnet.data import synthetic_pair
-
-        map_points, query_points, _ = synthetic_pair(seed=settings.pair_seed)
+        map_points, query_points = scaled_synthetic_pair(config.geometry.voxel, settings.pair_seed)
     export = _scene_with_distinct_sizes(
-        model, map_points, crop_ground_radius(query_points, settings.export_radius),
+        model, map_points, crop_ground_radius(query_points, settings.export_radius * scale),
         settings.export_pairs)
     check = _scene_with_distinct_sizes(
-        model, map_points, crop_ground_radius(query_points, settings.check_radius),
+        model, map_points, crop_ground_radius(query_points, settings.check_radius * scale),
         settings.check_pairs)
     levels = config.geometry.num_levels
     examples = []

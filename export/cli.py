@@ -72,15 +72,16 @@ def _run(args: argparse.Namespace) -> int:
     return code
 
 
-def _precision_pairs(args: argparse.Namespace):
+def _precision_pairs(args: argparse.Namespace, voxel: float):
     """(calibration pairs, check pairs) of --precision: the simulated pairs of seeds seed + 1
-    (calibration) and seed + 2 (check), and every --calibration-pair."""
-    from uppnet.data import synthetic_pair
+    (calibration) and seed + 2 (check), scaled to the model's ``voxel``, and every
+    --calibration-pair."""
+    from uppnet_export.blocks import scaled_synthetic_pair
     from uppnet_export.precision import CloudPair
     from uppnet_runtime.io import read_point_cloud
 
     def simulated(seed: int) -> CloudPair:
-        map_points, scan_points, _ = synthetic_pair(seed=seed)
+        map_points, scan_points = scaled_synthetic_pair(voxel, seed)
         return CloudPair(f"synthetic_pair(seed={seed})", map_points, scan_points)
 
     given = [CloudPair(f"{map_path.name} + {scan_path.name}", read_point_cloud(map_path),
@@ -91,8 +92,11 @@ def _precision_pairs(args: argparse.Namespace):
 def _add_precision(model_dir: Path, args: argparse.Namespace) -> int:
     from uppnet_export.precision import PrecisionCriteria, add_precision, check_can_add
 
+    from uppnet_runtime.manifest import load_model_dir
+
     check_can_add(model_dir, args.precision, args.force)
-    calibration, check = _precision_pairs(args)
+    voxel = load_model_dir(model_dir, verify_hashes=False).config.geometry.voxel
+    calibration, check = _precision_pairs(args, voxel)
     record = add_precision(model_dir, args.precision, calibration, check,
                            PrecisionCriteria(threads=args.threads), force=args.force,
                            progress=print)

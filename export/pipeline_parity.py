@@ -34,13 +34,13 @@ class PipelineParityCase:
     use_structured: bool = True
 
 
-def default_cases(seed: int = 0) -> tuple[PipelineParityCase, ...]:
-    """The simulated pair of ``uppnet.data.synthetic_pair(seed)``, query cropped to 30 m."""
-    from uppnet.data import synthetic_pair
-    from uppnet_export.blocks import ExampleSettings, crop_ground_radius
+def default_cases(seed: int = 0, voxel: float = 1.0) -> tuple[PipelineParityCase, ...]:
+    """The simulated pair of ``uppnet.data.synthetic_pair(seed)``, query cropped to 30 m, both
+    scaled to a model at ``voxel`` (``blocks.scaled_synthetic_pair``)."""
+    from uppnet_export.blocks import ExampleSettings, crop_ground_radius, scaled_synthetic_pair, voxel_scale
 
-    map_points, query_points, _ = synthetic_pair(seed=seed)
-    query = crop_ground_radius(query_points, ExampleSettings().check_radius)
+    map_points, query_points = scaled_synthetic_pair(voxel, seed)
+    query = crop_ground_radius(query_points, ExampleSettings().check_radius * voxel_scale(voxel))
     return (PipelineParityCase(name=f"synthetic_pair(seed={seed})", map_points=map_points,
                                query_points=query),)
 
@@ -73,7 +73,7 @@ def pipeline_parity(model: torch.nn.Module, model_dir: str | Path,
     from uppnet.pipeline import register_reference
     from uppnet_runtime.pipeline import Registrar
 
-    cases = default_cases(seed) if cases is None else cases
+    cases = default_cases(seed, model.config.geometry.voxel) if cases is None else cases
     registrar = Registrar(model_dir, threads=threads)
     records = []
     for case in cases:

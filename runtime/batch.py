@@ -130,6 +130,7 @@ class MapSides:
 
         self.registrar, self.args, self.scans = registrar, args, scans
         self.base = base_scale(registrar, args)
+        self.model_voxel = registrar.config.geometry.voxel
         self.sides = MapScales(self._open)
 
     def choose(self, scan: np.ndarray):
@@ -142,8 +143,8 @@ class MapSides:
             return self._index_choice(scan, ladder)
         if self.args.voxel is not None or ladder is None:
             return fixed_scale(scan, self.base, "--voxel" if self.args.voxel is not None
-                               else "fixed")
-        return ladder.choose(scan, self.base)
+                               else "fixed", model_voxel=self.model_voxel)
+        return ladder.choose(scan, self.base, self.model_voxel)
 
     def _index_choice(self, scan: np.ndarray, ladder):
         """With ``--index``: the ladder's choice when an index of its factor lies beside the
@@ -153,8 +154,8 @@ class MapSides:
         from uppnet_runtime.scales import ScaleChoice, fixed_scale, scaled_cache_path
 
         if ladder is None:
-            return fixed_scale(scan, self.base, "index")
-        choice = ladder.choose(scan, self.base)
+            return fixed_scale(scan, self.base, "index", model_voxel=self.model_voxel)
+        choice = ladder.choose(scan, self.base, self.model_voxel)
         if choice.factor == 1.0 or is_index_folder(scaled_cache_path(self.args.index,
                                                                       choice.factor)):
             return choice

@@ -316,7 +316,7 @@ class Registrar:
                               workers=self.threads, stopwatch=stopwatch)
         frames = (map_frame, query.frame)
         ladder = self.settings.geometry.scales or ScaleLadder()
-        extent = scan_extent(query.points, 1.0 / scale_factor, ladder)
+        extent = scan_extent(query.points, 1.0 / scale_factor, ladder, self.config.geometry.voxel)
         refusal = ladder.too_small(extent) or self._degenerate(query, stopwatch)
         if refusal is not None:
             return _unregistered(refusal, frames, stopwatch)

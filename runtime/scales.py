@@ -74,10 +74,10 @@ class ScaleLadder:
         return (f"not registered: the scan sees too little to fix its place (extent {extent:.1f} "
                 f"< min_registrable_extent {self.min_registrable_extent:g} model voxels)")
 
-    def choose(self, points: np.ndarray, base: float = 1.0) -> "ScaleChoice":
+    def choose(self, points: np.ndarray, base: float = 1.0, model_voxel: float = 1.0) -> "ScaleChoice":
         """The ScaleChoice of (N, 3) ``points`` (the caller's units; ``base``: the factor that
-        brings them to the model's units)."""
-        extent = scan_extent(points, base, self)
+        brings them to the model's units, where its voxel is ``model_voxel``)."""
+        extent = scan_extent(points, base, self, model_voxel)
         reaching = [f for f in self.factors if extent * f >= self.min_extent]
         factor = reaching[0] if reaching else self.factors[-1]
         return ScaleChoice(scale=base * factor, factor=factor, extent=extent, chosen_by="extent")
@@ -116,22 +116,23 @@ class ScaleChoice:
                 f"{summary['voxel']:.3g} (x{self.factor:g} the model's; {how})")
 
 
-def scan_extent(points: np.ndarray, base: float, ladder: ScaleLadder) -> float:
-    """The extent of (N, 3) ``points`` in model voxels at scale ``base`` (module docstring);
-    0 for an empty cloud."""
+def scan_extent(points: np.ndarray, base: float, ladder: ScaleLadder, model_voxel: float = 1.0) -> float:
+    """The extent of (N, 3) ``points`` in model voxels at scale ``base`` (module docstring), the
+    model's voxel being ``model_voxel`` in the scaled units (1 m for the shipped model, 0.05 m
+    for an indoor one); 0 for an empty cloud."""
     points = np.asarray(points, dtype=np.float64)
     if points.shape[0] == 0:
         return 0.0
-    cells = voxel_subsample(points * base, ladder.extent_voxel)
+    cells = voxel_subsample(points * (base / model_voxel), ladder.extent_voxel)
     distances = np.linalg.norm(cells - cells.mean(axis=0), axis=1)
     return float(np.quantile(distances, ladder.extent_quantile))
 
 
 def fixed_scale(points: np.ndarray, scale: float, chosen_by: str,
-                ladder: ScaleLadder = ScaleLadder()) -> ScaleChoice:
+                ladder: ScaleLadder = ScaleLadder(), model_voxel: float = 1.0) -> ScaleChoice:
     """The ScaleChoice when the scale is not the ladder's to choose (``--voxel``, an index);
     the extent is still measured and reported."""
-    return ScaleChoice(scale=scale, factor=1.0, extent=scan_extent(points, scale, ladder),
+    return ScaleChoice(scale=scale, factor=1.0, extent=scan_extent(points, scale, ladder, model_voxel),
                        chosen_by=chosen_by)
 
 

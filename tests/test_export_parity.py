@@ -31,7 +31,7 @@ from uppnet.data.kitti import KittiSequence
 from uppnet.model import UPPNet
 from uppnet.pipeline import register_reference
 from uppnet_export import cli as export_cli
-from uppnet_export.blocks import ExampleSettings, block_examples, crop_ground_radius
+from uppnet_export.blocks import ExampleSettings, block_examples, crop_ground_radius, scaled_synthetic_pair
 from uppnet_export.model_export import ParityCriteria, ParityError, export_model
 from uppnet_export.pipeline_parity import compare_results
 from uppnet_runtime.config import ModelConfig
@@ -355,3 +355,27 @@ def test_infer_cli_end_to_end_without_torch(exported: Exported, tmp_path: Path, 
     moved = transform_points(np.asarray(summary["transformation"]), query.astype(np.float64))
     np.testing.assert_allclose(read_point_cloud(aligned), moved, atol=1e-4)
     assert "transform (query -> map):" in completed.stdout
+
+
+def test_a_model_at_another_voxel_exports_on_the_pair_scaled_to_it(tmp_path: Path):
+    """An indoor model (0.05 m voxel) is exported and checked on the street pair shrunk 20 times,
+    so the examples hold as many voxels as the shipped model's (in metres they would hold 8000
+    times as many, and the attention example alone would need a terabyte)."""
+    voxel = 0.05
+    config = ModelConfig().replace(voxel=voxel, super_compatibility=0.15, point_compatibility=0.05,
+                                   ransac_threshold=0.03)
+    torch.manual_seed(MODEL_SEED)
+    checkpoint = save_checkpoint(tmp_path / "indoor.pt", {
+        "step": 0, "model": UPPNet(config).state_dict(), "model_config": config.to_dict()})
+    out_dir = tmp_path / "indoor"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert export_cli.main([str(checkpoint), "--out", str(out_dir)]) == 0
+    manifest = load_model_dir(out_dir)
+    assert manifest.config.geometry.voxel == pytest.approx(voxel)
+    (pipeline,) = json.loads((out_dir / "manifest.json").read_text())["parity"]["pipeline"]
+    assert pipeline["same_submaps"] and pipeline["translation_m"] < MAX_TRANSLATION_M * voxel
+    street, _ = scaled_synthetic_pair(1.0)
+    shrunk, _ = scaled_synthetic_pair(voxel)
+    assert np.allclose(shrunk, street * voxel)
+    shipped_count, indoor_count = len(voxel_subsample(street, 1.0)), len(voxel_subsample(shrunk, voxel))
+    assert abs(indoor_count - shipped_count) <= 0.01 * shipped_count

@@ -43,6 +43,10 @@ def test_the_ladder_gives_a_small_scan_the_smallest_factor_that_reaches_the_mini
     choice = ladder.choose(_disc(10.0) * 100.0, base=0.01)
     assert choice.factor == 2.0 and choice.scale == pytest.approx(0.02)
     assert fixed_scale(_disc(10.0), 1.0, "--voxel").factor == 1.0
+    # a model at a 0.05 m voxel (indoor): a room-sized scan of radius 0.5 m is 10 of its voxels
+    indoor = ladder.choose(_disc(10.0) * 0.05, model_voxel=0.05)
+    assert indoor.extent == pytest.approx(extents[10.0], rel=0.02) and indoor.factor == 2.0
+    assert scan_extent(_disc(10.0) * 0.05, 1.0, ladder) < 1.0    # in metres it would be under 1
 
 
 def test_bad_ladders_are_refused():

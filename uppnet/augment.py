@@ -134,7 +134,7 @@ def scale_like_runtime(map_points: np.ndarray, query_points: np.ndarray, T: np.n
 
     T = np.asarray(T, dtype=np.float64)
     query = np.asarray(query_points, dtype=np.float64)
-    factor = ScaleLadder().choose(query, base=1.0 / model_voxel).factor
+    factor = ScaleLadder().choose(query, model_voxel=model_voxel).factor
     if factor == 1.0:
         return ScaledPair(np.asarray(map_points, dtype=np.float64), query, T, 1.0)
     cloud = np.asarray(map_points, dtype=np.float64)

@@ -182,7 +182,8 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
         points = np.asarray(record.load_map(), dtype=np.float64)
         caches[record.map] = MapScales(lambda scale: registrar.index_map(points * scale))
     query = np.asarray(record.load_query(), dtype=np.float64)
-    choice = (registrar.settings.geometry.scales or ScaleLadder(factors=(1.0,))).choose(query)
+    ladder = registrar.settings.geometry.scales or ScaleLadder(factors=(1.0,))
+    choice = ladder.choose(query, model_voxel=registrar.config.geometry.voxel)
     try:
         outcome = registrar.register_detailed(
             None, query * choice.scale, map_cache=caches[record.map].at(choice.scale),

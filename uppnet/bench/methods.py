@@ -254,9 +254,9 @@ class OnnxRuntimeMethod:
         """The ScaleChoice of a query (``uppnet_runtime.scales``)."""
         from uppnet_runtime.scales import fixed_scale
 
-        ladder = self.registrar.settings.geometry.scales
-        return (fixed_scale(query_points, 1.0, "fixed") if ladder is None
-                else ladder.choose(query_points))
+        ladder, voxel = self.registrar.settings.geometry.scales, self.registrar.config.geometry.voxel
+        return (fixed_scale(query_points, 1.0, "fixed", model_voxel=voxel) if ladder is None
+                else ladder.choose(query_points, model_voxel=voxel))
 
     def prepare_for_query(self, prepared_map: Any, query_points: np.ndarray) -> None:
         """Build the map side at the query's scale (map work, outside the timed query)."""
