@@ -1,6 +1,6 @@
-"""Where ``uppnet-infer`` finds its model when ``--model`` is not given.
+"""Where ``uppnet-infer`` finds its model: ``--model`` a folder or a shipped model's name.
 
-Order: ``$UPPNET_MODEL_DIR`` when set, else the shipped model ``uppnet-default`` of the package
+Without ``--model``: ``$UPPNET_MODEL_DIR`` when set, else the shipped model ``uppnet-default`` of the package
 ``uppnet_models`` (the repository's top-level ``models/`` folder, installed as package data: its
 ``manifest.json`` and ``*.onnx`` graphs), found with importlib.resources, so an installed
 ``uppnet-infer`` works from any folder, editable install or wheel alike.
@@ -49,11 +49,45 @@ def default_model_dir() -> Path:
     return shipped_model_dir()
 
 
+def shipped_models() -> dict[str, Path]:
+    """Every model the installed ``uppnet_models`` package holds, by its short name: a folder
+    ``uppnet-NAME`` with a manifest.json is ``NAME`` (``uppnet-default`` is ``default``).
+    Empty when the package is not installed."""
+    try:
+        root = Path(str(resources.files(MODEL_PACKAGE)))
+    except ModuleNotFoundError:
+        return {}
+    return {folder.name.removeprefix("uppnet-"): folder for folder in sorted(root.iterdir())
+            if folder.name.startswith("uppnet-") and (folder / MANIFEST_NAME).is_file()}
+
+
+def resolve_model(value: str | Path | None) -> Path:
+    """The folder ``--model`` names: None, the default (:func:`default_model_dir`); an existing
+    folder, itself; else a shipped model's short or full name (``indoor``, ``uppnet-indoor``).
+
+    Raises:
+        UppnetError: neither a folder nor a shipped model's name (the message lists those).
+    """
+    if value is None:
+        return default_model_dir()
+    path = Path(value)
+    if path.is_dir():
+        return path
+    shipped = shipped_models()
+    name = str(value).removeprefix("uppnet-")
+    if name in shipped and len(path.parts) == 1:
+        return shipped[name]
+    names = ", ".join(shipped) or "none installed"
+    raise UppnetError(f"--model: no such model folder, nor a shipped model of that name "
+                      f"(shipped: {names})", path)
+
+
 def add_model_options(parser) -> None:
-    """``--model DIR``, ``--precision`` and ``--provider`` of the commands that load a model."""
+    """``--model DIR|NAME``, ``--precision`` and ``--provider`` of the commands that load a model."""
+    names = ", ".join(shipped_models()) or "none installed"
     parser.add_argument("--model", type=Path, default=None,
-                        help="model folder (default: $UPPNET_MODEL_DIR or the shipped "
-                             "models/uppnet-default)")
+                        help=f"model folder, or the name of a shipped model (shipped: {names}); "
+                             f"without it, $UPPNET_MODEL_DIR or the shipped models/uppnet-default")
     from uppnet_runtime.manifest import PRECISIONS
 
     parser.add_argument("--precision", choices=PRECISIONS, default="float32",
@@ -70,6 +104,6 @@ def registrar_from_args(args, settings=None, threads: int | None = None):
     from uppnet_runtime.pipeline import Registrar
     from uppnet_runtime.settings import RuntimeConfig
 
-    return Registrar(args.model if args.model is not None else default_model_dir(),
+    return Registrar(resolve_model(args.model),
                      RuntimeConfig() if settings is None else settings, threads=threads,
                      precision=args.precision, provider=args.provider)

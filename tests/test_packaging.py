@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.model_location import MODEL_DIR_VARIABLE, default_model_dir
+from uppnet_runtime.model_location import MODEL_DIR_VARIABLE, default_model_dir, resolve_model, shipped_models
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
@@ -66,6 +66,24 @@ def test_default_model_dir_is_the_packaged_model_unless_overridden(monkeypatch, 
         assert default_model_dir().resolve() == (REPO / "models" / "uppnet-default").resolve()
     monkeypatch.setenv(MODEL_DIR_VARIABLE, str(tmp_path))
     assert default_model_dir() == tmp_path
+
+
+def test_model_by_folder_or_shipped_name(monkeypatch, tmp_path):
+    monkeypatch.delenv(MODEL_DIR_VARIABLE, raising=False)
+    shipped = shipped_models()
+    if (REPO / "models" / "uppnet-default" / "manifest.json").is_file():
+        default = (REPO / "models" / "uppnet-default").resolve()
+        assert shipped["default"].resolve() == default
+        assert resolve_model(Path("default")).resolve() == default
+        assert resolve_model("uppnet-default").resolve() == default
+        assert resolve_model(None).resolve() == default
+    assert all((folder / "manifest.json").is_file() for folder in shipped.values())
+    assert resolve_model(tmp_path) == tmp_path                  # a folder is taken as it is
+    with pytest.raises(UppnetError, match=r"no such model folder.*shipped: ") as caught:
+        resolve_model("no-such-model")
+    assert "\n" not in str(caught.value) and "no-such-model" in str(caught.value)
+    with pytest.raises(UppnetError, match="no such model folder"):
+        resolve_model(tmp_path / "default")                    # a path is never a name
 
 
 def test_default_training_config_has_no_machine_paths():
