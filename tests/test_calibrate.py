@@ -171,3 +171,17 @@ def test_the_shipped_calibration_refits_from_its_recorded_evidence():
     for name in ("false_accepts", "pairs_that_can_end_wrong", "accepted_positives",
                  "positive_pairs_with_a_right_round", "median_submaps_at_acceptance"):
         assert refit["fitted_on"][name] == fitted_on[name], name
+
+
+def test_a_right_pose_is_bounded_in_the_model_s_voxels():
+    from uppnet.calibrate import pose_is_right
+    from uppnet_runtime.se3 import make_transform, rotation_about_z
+
+    truth = make_transform(rotation_about_z(0.3), np.array([4.0, -1.0, 0.5]))
+    off = truth @ make_transform(rotation_about_z(np.radians(2.0)), np.array([0.15, 0.0, 0.0]))
+    assert pose_is_right(off, truth)                          # outdoors: 15 cm is nothing
+    assert not pose_is_right(off, truth, model_voxel=0.05)    # indoors the bound is 10 cm
+    near = truth @ make_transform(rotation_about_z(np.radians(2.0)), np.array([0.05, 0.0, 0.0]))
+    assert pose_is_right(near, truth, model_voxel=0.05)
+    turned = truth @ make_transform(rotation_about_z(np.radians(6.0)), np.zeros(3))
+    assert not pose_is_right(turned, truth) and not pose_is_right(turned, truth, model_voxel=0.05)

@@ -44,7 +44,7 @@ from uppnet_runtime.verification import (FEATURE_NAMES, FEATURE_NAMES_EXTENT, FE
                                          evidence_features, fit_logistic)
 
 RIGHT_ROTATION_DEG = 5.0
-RIGHT_TRANSLATION_M = 2.0
+RIGHT_TRANSLATION_M = 2.0   # for the shipped model's 1 m voxel; scaled with a model's voxel
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -129,9 +129,12 @@ def spread(records: list, limit: int) -> list:
     return [records[int(i)] for i in np.linspace(0, len(records) - 1, limit).round()]
 
 
-def pose_is_right(transformation: np.ndarray, truth: np.ndarray) -> bool:
+def pose_is_right(transformation: np.ndarray, truth: np.ndarray, model_voxel: float = 1.0) -> bool:
+    """RE < 5 deg and TE < 2 m, the translation bound scaled by the model's voxel (m) over the
+    shipped 1 m: 0.1 m for an indoor model at 0.05 m, about the indoor protocol's 0.2 m RMSE."""
     return (metrics.rotation_error_deg(transformation[:3, :3], truth[:3, :3]) < RIGHT_ROTATION_DEG
-            and metrics.translation_error(transformation[:3, 3], truth[:3, 3]) < RIGHT_TRANSLATION_M)
+            and metrics.translation_error(transformation[:3, 3], truth[:3, 3])
+            < RIGHT_TRANSLATION_M * model_voxel)
 
 
 def evidence_key(map_path: str | Path, query_path: str | Path, negative: bool) -> str:
@@ -194,7 +197,8 @@ def _evaluate(registrar, record, key: str, caches: dict) -> dict:
                 "error": str(exc), "rounds": [], "scale": choice.scale}
     rounds = [{"tried": r.tried, "source": r.source,
                "right": bool((not record.negative) and pose_is_right(
-                   scale_transform(r.transformation, 1.0 / choice.scale), record.T)),
+                   scale_transform(r.transformation, 1.0 / choice.scale), record.T,
+                   registrar.config.geometry.voxel)),
                "evidence": r.evidence.get("winner"),
                "transformation": np.asarray(r.transformation).round(6).tolist()}
               for r in outcome.rounds]
