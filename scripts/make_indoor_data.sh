@@ -11,6 +11,8 @@
 #   indoor-scannet/<split>-negatives/      a frame of one scene vs the map of another (val, test;
 #                                          only for a split of two scenes or more)
 #   indoor-3dmatch/test/{3dmatch,3dlomatch}/pairs.jsonl   fragment pairs of the held-out style
+#   indoor-fragtest/, indoor-3dmatch-long/test/...         the same loft scenes walked longer:
+#                                          the fragment test set of >= 100 pairs a row
 #
 # One process at a time (the machine has 2 shared cores). Scenes are resumable (a scene already
 # written with the same settings is kept); re-running from scratch: rm -rf data/indoor*.
@@ -83,12 +85,27 @@ if [ "$FRAGMENTS" != 0 ]; then
     stamp "fragments test: $(( $(date +%s) - t )) s"
 fi
 
-"$BIN/python" - "$PAIRS" "$FRAGS" <<'EOF'
+# The fragment test set of the paper's size: the same 8 loft scenes walked for LONG_FRAMES frames
+# (16 fragments each instead of 4-5), 210 3DMatch-style and 143 3DLoMatch-style pairs (session
+# 20: 41 min of ray casting and 14 min of fragments beside other work). LONG_FRAMES=0 skips it.
+LONG_FRAMES=${LONG_FRAMES:-400}
+if [ "$FRAGMENTS" != 0 ] && [ "$LONG_FRAMES" != 0 ]; then
+    t=$(date +%s)
+    "$BIN/uppnet-data" indoor scenes --out "$DATA/indoor-fragtest" --style loft --scenes "$TEST_SCENES" \
+        --frames "$LONG_FRAMES" --seed 0
+    "$BIN/uppnet-data" indoor split --root "$DATA/indoor-fragtest" --holdout-style loft
+    "$BIN/uppnet-data" indoor fragments --root "$DATA/indoor-fragtest" --out "$DATA/indoor-3dmatch-long" \
+        --split test --frames-per-fragment 25
+    stamp "long fragment test set: $(( $(date +%s) - t )) s"
+fi
+
+"$BIN/python" - "$PAIRS" "$FRAGS" "$DATA/indoor-3dmatch-long" <<'EOF'
 import collections, sys
 from pathlib import Path
 from uppnet.data.pairs import load_pairs
 for root, names in ((sys.argv[1], ("train", "val", "test", "val-negatives", "test-negatives")),
-                    (sys.argv[2], ("test/3dmatch", "test/3dlomatch"))):
+                    (sys.argv[2], ("test/3dmatch", "test/3dlomatch")),
+                    (sys.argv[3], ("test/3dmatch", "test/3dlomatch"))):
     for name in names:
         path = Path(root) / name / "pairs.jsonl"
         if not path.exists():

@@ -531,3 +531,26 @@ def test_validation_logs_proposal_recall_in_the_csv(tiny_index, tmp_path):
         assert rows[-1][name] in (0.0, 1.0) and outcome.rows[-1][name] == rows[-1][name]
     assert rows[-1]["val_recall_best_at_1"] <= rows[-1]["val_recall_best_at_5"]
     assert rows[-1]["val_recall_half_at_1"] >= rows[-1]["val_recall_best_at_1"]
+
+
+def test_level_like_runtime_turns_a_camera_frame_upright_and_keeps_the_truth():
+    """A depth camera looking along its z at a room (floor the largest plane): after the
+    runtime's levelling the ground truth has no roll or pitch left, and T' q' = T q."""
+    from uppnet.augment import level_like_runtime, rotation_tilt_deg
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    floor = np.column_stack([rng.uniform(-2, 2, 6000), rng.uniform(0.5, 4, 6000), np.zeros(6000)])
+    wall = np.column_stack([rng.uniform(-2, 2, 2500), np.full(2500, 4.0), rng.uniform(0, 2.5, 2500)])
+    box = np.column_stack([rng.uniform(0.5, 1.0, 800), rng.uniform(1.5, 2.0, 800), rng.uniform(0, 0.7, 800)])
+    world = np.concatenate([floor, wall, box])                    # the map frame: z up
+    camera_to_world = np.eye(4)
+    # the camera's z looks along world y, tipped 30 deg down; its y points down, turned 20 deg
+    camera_to_world[:3, :3] = Rotation.from_euler("ZXY", [20, -120, 0], degrees=True).as_matrix()
+    camera_to_world[:3, 3] = [0.1, -0.5, 1.4]
+    query = (world - camera_to_world[:3, 3]) @ camera_to_world[:3, :3]   # world -> camera
+    assert np.abs(rotation_tilt_deg(camera_to_world[:3, :3])).max() > 30
+    levelled, T = level_like_runtime(query, camera_to_world, 0.05)
+    np.testing.assert_allclose(levelled @ T[:3, :3].T + T[:3, 3], world, atol=1e-4)
+    tilt = np.arccos(np.clip(T[2, 2], -1.0, 1.0))                 # angle between the two z axes
+    assert np.degrees(tilt) < 2.0

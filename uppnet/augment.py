@@ -106,6 +106,19 @@ def augment_query(query_points: np.ndarray, T: np.ndarray, config: AugmentConfig
     return AugmentedQuery(points=moved.astype(np.float32), T=T_new, A=A, crop_radius=crop_radius)
 
 
+def level_like_runtime(query_points: np.ndarray, T: np.ndarray, model_voxel: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The query (M, 3) turned by the runtime's levelling (``uppnet_runtime.local_frame.
+    levelling_rotation`` at ``model_voxel``, the rotation ``uppnet-infer`` applies before the
+    network) and the ground truth T (4, 4) query -> map updated to match: (points float32, T')."""
+    from uppnet_runtime.local_frame import levelling_rotation
+
+    points = np.asarray(query_points, dtype=np.float64)
+    L = np.eye(4)
+    L[:3, :3] = levelling_rotation(points, model_voxel)
+    return (points @ L[:3, :3].T).astype(np.float32), np.asarray(T, dtype=np.float64) @ L.T
+
+
 @dataclass(frozen=True)
 class ScaledPair:
     """A training pair at the runtime's scale for its query.

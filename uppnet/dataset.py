@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uppnet.augment import augment_query, scale_like_runtime
+from uppnet.augment import augment_query, level_like_runtime, scale_like_runtime
 from uppnet.data.pairs import load_pairs
 from uppnet.sample import make_sample
 from uppnet.train_config import AugmentConfig, SupervisionConfig
@@ -108,6 +108,8 @@ class PairDataset(torch.utils.data.Dataset):
         T = np.asarray(record.T, dtype=np.float64)
         if self.augment is not None:
             augment_rng = np.random.default_rng([self.seed, epoch, index, _AUGMENT_STREAM])
+            if self.augment.level_like_runtime:
+                query_points, T = level_like_runtime(query_points, T, self.model_config.geometry.voxel)
             augmented = augment_query(query_points, T, self.augment, augment_rng)
             query_points, T = augmented.points, augmented.T
             if self.augment.scale_like_runtime:

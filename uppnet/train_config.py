@@ -57,6 +57,10 @@ class AugmentConfig:
                       small query is trained at the finer scale it is registered at; the map is
                       first cut to ``scaled_map_radius`` (m, x-y) around the query's true position
                       when the factor is above 1 (a map at twice the scale holds ~4x the points).
+    level_like_runtime: before the rotation, level the query as the runtime does
+                      (``uppnet.augment.level_like_runtime``: its dominant plane at the model's
+                      voxel), so the tilt draws model what is left of a depth camera's frame after
+                      levelling (upright when the floor was seen, on its side when a wall won).
     """
 
     random_yaw: bool = True
@@ -74,6 +78,7 @@ class AugmentConfig:
     short_range_radius_max: float = 30.0
     scale_like_runtime: bool = False
     scaled_map_radius: float = 80.0
+    level_like_runtime: bool = False
 
     def __post_init__(self) -> None:
         if self.max_tilt_deg < 0 or self.jitter_sigma < 0 or self.jitter_clip < 0:
