@@ -78,8 +78,8 @@ def resolve_model(value: str | Path | None) -> Path:
     if name in shipped and len(path.parts) == 1:
         return shipped[name]
     names = ", ".join(shipped) or "none installed"
-    raise UppnetError(f"--model: no such model folder, nor a shipped model of that name "
-                      f"(shipped: {names})", path)
+    raise UppnetError(f"model folder not found, nor is it a shipped model's name (shipped: "
+                      f"{names})", path)
 
 
 def add_model_options(parser) -> None:

@@ -79,10 +79,10 @@ def test_model_by_folder_or_shipped_name(monkeypatch, tmp_path):
         assert resolve_model(None).resolve() == default
     assert all((folder / "manifest.json").is_file() for folder in shipped.values())
     assert resolve_model(tmp_path) == tmp_path                  # a folder is taken as it is
-    with pytest.raises(UppnetError, match=r"no such model folder.*shipped: ") as caught:
+    with pytest.raises(UppnetError, match=r"model folder not found.*shipped: ") as caught:
         resolve_model("no-such-model")
     assert "\n" not in str(caught.value) and "no-such-model" in str(caught.value)
-    with pytest.raises(UppnetError, match="no such model folder"):
+    with pytest.raises(UppnetError, match="model folder not found"):
         resolve_model(tmp_path / "default")                    # a path is never a name
 
 
