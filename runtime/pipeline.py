@@ -429,7 +429,8 @@ class Registrar:
                            calibration=self.calibration, min_confidence=min_confidence,
                            places=ranking.places, policy=policy, stopwatch=stopwatch,
                            threads=self.threads,
-                           twin_margin=self.settings.verification.twin_margin, extent=extent)
+                           twin_margin=self.settings.verification.twin_margin,
+                           twin_stride=self.settings.verification.twin_stride, extent=extent)
 
     def _has_place_rounds(self, ranking: SubmapRanking, refine: bool) -> bool:
         """Whether this search may end in place rounds (the policy decides whether they run):

@@ -46,6 +46,10 @@ class IcpCriteria:
     workers: cKDTree query threads (-1 = all cores).
     fitness_tolerance: the refined pose is kept unless its fitness drops by more than this (a
         point-to-plane fit may lose a few point-to-point inliers while it gets closer).
+    source_stride: the iterations align every ``source_stride``-th source point; the fitness and
+        RMSE before and after are still those of every point (1: all points throughout; the
+        180-degree twin, a rival that only needs its fitness, uses a coarser stride:
+        ``VerificationSettings.twin_stride``).
     """
 
     distance_voxels: float = 1.0
@@ -57,6 +61,7 @@ class IcpCriteria:
     normal_chunk_points: int = 65536
     workers: int = 1
     fitness_tolerance: float = 0.01
+    source_stride: int = 1
 
     def __post_init__(self) -> None:
         if not (self.distance_voxels > 0 and self.normal_radius_voxels > 0):
@@ -69,6 +74,10 @@ class IcpCriteria:
                               "normal_chunk_points >= 1")
         if self.relative_fitness < 0 or self.relative_rmse < 0:
             raise UppnetError("IcpCriteria: relative_fitness and relative_rmse must be >= 0")
+        if isinstance(self.source_stride, bool) or not isinstance(self.source_stride, int) or \
+                self.source_stride < 1:
+            raise UppnetError(f"IcpCriteria: source_stride must be an integer >= 1, got "
+                              f"{self.source_stride!r}")
 
 
 @dataclass(frozen=True)
@@ -228,7 +237,10 @@ def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals
         raise UppnetError(f"refine: the target tree holds {tree.n} points, the target "
                           f"{target.shape[0]}")
     before = _evaluate(tree, source, initial, distance, criteria.workers)
-    current, transform = before, initial.copy()
+    aligned = source[::criteria.source_stride]
+    current = before if criteria.source_stride == 1 else \
+        _evaluate(tree, aligned, initial, distance, criteria.workers)
+    transform = initial.copy()
     for _ in range(criteria.max_iterations):
         if int(current.matched.sum()) < MIN_POINT_TO_PLANE_CORRESPONDENCES:
             break
@@ -238,11 +250,13 @@ def refine_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals
         if step is None:
             break
         transform = step @ transform
-        previous, current = current, _evaluate(tree, source, transform, distance,
+        previous, current = current, _evaluate(tree, aligned, transform, distance,
                                                criteria.workers)
         if abs(previous.fitness - current.fitness) < criteria.relative_fitness and \
                 abs(previous.rmse - current.rmse) < criteria.relative_rmse:
             break
+    if criteria.source_stride != 1:
+        current = _evaluate(tree, source, transform, distance, criteria.workers)
     accepted = bool(current.fitness >= before.fitness - criteria.fitness_tolerance)
     kept = transform if accepted else initial.copy()
     return IcpReport(transformation=kept, fitness_before=before.fitness,

@@ -86,13 +86,15 @@ class Refiner:
                                      self.config, self.icp if icp is None else icp,
                                      map_cache.verifier.tree)
 
-    def refine_twin(self, transformation: np.ndarray) -> IcpReport:
+    def refine_twin(self, transformation: np.ndarray, stride: int = 1) -> IcpReport:
         """The ICP from the 180-degree twin of ``transformation`` (4, 4, local frames): the
-        query turned by 180 degrees about the vertical axis through its centre first."""
+        query turned by 180 degrees about the vertical axis through its centre first; its
+        iterations align every ``stride``-th query point (``IcpCriteria.source_stride``)."""
         centre = self.query_points.mean(axis=0)
         half_turn = rotation_about_z(np.pi)
         twin = make_transform(half_turn, centre - half_turn @ centre)
-        return self.refine(np.asarray(transformation, dtype=np.float64) @ twin)
+        return self.refine(np.asarray(transformation, dtype=np.float64) @ twin,
+                           replace(self.icp, source_stride=stride))
 
     def refine_winner(self, pair: PairRegistration) -> IcpReport:
         """The ICP of the winner's RANSAC pose, computed once per winning submap."""
@@ -114,7 +116,8 @@ class RoundInputs:
     match, whose score of each pose is evidence (None: not measured). policy: the search's.
     stopwatch: receives "refine" and "verify".
     threads: workers of the place round's turned query. twin_margin: the fitness a registered
-    pose must beat its 180-degree twin by (``VerificationSettings.twin_margin``; None: off).
+    pose must beat its 180-degree twin by (``VerificationSettings.twin_margin``; None: off);
+    twin_stride: the query points the twin's ICP iterates on (``VerificationSettings``).
     extent: the scan's extent, for the evidence (``Evidence.extent``).
     """
 
@@ -132,6 +135,7 @@ class RoundInputs:
     stopwatch: Stopwatch
     threads: int = 1
     twin_margin: float | None = None
+    twin_stride: int = 1
     extent: float | None = None
 
 
@@ -164,7 +168,7 @@ def _beats_twin(inputs: RoundInputs, report: IcpReport, evidence: dict,
     registered when it fits the map better by ``inputs.twin_margin``; the twin's fitness goes
     into the winner's evidence."""
     with inputs.stopwatch.stage("refine"):
-        twin = inputs.refiner.refine_twin(report.transformation)
+        twin = inputs.refiner.refine_twin(report.transformation, inputs.twin_stride)
     evidence["winner"]["twin_fitness"] = float(twin.fitness_after)
     lead = float(report.fitness_after) - float(twin.fitness_after)
     if lead >= inputs.twin_margin:

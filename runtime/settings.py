@@ -51,17 +51,24 @@ class VerificationSettings:
     twin_margin: a registered pose must fit the map better than its 180-degree twin (the scan
     turned about its vertical axis through its centre, refined by the same ICP) by at least
     this share of the scan (ICP fitness); else it is refused as ambiguous (a corridor, a
-    symmetric room). None: the twin is not tried."""
+    symmetric room). None: the twin is not tried.
+    twin_stride: the twin's ICP iterates on every ``twin_stride``-th scan point (its fitness is
+    still that of every point: ``IcpCriteria.source_stride``); the winner's ICP uses them all."""
 
     free_space: FreeSpaceCriteria | None = field(default_factory=FreeSpaceCriteria)
     min_confidence: float | None = None
     twin_margin: float | None = 0.05
+    twin_stride: int = 4
 
     def __post_init__(self) -> None:
         for name in ("min_confidence", "twin_margin"):
             value = getattr(self, name)
             if value is not None and not 0.0 <= float(value) <= 1.0:
                 raise UppnetError(f"verification: {name} must lie in [0, 1], got {value}")
+        if isinstance(self.twin_stride, bool) or not isinstance(self.twin_stride, int) or \
+                self.twin_stride < 1:
+            raise UppnetError(f"verification: twin_stride must be an integer >= 1, got "
+                              f"{self.twin_stride!r}")
 
 
 @dataclass(frozen=True)

@@ -46,19 +46,41 @@ def check_positive(value: object, what: str) -> float:
     return number
 
 
+# Packed keys over at most this many cells (or this many per point) are ranked by one pass over
+# a table of every cell instead of a sort: the same numbers, in linear time (the sort of a
+# 120k-point scan's keys was the largest cost of its pyramid).
+_DENSE_RANK_MIN_CELLS = 1 << 22
+_DENSE_RANK_CELLS_PER_POINT = 16
+
+
+def _dense_ranks(keys: np.ndarray, cells: int) -> tuple[np.ndarray, int]:
+    """``np.unique(keys, return_inverse=True)``'s inverse and count for int64 ``keys`` in
+    [0, cells), from an occupancy table of the cells."""
+    occupied = np.zeros(cells, dtype=bool)
+    occupied[keys] = True
+    rank = np.cumsum(occupied, dtype=np.int64) - 1
+    return rank[keys], int(rank[-1] + 1) if cells else 0
+
+
 def _voxel_groups(points: np.ndarray, voxel: float) -> tuple[np.ndarray, int]:
     """Group index of each point, (N,) int64 in [0, M), numbered in lexicographic voxel order."""
-    scaled = np.floor(points.astype(np.float64, copy=False) / voxel)
-    if np.abs(scaled).max() >= _INT64_SAFE_LIMIT:
+    # one row per axis, (3, N): reductions along contiguous rows are several times faster than
+    # along the columns of an (N, 3) array
+    scaled = np.floor(np.ascontiguousarray(points.T, dtype=np.float64) / voxel)
+    if max(-scaled.min(), scaled.max()) >= _INT64_SAFE_LIMIT:
         raise UppnetError(f"voxel_subsample: coordinates too large for voxel {voxel}")
-    coords = scaled.astype(np.int64)
-    low = coords.min(axis=0)
-    coords -= low
-    extent = coords.max(axis=0) + 1
+    rows = scaled.astype(np.int64)
+    low = rows.min(axis=1)
+    rows -= low[:, None]
+    extent = rows.max(axis=1) + 1
+    coords = rows.T
     # Pack (x, y, z) into one int64 key whose numeric order is the lexicographic order of the
     # coordinates; fall back to row-wise unique for clouds too large to pack.
-    if float(extent[0]) * float(extent[1]) * float(extent[2]) < _INT64_SAFE_LIMIT:
+    cells = float(extent[0]) * float(extent[1]) * float(extent[2])
+    if cells < _INT64_SAFE_LIMIT:
         keys = (coords[:, 0] * extent[1] + coords[:, 1]) * extent[2] + coords[:, 2]
+        if cells <= max(_DENSE_RANK_MIN_CELLS, _DENSE_RANK_CELLS_PER_POINT * keys.size):
+            return _dense_ranks(keys, int(cells))
         unique_keys, inverse = np.unique(keys, return_inverse=True)
         return inverse.reshape(-1).astype(np.int64, copy=False), int(unique_keys.size)
     unique_coords, inverse = np.unique(coords, axis=0, return_inverse=True)

@@ -13,6 +13,7 @@
 #
 # TRAIN_SUBSET=1 builds index/train-subset/pairs.jsonl: four of the training sequences (u0 s0 q1
 # on HDL-64E, r0 on VLP-32), same-sensor pairs (the short-range fine-tune's data, issue 30).
+# TEST_ONLY=1 builds only the held-out industrial test pairs and negatives (a benchmark machine).
 # VAL_ONLY=1 builds only the validation pairs and negatives (the calibration's data, e.g. on a
 # machine that has the held-out test data but not the validation split); the same sequences,
 # seeds and settings, so the same pairs.
@@ -92,6 +93,14 @@ lane_b() {
     upp test vlp16 vlp16 i2
 }
 
+# the held-out industrial pairs and their negatives
+test_index() {
+    uppnet-data merge --out "$INDEX/test-industrial/pairs.jsonl" \
+        "$UPP/hdl64/test/pairs.jsonl" "$UPP/vlp32-on-hdl64/test/pairs.jsonl" "$UPP/vlp16/test/pairs.jsonl"
+    uppnet-data negatives --index "$INDEX/test-industrial/pairs.jsonl" --count "$TEST_NEGATIVES" --seed 1 \
+        --out "$INDEX/test-industrial-negatives"
+}
+
 val_index() {
     uppnet-data merge --out "$INDEX/val/pairs.jsonl" \
         "$UPP/vls128/val/pairs.jsonl" "$UPP/vlp16-on-hdl64/val/pairs.jsonl"
@@ -134,6 +143,22 @@ if [ "${VAL_ONLY:-0}" = 1 ]; then
     exit 0
 fi
 
+if [ "${TEST_ONLY:-0}" = 1 ]; then
+    synth hdl64 industrial i0 i1 &
+    pid_t=$!
+    synth vlp32 industrial i1
+    synth vlp16 industrial i2
+    wait $pid_t
+    upp test hdl64 hdl64 i0 &
+    pid_t=$!
+    upp test vlp16 vlp16 i2
+    upp test vlp32 hdl64 i1
+    wait $pid_t
+    test_index
+    stamp "held-out industrial test split done"
+    exit 0
+fi
+
 start=$(date +%s)
 stamp "start: $OUT, $FRAMES frames per sequence, blocks $BLOCKS"
 lane_a > "$OUT/lane_a.log" 2>&1 &
@@ -163,13 +188,9 @@ uppnet-data merge --out "$INDEX/train/pairs.jsonl" \
     "$UPP/hdl64/train/pairs.jsonl" "$UPP/vlp32-on-hdl64/train/pairs.jsonl" "$UPP/vlp16-on-hdl64/train/pairs.jsonl" \
     "$UPP/vlp32/train/pairs.jsonl" "$UPP/vls128-on-vlp32/train/pairs.jsonl" "$UPP/vlp16-on-vlp32/train/pairs.jsonl"
 val_index
-uppnet-data merge --out "$INDEX/test-industrial/pairs.jsonl" \
-    "$UPP/hdl64/test/pairs.jsonl" "$UPP/vlp32-on-hdl64/test/pairs.jsonl" "$UPP/vlp16/test/pairs.jsonl"
-
 uppnet-data negatives --index "$INDEX/val/pairs.jsonl" --count "$VAL_NEGATIVES" --out "$INDEX/val-negatives" &
 pid_n=$!
-uppnet-data negatives --index "$INDEX/test-industrial/pairs.jsonl" --count "$TEST_NEGATIVES" --seed 1 \
-    --out "$INDEX/test-industrial-negatives"
+test_index
 wait $pid_n
 stamp "negatives done after $(( $(date +%s) - start )) s"
 

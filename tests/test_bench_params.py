@@ -1,4 +1,5 @@
-"""``uppnet-bench --param``: METHOD.FIELD=VALUE reaches the ONNX row's adaptive search."""
+"""``uppnet-bench --param``: METHOD.FIELD=VALUE reaches the ONNX row's adaptive search and its
+decision settings."""
 
 from pathlib import Path
 
@@ -31,3 +32,15 @@ def test_search_fields_of_the_onnx_row_are_parameters():
 def test_an_optional_number_is_an_int_when_written_as_one():
     assert replace_param(SearchPolicy(), "first", "2").first == 2
     assert replace_param(SearchPolicy(), "stop_confidence", "0.9").stop_confidence == 0.9
+
+
+def test_decision_fields_of_the_onnx_row_are_parameters():
+    method = OnnxRuntimeMethod(MODEL)
+    assert method.registrar.settings.verification.twin_stride == 4
+    _apply_params(method, ["uppnet_onnx.twin_stride=1", "uppnet_onnx.twin_margin=0.1"])
+    verification = method.registrar.settings.verification
+    assert (verification.twin_stride, verification.twin_margin) == (1, 0.1)
+    assert method.params["verification"]["twin_stride"] == 1
+    assert method.registrar.search == SearchPolicy()      # the other section is untouched
+    with pytest.raises(UppnetError, match="twin_stride must be an integer >= 1"):
+        _apply_params(method, ["uppnet_onnx.twin_stride=0"])

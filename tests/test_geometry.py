@@ -115,6 +115,23 @@ def test_voxel_subsample_wide_extent_uses_unpackable_keys_correctly():
     assert [tuple(k) for k in keys] == sorted(tuple(int(c) for c in np.floor(r)) for r in cells)
 
 
+@pytest.mark.parametrize("span", [30.0, 3000.0])
+def test_voxel_groups_by_table_and_by_sort_are_the_same_numbers(span):
+    # span 30: the packed keys cover few cells (ranked by a table of them); span 3000: ~10^10
+    # cells for 5000 points (ranked by sorting the keys); both must equal np.unique's inverse
+    from uppnet_runtime.subsample import _DENSE_RANK_MIN_CELLS, _voxel_groups
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-span, span, size=(5000, 3))
+    groups, count = _voxel_groups(points, 0.5)
+    coords = np.floor(points / 0.5).astype(np.int64)
+    _, inverse = np.unique(coords, axis=0, return_inverse=True)
+    np.testing.assert_array_equal(groups, inverse.reshape(-1))
+    assert count == inverse.max() + 1
+    cells = np.prod(coords.max(axis=0) - coords.min(axis=0) + 1, dtype=np.float64)
+    assert (cells <= _DENSE_RANK_MIN_CELLS) == (span == 30.0)
+
+
 def test_voxel_subsample_one_dimensional_features_and_empty_input():
     points = np.array([[0.1, 0.1, 0.1], [0.3, 0.2, 0.9], [1.5, 0.0, 0.0]], dtype=np.float32)
     intensity = np.array([1.0, 3.0, 5.0], dtype=np.float32)

@@ -46,6 +46,30 @@ def test_icp_polishes_a_nearby_pose():
                                      "rmse_before", "rmse_after", "accepted", "seconds"}
 
 
+def test_icp_on_every_fourth_point_lands_where_the_full_icp_does_and_reports_all_points():
+    rng = np.random.default_rng(4)
+    config = ModelConfig()
+    scene = corner_scene(rng)
+    normals = map_normals(scene, config)
+    truth = make_transform(rotation_about_z(np.deg2rad(-40.0)), np.array([1.0, 2.0, -0.3]))
+    query = transform_points(np.linalg.inv(truth), scene[rng.choice(len(scene), 8000)])
+    coarse = make_transform(rotation_about_z(np.deg2rad(-38.0)), np.array([1.4, 1.7, -0.2]))
+    full = refine_point_to_plane(query, scene, normals, coarse, config, IcpCriteria())
+    strided = refine_point_to_plane(query, scene, normals, coarse, config,
+                                    IcpCriteria(source_stride=4))
+    assert strided.accepted and full.accepted
+    assert rotation_error_deg(strided.transformation[:3, :3], truth[:3, :3]) < 0.1
+    assert translation_error(strided.transformation[:3, 3], truth[:3, 3]) < 0.03
+    assert strided.fitness_before == full.fitness_before   # both measured on all 8000 points
+    from scipy.spatial import cKDTree
+
+    moved = transform_points(strided.transformation, query)
+    near = cKDTree(scene).query(moved, distance_upper_bound=IcpCriteria().distance_voxels)[0]
+    assert strided.fitness_after == pytest.approx(np.isfinite(near).mean(), abs=1e-12)
+    with pytest.raises(UppnetError, match="source_stride"):
+        IcpCriteria(source_stride=0)
+
+
 def test_map_normals_are_unit_and_vertical_on_the_floor():
     rng = np.random.default_rng(1)
     scene = corner_scene(rng)

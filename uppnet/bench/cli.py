@@ -102,7 +102,9 @@ def _common_arguments(sub: argparse.ArgumentParser) -> None:
                      help=f"exported model folder for the ONNX row (default {DEFAULT_MODEL_DIR} "
                           "when it holds a manifest.json)")
     sub.add_argument("--param", action="append", default=[], metavar="METHOD.FIELD=VALUE",
-                     help="override a method parameter, e.g. fpfh_ransac.max_iteration=4000000")
+                     help="override a method parameter, e.g. fpfh_ransac.max_iteration=4000000; "
+                          "the ONNX row takes its SearchPolicy and VerificationSettings fields "
+                          "(uppnet_onnx.max_submaps=3, uppnet_onnx.twin_stride=1)")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--threads", type=int, default=1,
                      help="threads for open3d / scipy (default 1)")

@@ -208,8 +208,19 @@ class OnnxRuntimeMethod:
         self.params["max_submaps"] = value.max_submaps
         self.params["search"] = dataclasses.asdict(value)
 
+    @property
+    def verification(self):
+        """The Registrar's decision settings (``VerificationSettings``):
+        ``--param uppnet_onnx.twin_stride=1`` and the like set its fields."""
+        return self.registrar.settings.verification
+
+    @verification.setter
+    def verification(self, value) -> None:
+        self.registrar.settings = self.registrar.settings.replace(verification=value)
+        self.params["verification"] = dataclasses.asdict(value)
+
     def parameter_sets(self) -> dict[str, str]:
-        return {"SearchPolicy": "search"}
+        return {"SearchPolicy": "search", "VerificationSettings": "verification"}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
                  sensor_origin: tuple | None = ORIGIN) -> MethodResult:
