@@ -2,7 +2,10 @@
 a model folder; `uppnet-export MODEL_DIR --precision int8|fp16`: another precision's graphs
 added to an existing model folder (``uppnet_export.precision``: calibrated on a simulated pair
 and any ``--calibration-pair MAP SCAN``, checked on another simulated pair; a block keeps its
-float32 graph unless the converted one is close and faster).
+float32 graph unless the converted one is close and faster); `uppnet-export MODEL_DIR
+--runtime-defaults FILE.json`: the search, place and decision settings the model was measured
+with ({section: {field: value}}, ``uppnet_runtime.settings.with_model_defaults``) recorded in
+the folder as ``runtime.json``, which every Registrar of the folder starts from.
 
 The model folder (default ``models/<checkpoint file stem>`` under the current directory) holds
 ``manifest.json`` and one ONNX graph per learned block. Every block and the whole pipeline are
@@ -52,6 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "the simulated pair (repeatable)")
     parser.add_argument("--threads", type=int, default=2,
                         help="threads of the --precision timings (default 2)")
+    parser.add_argument("--runtime-defaults", type=Path, default=None, metavar="FILE.json",
+                        help="with a model folder: record these runtime settings ({section: "
+                             "{field: value}} of search, places, verification) as the model's "
+                             "defaults (runtime.json)")
     return parser
 
 
@@ -61,15 +68,43 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     if args.checkpoint.is_dir():
-        if args.precision is None:
-            raise UppnetError("a model folder is given: pass --precision to add graphs to it "
-                              "(or give a checkpoint file to export)", args.checkpoint)
-        return _add_precision(args.checkpoint, args)
+        if args.precision is None and args.runtime_defaults is None:
+            raise UppnetError("a model folder is given: pass --precision to add graphs to it or "
+                              "--runtime-defaults (or give a checkpoint file to export)",
+                              args.checkpoint)
+        if args.runtime_defaults is not None:
+            _set_runtime_defaults(args.checkpoint, args.runtime_defaults)
+        return 0 if args.precision is None else _add_precision(args.checkpoint, args)
+    if args.runtime_defaults is not None:
+        raise UppnetError("--runtime-defaults takes a model folder, not a checkpoint",
+                          args.checkpoint)
     code = _export(args)
     if args.precision is not None:
         out_dir = args.out if args.out is not None else default_out_dir(args.checkpoint)
         return _add_precision(out_dir, args)
     return code
+
+
+def _set_runtime_defaults(model_dir: Path, path: Path) -> None:
+    """Check ``path``'s settings against the runtime's sections and record them in the folder."""
+    import json
+
+    from uppnet_runtime.manifest import load_model_dir
+    from uppnet_runtime.settings import RuntimeConfig, with_model_defaults
+
+    if not path.is_file():
+        raise UppnetError("runtime defaults file not found", path)
+    try:
+        values = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise UppnetError("runtime defaults are not valid JSON", path) from None
+    if not isinstance(values, dict) or not all(isinstance(s, dict) for s in values.values()):
+        raise UppnetError("runtime defaults must be an object of sections, each an object of "
+                          "fields", path)
+    settings = with_model_defaults(RuntimeConfig(), values, path)
+    manifest = load_model_dir(model_dir).with_runtime_defaults(values)
+    manifest.save(model_dir)
+    print(f"runtime defaults of {model_dir}: {json.dumps(values)} (search {settings.search})")
 
 
 def _precision_pairs(args: argparse.Namespace, voxel: float):

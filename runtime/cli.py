@@ -120,18 +120,18 @@ def _search_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topk", type=positive_int, default=None,
                         help="match exactly the K best-ranked submaps (the fixed mode, for "
                              "ablations; default: the adaptive search)")
-    parser.add_argument("--first-submaps", type=positive_int, default=SearchPolicy().first,
-                        help="submaps the adaptive search matches in its first round (default "
-                             "%(default)s), before the next ones in rounds of "
-                             f"{SearchPolicy().step} while the answer is not registered")
-    parser.add_argument("--max-submaps", type=positive_int, default=SearchPolicy().max_submaps,
-                        help="the adaptive search's budget: at most this many submaps "
-                             "(default %(default)s)")
-    parser.add_argument("--stop-confidence", type=unit_interval,
-                        default=SearchPolicy().stop_confidence,
+    parser.add_argument("--first-submaps", type=positive_int, default=None,
+                        help="submaps the adaptive search matches in its first round (default: "
+                             f"the model's, else {SearchPolicy().first}), before the next ones in "
+                             f"rounds of {SearchPolicy().step} while the answer is not registered")
+    parser.add_argument("--max-submaps", type=positive_int, default=None,
+                        help="the adaptive search's budget: at most this many submaps (default: "
+                             f"the model's, else {SearchPolicy().max_submaps})")
+    parser.add_argument("--stop-confidence", type=unit_interval, default=None,
                         help="the adaptive search ends at a registered answer with at least this "
                              "confidence, else goes on and keeps the most confident one "
-                             "(default %(default)s; 0: the first registered answer)")
+                             f"(default: the model's, else {SearchPolicy().stop_confidence}; 0: "
+                             "the first registered answer)")
     parser.add_argument("--proposal", choices=("places", "learned"), default="places",
                         help="how the submaps are ranked: by their top-down place match with the "
                              "scan (default; attends only the submaps it tries) or by the "
@@ -178,22 +178,28 @@ def _map_options(parser: argparse.ArgumentParser) -> None:
                         help="with --index: submaps the retrieval keeps (default: the index's)")
 
 
-def runtime_config(args: argparse.Namespace):
-    """The RuntimeConfig of the parsed options (one field per option)."""
-    from uppnet_runtime.places import PlaceConfig
-    from uppnet_runtime.settings import (GeometrySettings, RefinementSettings, RuntimeConfig,
-                                         VerificationSettings)
+def runtime_config(args: argparse.Namespace, base=None):
+    """The RuntimeConfig of the parsed options (one field per option) over ``base`` (a
+    Registrar's ``model_settings``: the model's runtime defaults; None: the plain defaults),
+    which keeps the fields of the search options not given."""
+    from dataclasses import replace
 
-    search = SearchPolicy(first=args.first_submaps, max_submaps=args.max_submaps,
-                          stop_confidence=args.stop_confidence, topk=args.topk,
-                          use_submaps=not args.no_submap, use_structured=not args.no_structured,
-                          seed=args.seed)
+    from uppnet_runtime.places import PlaceConfig
+    from uppnet_runtime.settings import GeometrySettings, RuntimeConfig
+
+    base = RuntimeConfig() if base is None else base
+    given = {name: value for name, value in (("first", args.first_submaps),
+                                             ("max_submaps", args.max_submaps),
+                                             ("stop_confidence", args.stop_confidence))
+             if value is not None}
+    search = base.search.replace(topk=args.topk, use_submaps=not args.no_submap,
+                                 use_structured=not args.no_structured, seed=args.seed, **given)
     geometry = GeometrySettings(level=levelling_of(args),
                                 scales=ScaleLadder(factors=args.scales))
-    return RuntimeConfig(geometry=geometry, search=search,
-                         places=PlaceConfig() if args.proposal == "places" else None,
-                         verification=VerificationSettings(min_confidence=args.min_confidence),
-                         refinement=RefinementSettings(enabled=not args.no_refine))
+    places = (base.places or PlaceConfig()) if args.proposal == "places" else None
+    return base.replace(geometry=geometry, search=search, places=places,
+                        verification=replace(base.verification, min_confidence=args.min_confidence),
+                        refinement=replace(base.refinement, enabled=not args.no_refine))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,7 +264,8 @@ def _run(args: argparse.Namespace) -> int:
         from uppnet_runtime.ray_batch import run_distributed
 
         return run_distributed(args)
-    registrar = registrar_from_args(args, runtime_config(args), threads=args.threads)
+    registrar = registrar_from_args(args, threads=args.threads)
+    registrar.settings = runtime_config(args, registrar.settings)
     if len(args.scans) > 1:
         return run_batch(args, registrar)
     scan = read_point_cloud(args.scan, dtype=np.float64)

@@ -57,10 +57,12 @@ HASH_CHUNK_BYTES = 1 << 20
 #: Element types a graph input or output may declare.
 TENSOR_DTYPES = ("float32", "int64", "bool")
 
-_OPTIONAL_KEYS = ("calibration", "precisions")
+_OPTIONAL_KEYS = ("calibration", "precisions", "runtime")
 #: The precisions a model folder may hold graphs of; float32 is the exported graphs themselves.
 PRECISIONS = ("float32", "int8", "fp16")
 CALIBRATION_NAME = "calibration.json"
+#: The runtime settings a model was measured with (``uppnet_runtime.settings.with_model_defaults``).
+RUNTIME_NAME = "runtime.json"
 _REQUIRED_KEYS = ("format_version", "config", "graphs", "constants", "opset", "torch_version",
                   "parity", "created", "checkpoint")
 
@@ -140,6 +142,8 @@ class Manifest:
     calibration: Calibration | None = None
     calibration_file: dict | None = None
     precisions: dict = field(default_factory=dict)
+    runtime_defaults: dict | None = None
+    runtime_file: dict | None = None
 
     def graph_path(self, name: str, precision: str = "float32") -> Path:
         """Absolute path of the ONNX file of block ``name`` at ``precision`` (the float32 graph
@@ -192,6 +196,17 @@ class Manifest:
         return replace(self, calibration=calibration,
                        calibration_file={"file": CALIBRATION_NAME, "sha256": sha256_file(path)})
 
+    def with_runtime_defaults(self, values: dict) -> "Manifest":
+        """Write ``runtime.json`` (``values``: {section: {field: value}}, checked by the caller
+        with ``settings.with_model_defaults``) into the model folder and return the manifest
+        that records it (the caller saves the manifest)."""
+        if self.model_dir is None:
+            raise UppnetError("manifest has no model folder to write the runtime defaults into")
+        path = self.model_dir / RUNTIME_NAME
+        write_text_atomic(path, json.dumps(values, indent=2) + "\n")
+        return replace(self, runtime_defaults=dict(values),
+                       runtime_file={"file": RUNTIME_NAME, "sha256": sha256_file(path)})
+
     def to_dict(self) -> dict:
         return {"format_version": self.format_version, "config": self.config.to_dict(),
                 "graphs": {name: spec.to_dict() for name, spec in self.graphs.items()},
@@ -200,6 +215,7 @@ class Manifest:
                 "created": self.created, "checkpoint": dict(self.checkpoint),
                 **({} if self.calibration_file is None else
                    {"calibration": dict(self.calibration_file)}),
+                **({} if self.runtime_file is None else {"runtime": dict(self.runtime_file)}),
                 **({"precisions": self.precisions} if self.precisions else {})}
 
     def save(self, folder: str | Path) -> Path:
@@ -247,13 +263,16 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     _check_graph_files(graphs, resolved, verify_hashes)
     calibration, calibration_file = _load_calibration(values.get("calibration"), resolved,
                                                       manifest_path, verify_hashes)
+    runtime_values, runtime_file = _load_runtime_defaults(values.get("runtime"), resolved,
+                                                          manifest_path, verify_hashes)
     precisions = _parse_precisions(values.get("precisions", {}), graphs, resolved, manifest_path,
                                    verify_hashes)
     return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
                     opset=opset, torch_version=values["torch_version"], parity=values["parity"],
                     created=values["created"], checkpoint=values["checkpoint"],
                     model_dir=resolved, calibration=calibration, calibration_file=calibration_file,
-                    precisions=precisions)
+                    precisions=precisions, runtime_defaults=runtime_values,
+                    runtime_file=runtime_file)
 
 
 def _parse_precisions(raw: object, graphs: dict[str, GraphSpec], folder: Path,
@@ -361,23 +380,46 @@ def _check_graph_files(graphs: dict[str, GraphSpec], folder: Path, verify_hashes
 def _load_calibration(entry, folder: Path, manifest_path: Path,
                       verify_hashes: bool) -> tuple[Calibration | None, dict | None]:
     """The calibration a manifest entry {"file", "sha256"} names, hash-checked (None: none)."""
+    values, entry = _load_side_file(entry, CALIBRATION_NAME, "calibration", folder,
+                                    manifest_path, verify_hashes)
+    if values is None:
+        return None, None
+    return Calibration.from_dict(values, source=folder / CALIBRATION_NAME), entry
+
+
+def _load_runtime_defaults(entry, folder: Path, manifest_path: Path,
+                           verify_hashes: bool) -> tuple[dict | None, dict | None]:
+    """The runtime defaults a manifest entry names ({section: {field: value}}; their fields are
+    checked by ``settings.with_model_defaults``), hash-checked (None: none)."""
+    values, entry = _load_side_file(entry, RUNTIME_NAME, "runtime defaults", folder,
+                                    manifest_path, verify_hashes)
+    if values is not None and not (isinstance(values, dict) and
+                                   all(isinstance(s, dict) for s in values.values())):
+        raise UppnetError("runtime defaults must be an object of sections, each an object of "
+                          "fields", folder / RUNTIME_NAME)
+    return values, entry
+
+
+def _load_side_file(entry, name: str, what: str, folder: Path, manifest_path: Path,
+                    verify_hashes: bool) -> tuple[object, dict | None]:
+    """The JSON of the file ``name`` a manifest entry {"file", "sha256"} names, hash-checked,
+    and the entry ((None, None): no entry)."""
     if entry is None:
         return None, None
-    if not isinstance(entry, dict) or set(entry) != {"file", "sha256"} or \
-            entry["file"] != CALIBRATION_NAME:
-        raise UppnetError(f"manifest 'calibration' must be {{'file': '{CALIBRATION_NAME}', "
-                          "'sha256': ...}", manifest_path)
-    path = folder / CALIBRATION_NAME
+    key = name.removesuffix(".json")
+    if not isinstance(entry, dict) or set(entry) != {"file", "sha256"} or entry["file"] != name:
+        raise UppnetError(f"manifest '{key}' must be {{'file': '{name}', 'sha256': ...}}",
+                          manifest_path)
+    path = folder / name
     if not path.is_file():
-        raise UppnetError("calibration file is missing", path)
+        raise UppnetError(f"{what} file is missing", path)
     if verify_hashes and sha256_file(path) != entry["sha256"]:
-        raise UppnetError("sha256 of the calibration does not match the manifest (file changed "
+        raise UppnetError(f"sha256 of the {what} does not match the manifest (file changed "
                           "or corrupt)", path)
     try:
-        values = json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(path.read_text(encoding="utf-8")), dict(entry)
     except (UnicodeDecodeError, json.JSONDecodeError):
-        raise UppnetError("calibration is not valid JSON", path) from None
-    return Calibration.from_dict(values, source=path), dict(entry)
+        raise UppnetError(f"{what} is not valid JSON", path) from None
 
 
 def _parse_graphs(raw: object, source: Path) -> dict[str, GraphSpec]:

@@ -102,8 +102,6 @@ def add_model_options(parser) -> None:
 def registrar_from_args(args, settings=None, threads: int | None = None):
     """The Registrar of ``--model``, ``--precision`` and ``--provider`` (``add_model_options``)."""
     from uppnet_runtime.pipeline import Registrar
-    from uppnet_runtime.settings import RuntimeConfig
 
-    return Registrar(resolve_model(args.model),
-                     RuntimeConfig() if settings is None else settings, threads=threads,
+    return Registrar(resolve_model(args.model), settings, threads=threads,
                      precision=args.precision, provider=args.provider)

@@ -25,7 +25,7 @@ from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.learned_blocks import LearnedBlocks
 from uppnet_runtime.local_frame import (LocalFrame, between_frames, levelling_key, levelling_report,
                                         to_caller_frames)
-from uppnet_runtime.manifest import Manifest, load_model_dir, sha256_file
+from uppnet_runtime.manifest import RUNTIME_NAME, Manifest, load_model_dir, sha256_file
 from uppnet_runtime.map_cache import MapCache, load_map_cache, points_sha256, prepare_map_points
 from uppnet_runtime.index_build import build_index
 from uppnet_runtime.map_index import (IndexConfig, MapIndex, Retrieval,
@@ -42,7 +42,7 @@ from uppnet_runtime.places import PlaceConfig
 from uppnet_runtime.rounds import LearnedRounds, Refiner, RoundInputs, SearchRound, place_rounds
 from uppnet_runtime.scales import ScaleLadder, scan_extent
 from uppnet_runtime.search import SearchPolicy, run_search
-from uppnet_runtime.settings import RuntimeConfig
+from uppnet_runtime.settings import RuntimeConfig, with_model_defaults
 from uppnet_runtime.submap_proposal import tile_for_query
 from uppnet_runtime.submaps import Submaps
 from uppnet_runtime.timing import Stopwatch
@@ -87,7 +87,8 @@ class Registrar:
     Args:
         model_dir: a model folder (uppnet_runtime.manifest): manifest.json + ONNX graphs.
         settings: the runtime's settings by section (``uppnet_runtime.settings.RuntimeConfig``:
-            geometry, search, places, matching, verification, refinement).
+            geometry, search, places, matching, verification, refinement); None: the defaults
+            with the model folder's own (``runtime.json``, ``Registrar.model_settings``).
         threads: onnxruntime intra-op threads, tree-query workers and structured matching's
             threads (``settings.matching.compatibility.workers`` is set to it); None = all cores.
         precision: the graphs to run: "float32" or a precision the model folder holds
@@ -103,10 +104,12 @@ class Registrar:
             know.
     """
 
-    def __init__(self, model_dir: str | Path, settings: RuntimeConfig = RuntimeConfig(),
+    def __init__(self, model_dir: str | Path, settings: RuntimeConfig | None = None,
                  threads: int | None = None, matching: dict | None = None,
                  precision: str = "float32", provider: str | None = None):
         self.manifest: Manifest | None = load_model_dir(model_dir)
+        self.model_settings = self.with_model_defaults(RuntimeConfig())
+        settings = self.model_settings if settings is None else settings
         threads = default_threads() if threads is None else threads
         blocks = OnnxBlocks(self.manifest, threads=threads, precision=precision,
                             provider=provider)
@@ -122,6 +125,7 @@ class Registrar:
         ``config``, with no model folder (``calibration``: None, the uncalibrated decision)."""
         registrar = cls.__new__(cls)
         registrar.manifest = None
+        registrar.model_settings = RuntimeConfig()
         registrar._configure(config, blocks, calibration, fingerprint, threads, settings,
                              matching)
         return registrar
@@ -140,6 +144,15 @@ class Registrar:
                 raise UppnetError(f"Registrar: unknown matching fields {unknown} (known: "
                                   f"{', '.join(sorted(known))})")
             self._config = config.replace(**matching)
+
+    def with_model_defaults(self, settings: RuntimeConfig) -> RuntimeConfig:
+        """``settings`` with the model folder's runtime defaults (``runtime.json``: the search,
+        place and decision settings the model was measured with) in place of theirs."""
+        manifest = self.manifest
+        if manifest is None or manifest.runtime_defaults is None:
+            return settings
+        return with_model_defaults(settings, manifest.runtime_defaults,
+                                   manifest.model_dir / RUNTIME_NAME)
 
     @property
     def search(self) -> SearchPolicy:

@@ -69,7 +69,8 @@ class ScanWorker:
 
         args = self.args
         try:
-            registrar = registrar_from_args(args, runtime_config(args), threads=self.threads)
+            registrar = registrar_from_args(args, threads=self.threads)
+            registrar.settings = runtime_config(args, registrar.settings)
             map_sides = MapSides(registrar, args, scans=2)  # never the one-scan path
             map_side = map_sides.at(map_sides.base)  # opened (and checked) up front
         except UppnetError as exc:

@@ -18,6 +18,7 @@ fields one to one (``uppnet_runtime.cli.runtime_config``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from dataclasses import fields as fields_of
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.free_space import FreeSpaceCriteria
@@ -98,3 +99,59 @@ class RuntimeConfig:
             raise UppnetError(f"RuntimeConfig: unknown sections {unknown} (known: "
                               f"{', '.join(self.__dataclass_fields__)})")
         return replace(self, **sections)
+
+
+#: The sections a model folder's runtime defaults (``runtime.json``) may set: the search, the
+#: place ranking and its rounds, the decision. The rest belongs to the user or the machine.
+MODEL_DEFAULT_SECTIONS = {"search": SearchPolicy, "places": PlaceConfig,
+                          "verification": VerificationSettings}
+
+
+def with_model_defaults(settings: "RuntimeConfig", values: dict | None,
+                        source: object = None) -> "RuntimeConfig":
+    """``settings`` with the fields a model's runtime defaults name replaced (``values``:
+    {section: {field: value}}, the model folder's ``runtime.json``; None: unchanged). A
+    ``places`` section leaves a None ``settings.places`` (the learned proposal) as it is.
+
+    Raises:
+        UppnetError naming ``source``: an unknown section or field, a value of another type
+        than the field's default, or one the section refuses.
+    """
+    if not values:
+        return settings
+    sections = {}
+    for name, fields in values.items():
+        kind = MODEL_DEFAULT_SECTIONS.get(name)
+        if kind is None:
+            raise UppnetError(f"runtime defaults: unknown section '{name}' (known: "
+                              f"{', '.join(MODEL_DEFAULT_SECTIONS)})", source)
+        current = getattr(settings, name)
+        if current is None:
+            continue
+        known = {f.name: f for f in fields_of(kind)}
+        for field_name, value in fields.items():
+            if field_name not in known:
+                raise UppnetError(f"runtime defaults: {name} has no field '{field_name}'", source)
+            _check_default_type(name, field_name, getattr(current, field_name), value, source)
+        try:
+            sections[name] = replace(current, **fields)
+        except UppnetError as exc:
+            raise UppnetError(f"runtime defaults: {exc}", source) from None
+    return settings.replace(**sections)
+
+
+def _check_default_type(section: str, name: str, current: object, value: object,
+                        source: object) -> None:
+    """A default's JSON value must be a number for a number field (an int for an int field),
+    a bool for a bool field; a field whose default is None takes a number."""
+    if isinstance(current, bool) or isinstance(value, bool):
+        ok = isinstance(current, bool) and isinstance(value, bool)
+    elif isinstance(current, int):
+        ok = isinstance(value, int)
+    elif current is None or isinstance(current, float):
+        ok = isinstance(value, (int, float))
+    else:
+        ok = False          # nested criteria (free_space, ...) are not model defaults
+    if not ok:
+        raise UppnetError(f"runtime defaults: {section}.{name} = {value!r} is not a value of its "
+                          f"type ({type(current).__name__})", source)

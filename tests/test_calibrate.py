@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from uppnet.calibrate import calibrate_command, replay_search, roc_auc, search_threshold
 from uppnet.data.pairs import PairRecord
@@ -166,8 +167,11 @@ def test_the_shipped_calibration_refits_from_its_recorded_evidence():
     refit = fit_calibration(rows, fitted_on["max_false_accept"], {}, l2=fitted_on["l2"],
                             min_inliers=PoseConfig().min_inliers,
                             stop_confidence=fitted_on["stop_confidence"]).to_dict()
-    assert refit["weights"] == shipped["weights"] and refit["bias"] == shipped["bias"]
-    assert refit["threshold"] == shipped["threshold"]
+    # the same numbers up to the last bits a BLAS build may order its sums by (the optimiser's
+    # sums differ in the 15th digit between machines)
+    assert refit["weights"] == pytest.approx(shipped["weights"], rel=1e-9, abs=1e-12)
+    assert refit["bias"] == pytest.approx(shipped["bias"], rel=1e-9)
+    assert refit["threshold"] == pytest.approx(shipped["threshold"], rel=1e-9)
     for name in ("false_accepts", "pairs_that_can_end_wrong", "accepted_positives",
                  "positive_pairs_with_a_right_round", "median_submaps_at_acceptance"):
         assert refit["fitted_on"][name] == fitted_on[name], name

@@ -71,6 +71,12 @@ def test_wheel_without_extras_runs_the_example_from_another_folder(tmp_path: Pat
     assert len(wheels) == 1
     names = zipfile.ZipFile(wheels[0]).namelist()
     assert "uppnet_models/uppnet-default/manifest.json" in names
+    # every side file a shipped manifest names (calibration, runtime defaults) is packaged
+    for folder in ("uppnet-default", "uppnet-indoor"):
+        manifest = json.loads((REPO / "models" / folder / "manifest.json").read_text())
+        for key in ("calibration", "runtime"):
+            if key in manifest:
+                assert f"uppnet_models/{folder}/{manifest[key]['file']}" in names
     assert any(name.startswith("uppnet_models/uppnet-default/") and name.endswith(".onnx")
                for name in names)
     assert not [name for name in names if name.endswith(".pt")]

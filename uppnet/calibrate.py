@@ -355,10 +355,10 @@ def calibrate_command(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     from uppnet_runtime.places import PlaceConfig
 
-    from uppnet_runtime.settings import RuntimeConfig
-
-    registrar = Registrar(args.model, RuntimeConfig(
-        places=PlaceConfig() if args.proposal == "places" else None), threads=args.threads)
+    # the model's runtime defaults (runtime.json), so that the replayed search is the one the
+    # runtime runs with this model
+    registrar = Registrar(args.model, threads=args.threads)
+    registrar.places = (registrar.places or PlaceConfig()) if args.proposal == "places" else None
     registrar.manifest = _without_calibration(registrar.manifest)
     registrar.calibration = None
     positives = spread([r for r in load_pairs(args.positives) if not r.negative],

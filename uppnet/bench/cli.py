@@ -304,7 +304,7 @@ def _apply_params(method, overrides: list[str]) -> None:
         sets = getattr(method, "parameter_sets", lambda: {})()
         for attribute in sets.values():
             current = getattr(method, attribute)
-            if field_name in {f for f in current.__dataclass_fields__}:
+            if current is not None and field_name in current.__dataclass_fields__:
                 setattr(method, attribute, replace_param(current, field_name, value))
                 break
         else:
@@ -317,6 +317,8 @@ def _threaded(method, threads: int) -> None:
 
     for attribute in getattr(method, "parameter_sets", lambda: {})().values():
         current = getattr(method, attribute)
+        if current is None:
+            continue
         for field_name in ("fft_workers", "matching_workers"):
             if field_name in current.__dataclass_fields__:
                 current = dataclasses.replace(current, **{field_name: threads})

@@ -165,19 +165,21 @@ class OnnxRuntimeMethod:
             from uppnet_runtime.pipeline import Registrar
         except ImportError as exc:
             raise MethodUnavailable(f"{name}: uppnet_runtime.pipeline not importable ({exc})") from None
-        from uppnet_runtime.matches import MatchingCriteria
         from uppnet_runtime.places import PlaceConfig
-        from uppnet_runtime.settings import RuntimeConfig
 
         matching = (None if candidates_k is None
                     else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
         try:
-            settings = RuntimeConfig(matching=MatchingCriteria(structured_mode=structured_mode),
-                                     places=PlaceConfig() if place_ranking else None)
-            self.registrar = Registrar(model_dir, settings, matching=matching,
-                                       precision=precision, threads=threads)
+            registrar = Registrar(model_dir, matching=matching, precision=precision,
+                                  threads=threads)
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
+        # the model's runtime defaults (runtime.json) with this row's structured mode and ranking
+        base = registrar.settings
+        registrar.settings = base.replace(
+            matching=dataclasses.replace(base.matching, structured_mode=structured_mode),
+            places=(base.places or PlaceConfig()) if place_ranking else None)
+        self.registrar = registrar
         self.name = name
         self.use_submaps, self.use_structured, self.level = use_submaps, use_structured, level
         self.topk = topk
@@ -219,8 +221,20 @@ class OnnxRuntimeMethod:
         self.registrar.settings = self.registrar.settings.replace(verification=value)
         self.params["verification"] = dataclasses.asdict(value)
 
+    @property
+    def places(self):
+        """The Registrar's place ranking and place rounds (``PlaceConfig``, None with the
+        learned proposal): ``--param uppnet_onnx.pose_hypotheses=0`` and the like."""
+        return self.registrar.places
+
+    @places.setter
+    def places(self, value) -> None:
+        self.registrar.places = value
+        self.params["places"] = None if value is None else dataclasses.asdict(value)
+
     def parameter_sets(self) -> dict[str, str]:
-        return {"SearchPolicy": "search", "VerificationSettings": "verification"}
+        return {"SearchPolicy": "search", "VerificationSettings": "verification",
+                "PlaceConfig": "places"}
 
     def register(self, map_points: np.ndarray, query_points: np.ndarray, seed: int,
                  sensor_origin: tuple | None = ORIGIN) -> MethodResult:
