@@ -30,14 +30,23 @@ EXIT_BAD_INPUT = 2
 
 def run_command(handler, *args) -> int:
     """Run a command-line handler; an UppnetError becomes ``error: <one line>`` on stderr and
-    exit code 2 (no traceback). Returns the handler's exit code otherwise."""
+    exit code 2 (no traceback). Returns the handler's exit code otherwise. While it runs, a
+    warning is printed as ``warning: <one line>`` (not Python's file, line and source line)."""
     import sys
+    import warnings
 
+    def one_line(message, category, filename, lineno, line=None) -> str:
+        return "warning: " + " ".join(str(message).split()) + "\n"
+
+    shown = warnings.formatwarning
+    warnings.formatwarning = one_line
     try:
         return handler(*args)
     except UppnetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    finally:
+        warnings.formatwarning = shown
 
 
 @contextmanager

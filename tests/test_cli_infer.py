@@ -120,3 +120,22 @@ def test_infer_reports_the_free_space_check_and_can_skip_it(tmp_path: Path, torc
     assert bad.returncode == 2
     assert "--sensor-origin: must be three numbers x,y,z or 'none'" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_a_commands_warnings_are_one_line_while_it_runs():
+    import warnings
+
+    from uppnet_runtime.errors import run_command
+    from uppnet_runtime.io import UppnetWarning
+
+    before = warnings.formatwarning
+    seen = []
+
+    def handler() -> int:
+        seen.append(warnings.formatwarning("sensor origin outside\n  the scan", UppnetWarning,
+                                           "/somewhere/pipeline.py", 291, "return self.x()"))
+        return 0
+
+    assert run_command(handler) == 0
+    assert seen == ["warning: sensor origin outside the scan\n"]
+    assert warnings.formatwarning is before          # restored after the command
