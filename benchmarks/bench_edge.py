@@ -116,31 +116,46 @@ def run_worker(args: argparse.Namespace, precision: str, threads: int, rows: Pat
         json.loads(rows.with_suffix(".stages.json").read_text())
 
 
-def timed_child(command: list[str]) -> tuple[float, float, int]:
+def timed_child(command: list[str], env: dict | None = None) -> tuple[float, float, int]:
     """(wall seconds from start to exit, the child's peak RSS in MiB, exit code)."""
     start = time.perf_counter()
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env=env)
     _, status, usage = os.wait4(process.pid, 0)
     wall = time.perf_counter() - start
     process.returncode = os.waitstatus_to_exitcode(status)
     return wall, usage.ru_maxrss / 1024.0, process.returncode
 
 
+def child_environment(pycache: Path) -> dict:
+    """This process's environment for a timed ``uppnet-infer`` child, with Python's bytecode
+    written to and read from ``pycache`` (``PYTHONPYCACHEPREFIX``) even where
+    ``PYTHONDONTWRITEBYTECODE`` is set: a wheel install compiles its modules when installed, so a
+    user's process does not compile the runtime's ~60 modules (about 0.1 s) at every start; the
+    source tree is left without ``__pycache__`` folders."""
+    env = {name: value for name, value in os.environ.items()
+           if name != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = str(pycache)
+    return env
+
+
 def process_runs(args: argparse.Namespace, precision: str, threads: int,
                  pair: tuple[Path, Path]) -> dict:
     """What a user waits for: ``uppnet-infer MAP SCAN`` as a process, from its start to the
     answer, cold (no map cache: the map prepared in the call) and cached (``--map-cache``, built
-    by a first run that is not counted), ``--startup-runs`` times each; the child's peak RSS."""
+    by a first run that is not counted), ``--startup-runs`` times each; the child's peak RSS.
+    The children keep compiled bytecode (``child_environment``), as an installed package has."""
     from uppnet_runtime.io import portable_path
 
     map_path, scan_path = pair
     command = [sys.executable, "-m", "uppnet_runtime.cli", str(map_path), str(scan_path),
                "--model", str(args.model), "--precision", precision, "--threads", str(threads)]
     with tempfile.TemporaryDirectory() as scratch:
+        env = child_environment(Path(scratch) / "pycache")
         cache = ["--map-cache", str(Path(scratch) / "map.cache.npz")]
-        cold = [timed_child(command) for _ in range(args.startup_runs)]
-        timed_child(command + cache)
-        cached = [timed_child(command + cache) for _ in range(args.startup_runs)]
+        timed_child(command + cache, env)       # builds the map cache and the bytecode
+        cold = [timed_child(command, env) for _ in range(args.startup_runs)]
+        cached = [timed_child(command + cache, env) for _ in range(args.startup_runs)]
     return {"map": portable_path(map_path), "scan": portable_path(scan_path),
             "cold_s": [run[0] for run in cold], "cold_median_s": statistics.median(r[0] for r in cold),
             "cold_peak_mb": max(run[1] for run in cold),
@@ -227,7 +242,8 @@ def markdown(report: dict) -> str:
                          f"{row['accepted_right']} / {row['wrong_accepted']} | "
                          f"{_seconds(row['cached_median_s'])} | {_seconds(row['cold_median_s'])} | "
                          f"{_mb(row['peak_cached_mb'])} | {_mb(row['peak_cold_mb'])} |")
-    lines += ["", "uppnet-infer as a process, start to answer (median) and peak RSS:", "",
+    lines += ["", "uppnet-infer as a process, start to answer (median) and peak RSS (its bytecode "
+              "compiled once, as an installed package has it):", "",
               "| precision | threads | blocks replaced | map + scan | cached (s) | cached peak (MB) "
               "| cold (s) | cold peak (MB) | registered |", "|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:

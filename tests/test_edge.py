@@ -68,3 +68,13 @@ def test_bench_edge_report_tables_and_readme_section(tmp_path):
     written = readme.read_text()
     assert written.startswith("intro\n") and written.endswith("tail\n") and "STALE SECTION" not in written
     assert text in written
+
+
+def test_a_timed_child_keeps_its_bytecode_outside_the_tree(tmp_path, monkeypatch):
+    bench = _bench_edge()
+    monkeypatch.setenv("PYTHONDONTWRITEBYTECODE", "1")
+    monkeypatch.setenv("UPPNET_EDGE_TEST", "kept")
+    env = bench.child_environment(tmp_path / "pycache")
+    assert "PYTHONDONTWRITEBYTECODE" not in env
+    assert env["PYTHONPYCACHEPREFIX"] == str(tmp_path / "pycache")
+    assert env["UPPNET_EDGE_TEST"] == "kept"
