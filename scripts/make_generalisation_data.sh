@@ -144,16 +144,14 @@ if [ "${VAL_ONLY:-0}" = 1 ]; then
 fi
 
 if [ "${TEST_ONLY:-0}" = 1 ]; then
-    synth hdl64 industrial i0 i1 &
+    # the test parts of the two lanes side by side, then the pairs that need both roots
+    (synth hdl64 industrial i0 i1 && upp test hdl64 hdl64 i0) > "$OUT/test_lane_a.log" 2>&1 &
     pid_t=$!
     synth vlp32 industrial i1
     synth vlp16 industrial i2
-    wait $pid_t
-    upp test hdl64 hdl64 i0 &
-    pid_t=$!
     upp test vlp16 vlp16 i2
+    wait $pid_t || { stamp "the HDL-64E test lane failed (see $OUT/test_lane_a.log)"; exit 1; }
     upp test vlp32 hdl64 i1
-    wait $pid_t
     test_index
     stamp "held-out industrial test split done"
     exit 0
