@@ -197,8 +197,10 @@ def runtime_config(args: argparse.Namespace, base=None):
     geometry = GeometrySettings(level=levelling_of(args),
                                 scales=ScaleLadder(factors=args.scales))
     places = (base.places or PlaceConfig()) if args.proposal == "places" else None
+    verification = base.verification if args.min_confidence is None else \
+        replace(base.verification, min_confidence=args.min_confidence)
     return base.replace(geometry=geometry, search=search, places=places,
-                        verification=replace(base.verification, min_confidence=args.min_confidence),
+                        verification=verification,
                         refinement=replace(base.refinement, enabled=not args.no_refine))
 
 

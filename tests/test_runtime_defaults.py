@@ -62,6 +62,11 @@ def test_the_options_a_user_gives_win_over_the_models(model_with_defaults):
     assert runtime_config(plain).search == SearchPolicy()           # no model: the plain ones
     learned = parser.parse_args(["map.ply", "scan.bin", "--proposal", "learned"])
     assert runtime_config(learned, registrar.settings).places is None
+    # a decision default of the model stays unless --min-confidence is given
+    decided = with_model_defaults(registrar.settings, {"verification": {"min_confidence": 0.8}})
+    assert runtime_config(plain, decided).verification.min_confidence == 0.8
+    stricter = parser.parse_args(["map.ply", "scan.bin", "--min-confidence", "0.9"])
+    assert runtime_config(stricter, decided).verification.min_confidence == 0.9
 
 
 @pytest.mark.parametrize("values, fragment", [
