@@ -98,9 +98,6 @@ def _set_runtime_defaults(model_dir: Path, path: Path) -> None:
         values = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise UppnetError("runtime defaults are not valid JSON", path) from None
-    if not isinstance(values, dict) or not all(isinstance(s, dict) for s in values.values()):
-        raise UppnetError("runtime defaults must be an object of sections, each an object of "
-                          "fields", path)
     settings = with_model_defaults(RuntimeConfig(), values, path)
     manifest = load_model_dir(model_dir).with_runtime_defaults(values)
     manifest.save(model_dir)

@@ -184,7 +184,6 @@ def runtime_config(args: argparse.Namespace, base=None):
     which keeps the fields of the search options not given."""
     from dataclasses import replace
 
-    from uppnet_runtime.places import PlaceConfig
     from uppnet_runtime.settings import GeometrySettings, RuntimeConfig
 
     base = RuntimeConfig() if base is None else base
@@ -196,12 +195,11 @@ def runtime_config(args: argparse.Namespace, base=None):
                                  use_structured=not args.no_structured, seed=args.seed, **given)
     geometry = GeometrySettings(level=levelling_of(args),
                                 scales=ScaleLadder(factors=args.scales))
-    places = (base.places or PlaceConfig()) if args.proposal == "places" else None
     verification = base.verification if args.min_confidence is None else \
         replace(base.verification, min_confidence=args.min_confidence)
-    return base.replace(geometry=geometry, search=search, places=places,
-                        verification=verification,
-                        refinement=replace(base.refinement, enabled=not args.no_refine))
+    return base.with_place_ranking(args.proposal == "places").replace(
+        geometry=geometry, search=search, verification=verification,
+        refinement=replace(base.refinement, enabled=not args.no_refine))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -263,8 +263,10 @@ def load_model_dir(model_dir: str | Path, verify_hashes: bool = True) -> Manifes
     _check_graph_files(graphs, resolved, verify_hashes)
     calibration, calibration_file = _load_calibration(values.get("calibration"), resolved,
                                                       manifest_path, verify_hashes)
-    runtime_values, runtime_file = _load_runtime_defaults(values.get("runtime"), resolved,
-                                                          manifest_path, verify_hashes)
+    # {section: {field: value}}, checked by settings.with_model_defaults when a Registrar loads
+    runtime_values, runtime_file = _load_side_file(values.get("runtime"), RUNTIME_NAME,
+                                                   "runtime defaults", resolved, manifest_path,
+                                                   verify_hashes)
     precisions = _parse_precisions(values.get("precisions", {}), graphs, resolved, manifest_path,
                                    verify_hashes)
     return Manifest(format_version=FORMAT_VERSION, config=config, graphs=graphs, constants=constants,
@@ -385,19 +387,6 @@ def _load_calibration(entry, folder: Path, manifest_path: Path,
     if values is None:
         return None, None
     return Calibration.from_dict(values, source=folder / CALIBRATION_NAME), entry
-
-
-def _load_runtime_defaults(entry, folder: Path, manifest_path: Path,
-                           verify_hashes: bool) -> tuple[dict | None, dict | None]:
-    """The runtime defaults a manifest entry names ({section: {field: value}}; their fields are
-    checked by ``settings.with_model_defaults``), hash-checked (None: none)."""
-    values, entry = _load_side_file(entry, RUNTIME_NAME, "runtime defaults", folder,
-                                    manifest_path, verify_hashes)
-    if values is not None and not (isinstance(values, dict) and
-                                   all(isinstance(s, dict) for s in values.values())):
-        raise UppnetError("runtime defaults must be an object of sections, each an object of "
-                          "fields", folder / RUNTIME_NAME)
-    return values, entry
 
 
 def _load_side_file(entry, name: str, what: str, folder: Path, manifest_path: Path,

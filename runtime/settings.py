@@ -100,6 +100,11 @@ class RuntimeConfig:
                               f"{', '.join(self.__dataclass_fields__)})")
         return replace(self, **sections)
 
+    def with_place_ranking(self, on: bool) -> "RuntimeConfig":
+        """A copy ranking submaps by places (its own PlaceConfig, or the default one) when
+        ``on``, else by the learned proposal (``places`` None)."""
+        return self.replace(places=(self.places or PlaceConfig()) if on else None)
+
 
 #: The sections a model folder's runtime defaults (``runtime.json``) may set: the search, the
 #: place ranking and its rounds, the decision. The rest belongs to the user or the machine.
@@ -117,8 +122,11 @@ def with_model_defaults(settings: "RuntimeConfig", values: dict | None,
         UppnetError naming ``source``: an unknown section or field, a value of another type
         than the field's default, or one the section refuses.
     """
-    if not values:
+    if values is None:
         return settings
+    if not (isinstance(values, dict) and all(isinstance(s, dict) for s in values.values())):
+        raise UppnetError("runtime defaults must be an object of sections, each an object of "
+                          "fields", source)
     sections = {}
     for name, fields in values.items():
         kind = MODEL_DEFAULT_SECTIONS.get(name)

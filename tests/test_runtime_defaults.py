@@ -75,6 +75,7 @@ def test_the_options_a_user_gives_win_over_the_models(model_with_defaults):
     ({"search": {"nonsense": 1}}, "search has no field 'nonsense'"),
     ({"geometry": {"level": False}}, "unknown section 'geometry'"),
     ({"verification": {"free_space": None}}, "verification.free_space"),
+    (["search"], "must be an object of sections"),
 ])
 def test_bad_defaults_are_refused_naming_the_file(values, fragment):
     with pytest.raises(UppnetError, match="runtime.json") as error:

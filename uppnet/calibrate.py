@@ -353,12 +353,10 @@ def calibrate_command(argv: list[str]) -> int:
     from uppnet_runtime.pipeline import Registrar
 
     args = _parser().parse_args(argv)
-    from uppnet_runtime.places import PlaceConfig
-
     # the model's runtime defaults (runtime.json), so that the replayed search is the one the
     # runtime runs with this model
     registrar = Registrar(args.model, threads=args.threads)
-    registrar.places = (registrar.places or PlaceConfig()) if args.proposal == "places" else None
+    registrar.settings = registrar.settings.with_place_ranking(args.proposal == "places")
     registrar.manifest = _without_calibration(registrar.manifest)
     registrar.calibration = None
     positives = spread([r for r in load_pairs(args.positives) if not r.negative],

@@ -165,8 +165,6 @@ class OnnxRuntimeMethod:
             from uppnet_runtime.pipeline import Registrar
         except ImportError as exc:
             raise MethodUnavailable(f"{name}: uppnet_runtime.pipeline not importable ({exc})") from None
-        from uppnet_runtime.places import PlaceConfig
-
         matching = (None if candidates_k is None
                     else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
         try:
@@ -176,9 +174,8 @@ class OnnxRuntimeMethod:
             raise MethodUnavailable(f"{name}: {exc}") from None
         # the model's runtime defaults (runtime.json) with this row's structured mode and ranking
         base = registrar.settings
-        registrar.settings = base.replace(
-            matching=dataclasses.replace(base.matching, structured_mode=structured_mode),
-            places=(base.places or PlaceConfig()) if place_ranking else None)
+        registrar.settings = base.with_place_ranking(place_ranking).replace(
+            matching=dataclasses.replace(base.matching, structured_mode=structured_mode))
         self.registrar = registrar
         self.name = name
         self.use_submaps, self.use_structured, self.level = use_submaps, use_structured, level
