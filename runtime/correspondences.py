@@ -32,15 +32,14 @@ exact float32 integer).
 
 from __future__ import annotations
 
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Callable
 
 import numpy as np
 
+from uppnet_runtime.blas_threads import SingleThreadedBlas
 from uppnet_runtime.errors import UppnetError
 
 STRUCTURED_MODES = ("coherence", "count")
@@ -121,39 +120,6 @@ class CompatibilityCriteria:
                                   f"{value!r}")
 
 
-@lru_cache(maxsize=1)
-def _blas_controller():
-    """threadpoolctl's view of the loaded BLAS libraries (inspected once per process)."""
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
-
-
-class _SingleThreadedBlas:
-    """BLAS held to one thread while any caller is inside (a process-wide setting: the first
-    caller in sets it, the last one out restores the original, so concurrent callers, e.g.
-    Registrars on several threads, never leave it changed)."""
-
-    _lock = threading.Lock()
-    _users = 0
-    _limiter = None
-
-    def __enter__(self) -> "_SingleThreadedBlas":
-        with self._lock:
-            if _SingleThreadedBlas._users == 0:
-                _SingleThreadedBlas._limiter = _blas_controller().limit(limits=1,
-                                                                        user_api="blas")
-            _SingleThreadedBlas._users += 1
-        return self
-
-    def __exit__(self, *exc) -> None:
-        with self._lock:
-            _SingleThreadedBlas._users -= 1
-            if _SingleThreadedBlas._users == 0:
-                _SingleThreadedBlas._limiter.restore_original_limits()
-                _SingleThreadedBlas._limiter = None
-
-
 class _BlockRunner:
     """Runs work(start, stop) over the row blocks of ``count`` rows, on ``criteria.workers``
     threads: one thread pool and one BLAS limit for everything a structured filter does."""
@@ -165,7 +131,7 @@ class _BlockRunner:
 
     def __enter__(self) -> "_BlockRunner":
         if self.criteria.workers > 1:
-            self._stack.enter_context(_SingleThreadedBlas())
+            self._stack.enter_context(SingleThreadedBlas())
             self._pool = self._stack.enter_context(
                 ThreadPoolExecutor(max_workers=int(self.criteria.workers)))
         return self

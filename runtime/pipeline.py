@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.blas_threads import SingleThreadedBlas
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.learned_blocks import LearnedBlocks
@@ -202,11 +203,12 @@ class Registrar:
         here too when the Registrar ranks by places or weighs the place score; a cache read from
         a file builds them on its first query.
         """
-        prepared = prepare_map_points(map_points, self.config, level)
-        cloud = prepare_cloud(prepared.local, self.config, self.blocks.backbone,
-                              workers=self.threads)
-        normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
-            else np.zeros((0, 3), dtype=np.float32)
+        with SingleThreadedBlas():
+            prepared = prepare_map_points(map_points, self.config, level)
+            cloud = prepare_cloud(prepared.local, self.config, self.blocks.backbone,
+                                  workers=self.threads)
+            normals = map_normals(cloud.points, self.config, self.icp) if with_normals \
+                else np.zeros((0, 3), dtype=np.float32)
         cache = MapCache(cloud=cloud, normals=normals, model_fingerprint=self.fingerprint,
                          points_sha256=prepared.points_sha256, frame=prepared.frame,
                          levelled=prepared.levelled, voxel=self.config.geometry.voxel)
@@ -318,36 +320,38 @@ class Registrar:
         the scan's at its own scale). ``search_changes`` (``seed``, ``topk``, ``use_submaps``,
         ...) change ``search``; a None option takes the settings'. Raises UnusableCloud or
         UppnetError."""
-        stopwatch = Stopwatch()
-        policy, refine, level, min_confidence = self._call_settings(search, search_changes,
-                                                                    refine, level, min_confidence)
-        with stopwatch.stage("map_index"):
-            map_cache, map_frame = self._map_side(map_points, map_cache, map_index, refine,
-                                                  level, policy)
-        query = prepare_query(query_points, self.config, level=level, gravity=gravity,
-                              sensor_origin=sensor_origin, free_space=self.free_space,
-                              workers=self.threads, stopwatch=stopwatch)
-        frames = (map_frame, query.frame)
-        ladder = self.settings.geometry.scales or ScaleLadder()
-        extent = scan_extent(query.points, 1.0 / scale_factor, ladder, self.config.geometry.voxel)
-        refusal = ladder.too_small(extent) or self._degenerate(query, stopwatch)
-        if refusal is not None:
-            return _unregistered(refusal, frames, stopwatch)
-        with stopwatch.stage("backbone"):
-            query = query.with_features(self.blocks.backbone)
-        ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch,
-                            scale_factor)
-        inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
-                                    stopwatch, extent)
-        matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
-                                       self.config, policy, submaps=ranking.submaps,
-                                       ranked=ranking.ranked, criteria=self.criteria,
-                                       stopwatch=stopwatch)
-        learned = LearnedRounds(inputs, matcher, ends)
-        places = place_rounds(inputs, learned, ranking.places) \
-            if self._has_place_rounds(ranking, refine) else ()
-        rounds, best = run_search(policy, learned, places)
-        return _outcome(rounds, best, ranking.retrieval, frames, stopwatch)
+        with SingleThreadedBlas():     # the cores go to the runtime's own threads
+            stopwatch = Stopwatch()
+            policy, refine, level, min_confidence = self._call_settings(search, search_changes,
+                                                                        refine, level, min_confidence)
+            with stopwatch.stage("map_index"):
+                map_cache, map_frame = self._map_side(map_points, map_cache, map_index, refine,
+                                                      level, policy)
+            query = prepare_query(query_points, self.config, level=level, gravity=gravity,
+                                  sensor_origin=sensor_origin, free_space=self.free_space,
+                                  workers=self.threads, stopwatch=stopwatch)
+            frames = (map_frame, query.frame)
+            ladder = self.settings.geometry.scales or ScaleLadder()
+            extent = scan_extent(query.points, 1.0 / scale_factor, ladder,
+                                 self.config.geometry.voxel)
+            refusal = ladder.too_small(extent) or self._degenerate(query, stopwatch)
+            if refusal is not None:
+                return _unregistered(refusal, frames, stopwatch)
+            with stopwatch.stage("backbone"):
+                query = query.with_features(self.blocks.backbone)
+            ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch,
+                                scale_factor)
+            inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
+                                        stopwatch, extent)
+            matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
+                                           self.config, policy, submaps=ranking.submaps,
+                                           ranked=ranking.ranked, criteria=self.criteria,
+                                           stopwatch=stopwatch)
+            learned = LearnedRounds(inputs, matcher, ends)
+            places = place_rounds(inputs, learned, ranking.places) \
+                if self._has_place_rounds(ranking, refine) else ()
+            rounds, best = run_search(policy, learned, places)
+            return _outcome(rounds, best, ranking.retrieval, frames, stopwatch)
 
     def _call_settings(self, search: SearchPolicy | None, search_changes: dict,
                        refine: bool | None, level: bool | None,
