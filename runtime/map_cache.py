@@ -15,6 +15,10 @@ computes them once. A MapCache is saved as an uncompressed ``np.savez`` archive 
     patches, patch_mask, assignment                       the point-to-super-point groups
     feature_<name>    the CloudFeatures (point_features, super_features, neighbor_features)
     normals           (N_0, 3) float32 normals of level 0 for the final ICP (may be (0, 3))
+    places_<i>_key, places_<i>_xy, places_<i>_descriptors, places_<i>_structure, places_<i>_low
+                      the map's places (``MapPlaces``) built before the save, one set per
+                      ``PlaceConfig.map_key`` (a JSON list), so that a query of a cache read
+                      from a file does not build them again (optional: built on first use)
 
 ``load_map_cache`` refuses a file that is not such an archive with a one-line UppnetError; the
 caller compares the fingerprint and hashes with what it is about to register.
@@ -23,6 +27,7 @@ caller compares the fingerprint and hashes with what it is about to register.
 from __future__ import annotations
 
 import hashlib
+import json
 import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from functools import cached_property
@@ -123,18 +128,21 @@ class MapCache:
 
     def places(self, config: PlaceConfig) -> MapPlaces:
         """The map's places for the place ranking of submaps (built on first use per
-        ``config.map_key``, kept with the cache in memory, not saved)."""
+        ``config.map_key``, kept with the cache and saved with it)."""
         if config.map_key not in self._places:
             self._places[config.map_key] = MapPlaces.build(self.cloud.points, config)
         return self._places[config.map_key]
 
     def with_source(self, source_sha256: str, scale: float) -> "MapCache":
-        """A copy that records the map file's hash and the scale applied to it."""
-        return MapCache(cloud=self.cloud, normals=self.normals,
+        """A copy that records the map file's hash and the scale applied to it (with the
+        places built so far)."""
+        copy = MapCache(cloud=self.cloud, normals=self.normals,
                         model_fingerprint=self.model_fingerprint,
                         points_sha256=self.points_sha256, source_sha256=source_sha256,
                         scale=float(scale), frame=self.frame, levelled=self.levelled,
                         voxel=self.voxel)
+        copy._places.update(self._places)
+        return copy
 
     def save(self, path: str | Path) -> Path:
         """Write the archive to ``path`` (written beside it first, then renamed)."""
@@ -161,10 +169,35 @@ class MapCache:
             arrays[f"upsamples_{level}"] = pyramid.upsamples[level]
         for name, value in asdict(self.cloud.computed).items():
             arrays[_FEATURE_PREFIX + name] = np.asarray(value)
+        arrays.update(_places_arrays(self._places))
         with atomic_path(path) as temporary:
             with open(temporary, "wb") as handle:
                 np.savez(handle, **arrays)
         return path
+
+
+_PLACE_ARRAYS = ("xy", "descriptors", "structure", "low")
+
+
+def _places_arrays(places: dict) -> dict:
+    """The archive's arrays of the built places, ``{map_key: MapPlaces}``."""
+    arrays = {}
+    for number, (key, built) in enumerate(places.items()):
+        arrays[f"places_{number}_key"] = np.array(json.dumps(list(key)))
+        for name in _PLACE_ARRAYS:
+            arrays[f"places_{number}_{name}"] = np.asarray(getattr(built, name))
+    return arrays
+
+
+def _saved_places(values: dict) -> dict:
+    """``{map_key: MapPlaces}`` of an archive's arrays (``_places_arrays``)."""
+    places, number = {}, 0
+    while f"places_{number}_key" in values:
+        key = tuple(json.loads(str(values[f"places_{number}_key"])))
+        places[key] = MapPlaces(**{name: values[f"places_{number}_{name}"]
+                                   for name in _PLACE_ARRAYS})
+        number += 1
+    return places
 
 
 def is_map_cache(path: str | Path) -> bool:
@@ -222,8 +255,11 @@ def load_map_cache(path: str | Path) -> MapCache:
                                           np.asarray(values["rotation"], dtype=np.float64)),
                          levelled=levelling_key(values["levelled"].item()),
                          voxel=float(values["voxel"]))
+        cache._places.update(_saved_places(values))
     except KeyError as exc:
         raise UppnetError(f"map cache lacks array {exc.args[0]!r}", path) from None
+    except ValueError as exc:
+        raise UppnetError(f"map cache is inconsistent ({exc})", path) from None
     try:
         pyramid.validate()
     except UppnetError as exc:

@@ -117,6 +117,39 @@ def test_map_cache_round_trip(cache: MapCache, tmp_path):
     assert list(tmp_path.joinpath("sub").iterdir()) == [path]  # no partial file left
 
 
+def test_map_cache_saves_its_places_and_a_loaded_cache_does_not_build_them(cache: MapCache,
+                                                                        tmp_path, monkeypatch):
+    from uppnet_runtime.place_ranking import MapPlaces
+    from uppnet_runtime.places import PlaceConfig
+
+    config, other = PlaceConfig(), PlaceConfig(cell=4.0)
+    built = cache.places(config), cache.places(other)
+    path = cache.with_source("c" * 64, 2.0).save(tmp_path / "map.cache")   # the copy keeps them
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("places built again")
+
+    monkeypatch.setattr(MapPlaces, "build", refuse)
+    loaded = load_map_cache(path)
+    for places, wanted in zip((loaded.places(config), loaded.places(other)), built):
+        for name in ("xy", "descriptors", "structure", "low"):
+            np.testing.assert_array_equal(getattr(places, name), getattr(wanted, name))
+            assert getattr(places, name).dtype == getattr(wanted, name).dtype
+    assert loaded.places(other).structure.shape != loaded.places(config).structure.shape
+    with pytest.raises(AssertionError, match="built again"):
+        loaded.places(PlaceConfig(rings=3))          # a key it was not saved with
+
+    with np.load(path) as archive:
+        values = dict(archive)
+    values["places_1_key"] = np.array("[1.0, oops")
+    broken = tmp_path / "broken.cache"
+    with open(broken, "wb") as handle:
+        np.savez(handle, **values)
+    with pytest.raises(UppnetError, match="map cache is inconsistent") as info:
+        load_map_cache(broken)
+    assert str(broken) in str(info.value) and "\n" not in str(info.value)
+
+
 def test_points_hash_sees_one_changed_coordinate():
     points = np.zeros((10, 3), np.float32)
     changed = points.copy()
