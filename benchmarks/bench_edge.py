@@ -1,7 +1,9 @@
-"""Edge benchmark (issue 27): precision x threads, cold and cached, time, peak memory and RR.
+"""Edge benchmark (issue 27): provider x precision x threads, cold and cached, time, peak memory
+and RR.
 
-For every precision the model folder holds (float32, and those ``uppnet-export --precision``
-added) and every thread count, one child process (so each peak is its own, and threads are
+For every execution provider asked for (``--providers``: onnxruntime's CPU provider by default;
+one that this onnxruntime lacks is reported as skipped), every precision the model folder holds
+(float32, and those ``uppnet-export --precision`` added) and every thread count, one child process (so each peak is its own, and threads are
 pinned before NumPy loads) runs the torch-free runtime on the same pairs with ``uppnet-bench``'s
 evaluator: per pair the cold latency (map prepared in the call), the cached latency (the prepared
 map reused), the peak resident memory of the cold path (map preparation included) and of the
@@ -14,7 +16,7 @@ Usage:
   python benchmarks/bench_edge.py --index data/grid/r300_h10/test-yaw/pairs.jsonl \
       --index data/generalisation/index/test-industrial/pairs.jsonl --limit 10 \
       [--model models/uppnet-default] [--precisions float32,int8] [--threads 1,2] \
-      [--out results/edge] [--readme README.md]
+      [--providers cpu,openvino] [--out results/edge] [--readme README.md]
   python benchmarks/bench_edge.py --from-json results/edge/edge.json --readme README.md
 
 Writes ``OUT/edge.json`` (every row, the summaries, the machine and commit) and ``OUT/edge.md``.
@@ -46,6 +48,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--precisions", default=None,
                         help="comma list (default: float32 and every precision of the folder)")
     parser.add_argument("--threads", default="1,2", help="comma list of thread counts")
+    parser.add_argument("--providers", default="cpu",
+                        help="comma list of onnxruntime execution providers (uppnet-infer "
+                             "--provider names: cpu, openvino, cuda, ...)")
     parser.add_argument("--startup-runs", type=int, default=3,
                         help="uppnet-infer processes timed per pair, cold and cached")
     parser.add_argument("--process-pairs", type=int, default=2,
@@ -57,6 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--worker-precision", default="float32", help=argparse.SUPPRESS)
     parser.add_argument("--worker-threads", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-provider", default="cpu", help=argparse.SUPPRESS)
     parser.add_argument("--worker-rows", type=Path, default=None, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
@@ -74,13 +80,15 @@ def worker(args: argparse.Namespace) -> None:
     from uppnet.bench.methods import OnnxRuntimeMethod
 
     method = OnnxRuntimeMethod(args.model, precision=args.worker_precision,
-                               threads=args.worker_threads,
+                               threads=args.worker_threads, provider=args.worker_provider,
                                name=f"uppnet_{args.worker_precision}_t{args.worker_threads}")
     store = ResultStore(args.worker_rows)
     pairs = [pair for index in args.index for pair in pairs_from_index(index, args.limit)]
     run_benchmark([method], pairs, store, progress=False)
     stage_file = args.worker_rows.with_suffix(".stages.json")
-    stage_file.write_text(json.dumps(stage_memory(method.registrar, pairs[0]), indent=2))
+    stages = {**stage_memory(method.registrar, pairs[0]),
+              "providers": list(method.registrar.blocks.providers)}
+    stage_file.write_text(json.dumps(stages, indent=2))
 
 
 def stage_memory(registrar, pair) -> dict:
@@ -102,10 +110,12 @@ def stage_memory(registrar, pair) -> dict:
             "cold_mb": cold.peaks_mb, "cached_mb": cached.peaks_mb}
 
 
-def run_worker(args: argparse.Namespace, precision: str, threads: int, rows: Path) -> list[dict]:
+def run_worker(args: argparse.Namespace, provider: str, precision: str, threads: int,
+               rows: Path) -> list[dict]:
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", "--model",
                str(args.model), "--limit", str(args.limit), "--worker-precision", precision,
-               "--worker-threads", str(threads), "--worker-rows", str(rows)]
+               "--worker-threads", str(threads), "--worker-provider", provider,
+               "--worker-rows", str(rows)]
     for index in args.index:
         command += ["--index", str(index)]
     completed = subprocess.run(command, capture_output=True, text=True, check=False)
@@ -139,7 +149,7 @@ def child_environment(pycache: Path) -> dict:
     return env
 
 
-def process_runs(args: argparse.Namespace, precision: str, threads: int,
+def process_runs(args: argparse.Namespace, provider: str, precision: str, threads: int,
                  pair: tuple[Path, Path]) -> dict:
     """What a user waits for: ``uppnet-infer MAP SCAN`` as a process, from its start to the
     answer, cold (no map cache: the map prepared in the call) and cached (``--map-cache``, built
@@ -149,7 +159,8 @@ def process_runs(args: argparse.Namespace, precision: str, threads: int,
 
     map_path, scan_path = pair
     command = [sys.executable, "-m", "uppnet_runtime.cli", str(map_path), str(scan_path),
-               "--model", str(args.model), "--precision", precision, "--threads", str(threads)]
+               "--model", str(args.model), "--precision", precision, "--threads", str(threads),
+               "--provider", provider]
     with tempfile.TemporaryDirectory() as scratch:
         env = child_environment(Path(scratch) / "pycache")
         cache = ["--map-cache", str(Path(scratch) / "map.cache.npz")]
@@ -198,8 +209,10 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def measure(args: argparse.Namespace) -> dict:
+    from uppnet_runtime.errors import UppnetError
     from uppnet_runtime.io import portable_path
     from uppnet_runtime.manifest import load_model_dir
+    from uppnet_runtime.onnx_blocks import session_providers
     from uppnet_runtime.provenance import git_commit, machine_info
 
     manifest = load_model_dir(args.model)
@@ -207,22 +220,46 @@ def measure(args: argparse.Namespace) -> dict:
                   ["float32", *manifest.precisions])
     threads = [int(t) for t in args.threads.split(",")]
     args.out.mkdir(parents=True, exist_ok=True)
-    runs, user_pairs = [], process_pairs(args)
-    for precision in precisions:
-        for count in threads:
-            rows_path = args.out / f"rows-{precision}-t{count}.jsonl"
-            rows_path.unlink(missing_ok=True)
-            print(f"bench_edge: {precision}, {count} thread(s) ...", flush=True)
-            rows, stages = run_worker(args, precision, count, rows_path) if args.index \
-                else ([], None)
-            runs.append({"precision": precision, "threads": count,
-                         "replaced_blocks": sorted(manifest.precision_graphs(precision)),
-                         "pairs": summarize(rows) if rows else {}, "stage_peaks": stages,
-                         "processes": [process_runs(args, precision, count, pair)
-                                       for pair in user_pairs]})
+    runs, skipped, user_pairs = [], [], process_pairs(args)
+    for provider in args.providers.split(","):
+        try:
+            session_providers(provider)
+        except UppnetError as exc:
+            print(f"bench_edge: skipped provider {provider}: {exc}", flush=True)
+            skipped.append({"provider": provider, "reason": str(exc)})
+            continue
+        for precision in precisions:
+            for count in threads:
+                runs.append(measure_run(args, manifest, provider, precision, count, user_pairs))
     return {"benchmark": "edge", "machine": machine_info(), "git_commit": git_commit(REPO),
-            "model": portable_path(args.model),
-            "indexes": [str(i) for i in args.index], "limit": args.limit, "runs": runs}
+            "model": portable_path(args.model), "onnxruntime": onnxruntime_version(),
+            "indexes": [str(i) for i in args.index], "limit": args.limit, "runs": runs,
+            "skipped_providers": skipped}
+
+
+def measure_run(args: argparse.Namespace, manifest, provider: str, precision: str,
+                threads: int, user_pairs: list) -> dict:
+    """One provider x precision x threads: the evaluator's rows (a worker process) and the
+    uppnet-infer processes; ``providers`` are the sessions' own, first choice first."""
+    from uppnet_runtime.onnx_blocks import session_providers
+
+    rows_path = args.out / f"rows-{provider}-{precision}-t{threads}.jsonl"
+    rows_path.unlink(missing_ok=True)
+    print(f"bench_edge: {provider}, {precision}, {threads} thread(s) ...", flush=True)
+    rows, stages = run_worker(args, provider, precision, threads, rows_path) if args.index \
+        else ([], None)
+    return {"provider": provider, "precision": precision, "threads": threads,
+            "providers": stages["providers"] if stages else session_providers(provider),
+            "replaced_blocks": sorted(manifest.precision_graphs(precision)),
+            "pairs": summarize(rows) if rows else {}, "stage_peaks": stages,
+            "processes": [process_runs(args, provider, precision, threads, pair)
+                          for pair in user_pairs]}
+
+
+def onnxruntime_version() -> str:
+    import onnxruntime
+
+    return onnxruntime.__version__
 
 
 def _seconds(value) -> str:
@@ -233,27 +270,38 @@ def _mb(value) -> str:
     return "-" if value is None else f"{value:.0f}"
 
 
+def ran_on(run: dict) -> str:
+    """The provider a run's sessions ran on, short (``CPU``, ``OpenVINO``; older reports: CPU)."""
+    first = run.get("providers", ["CPUExecutionProvider"])[0]
+    return first.removesuffix("ExecutionProvider")
+
+
 def markdown(report: dict) -> str:
-    lines = ["| precision | threads | pairs | accepted and right / wrong accepted | cached median (s)"
-             " | cold median (s) | peak cached (MB) | peak cold (MB) |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| provider | precision | threads | pairs | accepted and right / wrong accepted | "
+             "cached median (s) | cold median (s) | peak cached (MB) | peak cold (MB) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
         for index, row in run["pairs"].items():
-            lines.append(f"| {run['precision']} | {run['threads']} | {index} ({row['pairs']}) | "
+            lines.append(f"| {ran_on(run)} | {run['precision']} | {run['threads']} | "
+                         f"{index} ({row['pairs']}) | "
                          f"{row['accepted_right']} / {row['wrong_accepted']} | "
                          f"{_seconds(row['cached_median_s'])} | {_seconds(row['cold_median_s'])} | "
                          f"{_mb(row['peak_cached_mb'])} | {_mb(row['peak_cold_mb'])} |")
     lines += ["", "uppnet-infer as a process, start to answer (median) and peak RSS (its bytecode "
               "compiled once, as an installed package has it):", "",
-              "| precision | threads | blocks replaced | map + scan | cached (s) | cached peak (MB) "
-              "| cold (s) | cold peak (MB) | registered |", "|---|---|---|---|---|---|---|---|---|"]
+              "| provider | precision | threads | blocks replaced | map + scan | cached (s) | "
+              "cached peak (MB) | cold (s) | cold peak (MB) | registered |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
         for proc in run["processes"]:
-            lines.append(f"| {run['precision']} | {run['threads']} | "
+            lines.append(f"| {ran_on(run)} | {run['precision']} | {run['threads']} | "
                          f"{', '.join(run['replaced_blocks']) or '-'} | {proc['map']} + "
                          f"{Path(proc['scan']).name} | {_seconds(proc['cached_median_s'])} | "
                          f"{_mb(proc['cached_peak_mb'])} | {_seconds(proc['cold_median_s'])} | "
                          f"{_mb(proc['cold_peak_mb'])} | {'yes' if proc['registered'] else 'no'} |")
     lines += _stage_table(report)
+    for skipped in report.get("skipped_providers", []):
+        lines += ["", f"Provider {skipped['provider']} skipped: {skipped['reason']}"]
     machine = report["machine"]
     lines += ["", f"Machine: {machine.get('cpu_model')}, {machine.get('usable_cores')} cores; "
               f"commit {report['git_commit'][:12]}; model {report['model']}."]

@@ -17,7 +17,8 @@
 # One process at a time (the machine has 2 shared cores). Scenes are resumable (a scene already
 # written with the same settings is kept); re-running from scratch: rm -rf data/indoor*.
 # Knobs: SCENES (per training style), TEST_SCENES (loft), FRAMES (per scene), QUERY_EVERY_TRAIN,
-# QUERY_EVERY_VAL, QUERY_EVERY_TEST (a query every N frames), FRAGMENTS=0 to skip fragments.
+# QUERY_EVERY_VAL, QUERY_EVERY_TEST (a query every N frames), FRAGMENTS=0 to skip fragments,
+# EXTRA_SCENES / EXTRA_START (more training scenes, below).
 # The defaults give 132 train, 6 val and 117 test pairs (8 loft scenes, a query every 8 frames:
 # session 15 grew the test set from 3 scenes to these; the first 3 loft scenes are unchanged).
 set -euo pipefail
@@ -79,6 +80,26 @@ for index in train val test val-negatives test-negatives; do
     ("$BIN/uppnet-data" check "$PAIRS/$index/pairs.jsonl" 2>/dev/null || true) | head -n 6
 done
 
+# More training scenes (session 22): EXTRA_SCENES per training style in a second root, numbered
+# from EXTRA_START (after the first root's scenes; the calibration scenes are 20-21), every one a
+# training scene; their pairs and the first root's training pairs merged into
+# indoor-scannet/train-all/pairs.jsonl. EXTRA_SCENES=8 doubles the training set again (24 scenes,
+# about 12 minutes of ray casting and 3 of pairs). EXTRA_SCENES=0 (the default) skips it.
+EXTRA_SCENES=${EXTRA_SCENES:-0}
+EXTRA_START=${EXTRA_START:-8}
+if [ "$EXTRA_SCENES" != 0 ]; then
+    t=$(date +%s)
+    for style in modern classic compact; do
+        "$BIN/uppnet-data" indoor scenes --out "$DATA/indoor-extra" --style "$style" --scenes "$EXTRA_SCENES" \
+            --start "$EXTRA_START" --frames "$FRAMES" --seed 0
+    done
+    [ -s "$DATA/indoor-scannet-extra/all/pairs.jsonl" ] || "$BIN/uppnet-data" indoor scannet-pairs \
+        --root "$DATA/indoor-extra" --out "$DATA/indoor-scannet-extra" --split all --query-every "$QUERY_EVERY_TRAIN"
+    "$BIN/uppnet-data" merge --out "$PAIRS/train-all/pairs.jsonl" "$PAIRS/train/pairs.jsonl" \
+        "$DATA/indoor-scannet-extra/all/pairs.jsonl"
+    stamp "extra training scenes ($EXTRA_SCENES per style from $EXTRA_START): $(( $(date +%s) - t )) s"
+fi
+
 if [ "$FRAGMENTS" != 0 ]; then
     t=$(date +%s)
     "$BIN/uppnet-data" indoor fragments --root "$ROOT" --out "$FRAGS" --split test --frames-per-fragment 25
@@ -103,7 +124,7 @@ fi
 import collections, sys
 from pathlib import Path
 from uppnet.data.pairs import load_pairs
-for root, names in ((sys.argv[1], ("train", "val", "test", "val-negatives", "test-negatives")),
+for root, names in ((sys.argv[1], ("train", "train-all", "val", "test", "val-negatives", "test-negatives")),
                     (sys.argv[2], ("test/3dmatch", "test/3dlomatch")),
                     (sys.argv[3], ("test/3dmatch", "test/3dlomatch"))):
     for name in names:

@@ -47,7 +47,9 @@ def test_bench_edge_report_tables_and_readme_section(tmp_path):
     report = {
         "machine": {"cpu_model": "test cpu", "usable_cores": 2}, "git_commit": "0123456789abcdef",
         "model": "models/uppnet-default",
-        "runs": [{"precision": "int8", "threads": 2, "replaced_blocks": ["attention"],
+        "runs": [{"provider": "openvino", "precision": "int8", "threads": 2,
+                  "providers": ["OpenVINOExecutionProvider", "CPUExecutionProvider"],
+                  "replaced_blocks": ["attention"],
                   "pairs": {"grid": {"pairs": 4, "rr": 1.0, "accepted_right": 4,
                                      "wrong_accepted": 0, "cached_median_s": 0.512,
                                      "cold_median_s": 1.5, "peak_cached_mb": 350.4,
@@ -57,11 +59,18 @@ def test_bench_edge_report_tables_and_readme_section(tmp_path):
                   "processes": [{"map": "examples/map.ply", "scan": "examples/scan.bin",
                                  "cached_median_s": 1.25, "cached_peak_mb": 233.0,
                                  "cold_median_s": 2.5, "cold_peak_mb": 330.0,
-                                 "registered": True}]}]}
+                                 "registered": True}]}],
+        "skipped_providers": [{"provider": "cuda", "reason": "execution provider 'cuda' is not "
+                                                           "installed in this onnxruntime"}]}
     text = bench.markdown(report)
-    assert "| int8 | 2 | grid (4) | 4 / 0 | 0.51 | 1.50 | 350 | 601 |" in text
-    assert "| int8 | 2 | attention | examples/map.ply + scan.bin | 1.25 | 233 | 2.50 | 330 | yes |" in text
+    assert "| OpenVINO | int8 | 2 | grid (4) | 4 / 0 | 0.51 | 1.50 | 350 | 601 |" in text
+    assert "| OpenVINO | int8 | 2 | attention | examples/map.ply + scan.bin | 1.25 | 233 | 2.50 | " \
+        "330 | yes |" in text
     assert "| backbone | 390 | 380 |" in text
+    assert "Provider cuda skipped: execution provider 'cuda' is not installed" in text
+    # a report written before the provider column reads as CPU
+    del report["runs"][0]["providers"]
+    assert "| CPU | int8 | 2 | grid (4) |" in bench.markdown(report)
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{bench.README_START}\nSTALE SECTION\n{bench.README_END}\ntail\n")
     bench.write_readme(readme, text)
@@ -78,3 +87,14 @@ def test_a_timed_child_keeps_its_bytecode_outside_the_tree(tmp_path, monkeypatch
     assert "PYTHONDONTWRITEBYTECODE" not in env
     assert env["PYTHONPYCACHEPREFIX"] == str(tmp_path / "pycache")
     assert env["UPPNET_EDGE_TEST"] == "kept"
+
+
+def test_a_provider_this_onnxruntime_lacks_is_reported_as_skipped(tmp_path):
+    bench = _bench_edge()
+    args = bench.parse_args(["--providers", "nosuchprovider", "--threads", "1",
+                             "--out", str(tmp_path / "edge")])
+    report = bench.measure(args)
+    assert report["runs"] == []
+    assert [entry["provider"] for entry in report["skipped_providers"]] == ["nosuchprovider"]
+    assert "is not installed in this onnxruntime" in report["skipped_providers"][0]["reason"]
+    assert report["onnxruntime"].count(".") >= 1

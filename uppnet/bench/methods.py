@@ -155,7 +155,8 @@ class OnnxRuntimeMethod:
                  proposal_recall: bool = True, topk: int | None = None,
                  structured_mode: str = "coherence", candidates_k: int | None = None,
                  place_ranking: bool = True, precision: str = "float32",
-                 threads: int | None = None, map_index: bool = False) -> None:
+                 threads: int | None = None, map_index: bool = False,
+                 provider: str | None = None) -> None:
         if model_dir is None:
             raise MethodUnavailable(f"{name}: no model folder given (--model-dir PATH)")
         model_dir = Path(model_dir)
@@ -169,7 +170,7 @@ class OnnxRuntimeMethod:
                     else {"super_topk": int(candidates_k), "point_topk": int(candidates_k)})
         try:
             registrar = Registrar(model_dir, matching=matching, precision=precision,
-                                  threads=threads)
+                                  threads=threads, provider=provider)
         except UppnetError as exc:
             raise MethodUnavailable(f"{name}: {exc}") from None
         # the model's runtime defaults (runtime.json) with this row's structured mode and ranking
