@@ -8,12 +8,13 @@ import json
 import math
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from uppnet_runtime.config import ModelConfig
+from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.grouping import group_points
 from uppnet_runtime.local_frame import levelling_key
 from uppnet_runtime.map_cache import prepare_map_points
@@ -24,6 +25,7 @@ from uppnet_runtime.prepared_cloud import neighbor_features
 from uppnet_runtime.pyramid import pyramid_from_levels
 from uppnet_runtime.retrieval import descriptor_of
 from uppnet_runtime.subsample import subsample_levels
+from uppnet_runtime.timing import proc_status_kb
 from uppnet_runtime.submaps import tile_at_half_size
 
 __all__ = ["Tile", "TileFeatures", "build_index", "local_tiles", "make_tiles", "receptive_field",
@@ -83,6 +85,110 @@ def make_tiles(xy: np.ndarray, tile_size: float, margin: float) -> list[Tile]:
     return tiles
 
 
+def build_memory(levels: list, model: ModelConfig) -> BuildMemory:
+    """This process's BuildMemory before the tiles of ``levels`` (0 where /proc/self/status
+    has no VmRSS / VmHWM)."""
+    network = model.network
+    outputs = 4.0 * (levels[0].shape[0] * (network.point_dim + 3)
+                     + levels[-1].shape[0] * network.super_dim) / 2 ** 20
+    return BuildMemory(resident=(proc_status_kb("VmRSS") or 0.0) / 1024.0,
+                       peak=(proc_status_kb("VmHWM") or 0.0) / 1024.0, outputs=outputs)
+
+
+def peak_mb() -> float | None:
+    """This process's resident high-water mark (MiB; None where there is none)."""
+    peak = proc_status_kb("VmHWM")
+    return None if peak is None else peak / 1024.0
+
+
+def seen_counts(xy: np.ndarray, tiles: list[Tile]) -> np.ndarray:
+    """(T,) int64: how many of the points (N, 2) each tile sees (its square and margin), by
+    sorted searches instead of one pass over the points per tile."""
+    order = np.argsort(xy[:, 0], kind="stable")
+    xs, ys = xy[order, 0], xy[order, 1]
+    counts = np.zeros(len(tiles), dtype=np.int64)
+    columns: dict[tuple[float, float], list[int]] = {}
+    for number, tile in enumerate(tiles):
+        columns.setdefault((tile.low[0] - tile.margin, tile.high[0] + tile.margin), []).append(number)
+    for (x_low, x_high), numbers in columns.items():
+        start, stop = np.searchsorted(xs, [x_low, x_high], side="left")
+        column = np.sort(ys[start:stop])
+        for number in numbers:
+            tile = tiles[number]
+            low, high = np.searchsorted(column, [tile.low[1] - tile.margin,
+                                                 tile.high[1] + tile.margin], side="left")
+            counts[number] = high - low
+    return counts
+
+
+@dataclass(frozen=True)
+class TileChoice:
+    """The tile edge a build runs at and why: ``tile_size`` (model units), the most level-0
+    points one tile sees at it, and under a memory bound (MiB, else None) what the build held
+    before the tiles, what its memory-mapped outputs add and the estimated peak."""
+
+    tile_size: float
+    most_seen: int
+    max_memory_mb: float | None = None
+    resident_mb: float | None = None
+    outputs_mb: float | None = None
+    estimated_peak_mb: float | None = None
+
+
+@dataclass(frozen=True)
+class BuildMemory:
+    """What a build holds when the tiles start (MiB): ``resident`` now, ``peak`` so far (the
+    map's own preparation), and ``outputs``, the memory-mapped feature arrays the tiles fill
+    (their written pages count as resident)."""
+
+    resident: float
+    peak: float
+    outputs: float
+
+
+def tile_size_within(xy: np.ndarray, config: IndexConfig, margin: float,
+                     memory: BuildMemory) -> TileChoice:
+    """The tile edge for (N, 2) level-0 points: ``config.tile_size`` without a memory bound;
+    under ``config.max_memory_mb`` the largest edge of tile_size x 2^(-k/2), not below
+    ``config.min_tile_size``, whose most populated tile is estimated to fit: what the build
+    holds plus its outputs plus ``config.tile_kb_per_point`` per point the tile sees.
+
+    Raises:
+        UppnetError: the map's preparation already went past the bound, or not even the
+            smallest edge fits (one line with the numbers).
+    """
+    def most_seen(size: float) -> int:
+        return int(seen_counts(xy, make_tiles(xy, size, margin)).max(initial=0))
+
+    bound = config.max_memory_mb
+    if bound is None:
+        return TileChoice(config.tile_size, most_seen(config.tile_size))
+    if memory.peak > bound:
+        raise UppnetError(f"--max-memory {bound:g} MiB cannot be met: preparing the whole map's "
+                          f"levels already took {memory.peak:.0f} MiB")
+    for size in _tile_ladder(config):
+        seen = most_seen(size)
+        estimate = memory.resident + memory.outputs + seen * config.tile_kb_per_point / 1024.0
+        if estimate <= bound:
+            return TileChoice(size, seen, bound, memory.resident, memory.outputs, estimate)
+    raise UppnetError(f"--max-memory {bound:g} MiB cannot be met: the build holds "
+                      f"{memory.resident + memory.outputs:.0f} MiB before the tiles, and even "
+                      f"{size:.0f}-unit tiles (up to {seen} points each with the margin) need "
+                      f"about {estimate:.0f} MiB")
+
+
+def _tile_ladder(config: IndexConfig) -> list[float]:
+    """The tile edges a memory bound may choose, largest first: ``tile_size`` (an unbounded one,
+    then from the default 256), each next smaller by sqrt(2), down to ``min_tile_size``."""
+    sizes = [config.tile_size] if math.isinf(config.tile_size) else []
+    size = IndexConfig().tile_size if math.isinf(config.tile_size) else config.tile_size
+    sizes.append(size)
+    while size / math.sqrt(2.0) >= config.min_tile_size:
+        size /= math.sqrt(2.0)
+        sizes.append(size)
+    return sizes
+
+
 class _Writer:
     """Arrays of an index being built in a temporary folder beside ``path``."""
 
@@ -130,10 +236,15 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
     prepared = prepare_map_points(map_points, model, level)
     del map_points
     levels = subsample_levels(prepared.local, model.geometry.level_voxels)
+    margin = config.margin_factor * receptive_field(model)
+    try:                        # before anything is written
+        choice = tile_size_within(levels[0][:, :2], config, margin,
+                                  build_memory(levels, model))
+    except UppnetError as exc:
+        raise UppnetError(str(exc), path) from None
     writer = _Writer(path)
     _write_geometry(writer, levels, model, registrar.threads)
-    margin = config.margin_factor * receptive_field(model)
-    built = _write_tile_features(writer, levels, registrar, config.tile_size, margin, progress,
+    built = _write_tile_features(writer, levels, registrar, choice.tile_size, margin, progress,
                                  tile_runner)
     _write_neighbor_features(writer, levels, model, config.feature_chunk)
     structure_low = _write_places(writer, levels[0], config.places)
@@ -149,7 +260,8 @@ def build_index(registrar, map_points: np.ndarray, path: str | Path,
             "num_super_points": int(levels[-1].shape[0]), "tiles": built, "margin": margin,
             "num_places": int(writer.open("place_xy").shape[0]),
             "place_structure_low": np.asarray(structure_low, dtype=np.float64).tolist(),
-            "tilings": tilings, "build_seconds": time.perf_counter() - started}
+            "tilings": tilings, "build_seconds": time.perf_counter() - started,
+            "tile_choice": asdict(choice), "build_peak_rss_mb": peak_mb()}
     writer.finish(meta)
     return load_index(path)
 

@@ -1,7 +1,8 @@
 """`uppnet-index MAP --out MAP.uppidx`: build the prepared map index (uppnet_runtime.map_index).
 
     uppnet-index MAP --out FILE.uppidx [--model DIR] [--voxel V] [--scales 1,2] [--assume-upright]
-                 [--tile-size T] [--half-sizes V1,V2,...] [--threads N] [--no-progress]
+                 [--tile-size T] [--max-memory MB] [--half-sizes V1,V2,...] [--threads N]
+                 [--no-progress]
                  [--ray [ADDRESS] [--workers N] [--worker-threads T]]
 
 The index (a folder) holds the map's level-0 points and super points, their backbone features,
@@ -9,7 +10,10 @@ the groups, the ICP normals, and the submap tilings at the stored half-sizes wit
 query-independent descriptor per submap; it records the model's fingerprint and the map file's
 sha256, so ``uppnet-infer MAP SCAN --index FILE`` refuses an index of another model or map. The
 backbone runs tile by tile (``--tile-size`` metres in the model's units, plus a margin of the
-receptive field), with a progress bar. FILE is rebuilt when it is an index; anything else there
+receptive field), with a progress bar; ``--max-memory MB`` makes the tiles smaller (by
+steps of sqrt(2)) until the most populated one is estimated to fit beside what the build holds
+already, or refuses in one line before any tile runs, and the output line gives the tile edge
+chosen and the build's measured peak. FILE is rebuilt when it is an index; anything else there
 is never overwritten. ``--ray [ADDRESS]`` (the extra uppnet[ray]) prepares the tiles on the
 workers of a Ray cluster (a local one without ADDRESS) and writes the same arrays
 (uppnet_runtime.ray_index); ``--threads`` is then this process's share (levels, groups,
@@ -63,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_levelling_options(parser, "the map")
     parser.add_argument("--tile-size", type=positive_float, default=defaults.tile_size,
                         help=f"tile edge in model units (default {defaults.tile_size:g})")
+    parser.add_argument("--max-memory", type=positive_float, default=None, metavar="MB",
+                        help="bound (MiB) on the build's memory while the backbone runs on the "
+                             "tiles: smaller tiles until the largest fits (default: none)")
     parser.add_argument("--half-sizes", type=_half_sizes, default=defaults.half_sizes,
                         help="submap half-sizes to store (default "
                              f"{','.join(f'{v:g}' for v in defaults.half_sizes)})")
@@ -100,7 +107,8 @@ def _run(args: argparse.Namespace) -> int:
         require_ray()
     registrar = registrar_from_args(args, threads=args.threads)
     base = 1.0 if args.voxel is None else registrar.config.geometry.voxel / args.voxel
-    config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes)
+    config = replace(IndexConfig(), tile_size=args.tile_size, half_sizes=args.half_sizes,
+                     max_memory_mb=args.max_memory)
     for factor, out in outputs.items():
         _build_one(args, registrar, config.at_factor(factor), out, base * factor)
     return 0
@@ -128,9 +136,25 @@ def _build_one(args: argparse.Namespace, registrar, config, out: Path, scale: fl
     print(f"{out}: scale {scale:g}, {meta['num_points']} points, {meta['num_super_points']} "
           f"super points, {meta['tiles']} tiles, submaps ({tilings}), "
           f"{index.size_bytes() / 2**20:.1f} MiB, {time.perf_counter() - started:.1f} s")
+    print(_memory_line(meta))
     if stats:
         print(f"ray: {stats['workers']} workers, {stats['lost']} workers lost, "
               f"{stats['retried']} tiles retried", file=sys.stderr)
+
+
+def _memory_line(meta: dict) -> str:
+    """The tiles' edge and what the build's memory came to (``index.json``'s tile_choice)."""
+    choice, peak = meta["tile_choice"], meta.get("build_peak_rss_mb")
+    line = f"tiles of {choice['tile_size']:g} units (up to {choice['most_seen']} points each " \
+           "with the margin)"
+    if choice["max_memory_mb"] is not None:
+        line += (f", chosen for --max-memory {choice['max_memory_mb']:g} MiB: "
+                 f"{choice['resident_mb']:.0f} MiB held and {choice['outputs_mb']:.0f} MiB of "
+                 f"feature arrays before the tiles, estimated peak "
+                 f"{choice['estimated_peak_mb']:.0f} MiB")
+    if peak is not None:
+        line += f"; peak resident memory of this process {peak:.0f} MiB"
+    return line
 
 
 if __name__ == "__main__":

@@ -79,6 +79,14 @@ class IndexConfig:
     feature_chunk: super points per chunk when pooling neighbour features.
     retrieval: the descriptor and the top N (uppnet_runtime.retrieval.RetrievalConfig).
     places: the top-down place settings of the retrieval.
+    max_memory_mb: a bound (MiB) on the build's resident memory while the backbone runs on
+        the tiles (``uppnet-index --max-memory``), or None. The tile edge then shrinks from
+        ``tile_size`` by steps of sqrt(2), not below ``min_tile_size``, until the most populated
+        tile (with its margin) is estimated to fit beside what the build holds already and the
+        feature arrays it fills (``uppnet_runtime.index_build.tile_size_within``).
+    tile_kb_per_point: the estimate's backbone transient per level-0 point a tile sees (KiB;
+        measured, docs/design.md "Measurements behind runtime defaults").
+    min_tile_size: the smallest tile edge ``max_memory_mb`` may choose (model units).
     small_scan_topn: the top N of an index at a ladder factor above 1 (``at_factor``), which
         only small scans reach: their right submap ranks lower (10-15 m crops, 24 per row:
         within the first 3 for 2-17, within 9 for 9-20; results/short_range/dense_ranking-*),
@@ -89,10 +97,13 @@ class IndexConfig:
     tile_size: float = 256.0
     margin_factor: float = 1.0
     half_sizes: tuple[float, ...] = (35.0, 50.0, 70.0, 100.0, 140.0)
-    feature_chunk: int = 20000
+    feature_chunk: int = 5000
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     places: PlaceConfig = field(default_factory=PlaceConfig)
     small_scan_topn: int = 9
+    max_memory_mb: float | None = None
+    tile_kb_per_point: float = 16.0
+    min_tile_size: float = 32.0
 
     def at_factor(self, factor: float) -> "IndexConfig":
         """The config of the index at scale-ladder ``factor`` (``uppnet-index --scales``). The

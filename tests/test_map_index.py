@@ -14,7 +14,8 @@ import pytest
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.local_frame import LevellingCriteria
-from uppnet_runtime.index_build import make_tiles, receptive_field
+from uppnet_runtime.index_build import (BuildMemory, make_tiles, receptive_field, seen_counts,
+                                        tile_size_within)
 from uppnet_runtime.map_index import INDEX_FILE, IndexConfig, check_writable, load_index
 from uppnet_runtime.metrics import rotation_error_deg, translation_error
 from uppnet_runtime.submaps import tile_at_half_size, tile_submaps
@@ -140,6 +141,62 @@ def test_tiles_cover_every_point_once():
     owners = np.stack([tile.owns(xy) for tile in tiles])
     assert np.all(owners.sum(axis=0) == 1)
     assert all(np.all(tile.sees(xy)[tile.owns(xy)]) for tile in tiles)
+
+
+def test_seen_counts_equal_each_tiles_own_count():
+    rng = np.random.default_rng(4)
+    xy = np.concatenate([rng.uniform(-300, 500, (4000, 2)), rng.normal(50, 20, (3000, 2))])
+    for size, margin in ((128.0, 40.0), (90.0, 43.0), (1000.0, 10.0), (float("inf"), 0.0)):
+        tiles = make_tiles(xy, size, margin)
+        expected = [int(tile.sees(xy).sum()) for tile in tiles]
+        assert seen_counts(xy, tiles).tolist() == expected
+
+
+def test_a_memory_bound_picks_the_largest_tile_that_fits_or_refuses():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, 1000, (20000, 2))
+    config = IndexConfig(tile_kb_per_point=1024.0)        # 1 MiB per point seen: easy sums
+    margin = 40.0
+    memory = BuildMemory(resident=100.0, peak=300.0, outputs=20.0)
+
+    def most_seen(size):
+        return max(int(tile.sees(xy).sum()) for tile in make_tiles(xy, size, margin))
+
+    unbounded = tile_size_within(xy, config, margin, memory)
+    assert (unbounded.tile_size, unbounded.max_memory_mb) == (256.0, None)
+    assert unbounded.most_seen == most_seen(256.0)
+    ladder = [256.0 / 2 ** (k / 2) for k in range(6)]     # 256, 181, 128, 90.5, 64, 45.3
+    budget = 120.0 + most_seen(ladder[3])                  # the fourth step fits, not the third
+    assert 120.0 + most_seen(ladder[2]) > budget
+    choice = tile_size_within(xy, replace(config, max_memory_mb=budget), margin, memory)
+    assert choice.tile_size == pytest.approx(ladder[3])
+    assert choice.most_seen == most_seen(ladder[3])
+    assert choice.estimated_peak_mb == pytest.approx(120.0 + choice.most_seen)
+    assert choice.estimated_peak_mb <= budget
+    assert (choice.resident_mb, choice.outputs_mb) == (100.0, 20.0)
+    with pytest.raises(UppnetError) as info:
+        tile_size_within(xy, replace(config, max_memory_mb=350.0), margin, memory)
+    message = str(info.value)
+    assert "--max-memory 350 MiB cannot be met" in message and "120 MiB before the tiles" in message
+    assert "45-unit tiles" in message and "\n" not in message
+    with pytest.raises(UppnetError, match="levels already took 300 MiB"):
+        tile_size_within(xy, replace(config, max_memory_mb=250.0), margin, memory)
+
+
+def test_index_cli_max_memory_records_its_choice_and_refuses_before_writing(tmp_path):
+    from uppnet_runtime.index_cli import main
+
+    out = tmp_path / "map.uppidx"
+    assert main([str(MAP_FILE), "--out", str(out), "--max-memory", "4000", "--threads", "1",
+                 "--no-progress"]) == 0
+    choice = json.loads((out / INDEX_FILE).read_text())["tile_choice"]
+    assert choice["tile_size"] == 256.0 and choice["max_memory_mb"] == 4000.0
+    assert 0 < choice["resident_mb"] < choice["estimated_peak_mb"] <= 4000.0
+    assert choice["outputs_mb"] == pytest.approx(4 * (14383 * 35 + 1608 * 256) / 2 ** 20)
+    refused = tmp_path / "small.uppidx"
+    assert main([str(MAP_FILE), "--out", str(refused), "--max-memory", "50", "--threads", "1",
+                 "--no-progress"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map.uppidx"]
 
 
 # Measured on the example map (87k points at 0.3 m, 14k level-0 points, 250 x 190 m): mean
