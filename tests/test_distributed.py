@@ -218,7 +218,7 @@ def test_index_on_ray_equals_the_single_machine_build(cluster, tmp_path):
         assert np.array_equal(np.load(single / name), np.load(distributed / name)), name
     meta = [json.loads((folder / INDEX_FILE).read_text()) for folder in (single, distributed)]
     for record in meta:
-        record.pop("build_seconds")
+        record.pop("build_seconds"), record.pop("build_peak_rss_mb")    # measurements of the run
     assert meta[0] == meta[1] and meta[0]["tiles"] > 4
 
 
