@@ -76,6 +76,9 @@ def pin_threads(threads: int) -> None:
 def worker(args: argparse.Namespace) -> None:
     """One (precision, threads) run over every index; rows appended to --worker-rows."""
     pin_threads(args.worker_threads)
+    from uppnet_runtime.malloc_arenas import limit_malloc_arenas
+
+    limit_malloc_arenas()       # as uppnet-infer's process has it
     from uppnet.bench.evaluate import ResultStore, pairs_from_index, run_benchmark
     from uppnet.bench.methods import OnnxRuntimeMethod
 

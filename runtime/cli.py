@@ -79,6 +79,7 @@ from uppnet_runtime.arguments import (CommandParser, add_levelling_options, add_
 from uppnet_runtime.atomic import write_text_atomic
 from uppnet_runtime.batch import EXIT_NOT_REGISTERED, EXIT_REGISTERED
 from uppnet_runtime.errors import UppnetError, naming_the_file, run_command
+from uppnet_runtime.malloc_arenas import limit_malloc_arenas
 from uppnet_runtime.model_location import (DEFAULT_MODEL_NAME, MODEL_DIR_VARIABLE,  # noqa: F401
                                            add_model_options, default_model_dir,
                                            registrar_from_args)
@@ -205,6 +206,7 @@ def runtime_config(args: argparse.Namespace, base=None):
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.scan = args.scans[0]
+    limit_malloc_arenas()   # before onnxruntime and the beside thread exist
     return run_command(_run, args)
 
 

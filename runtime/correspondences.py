@@ -27,7 +27,10 @@ setting, or two thread pools would oversubscribe the cores).
 The mean coherence is computed without forming C @ C: mean_j (C @ C)_ij = (1/K) sum_l C_il * deg_l
 with deg = the column sums of C, which is the same number, exact in integer arithmetic, and
 O(K^2) instead of O(K^3) (float32 products up to K = 4,096, where every partial sum is still an
-exact float32 integer).
+exact float32 integer). ``structured_filter`` goes further and never forms C: with U its upper
+triangle, deg = U's row sums + column sums - 1 and C @ deg = U @ deg + U^T @ deg - deg, so only
+the blocks on and right of the diagonal are computed, once, and no transposed copy is made
+(at K = 4,096, 1 thread: about 50 -> 26 ms).
 """
 
 from __future__ import annotations
@@ -248,6 +251,59 @@ def mean_coherence(compatibility: np.ndarray,
         return _coherence_totals(compatibility, runner)
 
 
+def _upper_blocks(src: np.ndarray, dst: np.ndarray, tau: float, runner: _BlockRunner
+                  ) -> dict[int, np.ndarray]:
+    """The upper triangle U of ``spatial_compatibility`` (diagonal included) by row blocks:
+    {start: (stop - start, K - start) bool}, rows start:stop and columns start:, False left
+    of the diagonal. C = U + U^T - I, the same C as ``_compatibility``'s."""
+    src_left, src_right = _augmented(src)
+    dst_left, dst_right = _augmented(dst)
+    blocks: dict[int, np.ndarray] = {}
+
+    def upper(start: int, stop: int) -> None:
+        change = _block_distances(src_left, src_right, start, stop)
+        change -= _block_distances(dst_left, dst_right, start, stop)
+        np.abs(change, out=change)
+        block = change < tau
+        rows = np.arange(stop - start)
+        block[:, :stop - start][rows[:, None] > rows[None, :]] = False
+        block[rows, rows] = True
+        blocks[start] = block
+
+    runner.run(upper, len(src))
+    return blocks
+
+
+def _structured_totals(src: np.ndarray, dst: np.ndarray, tau: float, mode: str,
+                       runner: _BlockRunner) -> np.ndarray:
+    """(K,) float64 exact integer scores of ``structured_filter`` from the upper blocks alone
+    (no (K, K) matrix, no transposed copy): deg = row sums of U + column sums of U - 1, the
+    column sums of C; "count": deg - 1; "coherence": C @ deg = U @ deg + U^T @ deg - deg."""
+    count = len(src)
+    blocks = _upper_blocks(src, dst, tau, runner)
+    degree = np.full(count, -1, dtype=np.int64)
+    for start, block in blocks.items():
+        degree[start:start + block.shape[0]] += np.count_nonzero(block, axis=1)
+        degree[start:] += np.count_nonzero(block, axis=0)
+    if mode == "count":
+        return (degree - 1).astype(np.float64)
+    # every partial product is an integer <= K^2: exact in float32 while K^2 <= 2^24
+    dtype = np.float32 if count * count <= FLOAT32_EXACT_INTEGERS else np.float64
+    weights = degree.astype(dtype)
+    partial: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def products(start: int, stop: int) -> None:
+        block = blocks[start].astype(dtype)
+        partial[start] = (block @ weights[start:], weights[start:stop] @ block)
+
+    runner.run(products, count)
+    totals = -degree.astype(np.float64)
+    for start, (rows, columns) in partial.items():
+        totals[start:start + rows.shape[0]] += rows
+        totals[start:] += columns
+    return totals
+
+
 def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = "coherence",
                       criteria: CompatibilityCriteria = CompatibilityCriteria()) -> np.ndarray:
     """Keep mask of the structured matching rule.
@@ -259,8 +315,9 @@ def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = 
     Returns (K,) bool: True where the score is >= the mean score over all K correspondences. The
     comparison is done on exact integer totals, so equal scores are never split by rounding.
     K = 0 gives an empty mask; K = 1 and K = 2 keep everything (all scores equal the mean).
-    Memory: one (K, K) bool matrix plus, per worker, two float32 distance blocks and one cast
-    block (K = 5,000, 256 rows: 25 MB + about 20 MB per worker).
+    Memory: the upper triangle of C as bool row blocks (K = 5,000: about 13 MB) plus, per
+    worker, two float32 distance blocks and one cast block (256 rows: about 20 MB); the full
+    (K, K) matrix is never formed (``_structured_totals``).
     """
     if mode not in STRUCTURED_MODES:
         raise UppnetError(f"structured_filter: mode must be one of {STRUCTURED_MODES}, got {mode!r}")
@@ -269,11 +326,7 @@ def structured_filter(src: np.ndarray, dst: np.ndarray, tau: float, mode: str = 
     if count == 0:
         return np.zeros(0, dtype=bool)
     with _BlockRunner(criteria) as runner:
-        compatibility = _compatibility(src, dst, tau, runner)
-        if mode == "coherence":
-            totals = _coherence_totals(compatibility, runner)  # K x mean coherence, exact integers
-        else:
-            totals = compatibility.sum(axis=1).astype(np.float64) - 1.0  # compatible others
+        totals = _structured_totals(src, dst, tau, mode, runner)
     # score_i >= mean(score)  <=>  K * total_i >= sum(total), compared as exact int64
     # (K * total_i <= K^4 fits int64 for K < 55,000).
     totals = np.rint(totals).astype(np.int64)

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.neighbors import check_limit
+from uppnet_runtime.neighbors import check_limit, tree_workers
 from uppnet_runtime.subsample import check_points
 
 
@@ -61,7 +61,8 @@ def group_points(points: np.ndarray, super_points: np.ndarray, patch_size: int,
         return Grouping(assignment=np.zeros(0, dtype=np.int64), patches=patches,
                         mask=np.zeros((num_super, patch_size), dtype=bool))
 
-    distances, assignment = cKDTree(super_points).query(points, k=1, workers=workers)
+    distances, assignment = cKDTree(super_points).query(
+        points, k=1, workers=tree_workers(points.shape[0], workers))
     assignment = np.asarray(assignment, dtype=np.int64).reshape(-1)
     distances = np.asarray(distances).reshape(-1)
 

@@ -16,6 +16,18 @@ from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.subsample import check_points, check_positive, subsample_levels
 
 
+THREADED_QUERY_MIN = 3000
+"""Tree queries of fewer points run on one thread: SciPy starts its worker threads on every
+call, which costs more than they save for small batches (k = 16 on a 60,000-point tree, 2 idle
+cores, 1 vs 2 workers: 200 queries 0.3 vs 1.3 ms, 1,000 2.2 vs 2.8 ms, 3,000 6.0 vs 5.7 ms,
+10,000 19 vs 12 ms). A query's coarse pyramid levels are such batches."""
+
+
+def tree_workers(num_queries: int, workers: int) -> int:
+    """The workers to give a tree query of ``num_queries`` points (``THREADED_QUERY_MIN``)."""
+    return workers if num_queries >= THREADED_QUERY_MIN else 1
+
+
 def check_limit(limit: object, what: str) -> int:
     """Return ``limit`` as an int when it is an integer >= 1, else raise UppnetError."""
     if isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 1:
@@ -40,7 +52,8 @@ def query_tree_neighbors(tree: cKDTree, queries: np.ndarray, radius: float, limi
     num_supports = int(tree.n)
     if queries.shape[0] == 0:
         return np.full((0, limit), num_supports, dtype=np.int64)
-    _, indices = tree.query(queries, k=limit, distance_upper_bound=radius, workers=workers)
+    _, indices = tree.query(queries, k=limit, distance_upper_bound=radius,
+                            workers=tree_workers(queries.shape[0], workers))
     indices = np.asarray(indices, dtype=np.int64).reshape(queries.shape[0], limit)
     if num_supports == 0:
         indices[:] = 0
@@ -77,7 +90,8 @@ def _count_within(tree: cKDTree, queries: np.ndarray, radius: float, workers: in
     """Number of tree points within ``radius`` of each query: (M,) int64."""
     if queries.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
-    counts = tree.query_ball_point(queries, r=radius, return_length=True, workers=workers)
+    counts = tree.query_ball_point(queries, r=radius, return_length=True,
+                                   workers=tree_workers(queries.shape[0], workers))
     return np.asarray(counts, dtype=np.int64).reshape(-1)
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uppnet_runtime.beside import BesideRunner
 from uppnet_runtime.blas_threads import SingleThreadedBlas
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
@@ -136,6 +137,8 @@ class Registrar:
                    settings: RuntimeConfig, matching: dict | None) -> None:
         self.blocks, self.calibration, self.fingerprint = blocks, calibration, fingerprint
         self.threads = threads
+        # the backbone beside the NumPy stages that do not need its features (runtime/beside.py)
+        self.beside = BesideRunner(enabled=threads > 1)
         self.settings = settings.replace(matching=settings.matching.with_workers(threads))
         self._config = config
         if matching:
@@ -334,13 +337,19 @@ class Registrar:
             ladder = self.settings.geometry.scales or ScaleLadder()
             extent = scan_extent(query.points, 1.0 / scale_factor, ladder,
                                  self.config.geometry.voxel)
-            refusal = ladder.too_small(extent) or self._degenerate(query, stopwatch)
+            refusal = ladder.too_small(extent)
             if refusal is not None:
                 return _unregistered(refusal, frames, stopwatch)
-            with stopwatch.stage("backbone"):
-                query = query.with_features(self.blocks.backbone)
+            featured = self.beside.submit(self._with_features, query, stopwatch)
+            refusal = self._degenerate(query, stopwatch)
+            if refusal is not None:
+                featured.result()      # nothing left running on the worker
+                return _unregistered(refusal, frames, stopwatch)
+            if map_index is not None:  # the retrieval needs the features; the places do not
+                query = featured.result()
             ranking = self.rank(map_cache, map_index, query, policy, retrieval_topn, stopwatch,
                                 scale_factor)
+            query = featured.result()
             inputs = self._round_inputs(ranking, query, frames, policy, refine, min_confidence,
                                         stopwatch, extent)
             matcher, ends = submap_matcher(self.blocks, ranking.map_cache.cloud, query.cloud,
@@ -374,6 +383,10 @@ class Registrar:
                               sensor_origin=sensor_origin, free_space=self.free_space,
                               workers=self.threads, stopwatch=stopwatch)
         return query.with_features(self.blocks.backbone)
+
+    def _with_features(self, query: PreparedQuery, stopwatch: Stopwatch) -> PreparedQuery:
+        with stopwatch.stage("backbone"):
+            return query.with_features(self.blocks.backbone)
 
     def _degenerate(self, query: PreparedQuery, stopwatch: Stopwatch) -> str | None:
         """The refusal when the scan's geometry cannot fix the pose (the translation along its
@@ -447,7 +460,8 @@ class Registrar:
                            places=ranking.places, policy=policy, stopwatch=stopwatch,
                            threads=self.threads,
                            twin_margin=self.settings.verification.twin_margin,
-                           twin_stride=self.settings.verification.twin_stride, extent=extent)
+                           twin_stride=self.settings.verification.twin_stride, extent=extent,
+                           beside=self.beside)
 
     def _has_place_rounds(self, ranking: SubmapRanking, refine: bool) -> bool:
         """Whether this search may end in place rounds (the policy decides whether they run):

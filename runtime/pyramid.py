@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.errors import UppnetError
-from uppnet_runtime.neighbors import query_tree_neighbors
+from uppnet_runtime.neighbors import query_tree_neighbors, tree_workers
 from uppnet_runtime.subsample import check_points, subsample_levels
 
 
@@ -128,7 +128,8 @@ def pyramid_from_levels(levels: tuple[np.ndarray, ...], config: ModelConfig,
                              config.geometry.pool_limits[level], workers)
         for level in range(len(levels) - 1))
     upsamples = tuple(
-        np.asarray(trees[level + 1].query(levels[level], k=1, workers=workers)[1],
+        np.asarray(trees[level + 1].query(levels[level], k=1,
+                                          workers=tree_workers(len(levels[level]), workers))[1],
                    dtype=np.int64).reshape(-1)
         for level in range(len(levels) - 1))
     return Pyramid(points=levels, neighbors=neighbors, pools=pools, upsamples=upsamples)

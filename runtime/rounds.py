@@ -21,6 +21,7 @@ from typing import Iterator
 
 import numpy as np
 
+from uppnet_runtime.beside import BesideRunner
 from uppnet_runtime.config import ModelConfig
 from uppnet_runtime.learned_blocks import LearnedBlocks
 from uppnet_runtime.local_frame import LocalFrame, between_frames
@@ -119,6 +120,8 @@ class RoundInputs:
     pose must beat its 180-degree twin by (``VerificationSettings.twin_margin``; None: off);
     twin_stride: the query points the twin's ICP iterates on (``VerificationSettings``).
     extent: the scan's extent, for the evidence (``Evidence.extent``).
+    beside: runs the twin's ICP beside the verification (``uppnet_runtime.beside``; None: after
+    it, on the calling thread).
     """
 
     blocks: LearnedBlocks
@@ -137,6 +140,7 @@ class RoundInputs:
     twin_margin: float | None = None
     twin_stride: int = 1
     extent: float | None = None
+    beside: BesideRunner | None = None
 
 
 def decide_round(inputs: RoundInputs, pair: PairRegistration, coarse: np.ndarray,
@@ -146,13 +150,18 @@ def decide_round(inputs: RoundInputs, pair: PairRegistration, coarse: np.ndarray
     ran, else ``coarse``; (4, 4) local frames) and decide: one SearchRound (``tried``: the
     learned submaps matched so far)."""
     transformation = coarse if report is None else report.transformation
+    twin = None
+    if report is not None and inputs.twin_margin is not None and inputs.beside is not None \
+            and inputs.beside.overlaps:   # else only once the pose is registered
+        twin = inputs.beside.submit(_twin_report, inputs, report)
     with inputs.stopwatch.stage("verify"):
         registered, confidence, reason, evidence = verify_pair(
             inputs.map_cache.verifier, inputs.query.points, pair, transformation,
             inputs.calibration, inputs.config.pose, inputs.min_confidence, inputs.query.rays,
             inputs.places, inputs.extent)
+    twin = None if twin is None else twin.result()
     if registered and report is not None and inputs.twin_margin is not None:
-        registered, reason = _beats_twin(inputs, report, evidence, reason)
+        registered, reason = _beats_twin(inputs, report, evidence, reason, twin)
     return SearchRound(tried=tried,
                        transformation=between_frames(transformation, *inputs.frames),
                        registered=registered, confidence=confidence,
@@ -162,13 +171,19 @@ def decide_round(inputs: RoundInputs, pair: PairRegistration, coarse: np.ndarray
                        local_transformation=transformation, source=source)
 
 
-def _beats_twin(inputs: RoundInputs, report: IcpReport, evidence: dict,
-                reason: str) -> tuple[bool, str]:
-    """(registered, reason) once the refined pose has met its 180-degree twin: it stays
-    registered when it fits the map better by ``inputs.twin_margin``; the twin's fitness goes
-    into the winner's evidence."""
+def _twin_report(inputs: RoundInputs, report: IcpReport) -> IcpReport:
+    """The ICP of ``report``'s 180-degree twin (stage "refine")."""
     with inputs.stopwatch.stage("refine"):
-        twin = inputs.refiner.refine_twin(report.transformation, inputs.twin_stride)
+        return inputs.refiner.refine_twin(report.transformation, inputs.twin_stride)
+
+
+def _beats_twin(inputs: RoundInputs, report: IcpReport, evidence: dict,
+                reason: str, twin: IcpReport | None = None) -> tuple[bool, str]:
+    """(registered, reason) once the refined pose has met its 180-degree twin (``twin``: its
+    ICP when already run, else run here): it stays registered when it fits the map better by
+    ``inputs.twin_margin``; the twin's fitness goes into the winner's evidence."""
+    if twin is None:
+        twin = _twin_report(inputs, report)
     evidence["winner"]["twin_fitness"] = float(twin.fitness_after)
     lead = float(report.fitness_after) - float(twin.fitness_after)
     if lead >= inputs.twin_margin:

@@ -8,13 +8,13 @@
 #
 # Writes ${DATA:-data}/indoor-calib/{scenes,splits.json} and
 # ${DATA:-data}/indoor-calib-pairs/{val,val-negatives}/pairs.jsonl. Knobs: SCENES (per style),
-# START, FRAMES, QUERY_EVERY, NEGATIVES. Resumable like scripts/make_indoor_data.sh.
+# START, FRAMES, QUERY_EVERY, NEGATIVES, PAIRS (the pairs folder). Resumable like scripts/make_indoor_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 DATA=${DATA:-data}
 ROOT=$DATA/indoor-calib
-PAIRS=$DATA/indoor-calib-pairs
+PAIRS=${PAIRS:-$DATA/indoor-calib-pairs}
 SCENES=${SCENES:-2}
 START=${START:-20}
 FRAMES=${FRAMES:-120}

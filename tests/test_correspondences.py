@@ -171,6 +171,24 @@ def test_threads_and_block_sizes_give_the_same_answer(mode):
                                   mean_coherence(compat))
 
 
+@pytest.mark.parametrize("seed", [3, 6, 9])
+def test_filter_from_the_upper_blocks_equals_the_full_matrix_rule(seed):
+    """structured_filter scores from the upper triangle's blocks alone; the keep mask must be
+    the one of the full symmetric C (spatial_compatibility), its totals (mean_coherence) and
+    its row sums, for every block size, including entries whose two products round apart."""
+    src, dst = _far_spread_pairs(seed, count=900)
+    compat = spatial_compatibility(src, dst, TAU)
+    coherence = np.rint(mean_coherence(compat)).astype(np.int64)
+    others = compat.sum(axis=1).astype(np.int64) - 1
+    expected = {"coherence": len(src) * coherence >= coherence.sum(),
+                "count": len(src) * others >= others.sum()}
+    assert 0 < expected["coherence"].sum() < len(src)
+    for mode, keep in expected.items():
+        for criteria in (CompatibilityCriteria(), CompatibilityCriteria(block_rows=7),
+                         CompatibilityCriteria(block_rows=300, workers=2)):
+            np.testing.assert_array_equal(structured_filter(src, dst, TAU, mode, criteria), keep)
+
+
 def test_concurrent_filters_leave_blas_as_it_was():
     """Several threads inside threaded structured filters at once: BLAS is held to one thread
     while any is inside and is back to its own setting when the last leaves."""
