@@ -11,6 +11,7 @@ largest over its entries and includes the peaks of the stages nested in it.
 
 from __future__ import annotations
 
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -83,6 +84,7 @@ class Stopwatch:
     def __init__(self) -> None:
         self.start = time.perf_counter()
         self.timings: dict[str, float] = {}
+        self._lock = threading.Lock()   # stages may run on two threads (uppnet_runtime.beside)
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -99,7 +101,8 @@ class Stopwatch:
                 peaks.exit(name)
 
     def add(self, name: str, seconds: float) -> None:
-        self.timings[name] = self.timings.get(name, 0.0) + float(seconds)
+        with self._lock:
+            self.timings[name] = self.timings.get(name, 0.0) + float(seconds)
 
     def finish(self) -> dict[str, float]:
         """Store "total" (seconds since the start) and return the timings."""
