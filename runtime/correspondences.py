@@ -171,34 +171,39 @@ def _block_distances(left: np.ndarray, right: np.ndarray, start: int, stop: int)
     return np.sqrt(squared, out=squared)
 
 
-def _compatibility(src: np.ndarray, dst: np.ndarray, tau: float, runner: _BlockRunner
-                   ) -> np.ndarray:
-    """``spatial_compatibility`` of validated (K, 3) float64 endpoints, on ``runner``."""
-    count = len(src)
-    compatible = np.empty((count, count), dtype=bool)
-    if count == 0:
-        return compatible
+def _upper_blocks(src: np.ndarray, dst: np.ndarray, tau: float, runner: _BlockRunner
+                  ) -> dict[int, np.ndarray]:
+    """The upper triangle U of ``spatial_compatibility`` (diagonal included) by row blocks:
+    {start: (stop - start, K - start) bool}, rows start:stop and columns start:, False left
+    of the diagonal; C = U + U^T - I (``_compatibility`` assembles it)."""
     src_left, src_right = _augmented(src)
     dst_left, dst_right = _augmented(dst)
+    blocks: dict[int, np.ndarray] = {}
 
     def upper(start: int, stop: int) -> None:
         change = _block_distances(src_left, src_right, start, stop)
         change -= _block_distances(dst_left, dst_right, start, stop)
         np.abs(change, out=change)
-        np.less(change, tau, out=compatible[start:stop, start:])
-        # the diagonal block's two triangles come from separate float32 products, which may
-        # round differently: its lower triangle is taken from the upper one
-        diagonal = compatible[start:stop, start:stop]
-        rows, cols = np.tril_indices(stop - start, -1)
-        diagonal[rows, cols] = diagonal[cols, rows]
+        block = change < tau
+        rows = np.arange(stop - start)
+        block[:, :stop - start][rows[:, None] > rows[None, :]] = False
+        block[rows, rows] = True
+        blocks[start] = block
 
-    def lower(start: int, stop: int) -> None:
-        compatible[stop:, start:stop] = compatible[start:stop, stop:].T
+    runner.run(upper, len(src))
+    return blocks
 
-    runner.run(upper, count)
-    runner.run(lower, count)
-    np.fill_diagonal(compatible, True)
-    return compatible
+
+def _compatibility(src: np.ndarray, dst: np.ndarray, tau: float, runner: _BlockRunner
+                   ) -> np.ndarray:
+    """``spatial_compatibility`` of validated (K, 3) float64 endpoints, on ``runner``: the
+    upper blocks of ``_upper_blocks`` and their transpose (C = U or U^T; both hold the
+    diagonal)."""
+    count = len(src)
+    upper = np.zeros((count, count), dtype=bool)
+    for start, block in _upper_blocks(src, dst, tau, runner).items():
+        upper[start:start + block.shape[0], start:] = block
+    return upper | upper.T
 
 
 def spatial_compatibility(
@@ -249,29 +254,6 @@ def mean_coherence(compatibility: np.ndarray,
     """
     with _BlockRunner(criteria) as runner:
         return _coherence_totals(compatibility, runner)
-
-
-def _upper_blocks(src: np.ndarray, dst: np.ndarray, tau: float, runner: _BlockRunner
-                  ) -> dict[int, np.ndarray]:
-    """The upper triangle U of ``spatial_compatibility`` (diagonal included) by row blocks:
-    {start: (stop - start, K - start) bool}, rows start:stop and columns start:, False left
-    of the diagonal. C = U + U^T - I, the same C as ``_compatibility``'s."""
-    src_left, src_right = _augmented(src)
-    dst_left, dst_right = _augmented(dst)
-    blocks: dict[int, np.ndarray] = {}
-
-    def upper(start: int, stop: int) -> None:
-        change = _block_distances(src_left, src_right, start, stop)
-        change -= _block_distances(dst_left, dst_right, start, stop)
-        np.abs(change, out=change)
-        block = change < tau
-        rows = np.arange(stop - start)
-        block[:, :stop - start][rows[:, None] > rows[None, :]] = False
-        block[rows, rows] = True
-        blocks[start] = block
-
-    runner.run(upper, len(src))
-    return blocks
 
 
 def _structured_totals(src: np.ndarray, dst: np.ndarray, tau: float, mode: str,
