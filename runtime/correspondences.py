@@ -47,6 +47,10 @@ from uppnet_runtime.errors import UppnetError
 
 STRUCTURED_MODES = ("coherence", "count")
 FLOAT32_EXACT_INTEGERS = 2 ** 24  # float32 represents every integer up to this exactly
+# with a threshold, the top-k of the entries above it alone, when they are at most this many per
+# row and k (a Sinkhorn output above 0.01 holds at most 100 per row): one pass and a small sort
+# instead of a partition, two comparisons and a cumulative sum over the whole matrix
+SPARSE_TOPK_FACTOR = 4
 
 
 def topk_candidates(
@@ -72,6 +76,10 @@ def topk_candidates(
     if num_rows == 0 or num_cols == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, scores.dtype)
     k = min(int(k), num_cols)
+    if threshold is not None:
+        rows, cols = np.nonzero(scores > threshold)                                  # (C,)
+        if rows.size <= SPARSE_TOPK_FACTOR * num_rows * k:
+            return _topk_of_entries(scores, rows, cols, k)
 
     # k-th largest value of each row, then: everything above it, plus the first ties at it.
     kth_value = np.partition(scores, num_cols - k, axis=1)[:, num_cols - k]        # (M,)
@@ -84,6 +92,26 @@ def topk_candidates(
         selected &= scores > threshold
     rows, cols = np.nonzero(selected)
     return rows.astype(np.int64), cols.astype(np.int64), scores[rows, cols]
+
+
+def _topk_of_entries(scores: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                     k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``topk_candidates`` when only the entries (rows, cols) (row-major order) pass the
+    threshold: every entry above it beats every entry below, so a row's top k above it are its
+    top k among these entries, ties to the lower column (sorted by value within the rows that
+    hold more than k of them; the other rows keep all theirs)."""
+    values = scores[rows, cols]
+    counts = np.bincount(rows, minlength=scores.shape[0])
+    crowded = np.flatnonzero((counts > k)[rows])                 # entries of rows with > k
+    if crowded.size:
+        order = crowded[np.lexsort((cols[crowded], -values[crowded].astype(np.float64),
+                                    rows[crowded]))]                # row, value down, column
+        row_counts = counts[counts > k]
+        rank = np.arange(order.size) - np.repeat(np.cumsum(row_counts) - row_counts, row_counts)
+        keep = np.ones(rows.size, dtype=bool)
+        keep[order[rank >= k]] = False
+        rows, cols, values = rows[keep], cols[keep], values[keep]
+    return rows.astype(np.int64), cols.astype(np.int64), values
 
 
 def validated_pairs(src: np.ndarray, dst: np.ndarray, caller: str) -> tuple[np.ndarray, np.ndarray]:

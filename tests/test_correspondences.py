@@ -10,6 +10,7 @@ from uppnet_runtime.correspondences import (
     structured_filter,
     topk_candidates,
 )
+from uppnet_runtime import correspondences
 from uppnet_runtime.errors import UppnetError
 
 INLIER, REPEATED, RANDOM = 0, 1, 2
@@ -285,3 +286,28 @@ def test_topk_empty_and_bad_input():
         structured_filter(np.zeros((3, 3)), np.zeros((3, 3)), TAU, mode="vote")
     with pytest.raises(UppnetError):
         spatial_compatibility(np.zeros((3, 3)), np.zeros((4, 3)), TAU)
+
+
+@pytest.mark.parametrize("k", [1, 2, 16])
+def test_thresholded_topk_of_a_sinkhorn_like_matrix_matches_brute_force(k, monkeypatch):
+    """The thresholded route takes only the entries above the threshold (sparse rows, as a
+    Sinkhorn output's): the same selection as the brute force, ties above the threshold
+    included, and the same as the full-matrix route."""
+    rng = np.random.default_rng(10 + k)
+    scores = rng.dirichlet(np.full(60, 0.05), size=40)              # (40, 60), rows sum to 1
+    scores[3, :] = 0.001
+    scores[3, [5, 9, 20]] = 0.3                                       # ties above the threshold
+    scores[7, :] = -np.inf                                            # a masked row
+    scores[8, 30:] = -np.inf
+    rows, cols, values = topk_candidates(scores, k, 0.01)
+    expected_rows, expected_cols = brute_force_topk(scores, k, 0.01)
+    np.testing.assert_array_equal(rows, expected_rows)
+    np.testing.assert_array_equal(cols, expected_cols)
+    np.testing.assert_array_equal(values, scores[expected_rows, expected_cols])
+    assert 0 < rows.size and np.count_nonzero(rows == 7) == 0
+    if k == 2:
+        np.testing.assert_array_equal(cols[rows == 3][:2], [5, 9])
+    monkeypatch.setattr(correspondences, "SPARSE_TOPK_FACTOR", 0)   # now: the full matrix
+    dense = topk_candidates(scores, k, 0.01)
+    for sparse_part, dense_part in zip((rows, cols, values), dense):
+        np.testing.assert_array_equal(sparse_part, dense_part)
