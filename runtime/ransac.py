@@ -246,10 +246,24 @@ def _guided_triples(rng: np.random.Generator, coordinates: tuple[np.ndarray, np.
     return np.stack([first[keep], second[keep], third[keep]], axis=1)
 
 
+def _edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, 3, 3) triangles (vertex, xyz) -> the edges 0->1, 0->2, 1->2, each (B, 3)."""
+    first, second, third = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    return second - first, third - first, third - second
+
+
+def _squared_lengths(edges: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+    """The (B,) squared length of each (B, 3) edge, summed x, y, z in that order."""
+    return [edge[:, 0] * edge[:, 0] + edge[:, 1] * edge[:, 1] + edge[:, 2] * edge[:, 2]
+            for edge in edges]
+
+
 def _side_lengths(triangles: np.ndarray) -> np.ndarray:
-    """(B, 3, 3) triangles (vertex, xyz) -> (B, 3) lengths of the sides 01, 02, 12."""
-    return np.stack([np.linalg.norm(triangles[:, a] - triangles[:, b], axis=1)
-                     for a, b in ((0, 1), (0, 2), (1, 2))], axis=1)
+    """(B, 3, 3) triangles (vertex, xyz) -> (B, 3) lengths of the edges 0->1, 0->2, 1->2 (the
+    same sums as ``_squared_lengths``, in fewer, larger operations)."""
+    edges = triangles[:, [1, 2, 2]] - triangles[:, [0, 0, 1]]              # (B, 3, 3)
+    squared = edges * edges
+    return np.sqrt(squared[:, :, 0] + squared[:, :, 1] + squared[:, :, 2])
 
 
 def _rigid_consistent(src_sets: np.ndarray, dst_sets: np.ndarray, tolerance: float) -> np.ndarray:
@@ -260,11 +274,11 @@ def _rigid_consistent(src_sets: np.ndarray, dst_sets: np.ndarray, tolerance: flo
 
 def _non_degenerate(triangles: np.ndarray, tolerance: float) -> np.ndarray:
     """(B, 3, 3) triangles (vertex, xyz) -> (B,) bool: True when not (nearly) collinear."""
-    edge_a = triangles[:, 1] - triangles[:, 0]
-    edge_b = triangles[:, 2] - triangles[:, 0]
-    edge_c = triangles[:, 2] - triangles[:, 1]
-    twice_area = np.linalg.norm(np.cross(edge_a, edge_b), axis=1)
-    longest_sq = np.max(np.stack([np.sum(e * e, axis=1) for e in (edge_a, edge_b, edge_c)]), axis=0)
+    edge_a, edge_b, edge_c = _edges(triangles)
+    (ax, ay, az), (bx, by, bz) = edge_a.T, edge_b.T
+    normal_x, normal_y, normal_z = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    twice_area = np.sqrt(normal_x * normal_x + normal_y * normal_y + normal_z * normal_z)
+    longest_sq = np.maximum.reduce(_squared_lengths((edge_a, edge_b, edge_c)))
     # height over the longest side = twice_area / longest; require height > tolerance * longest
     return (longest_sq > 0) & (twice_area > tolerance * longest_sq)
 
@@ -505,10 +519,14 @@ class _SuccessBound:
 def _usable(src_sets: np.ndarray, dst_sets: np.ndarray, criteria: RansacCriteria) -> np.ndarray:
     """(B,) bool for minimal sets (B, 3, 3) in src and dst: neither triangle degenerate and,
     with ``criteria.rigidity_check``, the side lengths rigidly consistent."""
-    usable = _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
-        _non_degenerate(dst_sets, criteria.collinearity_tolerance)
-    if criteria.rigidity_check:
-        usable &= _rigid_consistent(src_sets, dst_sets, RIGIDITY_TOLERANCE * criteria.threshold)
+    if not criteria.rigidity_check:
+        return _non_degenerate(src_sets, criteria.collinearity_tolerance) & \
+            _non_degenerate(dst_sets, criteria.collinearity_tolerance)
+    # the rigidity check first: most drawn sets fail it, and only the rest need the other two
+    usable = _rigid_consistent(src_sets, dst_sets, RIGIDITY_TOLERANCE * criteria.threshold)
+    rigid = np.flatnonzero(usable)
+    usable[rigid] = _non_degenerate(src_sets[rigid], criteria.collinearity_tolerance) & \
+        _non_degenerate(dst_sets[rigid], criteria.collinearity_tolerance)
     return usable
 
 

@@ -5,7 +5,8 @@ import pytest
 
 from uppnet_runtime.errors import UppnetError
 from uppnet_runtime.ransac import (RansacCriteria, RansacResult, _all_inlier_probability,
-                                   _guided_triples, _rigid_consistent, _weighted_triples, kabsch,
+                                   _guided_triples, _non_degenerate, _rigid_consistent, _usable,
+                                   _weighted_triples, kabsch,
                                    ransac_rigid)
 
 UNIFORM_PLAIN = dict(sample_power=0.0, rigidity_check=False, local_optimisation=False,
@@ -219,3 +220,22 @@ def test_the_model_folder_turns_the_guided_search_on():
     assert ransac_criteria(PoseConfig()).guided_candidates == 0        # the shipped models
     criteria = ransac_criteria(PoseConfig(ransac_guided_candidates=64), seed=7)
     assert criteria.guided_candidates == 64 and criteria.seed == 7
+
+
+def test_usable_checks_rigidity_first_and_keeps_the_same_sets():
+    """``_usable`` tests non-degeneracy only on the rigidly consistent sets: the same (B,) mask
+    as every check on every set, on sets with collinear, repeated and rigid triangles."""
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(600, 3, 3)) * 10.0
+    src[::5, 2] = 0.5 * (src[::5, 0] + src[::5, 1])               # collinear
+    src[1::7, 1] = src[1::7, 0]                                    # a repeated vertex
+    dst = src + rng.normal(size=src.shape) * 0.2                   # mostly rigid
+    dst[::3] = rng.normal(size=dst[::3].shape) * 10.0              # a third of them not
+    criteria = RansacCriteria()
+    expected = _non_degenerate(src, criteria.collinearity_tolerance) & \
+        _non_degenerate(dst, criteria.collinearity_tolerance) & \
+        _rigid_consistent(src, dst, 2 * criteria.threshold)
+    usable = _usable(src, dst, criteria)
+    np.testing.assert_array_equal(usable, expected)
+    assert 100 < np.count_nonzero(usable) < 500
+    assert not usable[::5].any() and not usable[1::7].any()
