@@ -118,8 +118,14 @@ def cap_matches(matches: Matches, limit: int) -> Matches:
     limit 0 = all."""
     if limit == 0 or matches.count <= limit:
         return matches
-    order = np.argsort(-matches.scores, kind="stable")[:limit]
-    return matches.subset(np.sort(order))
+    # everything above the limit-th highest score, then the earliest of its ties: the first
+    # ``limit`` of a stable sort by descending score, without the sort
+    scores = matches.scores
+    kth = np.partition(scores, scores.shape[0] - limit)[scores.shape[0] - limit]
+    keep = scores > kth
+    ties = np.flatnonzero(scores == kth)[:limit - np.count_nonzero(keep)]
+    keep[ties] = True
+    return matches.subset(keep)
 
 
 def structured_matches(matches: Matches, map_points: np.ndarray, query_points: np.ndarray,

@@ -25,10 +25,11 @@ def _merge_duplicates(map_index: np.ndarray, query_index: np.ndarray,
                       scores: np.ndarray) -> Matches:
     """One entry per (map, query) pair, the highest score kept, ordered by map then query index;
     (K,) arrays -> Matches. One sort of the pair keys and a maximum per run of equal keys
-    (cheaper than a two-key lexsort, same values)."""
+    (cheaper than a two-key lexsort, same values; the sort need not be stable, a run's maximum
+    does not depend on its order)."""
     base = int(query_index.max()) + 1
     pair_key = map_index.astype(np.int64) * base + query_index          # (map, query) order
-    order = np.argsort(pair_key, kind="stable")
+    order = np.argsort(pair_key)
     pair_key = pair_key[order]
     starts = np.flatnonzero(np.r_[True, pair_key[1:] != pair_key[:-1]])
     best = np.maximum.reduceat(scores[order], starts)

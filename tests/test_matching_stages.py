@@ -11,7 +11,7 @@ from uppnet_runtime.config import MatchingConfig, ModelConfig
 from uppnet_runtime.local_frame import LocalFrame
 from uppnet_runtime.map_cache import MapCache
 from uppnet_runtime.matches import Matches, MatchingCriteria, cap_matches
-from uppnet_runtime.point_matching import point_matches
+from uppnet_runtime.point_matching import _merge_duplicates, point_matches
 from uppnet_runtime.pose import choose_candidate, estimate_candidate, registration_decision
 from uppnet_runtime.prepared_cloud import prepare_cloud
 from uppnet_runtime.query import PreparedQuery
@@ -300,3 +300,33 @@ def test_adaptive_search_goes_on_until_the_answer_is_registered():
     rounds, best = run_search(exhaustive, learned, ())
     assert [r.tried for r in rounds] == plan and plan[-1] == count
     assert right(rounds[best].transformation)
+
+
+def test_cap_keeps_the_first_of_a_stable_sort_by_score_ties_included():
+    """``cap_matches`` without a sort: the ``limit`` highest scores, the earliest of the ties at
+    the cut, in their original order, as the first ``limit`` of a stable descending sort."""
+    rng = np.random.default_rng(3)
+    scores = rng.choice([0.1, 0.2, 0.25, 0.5, 0.9], size=400)        # many ties at every cut
+    matches = Matches(np.arange(400), np.arange(400)[::-1].copy(), scores)
+    for limit in (1, 7, 80, 150, 399):
+        expected = np.sort(np.argsort(-scores, kind="stable")[:limit])
+        capped = cap_matches(matches, limit)
+        np.testing.assert_array_equal(capped.map_index, expected)
+        np.testing.assert_array_equal(capped.query_index, 399 - expected)
+        np.testing.assert_array_equal(capped.scores, scores[expected])
+    assert cap_matches(matches, 0).count == 400 and cap_matches(matches, 500).count == 400
+
+
+def test_merge_duplicates_keeps_the_best_score_per_pair_in_key_order():
+    rng = np.random.default_rng(4)
+    map_index = rng.integers(0, 30, size=2000)
+    query_index = rng.integers(0, 40, size=2000)
+    scores = rng.random(2000)
+    merged = _merge_duplicates(map_index, query_index, scores)
+    best: dict[tuple[int, int], float] = {}
+    for m, q, s in zip(map_index, query_index, scores):
+        best[(int(m), int(q))] = max(best.get((int(m), int(q)), -1.0), float(s))
+    keys = sorted(best)
+    np.testing.assert_array_equal(merged.map_index, [m for m, _ in keys])
+    np.testing.assert_array_equal(merged.query_index, [q for _, q in keys])
+    np.testing.assert_array_equal(merged.scores, [best[k] for k in keys])
