@@ -123,45 +123,77 @@ def tile_submaps(map_super_points: np.ndarray, query_points: np.ndarray, overlap
         raise UppnetError("tile_submaps: the map has no super points")
     if not 0.0 <= overlap < 1.0:
         raise UppnetError(f"tile_submaps: overlap must be in [0, 1), got {overlap}")
-    half_size = query_half_size(query_points, extent_quantile)
-    xy = map_super_points[:, :2].astype(np.float64)
-    centers = _grid_centres(xy, half_size, overlap)
+    return _tile(map_super_points, query_half_size(query_points, extent_quantile), overlap)
 
+
+def _tile(map_super_points: np.ndarray, half_size: float, overlap: float) -> Submaps:
+    """The Submaps of checked (M, 3) super points at half-size v (``tile_submaps``), built from
+    the (point, submap) pairs of ``_members_on_grid``: memory that grows with the members, not
+    with S x M."""
+    xy = map_super_points[:, :2].astype(np.float64)
+    lines = _grid_lines(xy, half_size, overlap)
+    centers = _grid_centres(xy, half_size, overlap)
     num_super = map_super_points.shape[0]
-    inside = np.max(np.abs(xy[None, :, :] - centers[:, None, :]), axis=2) <= half_size  # (S, M)
-    counts = inside.sum(axis=1)
+    point, submap = _members_on_grid(xy, lines, half_size, overlap)
+    counts = np.bincount(submap, minlength=centers.shape[0])
     keep = counts > 0
-    centers, inside, counts = centers[keep], inside[keep], counts[keep]
-    max_members = int(counts.max())
-    members = np.full((centers.shape[0], max_members), num_super, dtype=np.int64)
-    rows, cols = np.nonzero(inside)                       # row-major: ascending columns per row
+    renumber = np.cumsum(keep) - 1
+    centers, counts, submap = centers[keep], counts[keep], renumber[submap]
+    order = np.lexsort((point, submap))                   # by submap, then ascending point
+    point, submap = point[order], submap[order]
+    members = np.full((centers.shape[0], int(counts.max())), num_super, dtype=np.int64)
     starts = np.cumsum(counts) - counts
-    members[rows, np.arange(rows.size) - starts[rows]] = cols
-    return Submaps(centers=centers, half_size=half_size, members=members,
+    members[submap, np.arange(point.size) - starts[submap]] = point
+    return Submaps(centers=centers, half_size=float(half_size), members=members,
                    mask=members < num_super)
+
+
+def _members_on_grid(xy: np.ndarray, lines: tuple[np.ndarray, np.ndarray], half_size: float,
+                     overlap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every (point, submap) pair with the point (M, 2) within L-infinity distance v of the
+    centre (``_grid_centres`` of the grid ``lines`` (xs, ys): centre s = ix * ny + iy): (K,)
+    int64 each. Along
+    each axis a point lies within v of at most 1 / (1 - overlap) + 1 grid lines; those near it
+    (found by a sorted search, one line of margin either side) are tested in the same float64
+    arithmetic as |x - c| <= v, so the pairs are those of the (S, M) test, without it."""
+    xs, ys = lines
+    width = int(math.floor(1.0 / (1.0 - overlap))) + 3
+    near = []
+    for values, lines in ((xy[:, 0], xs), (xy[:, 1], ys)):
+        index = np.searchsorted(lines, values - half_size)[:, None] - 1 + np.arange(width)
+        valid = (index >= 0) & (index < lines.size)
+        index = np.clip(index, 0, lines.size - 1)
+        near.append((index, valid & (np.abs(values[:, None] - lines[index]) <= half_size)))
+    (ix, in_x), (iy, in_y) = near
+    inside = in_x[:, :, None] & in_y[:, None, :]                          # (M, W, W)
+    point, a, b = np.nonzero(inside)
+    return point.astype(np.int64), (ix[point, a] * ys.size + iy[point, b]).astype(np.int64)
+
+
+def _grid_lines(xy: np.ndarray, half_size: float, overlap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The x and the y of the square tiles' centres (``_grid_centres``), each ascending."""
+    stride = 2.0 * half_size * (1.0 - overlap)
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    return (_axis_centres(low[0], high[0], half_size, stride),
+            _axis_centres(low[1], high[1], half_size, stride))
 
 
 def _grid_centres(xy: np.ndarray, half_size: float, overlap: float) -> np.ndarray:
     """(S, 2) float64 centres of the square tiles of half-size v covering (M, 2) ``xy``, spaced
-    2 v (1 - overlap) apart on both axes."""
-    stride = 2.0 * half_size * (1.0 - overlap)
-    low, high = xy.min(axis=0), xy.max(axis=0)
-    xs = _axis_centres(low[0], high[0], half_size, stride)
-    ys = _axis_centres(low[1], high[1], half_size, stride)
+    2 v (1 - overlap) apart on both axes; centre s = ix * ny + iy of the two axes' lines."""
+    xs, ys = _grid_lines(xy, half_size, overlap)
     return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
 
 
 def tile_at_half_size(map_super_points: np.ndarray, half_size: float,
                       overlap: float = 0.5) -> Submaps:
-    """``tile_submaps`` for a given half-size v instead of a query, with memory that grows
-    with the members, not with S x M (the map index tiles city maps of 10^5-10^6 super points).
+    """``tile_submaps`` for a given half-size v instead of a query (the map index tiles city maps
+    of 10^5-10^6 super points at its half-sizes).
 
     map_super_points: (M, 3) float, M >= 1; half_size: v > 0; overlap: as ``tile_submaps``.
     Returns the Submaps ``tile_submaps`` gives for a query of half-size v (the same centres; a
     member is a super point within L-infinity distance v of the centre in x-y).
     """
-    from scipy.spatial import cKDTree
-
     map_super_points = check_points(map_super_points, "tile_at_half_size: map_super_points")
     if map_super_points.shape[0] == 0:
         raise UppnetError("tile_at_half_size: the map has no super points")
@@ -169,19 +201,4 @@ def tile_at_half_size(map_super_points: np.ndarray, half_size: float,
         raise UppnetError(f"tile_at_half_size: half_size must be positive, got {half_size}")
     if not 0.0 <= overlap < 1.0:
         raise UppnetError(f"tile_at_half_size: overlap must be in [0, 1), got {overlap}")
-    xy = map_super_points[:, :2].astype(np.float64)
-    centers = _grid_centres(xy, half_size, overlap)
-    found = cKDTree(xy).query_ball_point(centers, r=half_size, p=np.inf)
-    lists = [np.sort(np.asarray(item, dtype=np.int64)) for item in found]
-    # the tree's test is d <= r, as tile_submaps'; recheck in the same float64 arithmetic
-    lists = [item[np.max(np.abs(xy[item] - centre), axis=1) <= half_size] if item.size else item
-             for item, centre in zip(lists, centers)]
-    keep = np.array([item.size > 0 for item in lists])
-    centers = centers[keep]
-    lists = [item for item, kept in zip(lists, keep) if kept]
-    num_super = map_super_points.shape[0]
-    members = np.full((len(lists), max(item.size for item in lists)), num_super, dtype=np.int64)
-    for row, item in enumerate(lists):
-        members[row, :item.size] = item
-    return Submaps(centers=centers, half_size=float(half_size), members=members,
-                   mask=members < num_super)
+    return _tile(map_super_points, float(half_size), overlap)

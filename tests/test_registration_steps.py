@@ -98,3 +98,38 @@ def test_whole_map_submap_holds_every_super_point():
     submaps = whole_map_submap(5)
     np.testing.assert_array_equal(submaps.members, [[0, 1, 2, 3, 4]])
     assert submaps.mask.all() and submaps.num_submaps == 1 and submaps.half_size == float("inf")
+
+
+def _tiling_by_the_full_test(super_points, half_size, overlap):
+    """The tiling by the (S, M) test of every super point against every centre."""
+    from uppnet_runtime.submaps import _grid_centres
+
+    xy = super_points[:, :2].astype(np.float64)
+    centers = _grid_centres(xy, half_size, overlap)
+    inside = np.max(np.abs(xy[None] - centers[:, None]), axis=2) <= half_size
+    keep = inside.any(axis=1)
+    members = [np.flatnonzero(row) for row in inside[keep]]
+    return centers[keep], members
+
+
+@pytest.mark.parametrize("overlap", [0.0, 0.3, 0.5, 0.75])
+def test_tiling_equals_the_full_point_by_centre_test(overlap):
+    """``tile_submaps`` finds each super point's submaps along the two axes' grid lines: the
+    same centres and members as testing every point against every centre, also for points on
+    the grid lines and squares' edges (integer coordinates, whole half-sizes)."""
+    rng = np.random.default_rng(int(overlap * 100))
+    for trial in range(25):
+        scale = rng.uniform(2.0, 300.0)
+        super_points = rng.uniform(-scale, scale, (int(rng.integers(1, 2500)), 3))
+        query = rng.uniform(-1.0, 1.0, (40, 3)) * rng.uniform(scale / 10.0, scale)  # S <= ~2000
+        if trial % 3 == 0:
+            super_points[:, :2] = np.round(super_points[:, :2])
+            half = float(np.ceil(scale / 8.0))
+            query = np.array([[-half, 0.0, 0.0], [half, 0.0, 0.0]])      # a whole v
+        tiling = tile_submaps(super_points, query, overlap=overlap)
+        centers, members = _tiling_by_the_full_test(super_points, tiling.half_size, overlap)
+        np.testing.assert_array_equal(tiling.centers, centers)
+        assert tiling.num_submaps == len(members)
+        for row, expected in enumerate(members):
+            np.testing.assert_array_equal(tiling.members[row][tiling.mask[row]], expected)
+            assert np.all(tiling.members[row][~tiling.mask[row]] == super_points.shape[0])
