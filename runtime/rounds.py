@@ -70,13 +70,14 @@ class SearchRound:
 
 class Refiner:
     """The final point-to-plane ICP of a query against the map, each coarse pose refined once
-    (a later round whose winner is an earlier round's keeps its refinement)."""
+    (a later round whose winner is an earlier round's keeps its refinement, and its twin's)."""
 
     def __init__(self, map_cache: MapCache, query_points: np.ndarray, config: ModelConfig,
                  icp: IcpCriteria):
         self.map_cache, self.query_points, self.config, self.icp = (map_cache, query_points,
                                                                     config, icp)
         self._done: dict[int, IcpReport] = {}
+        self._twins: dict[tuple[bytes, int], IcpReport] = {}
 
     def refine(self, coarse: np.ndarray, icp: IcpCriteria | None = None) -> IcpReport:
         """The ICP from ``coarse`` (4, 4) (``icp``: other settings, e.g. a wider reach)."""
@@ -91,11 +92,15 @@ class Refiner:
         """The ICP from the 180-degree twin of ``transformation`` (4, 4, local frames): the
         query turned by 180 degrees about the vertical axis through its centre first; its
         iterations align every ``stride``-th query point (``IcpCriteria.source_stride``)."""
-        centre = self.query_points.mean(axis=0)
-        half_turn = rotation_about_z(np.pi)
-        twin = make_transform(half_turn, centre - half_turn @ centre)
-        return self.refine(np.asarray(transformation, dtype=np.float64) @ twin,
-                           replace(self.icp, source_stride=stride))
+        transformation = np.asarray(transformation, dtype=np.float64)
+        key = (transformation.tobytes(), int(stride))
+        if key not in self._twins:
+            centre = self.query_points.mean(axis=0)
+            half_turn = rotation_about_z(np.pi)
+            twin = make_transform(half_turn, centre - half_turn @ centre)
+            self._twins[key] = self.refine(transformation @ twin,
+                                           replace(self.icp, source_stride=stride))
+        return self._twins[key]
 
     def refine_winner(self, pair: PairRegistration) -> IcpReport:
         """The ICP of the winner's RANSAC pose, computed once per winning submap."""

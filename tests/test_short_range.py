@@ -119,6 +119,9 @@ def test_a_pose_whose_180_degree_twin_fits_as_well_is_ambiguous():
         right = refiner.refine(truth)
         twin = refiner.refine_twin(truth)
         leads.append(right.fitness_after - twin.fitness_after)
+        # a later round with the same winner reads its twin's ICP instead of running it again
+        assert refiner.refine_twin(truth.copy()) is twin
+        assert refiner.refine_twin(truth, stride=2) is not twin
     assert leads[0] < margin, leads
     assert leads[1] > 2 * margin, leads  # the L turned leaves its floor and walls
 
