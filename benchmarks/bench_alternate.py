@@ -66,8 +66,10 @@ def worker(radius: float, index: str | None, limit: int, threads: int, model: Pa
         rows.append({"pair": pair_id, "seconds": min(o.result.timings["total"] for o in outcomes),
                      "registered": bool(result.registered), "confidence": result.confidence,
                      "transformation": np.asarray(result.transformation).tolist()})
+    package = Path(uppnet_runtime.__file__).resolve().parent
     return {"median_s": float(np.median([r["seconds"] for r in rows])),
-            "runtime_package": str(Path(uppnet_runtime.__file__).resolve().parent), "pairs": rows}
+            "runtime_package": "this checkout" if package == REPO / "runtime"
+            else "a worktree of the earlier commit", "pairs": rows}
 
 
 def _run_worker(args, python_path: str | None, cwd: Path) -> dict:
@@ -122,6 +124,7 @@ def main() -> int:
         print(f"bench_alternate: {args.index}: no such pair index", file=sys.stderr)
         return 2
     args.index = None if args.index is None else args.index.resolve()   # workers run elsewhere
+    from uppnet_runtime.io import portable_path
     from uppnet_runtime.provenance import git_commit, machine_info
 
     runs = {"this tree": [], args.against: []} if args.against else {"this tree": []}
@@ -143,7 +146,8 @@ def main() -> int:
                for name in runs for run in runs[name]]
     report = {"script": "benchmarks/bench_alternate.py", "machine": machine_info(),
               "git_commit": git_commit(REPO), "threads": args.threads,
-              "pairs": str(args.index) if args.index else f"real excerpt cropped to {args.radius:g} m",
+              "pairs": portable_path(args.index) if args.index
+              else f"real excerpt cropped to {args.radius:g} m",
               "against": args.against, "medians_s": {n: [r["median_s"] for r in v] for n, v in runs.items()},
               "same_answers": all(a == answers[0] for a in answers), "runs": runs}
     args.out.parent.mkdir(parents=True, exist_ok=True)
