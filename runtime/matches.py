@@ -108,9 +108,14 @@ class Matches:
 
 def probabilities(log_assignment: np.ndarray) -> np.ndarray:
     """Inner block probabilities of (..., M+1, N+1) log assignments; -inf stays -inf (excluded)."""
-    inner = np.asarray(log_assignment)[..., :-1, :-1].astype(np.float64)
+    return entry_probabilities(np.asarray(log_assignment)[..., :-1, :-1])
+
+
+def entry_probabilities(log_values: np.ndarray) -> np.ndarray:
+    """float64 exp of log assignment entries (any shape), -inf where an entry is not finite."""
+    values = np.asarray(log_values).astype(np.float64)
     with np.errstate(over="ignore"):
-        return np.where(np.isfinite(inner), np.exp(inner), -np.inf)
+        return np.where(np.isfinite(values), np.exp(values), -np.inf)
 
 
 def cap_matches(matches: Matches, limit: int) -> Matches:

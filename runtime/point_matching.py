@@ -14,8 +14,8 @@ import numpy as np
 from uppnet_runtime.config import MatchingConfig
 from uppnet_runtime.correspondences import topk_candidates
 from uppnet_runtime.learned_blocks import LearnedBlocks
-from uppnet_runtime.matches import (Matches, MatchingCriteria, cap_matches, probabilities,
-                                    structured_matches)
+from uppnet_runtime.matches import (Matches, MatchingCriteria, cap_matches,
+                                    entry_probabilities, structured_matches)
 from uppnet_runtime.prepared_cloud import PreparedCloud, gather_padded
 from uppnet_runtime.sinkhorn import log_sinkhorn
 from uppnet_runtime.timing import Stopwatch
@@ -57,11 +57,12 @@ def point_matches(log_assignments: np.ndarray, map_patches: np.ndarray, query_pa
     if num_pairs == 0:
         return Matches.empty()
     with profile.stage("point_matching.topk"):
-        by_query = probabilities(log_assignments).transpose(0, 2, 1)   # (B, P', P)
-        # only the query slots with a valid entry (most patches are padded) go to the top-k
-        pair, slot = np.nonzero((by_query > -np.inf).any(axis=2))         # (R,), (R,)
-        rows, cols, scores = topk_candidates(by_query[pair, slot], matching.point_topk,
-                                             matching.point_threshold)
+        by_query = np.asarray(log_assignments)[:, :-1, :-1].transpose(0, 2, 1)   # (B, P', P)
+        # only the query slots with a valid entry (most patches are padded) go to the top-k,
+        # and only their entries are turned into probabilities
+        pair, slot = np.nonzero(np.isfinite(by_query).any(axis=2))       # (R,), (R,)
+        rows, cols, scores = topk_candidates(entry_probabilities(by_query[pair, slot]),
+                                             matching.point_topk, matching.point_threshold)
         map_index = map_patches[pair[rows], cols]
         query_index = query_patches[pair[rows], slot[rows]]
         real = (map_index < map_points.shape[0]) & (query_index < query_points.shape[0])
