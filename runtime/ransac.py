@@ -246,24 +246,17 @@ def _guided_triples(rng: np.random.Generator, coordinates: tuple[np.ndarray, np.
     return np.stack([first[keep], second[keep], third[keep]], axis=1)
 
 
-def _edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(B, 3, 3) triangles (vertex, xyz) -> the edges 0->1, 0->2, 1->2, each (B, 3)."""
-    first, second, third = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    return second - first, third - first, third - second
-
-
-def _squared_lengths(edges: tuple[np.ndarray, ...]) -> list[np.ndarray]:
-    """The (B,) squared length of each (B, 3) edge, summed x, y, z in that order."""
-    return [edge[:, 0] * edge[:, 0] + edge[:, 1] * edge[:, 1] + edge[:, 2] * edge[:, 2]
-            for edge in edges]
+def _edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 3, 3) triangles (vertex, xyz) -> their edges 0->1, 0->2, 1->2 (B, 3, 3) (edge, xyz)
+    and the edges' squared lengths (B, 3), summed x, y, z in that order."""
+    edges = triangles[:, [1, 2, 2]] - triangles[:, [0, 0, 1]]
+    squared = edges * edges
+    return edges, squared[:, :, 0] + squared[:, :, 1] + squared[:, :, 2]
 
 
 def _side_lengths(triangles: np.ndarray) -> np.ndarray:
-    """(B, 3, 3) triangles (vertex, xyz) -> (B, 3) lengths of the edges 0->1, 0->2, 1->2 (the
-    same sums as ``_squared_lengths``, in fewer, larger operations)."""
-    edges = triangles[:, [1, 2, 2]] - triangles[:, [0, 0, 1]]              # (B, 3, 3)
-    squared = edges * edges
-    return np.sqrt(squared[:, :, 0] + squared[:, :, 1] + squared[:, :, 2])
+    """(B, 3, 3) triangles (vertex, xyz) -> (B, 3) lengths of the edges 0->1, 0->2, 1->2."""
+    return np.sqrt(_edges(triangles)[1])
 
 
 def _rigid_consistent(src_sets: np.ndarray, dst_sets: np.ndarray, tolerance: float) -> np.ndarray:
@@ -274,11 +267,11 @@ def _rigid_consistent(src_sets: np.ndarray, dst_sets: np.ndarray, tolerance: flo
 
 def _non_degenerate(triangles: np.ndarray, tolerance: float) -> np.ndarray:
     """(B, 3, 3) triangles (vertex, xyz) -> (B,) bool: True when not (nearly) collinear."""
-    edge_a, edge_b, edge_c = _edges(triangles)
-    (ax, ay, az), (bx, by, bz) = edge_a.T, edge_b.T
+    edges, squared = _edges(triangles)
+    (ax, ay, az), (bx, by, bz) = edges[:, 0].T, edges[:, 1].T
     normal_x, normal_y, normal_z = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
     twice_area = np.sqrt(normal_x * normal_x + normal_y * normal_y + normal_z * normal_z)
-    longest_sq = np.maximum.reduce(_squared_lengths((edge_a, edge_b, edge_c)))
+    longest_sq = squared.max(axis=1)
     # height over the longest side = twice_area / longest; require height > tolerance * longest
     return (longest_sq > 0) & (twice_area > tolerance * longest_sq)
 

@@ -118,12 +118,19 @@ def tile_submaps(map_super_points: np.ndarray, query_points: np.ndarray, overlap
     Returns:
         Submaps with at least one submap; submaps without members are dropped.
     """
-    map_super_points = check_points(map_super_points, "tile_submaps: map_super_points")
-    if map_super_points.shape[0] == 0:
-        raise UppnetError("tile_submaps: the map has no super points")
-    if not 0.0 <= overlap < 1.0:
-        raise UppnetError(f"tile_submaps: overlap must be in [0, 1), got {overlap}")
+    map_super_points = _checked(map_super_points, overlap, "tile_submaps")
     return _tile(map_super_points, query_half_size(query_points, extent_quantile), overlap)
+
+
+def _checked(map_super_points: np.ndarray, overlap: float, caller: str) -> np.ndarray:
+    """The (M, 3) super points as ``check_points`` gives them, M >= 1, and overlap in [0, 1);
+    UppnetError naming ``caller`` otherwise."""
+    map_super_points = check_points(map_super_points, f"{caller}: map_super_points")
+    if map_super_points.shape[0] == 0:
+        raise UppnetError(f"{caller}: the map has no super points")
+    if not 0.0 <= overlap < 1.0:
+        raise UppnetError(f"{caller}: overlap must be in [0, 1), got {overlap}")
+    return map_super_points
 
 
 def _tile(map_super_points: np.ndarray, half_size: float, overlap: float) -> Submaps:
@@ -132,7 +139,7 @@ def _tile(map_super_points: np.ndarray, half_size: float, overlap: float) -> Sub
     with S x M."""
     xy = map_super_points[:, :2].astype(np.float64)
     lines = _grid_lines(xy, half_size, overlap)
-    centers = _grid_centres(xy, half_size, overlap)
+    centers = _grid_centres(lines)
     num_super = map_super_points.shape[0]
     point, submap = _members_on_grid(xy, lines, half_size, overlap)
     counts = np.bincount(submap, minlength=centers.shape[0])
@@ -152,36 +159,36 @@ def _members_on_grid(xy: np.ndarray, lines: tuple[np.ndarray, np.ndarray], half_
                      overlap: float) -> tuple[np.ndarray, np.ndarray]:
     """Every (point, submap) pair with the point (M, 2) within L-infinity distance v of the
     centre (``_grid_centres`` of the grid ``lines`` (xs, ys): centre s = ix * ny + iy): (K,)
-    int64 each. Along
-    each axis a point lies within v of at most 1 / (1 - overlap) + 1 grid lines; those near it
-    (found by a sorted search, one line of margin either side) are tested in the same float64
-    arithmetic as |x - c| <= v, so the pairs are those of the (S, M) test, without it."""
-    xs, ys = lines
+    int64 each. Along each axis a point lies within v of at most 1 / (1 - overlap) + 1 grid
+    lines; those near it (found by a sorted search, one line of margin either side) are tested
+    in the same float64 arithmetic as |x - c| <= v, so the pairs are those of the (S, M) test,
+    without it."""
     width = int(math.floor(1.0 / (1.0 - overlap))) + 3
     near = []
-    for values, lines in ((xy[:, 0], xs), (xy[:, 1], ys)):
-        index = np.searchsorted(lines, values - half_size)[:, None] - 1 + np.arange(width)
-        valid = (index >= 0) & (index < lines.size)
-        index = np.clip(index, 0, lines.size - 1)
-        near.append((index, valid & (np.abs(values[:, None] - lines[index]) <= half_size)))
+    for values, axis_lines in zip(xy.T, lines):
+        index = np.searchsorted(axis_lines, values - half_size)[:, None] - 1 + np.arange(width)
+        valid = (index >= 0) & (index < axis_lines.size)
+        index = np.clip(index, 0, axis_lines.size - 1)
+        near.append((index, valid & (np.abs(values[:, None] - axis_lines[index]) <= half_size)))
     (ix, in_x), (iy, in_y) = near
     inside = in_x[:, :, None] & in_y[:, None, :]                          # (M, W, W)
     point, a, b = np.nonzero(inside)
-    return point.astype(np.int64), (ix[point, a] * ys.size + iy[point, b]).astype(np.int64)
+    return point.astype(np.int64), (ix[point, a] * lines[1].size + iy[point, b]).astype(np.int64)
 
 
 def _grid_lines(xy: np.ndarray, half_size: float, overlap: float) -> tuple[np.ndarray, np.ndarray]:
-    """The x and the y of the square tiles' centres (``_grid_centres``), each ascending."""
+    """The x and the y of the centres of the square tiles of half-size v covering (M, 2) ``xy``,
+    spaced 2 v (1 - overlap) apart on both axes, each ascending."""
     stride = 2.0 * half_size * (1.0 - overlap)
     low, high = xy.min(axis=0), xy.max(axis=0)
     return (_axis_centres(low[0], high[0], half_size, stride),
             _axis_centres(low[1], high[1], half_size, stride))
 
 
-def _grid_centres(xy: np.ndarray, half_size: float, overlap: float) -> np.ndarray:
-    """(S, 2) float64 centres of the square tiles of half-size v covering (M, 2) ``xy``, spaced
-    2 v (1 - overlap) apart on both axes; centre s = ix * ny + iy of the two axes' lines."""
-    xs, ys = _grid_lines(xy, half_size, overlap)
+def _grid_centres(lines: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(S, 2) float64 centres of the square tiles on the grid ``lines`` (``_grid_lines``):
+    centre s = ix * ny + iy."""
+    xs, ys = lines
     return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
 
 
@@ -194,11 +201,7 @@ def tile_at_half_size(map_super_points: np.ndarray, half_size: float,
     Returns the Submaps ``tile_submaps`` gives for a query of half-size v (the same centres; a
     member is a super point within L-infinity distance v of the centre in x-y).
     """
-    map_super_points = check_points(map_super_points, "tile_at_half_size: map_super_points")
-    if map_super_points.shape[0] == 0:
-        raise UppnetError("tile_at_half_size: the map has no super points")
+    map_super_points = _checked(map_super_points, overlap, "tile_at_half_size")
     if not (np.isfinite(half_size) and half_size > 0):
         raise UppnetError(f"tile_at_half_size: half_size must be positive, got {half_size}")
-    if not 0.0 <= overlap < 1.0:
-        raise UppnetError(f"tile_at_half_size: overlap must be in [0, 1), got {overlap}")
     return _tile(map_super_points, float(half_size), overlap)

@@ -102,10 +102,10 @@ def test_whole_map_submap_holds_every_super_point():
 
 def _tiling_by_the_full_test(super_points, half_size, overlap):
     """The tiling by the (S, M) test of every super point against every centre."""
-    from uppnet_runtime.submaps import _grid_centres
+    from uppnet_runtime.submaps import _grid_centres, _grid_lines
 
     xy = super_points[:, :2].astype(np.float64)
-    centers = _grid_centres(xy, half_size, overlap)
+    centers = _grid_centres(_grid_lines(xy, half_size, overlap))
     inside = np.max(np.abs(xy[None] - centers[:, None]), axis=2) <= half_size
     keep = inside.any(axis=1)
     members = [np.flatnonzero(row) for row in inside[keep]]
